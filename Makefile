@@ -1,0 +1,48 @@
+# keepoff: two commands (make demo, make test); each bootstraps .venv from nothing.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.keepoff-installed
+LAKE ?= $(or $(KEEPOFF_DATA_LAKE),$(CURDIR)/data_lake)
+export KEEPOFF_DATA_LAKE := $(LAKE)
+export DAGSTER_HOME ?= $(LAKE)/dagster_home
+UI_PORT ?= 3000
+MLFLOW_PORT ?= 5000
+
+.PHONY: demo test lint ui mlflow bench install constraints clean-lake
+
+# Reinstall only when the dependency set changed since the last install (the stamp).
+$(STAMP): pyproject.toml constraints.txt
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -qq -c constraints.txt -e '.[dev]'
+	@touch $@
+
+install: $(STAMP)
+
+demo: $(STAMP) dagster-home
+	$(BIN)/python -m keepoff_dagster.demo
+
+test: $(STAMP) lint
+	$(BIN)/python -m pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check keepoff_dagster tests bench
+
+ui: $(STAMP) dagster-home
+	$(BIN)/dagster dev -w workspace.yaml -h 127.0.0.1 -p $(UI_PORT)
+
+mlflow: $(STAMP)
+	@mkdir -p $(LAKE)/mlflow/artifacts
+	$(BIN)/mlflow server --backend-store-uri sqlite:///$(LAKE)/mlflow/mlflow.db \
+	  --default-artifact-root $(LAKE)/mlflow/artifacts --host 127.0.0.1 --port $(MLFLOW_PORT)
+
+bench: $(STAMP)
+	@set -e; for script in bench/*.py; do echo "== $$script"; $(BIN)/python $$script; done
+
+.PHONY: dagster-home
+dagster-home:
+	@mkdir -p $(DAGSTER_HOME) && cp deploy/dagster.yaml $(DAGSTER_HOME)/dagster.yaml
+
+# Refresh the pinned set from the current .venv (after changing pyproject.toml on purpose).
+constraints:
+	$(BIN)/python -m pip freeze --exclude-editable | sed -e 's/+cpu$$//' > constraints.txt

@@ -1,0 +1,71 @@
+"""The `keepoff` console script (formats.md section 6)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+
+from keepoff_dagster.formats import BadDataError
+
+Handler = Callable[[argparse.Namespace], int]
+
+
+def _not_built(command: str, issue: str) -> Handler:
+    """A command whose stage has not landed yet: says so on stderr and exits 2."""
+
+    def handler(_: argparse.Namespace) -> int:
+        print(f"keepoff {command}: not built yet ({issue})", file=sys.stderr)
+        return 2
+
+    return handler
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="keepoff", description="Permissible driving routes from radar, with weak audio supervision."
+    )
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    simulate = commands.add_parser("simulate", help="write a simulated park dataset (terrain_audio/, train/, test/)")
+    simulate.add_argument("--preset", choices=("tiny", "demo", "paper"), default="demo")
+    simulate.add_argument("--out", required=True, help="raw area to write, e.g. data_lake/raw")
+    simulate.add_argument("--seed", type=int, default=0)
+    simulate.add_argument("--preview", action="store_true", help="also write preview.png beside the data")
+    simulate.set_defaults(handler=_not_built("simulate", "the simulated park, issue #3"))
+
+    classify = commands.add_parser("classify-audio", help="terrain of each clip of a wheel-microphone WAV, per channel")
+    classify.add_argument("wav")
+    classify.add_argument("--out", required=True, help="CSV: t_start_us,t_end_us,channel,terrain,p_grass,p_gravel,p_asphalt")
+    classify.add_argument("--clip", type=float, default=0.5, help="clip length in seconds")
+    classify.add_argument("--model", help="classifier file (default: the data lake's latest)")
+    classify.set_defaults(handler=_not_built("classify-audio", "the audio terrain classifier, issue #4"))
+
+    segment = commands.add_parser("segment", help="route mask and overlay PNGs of radar scans")
+    segment.add_argument("scans", metavar="PNG_OR_DIR")
+    segment.add_argument("--out", required=True)
+    segment.add_argument("--model", help="stage-2 model file (default: the data lake's newest)")
+    segment.add_argument("--cart-width", type=int, default=512)
+    segment.add_argument("--cart-resolution", type=float, default=0.2)
+    segment.add_argument("--range-resolution", type=float, help="metres a bin (default: from sequence.json)")
+    segment.set_defaults(handler=_not_built("segment", "radar route segmentation, issue #6"))
+
+    evaluate = commands.add_parser("evaluate", help="pixel accuracy, route IoU, precision and recall as JSON")
+    evaluate.add_argument("pred_dir")
+    evaluate.add_argument("gt_dir")
+    evaluate.set_defaults(handler=_not_built("evaluate", "radar route segmentation, issue #6"))
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command; bad input gives one line on stderr and a non-zero exit."""
+    args = build_parser().parse_args(argv)
+    try:
+        return args.handler(args)
+    except BadDataError as error:
+        print(f"keepoff {args.command}: {error}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,71 @@
+"""Multi-channel WAV: read any rate and bit depth soundfile reads, resampled to the pipeline's rate."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from math import gcd
+
+import numpy as np
+import soundfile as sf
+from scipy.signal import resample_poly
+
+from keepoff_dagster.formats.errors import BadDataError, atomic_path
+
+PIPELINE_SAMPLE_RATE = 44_100
+"""The rate every audio stage works at (the paper's microphones: 44.1 kHz)."""
+
+
+def read_wav(
+    path: str | os.PathLike[str], *, sample_rate: int | None = PIPELINE_SAMPLE_RATE, channels: int | None = None
+) -> tuple[np.ndarray, int]:
+    """Read a WAV as float32 [samples, channels] in [-1, 1] and its rate.
+
+    When `sample_rate` is given and differs from the file's, the audio is resampled with a
+    polyphase filter (scipy's resample_poly, anti-aliased). `channels`, when given, is enforced.
+    """
+    try:
+        samples, rate = sf.read(path, dtype="float32", always_2d=True)
+    except sf.LibsndfileError as error:
+        raise BadDataError(path, f"not a readable audio file: {error.error_string}") from error
+    except OSError as error:
+        raise BadDataError(path, f"cannot read file: {error}") from error
+    if samples.shape[0] == 0:
+        raise BadDataError(path, "audio file holds no samples")
+    if channels is not None and samples.shape[1] != channels:
+        raise BadDataError(path, f"{samples.shape[1]} channels, expected {channels}")
+    if sample_rate is not None and rate != sample_rate:
+        divisor = gcd(int(rate), int(sample_rate))
+        samples = resample_poly(samples, sample_rate // divisor, rate // divisor, axis=0).astype(np.float32)
+        rate = sample_rate
+    return samples, int(rate)
+
+
+@dataclass(frozen=True)
+class WavInfo:
+    """What an audio file's header says, read without its samples."""
+
+    sample_rate: int
+    channels: int
+    frames: int
+    subtype: str
+
+    @property
+    def duration_s(self) -> float:
+        return self.frames / self.sample_rate
+
+
+def wav_info(path: str | os.PathLike[str]) -> WavInfo:
+    """Read an audio file's header (rate, channels, length, sample format)."""
+    try:
+        info = sf.info(str(path))
+    except (sf.LibsndfileError, RuntimeError) as error:
+        raise BadDataError(path, f"not a readable audio file: {error}") from error
+    return WavInfo(int(info.samplerate), int(info.channels), int(info.frames), str(info.subtype))
+
+
+def write_wav(path: str | os.PathLike[str], samples: np.ndarray, sample_rate: int, subtype: str = "PCM_16") -> None:
+    """Write float samples [samples, channels] in [-1, 1] as a WAV (16-bit PCM by default), atomically."""
+    data = np.clip(np.asarray(samples, dtype=np.float32), -1.0, 1.0)
+    with atomic_path(path) as tmp:
+        sf.write(tmp, data, sample_rate, subtype=subtype, format="WAV")

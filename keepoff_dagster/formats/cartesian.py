@@ -1,0 +1,102 @@
+"""Polar scans to Cartesian images in the Oxford SDK convention (formats.md section 5).
+
+The radar sits at the image centre, row 0 is the forward (+x) edge and columns grow to the
+right (+y); azimuth 0 points up and grows clockwise seen from above. For width W and
+resolution c, pixel (i, j) has x = (W/2 - 0.5 - i) c and y = (j - W/2 + 0.5) c.
+Written from that convention (the SDK's own code is CC BY-NC-SA and not used).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+from keepoff_dagster.formats.radar import ENCODER_SIZE, RadarScan
+
+
+def pixel_coordinates(cart_width: int, cart_resolution: float) -> tuple[np.ndarray, np.ndarray]:
+    """Metric (x forward, y right) coordinates of every pixel centre: two [W, W] float64 arrays."""
+    offsets = (np.arange(cart_width) - cart_width / 2 + 0.5) * cart_resolution
+    return -offsets[:, None] + np.zeros((1, cart_width)), offsets[None, :] + np.zeros((cart_width, 1))
+
+
+def metric_to_pixel(x: np.ndarray, y: np.ndarray, cart_width: int, cart_resolution: float) -> tuple[np.ndarray, np.ndarray]:
+    """Fractional (row, column) of metric points (x forward, y right): the inverse of pixel_coordinates."""
+    return cart_width / 2 - 0.5 - np.asarray(x) / cart_resolution, np.asarray(y) / cart_resolution + cart_width / 2 - 0.5
+
+
+@lru_cache(maxsize=32)
+def _polar_grid(num_bins: int, range_resolution: float, cart_width: int, cart_resolution: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel: fractional range bin (-1 beyond range) and azimuth in [0, 2 pi). Cached: computed once per geometry."""
+    x, y = pixel_coordinates(cart_width, cart_resolution)
+    bins = np.hypot(x, y) / range_resolution - 0.5
+    bins = np.where(bins > num_bins - 1, -1.0, np.clip(bins, 0.0, None)).astype(np.float32)
+    azimuth = np.mod(np.arctan2(y, x), 2 * np.pi)
+    return _frozen(bins), _frozen(azimuth)
+
+
+def _frozen(array: np.ndarray) -> np.ndarray:
+    """Mark a cached array read-only, so no caller can corrupt the cache."""
+    array.setflags(write=False)
+    return array
+
+
+@lru_cache(maxsize=32)
+def _uniform_rows(
+    num_bins: int, range_resolution: float, cart_width: int, cart_resolution: float, num_azimuths: int, first_count: int
+) -> np.ndarray:
+    """Fractional azimuth row of every pixel, for rows evenly spaced from the first row's angle. Cached."""
+    _, azimuth = _polar_grid(num_bins, range_resolution, cart_width, cart_resolution)
+    first = first_count * 2 * np.pi / ENCODER_SIZE
+    rows = np.mod(azimuth - first, 2 * np.pi) / (2 * np.pi / num_azimuths)
+    return _frozen(rows.astype(np.float32))
+
+
+def polar_to_cartesian(
+    power: np.ndarray,
+    azimuths_rad: np.ndarray,
+    range_resolution: float,
+    cart_width: int = 512,
+    cart_resolution: float = 0.2,
+    *,
+    use_encoder_angles: bool = False,
+) -> np.ndarray:
+    """Bilinear Cartesian image [W, W] float32 of a polar scan [azimuths, bins]; 0 beyond range.
+
+    By default rows are taken as evenly spaced from the first row's angle (the remap grid is
+    then fully cached); with `use_encoder_angles` each row sits at its own encoder angle.
+    """
+    num_azimuths, num_bins = power.shape
+    bins, azimuth = _polar_grid(num_bins, float(range_resolution), int(cart_width), float(cart_resolution))
+    source = np.ascontiguousarray(power, dtype=np.float32)
+    if use_encoder_angles:
+        order = np.argsort(azimuths_rad, kind="stable")
+        angles = np.asarray(azimuths_rad, dtype=np.float64)[order]
+        source = source[order]
+        # Pad one row each side so that interpolation wraps across the start of the sweep.
+        source = np.concatenate([source[-1:], source, source[:1]])
+        extended = np.concatenate([[angles[-1] - 2 * np.pi], angles, [angles[0] + 2 * np.pi]])
+        rows = np.interp(azimuth, extended, np.arange(num_azimuths + 2, dtype=np.float64)).astype(np.float32)
+    else:
+        first_count = round(float(azimuths_rad[0]) * ENCODER_SIZE / (2 * np.pi))
+        rows = _uniform_rows(
+            num_bins, float(range_resolution), int(cart_width), float(cart_resolution), num_azimuths, first_count
+        )
+        source = np.concatenate([source, source[:1]])  # row N wraps to row 0
+    return cv2.remap(source, bins, rows, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+
+
+def scan_to_cartesian(
+    scan: RadarScan,
+    range_resolution: float,
+    cart_width: int = 512,
+    cart_resolution: float = 0.2,
+    *,
+    use_encoder_angles: bool = False,
+) -> np.ndarray:
+    """Cartesian image of a RadarScan (see polar_to_cartesian)."""
+    return polar_to_cartesian(
+        scan.power, scan.azimuths_rad, range_resolution, cart_width, cart_resolution, use_encoder_angles=use_encoder_angles
+    )

@@ -1,0 +1,44 @@
+"""Route masks: 8-bit PNGs the size of a Cartesian scan; 1 route, 0 not route, 255 unknown."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from keepoff_dagster.formats.errors import BadDataError, write_bytes_atomic
+
+ROUTE = 1
+NOT_ROUTE = 0
+UNKNOWN = 255
+MASK_VALUES = (NOT_ROUTE, ROUTE, UNKNOWN)
+
+
+def read_mask(path: str | os.PathLike[str], *, size: int | None = None) -> np.ndarray:
+    """Read a route mask PNG as uint8 [H, W]; raise BadDataError for other values or sizes."""
+    data = Path(path).read_bytes() if Path(path).exists() else b""
+    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    if image is None:
+        raise BadDataError(path, "missing, empty or undecodable mask PNG")
+    if image.ndim != 2 or image.dtype != np.uint8:
+        raise BadDataError(path, f"expected an 8-bit single-channel mask, got shape {image.shape} dtype {image.dtype}")
+    if size is not None and image.shape != (size, size):
+        raise BadDataError(path, f"mask is {image.shape[1]} x {image.shape[0]}, expected {size} x {size}")
+    bad = ~np.isin(image, MASK_VALUES)
+    if bad.any():
+        row, col = np.argwhere(bad)[0]
+        raise BadDataError(path, f"mask value {image[row, col]} is not 0, 1 or 255", row=int(row), column=int(col))
+    return image
+
+
+def write_mask(path: str | os.PathLike[str], mask: np.ndarray) -> None:
+    """Write a route mask PNG atomically."""
+    mask = np.asarray(mask)
+    if mask.dtype != np.uint8 or mask.ndim != 2 or not np.isin(mask, MASK_VALUES).all():
+        raise ValueError("a route mask is a 2-D uint8 array of 0, 1 and 255")
+    ok, encoded = cv2.imencode(".png", mask)
+    if not ok:
+        raise RuntimeError("OpenCV failed to encode the mask as PNG")
+    write_bytes_atomic(path, encoded.tobytes())

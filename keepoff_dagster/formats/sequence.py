@@ -1,0 +1,199 @@
+"""A recording sequence on disk (formats.md section 1): typed `sequence.json` and a lazy folder view."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator
+from functools import cached_property
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import pandas as pd
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from keepoff_dagster.formats.audio import PIPELINE_SAMPLE_RATE, read_wav
+from keepoff_dagster.formats.errors import BadDataError, write_text_atomic
+from keepoff_dagster.formats.masks import read_mask
+from keepoff_dagster.formats.radar import RadarScan, read_radar_timestamps, read_scan
+from keepoff_dagster.formats.tables import read_gps, read_vo
+
+TERRAINS = ("grass", "gravel", "asphalt")
+Terrain = Literal["grass", "gravel", "asphalt"]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Extrinsics(_Strict):
+    """A sensor's pose in the vehicle frame: x forward, y right, z down (metres), yaw (radians)."""
+
+    x: float = 0.0
+    y: float = 0.0
+    z: float = 0.0
+    yaw: float = 0.0
+
+
+class RadarConfig(_Strict):
+    """The scanning radar: what the PNG cannot say about itself."""
+
+    model: str = "Navtech CTS350-X"
+    range_mode: Literal["short", "long"] = "short"
+    num_azimuths: int = Field(400, gt=0)
+    num_bins: int = Field(3600, gt=0)
+    range_resolution_m: float = Field(0.0438, gt=0)
+    rotation_hz: float = Field(4.0, gt=0)
+    beam_width_deg: float = Field(1.8, gt=0)
+    mount: Extrinsics = Extrinsics(z=-0.8)
+
+
+class Microphone(_Strict):
+    """A wheel microphone: its WAV channel and where it sits on the vehicle."""
+
+    name: str
+    channel: int = Field(ge=0)
+    mount: Extrinsics
+
+
+class GeodeticOrigin(_Strict):
+    """The WGS84 point that local metric coordinates (east, north) are measured from."""
+
+    latitude: float = Field(51.7596, ge=-90, le=90)
+    longitude: float = Field(-1.2536, ge=-180, le=180)
+    altitude: float = 60.0
+
+
+class SequenceConfig(_Strict):
+    """Contents of `sequence.json`: radar config, microphones and extrinsics, origin, provenance."""
+
+    sequence_id: str
+    radar: RadarConfig = RadarConfig()
+    microphones: tuple[Microphone, ...] = (
+        Microphone(name="front_left", channel=0, mount=Extrinsics(x=0.26, y=-0.28)),
+        Microphone(name="front_right", channel=1, mount=Extrinsics(x=0.26, y=0.28)),
+    )
+    audio_sample_rate: int = Field(PIPELINE_SAMPLE_RATE, gt=0)
+    wheel_width_m: float = Field(0.25, gt=0)
+    vehicle_length_m: float = Field(0.99, gt=0)
+    vehicle_width_m: float = Field(0.67, gt=0)
+    gps_antenna: Extrinsics = Extrinsics()
+    camera: Extrinsics = Extrinsics(x=0.4, z=-0.5)
+    origin: GeodeticOrigin = GeodeticOrigin()
+    provenance: dict[str, Any] = Field(default_factory=dict)
+
+
+def read_sequence_config(path: str | os.PathLike[str]) -> SequenceConfig:
+    """Read and validate `sequence.json`; BadDataError names the file and the offending fields."""
+    try:
+        raw = json.loads(Path(path).read_text())
+    except FileNotFoundError as error:
+        raise BadDataError(path, "sequence.json is missing") from error
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise BadDataError(path, f"not valid JSON: {error}") from error
+    try:
+        return SequenceConfig.model_validate(raw)
+    except ValidationError as error:
+        problems = "; ".join(f"{'.'.join(map(str, e['loc'])) or '<root>'}: {e['msg']}" for e in error.errors())
+        raise BadDataError(path, f"invalid sequence config: {problems}") from error
+
+
+def write_sequence_config(path: str | os.PathLike[str], config: SequenceConfig) -> None:
+    """Write `sequence.json` atomically (stable key order, so the same config gives the same bytes)."""
+    write_text_atomic(path, json.dumps(config.model_dump(mode="json"), indent=2, sort_keys=True) + "\n")
+
+
+class Sequence:
+    """One drive on disk. Cheap to open: scans, GPS, VO and audio are read only when asked for."""
+
+    def __init__(self, root: str | os.PathLike[str], config: SequenceConfig | None = None) -> None:
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise BadDataError(self.root, "sequence folder does not exist")
+        self.config = config if config is not None else read_sequence_config(self.root / "sequence.json")
+
+    @property
+    def sequence_id(self) -> str:
+        return self.config.sequence_id
+
+    @cached_property
+    def scan_timestamps(self) -> np.ndarray:
+        """Scan timestamps (us) from `radar.timestamps`, or from the PNG names when it is absent."""
+        listing = self.root / "radar.timestamps"
+        if listing.exists():
+            return read_radar_timestamps(listing)[0]
+        names = sorted(int(p.stem) for p in (self.root / "radar").glob("*.png") if p.stem.isdigit())
+        return np.asarray(names, dtype=np.int64)
+
+    def scan_path(self, timestamp_us: int) -> Path:
+        return self.root / "radar" / f"{int(timestamp_us)}.png"
+
+    def read_scan(self, timestamp_us: int) -> RadarScan:
+        """Read one scan, checking its size against sequence.json and its name against row 0."""
+        radar = self.config.radar
+        path = self.scan_path(timestamp_us)
+        scan = read_scan(path, num_azimuths=radar.num_azimuths, num_bins=radar.num_bins)
+        if scan.timestamp_us != int(timestamp_us):
+            raise BadDataError(
+                path, f"row 0 timestamp {scan.timestamp_us} differs from the file name", row=0, column="0-7 (timestamp)"
+            )
+        return scan
+
+    def iter_scans(self) -> Iterator[RadarScan]:
+        """Scans in time order, one at a time."""
+        for timestamp in self.scan_timestamps:
+            yield self.read_scan(int(timestamp))
+
+    def gps(self) -> pd.DataFrame:
+        return read_gps(self.root / "gps" / "gps.csv")
+
+    def vo(self) -> pd.DataFrame:
+        return read_vo(self.root / "vo" / "vo.csv")
+
+    @property
+    def audio_paths(self) -> list[Path]:
+        """Wheel-microphone WAVs, named by their first sample's timestamp (us), in time order."""
+        paths = [p for p in (self.root / "audio").glob("*.wav") if p.stem.isdigit()]
+        return sorted(paths, key=lambda p: int(p.stem))
+
+    def read_audio(self, path: Path) -> tuple[np.ndarray, int]:
+        return read_wav(path, sample_rate=self.config.audio_sample_rate, channels=len(self.config.microphones))
+
+    @property
+    def has_ground_truth(self) -> bool:
+        return (self.root / "ground_truth").is_dir()
+
+    def true_poses(self) -> pd.DataFrame:
+        """Simulator truth: timestamp, x, y, yaw (east, north of the origin; yaw CCW from east)."""
+        return _read_truth_csv(self.root / "ground_truth" / "poses.csv", ("timestamp", "x", "y", "yaw"))
+
+    def true_terrain(self) -> pd.DataFrame:
+        """Simulator truth: the terrain under each wheel at every GPS timestamp."""
+        frame = _read_truth_csv(self.root / "ground_truth" / "terrain.csv", ("timestamp", "terrain_left", "terrain_right"))
+        for column in ("terrain_left", "terrain_right"):
+            bad = ~frame[column].isin(TERRAINS)
+            if bad.any():
+                row = int(np.argmax(bad.to_numpy()))
+                raise BadDataError(
+                    self.root / "ground_truth" / "terrain.csv",
+                    f"unknown terrain {frame[column].iloc[row]!r}",
+                    row=row + 2,
+                    column=column,
+                )
+        return frame
+
+    def true_mask(self, timestamp_us: int) -> np.ndarray:
+        """The "hand-labelled" route mask of one scan (formats.md section 5)."""
+        return read_mask(self.root / "ground_truth" / "masks" / f"{int(timestamp_us)}.png")
+
+
+def _read_truth_csv(path: Path, columns: tuple[str, ...]) -> pd.DataFrame:
+    try:
+        frame = pd.read_csv(path)
+    except (OSError, pd.errors.EmptyDataError, pd.errors.ParserError) as error:
+        raise BadDataError(path, f"cannot read ground truth: {error}") from error
+    missing = [c for c in columns if c not in frame.columns]
+    if missing:
+        raise BadDataError(path, f"missing columns {missing}")
+    return frame.loc[:, list(columns)]

@@ -1,0 +1,35 @@
+"""Compute settings shared by the numerical assets: device, threads and the seed."""
+
+from __future__ import annotations
+
+import os
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+from dagster import ConfigurableResource
+from pydantic import Field
+
+if TYPE_CHECKING:
+    import torch
+
+
+class Compute(ConfigurableResource):
+    """Where and how to compute. torch is imported and configured only when an asset asks."""
+
+    device: Literal["cpu", "cuda"] = "cpu"
+    threads: int = Field(default_factory=lambda: os.cpu_count() or 1, gt=0)
+    seed: int = 0
+
+    def torch_device(self) -> torch.device:
+        """Set torch's threads and seed, and return the configured device (an error if CUDA is asked for but absent)."""
+        import torch
+
+        if self.device == "cuda" and not torch.cuda.is_available():
+            raise RuntimeError("compute.device is 'cuda' but torch sees no CUDA device")
+        torch.set_num_threads(self.threads)
+        torch.manual_seed(self.seed)
+        return torch.device(self.device)
+
+    def rng(self, *salt: int) -> np.random.Generator:
+        """A NumPy generator seeded by the compute seed and `salt` (e.g. a partition's index)."""
+        return np.random.default_rng([self.seed, *salt])

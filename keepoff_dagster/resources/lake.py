@@ -1,0 +1,107 @@
+"""The data lake: a UPath root (local, s3://, memory://) and the IO managers that write under it."""
+
+from __future__ import annotations
+
+import io
+import os
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+from dagster import ConfigurableIOManagerFactory, ConfigurableResource, InputContext, OutputContext, UPathIOManager
+from pydantic import Field
+from upath import UPath
+
+DEFAULT_LAKE = "data_lake"
+LAKE_ENV = "KEEPOFF_DATA_LAKE"
+
+
+def default_lake_root() -> str:
+    """`$KEEPOFF_DATA_LAKE`, else `./data_lake` made absolute (so every process agrees on it)."""
+    root = os.environ.get(LAKE_ENV) or DEFAULT_LAKE
+    return root if "://" in root else str(Path(root).resolve())
+
+
+class DataLake(ConfigurableResource):
+    """Root of the data lake: raw recordings, asset files, the MLflow store and DAGSTER_HOME live under it."""
+
+    root: str = Field(default_factory=default_lake_root, description="Local path or fsspec URL (s3://, memory://).")
+
+    def path(self, *parts: str) -> UPath:
+        return UPath(self.root).joinpath(*parts)
+
+    @property
+    def raw(self) -> UPath:
+        """Where recordings live: terrain_audio/, train/, test/ (formats.md section 1)."""
+        return self.path("raw")
+
+    @property
+    def is_local(self) -> bool:
+        return UPath(self.root).protocol in ("", "file", "local")
+
+    def local_path(self, *parts: str) -> Path:
+        """A local filesystem path under the lake, for tools that need one (SQLite, the sensor readers)."""
+        if not self.is_local:
+            raise ValueError(f"the data lake {self.root} is not on the local filesystem; {'/'.join(parts)} needs a local path")
+        return Path(self.path(*parts).path)
+
+
+def _write_atomic(path: UPath, data: bytes) -> None:
+    """Write bytes to a temporary sibling, then rename it onto `path` (local, memory and object stores)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_bytes(data)
+    tmp.rename(path)
+
+
+class ParquetIOManager(UPathIOManager):
+    """pandas DataFrames as zstd Parquet files, one per asset (or per partition)."""
+
+    extension = ".parquet"
+
+    def dump_to_path(self, context: OutputContext, obj: pd.DataFrame, path: UPath) -> None:
+        buffer = io.BytesIO()
+        obj.to_parquet(buffer, compression="zstd", index=False)
+        _write_atomic(path, buffer.getvalue())
+
+    def load_from_path(self, context: InputContext, path: UPath) -> pd.DataFrame:
+        with path.open("rb") as handle:
+            return pd.read_parquet(handle)
+
+
+class TorchModelIOManager(UPathIOManager):
+    """Models as {"state_dict": ..., "config": {...}} torch files, loaded with weights_only=True."""
+
+    extension = ".pt"
+
+    def dump_to_path(self, context: OutputContext, obj: dict[str, Any], path: UPath) -> None:
+        import torch
+
+        if set(obj) != {"state_dict", "config"}:
+            raise TypeError(f"{context.asset_key.to_user_string()}: a model output is a dict with keys state_dict and config")
+        buffer = io.BytesIO()
+        torch.save(obj, buffer)
+        _write_atomic(path, buffer.getvalue())
+
+    def load_from_path(self, context: InputContext, path: UPath) -> dict[str, Any]:
+        import torch
+
+        return torch.load(io.BytesIO(path.read_bytes()), weights_only=True, map_location="cpu")
+
+
+class LakeParquetIOManager(ConfigurableIOManagerFactory):
+    """ParquetIOManager writing `assets/<asset key>[/<partition>].parquet` under the lake."""
+
+    lake: DataLake
+
+    def create_io_manager(self, context: Any) -> ParquetIOManager:
+        return ParquetIOManager(base_path=self.lake.path("assets"))
+
+
+class LakeTorchIOManager(ConfigurableIOManagerFactory):
+    """TorchModelIOManager writing `assets/<asset key>.pt` under the lake."""
+
+    lake: DataLake
+
+    def create_io_manager(self, context: Any) -> TorchModelIOManager:
+        return TorchModelIOManager(base_path=self.lake.path("assets"))

@@ -1,0 +1,111 @@
+"""Shared fixtures: the real Oxford sample, a small sequence folder written with our own writers."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from keepoff_dagster.formats import (
+    ENCODER_SIZE,
+    RadarConfig,
+    RadarScan,
+    SequenceConfig,
+    write_gps,
+    write_radar_timestamps,
+    write_scan,
+    write_sequence_config,
+    write_vo,
+    write_wav,
+)
+
+REAL_SAMPLE = Path(__file__).resolve().parents[1] / ".." / "shared" / "real" / "oxford-radar-robotcar-sample"
+
+
+@pytest.fixture(scope="session")
+def real_sample() -> Path:
+    """The real Navtech scans of ../shared/real; skipped with the reason when the folder is absent."""
+    if not (REAL_SAMPLE / "radar").is_dir():
+        pytest.skip(f"real Oxford sample not found at {REAL_SAMPLE.resolve()} (it lives in ../shared, beside the repo)")
+    return REAL_SAMPLE.resolve()
+
+
+def synthetic_scan(timestamp_us: int, num_azimuths: int = 40, num_bins: int = 64, seed: int = 0) -> RadarScan:
+    """A small valid scan: evenly spaced encoder counts, 250 ms sweep, random power."""
+    rng = np.random.default_rng(seed)
+    step = ENCODER_SIZE // num_azimuths
+    return RadarScan(
+        timestamps_us=timestamp_us + np.arange(num_azimuths, dtype=np.int64) * (250_000 // num_azimuths),
+        encoder_counts=(np.arange(num_azimuths) * step).astype(np.uint16),
+        valid=np.ones(num_azimuths, dtype=bool),
+        power=rng.integers(0, 255, size=(num_azimuths, num_bins), dtype=np.uint8),
+    )
+
+
+def gps_frame(timestamps_us: np.ndarray) -> pd.DataFrame:
+    n = len(timestamps_us)
+    return pd.DataFrame(
+        {
+            "timestamp": timestamps_us,
+            "num_satellites": np.full(n, 8),
+            "latitude": 51.7596 + np.arange(n) * 1e-6,
+            "longitude": np.full(n, -1.2536),
+            "altitude": np.full(n, 60.0),
+            "latitude_sigma": np.full(n, 2.0),
+            "longitude_sigma": np.full(n, 2.0),
+            "altitude_sigma": np.full(n, 3.0),
+            "northing": 5735700.0 + np.arange(n),
+            "easting": np.full(n, 620000.0),
+            "down": np.full(n, -60.0),
+            "utm_zone": ["30U"] * n,
+        }
+    )
+
+
+def vo_frame(timestamps_us: np.ndarray) -> pd.DataFrame:
+    n = len(timestamps_us) - 1
+    return pd.DataFrame(
+        {
+            "source_timestamp": timestamps_us[1:],
+            "destination_timestamp": timestamps_us[:-1],
+            "x": np.full(n, 0.1),
+            "y": np.zeros(n),
+            "z": np.zeros(n),
+            "roll": np.zeros(n),
+            "pitch": np.zeros(n),
+            "yaw": np.full(n, 0.01),
+        }
+    )
+
+
+def write_small_sequence(folder: Path, sequence_id: str = "seq-a", num_scans: int = 3) -> Path:
+    """Write a complete small sequence folder through the project's writers."""
+    start = 1_700_000_000_000_000
+    config = SequenceConfig(sequence_id=sequence_id, radar=RadarConfig(num_azimuths=40, num_bins=64, range_resolution_m=0.5))
+    write_sequence_config(folder / "sequence.json", config)
+    stamps = start + np.arange(num_scans, dtype=np.int64) * 250_000
+    for i, stamp in enumerate(stamps):
+        write_scan(folder / "radar" / f"{stamp}.png", synthetic_scan(int(stamp), seed=i))
+    write_radar_timestamps(folder / "radar.timestamps", stamps, np.ones(num_scans, dtype=bool))
+    write_gps(folder / "gps" / "gps.csv", gps_frame(start + np.arange(5, dtype=np.int64) * 1_000_000))
+    write_vo(folder / "vo" / "vo.csv", vo_frame(start + np.arange(20, dtype=np.int64) * 100_000))
+    write_wav(folder / "audio" / f"{start}.wav", np.zeros((44_100, 2), dtype=np.float32), 44_100)
+    return folder
+
+
+@pytest.fixture
+def small_sequence(tmp_path: Path) -> Path:
+    return write_small_sequence(tmp_path / "seq-a")
+
+
+@pytest.fixture
+def raw_area(tmp_path: Path) -> Path:
+    """A raw area with one training sequence, one test sequence and a terrain session each terrain."""
+    raw = tmp_path / "lake" / "raw"
+    write_small_sequence(raw / "train" / "seq-train", "seq-train")
+    write_small_sequence(raw / "test" / "seq-test", "seq-test", num_scans=2)
+    for terrain in ("grass", "gravel", "asphalt"):
+        write_wav(raw / "terrain_audio" / terrain / "session-0.wav", np.zeros((22_050, 2), dtype=np.float32), 44_100)
+    return raw

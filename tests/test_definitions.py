@@ -1,0 +1,52 @@
+"""The code location: Definitions load (in-process, from workspace.yaml and from [tool.dg]); assets materialise."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from dagster import DagsterInstance, materialize
+
+from keepoff_dagster.definitions import build_definitions, defs
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+
+
+def test_definitions_resolve_every_job() -> None:
+    jobs = {job.name for job in defs.resolve_all_job_defs()}
+    assert {"catalogue_job", "everything_job"} <= jobs
+    assert set(defs.resources or {}) >= {"lake", "io_manager", "model_io_manager", "mlflow", "compute"}
+    graph = defs.resolve_asset_graph()
+    assert all(graph.get(key).code_version for key in graph.get_all_asset_keys())
+
+
+def test_recording_catalogue_materialises_in_process(raw_area: Path) -> None:
+    lake = raw_area.parent
+    local_defs = build_definitions(str(lake))
+    with DagsterInstance.ephemeral() as instance:
+        result = materialize(list(local_defs.assets or []), resources=local_defs.resources, instance=instance)
+        assert result.success
+        catalogue = result.output_for_node("recording_catalogue")
+        assert sorted(catalogue["recording_id"]) == ["seq-test", "seq-train", "session-0", "session-0", "session-0"]
+        metadata = result.asset_materializations_for_node("recording_catalogue")[0].metadata
+        assert metadata["sequences"].value == 2 and metadata["terrain_sessions"].value == 3
+        assert "seq-train" in metadata["catalogue"].value
+    assert (lake / "assets" / "recording_catalogue.parquet").is_file()
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        [str(BIN / "dagster"), "definitions", "validate", "-w", "workspace.yaml"],
+        [str(BIN / "dg"), "check", "defs"],
+    ],
+    ids=["workspace.yaml", "tool.dg"],
+)
+def test_code_location_loads_from_the_command_line(command: list[str], tmp_path: Path) -> None:
+    env = {**os.environ, "DAGSTER_HOME": str(tmp_path), "KEEPOFF_DATA_LAKE": str(tmp_path / "lake")}
+    done = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stdout + done.stderr

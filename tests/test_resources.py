@@ -1,0 +1,78 @@
+"""Resources and IO managers: the lake on a non-local filesystem, torch models, MLflow tags, seeds."""
+
+import uuid
+from pathlib import Path
+
+import mlflow
+import numpy as np
+import pandas as pd
+import torch
+from dagster import AssetExecutionContext, DagsterInstance, Definitions, asset, materialize
+from upath import UPath
+
+from keepoff_dagster.resources import Compute, DataLake, LakeParquetIOManager, LakeTorchIOManager, MlflowTracking
+
+
+def test_lake_paths_follow_the_environment(monkeypatch, tmp_path: Path) -> None:
+    monkeypatch.setenv("KEEPOFF_DATA_LAKE", str(tmp_path / "elsewhere"))
+    assert DataLake().root == str(tmp_path / "elsewhere")
+    monkeypatch.delenv("KEEPOFF_DATA_LAKE")
+    monkeypatch.chdir(tmp_path)
+    assert DataLake().local_path("raw") == tmp_path / "data_lake" / "raw"
+    assert not DataLake(root="memory://lake").is_local
+
+
+def test_parquet_and_torch_io_managers_on_a_memory_lake() -> None:
+    lake = DataLake(root=f"memory://lake-{uuid.uuid4().hex}")
+
+    @asset
+    def table() -> pd.DataFrame:
+        return pd.DataFrame({"a": [1, 2, 3]})
+
+    @asset(io_manager_key="model_io_manager")
+    def model(table: pd.DataFrame) -> dict:
+        layer = torch.nn.Linear(2, int(table["a"].sum()))
+        return {"state_dict": layer.state_dict(), "config": {"in": 2, "out": int(table["a"].sum())}}
+
+    @asset
+    def reloaded(model: dict) -> pd.DataFrame:
+        return pd.DataFrame({"out": [model["config"]["out"]], "rows": [model["state_dict"]["weight"].shape[0]]})
+
+    resources = {"io_manager": LakeParquetIOManager(lake=lake), "model_io_manager": LakeTorchIOManager(lake=lake)}
+    result = materialize([table, model, reloaded], resources=resources)
+    assert result.success
+    assert result.output_for_node("reloaded").to_dict("records") == [{"out": 6, "rows": 6}]
+    assert lake.path("assets", "table.parquet").exists() and lake.path("assets", "model.pt").exists()
+    assert not [p for p in lake.path("assets").iterdir() if p.name.startswith(".")]  # no temporaries left
+
+
+def test_mlflow_runs_are_tagged_with_run_asset_and_partition(tmp_path: Path) -> None:
+    lake = DataLake(root=str(tmp_path / "lake"))
+    tracking = MlflowTracking(lake=lake)
+    assert tracking.resolved_tracking_uri() == f"sqlite:///{tmp_path / 'lake' / 'mlflow' / 'mlflow.db'}"
+
+    @asset
+    def tracked(context: AssetExecutionContext, mlflow_tracking: MlflowTracking) -> None:
+        with mlflow_tracking.start_run(context) as run:
+            mlflow.log_metric("score", 0.5)
+            context.add_output_metadata({"mlflow_run": mlflow_tracking.run_link(run)})
+
+    with DagsterInstance.ephemeral() as instance:
+        result = materialize([tracked], resources={"mlflow_tracking": tracking}, instance=instance)
+        assert result.success
+        client = mlflow.MlflowClient(tracking.resolved_tracking_uri())
+        (run,) = client.search_runs([tracking.experiment_id()])
+        assert run.data.tags["dagster.run_id"] == result.run_id
+        assert run.data.tags["dagster.asset_key"] == "tracked"
+        assert run.data.metrics["score"] == 0.5
+        assert run.info.artifact_uri.startswith((tmp_path / "lake" / "mlflow" / "artifacts").as_uri())
+        link = result.asset_materializations_for_node("tracked")[0].metadata["mlflow_run"].value
+        assert link.endswith(run.info.run_id)
+
+
+def test_compute_seeds_are_reproducible() -> None:
+    compute = Compute(seed=7, threads=1)
+    assert compute.torch_device() == torch.device("cpu") and torch.get_num_threads() == 1
+    assert np.array_equal(compute.rng(3).random(4), Compute(seed=7).rng(3).random(4))
+    assert not np.array_equal(compute.rng(3).random(4), compute.rng(4).random(4))
+    assert isinstance(DataLake(root="memory://x").path("a"), UPath) and Definitions is not None
