@@ -53,7 +53,9 @@ def main() -> None:
     for label, options in (("uniform azimuths", {}), ("encoder azimuths", {"use_encoder_angles": True})):
         cached = scans_per_second(lambda o=options: scan_to_cartesian(scan, 0.0432, 512, 0.2, **o))
         rebuilt = scans_per_second(lambda o=options: uncached(**o))
-        print(f"  {label}: cached grid {cached:7.1f} scans/s, grid rebuilt {rebuilt:7.1f} scans/s, ratio {cached / rebuilt:5.1f}x")
+        print(
+            f"  {label}: cached grid {cached:7.1f} scans/s, grid rebuilt {rebuilt:7.1f} scans/s, ratio {cached / rebuilt:5.1f}x"
+        )
 
 
 if __name__ == "__main__":
