@@ -1,0 +1,166 @@
+"""Wheel-microphone audio: a contact sound per terrain, driven by speed, over shared motor and wind.
+
+gravel: dense impulsive crunching of small stones (energy mostly above 1 kHz, heavy-tailed);
+grass: softer broadband swishing at the wheel's rotation rate, with occasional stalk snaps;
+asphalt: low rolling noise with tread tones whose frequency follows the speed.
+Shared by all terrains and varying between sessions: motor and gearbox whine following the
+speed, wind rumble, microphone gain, and distractors (birdsong, voices, a clunk).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.ndimage import gaussian_filter1d
+from scipy.signal import butter, fftconvolve, sosfilt
+from scipy.special import ndtr
+
+from keepoff_dagster.sim.config import AudioSimConfig
+from keepoff_dagster.sim.world import TERRAIN_NAMES
+
+WHEEL_RADIUS_M = 0.165
+TREAD_PITCH_M = 0.035
+OUTPUT_SCALE = 0.03  # linear full-scale units per unit of model amplitude: keeps loud sessions below clipping
+
+
+def _band(signal: np.ndarray, rate: int, low: float | None, high: float | None, order: int = 4) -> np.ndarray:
+    if low and high:
+        sos = butter(order, [low, high], btype="bandpass", fs=rate, output="sos")
+    elif low:
+        sos = butter(order, low, btype="highpass", fs=rate, output="sos")
+    else:
+        sos = butter(order, high, btype="lowpass", fs=rate, output="sos")
+    return sosfilt(sos, signal)
+
+
+def _impulses(rng: np.random.Generator, rate_per_s: np.ndarray, sample_rate: int, tail: float) -> np.ndarray:
+    """A sparse train of Pareto-amplitude impulses at a time-varying rate (one Bernoulli draw a sample)."""
+    fire = rng.random(len(rate_per_s)) < rate_per_s / sample_rate
+    train = np.zeros(len(rate_per_s))
+    train[fire] = (rng.pareto(tail, fire.sum()) + 1) * rng.choice([-1.0, 1.0], fire.sum())
+    return train
+
+
+def gravel(speed: np.ndarray, rate: int, rng: np.random.Generator) -> np.ndarray:
+    burst = rng.standard_normal(int(0.003 * rate)) * np.exp(-np.arange(int(0.003 * rate)) / (0.0004 * rate))
+    crunch = fftconvolve(_impulses(rng, 1400 * speed, rate, 2.2) * speed**0.7, burst, mode="same")
+    bed = rng.standard_normal(len(speed)) * 0.15 * speed
+    return _band(crunch * 0.35 + bed, rate, 900, 7000)
+
+
+def grass(speed: np.ndarray, rate: int, rng: np.random.Generator) -> np.ndarray:
+    rotation = np.cumsum(speed / (2 * np.pi * WHEEL_RADIUS_M)) / rate
+    swish = _band(rng.standard_normal(len(speed)), rate, 200, 4000, order=2) * (0.65 + 0.35 * np.sin(2 * np.pi * rotation * 3))
+    swish *= 0.55 * speed**0.8
+    snap = np.ones(int(0.0008 * rate))
+    snaps = fftconvolve(_impulses(rng, 3.0 * speed, rate, 3.0), snap, mode="same") * 0.5
+    return swish + _band(snaps, rate, 500, None, order=2)
+
+
+def asphalt(speed: np.ndarray, rate: int, rng: np.random.Generator) -> np.ndarray:
+    rolling = _band(rng.standard_normal(len(speed)), rate, None, 700) * 0.35 * speed
+    phase = 2 * np.pi * np.cumsum(speed / TREAD_PITCH_M) / rate
+    tread = sum(np.sin(h * phase + rng.uniform(0, 2 * np.pi)) / h for h in range(1, 16)) * 0.12 * speed
+    return rolling + tread
+
+
+CONTACT = {"grass": grass, "gravel": gravel, "asphalt": asphalt}
+
+
+def smooth_speed(rng: np.random.Generator, duration_s: float, rate: int, low: float, high: float) -> np.ndarray:
+    """A speed profile wandering smoothly within [low, high], one value a sample."""
+    coarse = gaussian_filter1d(rng.standard_normal(int(duration_s * 10) + 20), 15.0)
+    coarse = low + (high - low) * ndtr(coarse / coarse.std())
+    return np.interp(np.arange(int(duration_s * rate)) / rate, np.arange(len(coarse)) / 10.0, coarse)
+
+
+def _drift_db(rng: np.random.Generator, n: int, rate: int, level_db: tuple[float, float], wander_db: float) -> np.ndarray:
+    """A linear gain: a session level drawn in `level_db`, wandering by about `wander_db` over tens of seconds."""
+    coarse = gaussian_filter1d(rng.standard_normal(n // rate + 40), 8.0)
+    coarse = coarse / max(coarse.std(), 1e-9) * wander_db + rng.uniform(*level_db)
+    return 10 ** (np.interp(np.arange(n) / rate, np.arange(len(coarse)), coarse) / 20)
+
+
+def shared_sounds(
+    speed: np.ndarray, rate: int, config: AudioSimConfig, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """(motor [n], noise [n, 2]): the motor is heard by both microphones; wind partly, hiss not at all, shared."""
+    n = len(speed)
+    fundamental = rng.uniform(90, 160) + rng.uniform(250, 500) * speed
+    phase = 2 * np.pi * np.cumsum(fundamental) / rate
+    weights = rng.uniform(0.2, 1.0, 8) / np.arange(1, 9) ** 0.7
+    motor = sum(w * np.sin((h + 1) * phase + rng.uniform(0, 2 * np.pi)) for h, w in enumerate(weights))
+    gear = 0.3 * np.sin(rng.uniform(2.8, 3.6) * phase)
+    motor = (motor + gear) * 0.08 * (0.5 + speed) * _drift_db(rng, n, rate, config.motor_level_db, config.level_wander_db)
+    gust = 0.4 + gaussian_filter1d(np.abs(rng.standard_normal(n // 4410 + 2)), 3.0)
+    gust = np.interp(np.arange(n), np.arange(len(gust)) * 4410, gust)
+    common = _band(rng.standard_normal(n), rate, None, 180)
+    wind = np.stack([0.75 * common + 0.45 * _band(rng.standard_normal(n), rate, None, 180) for _ in range(2)], axis=1)
+    wind *= (gust * 0.8 * _drift_db(rng, n, rate, config.wind_level_db, config.level_wander_db))[:, None]
+    hiss = rng.standard_normal((n, 2)) * 0.02 * _drift_db(rng, n, rate, config.hiss_level_db, config.level_wander_db)[:, None]
+    return motor, wind + hiss
+
+
+def distractors(n: int, rate: int, config: AudioSimConfig, rng: np.random.Generator) -> np.ndarray:
+    """Birdsong, voices and clunks at random times, heard by both microphones: [n, 2]."""
+    out = np.zeros((n, 2))
+    for _ in range(rng.poisson(config.distractors_per_min * n / rate / 60)):
+        kind = rng.choice(["bird", "voice", "clunk"])
+        start = int(rng.integers(0, n))
+        if kind == "bird":
+            pieces = []
+            for _ in range(rng.integers(4, 14)):
+                m = int(rng.uniform(0.05, 0.15) * rate)
+                f = np.linspace(rng.uniform(2000, 5000), rng.uniform(3000, 7000), m)
+                pieces += [np.sin(2 * np.pi * np.cumsum(f) / rate) * np.hanning(m), np.zeros(int(rng.uniform(0.03, 0.12) * rate))]
+            sound = np.concatenate(pieces) * rng.uniform(0.05, 0.4)
+        elif kind == "voice":
+            m = int(rng.uniform(0.8, 2.0) * rate)
+            pitch = rng.uniform(100, 220) * (1 + 0.1 * np.sin(np.linspace(0, rng.uniform(3, 9), m)))
+            buzz = np.sign(np.sin(2 * np.pi * np.cumsum(pitch) / rate))
+            sound = _band(buzz, rate, 400, 2600, order=2) * np.hanning(m) * rng.uniform(0.05, 0.3)
+        else:
+            m = int(0.25 * rate)
+            sound = np.sin(2 * np.pi * rng.uniform(60, 150) * np.arange(m) / rate) * np.exp(-np.arange(m) / (0.05 * rate))
+            sound *= rng.uniform(0.3, 1.5)
+        end = min(n, start + len(sound))
+        out[start:end] += (sound[: end - start] * rng.uniform(0.6, 1.0, (2, 1))).T
+    return out
+
+
+def mix(contact: np.ndarray, speed: np.ndarray, rate: int, config: AudioSimConfig, rng: np.random.Generator) -> np.ndarray:
+    """Contact sounds [n, 2] (one a wheel) plus shared sounds, with a session gain: float32 [n, 2]."""
+    motor, noise = shared_sounds(speed, rate, config, rng)
+    gain = 10 ** ((rng.uniform(-config.gain_db, config.gain_db) + rng.normal(0, 0.5, 2)) / 20)
+    signal = (contact + motor[:, None] + noise + distractors(len(speed), rate, config, rng)) * gain[None, :]
+    return (signal * OUTPUT_SCALE).astype(np.float32)
+
+
+def terrain_session(
+    terrain: str, config: AudioSimConfig, speed_range: tuple[float, float], rng: np.random.Generator
+) -> np.ndarray:
+    """Minutes of one terrain: a two-channel session for the classifier's training audio."""
+    rate = config.sample_rate
+    speed = smooth_speed(rng, config.session_s, rate, *speed_range)
+    contact = np.stack([CONTACT[terrain](speed, rate, rng) for _ in range(2)], axis=1)
+    return mix(contact, speed, rate, config, rng)
+
+
+def traversal(
+    terrain_codes: np.ndarray, code_step_s: float, speed: np.ndarray, config: AudioSimConfig, rng: np.random.Generator
+) -> np.ndarray:
+    """A drive's audio: each wheel's sound follows the terrain under it.
+
+    terrain_codes [m, 2]: codes into TERRAIN_NAMES every `code_step_s` seconds, one column a wheel;
+    the change between terrains is a crossfade of `crossfade_s`, computed on that coarse grid.
+    """
+    rate = config.sample_rate
+    contact = np.zeros((len(speed), 2))
+    t_codes = np.arange(len(terrain_codes)) * code_step_s
+    t_samples = np.arange(len(speed)) / rate
+    sigma = max(config.crossfade_s / 2 / code_step_s, 0.5)
+    for channel in range(2):
+        for code, name in enumerate(TERRAIN_NAMES):
+            weight = gaussian_filter1d((terrain_codes[:, channel] == code).astype(np.float64), sigma)
+            if weight.max() > 1e-4:
+                contact[:, channel] += np.interp(t_samples, t_codes, weight) * CONTACT[name](speed, rate, rng)
+    return mix(contact, speed, rate, config, rng)

@@ -1,0 +1,234 @@
+"""Simulator configuration: every number of a preset is a field a user can override.
+
+The values were calibrated against the difficulty bounds of simulation.md with
+`make bench` (bench/difficulty.py); the README's "Simulated park" section lists them.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+Range = tuple[float, float]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class WorldConfig(_Model):
+    """The park tile: grass crossed by spline gravel paths, an asphalt edge on some tiles, obstacles."""
+
+    size_m: float = Field(400.0, gt=0)
+    resolution_m: float = Field(0.1, gt=0)
+    main_paths: int = 3
+    side_paths: int = 5
+    path_width_m: Range = (2.0, 6.0)
+    asphalt_probability: float = 0.75
+    asphalt_width_m: Range = (7.0, 12.0)
+    tree_clusters: int = 28
+    trees_per_cluster: tuple[int, int] = (4, 14)
+    tree_cluster_spread_m: float = 7.0
+    avenues: int = 2
+    tree_radius_m: Range = (0.15, 0.6)
+    hedges: int = 6
+    hedge_length_m: Range = (10.0, 40.0)
+    benches: int = 12
+    lamp_spacing_m: float = 28.0
+    pedestrians: int = 14
+    pedestrian_speed_mps: float = 1.2
+
+
+class VehicleConfig(_Model):
+    """Husky-like platform and its route: long stretches on paths, grass crossings, back again."""
+
+    length_m: float = 0.99
+    width_m: float = 0.67
+    speed_mps: Range = (0.3, 1.5)
+    path_stretch_m: Range = (30.0, 90.0)
+    grass_crossing_m: Range = (12.0, 35.0)
+    max_yaw_rate_dps: float = 30.0
+    microphone_x_m: float = 0.26
+    microphone_y_m: float = 0.28
+    wheel_width_m: float = 0.25
+
+
+class RadarSimConfig(_Model):
+    """Navtech CTS350-X-like FMCW radar: geometry, backscatter, speckle, noise, quantisation."""
+
+    num_azimuths: int = 400
+    rotation_hz: float = 4.0
+    beam_width_deg: float = 1.8
+    azimuth_sidelobe_db: float = -30.0
+    range_sidelobe_db: float = -25.0
+    short_range_bins: int = 3600
+    long_range_bins: int = 3600
+    short_range_resolution_m: float = 0.0438
+    long_range_resolution_m: float = 0.1752
+    height_m: float = 0.8
+    grass_db: float = 0.0
+    gravel_db: float = -4.0
+    asphalt_db: float = -16.0
+    texture_shape: float = Field(4.0, ge=2.0, le=8.0)
+    texture_correlation_m: float = 1.0
+    vegetation_std_db: float = 1.5
+    vegetation_scale_m: float = 20.0
+    range_exponent: float = 2.5
+    reference_range_m: float = 10.0
+    level_at_reference: float = 120.0
+    noise_floor_level: float = 40.0
+    db_per_level: float = 0.5
+    tree_db: float = 28.0
+    lamp_db: float = 32.0
+    bench_db: float = 24.0
+    hedge_db: float = 14.0
+    hedge_transmission_per_m: float = 0.35
+    pedestrian_db: float = 16.0
+    ghost_db: float = -22.0
+    ghost_offset_m: float = 1.5
+    scan_stride: int = Field(4, ge=1, description="Write one sweep in this many (the radar still spins at rotation_hz).")
+
+
+class AudioSimConfig(_Model):
+    """Wheel microphones: terrain signatures driven by speed, shared motor, wind, gain, distractors."""
+
+    sample_rate: int = 44_100
+    sessions_per_terrain: int = 3
+    session_s: float = 60.0
+    gain_db: float = 6.0
+    motor_level_db: Range = (-6.0, 6.0)
+    wind_level_db: Range = (-12.0, 6.0)
+    hiss_level_db: Range = (-16.0, 0.0)
+    level_wander_db: float = 3.0
+    distractors_per_min: float = 4.0
+    crossfade_s: float = 0.05
+
+
+class GpsConfig(_Model):
+    """GPS at 1 Hz (the paper's receiver): noise, wandering bias, outliers, dropouts."""
+
+    rate_hz: float = 1.0
+    white_sigma_m: float = 1.1
+    bias_sigma_m: float = 1.7
+    bias_time_constant_s: float = 45.0
+    outlier_probability: float = 0.01
+    outlier_m: Range = (10.0, 30.0)
+    dropouts_per_min: float = 0.6
+    dropout_s: Range = (2.0, 6.0)
+
+
+class VoConfig(_Model):
+    """Visual odometry as Oxford vo.csv relative poses, drifting."""
+
+    rate_hz: float = 10.0
+    scale_error: Range = (0.01, 0.03)
+    yaw_rate_bias_dps: Range = (0.05, 0.12)
+    translation_noise_m: float = 0.004
+    yaw_noise_rad: float = 0.0015
+    drop_probability: float = 0.005
+
+
+class SequenceSpec(_Model):
+    """One drive: its split, its radar mode and its length, on its own park tile."""
+
+    split: Literal["train", "test"]
+    range_mode: Literal["short", "long"] = "short"
+    duration_s: float = Field(120.0, gt=0)
+
+
+class CartesianSpec(_Model):
+    """Cartesian geometry of the ground-truth masks, per range mode."""
+
+    width: int = 512
+    short_range_resolution_m: float = 0.2
+    long_range_resolution_m: float = 0.78
+
+
+class SimulationConfig(_Model):
+    """A whole simulated dataset: terrain sessions and sequences; `preset` names where it came from."""
+
+    preset: str = "custom"
+    world: WorldConfig = WorldConfig()
+    vehicle: VehicleConfig = VehicleConfig()
+    radar: RadarSimConfig = RadarSimConfig()
+    audio: AudioSimConfig = AudioSimConfig()
+    gps: GpsConfig = GpsConfig()
+    vo: VoConfig = VoConfig()
+    cartesian: CartesianSpec = CartesianSpec()
+    sequences: tuple[SequenceSpec, ...] = (SequenceSpec(split="train"), SequenceSpec(split="test"))
+    origin_latitude: float = 51.7596
+    origin_longitude: float = -1.2536
+    origin_altitude_m: float = 62.0
+    start_time_us: int = 1_593_597_600_000_000  # 2020-07-01 10:00 UTC
+
+
+_PRESETS: dict[str, dict[str, Any]] = {
+    "tiny": {
+        "world": {
+            "size_m": 160.0,
+            "main_paths": 2,
+            "side_paths": 2,
+            "tree_clusters": 6,
+            "avenues": 1,
+            "hedges": 2,
+            "benches": 3,
+            "pedestrians": 4,
+        },
+        "radar": {"short_range_bins": 1200, "long_range_bins": 1200, "scan_stride": 8},
+        "vehicle": {"path_stretch_m": (6.0, 14.0), "grass_crossing_m": (8.0, 14.0)},
+        "audio": {"sessions_per_terrain": 1, "session_s": 8.0},
+        "cartesian": {"width": 256},
+        "sequences": [{"split": "train", "duration_s": 24.0}, {"split": "test", "duration_s": 16.0}],
+    },
+    "demo": {
+        "radar": {"scan_stride": 8},
+        "audio": {"sessions_per_terrain": 3, "session_s": 60.0},
+        "sequences": [
+            {"split": "train", "range_mode": "short", "duration_s": 120.0},
+            {"split": "train", "range_mode": "long", "duration_s": 120.0},
+            {"split": "test", "range_mode": "short", "duration_s": 120.0},
+            {"split": "test", "range_mode": "long", "duration_s": 120.0},
+        ],
+    },
+    "paper": {
+        "radar": {"scan_stride": 1},
+        "audio": {"sessions_per_terrain": 3, "session_s": 300.0},
+        "sequences": [
+            {"split": "train", "range_mode": "short", "duration_s": 330.0},
+            {"split": "train", "range_mode": "long", "duration_s": 330.0},
+            {"split": "train", "range_mode": "short", "duration_s": 330.0},
+            {"split": "train", "range_mode": "long", "duration_s": 330.0},
+            {"split": "test", "range_mode": "short", "duration_s": 240.0},
+            {"split": "test", "range_mode": "long", "duration_s": 240.0},
+        ],
+    },
+}
+PRESET_NAMES = tuple(_PRESETS)
+
+
+def preset(name: str, overrides: dict[str, Any] | None = None) -> SimulationConfig:
+    """The named preset with dotted overrides applied, e.g. {"radar.gravel_db": -3.0}."""
+    if name not in _PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESET_NAMES)}")
+    data: dict[str, Any] = {"preset": name, **{k: dict(v) if isinstance(v, dict) else v for k, v in _PRESETS[name].items()}}
+    for dotted, value in (overrides or {}).items():
+        section, _, field = dotted.partition(".")
+        if field:
+            data.setdefault(section, {})[field] = value
+        else:
+            data[section] = value
+    return SimulationConfig.model_validate(data)
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """`radar.gravel_db=-3` -> ("radar.gravel_db", -3.0); values are parsed as JSON where they can be."""
+    import json
+
+    key, sep, raw = text.partition("=")
+    if not sep or not key:
+        raise ValueError(f"override {text!r} is not of the form section.field=value")
+    try:
+        return key.strip(), json.loads(raw)
+    except json.JSONDecodeError:
+        return key.strip(), raw

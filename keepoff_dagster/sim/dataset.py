@@ -1,0 +1,254 @@
+"""Write a simulated dataset in the real sensor formats: terrain_audio/, train/ and test/ sequences.
+
+Every file goes through keepoff_dagster.formats writers (atomic); a sequence is written into
+a staging folder and renamed into place when complete. Each sequence and session draws from
+its own seed, so the output is byte-identical for the same config and seed, in any order.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from keepoff_dagster import __version__
+from keepoff_dagster.formats import (
+    Extrinsics,
+    GeodeticOrigin,
+    Microphone,
+    RadarConfig,
+    SequenceConfig,
+    write_gps,
+    write_mask,
+    write_radar_timestamps,
+    write_scan,
+    write_sequence_config,
+    write_vo,
+    write_wav,
+)
+from keepoff_dagster.formats.errors import atomic_path, write_text_atomic
+from keepoff_dagster.sim import audio as sim_audio
+from keepoff_dagster.sim.config import SequenceSpec, SimulationConfig
+from keepoff_dagster.sim.navigation import nominal_gps_times, simulate_gps, simulate_vo
+from keepoff_dagster.sim.radar import range_settings, render_scan
+from keepoff_dagster.sim.route import Trajectory, drive, plan_route
+from keepoff_dagster.sim.truth import scan_mask, wheel_terrain
+from keepoff_dagster.sim.world import TERRAIN_NAMES, World, generate_world
+from keepoff_dagster.trajectory.geodesy import LocalFrame
+
+log = logging.getLogger(__name__)
+TILE_SPACING_M = 800.0
+ROUTE_MARGIN = 1.8
+AUDIO_TERRAIN_STEP_S = 0.005  # how often the terrain under each wheel is looked up for the audio
+
+
+@dataclass(frozen=True)
+class SequencePlan:
+    """What one sequence of a config is: its id, tile, start time and seed stream."""
+
+    index: int
+    spec: SequenceSpec
+
+    @property
+    def sequence_id(self) -> str:
+        return f"{self.spec.split}-{self.index:02d}-{self.spec.range_mode}"
+
+
+def sequence_plans(config: SimulationConfig) -> list[SequencePlan]:
+    return [SequencePlan(i, spec) for i, spec in enumerate(config.sequences)]
+
+
+def build_tile(config: SimulationConfig, plan: SequencePlan, seed: int) -> tuple[World, Trajectory]:
+    """The sequence's own park tile and the vehicle's true trajectory on it."""
+    rng = np.random.default_rng([seed, 1, plan.index])
+    length = plan.spec.duration_s * float(np.mean(config.vehicle.speed_mps)) * ROUTE_MARGIN + 60
+
+    def planner(paths, path_id, rng_):
+        return plan_route(paths, path_id, rng_, config.vehicle, length, config.world.size_m)
+
+    world, route = generate_world(config.world, config.radar, rng, planner)
+    return world, drive(route, config.vehicle, plan.spec.duration_s, rng)
+
+
+def tile_frame(config: SimulationConfig, plan: SequencePlan) -> LocalFrame:
+    """Each tile is a different place: its origin lies TILE_SPACING_M east of the previous one."""
+    base = LocalFrame(config.origin_latitude, config.origin_longitude, config.origin_altitude_m)
+    lat, lon = base.to_geodetic(np.array([plan.index * TILE_SPACING_M]), np.array([0.0]))
+    return LocalFrame(float(lat[0]), float(lon[0]), config.origin_altitude_m)
+
+
+def sequence_config(config: SimulationConfig, plan: SequencePlan, frame: LocalFrame, seed: int) -> SequenceConfig:
+    bins, resolution = range_settings(config.radar, plan.spec.range_mode)
+    v = config.vehicle
+    return SequenceConfig(
+        sequence_id=plan.sequence_id,
+        radar=RadarConfig(
+            range_mode=plan.spec.range_mode,
+            num_azimuths=config.radar.num_azimuths,
+            num_bins=bins,
+            range_resolution_m=resolution,
+            rotation_hz=config.radar.rotation_hz,
+            beam_width_deg=config.radar.beam_width_deg,
+            mount=Extrinsics(z=-config.radar.height_m),
+        ),
+        microphones=(
+            Microphone(name="front_left", channel=0, mount=Extrinsics(x=v.microphone_x_m, y=-v.microphone_y_m)),
+            Microphone(name="front_right", channel=1, mount=Extrinsics(x=v.microphone_x_m, y=v.microphone_y_m)),
+        ),
+        audio_sample_rate=config.audio.sample_rate,
+        wheel_width_m=v.wheel_width_m,
+        vehicle_length_m=v.length_m,
+        vehicle_width_m=v.width_m,
+        origin=GeodeticOrigin(latitude=frame.latitude, longitude=frame.longitude, altitude=frame.altitude),
+        provenance={
+            "source": "keepoff simulator",
+            "version": __version__,
+            "preset": config.preset,
+            "seed": seed,
+            "split": plan.spec.split,
+            "tile_index": plan.index,
+        },
+    )
+
+
+def cartesian_geometry(config: SimulationConfig, range_mode: str) -> tuple[int, float]:
+    c = config.cartesian
+    return c.width, c.short_range_resolution_m if range_mode == "short" else c.long_range_resolution_m
+
+
+def scan_start_times(config: SimulationConfig, duration_s: float) -> np.ndarray:
+    """Start of each written sweep (seconds): one sweep in `scan_stride`, from 1 s in."""
+    period = config.radar.scan_stride / config.radar.rotation_hz
+    return np.arange(1.0, duration_s - 1 / config.radar.rotation_hz, period)
+
+
+def write_sequence(config: SimulationConfig, plan: SequencePlan, seed: int, out: Path) -> dict[str, object]:
+    """Simulate one drive and write its folder (formats.md section 1)."""
+    world, trajectory = build_tile(config, plan, seed)
+    frame = tile_frame(config, plan)
+    start_us = config.start_time_us + plan.index * 3_600_000_000
+    final = out / plan.spec.split / plan.sequence_id
+    stage = out / plan.spec.split / ".staging" / plan.sequence_id
+    shutil.rmtree(stage, ignore_errors=True)
+    seq_config = sequence_config(config, plan, frame, seed)
+    write_sequence_config(stage / "sequence.json", seq_config)
+
+    rng = np.random.default_rng([seed, 3, plan.index])
+    bins, resolution = range_settings(config.radar, plan.spec.range_mode)
+    width, cart_res = cartesian_geometry(config, plan.spec.range_mode)
+    stamps = []
+    for t0 in scan_start_times(config, plan.spec.duration_s):
+        stamp = start_us + round(t0 * 1e6)
+        scan = render_scan(world, trajectory, float(t0), stamp, config.radar, plan.spec.range_mode, rng)
+        write_scan(stage / "radar" / f"{stamp}.png", scan)
+        pose = tuple(float(v[0]) for v in trajectory.at(np.array([t0])))
+        mask = scan_mask(world, config.radar, pose, float(t0), width, cart_res, bins * resolution)
+        write_mask(stage / "ground_truth" / "masks" / f"{stamp}.png", mask)
+        stamps.append(stamp)
+    write_radar_timestamps(stage / "radar.timestamps", np.asarray(stamps), np.ones(len(stamps), dtype=bool))
+
+    write_gps(
+        stage / "gps" / "gps.csv",
+        simulate_gps(trajectory, config.gps, frame, start_us, np.random.default_rng([seed, 4, plan.index])),
+    )
+    write_vo(stage / "vo" / "vo.csv", simulate_vo(trajectory, config.vo, start_us, np.random.default_rng([seed, 5, plan.index])))
+
+    v = config.vehicle
+    rate = config.audio.sample_rate
+    t_audio = np.arange(int(plan.spec.duration_s * rate)) / rate
+    t_coarse = np.arange(0, plan.spec.duration_s, AUDIO_TERRAIN_STEP_S)
+    codes = np.stack(
+        [wheel_terrain(world, trajectory, t_coarse, v.microphone_x_m, side * v.microphone_y_m) for side in (-1, 1)], axis=1
+    )
+    speed = np.interp(t_audio, trajectory.t, trajectory.speed)
+    samples = sim_audio.traversal(codes, AUDIO_TERRAIN_STEP_S, speed, config.audio, np.random.default_rng([seed, 6, plan.index]))
+    write_wav(stage / "audio" / f"{start_us}.wav", samples, rate)
+
+    truth = stage / "ground_truth"
+    poses = pd.DataFrame(
+        {
+            "timestamp": start_us + np.round(trajectory.t * 1e6).astype(np.int64),
+            "x": trajectory.x,
+            "y": trajectory.y,
+            "yaw": np.angle(np.exp(1j * trajectory.yaw)),
+        }
+    )
+    with atomic_path(truth / "poses.csv") as tmp:
+        poses.to_csv(tmp, index=False, float_format="%.6f")
+    t_gps = nominal_gps_times(config.gps, plan.spec.duration_s)
+    left = wheel_terrain(world, trajectory, t_gps, v.microphone_x_m, -v.microphone_y_m)
+    right = wheel_terrain(world, trajectory, t_gps, v.microphone_x_m, v.microphone_y_m)
+    terrain = pd.DataFrame(
+        {
+            "timestamp": start_us + np.round(t_gps * 1e6).astype(np.int64),
+            "terrain_left": np.asarray(TERRAIN_NAMES)[left],
+            "terrain_right": np.asarray(TERRAIN_NAMES)[right],
+        }
+    )
+    with atomic_path(truth / "terrain.csv") as tmp:
+        terrain.to_csv(tmp, index=False)
+    write_world(truth / "world", world)
+
+    shutil.rmtree(final, ignore_errors=True)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    stage.rename(final)
+    shutil.rmtree(stage.parent, ignore_errors=True) if not any(stage.parent.iterdir()) else None
+    gravel_share = float(np.mean(np.concatenate([left, right]) == TERRAIN_NAMES.index("gravel")))
+    log.info(
+        "%s: %d scans, %.0f s, wheels on gravel %.0f%% of the time",
+        plan.sequence_id,
+        len(stamps),
+        plan.spec.duration_s,
+        100 * gravel_share,
+    )
+    return {"sequence_id": plan.sequence_id, "split": plan.spec.split, "scans": len(stamps), "gravel_share": gravel_share}
+
+
+def write_world(folder: Path, world: World) -> None:
+    """The tile itself (evaluation only): terrain and path-id rasters, and the paths with their driven flags."""
+    import cv2
+
+    for name, raster in (("terrain", world.terrain), ("path_id", world.path_id)):
+        ok, data = cv2.imencode(".png", np.flipud(raster))  # north up
+        if not ok:
+            raise RuntimeError(f"OpenCV failed to encode the {name} raster")
+        with atomic_path(folder / f"{name}.png") as tmp:
+            tmp.write_bytes(data.tobytes())
+    meta = {
+        "size_m": world.size_m,
+        "resolution_m": world.resolution_m,
+        "frame": "x east, y north, tile centred on the origin; PNG row 0 is north",
+        "terrain_codes": dict(enumerate(TERRAIN_NAMES)),
+        "paths": [
+            {"path_id": k + 1, "kind": p.kind, "width_m": round(p.width_m, 3), "driven": p.driven}
+            for k, p in enumerate(world.paths)
+        ],
+    }
+    write_text_atomic(folder / "world.json", json.dumps(meta, indent=2) + "\n")
+
+
+def write_session(config: SimulationConfig, terrain: str, index: int, seed: int, out: Path) -> dict[str, object]:
+    """One per-terrain audio session: terrain_audio/<terrain>/<terrain>-<index>.wav."""
+    rng = np.random.default_rng([seed, 2, TERRAIN_NAMES.index(terrain), index])
+    samples = sim_audio.terrain_session(terrain, config.audio, config.vehicle.speed_mps, rng)
+    write_wav(out / "terrain_audio" / terrain / f"{terrain}-{index:02d}.wav", samples, config.audio.sample_rate)
+    return {"terrain": terrain, "session": index, "seconds": config.audio.session_s}
+
+
+def simulate(config: SimulationConfig, out: str | Path, seed: int = 0, workers: int = 1) -> list[dict[str, object]]:
+    """Write the whole dataset under `out` (a raw area); `workers` > 1 simulates in parallel processes."""
+    out = Path(out)
+    jobs = [(write_session, (config, t, k, seed, out)) for t in TERRAIN_NAMES for k in range(config.audio.sessions_per_terrain)]
+    jobs += [(write_sequence, (config, plan, seed, out)) for plan in sequence_plans(config)]
+    if workers <= 1:
+        return [fn(*args) for fn, args in jobs]
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(fn, *args) for fn, args in sorted(jobs, key=lambda j: j[0] is write_session)]
+        return [f.result() for f in futures]

@@ -1,0 +1,179 @@
+"""The FMCW scanning radar: one sweep a call, each azimuth from where the vehicle was at its time.
+
+Mean power = terrain backscatter (by terrain, grazing angle and range) x gamma texture x
+vegetation variation, times the transmission along the beam (shadows), plus obstacle
+returns and their multipath ghosts; blurred by the beam pattern (azimuth) and the range
+point-spread; then exponential speckle, receiver noise, and uint8 quantisation in dB.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.ndimage import convolve1d
+
+from keepoff_dagster.formats.radar import ENCODER_SIZE, RadarScan
+from keepoff_dagster.sim.config import RadarSimConfig
+from keepoff_dagster.sim.route import Trajectory
+from keepoff_dagster.sim.world import ASPHALT, BENCH, GRASS, GRAVEL, HEDGE, LAMP, TREE, World
+
+FULL_BLOCK = np.log(1e-3)
+
+
+def _db(x: float) -> float:
+    return 10 ** (x / 10)
+
+
+def range_settings(config: RadarSimConfig, range_mode: str) -> tuple[int, float]:
+    """(bins, metres a bin) of a range mode."""
+    if range_mode == "short":
+        return config.short_range_bins, config.short_range_resolution_m
+    return config.long_range_bins, config.long_range_resolution_m
+
+
+def circle_targets(world: World, config: RadarSimConfig, walkers_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Round obstacles: [N, 3] static (x, y, radius) and their linear strengths, then walkers appended by the caller."""
+    kind = world.circles[:, 3]
+    radius = world.circles[:, 2]
+    strength = np.where(kind == TREE, _db(config.tree_db) * radius / 0.3, np.where(kind == LAMP, _db(config.lamp_db), 0.0))
+    return world.circles[:, :3], strength
+
+
+def _scene_along_rays(
+    world: World,
+    config: RadarSimConfig,
+    ox: np.ndarray,
+    oy: np.ndarray,
+    phi: np.ndarray,
+    ranges: np.ndarray,
+    walkers: np.ndarray,
+    dtheta: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Sample the world along rays: terrain, obstacle returns (linear), transmission, and the cell centres.
+
+    ox, oy, phi: [A] ray origins and world angles (CCW from east); ranges [B]; walkers [A, P, 2]
+    positions at each ray's time. Returns terrain [A, B] uint8, targets [A, B], transmission [A, B],
+    and the world coordinates (east, north) of the cells.
+    """
+    res = float(ranges[1] - ranges[0])
+    ux, uy = np.cos(phi), np.sin(phi)
+    east = (ox[:, None] + ranges[None, :] * ux[:, None]).astype(np.float32)
+    north = (oy[:, None] + ranges[None, :] * uy[:, None]).astype(np.float32)
+    terrain = world.sample(world.terrain, east, north, outside=GRASS)
+    blockers = world.sample(world.blockers, east, north)
+    targets = np.where(blockers == HEDGE, _db(config.hedge_db), 0.0) + np.where(blockers == BENCH, _db(config.bench_db), 0.0)
+    log_t = np.where(blockers == HEDGE, np.log(config.hedge_transmission_per_m) * res, 0.0) + np.where(
+        blockers == BENCH, FULL_BLOCK, 0.0
+    )
+
+    static, strength = circle_targets(world, config, walkers)
+    near = np.hypot(static[:, 0] - ox.mean(), static[:, 1] - oy.mean()) < ranges[-1] + 5
+    centres_x = np.concatenate([np.broadcast_to(static[near, 0], (len(ox), near.sum())), walkers[..., 0]], axis=1)
+    centres_y = np.concatenate([np.broadcast_to(static[near, 1], (len(ox), near.sum())), walkers[..., 1]], axis=1)
+    radius = np.concatenate([static[near, 2], np.full(walkers.shape[1], 0.25)])
+    power = np.concatenate([strength[near], np.full(walkers.shape[1], _db(config.pedestrian_db))])
+    dx, dy = centres_x - ox[:, None], centres_y - oy[:, None]
+    along = dx * ux[:, None] + dy * uy[:, None]
+    across = np.abs(-dx * uy[:, None] + dy * ux[:, None])
+    half_cell = np.maximum(along, res) * dtheta / 2
+    overlap = np.clip(np.minimum(across + radius, half_cell) - np.maximum(across - radius, -half_cell), 0, None)
+    cover = np.clip(overlap / (2 * half_cell), 0, 1)
+    depth = np.sqrt(np.clip(radius**2 - across**2, 0, None))
+    front = np.floor((along - depth) / res).astype(np.int64)
+    back = np.floor((along + depth) / res).astype(np.int64) + 1
+    hit = (cover > 0) & (along > 0) & (front >= 0) & (front < len(ranges))
+    rows, cols = np.nonzero(hit)
+    np.add.at(targets, (rows, front[hit]), power[cols] * cover[hit])
+    behind = hit & (back < len(ranges))
+    rows, cols = np.nonzero(behind)
+    np.add.at(log_t, (rows, back[behind]), np.log1p(-0.999 * cover[behind]))
+    transmission = np.exp(np.cumsum(log_t, axis=1) - log_t)  # exclusive: a cell is not shadowed by itself
+    return terrain, targets, transmission, (east, north)
+
+
+def _kernels(config: RadarSimConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Azimuth beam (Gaussian main lobe of the beam width, flat sidelobe pedestal) and range point-spread."""
+    step_deg = 360.0 / config.num_azimuths
+    sigma = config.beam_width_deg / 2.3548 / step_deg
+    offsets = np.arange(-12, 13)
+    beam = np.exp(-0.5 * (offsets / sigma) ** 2) + _db(config.azimuth_sidelobe_db)
+    k = np.arange(-6, 7)
+    psf = np.sinc(k / 2.0) ** 2 * np.hanning(15)[1:-1] + _db(config.range_sidelobe_db) * (np.abs(k) > 1)
+    return beam / beam.sum(), psf / psf.sum()
+
+
+def render_scan(
+    world: World,
+    trajectory: Trajectory,
+    t0_s: float,
+    t0_us: int,
+    config: RadarSimConfig,
+    range_mode: str,
+    rng: np.random.Generator,
+    first_count: int = 13,
+) -> RadarScan:
+    """One 250 ms sweep starting at t0: each azimuth cast from the radar's pose at its own time."""
+    num_bins, res = range_settings(config, range_mode)
+    a = config.num_azimuths
+    counts = (first_count + (ENCODER_SIZE // a) * np.arange(a)) % ENCODER_SIZE
+    theta = counts * 2 * np.pi / ENCODER_SIZE
+    dt = np.arange(a) / (a * config.rotation_hz)
+    t_az = t0_s + dt
+    ox, oy, yaw = trajectory.at(t_az)
+    walkers = np.stack([w.position(t_az) for w in world.walkers], axis=1) if world.walkers else np.zeros((a, 0, 2))
+    ranges = (np.arange(num_bins) + 0.5) * res
+    terrain, targets, transmission, (east, north) = _scene_along_rays(
+        world, config, ox, oy, yaw - theta, ranges, walkers, 2 * np.pi / a
+    )
+    texture, vegetation = world.sample_texture(east, north)
+    sigma_db = np.array([config.grass_db, config.gravel_db, config.asphalt_db], np.float32)[terrain]
+    sigma_db = sigma_db + np.where(terrain == GRASS, vegetation, np.where(terrain == GRAVEL, 0.5 * vegetation, 0.0))
+    grazing = config.height_m / np.hypot(config.height_m, ranges)
+    grazing_ref = config.height_m / np.hypot(config.height_m, config.reference_range_m)
+    falloff = (config.reference_range_m / ranges) ** config.range_exponent
+    ground = 10 ** (sigma_db / 10) * texture * (grazing / grazing_ref * falloff)[None, :] * transmission
+    echoes = targets * falloff[None, :]
+    ghost_bins = round(config.ghost_offset_m / res)
+    ghosts = np.zeros_like(echoes)
+    ghosts[:, ghost_bins:] += echoes[:, : num_bins - ghost_bins] * _db(config.ghost_db)
+    half = num_bins // 2
+    ghosts[:, 0 : 2 * half : 2] += echoes[:, :half] * _db(config.ghost_db - 6)  # double bounce at twice the range
+    beam, psf = _kernels(config)
+    ground = convolve1d(convolve1d(ground, beam, axis=0, mode="wrap"), psf, axis=1, mode="nearest")
+    echoes = convolve1d(convolve1d(echoes + ghosts, beam, axis=0, mode="wrap"), psf, axis=1, mode="nearest")
+    noise = _db((config.noise_floor_level - config.level_at_reference) * config.db_per_level)
+    power = ground * rng.exponential(1.0, ground.shape) + echoes * rng.gamma(8.0, 1 / 8.0, echoes.shape)
+    power += noise * rng.exponential(1.0, ground.shape)
+    levels = config.level_at_reference + 10 * np.log10(power) / config.db_per_level
+    return RadarScan(
+        timestamps_us=t0_us + np.round(dt * 1e6).astype(np.int64),
+        encoder_counts=counts.astype(np.uint16),
+        valid=np.ones(a, dtype=bool),
+        power=np.clip(np.round(levels), 0, 255).astype(np.uint8),
+    )
+
+
+def shadow_and_obstacles(
+    world: World,
+    config: RadarSimConfig,
+    x: float,
+    y: float,
+    yaw: float,
+    t_s: float,
+    max_range: float,
+    range_step: float,
+    num_azimuths: int = 1440,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Polar [num_azimuths, bins] map of radar shadow seen from one pose (for ground-truth masks), and the azimuths."""
+    theta = np.arange(num_azimuths) * 2 * np.pi / num_azimuths
+    ranges = (np.arange(int(max_range / range_step) + 1) + 0.5) * range_step
+    walkers = (
+        np.stack([w.position(np.full(num_azimuths, t_s)) for w in world.walkers], axis=1)
+        if world.walkers
+        else np.zeros((num_azimuths, 0, 2))
+    )
+    ox, oy = np.full(num_azimuths, x), np.full(num_azimuths, y)
+    _, _, transmission, _ = _scene_along_rays(world, config, ox, oy, yaw - theta, ranges, walkers, 2 * np.pi / num_azimuths)
+    return transmission < 0.5, theta
+
+
+__all__ = ["ASPHALT", "render_scan", "range_settings", "shadow_and_obstacles"]
