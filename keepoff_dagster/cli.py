@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 from keepoff_dagster.formats import BadDataError
 
@@ -21,6 +24,32 @@ def _not_built(command: str, issue: str) -> Handler:
     return handler
 
 
+def _simulate(args: argparse.Namespace) -> int:
+    """Write a simulated dataset (and its preview) in the real sensor formats."""
+    from pydantic import ValidationError
+
+    from keepoff_dagster.sim import parse_override, preset, simulate
+    from keepoff_dagster.sim.preview import write_preview
+
+    try:
+        config = preset(args.preset, dict(parse_override(item) for item in args.set))
+    except (ValidationError, ValueError) as error:
+        first = str(error).splitlines()
+        print(f"keepoff simulate: bad configuration: {' '.join(first[:3])}", file=sys.stderr)
+        return 2
+    started = time.perf_counter()
+    results = simulate(config, args.out, seed=args.seed, workers=args.workers)
+    sequences = [r for r in results if "sequence_id" in r]
+    print(f"simulated preset {args.preset} (seed {args.seed}) into {args.out} in {time.perf_counter() - started:.0f} s:")
+    print(f"  terrain audio: {len(results) - len(sequences)} sessions")
+    for r in sequences:
+        gravel = 100 * float(r["gravel_share"])
+        print(f"  {r['split']}/{r['sequence_id']}: {r['scans']} scans, wheels on gravel {gravel:.0f}% of the time")
+    if args.preview:
+        print(f"  preview: {write_preview(args.out, Path(args.out) / 'preview.png')}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="keepoff", description="Permissible driving routes from radar, with weak audio supervision."
@@ -32,7 +61,15 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--out", required=True, help="raw area to write, e.g. data_lake/raw")
     simulate.add_argument("--seed", type=int, default=0)
     simulate.add_argument("--preview", action="store_true", help="also write preview.png beside the data")
-    simulate.set_defaults(handler=_not_built("simulate", "the simulated park, issue #3"))
+    simulate.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
+        help="override a preset field, e.g. radar.gravel_db=-3 (repeatable)",
+    )
+    simulate.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parallel processes")
+    simulate.set_defaults(handler=_simulate)
 
     classify = commands.add_parser("classify-audio", help="terrain of each clip of a wheel-microphone WAV, per channel")
     classify.add_argument("wav")

@@ -15,7 +15,6 @@ from keepoff_dagster.definitions import build_definitions
 from keepoff_dagster.resources import default_lake_root
 
 NOT_BUILT_YET = (
-    "simulated park (issue #3): `keepoff simulate` and the simulated_recordings asset",
     "audio terrain classifier (issue #4)",
     "fused trajectories and labelled radar shards (issue #5)",
     "route segmentation, curriculum and evaluation (issue #6)",
@@ -33,7 +32,13 @@ def main() -> int:
         print("demo: the run failed; see the Dagster UI (make ui) for the failed step", file=sys.stderr)
         return 1
     catalogue = result.output_for_node("recording_catalogue")
+    simulated = result.asset_materializations_for_node("simulated_recordings")[0].metadata
     print(f"data lake:        {lake_root}")
+    if simulated["simulated"].value:
+        print(
+            f"simulated:        preset {simulated['preset'].value}, seed {simulated['seed'].value}, "
+            f"{simulated['scans'].value} scans; preview {lake_root}/raw/preview.png"
+        )
     print(
         f"raw recordings:   {(catalogue['kind'] == 'terrain_session').sum()} terrain sessions, "
         f"{(catalogue['kind'] == 'sequence').sum()} sequences"

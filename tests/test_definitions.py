@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 from dagster import DagsterInstance, materialize
 
+from keepoff_dagster.assets import recording_catalogue, simulated_recordings
 from keepoff_dagster.definitions import build_definitions, defs
 
 REPO = Path(__file__).resolve().parents[1]
@@ -28,7 +29,7 @@ def test_recording_catalogue_materialises_in_process(raw_area: Path) -> None:
     lake = raw_area.parent
     local_defs = build_definitions(str(lake))
     with DagsterInstance.ephemeral() as instance:
-        result = materialize(list(local_defs.assets or []), resources=local_defs.resources, instance=instance)
+        result = materialize([recording_catalogue], resources=local_defs.resources, instance=instance)
         assert result.success
         catalogue = result.output_for_node("recording_catalogue")
         assert sorted(catalogue["recording_id"]) == ["seq-test", "seq-train", "session-0", "session-0", "session-0"]
@@ -36,6 +37,23 @@ def test_recording_catalogue_materialises_in_process(raw_area: Path) -> None:
         assert metadata["sequences"].value == 2 and metadata["terrain_sessions"].value == 3
         assert "seq-train" in metadata["catalogue"].value
     assert (lake / "assets" / "recording_catalogue.parquet").is_file()
+
+
+def test_simulated_recordings_then_catalogue_on_the_tiny_preset(tmp_path: Path) -> None:
+    local_defs = build_definitions(str(tmp_path / "lake"))
+    run_config = {"ops": {"simulated_recordings": {"config": {"preset": "tiny", "seed": 1, "workers": 1}}}}
+    with DagsterInstance.ephemeral() as instance:
+        result = materialize(
+            [simulated_recordings, recording_catalogue], resources=local_defs.resources, instance=instance, run_config=run_config
+        )
+        assert result.success
+        metadata = result.asset_materializations_for_node("simulated_recordings")[0].metadata
+        assert metadata["preset"].value == "tiny" and metadata["scans"].value > 0
+        assert metadata["preview"].value.startswith("![preview")
+        catalogue = result.output_for_node("recording_catalogue")
+    assert set(catalogue["kind"]) == {"terrain_session", "sequence"}
+    assert set(catalogue.loc[catalogue["kind"] == "sequence", "split"]) == {"train", "test"}
+    assert (tmp_path / "lake" / "raw" / "preview.png").is_file()
 
 
 @pytest.mark.parametrize(

@@ -1,13 +1,53 @@
-"""Raw group: what recordings the data lake's raw area holds."""
+"""Raw group: the simulated recordings (when a simulator preset is chosen) and the catalogue of the raw area."""
 
 import pandas as pd
-from dagster import AssetExecutionContext, MetadataValue, Output, asset
+from dagster import AssetExecutionContext, Config, MaterializeResult, MetadataValue, Output, asset
+from pydantic import Field
 
 from keepoff_dagster.formats import discover_recordings
 from keepoff_dagster.resources import DataLake
+from keepoff_dagster.sim import PRESET_NAMES, parse_override, preset, simulate
+from keepoff_dagster.sim.preview import write_preview
+from keepoff_dagster.viz import png_markdown
 
 
-@asset(group_name="raw", code_version="1", kinds={"parquet"})
+class SimulationSettings(Config):
+    """Which simulated dataset to write into `raw/`; every preset field can be overridden."""
+
+    enabled: bool = Field(True, description="False leaves raw/ to real recordings put there by hand.")
+    preset: str = Field("demo", description=f"one of {', '.join(PRESET_NAMES)}")
+    seed: int = 0
+    overrides: list[str] = Field(default_factory=list, description="section.field=value, e.g. radar.gravel_db=-3")
+    workers: int = 2
+
+
+@asset(group_name="raw", code_version="sim-1", kinds={"python"})
+def simulated_recordings(context: AssetExecutionContext, config: SimulationSettings, lake: DataLake) -> MaterializeResult:
+    """Terrain audio sessions and train/test sequences of the simulated park, in the real sensor formats."""
+    raw = lake.local_path("raw")
+    if not config.enabled:
+        context.log.info(f"simulation disabled: {raw} is left as it is")
+        return MaterializeResult(metadata={"raw_area": MetadataValue.path(str(raw)), "simulated": False})
+    sim_config = preset(config.preset, dict(parse_override(item) for item in config.overrides))
+    context.log.info(f"simulating preset {config.preset} (seed {config.seed}) into {raw}")
+    results = simulate(sim_config, raw, seed=config.seed, workers=config.workers)
+    sequences = pd.DataFrame([r for r in results if "sequence_id" in r])
+    preview = write_preview(raw, raw / "preview.png")
+    return MaterializeResult(
+        metadata={
+            "raw_area": MetadataValue.path(str(raw)),
+            "simulated": True,
+            "preset": config.preset,
+            "seed": config.seed,
+            "terrain_sessions": len(results) - len(sequences),
+            "sequences": MetadataValue.md(sequences.to_markdown(index=False, floatfmt=".2f")),
+            "scans": int(sequences["scans"].sum()),
+            "preview": MetadataValue.md(png_markdown(preview, "preview of the simulated park")),
+        }
+    )
+
+
+@asset(group_name="raw", code_version="1", kinds={"parquet"}, deps=[simulated_recordings])
 def recording_catalogue(context: AssetExecutionContext, lake: DataLake) -> Output[pd.DataFrame]:
     """Terrain audio sessions and recording sequences found under `raw/` (headers only, no bulk reads)."""
     raw = lake.local_path("raw")

@@ -19,6 +19,7 @@ from keepoff_dagster.sim.world import TERRAIN_NAMES
 
 WHEEL_RADIUS_M = 0.165
 TREAD_PITCH_M = 0.035
+GRAVEL_BURSTS = 8
 OUTPUT_SCALE = 0.03  # linear full-scale units per unit of model amplitude: keeps loud sessions below clipping
 
 
@@ -41,8 +42,13 @@ def _impulses(rng: np.random.Generator, rate_per_s: np.ndarray, sample_rate: int
 
 
 def gravel(speed: np.ndarray, rate: int, rng: np.random.Generator) -> np.ndarray:
-    burst = rng.standard_normal(int(0.003 * rate)) * np.exp(-np.arange(int(0.003 * rate)) / (0.0004 * rate))
-    crunch = fftconvolve(_impulses(rng, 1400 * speed, rate, 2.2) * speed**0.7, burst, mode="same")
+    # Each stone strikes differently: impulses are shared out among several bursts of their own length and decay.
+    crunch = np.zeros(len(speed))
+    for _ in range(GRAVEL_BURSTS):
+        length = int(rng.uniform(0.0015, 0.004) * rate)
+        burst = rng.standard_normal(length) * np.exp(-np.arange(length) / (rng.uniform(0.0002, 0.0007) * rate))
+        train = _impulses(rng, 1400 / GRAVEL_BURSTS * speed, rate, 2.2) * speed**0.7
+        crunch += fftconvolve(train, burst / np.sqrt(np.sum(burst**2)) * 2.5, mode="same")
     bed = rng.standard_normal(len(speed)) * 0.15 * speed
     return _band(crunch * 0.35 + bed, rate, 900, 7000)
 

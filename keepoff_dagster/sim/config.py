@@ -74,15 +74,16 @@ class RadarSimConfig(_Model):
     texture_correlation_m: float = 1.0
     vegetation_std_db: float = 1.5
     vegetation_scale_m: float = 20.0
-    range_exponent: float = 2.5
+    grazing_exponent: float = 0.5
+    range_exponent: float = Field(0.1, description="after the radar's range-gain compensation (Navtech-like: nearly flat)")
     reference_range_m: float = 10.0
-    level_at_reference: float = 120.0
-    noise_floor_level: float = 40.0
+    level_at_reference: float = 40.0
+    noise_floor_level: float = 8.0
     db_per_level: float = 0.5
-    tree_db: float = 28.0
-    lamp_db: float = 32.0
-    bench_db: float = 24.0
-    hedge_db: float = 14.0
+    tree_db: float = 34.0
+    lamp_db: float = 38.0
+    bench_db: float = 30.0
+    hedge_db: float = 16.0
     hedge_transmission_per_m: float = 0.35
     pedestrian_db: float = 16.0
     ghost_db: float = -22.0
@@ -125,7 +126,7 @@ class VoConfig(_Model):
     scale_error: Range = (0.01, 0.03)
     yaw_rate_bias_dps: Range = (0.05, 0.12)
     translation_noise_m: float = 0.004
-    yaw_noise_rad: float = 0.0015
+    yaw_noise_rad: float = 0.0005
     drop_probability: float = 0.005
 
 

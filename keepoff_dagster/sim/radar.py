@@ -16,7 +16,8 @@ from keepoff_dagster.sim.config import RadarSimConfig
 from keepoff_dagster.sim.route import Trajectory
 from keepoff_dagster.sim.world import ASPHALT, BENCH, GRASS, GRAVEL, HEDGE, LAMP, TREE, World
 
-FULL_BLOCK = np.log(1e-3)
+OPAQUE = 1e-5  # what a fully blocked cell lets through (-50 dB): trunks and benches are opaque
+FULL_BLOCK = np.log(OPAQUE)
 
 
 def _db(x: float) -> float:
@@ -85,20 +86,22 @@ def _scene_along_rays(
     np.add.at(targets, (rows, front[hit]), power[cols] * cover[hit])
     behind = hit & (back < len(ranges))
     rows, cols = np.nonzero(behind)
-    np.add.at(log_t, (rows, back[behind]), np.log1p(-0.999 * cover[behind]))
+    np.add.at(log_t, (rows, back[behind]), np.log1p(-(1 - OPAQUE) * cover[behind]))
     transmission = np.exp(np.cumsum(log_t, axis=1) - log_t)  # exclusive: a cell is not shadowed by itself
     return terrain, targets, transmission, (east, north)
 
 
-def _kernels(config: RadarSimConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Azimuth beam (Gaussian main lobe of the beam width, flat sidelobe pedestal) and range point-spread."""
+def _kernels(config: RadarSimConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Azimuth beam main lobe (Gaussian of the beam width), the same with a flat sidelobe pedestal
+    (for strong echoes: the arcs around bright reflectors), and the range point-spread."""
     step_deg = 360.0 / config.num_azimuths
     sigma = config.beam_width_deg / 2.3548 / step_deg
     offsets = np.arange(-12, 13)
-    beam = np.exp(-0.5 * (offsets / sigma) ** 2) + _db(config.azimuth_sidelobe_db)
+    main = np.exp(-0.5 * (offsets / sigma) ** 2)
+    with_sidelobes = main + _db(config.azimuth_sidelobe_db)
     k = np.arange(-6, 7)
     psf = np.sinc(k / 2.0) ** 2 * np.hanning(15)[1:-1] + _db(config.range_sidelobe_db) * (np.abs(k) > 1)
-    return beam / beam.sum(), psf / psf.sum()
+    return main / main.sum(), with_sidelobes / with_sidelobes.sum(), psf / psf.sum()
 
 
 def render_scan(
@@ -130,16 +133,18 @@ def render_scan(
     grazing = config.height_m / np.hypot(config.height_m, ranges)
     grazing_ref = config.height_m / np.hypot(config.height_m, config.reference_range_m)
     falloff = (config.reference_range_m / ranges) ** config.range_exponent
-    ground = 10 ** (sigma_db / 10) * texture * (grazing / grazing_ref * falloff)[None, :] * transmission
+    ground = (
+        10 ** (sigma_db / 10) * texture * ((grazing / grazing_ref) ** config.grazing_exponent * falloff)[None, :] * transmission
+    )
     echoes = targets * falloff[None, :]
     ghost_bins = round(config.ghost_offset_m / res)
     ghosts = np.zeros_like(echoes)
     ghosts[:, ghost_bins:] += echoes[:, : num_bins - ghost_bins] * _db(config.ghost_db)
     half = num_bins // 2
     ghosts[:, 0 : 2 * half : 2] += echoes[:, :half] * _db(config.ghost_db - 6)  # double bounce at twice the range
-    beam, psf = _kernels(config)
+    beam, beam_with_sidelobes, psf = _kernels(config)
     ground = convolve1d(convolve1d(ground, beam, axis=0, mode="wrap"), psf, axis=1, mode="nearest")
-    echoes = convolve1d(convolve1d(echoes + ghosts, beam, axis=0, mode="wrap"), psf, axis=1, mode="nearest")
+    echoes = convolve1d(convolve1d(echoes + ghosts, beam_with_sidelobes, axis=0, mode="wrap"), psf, axis=1, mode="nearest")
     noise = _db((config.noise_floor_level - config.level_at_reference) * config.db_per_level)
     power = ground * rng.exponential(1.0, ground.shape) + echoes * rng.gamma(8.0, 1 / 8.0, echoes.shape)
     power += noise * rng.exponential(1.0, ground.shape)
