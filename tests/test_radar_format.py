@@ -54,6 +54,7 @@ def test_real_scan_round_trip_is_byte_identical(real_sample: Path, tmp_path: Pat
         assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), field
     assert out.read_bytes() == encode_scan(again)  # writing is deterministic
     assert list(out.parent.iterdir()) == [out]  # no temporary file left behind
+    assert out.stat().st_mode & 0o044 == 0o044  # readable by others, like any file written without a temporary
 
 
 def test_synthetic_round_trip_keeps_invalid_flags() -> None:
