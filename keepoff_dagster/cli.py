@@ -50,6 +50,34 @@ def _simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _classify_audio(args: argparse.Namespace) -> int:
+    """Terrain of every clip of a WAV, per channel, as CSV (formats.md section 6)."""
+    from keepoff_dagster.audio.dataset import classify_samples
+    from keepoff_dagster.audio.model import from_artifact, load_artifact
+    from keepoff_dagster.formats import read_wav
+    from keepoff_dagster.formats.errors import atomic_path
+    from keepoff_dagster.resources.lake import default_lake_root
+
+    model_path = Path(args.model) if args.model else Path(default_lake_root()) / "assets" / "audio_terrain_classifier.pt"
+    if not model_path.is_file():
+        print(
+            f"keepoff classify-audio: {model_path}: no classifier (materialise audio_terrain_classifier or pass --model)",
+            file=sys.stderr,
+        )
+        return 2
+    model, config = from_artifact(load_artifact(model_path))
+    config = {**config, "clip_s": args.clip}
+    samples, rate = read_wav(args.wav, sample_rate=int(config["features"]["sample_rate"]))
+    stem = Path(args.wav).stem
+    start_us = int(stem) if stem.isdigit() else 0
+    predictions = classify_samples(model, config, samples, rate, start_us)
+    with atomic_path(args.out) as tmp:
+        predictions.to_csv(tmp, index=False, float_format="%.5f")
+    counts = predictions["terrain"].value_counts().to_dict()
+    print(f"{args.wav}: {len(predictions)} clips of {args.clip} s ({counts}) -> {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="keepoff", description="Permissible driving routes from radar, with weak audio supervision."
@@ -76,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
     classify.add_argument("--out", required=True, help="CSV: t_start_us,t_end_us,channel,terrain,p_grass,p_gravel,p_asphalt")
     classify.add_argument("--clip", type=float, default=0.5, help="clip length in seconds")
     classify.add_argument("--model", help="classifier file (default: the data lake's latest)")
-    classify.set_defaults(handler=_not_built("classify-audio", "the audio terrain classifier, issue #4"))
+    classify.set_defaults(handler=_classify_audio)
 
     segment = commands.add_parser("segment", help="route mask and overlay PNGs of radar scans")
     segment.add_argument("scans", metavar="PNG_OR_DIR")

@@ -4,10 +4,13 @@ from __future__ import annotations
 
 from dagster import AssetSelection, Definitions, define_asset_job
 
-from keepoff_dagster.assets import ALL_ASSETS
+from keepoff_dagster.assets import ALL_ASSETS, ALL_CHECKS
 from keepoff_dagster.resources import Compute, DataLake, LakeParquetIOManager, LakeTorchIOManager, MlflowTracking
 
 catalogue_job = define_asset_job("catalogue_job", selection=AssetSelection.groups("raw"), description="Catalogue the raw area.")
+audio_job = define_asset_job(
+    "audio_job", selection=AssetSelection.groups("audio"), description="Clips, features, classifier, traversal."
+)
 everything_job = define_asset_job("everything_job", selection=AssetSelection.all(), description="Materialise the whole graph.")
 
 
@@ -16,7 +19,8 @@ def build_definitions(lake_root: str | None = None, tracking_uri: str = "") -> D
     lake = DataLake(root=lake_root) if lake_root else DataLake()
     return Definitions(
         assets=ALL_ASSETS,
-        jobs=[catalogue_job, everything_job],
+        asset_checks=ALL_CHECKS,
+        jobs=[catalogue_job, audio_job, everything_job],
         resources={
             "lake": lake,
             "io_manager": LakeParquetIOManager(lake=lake),

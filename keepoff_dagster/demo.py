@@ -1,7 +1,8 @@
 """`make demo`: materialise the whole graph into the local data lake and print what it measured.
 
 Runs against a persistent Dagster instance (DAGSTER_HOME under the data lake), so the UI
-shows the same runs and a second call can reuse what is up to date.
+shows the same runs: first every unpartitioned asset, then the per-sequence assets, one
+run a sequence partition.
 """
 
 from __future__ import annotations
@@ -9,16 +10,22 @@ from __future__ import annotations
 import os
 import sys
 
-from dagster import DagsterInstance, materialize
+from dagster import AssetKey, DagsterInstance, materialize
 
+from keepoff_dagster.assets.partitions import sequence_partitions
 from keepoff_dagster.definitions import build_definitions
 from keepoff_dagster.resources import default_lake_root
 
 NOT_BUILT_YET = (
-    "audio terrain classifier (issue #4)",
     "fused trajectories and labelled radar shards (issue #5)",
     "route segmentation, curriculum and evaluation (issue #6)",
 )
+
+
+def _metadata(instance: DagsterInstance, key: str) -> dict:
+    """The latest materialisation's metadata of an unpartitioned asset, as plain values."""
+    event = instance.get_latest_materialization_event(AssetKey(key))
+    return {k: v.value for k, v in event.asset_materialization.metadata.items()} if event else {}
 
 
 def main() -> int:
@@ -26,24 +33,59 @@ def main() -> int:
     os.environ.setdefault("DAGSTER_HOME", os.path.join(lake_root, "dagster_home"))
     os.makedirs(os.environ["DAGSTER_HOME"], exist_ok=True)
     defs = build_definitions(lake_root)
+    instance = DagsterInstance.get()
+    graph = defs.resolve_asset_graph()
     assets = list(defs.assets or [])
-    result = materialize(assets, resources=defs.resources, instance=DagsterInstance.get())
+    unpartitioned = [a for a in assets if a.partitions_def is None]
+    partitioned = [a for a in assets if a.partitions_def is not None]
+    result = materialize([*unpartitioned, *(defs.asset_checks or [])], resources=defs.resources, instance=instance)
     if not result.success:
         print("demo: the run failed; see the Dagster UI (make ui) for the failed step", file=sys.stderr)
         return 1
+    keys = instance.get_dynamic_partitions(sequence_partitions.name)
+    traversal = {}
+    for key in keys:
+        run = materialize(
+            [*partitioned, *unpartitioned], selection=partitioned, partition_key=key, resources=defs.resources, instance=instance
+        )
+        if not run.success:
+            print(f"demo: the run for sequence {key} failed; see the Dagster UI", file=sys.stderr)
+            return 1
+        events = run.asset_materializations_for_node("traversal_terrain")
+        traversal[key] = {k: v.value for k, v in events[0].metadata.items()} if events else {}
+    simulated = _metadata(instance, "simulated_recordings")
     catalogue = result.output_for_node("recording_catalogue")
-    simulated = result.asset_materializations_for_node("simulated_recordings")[0].metadata
+    classifier = _metadata(instance, "audio_terrain_classifier")
+    comparison = _metadata(instance, "audio_feature_comparison")
     print(f"data lake:        {lake_root}")
-    if simulated["simulated"].value:
+    if simulated.get("simulated"):
         print(
-            f"simulated:        preset {simulated['preset'].value}, seed {simulated['seed'].value}, "
-            f"{simulated['scans'].value} scans; preview {lake_root}/raw/preview.png"
+            f"simulated:        preset {simulated['preset']}, seed {simulated['seed']}, {simulated['scans']} scans; "
+            f"preview {lake_root}/raw/preview.png"
         )
     print(
         f"raw recordings:   {(catalogue['kind'] == 'terrain_session').sum()} terrain sessions, "
         f"{(catalogue['kind'] == 'sequence').sum()} sequences"
     )
-    print(f"Dagster instance: {os.environ['DAGSTER_HOME']} (open with `make ui`, http://127.0.0.1:3000)")
+    accuracy = classifier.get("test_accuracy", float("nan"))
+    print(f"audio classifier: {classifier.get('feature')} CNN, held-out test accuracy {accuracy:.4f}")
+    print(f"  MLflow run:     {classifier.get('mlflow_run')}")
+    print(
+        "audio features:   "
+        + ", ".join(f"{k.removeprefix('accuracy_')} {v:.4f}" for k, v in comparison.items() if k.startswith("accuracy_"))
+    )
+    for key, found in traversal.items():
+        if "traversal_accuracy" in found:
+            print(
+                f"traversal {key}: accuracy {found['traversal_accuracy']:.4f} at {found['ground_truth_points']} "
+                "GPS epochs x wheels"
+            )
+    print(
+        f"Dagster instance: {os.environ['DAGSTER_HOME']} (open with `make ui`, http://127.0.0.1:3000; "
+        f"{len(list(graph.get_all_asset_keys()))} assets)"
+    )
+    print("MLflow:           `make mlflow`, http://127.0.0.1:5000")
+    print("difficulty:       `make bench` (bench/difficulty.py) measures the simulator's bounds")
     print("not built yet:")
     for stage in NOT_BUILT_YET:
         print(f"  - {stage}")

@@ -21,3 +21,51 @@ def png_markdown(image: str | Path | np.ndarray, alt: str, max_width: int = 900)
     if not ok:
         raise RuntimeError("OpenCV failed to encode the image")
     return f"![{alt}](data:image/png;base64,{base64.b64encode(data.tobytes()).decode('ascii')})"
+
+
+def confusion_png(matrix: np.ndarray, labels: list[str], path: str | Path, title: str) -> Path:
+    """A confusion matrix ([true, predicted] counts) drawn with its counts, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from keepoff_dagster.formats.errors import atomic_path
+
+    fig, ax = plt.subplots(figsize=(4.2, 3.8))
+    ax.imshow(matrix, cmap="Blues")
+    for (i, j), count in np.ndenumerate(matrix):
+        ax.text(j, i, str(count), ha="center", va="center", color="white" if count > matrix.max() / 2 else "black")
+    ax.set_xticks(range(len(labels)), labels)
+    ax.set_yticks(range(len(labels)), labels)
+    ax.set_xlabel("predicted")
+    ax.set_ylabel("true")
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
+    plt.close(fig)
+    return Path(path)
+
+
+def feature_examples_png(examples: dict[str, np.ndarray], path: str | Path, title: str) -> Path:
+    """One [bands, frames] feature image per terrain side by side, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from keepoff_dagster.formats.errors import atomic_path
+
+    fig, axes = plt.subplots(1, len(examples), figsize=(3.2 * len(examples), 2.8), squeeze=False)
+    for ax, (name, image) in zip(axes[0], examples.items(), strict=True):
+        ax.imshow(image, origin="lower", aspect="auto", cmap="magma")
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("frame (5 ms)")
+    axes[0, 0].set_ylabel("band")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=80, format="png")
+    plt.close(fig)
+    return Path(path)

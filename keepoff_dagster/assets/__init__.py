@@ -1,7 +1,9 @@
 """Dagster assets, one module a stage; thin wrappers around the domain library."""
 
+from keepoff_dagster.assets.audio import AUDIO_ASSETS, AUDIO_CHECKS
 from keepoff_dagster.assets.raw import SimulationSettings, recording_catalogue, simulated_recordings
 
-ALL_ASSETS = [simulated_recordings, recording_catalogue]
+ALL_ASSETS = [simulated_recordings, recording_catalogue, *AUDIO_ASSETS]
+ALL_CHECKS = [*AUDIO_CHECKS]
 
-__all__ = ["ALL_ASSETS", "SimulationSettings", "recording_catalogue", "simulated_recordings"]
+__all__ = ["ALL_ASSETS", "ALL_CHECKS", "SimulationSettings", "recording_catalogue", "simulated_recordings"]

@@ -4,6 +4,7 @@ import pandas as pd
 from dagster import AssetExecutionContext, Config, MaterializeResult, MetadataValue, Output, asset
 from pydantic import Field
 
+from keepoff_dagster.assets.partitions import sequence_partitions
 from keepoff_dagster.formats import discover_recordings
 from keepoff_dagster.resources import DataLake
 from keepoff_dagster.sim import PRESET_NAMES, parse_override, preset, simulate
@@ -55,6 +56,11 @@ def recording_catalogue(context: AssetExecutionContext, lake: DataLake) -> Outpu
     sessions = catalogue[catalogue["kind"] == "terrain_session"]
     sequences = catalogue[catalogue["kind"] == "sequence"]
     context.log.info(f"{raw}: {len(sessions)} terrain sessions, {len(sequences)} sequences")
+    known = set(context.instance.get_dynamic_partitions(sequence_partitions.name))
+    new = [key for key in sequences["recording_id"] if key not in known]
+    if new:
+        context.instance.add_dynamic_partitions(sequence_partitions.name, new)
+        context.log.info(f"added sequence partitions: {', '.join(new)}")
     summary = catalogue.drop(columns="path").to_markdown(index=False) if len(catalogue) else "_the raw area is empty_"
     return Output(
         catalogue,

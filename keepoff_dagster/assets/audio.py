@@ -1,0 +1,295 @@
+"""Audio group: clips of the per-terrain sessions, three feature sets, their comparison, the
+terrain classifier (MLflow), and per-sequence terrain predictions of the traversal audio."""
+
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from dagster import (
+    AssetCheckExecutionContext,
+    AssetCheckResult,
+    AssetExecutionContext,
+    AssetKey,
+    Config,
+    MaterializeResult,
+    MetadataValue,
+    Output,
+    asset,
+    asset_check,
+)
+from pydantic import Field
+
+from keepoff_dagster.assets.partitions import sequence_partitions
+from keepoff_dagster.audio import experiments
+from keepoff_dagster.audio import features as feat
+from keepoff_dagster.audio.dataset import featurise, session_clips
+from keepoff_dagster.audio.model import from_artifact, save_artifact
+from keepoff_dagster.audio.training import ClipSet, TrainConfig
+from keepoff_dagster.audio.training import artifact as classifier_artifact
+from keepoff_dagster.formats import TERRAINS, Sequence
+from keepoff_dagster.formats.audio import PIPELINE_SAMPLE_RATE
+from keepoff_dagster.formats.shards import decode_arrays, encode_arrays, read_shards, write_shards
+from keepoff_dagster.resources import Compute, DataLake, MlflowTracking
+from keepoff_dagster.viz import confusion_png, feature_examples_png, png_markdown
+
+FEATURE_ASSETS = {"stft": "spectrograms", "mel": "mel_spectrograms", "gammatone": "gammatonegrams"}
+KEY_COLUMNS = ["session", "terrain", "label", "split", "clip", "channel"]
+
+
+class ClipSettings(Config):
+    clip_s: float = Field(0.5, description="clip length, seconds (the paper: 0.5 s)")
+    block_s: float = Field(10.0, description="contiguous seconds of a session that go whole to one split")
+
+
+class TrainingSettings(Config):
+    epochs: int = 40
+    patience: int = 6
+    batch_size: int = 64
+    learning_rate: float = 2e-3
+    width: int = 16
+
+    def train_config(self) -> TrainConfig:
+        from keepoff_dagster.audio.model import CnnConfig
+
+        return TrainConfig(
+            epochs=self.epochs,
+            patience=self.patience,
+            batch_size=self.batch_size,
+            learning_rate=self.learning_rate,
+            cnn=CnnConfig(width=self.width),
+        )
+
+
+class ComparisonSettings(TrainingSettings):
+    seeds: list[int] = Field(default_factory=lambda: [0, 1, 2])
+    clip_lengths: list[float] = Field(default_factory=lambda: [0.25, 0.5, 1.0])
+    block_s: float = 10.0
+
+
+class ClassifierSettings(TrainingSettings):
+    feature: str = Field("gammatone", description="stft | mel | gammatone (the paper's choice)")
+    accuracy_bound: float = Field(0.95, description="the blocking check's bound on held-out test accuracy")
+
+
+def _load_features(lake: DataLake, feature: str) -> tuple[pd.DataFrame, ClipSet]:
+    frame = read_shards(lake.local_path("assets", FEATURE_ASSETS[feature]))
+    shape = (int(frame["bands"].iloc[0]), int(frame["frames"].iloc[0]))
+    return frame, ClipSet(decode_arrays(frame["feature"], "float16", shape), frame["label"].to_numpy(), frame["split"].to_numpy())
+
+
+@asset(group_name="audio", code_version="1", kinds={"parquet"}, deps=["recording_catalogue"])
+def terrain_audio_clips(
+    context: AssetExecutionContext, config: ClipSettings, lake: DataLake, compute: Compute
+) -> Output[pd.DataFrame]:
+    """Clips of every terrain session and channel with their terrain label and leak-free split (PCM16 bytes)."""
+    clips = session_clips(lake.local_path("raw"), config.clip_s, config.block_s, seed=compute.seed)
+    samples = np.stack(clips["samples"].to_numpy())
+    frame = clips.drop(columns="samples")
+    frame["pcm16"] = encode_arrays(np.round(np.clip(samples, -1, 1) * 32767), "int16")
+    frame["clip_s"] = config.clip_s
+    counts = frame.groupby(["split", "terrain"]).size().unstack(fill_value=0)
+    context.log.info(f"{len(frame)} clip-channels from {frame['session'].nunique()} sessions")
+    return Output(
+        frame,
+        metadata={
+            "clips": len(frame),
+            "sessions": int(frame["session"].nunique()),
+            "clip_s": config.clip_s,
+            "split_by_terrain": MetadataValue.md(counts.to_markdown()),
+        },
+    )
+
+
+def _feature_asset(feature: str, name: str, title: str):
+    @asset(name=name, group_name="audio", code_version="1", kinds={"parquet"})
+    def _features(context: AssetExecutionContext, lake: DataLake, terrain_audio_clips: pd.DataFrame) -> MaterializeResult:
+        samples = decode_arrays(terrain_audio_clips["pcm16"], "int16", (-1,)).astype(np.float32) / 32767
+        config = feat.FeatureConfig()
+        x = featurise(samples, feature, config)
+        frame = terrain_audio_clips[KEY_COLUMNS].copy()
+        frame["feature"] = encode_arrays(x, "float16")
+        frame["bands"], frame["frames"] = x.shape[1], x.shape[2]
+        files = write_shards(frame, lake.local_path("assets", name))
+        examples = {t: x[np.flatnonzero(frame["terrain"].to_numpy() == t)[0]] for t in TERRAINS if (frame["terrain"] == t).any()}
+        with tempfile.TemporaryDirectory() as tmp:
+            picture = feature_examples_png(examples, Path(tmp) / "examples.png", f"{title}: one clip a terrain")
+            image = png_markdown(picture, title)
+        context.log.info(f"{name}: {len(frame)} clips of {x.shape[1]} x {x.shape[2]} in {len(files)} shards")
+        return MaterializeResult(
+            metadata={
+                "clips": len(frame),
+                "bands": int(x.shape[1]),
+                "frames": int(x.shape[2]),
+                "shards": len(files),
+                "path": MetadataValue.path(str(lake.local_path("assets", name))),
+                "encoding": "feature: float16 little-endian bytes of [bands, frames], log-normalised",
+                "examples": MetadataValue.md(image),
+            }
+        )
+
+    _features.__doc__ = (
+        f"{title} of every clip (10 ms window, 5 ms hop, up to fs/2; dB, per-clip standardised), as Parquet shards."
+    )
+    return _features
+
+
+spectrograms = _feature_asset("stft", "spectrograms", "STFT spectrograms")
+mel_spectrograms = _feature_asset("mel", "mel_spectrograms", "mel spectrograms")
+gammatonegrams = _feature_asset("gammatone", "gammatonegrams", "gammatonegrams")
+
+
+@asset(group_name="audio", code_version="1", kinds={"parquet"}, deps=[spectrograms, mel_spectrograms, gammatonegrams])
+def audio_feature_comparison(
+    context: AssetExecutionContext, config: ComparisonSettings, lake: DataLake, compute: Compute
+) -> Output[pd.DataFrame]:
+    """The paper's table: test accuracy of the CNN on each feature over seeds, and the clip-length study."""
+    compute.torch_device()
+    train_config = config.train_config()
+    datasets = {feature: _load_features(lake, feature)[1] for feature in feat.FEATURES}
+    features = experiments.feature_comparison(datasets, config.seeds, train_config)
+    lengths = experiments.clip_length_study(
+        lake.local_path("raw"), config.clip_lengths, config.seeds, train_config, config.block_s, skip=(0.5,)
+    )
+    table = pd.concat([features, lengths], ignore_index=True)
+    clip_lengths = experiments.summary_table(table[table["feature"] == "gammatone"], "clip_s")
+    mean_accuracy = features.groupby("feature")["accuracy"].mean()
+    return Output(
+        table,
+        metadata={
+            "feature_table": MetadataValue.md(experiments.markdown_comparison(features)),
+            "clip_length_table": MetadataValue.md(
+                clip_lengths[["clip_s", "accuracy_mean", "accuracy_std", "seeds"]].to_markdown(index=False, floatfmt=".4f")
+            ),
+            **{f"accuracy_{k}": float(v) for k, v in mean_accuracy.items()},
+        },
+    )
+
+
+@asset(
+    group_name="audio", code_version="1", kinds={"pytorch", "mlflow"}, io_manager_key="model_io_manager", deps=[gammatonegrams]
+)
+def audio_terrain_classifier(
+    context: AssetExecutionContext, config: ClassifierSettings, lake: DataLake, compute: Compute, mlflow: MlflowTracking
+) -> Output[dict]:
+    """The terrain CNN on the chosen feature: state_dict plus config, with its MLflow run (params, epochs, confusion matrix)."""
+    import mlflow as mlflow_api
+
+    compute.torch_device()
+    _, data = _load_features(lake, config.feature)
+    train_config = config.train_config()
+    with mlflow.start_run(context) as run:
+        mlflow_api.log_params(
+            {
+                "feature": config.feature,
+                "clip_s": 0.5,
+                "seed": compute.seed,
+                "epochs": train_config.epochs,
+                "patience": train_config.patience,
+                "batch_size": train_config.batch_size,
+                "learning_rate": train_config.learning_rate,
+                "width": train_config.cnn.width,
+            }
+        )
+
+        def on_epoch(epoch: int, row: dict[str, float]) -> None:
+            mlflow_api.log_metrics({k: v for k, v in row.items() if k != "epoch"}, step=epoch)
+            context.log.info(f"epoch {epoch}: train loss {row['train_loss']:.4f}, validation accuracy {row['val_accuracy']:.4f}")
+
+        model, result, matrix, history = experiments.evaluate_on(data, train_config, compute.seed, on_epoch)
+        mlflow_api.log_metrics({f"test_{k}": v for k, v in result.items() if k not in ("test_clips", "epochs")})
+        artifact = classifier_artifact(model, config.feature, 0.5, feat.FeatureConfig(), train_config)
+        with tempfile.TemporaryDirectory() as tmp:
+            picture = confusion_png(
+                matrix, list(TERRAINS), Path(tmp) / "confusion_matrix.png", f"{config.feature}: held-out test clips"
+            )
+            save_artifact(Path(tmp) / "audio_terrain_classifier.pt", artifact)
+            mlflow_api.log_artifact(str(picture))
+            mlflow_api.log_artifact(str(Path(tmp) / "audio_terrain_classifier.pt"))
+            image = png_markdown(picture, "confusion matrix")
+        link = mlflow.run_link(run)
+    return Output(
+        artifact,
+        metadata={
+            "test_accuracy": result["accuracy"],
+            "test_clips": result["test_clips"],
+            "epochs": len(history),
+            "accuracy_bound": config.accuracy_bound,
+            "feature": config.feature,
+            "confusion_matrix": MetadataValue.md(image),
+            "mlflow_run": MetadataValue.url(link),
+            **{k: v for k, v in result.items() if k.startswith(("precision_", "recall_"))},
+        },
+    )
+
+
+@asset(group_name="audio", code_version="1", kinds={"parquet"}, partitions_def=sequence_partitions)
+def traversal_terrain(
+    context: AssetExecutionContext, recording_catalogue: pd.DataFrame, audio_terrain_classifier: dict
+) -> Output[pd.DataFrame]:
+    """Terrain under each wheel from the sequence's traversal audio, at 2 Hz (0.5 s clips), per microphone."""
+    row = recording_catalogue[
+        (recording_catalogue["kind"] == "sequence") & (recording_catalogue["recording_id"] == context.partition_key)
+    ]
+    if row.empty:
+        raise ValueError(f"sequence {context.partition_key} is not in the recording catalogue")
+    model, model_config = from_artifact(audio_terrain_classifier)
+    predictions, result = experiments.traversal_test(model, model_config, Sequence(row["path"].iloc[0]))
+    predictions.insert(0, "sequence_id", context.partition_key)
+    metadata = {"clips": len(predictions), **{f"share_{t}": float((predictions["terrain"] == t).mean()) for t in TERRAINS}}
+    if result:
+        metadata.update({"traversal_accuracy": result["accuracy"], "ground_truth_points": result["points"]})
+        context.log.info(
+            f"{context.partition_key}: traversal accuracy {result['accuracy']:.4f} at {result['points']} GPS epochs x wheels"
+        )
+    return Output(predictions, metadata=metadata)
+
+
+@asset_check(
+    asset=AssetKey("recording_catalogue"), blocking=True, description="Every terrain session is 2-channel audio at 44.1 kHz."
+)
+def terrain_sessions_are_stereo_44k(recording_catalogue: pd.DataFrame) -> AssetCheckResult:
+    sessions = recording_catalogue[recording_catalogue["kind"] == "terrain_session"]
+    bad = sessions[(sessions["sample_rate"] != PIPELINE_SAMPLE_RATE) | (sessions["channels"] != 2)]
+    return AssetCheckResult(
+        passed=bool(len(sessions)) and bad.empty,
+        metadata={
+            "sessions": len(sessions),
+            "bad": MetadataValue.md(bad[["path", "sample_rate", "channels"]].to_markdown(index=False) if len(bad) else "none"),
+        },
+    )
+
+
+@asset_check(
+    asset=terrain_audio_clips, blocking=True, description="Each split holds every terrain, none under 20 % of its clips."
+)
+def clip_classes_are_balanced(terrain_audio_clips: pd.DataFrame) -> AssetCheckResult:
+    shares = terrain_audio_clips.groupby("split")["terrain"].value_counts(normalize=True).unstack(fill_value=0.0)
+    shares = shares.reindex(columns=list(TERRAINS), fill_value=0.0)
+    return AssetCheckResult(
+        passed=bool((shares.to_numpy() >= 0.2).all()), metadata={"shares": MetadataValue.md(shares.to_markdown(floatfmt=".3f"))}
+    )
+
+
+@asset_check(asset=audio_terrain_classifier, blocking=True, description="Held-out test accuracy at least the configured bound.")
+def classifier_accuracy_above_bound(context: AssetCheckExecutionContext) -> AssetCheckResult:
+    event = context.instance.get_latest_materialization_event(AssetKey("audio_terrain_classifier"))
+    metadata = event.asset_materialization.metadata if event and event.asset_materialization else {}
+    accuracy, bound = metadata.get("test_accuracy"), metadata.get("accuracy_bound")
+    if accuracy is None or bound is None:
+        return AssetCheckResult(passed=False, metadata={"reason": "no test accuracy recorded"})
+    return AssetCheckResult(
+        passed=accuracy.value >= bound.value, metadata={"test_accuracy": accuracy.value, "bound": bound.value}
+    )
+
+
+AUDIO_ASSETS = [
+    terrain_audio_clips,
+    spectrograms,
+    mel_spectrograms,
+    gammatonegrams,
+    audio_feature_comparison,
+    audio_terrain_classifier,
+    traversal_terrain,
+]
+AUDIO_CHECKS = [terrain_sessions_are_stereo_44k, clip_classes_are_balanced, classifier_accuracy_above_bound]

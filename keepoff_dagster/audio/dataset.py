@@ -1,0 +1,98 @@
+"""Labelled clips from per-terrain sessions, and terrain predictions for whole recordings."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from keepoff_dagster.audio import features as feat
+from keepoff_dagster.audio.clips import block_split, cut_clips
+from keepoff_dagster.audio.model import TerrainCNN
+from keepoff_dagster.audio.training import ClipSet, predict_proba
+from keepoff_dagster.formats import TERRAINS, read_wav
+
+PREDICTION_COLUMNS = ["t_start_us", "t_end_us", "channel", "terrain", *[f"p_{t}" for t in TERRAINS]]
+
+
+def session_clips(raw: str | Path, clip_s: float = 0.5, block_s: float = 10.0, seed: int = 0) -> pd.DataFrame:
+    """One row per clip and channel of every terrain session: session, terrain, label, split, samples.
+
+    Blocks of `block_s` seconds of each session go whole to one split, and a clip's two channels
+    (the same seconds) always share it.
+    """
+    rows = []
+    for label, terrain in enumerate(TERRAINS):
+        for wav in sorted((Path(raw) / "terrain_audio" / terrain).glob("*.wav")):
+            samples, rate = read_wav(wav)
+            clips = cut_clips(samples, rate, clip_s)
+            split = block_split(len(clips), clip_s, block_s=block_s, seed=seed)
+            for i in range(len(clips)):
+                for channel in range(clips.shape[1]):
+                    rows.append(
+                        {
+                            "session": wav.stem,
+                            "terrain": terrain,
+                            "label": label,
+                            "split": split[i],
+                            "clip": i,
+                            "channel": channel,
+                            "samples": clips[i, channel],
+                        }
+                    )
+    return pd.DataFrame(rows)
+
+
+def featurise(samples: np.ndarray, feature: feat.Feature, config: feat.FeatureConfig, batch: int = 512) -> np.ndarray:
+    """Features of clips [n, samples] in batches (bounded memory)."""
+    parts = [feat.compute(feature, samples[i : i + batch], config) for i in range(0, len(samples), batch)]
+    return np.concatenate(parts) if parts else np.zeros((0, 0, 0), np.float32)
+
+
+def clip_set(clips: pd.DataFrame, feature: feat.Feature, config: feat.FeatureConfig) -> ClipSet:
+    samples = np.stack(clips["samples"].to_numpy()) if len(clips) else np.zeros((0, 1))
+    return ClipSet(featurise(samples, feature, config), clips["label"].to_numpy(), clips["split"].to_numpy())
+
+
+def classify_samples(model: TerrainCNN, model_config: dict, samples: np.ndarray, rate: int, start_us: int) -> pd.DataFrame:
+    """Terrain of every clip of a [samples, channels] recording, per channel (the CLI's CSV columns)."""
+    features = feat.FeatureConfig(**model_config["features"])
+    if rate != features.sample_rate:
+        raise ValueError(f"audio at {rate} Hz, the model expects {features.sample_rate} Hz")
+    clip_s = float(model_config["clip_s"])
+    clips = cut_clips(samples, rate, clip_s)
+    count, channels = clips.shape[:2]
+    probabilities = predict_proba(model, featurise(clips.reshape(count * channels, -1), model_config["feature"], features))
+    starts = start_us + np.round(np.arange(count) * clip_s * 1e6).astype(np.int64)
+    frame = pd.DataFrame(
+        {
+            "t_start_us": np.repeat(starts, channels),
+            "t_end_us": np.repeat(starts + round(clip_s * 1e6), channels),
+            "channel": np.tile(np.arange(channels), count),
+            "terrain": np.asarray(TERRAINS)[probabilities.argmax(1)] if len(probabilities) else [],
+        }
+    )
+    for k, terrain in enumerate(TERRAINS):
+        frame[f"p_{terrain}"] = probabilities[:, k] if len(probabilities) else []
+    return frame
+
+
+def traversal_accuracy(
+    predictions: pd.DataFrame, truth: pd.DataFrame, wheel_columns: tuple[str, str] = ("terrain_left", "terrain_right")
+) -> dict:
+    """Compare 2 Hz per-channel predictions with the true terrain under each wheel at the GPS timestamps."""
+    hits, total = 0, 0
+    per_wheel = {}
+    for channel, column in enumerate(wheel_columns):
+        own = predictions[predictions["channel"] == channel].sort_values("t_start_us")
+        starts, ends = own["t_start_us"].to_numpy(), own["t_end_us"].to_numpy()
+        stamps = truth["timestamp"].to_numpy()
+        index = np.searchsorted(starts, stamps, side="right") - 1
+        inside = (index >= 0) & (stamps < ends[np.clip(index, 0, len(ends) - 1)])
+        predicted = own["terrain"].to_numpy()[index[inside]]
+        correct = predicted == truth[column].to_numpy()[inside]
+        per_wheel[column] = float(correct.mean()) if len(correct) else float("nan")
+        hits += int(correct.sum())
+        total += len(correct)
+    return {"accuracy": hits / max(total, 1), "points": total, **{f"accuracy_{k}": v for k, v in per_wheel.items()}}

@@ -1,0 +1,101 @@
+"""The paper's audio experiments: the three features over seeds, clip length, and the traversal test."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from keepoff_dagster.audio import features as feat
+from keepoff_dagster.audio.dataset import classify_samples, clip_set, session_clips, traversal_accuracy
+from keepoff_dagster.audio.model import TerrainCNN
+from keepoff_dagster.audio.training import ClipSet, TrainConfig, confusion, predict_proba, scores, train
+from keepoff_dagster.formats import Sequence
+
+log = logging.getLogger(__name__)
+
+PAPER = {"gammatone clip accuracy": 0.994, "gammatone traversal accuracy": 0.984}
+"""What the paper reports (Williams et al. 2020): 99.4 % on held-out clips, 98.4 % on a drive, gammatonegram."""
+
+
+def evaluate_on(
+    data: ClipSet, config: TrainConfig, seed: int, on_epoch: Callable[[int, dict[str, float]], None] | None = None
+) -> tuple[TerrainCNN, dict, np.ndarray, list]:
+    """Train one model on a clip set; return it, its test scores, its test confusion matrix and its history."""
+    model, history = train(data, config, seed, on_epoch)
+    x, y = data.part("test")
+    predicted = predict_proba(model, x).argmax(1)
+    return model, {**scores(y, predicted), "test_clips": len(y), "epochs": len(history)}, confusion(y, predicted), history
+
+
+def run(
+    raw: str | Path, feature: feat.Feature, clip_s: float, seed: int, config: TrainConfig, block_s: float = 10.0
+) -> tuple[TerrainCNN, dict, np.ndarray, list]:
+    """Cut the raw terrain sessions into clips of `clip_s`, featurise, and evaluate one model."""
+    return evaluate_on(
+        clip_set(session_clips(raw, clip_s, block_s=block_s, seed=seed), feature, feat.FeatureConfig()), config, seed
+    )
+
+
+def feature_comparison(datasets: dict[str, ClipSet], seeds: list[int], config: TrainConfig) -> pd.DataFrame:
+    """Test accuracy (and per-class precision, recall) of each feature's clip set, one row a seed."""
+    rows = []
+    for feature, data in datasets.items():
+        for seed in seeds:
+            _, result, _, _ = evaluate_on(data, config, seed)
+            log.info("%s seed %d: test accuracy %.4f after %d epochs", feature, seed, result["accuracy"], result["epochs"])
+            rows.append({"study": "feature", "feature": feature, "clip_s": 0.5, "seed": seed, **result})
+    return pd.DataFrame(rows)
+
+
+def clip_length_study(
+    raw: str | Path,
+    lengths: list[float],
+    seeds: list[int],
+    config: TrainConfig,
+    block_s: float = 10.0,
+    skip: tuple[float, ...] = (),
+) -> pd.DataFrame:
+    """Gammatonegram test accuracy for other clip lengths (`skip` those already measured)."""
+    rows = []
+    for clip_s in lengths:
+        if clip_s in skip:
+            continue
+        for seed in seeds:
+            _, result, _, _ = run(raw, "gammatone", clip_s, seed, config, block_s)
+            log.info("gammatone %.2f s seed %d: test accuracy %.4f", clip_s, seed, result["accuracy"])
+            rows.append({"study": "clip_length", "feature": "gammatone", "clip_s": clip_s, "seed": seed, **result})
+    return pd.DataFrame(rows)
+
+
+def summary_table(rows: pd.DataFrame, by: str) -> pd.DataFrame:
+    """Mean and standard deviation over seeds, one row per `by` value."""
+    metrics = [c for c in rows.columns if c.startswith(("accuracy", "precision_", "recall_"))]
+    grouped = rows.groupby(by)[metrics]
+    table = grouped.mean().add_suffix("_mean").join(grouped.std(ddof=0).add_suffix("_std"))
+    table["seeds"] = rows.groupby(by)["seed"].nunique()
+    return table.reset_index()
+
+
+def markdown_comparison(features: pd.DataFrame) -> str:
+    """The feature table with the paper's figure beside ours."""
+    table = summary_table(features, "feature")
+    lines = ["| feature | ours: test accuracy (mean +- std) | seeds | paper |", "| --- | --- | --- | --- |"]
+    for _, row in table.iterrows():
+        paper = f"{PAPER['gammatone clip accuracy']:.3f}" if row["feature"] == "gammatone" else "reported below gammatone"
+        lines.append(f"| {row['feature']} | {row['accuracy_mean']:.4f} +- {row['accuracy_std']:.4f} | {row['seeds']} | {paper} |")
+    return "\n".join(lines)
+
+
+def traversal_test(model: TerrainCNN, model_config: dict, sequence: Sequence) -> tuple[pd.DataFrame, dict]:
+    """Classify a sequence's traversal audio at 2 Hz; compare with the true terrain under each wheel, if known."""
+    parts = []
+    for path in sequence.audio_paths:
+        samples, rate = sequence.read_audio(path)
+        parts.append(classify_samples(model, model_config, samples, rate, int(path.stem)))
+    predictions = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
+    result = traversal_accuracy(predictions, sequence.true_terrain()) if sequence.has_ground_truth else {}
+    return predictions, result

@@ -1,0 +1,148 @@
+"""Training and evaluating the terrain CNN on leak-free splits of per-terrain sessions."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+from keepoff_dagster.audio import features as feat
+from keepoff_dagster.audio.model import CnnConfig, TerrainCNN, to_artifact
+from keepoff_dagster.formats.sequence import TERRAINS
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings; early stopping watches the validation loss."""
+
+    epochs: int = 40
+    patience: int = 6
+    batch_size: int = 64
+    learning_rate: float = 2e-3
+    weight_decay: float = 1e-4
+    cnn: CnnConfig = field(default_factory=CnnConfig)
+
+
+@dataclass
+class ClipSet:
+    """Features of labelled clips with their split: x [n, bands, frames], y [n], split [n]."""
+
+    x: np.ndarray
+    y: np.ndarray
+    split: np.ndarray
+
+    def part(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        keep = self.split == name
+        return self.x[keep], self.y[keep]
+
+
+def balanced_batches(labels: np.ndarray, batch_size: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """One epoch of batches holding each class equally often (minority classes are resampled)."""
+    per_class = [np.flatnonzero(labels == c) for c in np.unique(labels)]
+    per_epoch = max(len(p) for p in per_class)
+    draws = [rng.permutation(np.resize(rng.permutation(p), per_epoch)) for p in per_class]
+    order = rng.permutation(np.stack(draws, axis=1).ravel())
+    return [order[i : i + batch_size] for i in range(0, len(order), batch_size)]
+
+
+def predict_proba(model: TerrainCNN, x: np.ndarray, batch_size: int = 256) -> np.ndarray:
+    model.eval()
+    with torch.inference_mode():
+        out = [
+            torch.softmax(model(torch.from_numpy(x[i : i + batch_size])[:, None]), dim=1).numpy()
+            for i in range(0, len(x), batch_size)
+        ]
+    return np.concatenate(out) if out else np.zeros((0, len(TERRAINS)), np.float32)
+
+
+def train(
+    data: ClipSet, config: TrainConfig, seed: int, on_epoch: Callable[[int, dict[str, float]], None] | None = None
+) -> tuple[TerrainCNN, list[dict[str, float]]]:
+    """Train with a seed, class-balanced batches and early stopping; returns the best model and the history."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    model = TerrainCNN(config.cnn)
+    optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
+    loss_fn = nn.CrossEntropyLoss()
+    x_train, y_train = data.part("train")
+    x_val, y_val = data.part("validation")
+    if len(x_train) == 0 or len(x_val) == 0:
+        raise ValueError(
+            f"{len(x_train)} training and {len(x_val)} validation clips: the sessions are too short for the split blocks"
+        )
+    best, best_loss, waited, history = None, np.inf, 0, []
+    for epoch in range(config.epochs):
+        model.train()
+        losses = []
+        for batch in balanced_batches(y_train, config.batch_size, rng):
+            xb = torch.from_numpy(x_train[batch])[:, None]
+            yb = torch.from_numpy(y_train[batch]).long()
+            optimiser.zero_grad()
+            loss = loss_fn(model(xb), yb)
+            loss.backward()
+            optimiser.step()
+            losses.append(loss.item())
+        probabilities = predict_proba(model, x_val)
+        val_loss = float(
+            nn.functional.nll_loss(torch.log(torch.from_numpy(probabilities) + 1e-9), torch.from_numpy(y_val).long())
+        )
+        row = {
+            "epoch": epoch,
+            "train_loss": float(np.mean(losses)),
+            "val_loss": val_loss,
+            "val_accuracy": float(np.mean(probabilities.argmax(1) == y_val)),
+        }
+        history.append(row)
+        if on_epoch:
+            on_epoch(epoch, row)
+        log.info(
+            "epoch %d: train loss %.4f, validation loss %.4f, accuracy %.4f",
+            epoch,
+            row["train_loss"],
+            val_loss,
+            row["val_accuracy"],
+        )
+        if val_loss < best_loss - 1e-4:
+            best_loss, waited = val_loss, 0
+            best = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        else:
+            waited += 1
+            if waited >= config.patience:
+                break
+    model.load_state_dict(best)
+    return model.eval(), history
+
+
+def confusion(y_true: np.ndarray, y_pred: np.ndarray, classes: int = len(TERRAINS)) -> np.ndarray:
+    """[true, predicted] counts."""
+    return np.bincount(y_true * classes + y_pred, minlength=classes * classes).reshape(classes, classes)
+
+
+def scores(y_true: np.ndarray, y_pred: np.ndarray) -> dict[str, float]:
+    """Accuracy and per-class precision and recall."""
+    matrix = confusion(y_true, y_pred)
+    out = {"accuracy": float(np.trace(matrix) / max(matrix.sum(), 1))}
+    for c, name in enumerate(TERRAINS):
+        out[f"precision_{name}"] = float(matrix[c, c] / max(matrix[:, c].sum(), 1))
+        out[f"recall_{name}"] = float(matrix[c, c] / max(matrix[c].sum(), 1))
+    return out
+
+
+def artifact(model: TerrainCNN, feature: str, clip_s: float, features: feat.FeatureConfig, config: TrainConfig) -> dict:
+    """The classifier as stored: weights plus everything needed to compute its input again."""
+    return to_artifact(
+        model,
+        {
+            "feature": feature,
+            "clip_s": clip_s,
+            "features": asdict(features),
+            "cnn": asdict(config.cnn),
+            "terrains": list(TERRAINS),
+        },
+    )

@@ -1,0 +1,144 @@
+"""The audio stage in Dagster, in process on the tiny preset: clips, features, classifier (MLflow), checks, traversal."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import mlflow
+import pytest
+from dagster import AssetKey, DagsterInstance, materialize
+
+from keepoff_dagster.assets import audio as audio_assets
+from keepoff_dagster.assets import raw as raw_assets
+from keepoff_dagster.definitions import build_definitions
+
+TRAIN = {"epochs": 20, "patience": 6, "width": 8, "batch_size": 16}  # tiny data: small batches so BatchNorm statistics settle
+
+
+@pytest.fixture(scope="module")
+def audio_run(tmp_path_factory: pytest.TempPathFactory):
+    lake = tmp_path_factory.mktemp("audio") / "lake"
+    defs = build_definitions(str(lake))
+    run_config = {
+        "ops": {
+            "simulated_recordings": {"config": {"preset": "tiny", "seed": 2, "workers": 1}},
+            "terrain_audio_clips": {"config": {"block_s": 1.0}},
+            "audio_terrain_classifier": {"config": {**TRAIN, "accuracy_bound": 0.5}},
+            "audio_feature_comparison": {
+                "config": {**TRAIN, "epochs": 2, "seeds": [0], "clip_lengths": [0.5, 1.0], "block_s": 1.0}
+            },
+        }
+    }
+    instance = DagsterInstance.ephemeral()
+    unpartitioned = [
+        raw_assets.simulated_recordings,
+        raw_assets.recording_catalogue,
+        *[a for a in audio_assets.AUDIO_ASSETS if a is not audio_assets.traversal_terrain],
+    ]
+    result = materialize(
+        [*unpartitioned, *audio_assets.AUDIO_CHECKS], resources=defs.resources, instance=instance, run_config=run_config
+    )
+    keys = instance.get_dynamic_partitions("sequence")
+    traversal = materialize(
+        [audio_assets.traversal_terrain, raw_assets.recording_catalogue, audio_assets.audio_terrain_classifier],
+        selection=[audio_assets.traversal_terrain],
+        partition_key="test-01-short",
+        resources=defs.resources,
+        instance=instance,
+    )
+    yield lake, result, traversal, keys, defs
+    instance.dispose()
+
+
+def test_the_audio_graph_materialises_with_passing_checks(audio_run) -> None:
+    lake, result, _, keys, _ = audio_run
+    assert result.success
+    assert sorted(keys) == ["test-01-short", "train-00-short"]
+    checks = {e.check_name: e.passed for e in result.get_asset_check_evaluations()}
+    assert checks == {
+        "terrain_sessions_are_stereo_44k": True,
+        "clip_classes_are_balanced": True,
+        "classifier_accuracy_above_bound": True,
+    }
+    for name in ("spectrograms", "mel_spectrograms", "gammatonegrams"):
+        shards = sorted((lake / "assets" / name).glob("part-*.parquet"))
+        metadata = result.asset_materializations_for_node(name)[0].metadata
+        assert shards and metadata["examples"].value.startswith("![")
+    assert result.asset_materializations_for_node("spectrograms")[0].metadata["bands"].value == 513
+    comparison = result.output_for_node("audio_feature_comparison")
+    assert set(comparison["feature"]) == {"stft", "mel", "gammatone"} and set(comparison["clip_s"]) == {0.5, 1.0}
+    table = result.asset_materializations_for_node("audio_feature_comparison")[0].metadata["feature_table"].value
+    assert "0.994" in table  # the paper's figure beside ours
+
+
+def test_the_classifier_is_a_state_dict_with_its_mlflow_run(audio_run) -> None:
+    lake, result, _, _, defs = audio_run
+    artifact = result.output_for_node("audio_terrain_classifier")
+    assert set(artifact) == {"state_dict", "config"} and artifact["config"]["feature"] == "gammatone"
+    assert (lake / "assets" / "audio_terrain_classifier.pt").is_file()
+    metadata = result.asset_materializations_for_node("audio_terrain_classifier")[0].metadata
+    run_id = metadata["mlflow_run"].value.rsplit("/", 1)[-1]
+    client = mlflow.MlflowClient(defs.resources["mlflow"].resolved_tracking_uri())
+    run = client.get_run(run_id)
+    assert run.data.params["feature"] == "gammatone" and "test_accuracy" in run.data.metrics
+    assert len(client.get_metric_history(run_id, "val_accuracy")) >= 1  # per-epoch metrics
+    assert {a.path for a in client.list_artifacts(run_id)} >= {"confusion_matrix.png", "audio_terrain_classifier.pt"}
+    assert run.data.tags["dagster.asset_key"] == "audio_terrain_classifier"
+
+
+def test_traversal_terrain_is_per_sequence_with_accuracy(audio_run) -> None:
+    lake, _, traversal, _, _ = audio_run
+    assert traversal.success
+    predictions = traversal.output_for_node("traversal_terrain")
+    assert set(predictions["channel"]) == {0, 1} and (predictions["sequence_id"] == "test-01-short").all()
+    assert (predictions["t_end_us"] - predictions["t_start_us"] == 500_000).all()  # 2 Hz clips
+    metadata = traversal.asset_materializations_for_node("traversal_terrain")[0].metadata
+    assert 0.0 <= metadata["traversal_accuracy"].value <= 1.0 and metadata["ground_truth_points"].value > 0
+    assert (lake / "assets" / "traversal_terrain" / "test-01-short.parquet").is_file()
+
+
+def test_classify_audio_cli_writes_the_documented_csv(audio_run, tmp_path: Path) -> None:
+    lake, *_ = audio_run
+    wav = next((lake / "raw" / "test" / "test-01-short" / "audio").glob("*.wav"))
+    out = tmp_path / "terrain.csv"
+    keepoff = Path(sys.executable).parent / "keepoff"
+    done = subprocess.run(
+        [
+            str(keepoff),
+            "classify-audio",
+            str(wav),
+            "--out",
+            str(out),
+            "--model",
+            str(lake / "assets" / "audio_terrain_classifier.pt"),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stderr
+    header = out.read_text().splitlines()[0]
+    assert header == "t_start_us,t_end_us,channel,terrain,p_grass,p_gravel,p_asphalt"
+    assert out.read_text().splitlines()[1].startswith(wav.stem)
+    missing = subprocess.run(
+        [str(keepoff), "classify-audio", str(wav), "--out", str(out), "--model", str(tmp_path / "none.pt")],
+        capture_output=True,
+        text=True,
+    )
+    assert missing.returncode != 0 and "none.pt" in missing.stderr
+    bad = tmp_path / "bad.wav"
+    bad.write_text("not audio")
+    wrong = subprocess.run(
+        [
+            str(keepoff),
+            "classify-audio",
+            str(bad),
+            "--out",
+            str(out),
+            "--model",
+            str(lake / "assets" / "audio_terrain_classifier.pt"),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert wrong.returncode == 1 and "bad.wav" in wrong.stderr and len(wrong.stderr.strip().splitlines()) == 1
+    assert AssetKey("traversal_terrain")
