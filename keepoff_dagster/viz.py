@@ -23,8 +23,8 @@ def png_markdown(image: str | Path | np.ndarray, alt: str, max_width: int = 900)
     return f"![{alt}](data:image/png;base64,{base64.b64encode(data.tobytes()).decode('ascii')})"
 
 
-def confusion_png(matrix: np.ndarray, labels: list[str], path: str | Path, title: str) -> Path:
-    """A confusion matrix ([true, predicted] counts) drawn with its counts, as a PNG."""
+def confusion_png(matrices: dict[str, np.ndarray], labels: list[str], path: str | Path) -> Path:
+    """Confusion matrices ([true, predicted] counts), one titled panel each, drawn with their counts, as a PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -32,15 +32,16 @@ def confusion_png(matrix: np.ndarray, labels: list[str], path: str | Path, title
 
     from keepoff_dagster.formats.errors import atomic_path
 
-    fig, ax = plt.subplots(figsize=(4.2, 3.8))
-    ax.imshow(matrix, cmap="Blues")
-    for (i, j), count in np.ndenumerate(matrix):
-        ax.text(j, i, str(count), ha="center", va="center", color="white" if count > matrix.max() / 2 else "black")
-    ax.set_xticks(range(len(labels)), labels)
-    ax.set_yticks(range(len(labels)), labels)
-    ax.set_xlabel("predicted")
-    ax.set_ylabel("true")
-    ax.set_title(title, fontsize=9)
+    fig, axes = plt.subplots(1, len(matrices), figsize=(4.0 * len(matrices), 3.8), squeeze=False)
+    for ax, (title, matrix) in zip(axes[0], matrices.items(), strict=True):
+        ax.imshow(matrix, cmap="Blues")
+        for (i, j), count in np.ndenumerate(matrix):
+            ax.text(j, i, str(count), ha="center", va="center", color="white" if count > matrix.max() / 2 else "black")
+        ax.set_xticks(range(len(labels)), labels)
+        ax.set_yticks(range(len(labels)), labels)
+        ax.set_xlabel("predicted")
+        ax.set_ylabel("true")
+        ax.set_title(title, fontsize=9)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=90, format="png")

@@ -73,7 +73,8 @@ def test_fast_path_follows_matlab_framing_where_the_package_does_not() -> None:
 def test_features_of_a_batch_have_the_documented_shapes_and_normalisation() -> None:
     clips = np.random.default_rng(1).standard_normal((3, RATE // 2)).astype(np.float32)
     frames = 1 + (RATE // 2 - 441) // 221
-    shapes = {"stft": (3, CONFIG.nfft // 2 + 1, frames), "mel": (3, 64, frames), "gammatone": (3, 64, frames)}
+    # the STFT has 100 Hz bins (not zero-padded); mel and gammatone 64 bands
+    shapes = {"stft": (3, CONFIG.nwin // 2 + 1, frames), "mel": (3, 64, frames), "gammatone": (3, 64, frames)}
     for name, shape in shapes.items():
         x = feat.compute(name, clips, CONFIG)
         assert x.shape == shape and x.dtype == np.float32

@@ -64,7 +64,7 @@ def test_the_audio_graph_materialises_with_passing_checks(audio_run) -> None:
         shards = sorted((lake / "assets" / name).glob("part-*.parquet"))
         metadata = result.asset_materializations_for_node(name)[0].metadata
         assert shards and metadata["examples"].value.startswith("![")
-    assert result.asset_materializations_for_node("spectrograms")[0].metadata["bands"].value == 513
+    assert result.asset_materializations_for_node("spectrograms")[0].metadata["bands"].value == 221
     comparison = result.output_for_node("audio_feature_comparison")
     assert set(comparison["feature"]) == {"stft", "mel", "gammatone"} and set(comparison["clip_s"]) == {0.5, 1.0}
     table = result.asset_materializations_for_node("audio_feature_comparison")[0].metadata["feature_table"].value

@@ -43,11 +43,11 @@ class ClipSettings(Config):
 
 
 class TrainingSettings(Config):
-    epochs: int = 40
-    patience: int = 6
+    epochs: int = 30
+    patience: int = 5
     batch_size: int = 64
     learning_rate: float = 2e-3
-    width: int = 16
+    width: int = 8
 
     def train_config(self) -> TrainConfig:
         from keepoff_dagster.audio.model import CnnConfig
@@ -147,17 +147,29 @@ def audio_feature_comparison(
     compute.torch_device()
     train_config = config.train_config()
     datasets = {feature: _load_features(lake, feature)[1] for feature in feat.FEATURES}
-    features = experiments.feature_comparison(datasets, config.seeds, train_config)
+    features = experiments.feature_comparison(datasets, config.seeds, train_config, report=context.log.info)
     lengths = experiments.clip_length_study(
-        lake.local_path("raw"), config.clip_lengths, config.seeds, train_config, config.block_s, skip=(0.5,)
+        lake.local_path("raw"),
+        config.clip_lengths,
+        config.seeds,
+        train_config,
+        config.block_s,
+        skip=(0.5,),
+        report=context.log.info,
     )
     table = pd.concat([features, lengths], ignore_index=True)
     clip_lengths = experiments.summary_table(table[table["feature"] == "gammatone"], "clip_s")
     mean_accuracy = features.groupby("feature")["accuracy"].mean()
+    matrices = {f"{f}, {len(config.seeds)} seeds summed": m for f, m in experiments.summed_confusions(features).items()}
+    with tempfile.TemporaryDirectory() as tmp:
+        confusions = png_markdown(
+            confusion_png(matrices, list(TERRAINS), Path(tmp) / "confusions.png"), "confusion matrices", 1200
+        )
     return Output(
         table,
         metadata={
             "feature_table": MetadataValue.md(experiments.markdown_comparison(features)),
+            "confusion_matrices": MetadataValue.md(confusions),
             "clip_length_table": MetadataValue.md(
                 clip_lengths[["clip_s", "accuracy_mean", "accuracy_std", "seeds"]].to_markdown(index=False, floatfmt=".4f")
             ),
@@ -201,7 +213,7 @@ def audio_terrain_classifier(
         artifact = classifier_artifact(model, config.feature, 0.5, feat.FeatureConfig(), train_config)
         with tempfile.TemporaryDirectory() as tmp:
             picture = confusion_png(
-                matrix, list(TERRAINS), Path(tmp) / "confusion_matrix.png", f"{config.feature}: held-out test clips"
+                {f"{config.feature}: held-out test clips": matrix}, list(TERRAINS), Path(tmp) / "confusion_matrix.png"
             )
             save_artifact(Path(tmp) / "audio_terrain_classifier.pt", artifact)
             mlflow_api.log_artifact(str(picture))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 from collections.abc import Callable
 from pathlib import Path
@@ -13,7 +14,7 @@ from keepoff_dagster.audio import features as feat
 from keepoff_dagster.audio.dataset import classify_samples, clip_set, session_clips, traversal_accuracy
 from keepoff_dagster.audio.model import TerrainCNN
 from keepoff_dagster.audio.training import ClipSet, TrainConfig, confusion, predict_proba, scores, train
-from keepoff_dagster.formats import Sequence
+from keepoff_dagster.formats import TERRAINS, Sequence
 
 log = logging.getLogger(__name__)
 
@@ -40,14 +41,25 @@ def run(
     )
 
 
-def feature_comparison(datasets: dict[str, ClipSet], seeds: list[int], config: TrainConfig) -> pd.DataFrame:
+def feature_comparison(
+    datasets: dict[str, ClipSet], seeds: list[int], config: TrainConfig, report: Callable[[str], None] = log.info
+) -> pd.DataFrame:
     """Test accuracy (and per-class precision, recall) of each feature's clip set, one row a seed."""
     rows = []
     for feature, data in datasets.items():
         for seed in seeds:
-            _, result, _, _ = evaluate_on(data, config, seed)
-            log.info("%s seed %d: test accuracy %.4f after %d epochs", feature, seed, result["accuracy"], result["epochs"])
-            rows.append({"study": "feature", "feature": feature, "clip_s": 0.5, "seed": seed, **result})
+            _, result, matrix, _ = evaluate_on(data, config, seed)
+            report(f"{feature} seed {seed}: test accuracy {result['accuracy']:.4f} after {result['epochs']} epochs")
+            rows.append(
+                {
+                    "study": "feature",
+                    "feature": feature,
+                    "clip_s": 0.5,
+                    "seed": seed,
+                    **result,
+                    "confusion": json.dumps(matrix.tolist()),
+                }
+            )
     return pd.DataFrame(rows)
 
 
@@ -58,6 +70,7 @@ def clip_length_study(
     config: TrainConfig,
     block_s: float = 10.0,
     skip: tuple[float, ...] = (),
+    report: Callable[[str], None] = log.info,
 ) -> pd.DataFrame:
     """Gammatonegram test accuracy for other clip lengths (`skip` those already measured)."""
     rows = []
@@ -66,7 +79,7 @@ def clip_length_study(
             continue
         for seed in seeds:
             _, result, _, _ = run(raw, "gammatone", clip_s, seed, config, block_s)
-            log.info("gammatone %.2f s seed %d: test accuracy %.4f", clip_s, seed, result["accuracy"])
+            report(f"gammatone {clip_s} s seed {seed}: test accuracy {result['accuracy']:.4f}")
             rows.append({"study": "clip_length", "feature": "gammatone", "clip_s": clip_s, "seed": seed, **result})
     return pd.DataFrame(rows)
 
@@ -80,13 +93,31 @@ def summary_table(rows: pd.DataFrame, by: str) -> pd.DataFrame:
     return table.reset_index()
 
 
+def summed_confusions(rows: pd.DataFrame) -> dict[str, np.ndarray]:
+    """Each feature's test confusion matrix, summed over its seeds."""
+    return {f: np.sum([json.loads(c) for c in group["confusion"]], axis=0) for f, group in rows.groupby("feature", sort=False)}
+
+
 def markdown_comparison(features: pd.DataFrame) -> str:
-    """The feature table with the paper's figure beside ours."""
+    """The feature table (accuracy, per-class precision and recall over seeds) with the paper's figure beside ours."""
     table = summary_table(features, "feature")
-    lines = ["| feature | ours: test accuracy (mean +- std) | seeds | paper |", "| --- | --- | --- | --- |"]
+    per_class = [f"{kind}_{t}" for kind in ("precision", "recall") for t in TERRAINS]
+    header = ["feature", "ours: test accuracy (mean +- std)", *[c.replace("_", " ") for c in per_class], "seeds", "paper"]
+    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     for _, row in table.iterrows():
-        paper = f"{PAPER['gammatone clip accuracy']:.3f}" if row["feature"] == "gammatone" else "reported below gammatone"
-        lines.append(f"| {row['feature']} | {row['accuracy_mean']:.4f} +- {row['accuracy_std']:.4f} | {row['seeds']} | {paper} |")
+        paper = f"{PAPER['gammatone clip accuracy']:.3f}" if row["feature"] == "gammatone" else "—"
+        cells = [
+            row["feature"],
+            f"{row['accuracy_mean']:.4f} +- {row['accuracy_std']:.4f}",
+            *[f"{row[c + '_mean']:.3f}" for c in per_class],
+            str(row["seeds"]),
+            paper,
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append(
+        "Paper: the gammatonegram CNN's 99.4 % on clips (98.4 % on a drive); its STFT and mel figures are not restated here."
+    )
     return "\n".join(lines)
 
 

@@ -13,6 +13,8 @@ the exact path runs Slaney's four-cascade filterbank and takes each frame's RMS.
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Literal
@@ -147,16 +149,52 @@ def _window(nwin: int) -> np.ndarray:
     return np.hanning(nwin + 2)[1:-1]  # MATLAB's hanning(n): no zeros at the ends
 
 
-def amplitude_spectra(clips: np.ndarray, config: FeatureConfig) -> np.ndarray:
-    """|FFT| of every frame: [batch, frames, nfft / 2 + 1] (each frame nwin long, zero-padded to nfft)."""
-    frames = sliding_window_view(np.asarray(clips, dtype=np.float32), config.nwin, axis=-1)[..., :: config.nhop, :]
-    return np.abs(scipy.fft.rfft(frames * _window(config.nwin).astype(np.float32), n=config.nfft, axis=-1, workers=-1))
+CHUNK_CLIPS = 16
+"""Clips a worker transforms at once: small enough that its frames stay in cache."""
+
+
+def amplitude_spectra(clips: np.ndarray, config: FeatureConfig, nfft: int | None = None) -> np.ndarray:
+    """|FFT| of every frame: [batch, frames, nfft / 2 + 1] (each frame nwin long, zero-padded to nfft).
+
+    Frames are windowed straight into a zeroed, contiguous nfft-long buffer, which pocketfft
+    transforms in place several times faster than a strided, implicitly padded input.
+    """
+    nfft = nfft or config.nfft
+    clips = np.asarray(clips, dtype=np.float32)
+    frames = sliding_window_view(clips, config.nwin, axis=-1)[..., :: config.nhop, :]
+    buffer = np.zeros((*frames.shape[:-1], nfft), dtype=np.float32)
+    np.multiply(frames, _window(config.nwin).astype(np.float32), out=buffer[..., : config.nwin])
+    return np.abs(scipy.fft.rfft(buffer, axis=-1, workers=1, overwrite_x=True))
+
+
+def _banded(clips: np.ndarray, config: FeatureConfig, weights: np.ndarray | None, nfft: int) -> np.ndarray:
+    """Spectra of clips, weighted into bands (or not, for the STFT): [batch, bands, frames].
+
+    Chunks of CHUNK_CLIPS run on a thread per core (pocketfft and BLAS release the GIL), each
+    chunk's windowing, FFT, magnitude and weighting done together while its data is in cache.
+    """
+    clips = np.asarray(clips, dtype=np.float32).reshape(-1, np.shape(clips)[-1])
+    scale = (weights.T / nfft).astype(np.float32) if weights is not None else None
+
+    def one(chunk: np.ndarray) -> np.ndarray:
+        spectra = amplitude_spectra(chunk, config, nfft)
+        return spectra @ scale if scale is not None else spectra / np.float32(nfft)
+
+    chunks = [clips[i : i + CHUNK_CLIPS] for i in range(0, len(clips), CHUNK_CLIPS)]
+    parts = [one(c) for c in chunks] if len(chunks) <= 1 else list(_pool().map(one, chunks))
+    return np.swapaxes(np.concatenate(parts), 1, 2)
+
+
+@lru_cache(maxsize=1)
+def _pool() -> ThreadPoolExecutor:
+    """One thread a core for the feature chunks, made once (a new pool a call costs more than a chunk)."""
+    return ThreadPoolExecutor(max_workers=os.cpu_count() or 1, thread_name_prefix="keepoff-features")
 
 
 def gammatonegram_fast(clips: np.ndarray, config: FeatureConfig) -> np.ndarray:
     """Ellis's fast gammatonegram: gtm * |specgram| / nfft, [batch, channels, frames] (linear amplitude)."""
     weights = gammatone_weights(config.nfft, config.sample_rate, config.channels, config.f_min, config.sample_rate / 2)
-    return np.einsum("cf,btf->bct", weights.astype(np.float32), amplitude_spectra(clips, config)) / config.nfft
+    return _banded(clips, config, weights, config.nfft)
 
 
 def gammatonegram_exact(clips: np.ndarray, config: FeatureConfig) -> np.ndarray:
@@ -176,14 +214,17 @@ def gammatonegram_exact(clips: np.ndarray, config: FeatureConfig) -> np.ndarray:
 
 
 def spectrogram(clips: np.ndarray, config: FeatureConfig) -> np.ndarray:
-    """STFT amplitude spectrogram [batch, nfft / 2 + 1, frames], up to fs / 2."""
-    return np.swapaxes(amplitude_spectra(clips, config), 1, 2) / config.nfft
+    """STFT amplitude spectrogram [batch, nwin // 2 + 1, frames]: bins 1 / window = 100 Hz apart, up to fs / 2.
+
+    Not zero-padded (unlike the gammatone weighting's nfft), so each bin is one 100 Hz band.
+    """
+    return _banded(clips, config, None, config.nwin)
 
 
 def mel_spectrogram(clips: np.ndarray, config: FeatureConfig) -> np.ndarray:
     """Mel amplitude spectrogram [batch, channels, frames], f_min to fs / 2."""
     weights = mel_weights(config.nfft, config.sample_rate, config.channels, config.f_min, config.sample_rate / 2)
-    return np.einsum("cf,btf->bct", weights.astype(np.float32), amplitude_spectra(clips, config)) / config.nfft
+    return _banded(clips, config, weights, config.nfft)
 
 
 def log_normalise(features: np.ndarray, config: FeatureConfig) -> np.ndarray:

@@ -19,7 +19,7 @@ from keepoff_dagster.formats.sequence import TERRAINS
 
 @dataclass(frozen=True)
 class CnnConfig:
-    width: int = 16
+    width: int = 8
     blocks: int = 3
     dropout: float = 0.3
     classes: int = len(TERRAINS)
@@ -36,9 +36,6 @@ class TerrainCNN(nn.Module):
             out = config.width * 2**block
             layers += [
                 nn.Conv2d(channels, out, 3, padding=1, bias=False),
-                nn.BatchNorm2d(out),
-                nn.ReLU(inplace=True),
-                nn.Conv2d(out, out, 3, padding=1, bias=False),
                 nn.BatchNorm2d(out),
                 nn.ReLU(inplace=True),
                 nn.MaxPool2d(2),

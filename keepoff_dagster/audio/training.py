@@ -21,8 +21,9 @@ log = logging.getLogger(__name__)
 class TrainConfig:
     """Optimisation settings; early stopping watches the validation loss."""
 
-    epochs: int = 40
-    patience: int = 6
+    epochs: int = 30
+    patience: int = 5
+    min_improvement: float = 0.02  # a validation loss 2 % below the best so far counts as better
     batch_size: int = 64
     learning_rate: float = 2e-3
     weight_decay: float = 1e-4
@@ -108,7 +109,7 @@ def train(
             val_loss,
             row["val_accuracy"],
         )
-        if val_loss < best_loss - 1e-4:
+        if val_loss < best_loss * (1 - config.min_improvement):  # relative: a near-zero loss stops improving
             best_loss, waited = val_loss, 0
             best = {k: v.detach().clone() for k, v in model.state_dict().items()}
         else:
