@@ -6,7 +6,13 @@ import base64
 from pathlib import Path
 
 import cv2
+import matplotlib
 import numpy as np
+
+matplotlib.use("Agg")  # files only, never a screen
+import matplotlib.pyplot as plt
+
+from keepoff_dagster.formats.errors import atomic_path
 
 
 def png_markdown(image: str | Path | np.ndarray, alt: str, max_width: int = 900) -> str:
@@ -25,13 +31,6 @@ def png_markdown(image: str | Path | np.ndarray, alt: str, max_width: int = 900)
 
 def confusion_png(matrices: dict[str, np.ndarray], labels: list[str], path: str | Path) -> Path:
     """Confusion matrices ([true, predicted] counts), one titled panel each, drawn with their counts, as a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from keepoff_dagster.formats.errors import atomic_path
-
     fig, axes = plt.subplots(1, len(matrices), figsize=(4.0 * len(matrices), 3.8), squeeze=False)
     for ax, (title, matrix) in zip(axes[0], matrices.items(), strict=True):
         ax.imshow(matrix, cmap="Blues")
@@ -42,22 +41,11 @@ def confusion_png(matrices: dict[str, np.ndarray], labels: list[str], path: str 
         ax.set_xlabel("predicted")
         ax.set_ylabel("true")
         ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=90, format="png")
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path, dpi=90)
 
 
 def feature_examples_png(examples: dict[str, np.ndarray], path: str | Path, title: str) -> Path:
     """One [bands, frames] feature image per terrain side by side, as a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from keepoff_dagster.formats.errors import atomic_path
-
     fig, axes = plt.subplots(1, len(examples), figsize=(3.2 * len(examples), 2.8), squeeze=False)
     for ax, (name, image) in zip(axes[0], examples.items(), strict=True):
         ax.imshow(image, origin="lower", aspect="auto", cmap="magma")
@@ -65,8 +53,13 @@ def feature_examples_png(examples: dict[str, np.ndarray], path: str | Path, titl
         ax.set_xlabel("frame (5 ms)")
     axes[0, 0].set_ylabel("band")
     fig.suptitle(title, fontsize=10)
+    return save_figure(fig, path, dpi=80)
+
+
+def save_figure(fig: plt.Figure, path: str | Path, dpi: int = 80) -> Path:
+    """Lay out, write as PNG atomically, and close a matplotlib figure."""
     fig.tight_layout()
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=80, format="png")
+        fig.savefig(tmp, dpi=dpi, format="png")
     plt.close(fig)
     return Path(path)

@@ -16,9 +16,9 @@ import numpy as np
 from scipy.signal import spectrogram
 
 from keepoff_dagster.formats import TERRAINS, UNKNOWN, Sequence, read_wav, scan_to_cartesian
-from keepoff_dagster.formats.errors import atomic_path
 from keepoff_dagster.trajectory.geodesy import LocalFrame
 from keepoff_dagster.trajectory.odometry import integrate_vo
+from keepoff_dagster.viz import save_figure
 
 TERRAIN_COLOURS = np.array([[0.42, 0.66, 0.30], [0.85, 0.75, 0.55], [0.35, 0.35, 0.38]])
 CART = {"short": (512, 0.2), "long": (512, 0.78)}
@@ -101,9 +101,4 @@ def write_preview(raw: str | Path, out: str | Path) -> Path:
         if sessions:
             _spectrogram_panel(ax, sessions[0], terrain)
     fig.suptitle(f"keepoff simulated park: {sequence.sequence_id}", fontsize=12)
-    fig.tight_layout()
-    out = Path(out)
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, dpi=80, format="png")
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)

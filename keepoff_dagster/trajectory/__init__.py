@@ -1,1 +1,1 @@
-"""Trajectories: geodesy now; the EKF, smoother and labelled tracks arrive with their issue."""
+"""Trajectories: geodesy, dead reckoning, and GPS + VO fusion (EKF and RTS smoother)."""
