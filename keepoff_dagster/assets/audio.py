@@ -43,7 +43,7 @@ class ClipSettings(Config):
 
 
 class TrainingSettings(Config):
-    epochs: int = 30
+    epochs: int = 20
     patience: int = 5
     batch_size: int = 64
     learning_rate: float = 2e-3

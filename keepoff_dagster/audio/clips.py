@@ -21,12 +21,20 @@ def cut_clips(samples: np.ndarray, rate: int, clip_s: float = 0.5) -> np.ndarray
 def block_split(
     num_clips: int, clip_s: float, block_s: float = 10.0, fractions: tuple[float, float, float] = (0.6, 0.2, 0.2), seed: int = 0
 ) -> np.ndarray:
-    """The split name of each clip: blocks of `block_s` seconds assigned whole, in shuffled order."""
+    """The split name of each clip: blocks of `block_s` seconds assigned whole, in shuffled order.
+
+    With at least three blocks, validation and test get at least one block each.
+    """
+    if num_clips == 0:
+        return np.asarray([], dtype=str)
     per_block = max(1, round(block_s / clip_s))
     blocks = np.arange(num_clips) // per_block
-    num_blocks = int(blocks.max()) + 1 if num_clips else 0
-    order = np.random.default_rng(seed).permutation(num_blocks)
-    bounds = np.round(np.cumsum(fractions) / np.sum(fractions) * num_blocks).astype(int)
-    side = np.searchsorted(bounds, np.argsort(order), side="right")
-    side = np.minimum(side, len(SPLITS) - 1)
-    return np.asarray(SPLITS)[side[blocks]] if num_clips else np.asarray([], dtype=str)
+    num_blocks = int(blocks.max()) + 1
+    share = np.asarray(fractions, dtype=float) / np.sum(fractions)
+    counts = np.round(share * num_blocks).astype(int)
+    if num_blocks >= len(SPLITS):
+        counts[1:] = np.maximum(counts[1:], 1)
+    counts[0] = num_blocks - counts[1:].sum()
+    side_of_rank = np.repeat(np.arange(len(SPLITS)), np.maximum(counts, 0))
+    rank = np.argsort(np.random.default_rng(seed).permutation(num_blocks))
+    return np.asarray(SPLITS)[side_of_rank[rank][blocks]]

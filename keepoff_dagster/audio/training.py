@@ -21,7 +21,7 @@ log = logging.getLogger(__name__)
 class TrainConfig:
     """Optimisation settings; early stopping watches the validation loss."""
 
-    epochs: int = 30
+    epochs: int = 20
     patience: int = 5
     min_improvement: float = 0.02  # a validation loss 2 % below the best so far counts as better
     batch_size: int = 64
