@@ -14,7 +14,7 @@ from scipy.ndimage import convolve1d
 from keepoff_dagster.formats.radar import ENCODER_SIZE, RadarScan
 from keepoff_dagster.sim.config import RadarSimConfig
 from keepoff_dagster.sim.route import Trajectory
-from keepoff_dagster.sim.world import ASPHALT, BENCH, GRASS, GRAVEL, HEDGE, LAMP, TREE, World
+from keepoff_dagster.sim.world import BENCH, GRASS, GRAVEL, HEDGE, LAMP, TREE, World
 
 OPAQUE = 1e-5  # what a fully blocked cell lets through (-50 dB): trunks and benches are opaque
 FULL_BLOCK = np.log(OPAQUE)
@@ -31,8 +31,8 @@ def range_settings(config: RadarSimConfig, range_mode: str) -> tuple[int, float]
     return config.long_range_bins, config.long_range_resolution_m
 
 
-def circle_targets(world: World, config: RadarSimConfig, walkers_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Round obstacles: [N, 3] static (x, y, radius) and their linear strengths, then walkers appended by the caller."""
+def circle_targets(world: World, config: RadarSimConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Round static obstacles: [N, 3] (x, y, radius) and their linear strengths (walkers are added by the caller)."""
     kind = world.circles[:, 3]
     radius = world.circles[:, 2]
     strength = np.where(kind == TREE, _db(config.tree_db) * radius / 0.3, np.where(kind == LAMP, _db(config.lamp_db), 0.0))
@@ -66,7 +66,7 @@ def _scene_along_rays(
         blockers == BENCH, FULL_BLOCK, 0.0
     )
 
-    static, strength = circle_targets(world, config, walkers)
+    static, strength = circle_targets(world, config)
     near = np.hypot(static[:, 0] - ox.mean(), static[:, 1] - oy.mean()) < ranges[-1] + 5
     centres_x = np.concatenate([np.broadcast_to(static[near, 0], (len(ox), near.sum())), walkers[..., 0]], axis=1)
     centres_y = np.concatenate([np.broadcast_to(static[near, 1], (len(ox), near.sum())), walkers[..., 1]], axis=1)
@@ -179,6 +179,3 @@ def shadow_and_obstacles(
     ox, oy = np.full(num_azimuths, x), np.full(num_azimuths, y)
     _, _, transmission, _ = _scene_along_rays(world, config, ox, oy, yaw - theta, ranges, walkers, 2 * np.pi / num_azimuths)
     return transmission < 0.5, theta
-
-
-__all__ = ["ASPHALT", "render_scan", "range_settings", "shadow_and_obstacles"]
