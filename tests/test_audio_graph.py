@@ -6,7 +6,7 @@ from pathlib import Path
 
 import mlflow
 import pytest
-from dagster import AssetKey, DagsterInstance, materialize
+from dagster import DagsterInstance, materialize
 
 from keepoff_dagster.assets import audio as audio_assets
 from keepoff_dagster.assets import raw as raw_assets
@@ -97,48 +97,25 @@ def test_traversal_terrain_is_per_sequence_with_accuracy(audio_run) -> None:
     assert (lake / "assets" / "traversal_terrain" / "test-01-short.parquet").is_file()
 
 
+def classify_audio(wav: Path, out: Path, model: Path) -> subprocess.CompletedProcess:
+    keepoff = Path(sys.executable).parent / "keepoff"
+    command = [str(keepoff), "classify-audio", str(wav), "--out", str(out), "--model", str(model)]
+    return subprocess.run(command, capture_output=True, text=True)
+
+
 def test_classify_audio_cli_writes_the_documented_csv(audio_run, tmp_path: Path) -> None:
     lake, *_ = audio_run
     wav = next((lake / "raw" / "test" / "test-01-short" / "audio").glob("*.wav"))
     out = tmp_path / "terrain.csv"
-    keepoff = Path(sys.executable).parent / "keepoff"
-    done = subprocess.run(
-        [
-            str(keepoff),
-            "classify-audio",
-            str(wav),
-            "--out",
-            str(out),
-            "--model",
-            str(lake / "assets" / "audio_terrain_classifier.pt"),
-        ],
-        capture_output=True,
-        text=True,
-    )
+    model = lake / "assets" / "audio_terrain_classifier.pt"
+    done = classify_audio(wav, out, model)
     assert done.returncode == 0, done.stderr
     header = out.read_text().splitlines()[0]
     assert header == "t_start_us,t_end_us,channel,terrain,p_grass,p_gravel,p_asphalt"
     assert out.read_text().splitlines()[1].startswith(wav.stem)
-    missing = subprocess.run(
-        [str(keepoff), "classify-audio", str(wav), "--out", str(out), "--model", str(tmp_path / "none.pt")],
-        capture_output=True,
-        text=True,
-    )
+    missing = classify_audio(wav, out, tmp_path / "none.pt")
     assert missing.returncode != 0 and "none.pt" in missing.stderr
     bad = tmp_path / "bad.wav"
     bad.write_text("not audio")
-    wrong = subprocess.run(
-        [
-            str(keepoff),
-            "classify-audio",
-            str(bad),
-            "--out",
-            str(out),
-            "--model",
-            str(lake / "assets" / "audio_terrain_classifier.pt"),
-        ],
-        capture_output=True,
-        text=True,
-    )
+    wrong = classify_audio(bad, out, model)
     assert wrong.returncode == 1 and "bad.wav" in wrong.stderr and len(wrong.stderr.strip().splitlines()) == 1
-    assert AssetKey("traversal_terrain")
