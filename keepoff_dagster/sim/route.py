@@ -13,7 +13,7 @@ from scipy.ndimage import gaussian_filter1d
 from scipy.special import ndtr
 
 from keepoff_dagster.sim.config import VehicleConfig
-from keepoff_dagster.sim.world import Path
+from keepoff_dagster.sim.world import Path, raster_at
 
 POSE_RATE_HZ = 100.0
 STEP_M = 0.5
@@ -47,10 +47,8 @@ def _offset_points(path: Path, offset: float) -> np.ndarray:
 
 def _crosses(path_id: np.ndarray, start: np.ndarray, end: np.ndarray, forbidden: set[int], size: float) -> bool:
     """Whether the straight segment passes over a forbidden (never-driven) path."""
-    n = path_id.shape[0]
     samples = np.linspace(start, end, max(2, int(np.linalg.norm(end - start) / 0.2)))
-    idx = np.clip(((samples + size / 2) / (size / n)).astype(int), 0, n - 1)
-    return bool(np.isin(path_id[idx[:, 1], idx[:, 0]], list(forbidden)).any())
+    return bool(np.isin(raster_at(path_id, samples, size, size / path_id.shape[0]), list(forbidden)).any())
 
 
 def plan_route(
@@ -147,12 +145,10 @@ def _u_turn(lane: np.ndarray, i: int, direction: int, radius: float) -> np.ndarr
 
 def _touches_others(path_id: np.ndarray, start: np.ndarray, end: np.ndarray, size: float) -> bool:
     """Whether a grass crossing runs along gravel for more than a few metres (it should cross grass)."""
-    n = path_id.shape[0]
     samples = np.linspace(start, end, max(2, int(np.linalg.norm(end - start) / 0.5)))[4:-4]
     if len(samples) == 0:
         return False
-    idx = np.clip(((samples + size / 2) / (size / n)).astype(int), 0, n - 1)
-    return float(np.mean(path_id[idx[:, 1], idx[:, 0]] > 0)) > 0.5
+    return float(np.mean(raster_at(path_id, samples, size, size / path_id.shape[0]) > 0)) > 0.5
 
 
 def drive(route: np.ndarray, config: VehicleConfig, duration_s: float, rng: np.random.Generator) -> Trajectory:

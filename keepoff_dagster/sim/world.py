@@ -133,6 +133,13 @@ class World:
         return out.reshape(shape)
 
 
+def raster_at(raster: np.ndarray, points: np.ndarray, size_m: float, cell_m: float) -> np.ndarray:
+    """Nearest-cell values of a tile raster at local points [n, 2] (x east, y north); edges clamp."""
+    n = raster.shape[0]
+    idx = np.clip(((points + size_m / 2) / cell_m).astype(int), 0, n - 1)
+    return raster[idx[:, 1], idx[:, 0]]
+
+
 def _spline(control: np.ndarray, spacing: float = 0.5) -> np.ndarray:
     """A smooth cubic B-spline through control points, sampled every `spacing` metres."""
     keep = np.concatenate([[True], np.linalg.norm(np.diff(control, axis=0), axis=1) > 1e-3])
@@ -243,9 +250,8 @@ def place_obstacles(
     n = world_keepout.shape[0]
 
     def free(points: np.ndarray) -> np.ndarray:
-        idx = np.clip(((points + half) / res).astype(int), 0, n - 1)
         inside = np.all(np.abs(points) < half, axis=1)
-        return inside & ~world_keepout[idx[:, 1], idx[:, 0]]
+        return inside & ~raster_at(world_keepout, points, config.size_m, res)
 
     circles = []
     for _ in range(config.tree_clusters):
