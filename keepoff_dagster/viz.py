@@ -3,16 +3,29 @@
 from __future__ import annotations
 
 import base64
+from functools import cache
 from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING
 
 import cv2
-import matplotlib
 import numpy as np
 
-matplotlib.use("Agg")  # files only, never a screen
-import matplotlib.pyplot as plt
-
 from keepoff_dagster.formats.errors import atomic_path
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+
+@cache
+def pyplot() -> ModuleType:
+    """matplotlib.pyplot on the Agg backend (files only, never a screen), imported when a picture is drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
 
 
 def png_markdown(image: str | Path | np.ndarray, alt: str, max_width: int = 900) -> str:
@@ -31,7 +44,7 @@ def png_markdown(image: str | Path | np.ndarray, alt: str, max_width: int = 900)
 
 def confusion_png(matrices: dict[str, np.ndarray], labels: list[str], path: str | Path) -> Path:
     """Confusion matrices ([true, predicted] counts), one titled panel each, drawn with their counts, as a PNG."""
-    fig, axes = plt.subplots(1, len(matrices), figsize=(4.0 * len(matrices), 3.8), squeeze=False)
+    fig, axes = pyplot().subplots(1, len(matrices), figsize=(4.0 * len(matrices), 3.8), squeeze=False)
     for ax, (title, matrix) in zip(axes[0], matrices.items(), strict=True):
         ax.imshow(matrix, cmap="Blues")
         for (i, j), count in np.ndenumerate(matrix):
@@ -46,7 +59,7 @@ def confusion_png(matrices: dict[str, np.ndarray], labels: list[str], path: str 
 
 def feature_examples_png(examples: dict[str, np.ndarray], path: str | Path, title: str) -> Path:
     """One [bands, frames] feature image per terrain side by side, as a PNG."""
-    fig, axes = plt.subplots(1, len(examples), figsize=(3.2 * len(examples), 2.8), squeeze=False)
+    fig, axes = pyplot().subplots(1, len(examples), figsize=(3.2 * len(examples), 2.8), squeeze=False)
     for ax, (name, image) in zip(axes[0], examples.items(), strict=True):
         ax.imshow(image, origin="lower", aspect="auto", cmap="magma")
         ax.set_title(name, fontsize=9)
@@ -56,10 +69,10 @@ def feature_examples_png(examples: dict[str, np.ndarray], path: str | Path, titl
     return save_figure(fig, path, dpi=80)
 
 
-def save_figure(fig: plt.Figure, path: str | Path, dpi: int = 80) -> Path:
+def save_figure(fig: Figure, path: str | Path, dpi: int = 80) -> Path:
     """Lay out, write as PNG atomically, and close a matplotlib figure."""
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=dpi, format="png")
-    plt.close(fig)
+    pyplot().close(fig)
     return Path(path)

@@ -3,6 +3,7 @@ terrain classifier (MLflow), and per-sequence terrain predictions of the travers
 
 import tempfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -21,17 +22,20 @@ from dagster import (
 from pydantic import Field
 
 from keepoff_dagster.assets.partitions import sequence_partitions
-from keepoff_dagster.audio import experiments
 from keepoff_dagster.audio import features as feat
+from keepoff_dagster.audio.clips import ClipSet
 from keepoff_dagster.audio.dataset import featurise, session_clips
-from keepoff_dagster.audio.model import from_artifact, save_artifact
-from keepoff_dagster.audio.training import ClipSet, TrainConfig
-from keepoff_dagster.audio.training import artifact as classifier_artifact
 from keepoff_dagster.formats import TERRAINS, Sequence
 from keepoff_dagster.formats.audio import PIPELINE_SAMPLE_RATE
 from keepoff_dagster.formats.shards import decode_arrays, encode_arrays, read_shards, write_shards
 from keepoff_dagster.resources import Compute, DataLake, MlflowTracking
 from keepoff_dagster.viz import confusion_png, feature_examples_png, png_markdown
+
+if TYPE_CHECKING:
+    from keepoff_dagster.audio.training import TrainConfig
+
+# The assets that train or run the CNN import torch (via audio.experiments, .model, .training)
+# in their bodies, so loading the code location does not.
 
 FEATURE_ASSETS = {"stft": "spectrograms", "mel": "mel_spectrograms", "gammatone": "gammatonegrams"}
 KEY_COLUMNS = ["session", "terrain", "label", "split", "clip", "channel"]
@@ -49,8 +53,9 @@ class TrainingSettings(Config):
     learning_rate: float = 2e-3
     width: int = 8
 
-    def train_config(self) -> TrainConfig:
+    def train_config(self) -> "TrainConfig":
         from keepoff_dagster.audio.model import CnnConfig
+        from keepoff_dagster.audio.training import TrainConfig
 
         return TrainConfig(
             epochs=self.epochs,
@@ -144,6 +149,8 @@ def audio_feature_comparison(
     context: AssetExecutionContext, config: ComparisonSettings, lake: DataLake, compute: Compute
 ) -> Output[pd.DataFrame]:
     """The paper's table: test accuracy of the CNN on each feature over seeds, and the clip-length study."""
+    from keepoff_dagster.audio import experiments
+
     compute.torch_device()
     train_config = config.train_config()
     datasets = {feature: _load_features(lake, feature)[1] for feature in feat.FEATURES}
@@ -186,6 +193,10 @@ def audio_terrain_classifier(
 ) -> Output[dict]:
     """The terrain CNN on the chosen feature: state_dict plus config, with its MLflow run (params, epochs, confusion matrix)."""
     import mlflow as mlflow_api
+
+    from keepoff_dagster.audio import experiments
+    from keepoff_dagster.audio.model import save_artifact
+    from keepoff_dagster.audio.training import artifact as classifier_artifact
 
     compute.torch_device()
     _, data = _load_features(lake, config.feature)
@@ -240,6 +251,9 @@ def traversal_terrain(
     context: AssetExecutionContext, recording_catalogue: pd.DataFrame, audio_terrain_classifier: dict
 ) -> Output[pd.DataFrame]:
     """Terrain under each wheel from the sequence's traversal audio, at 2 Hz (0.5 s clips), per microphone."""
+    from keepoff_dagster.audio import experiments
+    from keepoff_dagster.audio.model import from_artifact
+
     row = recording_catalogue[
         (recording_catalogue["kind"] == "sequence") & (recording_catalogue["recording_id"] == context.partition_key)
     ]

@@ -6,9 +6,24 @@ seconds of audio (nor the other microphone's clip of the same seconds) appear on
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 SPLITS = ("train", "validation", "test")
+
+
+@dataclass
+class ClipSet:
+    """Features of labelled clips with their split: x [n, bands, frames], y [n], split [n]."""
+
+    x: np.ndarray
+    y: np.ndarray
+    split: np.ndarray
+
+    def part(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        keep = self.split == name
+        return self.x[keep], self.y[keep]
 
 
 def cut_clips(samples: np.ndarray, rate: int, clip_s: float = 0.5) -> np.ndarray:

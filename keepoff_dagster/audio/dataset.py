@@ -3,15 +3,17 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
 
 from keepoff_dagster.audio import features as feat
-from keepoff_dagster.audio.clips import block_split, cut_clips
-from keepoff_dagster.audio.model import TerrainCNN
-from keepoff_dagster.audio.training import ClipSet, predict_proba
+from keepoff_dagster.audio.clips import ClipSet, block_split, cut_clips
 from keepoff_dagster.formats import TERRAINS, read_wav
+
+if TYPE_CHECKING:
+    from keepoff_dagster.audio.model import TerrainCNN
 
 PREDICTION_COLUMNS = ["t_start_us", "t_end_us", "channel", "terrain", *[f"p_{t}" for t in TERRAINS]]
 
@@ -57,6 +59,8 @@ def clip_set(clips: pd.DataFrame, feature: feat.Feature, config: feat.FeatureCon
 
 def classify_samples(model: TerrainCNN, model_config: dict, samples: np.ndarray, rate: int, start_us: int) -> pd.DataFrame:
     """Terrain of every clip of a [samples, channels] recording, per channel (the CLI's CSV columns)."""
+    from keepoff_dagster.audio.training import predict_proba  # torch is imported only when a model runs
+
     features = feat.FeatureConfig(**model_config["features"])
     if rate != features.sample_rate:
         raise ValueError(f"audio at {rate} Hz, the model expects {features.sample_rate} Hz")

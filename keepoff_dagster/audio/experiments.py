@@ -11,9 +11,10 @@ import numpy as np
 import pandas as pd
 
 from keepoff_dagster.audio import features as feat
+from keepoff_dagster.audio.clips import ClipSet
 from keepoff_dagster.audio.dataset import classify_samples, clip_set, session_clips, traversal_accuracy
 from keepoff_dagster.audio.model import TerrainCNN
-from keepoff_dagster.audio.training import ClipSet, TrainConfig, confusion, predict_proba, scores, train
+from keepoff_dagster.audio.training import TrainConfig, confusion, predict_proba, scores, train
 from keepoff_dagster.formats import TERRAINS, Sequence
 
 log = logging.getLogger(__name__)

@@ -11,6 +11,7 @@ import torch
 from torch import nn
 
 from keepoff_dagster.audio import features as feat
+from keepoff_dagster.audio.clips import ClipSet
 from keepoff_dagster.audio.model import CnnConfig, TerrainCNN, to_artifact
 from keepoff_dagster.formats.sequence import TERRAINS
 
@@ -28,19 +29,6 @@ class TrainConfig:
     learning_rate: float = 2e-3
     weight_decay: float = 1e-4
     cnn: CnnConfig = field(default_factory=CnnConfig)
-
-
-@dataclass
-class ClipSet:
-    """Features of labelled clips with their split: x [n, bands, frames], y [n], split [n]."""
-
-    x: np.ndarray
-    y: np.ndarray
-    split: np.ndarray
-
-    def part(self, name: str) -> tuple[np.ndarray, np.ndarray]:
-        keep = self.split == name
-        return self.x[keep], self.y[keep]
 
 
 def balanced_batches(labels: np.ndarray, batch_size: int, rng: np.random.Generator) -> list[np.ndarray]:

@@ -6,25 +6,25 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 from scipy.signal import spectrogram
 
 from keepoff_dagster.formats import TERRAINS, UNKNOWN, Sequence, read_wav, scan_to_cartesian
 from keepoff_dagster.trajectory.geodesy import LocalFrame
 from keepoff_dagster.trajectory.odometry import integrate_vo
-from keepoff_dagster.viz import save_figure
+from keepoff_dagster.viz import pyplot, save_figure
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
 
 TERRAIN_COLOURS = np.array([[0.42, 0.66, 0.30], [0.85, 0.75, 0.55], [0.35, 0.35, 0.38]])
 CART = {"short": (512, 0.2), "long": (512, 0.78)}
 
 
-def _world_panel(ax: plt.Axes, sequence: Sequence, truth: dict[str, np.ndarray]) -> None:
+def _world_panel(ax: Axes, sequence: Sequence, truth: dict[str, np.ndarray]) -> None:
     folder = sequence.root / "ground_truth" / "world"
     meta = json.loads((folder / "world.json").read_text())
     terrain = cv2.imread(str(folder / "terrain.png"), cv2.IMREAD_UNCHANGED)[::4, ::4]
@@ -39,7 +39,7 @@ def _world_panel(ax: plt.Axes, sequence: Sequence, truth: dict[str, np.ndarray])
     ax.legend(loc="lower right", fontsize=7)
 
 
-def _scan_panel(ax: plt.Axes, sequence: Sequence, index: int) -> None:
+def _scan_panel(ax: Axes, sequence: Sequence, index: int) -> None:
     stamp = int(sequence.scan_timestamps[index])
     scan = sequence.read_scan(stamp)
     width, res = CART[sequence.config.radar.range_mode]
@@ -56,7 +56,7 @@ def _scan_panel(ax: plt.Axes, sequence: Sequence, index: int) -> None:
     ax.set_ylabel("forward (m)")
 
 
-def _trajectory_panel(ax: plt.Axes, sequence: Sequence, truth: dict[str, np.ndarray]) -> None:
+def _trajectory_panel(ax: Axes, sequence: Sequence, truth: dict[str, np.ndarray]) -> None:
     origin = sequence.config.origin
     gps = sequence.gps()
     east, north = LocalFrame(origin.latitude, origin.longitude).to_local(gps["latitude"], gps["longitude"])
@@ -74,7 +74,7 @@ def _trajectory_panel(ax: plt.Axes, sequence: Sequence, truth: dict[str, np.ndar
     ax.set_title("trajectories (m east, north)", fontsize=9)
 
 
-def _spectrogram_panel(ax: plt.Axes, wav: Path, terrain: str) -> None:
+def _spectrogram_panel(ax: Axes, wav: Path, terrain: str) -> None:
     samples, rate = read_wav(wav)
     freqs, times, power = spectrogram(samples[: 5 * rate, 0], fs=rate, nperseg=441, noverlap=220)
     ax.pcolormesh(times, freqs / 1000, 10 * np.log10(power + 1e-14), shading="auto", cmap="magma")
@@ -92,7 +92,7 @@ def write_preview(raw: str | Path, out: str | Path) -> Path:
     sequence = Sequence(folders[0])
     poses = sequence.true_poses()
     truth = {k: poses[k].to_numpy() for k in poses.columns}
-    fig, axes = plt.subplots(2, 3, figsize=(16, 10.5))
+    fig, axes = pyplot().subplots(2, 3, figsize=(16, 10.5))
     _world_panel(axes[0, 0], sequence, truth)
     _scan_panel(axes[0, 1], sequence, len(sequence.scan_timestamps) // 2)
     _trajectory_panel(axes[0, 2], sequence, truth)
