@@ -16,10 +16,10 @@ from keepoff_dagster.assets.partitions import sequence_partitions
 from keepoff_dagster.definitions import build_definitions
 from keepoff_dagster.resources import default_lake_root
 
-NOT_BUILT_YET = (
-    "fused trajectories and labelled radar shards (issue #5)",
-    "route segmentation, curriculum and evaluation (issue #6)",
-)
+NOT_BUILT_YET = ("route segmentation, curriculum and evaluation (issue #6)",)
+# The demo's one change to the assets' defaults: the feature comparison trains one seed, not three,
+# to keep `make demo` inside its 20 minutes (the README's three-seed figures come from the defaults).
+DEMO_RUN_CONFIG = {"ops": {"audio_feature_comparison": {"config": {"seeds": [0]}}}}
 
 
 def _metadata(instance: DagsterInstance, key: str) -> dict:
@@ -38,12 +38,14 @@ def main() -> int:
     assets = list(defs.assets or [])
     unpartitioned = [a for a in assets if a.partitions_def is None]
     partitioned = [a for a in assets if a.partitions_def is not None]
-    result = materialize([*unpartitioned, *(defs.asset_checks or [])], resources=defs.resources, instance=instance)
+    result = materialize(
+        [*unpartitioned, *(defs.asset_checks or [])], resources=defs.resources, instance=instance, run_config=DEMO_RUN_CONFIG
+    )
     if not result.success:
         print("demo: the run failed; see the Dagster UI (make ui) for the failed step", file=sys.stderr)
         return 1
     keys = instance.get_dynamic_partitions(sequence_partitions.name)
-    traversal = {}
+    per_sequence: dict[str, dict[str, dict]] = {}
     for key in keys:
         run = materialize(
             [*partitioned, *unpartitioned], selection=partitioned, partition_key=key, resources=defs.resources, instance=instance
@@ -51,8 +53,11 @@ def main() -> int:
         if not run.success:
             print(f"demo: the run for sequence {key} failed; see the Dagster UI", file=sys.stderr)
             return 1
-        events = run.asset_materializations_for_node("traversal_terrain")
-        traversal[key] = {k: v.value for k, v in events[0].metadata.items()} if events else {}
+        per_sequence[key] = {
+            node: {k: v.value for k, v in events[0].metadata.items()}
+            for node in ("traversal_terrain", "fused_trajectory", "labelled_radar_shards")
+            if (events := run.asset_materializations_for_node(node))
+        }
     simulated = _metadata(instance, "simulated_recordings")
     catalogue = result.output_for_node("recording_catalogue")
     classifier = _metadata(instance, "audio_terrain_classifier")
@@ -74,11 +79,25 @@ def main() -> int:
         "audio features:   "
         + ", ".join(f"{k.removeprefix('accuracy_')} {v:.4f}" for k, v in comparison.items() if k.startswith("accuracy_"))
     )
-    for key, found in traversal.items():
-        if "traversal_accuracy" in found:
+    nan = float("nan")
+    for key, found in per_sequence.items():
+        audio, fused, shards = (found.get(n, {}) for n in ("traversal_terrain", "fused_trajectory", "labelled_radar_shards"))
+        print(f"sequence {key}:")
+        if "traversal_accuracy" in audio:
             print(
-                f"traversal {key}: accuracy {found['traversal_accuracy']:.4f} at {found['ground_truth_points']} "
-                "GPS epochs x wheels"
+                f"  traversal audio accuracy {audio['traversal_accuracy']:.4f} "
+                f"at {audio['ground_truth_points']} GPS epochs x wheels"
+            )
+        if "ate_smoothed_m" in fused:
+            print(
+                f"  ATE: GPS {fused['ate_gps_m']:.2f} m, VO {fused['ate_vo_from_true_start_m']:.2f} m (from the true start), "
+                f"fused {fused['ate_smoothed_m']:.2f} m (x{fused['smoothed_over_best_single']:.2f} of the better)"
+            )
+        if shards:
+            print(
+                f"  labelled scans {shards['scans']} in {shards['shard_files']} shards; label precision route "
+                f"{shards.get('route_precision', nan):.3f}, not route {shards.get('non_route_precision', nan):.3f}, "
+                f"route coverage {shards.get('route_coverage', nan):.4f}"
             )
     print(
         f"Dagster instance: {os.environ['DAGSTER_HOME']} (open with `make ui`, http://127.0.0.1:3000; "

@@ -69,6 +69,51 @@ def feature_examples_png(examples: dict[str, np.ndarray], path: str | Path, titl
     return save_figure(fig, path, dpi=80)
 
 
+def overlay(image: np.ndarray, mask: np.ndarray, alpha: float = 0.55) -> np.ndarray:
+    """RGB uint8 picture of an 8-bit scan with a route mask over it: route green, not route red, unknown untouched."""
+    grey = cv2.cvtColor(
+        np.clip(image.astype(np.float32) * (255.0 / max(float(np.percentile(image, 99.5)), 1.0)), 0, 255).astype(np.uint8),
+        cv2.COLOR_GRAY2RGB,
+    )
+    out = grey.astype(np.float32)
+    for value, colour in ((1, (40, 220, 60)), (0, (230, 40, 40))):
+        where = mask == value
+        out[where] = (1 - alpha) * out[where] + alpha * np.asarray(colour, np.float32)
+    return out.astype(np.uint8)
+
+
+def trajectory_png(
+    tracks: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path, title: str, dots: tuple[str, ...] = ("GPS",)
+) -> Path:
+    """Trajectories (east, north in metres) on equal axes, as a PNG: a line each, or dots for the names in `dots`."""
+    fig, ax = pyplot().subplots(figsize=(5.5, 5.0))
+    for name, (east, north) in tracks.items():
+        if name in dots:
+            ax.plot(east, north, ls="none", marker=".", ms=3, alpha=0.6, label=name)
+        elif name == "truth":
+            ax.plot(east, north, lw=2.2, color="black", alpha=0.5, label=name)
+        else:
+            ax.plot(east, north, lw=1.1, label=name)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=9)
+    return save_figure(fig, path, dpi=80)
+
+
+def image_grid_png(panels: list[tuple[str, np.ndarray]], path: str | Path, columns: int = 3, size: float = 3.2) -> Path:
+    """Titled images (grey or RGB) in a grid, as a PNG."""
+    rows = -(-len(panels) // columns)
+    fig, axes = pyplot().subplots(rows, columns, figsize=(size * columns, size * rows), squeeze=False)
+    for ax in axes.flat:
+        ax.axis("off")
+    for ax, (title, image) in zip(axes.flat, panels, strict=False):
+        ax.imshow(image, cmap="gray" if image.ndim == 2 else None, interpolation="nearest")
+        ax.set_title(title, fontsize=8)
+    return save_figure(fig, path, dpi=80)
+
+
 def save_figure(fig: Figure, path: str | Path, dpi: int = 80) -> Path:
     """Lay out, write as PNG atomically, and close a matplotlib figure."""
     fig.tight_layout()

@@ -21,11 +21,11 @@ from dagster import (
 )
 from pydantic import Field
 
-from keepoff_dagster.assets.partitions import sequence_partitions
+from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
 from keepoff_dagster.audio import features as feat
 from keepoff_dagster.audio.clips import ClipSet
 from keepoff_dagster.audio.dataset import featurise, session_clips
-from keepoff_dagster.formats import TERRAINS, Sequence
+from keepoff_dagster.formats import TERRAINS
 from keepoff_dagster.formats.audio import PIPELINE_SAMPLE_RATE
 from keepoff_dagster.formats.shards import decode_arrays, encode_arrays, read_shards, write_shards
 from keepoff_dagster.resources import Compute, DataLake, MlflowTracking
@@ -254,13 +254,9 @@ def traversal_terrain(
     from keepoff_dagster.audio import experiments
     from keepoff_dagster.audio.model import from_artifact
 
-    row = recording_catalogue[
-        (recording_catalogue["kind"] == "sequence") & (recording_catalogue["recording_id"] == context.partition_key)
-    ]
-    if row.empty:
-        raise ValueError(f"sequence {context.partition_key} is not in the recording catalogue")
     model, model_config = from_artifact(audio_terrain_classifier)
-    predictions, result = experiments.traversal_test(model, model_config, Sequence(row["path"].iloc[0]))
+    sequence = catalogued_sequence(recording_catalogue, context.partition_key)
+    predictions, result = experiments.traversal_test(model, model_config, sequence)
     predictions.insert(0, "sequence_id", context.partition_key)
     metadata = {"clips": len(predictions), **{f"share_{t}": float((predictions["terrain"] == t).mean()) for t in TERRAINS}}
     if result:

@@ -110,9 +110,9 @@ class GpsConfig(_Model):
     """GPS at 1 Hz (the paper's receiver): noise, wandering bias, outliers, dropouts."""
 
     rate_hz: float = 1.0
-    white_sigma_m: float = 1.1
-    bias_sigma_m: float = 1.7
-    bias_time_constant_s: float = 45.0
+    white_sigma_m: float = 1.6
+    bias_sigma_m: float = 1.0
+    bias_time_constant_s: float = 15.0
     outlier_probability: float = 0.01
     outlier_m: Range = (10.0, 30.0)
     dropouts_per_min: float = 0.6

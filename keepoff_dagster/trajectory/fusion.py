@@ -15,6 +15,7 @@ import numpy as np
 import pandas as pd
 from filterpy.kalman import ExtendedKalmanFilter
 
+from keepoff_dagster.trajectory.geodesy import LocalFrame
 from keepoff_dagster.trajectory.odometry import integrate_vo
 
 X, Y, YAW, SPEED, SCALE, BIAS = range(6)
@@ -207,3 +208,21 @@ def interpolate_poses(track: pd.DataFrame, timestamps_us: np.ndarray) -> pd.Data
             "yaw": _wrap(np.interp(timestamps_us, t, yaw)),
         }
     )
+
+
+def gps_in_frame(gps: pd.DataFrame, frame: LocalFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Oxford gps.csv rows as local fixes: east/north [n, 2], their sigmas [n, 2] (east from longitude), timestamps [n]."""
+    east, north = frame.to_local(gps["latitude"].to_numpy(), gps["longitude"].to_numpy())
+    sigma = gps[["longitude_sigma", "latitude_sigma"]].to_numpy(dtype=np.float64)
+    return np.stack([east, north], axis=1), sigma, gps["timestamp"].to_numpy(dtype=np.int64)
+
+
+def fuse_recording(
+    gps: pd.DataFrame, vo: pd.DataFrame, frame: LocalFrame, config: FusionConfig = FusionConfig()
+) -> tuple[pd.DataFrame, dict[str, int]]:
+    """One sequence's fused trajectory from its gps.csv and vo.csv: the smoothed columns, plus `filtered_x/y/yaw`."""
+    xy, sigma, stamps = gps_in_frame(gps, frame)
+    filtered, smoothed, counts = fuse(xy, sigma, stamps, vo, config)
+    for column in ("x", "y", "yaw", "sigma_xy"):
+        smoothed[f"filtered_{column}"] = filtered[column].to_numpy()
+    return smoothed, counts

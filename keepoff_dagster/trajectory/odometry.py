@@ -27,3 +27,34 @@ def absolute_trajectory_error(timestamps_us: np.ndarray, x: np.ndarray, y: np.nd
     tx = np.interp(timestamps_us, truth["timestamp"], truth["x"])
     ty = np.interp(timestamps_us, truth["timestamp"], truth["y"])
     return float(np.sqrt(np.mean((np.asarray(x) - tx) ** 2 + (np.asarray(y) - ty) ** 2)))
+
+
+def trajectory_errors(
+    gps_xy: np.ndarray, gps_us: np.ndarray, vo: pd.DataFrame, fused: pd.DataFrame, truth: pd.DataFrame
+) -> dict[str, float]:
+    """ATE (m) of each way to know where the vehicle was, against the true poses.
+
+    "VO only" is given twice: dead-reckoned from the fused trajectory's first pose (what a
+    system without GPS corrections would get) and from the true start pose (a bound no real
+    system reaches, since nothing tells it where it starts). Two ratios: the smoothed ATE over
+    the better single source with either definition.
+    """
+    stamps = fused["timestamp"].to_numpy()
+    start = fused.iloc[0]
+    from_fused = integrate_vo(vo, float(start["x"]), float(start["y"]), float(start["yaw"]))
+    t0 = truth.iloc[int(np.argmin(np.abs(truth["timestamp"].to_numpy() - vo["destination_timestamp"].iloc[0])))]
+    from_truth = integrate_vo(vo, float(t0["x"]), float(t0["y"]), float(t0["yaw"]))
+    errors = {
+        "gps": absolute_trajectory_error(gps_us, gps_xy[:, 0], gps_xy[:, 1], truth),
+        "vo_from_fused_start": absolute_trajectory_error(
+            from_fused["timestamp"].to_numpy(), from_fused["x"], from_fused["y"], truth
+        ),
+        "vo_from_true_start": absolute_trajectory_error(
+            from_truth["timestamp"].to_numpy(), from_truth["x"], from_truth["y"], truth
+        ),
+        "filtered": absolute_trajectory_error(stamps, fused["filtered_x"], fused["filtered_y"], truth),
+        "smoothed": absolute_trajectory_error(stamps, fused["x"], fused["y"], truth),
+    }
+    errors["smoothed_over_best_single"] = errors["smoothed"] / min(errors["gps"], errors["vo_from_true_start"])
+    errors["smoothed_over_best_realisable"] = errors["smoothed"] / min(errors["gps"], errors["vo_from_fused_start"])
+    return errors

@@ -1,15 +1,20 @@
-"""The audio stage in Dagster, in process on the tiny preset: clips, features, classifier (MLflow), checks, traversal."""
+"""The audio, trajectory and radar stages in Dagster, in process on the tiny preset (MLflow, checks, shards)."""
 
 import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import mlflow
+import numpy as np
+import pyarrow.dataset as ds
 import pytest
 from dagster import DagsterInstance, materialize
 
 from keepoff_dagster.assets import audio as audio_assets
+from keepoff_dagster.assets import radar as radar_assets
 from keepoff_dagster.assets import raw as raw_assets
+from keepoff_dagster.assets import trajectory as trajectory_assets
 from keepoff_dagster.definitions import build_definitions
 
 TRAIN = {"epochs": 20, "patience": 6, "width": 8, "batch_size": 16}  # tiny data: small batches so BatchNorm statistics settle
@@ -119,3 +124,63 @@ def test_classify_audio_cli_writes_the_documented_csv(audio_run, tmp_path: Path)
     bad.write_text("not audio")
     wrong = classify_audio(bad, out, model)
     assert wrong.returncode == 1 and "bad.wav" in wrong.stderr and len(wrong.stderr.strip().splitlines()) == 1
+
+
+@pytest.fixture(scope="module")
+def radar_run(audio_run):
+    """Trajectory and radar stages of one sequence, downstream of the audio fixture's lake and instance."""
+    lake, _, _, _, defs = audio_run
+    instance = DagsterInstance.ephemeral()
+    instance.add_dynamic_partitions("sequence", ["train-00-short"])
+    stages = [
+        audio_assets.traversal_terrain,
+        trajectory_assets.fused_trajectory,
+        trajectory_assets.terrain_labelled_trajectory,
+        radar_assets.labelled_radar_shards,
+    ]
+    result = materialize(
+        [raw_assets.recording_catalogue, audio_assets.audio_terrain_classifier, *stages],
+        selection=stages,
+        partition_key="train-00-short",
+        resources=defs.resources,
+        instance=instance,
+        run_config={
+            "ops": {
+                "labelled_radar_shards": {"config": {"cart_width": 256}},
+                "fused_trajectory": {"config": {"ate_ratio_bound": 1.0}},  # a 24 s drive: too short to average GPS bias
+            }
+        },
+    )
+    yield lake, result
+    instance.dispose()
+
+
+def test_fused_trajectory_and_terrain_track(radar_run) -> None:
+    _, result = radar_run
+    assert result.success
+    checks = {e.check_name: e for e in result.get_asset_check_evaluations()}
+    assert checks["fused_ate_beats_single_sources"].passed
+    metadata = result.asset_materializations_for_node("fused_trajectory")[0].metadata
+    assert metadata["ate_smoothed_m"].value < min(metadata["ate_gps_m"].value, metadata["ate_vo_from_fused_start_m"].value)
+    assert metadata["trajectory"].value.startswith("![")
+    track = result.output_for_node("terrain_labelled_trajectory")
+    assert {"x_start", "x", "x_end", "confidence", "p_gravel", "microphone"} <= set(track.columns)
+    assert set(track["microphone"]) == {"front_left", "front_right"}
+
+
+def test_labelled_radar_shards_read_with_pyarrow_alone(radar_run) -> None:
+    lake, result = radar_run
+    checks = {e.check_name: e.passed for e in result.get_asset_check_evaluations()}
+    assert checks["labelled_scan_coverage"] and checks["shard_schema"]
+    table = ds.dataset(lake / "assets" / "labelled_radar_shards" / "train-00-short", format="parquet").to_table()
+    metadata = result.asset_materializations_for_node("labelled_radar_shards")[0].metadata
+    assert table.num_rows == metadata["scans"].value > 0
+    row = table.slice(0, 1).to_pylist()[0]
+    scan = cv2.imdecode(np.frombuffer(row["scan_png"], np.uint8), cv2.IMREAD_UNCHANGED)
+    labels = cv2.imdecode(np.frombuffer(row["label_png"], np.uint8), cv2.IMREAD_UNCHANGED)
+    assert scan.shape == labels.shape == (256, 256) and scan.dtype == np.uint8
+    assert set(np.unique(labels)) <= {0, 1, 255} and row["hand_label_png"] is not None and row["undriven_png"] is not None
+    # The tiny preset's classifier (8 s of audio a terrain) hears one class on the drive: label precision is
+    # measured on the demo preset (README); here only that it is reported.
+    assert all(0.0 <= metadata[k].value <= 1.0 or np.isnan(metadata[k].value) for k in ("route_precision", "non_route_precision"))
+    assert "motion-compensated" in metadata["label_quality"].value and metadata["motion_compensation"].value.startswith("![")

@@ -1,0 +1,204 @@
+"""Radar group: each sequence's scans motion-compensated, weakly labelled from the wheel tracks, written as shards."""
+
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+import pyarrow.dataset as ds
+from dagster import AssetCheckResult, AssetCheckSpec, AssetExecutionContext, Config, MaterializeResult, MetadataValue, asset
+from pydantic import Field
+
+from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
+from keepoff_dagster.formats import Sequence
+from keepoff_dagster.formats.masks import ROUTE
+from keepoff_dagster.radar.labels import QUALITY_COUNTS, LabelConfig, summarise_precision
+from keepoff_dagster.radar.scans import CartesianConfig, LabelledScan, label_scan
+from keepoff_dagster.radar.shards import MAX_SHARD_BYTES, SCHEMA, ShardWriter, shard_row
+from keepoff_dagster.resources import DataLake
+from keepoff_dagster.viz import image_grid_png, overlay, png_markdown
+
+SHARDS = "assets/labelled_radar_shards"
+
+
+class LabellingSettings(Config):
+    cart_width: int = Field(512, description="Cartesian width, pixels (formats.md section 5)")
+    short_range_resolution_m: float = 0.2
+    long_range_resolution_m: float = 0.78
+    min_confidence: float = Field(0.9, description="audio predictions below this stay unknown (255)")
+    wheel_width_m: float = 0.25
+    min_labelled_pixels: int = Field(20, description="the coverage check: a scan with fewer labelled pixels counts as unlabelled")
+    min_labelled_share: float = Field(0.9, description="the coverage check: at least this share of scans labelled")
+    turning_deg: float = Field(2.0, description="scans turning more than this over their sweep are reported apart")
+
+    def cartesian(self) -> CartesianConfig:
+        return CartesianConfig(self.cart_width, {"short": self.short_range_resolution_m, "long": self.long_range_resolution_m})
+
+
+def _truth_edges(truth: np.ndarray) -> np.ndarray:
+    route = (truth == ROUTE).astype(np.uint8)
+    return cv2.morphologyEx(route, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
+
+
+def _with_edges(image: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    picture = overlay(image, np.full(image.shape, 255, np.uint8))
+    picture[edges] = (255, 220, 0)
+    return picture
+
+
+def _quality_table(scans: pd.DataFrame, turning_deg: float) -> pd.DataFrame:
+    rows = []
+    for name, subset in (
+        ("all scans", scans),
+        (f"scans turning > {turning_deg:g} deg", scans[scans["turn_deg"].abs() > turning_deg]),
+    ):
+        for label, prefix in (("motion-compensated", ""), ("not compensated", "raw_")):
+            counts = subset[[prefix + k for k in QUALITY_COUNTS]].set_axis(list(QUALITY_COUNTS), axis=1)
+            rows.append({"scans": f"{name} ({len(subset)})", "image": label, **summarise_precision(counts)})
+    return pd.DataFrame(rows)
+
+
+@asset(
+    group_name="radar",
+    code_version="1",
+    kinds={"parquet"},
+    partitions_def=sequence_partitions,
+    check_specs=[
+        AssetCheckSpec(
+            "labelled_scan_coverage",
+            asset="labelled_radar_shards",
+            blocking=True,
+            description="Most scans carry weak labels (at least min_labelled_pixels).",
+        ),
+        AssetCheckSpec(
+            "shard_schema",
+            asset="labelled_radar_shards",
+            blocking=True,
+            description="Shards read back with pyarrow.dataset in the documented schema, a row a scan, files under 128 MB.",
+        ),
+    ],
+)
+def labelled_radar_shards(
+    context: AssetExecutionContext,
+    config: LabellingSettings,
+    lake: DataLake,
+    recording_catalogue: pd.DataFrame,
+    fused_trajectory: pd.DataFrame,
+    terrain_labelled_trajectory: pd.DataFrame,
+):
+    """Every scan in Cartesian, motion-compensated with the fused poses, with the wheel tracks painted in; Parquet shards."""
+    sequence = catalogued_sequence(recording_catalogue, context.partition_key)
+    radar = sequence.config.radar
+    cartesian = config.cartesian()
+    labels = LabelConfig(config.min_confidence, config.wheel_width_m)
+    resolution = cartesian.resolution(radar.range_mode)
+    folder = lake.local_path(SHARDS, context.partition_key)
+    stats, previews = [], []
+    total = len(sequence.scan_timestamps)
+    preview_at = set(np.linspace(0, total - 1, 3).round().astype(int).tolist())
+    with ShardWriter(folder) as writer:
+        for k, scan in enumerate(sequence.iter_scans()):
+            labelled = label_scan(scan, sequence, fused_trajectory, terrain_labelled_trajectory, cartesian, labels)
+            writer.add(shard_row(labelled, context.partition_key, radar.range_mode, radar.range_resolution_m, resolution))
+            stats.append(_scan_stats(labelled))
+            if k in preview_at:
+                previews.append(labelled)
+            if (k + 1) % 20 == 0 or k + 1 == total:
+                context.log.info(f"{context.partition_key}: {k + 1}/{total} scans labelled, {len(writer.files)} shard files")
+    scans = pd.DataFrame(stats)
+    metadata = {
+        "scans": len(scans),
+        "shard_files": len(writer.files),
+        "shard_bytes": sum(p.stat().st_size for p in writer.files),
+        "path": MetadataValue.path(str(folder)),
+        "median_labelled_pixels": float(scans["labelled"].median()),
+        "route_pixels_per_scan": float(scans["route"].mean()),
+    }
+    with tempfile.TemporaryDirectory() as tmp:
+        panels = []
+        for s in previews:
+            panels.append((f"{s.timestamp_us}: weak labels", overlay(s.image, s.labels)))
+            if s.hand_labels is not None:
+                panels.append(("hand labels", overlay(s.image, s.hand_labels)))
+        grid = image_grid_png(panels, Path(tmp) / "labels.png", columns=2 if previews[0].hand_labels is not None else 3)
+        metadata["labelled_scans"] = MetadataValue.md(png_markdown(grid, "scans with weak labels"))
+        if previews[0].hand_labels is not None:
+            quality = _quality_table(scans, config.turning_deg)
+            metadata["label_quality"] = MetadataValue.md(quality.to_markdown(index=False, floatfmt=".3f"))
+            for key, value in quality.iloc[0].items():
+                if key not in ("scans", "image"):
+                    metadata[key] = float(value)
+            turning = int(scans["turn_deg"].abs().idxmax())
+            before_after = _compensation_picture(
+                sequence,
+                fused_trajectory,
+                terrain_labelled_trajectory,
+                cartesian,
+                labels,
+                int(scans["timestamp"].iloc[turning]),
+                Path(tmp) / "compensation.png",
+            )
+            metadata["motion_compensation"] = MetadataValue.md(png_markdown(before_after, "before and after motion compensation"))
+    yield MaterializeResult(metadata=metadata)
+    labelled_share = float((scans["labelled"] >= config.min_labelled_pixels).mean())
+    yield AssetCheckResult(
+        check_name="labelled_scan_coverage",
+        passed=labelled_share >= config.min_labelled_share,
+        metadata={
+            "labelled_share": labelled_share,
+            "bound": config.min_labelled_share,
+            "min_labelled_pixels": int(scans["labelled"].min()),
+        },
+    )
+    yield _schema_check(folder, len(scans))
+
+
+def _scan_stats(s: LabelledScan) -> dict:
+    stats = {"timestamp": s.timestamp_us, "labelled": int((s.labels != 255).sum()), "route": int((s.labels == ROUTE).sum())}
+    stats.update({"turn_deg": s.sweep_turn_deg, "travel_m": s.sweep_travel_m, **s.quality})
+    stats.update({f"raw_{k}": v for k, v in s.quality_without_compensation.items()})
+    return stats
+
+
+def _compensation_picture(
+    sequence: Sequence,
+    fused: pd.DataFrame,
+    track: pd.DataFrame,
+    cartesian: CartesianConfig,
+    labels: LabelConfig,
+    timestamp: int,
+    path: Path,
+) -> Path:
+    """The scan that turned most, without and with motion compensation, the true route edges drawn on both."""
+    scan = sequence.read_scan(timestamp)
+    after = label_scan(scan, sequence, fused, track, cartesian, labels)
+    before = label_scan(scan, sequence, fused, track, cartesian, labels, compensate=False)
+    edges = _truth_edges(after.hand_labels)
+    return image_grid_png(
+        [
+            (
+                f"not compensated (turn {after.sweep_turn_deg:.1f} deg, {after.sweep_travel_m:.2f} m in the sweep)",
+                _with_edges(before.image, edges),
+            ),
+            ("motion-compensated", _with_edges(after.image, edges)),
+        ],
+        path,
+        columns=2,
+        size=4.5,
+    )
+
+
+def _schema_check(folder: Path, scans: int) -> AssetCheckResult:
+    dataset = ds.dataset(folder, format="parquet")
+    rows = dataset.count_rows()
+    largest = max(p.stat().st_size for p in folder.glob("*.parquet"))
+    same = dataset.schema.remove_metadata().equals(SCHEMA)
+    return AssetCheckResult(
+        check_name="shard_schema",
+        passed=same and rows == scans and largest <= MAX_SHARD_BYTES,
+        metadata={"schema_matches": same, "rows": rows, "scans": scans, "largest_file_bytes": largest},
+    )
+
+
+RADAR_ASSETS = [labelled_radar_shards]

@@ -1,0 +1,131 @@
+"""A sequence's scans made into weakly labelled Cartesian images, one shard row a scan."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+
+from keepoff_dagster.formats.cartesian import pixel_coordinates, scan_to_cartesian
+from keepoff_dagster.formats.errors import BadDataError
+from keepoff_dagster.formats.radar import RadarScan
+from keepoff_dagster.formats.sequence import Sequence
+from keepoff_dagster.radar.labels import LabelConfig, label_precision, paint_labels
+from keepoff_dagster.radar.motion import compensated_cartesian, radar_poses, sweep_motion, uncompensated_view
+
+
+@dataclass(frozen=True)
+class CartesianConfig:
+    """Cartesian geometry of the labelled scans, per range mode (formats.md section 5 defaults)."""
+
+    width: int = 512
+    resolution_m: dict[str, float] = field(default_factory=lambda: {"short": 0.2, "long": 0.78})
+
+    def resolution(self, range_mode: str) -> float:
+        return float(self.resolution_m[range_mode])
+
+
+@dataclass(frozen=True)
+class LabelledScan:
+    """One scan in the first azimuth's frame: its image, weak labels, hand labels (if any) and how good the labels are."""
+
+    timestamp_us: int
+    pose: tuple[float, float, float]
+    pose_sigma_m: float
+    image: np.ndarray
+    labels: np.ndarray
+    hand_labels: np.ndarray | None
+    undriven: np.ndarray | None
+    quality: dict[str, int]
+    quality_without_compensation: dict[str, int]
+    sweep_turn_deg: float
+    sweep_travel_m: float
+
+
+def resize_mask(mask: np.ndarray, width: int) -> np.ndarray:
+    """A mask at another Cartesian width covering the same ground (nearest, so 0, 1 and 255 stay themselves)."""
+    if mask.shape[0] == width:
+        return mask
+    return cv2.resize(mask, (width, width), interpolation=cv2.INTER_NEAREST)
+
+
+@lru_cache(maxsize=4)
+def _undriven_raster(world_dir: str) -> tuple[np.ndarray, float, float] | None:
+    """(1 on paths never driven, else 0; north-up raster), its resolution and size, from ground_truth/world/."""
+    folder = Path(world_dir)
+    if not (folder / "world.json").exists():
+        return None
+    meta = json.loads((folder / "world.json").read_text())
+    path_id = cv2.imread(str(folder / "path_id.png"), cv2.IMREAD_UNCHANGED)
+    if path_id is None:
+        raise BadDataError(folder / "path_id.png", "missing or undecodable path-id raster")
+    never = [p["path_id"] for p in meta["paths"] if not p["driven"]]
+    return np.isin(path_id, never).astype(np.uint8), float(meta["resolution_m"]), float(meta["size_m"])
+
+
+def undriven_paths(
+    sequence: Sequence, reference: tuple[float, float, float], cart_width: int, cart_resolution: float
+) -> np.ndarray | None:
+    """uint8 [W, W], 1 where the scan sees a path the vehicle never drove (simulator truth; None without it)."""
+    world = _undriven_raster(str(sequence.root / "ground_truth" / "world"))
+    if world is None:
+        return None
+    raster, resolution, size = world
+    forward, right = pixel_coordinates(cart_width, cart_resolution)
+    x0, y0, yaw = reference
+    east = x0 + forward * np.cos(yaw) + right * np.sin(yaw)
+    north = y0 + forward * np.sin(yaw) - right * np.cos(yaw)
+    col, row = (east + size / 2) / resolution - 0.5, (size / 2 - north) / resolution - 0.5  # PNG row 0 is north
+    return cv2.remap(raster, col.astype(np.float32), row.astype(np.float32), cv2.INTER_NEAREST, borderValue=0)
+
+
+def label_scan(
+    scan: RadarScan,
+    sequence: Sequence,
+    fused: pd.DataFrame,
+    track: pd.DataFrame,
+    cartesian: CartesianConfig,
+    labels: LabelConfig,
+    *,
+    compensate: bool = True,
+) -> LabelledScan:
+    """Motion-compensate one scan with the fused poses and paint the sequence's wheel tracks into its frame."""
+    radar = sequence.config.radar
+    resolution = cartesian.resolution(radar.range_mode)
+    poses = radar_poses(fused, scan.timestamps_us, radar.mount)
+    motion = sweep_motion(poses)
+    if compensate:
+        image = compensated_cartesian(
+            scan.power, scan.azimuths_rad, motion, radar.range_resolution_m, cartesian.width, resolution
+        )
+    else:
+        image = scan_to_cartesian(scan, radar.range_resolution_m, cartesian.width, resolution)
+    mask = paint_labels(track, motion.reference, cartesian.width, resolution, scan.num_bins * radar.range_resolution_m, labels)
+    truth_path = sequence.root / "ground_truth" / "masks" / f"{scan.timestamp_us}.png"
+    truth = resize_mask(sequence.true_mask(scan.timestamp_us), cartesian.width) if truth_path.exists() else None
+    undriven = undriven_paths(sequence, motion.reference, cartesian.width, resolution) if truth is not None else None
+    quality, uncompensated = {}, {}
+    if truth is not None:
+        quality = label_precision(mask, truth)
+        # Without compensation the image shows each pixel's ground displaced along the sweep; judge the labels on that.
+        uncompensated = label_precision(mask, uncompensated_view(truth, motion, float(scan.azimuths_rad[0]), resolution))
+    sigma = float(np.interp(scan.timestamp_us, fused["timestamp"], fused["sigma_xy"]))
+    return LabelledScan(
+        scan.timestamp_us,
+        motion.reference,
+        sigma,
+        np.clip(np.round(image), 0, 255).astype(np.uint8),
+        mask,
+        truth,
+        undriven,
+        quality,
+        uncompensated,
+        float(np.degrees(motion.turn[-1])),
+        float(np.hypot(motion.forward[-1], motion.right[-1])),
+    )
+
