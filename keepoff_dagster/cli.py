@@ -14,16 +14,6 @@ from keepoff_dagster.formats import BadDataError
 Handler = Callable[[argparse.Namespace], int]
 
 
-def _not_built(command: str, issue: str) -> Handler:
-    """A command whose stage has not landed yet: says so on stderr and exits 2."""
-
-    def handler(_: argparse.Namespace) -> int:
-        print(f"keepoff {command}: not built yet ({issue})", file=sys.stderr)
-        return 2
-
-    return handler
-
-
 def _simulate(args: argparse.Namespace) -> int:
     """Write a simulated dataset (and its preview) in the real sensor formats."""
     from pydantic import ValidationError
@@ -78,6 +68,84 @@ def _classify_audio(args: argparse.Namespace) -> int:
     return 0
 
 
+def _segment(args: argparse.Namespace) -> int:
+    """A route mask and an overlay PNG a scan, named by the scan's timestamp (formats.md sections 5 and 6)."""
+    import cv2
+    import numpy as np
+
+    from keepoff_dagster.formats import read_scan
+    from keepoff_dagster.formats.errors import write_bytes_atomic
+    from keepoff_dagster.formats.masks import write_mask
+    from keepoff_dagster.resources.lake import default_lake_root
+    from keepoff_dagster.segmentation.inference import range_resolution_for, segment
+    from keepoff_dagster.segmentation.unet import from_artifact, load_artifact
+    from keepoff_dagster.viz import overlay
+
+    source = Path(args.scans)
+    if not source.exists():
+        raise BadDataError(source, "no such scan or folder")
+    scans = sorted(source.glob("*.png")) if source.is_dir() else [source]
+    if source.is_dir() and not scans and (source / "radar").is_dir():
+        scans = sorted((source / "radar").glob("*.png"))
+    if not scans:
+        raise BadDataError(source, "no scan PNGs in the folder")
+    range_resolution = args.range_resolution or range_resolution_for(source)
+    if range_resolution is None:
+        print(f"keepoff segment: {source}: no sequence.json beside the scans; give --range-resolution", file=sys.stderr)
+        return 2
+    model_path = Path(args.model) if args.model else Path(default_lake_root()) / "assets" / "stage2_route_model.pt"
+    if not model_path.is_file():
+        print(f"keepoff segment: {model_path}: no model (materialise stage2_route_model or pass --model)", file=sys.stderr)
+        return 2
+    model, config = from_artifact(load_artifact(model_path))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    route_share = []
+    for path in scans:
+        scan = read_scan(path)
+        mask, image = segment(model, int(config["train_width"]), scan, range_resolution, args.cart_width, args.cart_resolution)
+        write_mask(out / f"{scan.timestamp_us}.png", mask)
+        ok, encoded = cv2.imencode(".png", overlay(image, mask)[:, :, ::-1])  # RGB -> OpenCV's BGR
+        if not ok:
+            raise RuntimeError("OpenCV failed to encode the overlay")
+        write_bytes_atomic(out / f"{scan.timestamp_us}_overlay.png", encoded.tobytes())
+        known = mask != 255
+        route_share.append(float((mask[known] == 1).mean()) if known.any() else 0.0)
+    seconds = time.perf_counter() - started
+    print(f"{len(scans)} scans segmented in {seconds:.1f} s (route share {np.mean(route_share):.3f}) -> {out}")
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    """Pixel accuracy, route IoU, precision and recall of predicted masks against true ones, matched by file name."""
+    import json
+
+    from keepoff_dagster.formats.masks import read_mask
+    from keepoff_dagster.segmentation.metrics import confusion, scores
+
+    truths = sorted(p for p in Path(args.gt_dir).glob("*.png") if not p.stem.endswith("_overlay"))
+    if not truths:
+        raise BadDataError(args.gt_dir, "no mask PNGs to evaluate against")
+    total = {"tp": 0, "fp": 0, "fn": 0, "tn": 0}
+    for truth_path in truths:
+        predicted_path = Path(args.pred_dir) / truth_path.name
+        if not predicted_path.is_file():
+            raise BadDataError(predicted_path, f"no prediction for {truth_path.name}")
+        truth = read_mask(truth_path)
+        predicted = read_mask(predicted_path)
+        if predicted.shape != truth.shape:
+            raise BadDataError(
+                predicted_path,
+                f"mask is {predicted.shape[1]} x {predicted.shape[0]}, the truth {truth_path.name} "
+                f"is {truth.shape[1]} x {truth.shape[0]}",
+            )
+        for key, value in confusion(predicted, truth).items():
+            total[key] += value
+    print(json.dumps({**scores(total), "masks": len(truths), **total}, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="keepoff", description="Permissible driving routes from radar, with weak audio supervision."
@@ -113,12 +181,12 @@ def build_parser() -> argparse.ArgumentParser:
     segment.add_argument("--cart-width", type=int, default=512)
     segment.add_argument("--cart-resolution", type=float, default=0.2)
     segment.add_argument("--range-resolution", type=float, help="metres a bin (default: from sequence.json)")
-    segment.set_defaults(handler=_not_built("segment", "radar route segmentation, issue #6"))
+    segment.set_defaults(handler=_segment)
 
     evaluate = commands.add_parser("evaluate", help="pixel accuracy, route IoU, precision and recall as JSON")
     evaluate.add_argument("pred_dir")
     evaluate.add_argument("gt_dir")
-    evaluate.set_defaults(handler=_not_built("evaluate", "radar route segmentation, issue #6"))
+    evaluate.set_defaults(handler=_evaluate)
     return parser
 
 

@@ -9,14 +9,14 @@ from __future__ import annotations
 
 import os
 import sys
+from collections.abc import Callable
 
-from dagster import AssetKey, DagsterInstance, materialize
+from dagster import AssetKey, AssetsDefinition, DagsterInstance, Definitions, ExecuteInProcessResult, materialize
 
 from keepoff_dagster.assets.partitions import sequence_partitions
 from keepoff_dagster.definitions import build_definitions
 from keepoff_dagster.resources import default_lake_root
 
-NOT_BUILT_YET = ("route segmentation, curriculum and evaluation (issue #6)",)
 # The demo's one change to the assets' defaults: the feature comparison trains one seed, not three,
 # to keep `make demo` inside its 20 minutes (the README's three-seed figures come from the defaults).
 DEMO_RUN_CONFIG = {"ops": {"audio_feature_comparison": {"config": {"seeds": [0]}}}}
@@ -28,6 +28,62 @@ def _metadata(instance: DagsterInstance, key: str) -> dict:
     return {k: v.value for k, v in event.asset_materialization.metadata.items()} if event else {}
 
 
+def phases(defs: Definitions) -> list[tuple[bool, list[AssetsDefinition]]]:
+    """The graph cut into runs: consecutive layers of unpartitioned or per-sequence assets, in dependency order.
+
+    An asset joins the latest phase of its parents, or the next one where the partitioning changes.
+    """
+    graph = defs.resolve_asset_graph()
+    by_key = {key: a for a in defs.assets or [] for key in a.keys}
+    phase: dict = {}
+    for key in graph.toposorted_asset_keys:
+        partitioned = by_key[key].partitions_def is not None
+        parents = [p for p in graph.get(key).parent_keys if p in by_key]
+        phase[key] = max([phase[p] + ((by_key[p].partitions_def is not None) != partitioned) for p in parents], default=0)
+        if not parents and partitioned:
+            phase[key] = 1
+    out: list[tuple[bool, list[AssetsDefinition]]] = []
+    for number in range(max(phase.values()) + 1):
+        members = list({id(by_key[k]): by_key[k] for k, p in phase.items() if p == number}.values())
+        if members:
+            out.append((members[0].partitions_def is not None, members))
+    return out
+
+
+def materialise_graph(
+    defs: Definitions, instance: DagsterInstance, run_config: dict | None = None, say: Callable[[str], None] = print
+) -> list[tuple[str | None, ExecuteInProcessResult]]:
+    """Every phase in order, one run a phase (a run a sequence for per-sequence phases); stops at a failed step.
+
+    A failed blocking check stops what depends on it and is reported, but later phases still run.
+    """
+    everything = [*(defs.assets or []), *(defs.asset_checks or [])]
+    runs: list[tuple[str | None, ExecuteInProcessResult]] = []
+    for partitioned, members in phases(defs):
+        keys = instance.get_dynamic_partitions(sequence_partitions.name) if partitioned else [None]
+        for key in keys:
+            names = ", ".join(a.key.to_user_string() for a in members)
+            say(f"demo: materialising {names}" + (f" [{key}]" if key else ""))
+            nodes = {a.node_def.name for a in members}
+            ops = {k: v for k, v in (run_config or {}).get("ops", {}).items() if k in nodes}  # its own ops only
+            run = materialize(
+                everything,
+                selection=members,
+                partition_key=key,
+                resources=defs.resources,
+                instance=instance,
+                run_config={"ops": ops},
+                raise_on_error=False,
+            )
+            runs.append((key, run))
+            if not run.success:
+                failed = [e.check_name for e in run.get_asset_check_evaluations() if not e.passed]
+                say(f"demo: the run of {names} stopped ({'failed checks: ' + ', '.join(failed) if failed else 'a step failed'})")
+                if not failed:
+                    return runs
+    return runs
+
+
 def main() -> int:
     lake_root = default_lake_root()
     os.environ.setdefault("DAGSTER_HOME", os.path.join(lake_root, "dagster_home"))
@@ -35,29 +91,17 @@ def main() -> int:
     defs = build_definitions(lake_root)
     instance = DagsterInstance.get()
     graph = defs.resolve_asset_graph()
-    assets = list(defs.assets or [])
-    unpartitioned = [a for a in assets if a.partitions_def is None]
-    partitioned = [a for a in assets if a.partitions_def is not None]
-    result = materialize(
-        [*unpartitioned, *(defs.asset_checks or [])], resources=defs.resources, instance=instance, run_config=DEMO_RUN_CONFIG
-    )
-    if not result.success:
-        print("demo: the run failed; see the Dagster UI (make ui) for the failed step", file=sys.stderr)
+    runs = materialise_graph(defs, instance, DEMO_RUN_CONFIG, lambda line: print(line, flush=True))
+    if any(not run.success and all(e.passed for e in run.get_asset_check_evaluations()) for _, run in runs):
+        print("demo: a step failed; see the Dagster UI (make ui) for its logs", file=sys.stderr)
         return 1
-    keys = instance.get_dynamic_partitions(sequence_partitions.name)
+    result = runs[0][1]
     per_sequence: dict[str, dict[str, dict]] = {}
-    for key in keys:
-        run = materialize(
-            [*partitioned, *unpartitioned], selection=partitioned, partition_key=key, resources=defs.resources, instance=instance
-        )
-        if not run.success:
-            print(f"demo: the run for sequence {key} failed; see the Dagster UI", file=sys.stderr)
-            return 1
-        per_sequence[key] = {
-            node: {k: v.value for k, v in events[0].metadata.items()}
-            for node in ("traversal_terrain", "fused_trajectory", "labelled_radar_shards")
-            if (events := run.asset_materializations_for_node(node))
-        }
+    for key, run in runs:
+        if key:
+            for node in ("traversal_terrain", "fused_trajectory", "labelled_radar_shards"):
+                if events := run.asset_materializations_for_node(node):
+                    per_sequence.setdefault(key, {})[node] = {k: v.value for k, v in events[0].metadata.items()}
     simulated = _metadata(instance, "simulated_recordings")
     catalogue = result.output_for_node("recording_catalogue")
     classifier = _metadata(instance, "audio_terrain_classifier")
@@ -105,9 +149,14 @@ def main() -> int:
     )
     print("MLflow:           `make mlflow`, http://127.0.0.1:5000")
     print("difficulty:       `make bench` (bench/difficulty.py) measures the simulator's bounds")
-    print("not built yet:")
-    for stage in NOT_BUILT_YET:
-        print(f"  - {stage}")
+    evaluation = _metadata(instance, "route_segmentation_evaluation")
+    if evaluation:
+        print(f"route segmentation on {evaluation['test_scans']} hand-labelled test scans (unseen places):")
+        print(evaluation["evaluation"])
+        print(f"  MLflow run:     {evaluation['mlflow_run']}")
+    registered = _metadata(instance, "registered_route_model")
+    if registered:
+        print(f"registered model: {registered['uri']} (version {registered['version']})")
     return 0
 
 

@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
+
+import numpy as np
+
+from keepoff_dagster.formats.masks import write_mask
 
 KEEPOFF = Path(sys.executable).parent / "keepoff"
 
@@ -15,7 +20,17 @@ def test_help_lists_the_commands_of_formats_section_6() -> None:
         assert command in done.stdout
 
 
-def test_a_command_not_built_yet_exits_non_zero_saying_so() -> None:
-    done = subprocess.run([str(KEEPOFF), "evaluate", "a", "b"], capture_output=True, text=True)
-    assert done.returncode != 0
-    assert done.stderr.strip().startswith("keepoff evaluate: not built yet")
+def test_evaluate_scores_masks_matched_by_name_as_json(tmp_path: Path) -> None:
+    truth, predicted = tmp_path / "gt", tmp_path / "pred"
+    truth_mask = np.array([[1, 1, 0, 0], [255, 255, 0, 1]], np.uint8)
+    predicted_mask = np.array([[1, 0, 0, 1], [1, 0, 0, 1]], np.uint8)
+    write_mask(truth / "100.png", truth_mask)
+    write_mask(predicted / "100.png", predicted_mask)
+    done = subprocess.run([str(KEEPOFF), "evaluate", str(predicted), str(truth)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout)
+    assert (result["tp"], result["fp"], result["fn"], result["tn"]) == (2, 1, 1, 2)
+    assert result["route_iou"] == 0.5 and result["pixel_accuracy"] == 4 / 6 and result["masks"] == 1
+    (predicted / "100.png").unlink()
+    missing = subprocess.run([str(KEEPOFF), "evaluate", str(predicted), str(truth)], capture_output=True, text=True)
+    assert missing.returncode != 0 and "100.png" in missing.stderr and len(missing.stderr.strip().splitlines()) == 1

@@ -1,5 +1,6 @@
-"""The audio, trajectory and radar stages in Dagster, in process on the tiny preset (MLflow, checks, shards)."""
+"""The whole graph in Dagster, in process on the tiny preset: audio, trajectory, radar, training, evaluation, registry."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -9,50 +10,62 @@ import mlflow
 import numpy as np
 import pyarrow.dataset as ds
 import pytest
-from dagster import DagsterInstance, materialize
+import torch
+from dagster import DagsterInstance, Definitions, materialize
 
-from keepoff_dagster.assets import audio as audio_assets
-from keepoff_dagster.assets import radar as radar_assets
-from keepoff_dagster.assets import raw as raw_assets
-from keepoff_dagster.assets import trajectory as trajectory_assets
+from keepoff_dagster.assets import evaluation as evaluation_assets
+from keepoff_dagster.assets.evaluation import MODEL_NAME
 from keepoff_dagster.definitions import build_definitions
+from keepoff_dagster.demo import materialise_graph
+from keepoff_dagster.formats.masks import read_mask
+from keepoff_dagster.resources import Compute
 
 TRAIN = {"epochs": 20, "patience": 6, "width": 8, "batch_size": 16}  # tiny data: small batches so BatchNorm statistics settle
+RUN_CONFIG = {
+    "ops": {
+        "simulated_recordings": {"config": {"preset": "tiny", "seed": 2, "workers": 1}},
+        "terrain_audio_clips": {"config": {"block_s": 1.0}},
+        "audio_terrain_classifier": {"config": {**TRAIN, "accuracy_bound": 0.5}},
+        "audio_feature_comparison": {"config": {**TRAIN, "epochs": 2, "seeds": [0], "clip_lengths": [0.5, 1.0], "block_s": 1.0}},
+        "fused_trajectory": {"config": {"ate_ratio_bound": 1.0}},  # 24 s drives: too short to average the GPS bias away
+        "labelled_radar_shards": {"config": {"cart_width": 256}},
+        "route_segmentation_evaluation": {"config": {"iou_bound": 0.0}},  # a 40-iteration model: the gate's mechanics only
+    }
+}
 
 
 @pytest.fixture(scope="module")
-def audio_run(tmp_path_factory: pytest.TempPathFactory):
-    lake = tmp_path_factory.mktemp("audio") / "lake"
+def graph_run(tmp_path_factory: pytest.TempPathFactory):
+    """The whole graph on the tiny preset, phase by phase as `make demo` runs it, into a temporary lake and MLflow store."""
+    lake = tmp_path_factory.mktemp("graph") / "lake"
     defs = build_definitions(str(lake))
-    run_config = {
-        "ops": {
-            "simulated_recordings": {"config": {"preset": "tiny", "seed": 2, "workers": 1}},
-            "terrain_audio_clips": {"config": {"block_s": 1.0}},
-            "audio_terrain_classifier": {"config": {**TRAIN, "accuracy_bound": 0.5}},
-            "audio_feature_comparison": {
-                "config": {**TRAIN, "epochs": 2, "seeds": [0], "clip_lengths": [0.5, 1.0], "block_s": 1.0}
-            },
-        }
-    }
+    resources = {**defs.resources, "compute": Compute(threads=2, training_preset="tiny")}
+    defs = Definitions(assets=defs.assets, asset_checks=defs.asset_checks, resources=resources)
     instance = DagsterInstance.ephemeral()
-    unpartitioned = [
-        raw_assets.simulated_recordings,
-        raw_assets.recording_catalogue,
-        *[a for a in audio_assets.AUDIO_ASSETS if a is not audio_assets.traversal_terrain],
-    ]
-    result = materialize(
-        [*unpartitioned, *audio_assets.AUDIO_CHECKS], resources=defs.resources, instance=instance, run_config=run_config
-    )
-    keys = instance.get_dynamic_partitions("sequence")
-    traversal = materialize(
-        [audio_assets.traversal_terrain, raw_assets.recording_catalogue, audio_assets.audio_terrain_classifier],
-        selection=[audio_assets.traversal_terrain],
-        partition_key="test-01-short",
-        resources=defs.resources,
-        instance=instance,
-    )
-    yield lake, result, traversal, keys, defs
+    runs = materialise_graph(defs, instance, RUN_CONFIG, say=lambda _: None)
+    yield lake, runs, instance, defs
     instance.dispose()
+
+
+def run_of(runs, node: str, key: str | None = None):
+    """The run that materialised `node` (for `key`, when per sequence)."""
+    for partition, run in runs:
+        if partition == key and run.asset_materializations_for_node(node):
+            return run
+    raise AssertionError(f"{node} [{key}] was not materialised")
+
+
+@pytest.fixture(scope="module")
+def audio_run(graph_run):
+    lake, runs, instance, defs = graph_run
+    result = run_of(runs, "audio_terrain_classifier")
+    yield lake, result, run_of(runs, "traversal_terrain", "test-01-short"), instance.get_dynamic_partitions("sequence"), defs
+
+
+@pytest.fixture(scope="module")
+def radar_run(graph_run):
+    lake, runs, _, _ = graph_run
+    yield lake, run_of(runs, "labelled_radar_shards", "train-00-short")
 
 
 def test_the_audio_graph_materialises_with_passing_checks(audio_run) -> None:
@@ -126,35 +139,6 @@ def test_classify_audio_cli_writes_the_documented_csv(audio_run, tmp_path: Path)
     assert wrong.returncode == 1 and "bad.wav" in wrong.stderr and len(wrong.stderr.strip().splitlines()) == 1
 
 
-@pytest.fixture(scope="module")
-def radar_run(audio_run):
-    """Trajectory and radar stages of one sequence, downstream of the audio fixture's lake and instance."""
-    lake, _, _, _, defs = audio_run
-    instance = DagsterInstance.ephemeral()
-    instance.add_dynamic_partitions("sequence", ["train-00-short"])
-    stages = [
-        audio_assets.traversal_terrain,
-        trajectory_assets.fused_trajectory,
-        trajectory_assets.terrain_labelled_trajectory,
-        radar_assets.labelled_radar_shards,
-    ]
-    result = materialize(
-        [raw_assets.recording_catalogue, audio_assets.audio_terrain_classifier, *stages],
-        selection=stages,
-        partition_key="train-00-short",
-        resources=defs.resources,
-        instance=instance,
-        run_config={
-            "ops": {
-                "labelled_radar_shards": {"config": {"cart_width": 256}},
-                "fused_trajectory": {"config": {"ate_ratio_bound": 1.0}},  # a 24 s drive: too short to average GPS bias
-            }
-        },
-    )
-    yield lake, result
-    instance.dispose()
-
-
 def test_fused_trajectory_and_terrain_track(radar_run) -> None:
     _, result = radar_run
     assert result.success
@@ -184,3 +168,89 @@ def test_labelled_radar_shards_read_with_pyarrow_alone(radar_run) -> None:
     # measured on the demo preset (README); here only that it is reported.
     assert all(0.0 <= metadata[k].value <= 1.0 or np.isnan(metadata[k].value) for k in ("route_precision", "non_route_precision"))
     assert "motion-compensated" in metadata["label_quality"].value and metadata["motion_compensation"].value.startswith("![")
+
+
+def test_the_curriculum_trains_pseudo_labels_and_models(graph_run) -> None:
+    lake, runs, _, _ = graph_run
+    for node in ("stage1_route_model", "stage2_route_model", "no_curriculum_baseline"):
+        artifact = torch.load(lake / "assets" / f"{node}.pt", weights_only=True)
+        assert set(artifact) == {"state_dict", "config"} and artifact["config"]["train_width"] == 64
+        metadata = run_of(runs, node).asset_materializations_for_node(node)[0].metadata
+        assert metadata["training"].value.startswith("![") and metadata["mlflow_run"].value.startswith("http")
+    pseudo = run_of(runs, "pseudo_labels", "train-00-short").asset_materializations_for_node("pseudo_labels")[0].metadata
+    assert "pseudo (where the audio said nothing)" in pseudo["label_sources"].value
+    assert pseudo["audio_labelled_pixels"].value > 0 and pseudo["pseudo_labelled_scans"].value.startswith("![")
+    skipped = run_of(runs, "pseudo_labels", "test-01-short").asset_materializations_for_node("pseudo_labels")[0].metadata
+    assert "not a training sequence" in skipped["skipped"].value
+    table = ds.dataset(lake / "assets" / "pseudo_labels" / "train-00-short", format="parquet").to_table().to_pandas()
+    assert set(np.unique(cv2.imdecode(np.frombuffer(table["pseudo_label_png"][0], np.uint8), 0))) <= {0, 1, 255}
+
+
+def test_evaluation_table_figure_and_the_registered_champion(graph_run) -> None:
+    _, runs, _, defs = graph_run
+    run = run_of(runs, "route_segmentation_evaluation")
+    metadata = run.asset_materializations_for_node("route_segmentation_evaluation")[0].metadata
+    table = metadata["evaluation"].value
+    for method in ("stage 1 (whole scans)", "stage 2", "no curriculum", "best single threshold", "all route", "0.398"):
+        assert method in table
+    assert metadata["figure"].value.startswith("![") and metadata["test_scans"].value > 0
+    assert {e.check_name: e.passed for e in run.get_asset_check_evaluations()} == {"stage2_route_iou_above_bound": True}
+    client = mlflow.MlflowClient(defs.resources["mlflow"].resolved_tracking_uri())
+    champion = client.get_model_version_by_alias(MODEL_NAME, "champion")
+    assert {a.path for a in client.list_artifacts(champion.run_id, "model")} == {
+        "model/config.json",
+        "model/stage2_route_model.pt",
+    }
+
+
+def test_a_failing_iou_check_blocks_the_registration(graph_run) -> None:
+    _, _, instance, defs = graph_run
+    client = mlflow.MlflowClient(defs.resources["mlflow"].resolved_tracking_uri())
+    before = client.get_model_version_by_alias(MODEL_NAME, "champion").version
+    strict = {"ops": {"route_segmentation_evaluation": {"config": {"iou_bound": 1.01}}}}
+    run = materialize(
+        [*defs.assets, *defs.asset_checks],
+        selection=[evaluation_assets.route_segmentation_evaluation, evaluation_assets.registered_route_model],
+        resources=defs.resources,
+        instance=instance,
+        run_config=strict,
+        raise_on_error=False,
+    )
+    assert not run.success
+    assert {e.check_name: e.passed for e in run.get_asset_check_evaluations()} == {"stage2_route_iou_above_bound": False}
+    assert not run.asset_materializations_for_node("registered_route_model")
+    assert client.get_model_version_by_alias(MODEL_NAME, "champion").version == before
+
+
+def segment(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([str(Path(sys.executable).parent / "keepoff"), "segment", *args], capture_output=True, text=True)
+
+
+def test_segment_cli_on_real_oxford_scans_and_on_a_simulated_sequence(graph_run, real_sample: Path, tmp_path: Path) -> None:
+    lake, *_ = graph_run
+    model = str(lake / "assets" / "stage2_route_model.pt")
+    done = segment(str(real_sample / "radar"), "--out", str(tmp_path / "real"), "--model", model, "--range-resolution", "0.0432")
+    assert done.returncode == 0, done.stderr
+    stamps = sorted(p.stem for p in (real_sample / "radar").glob("*.png"))
+    assert sorted(p.name for p in (tmp_path / "real").iterdir()) == sorted(
+        [f"{s}.png" for s in stamps] + [f"{s}_overlay.png" for s in stamps]
+    )
+    mask = read_mask(tmp_path / "real" / f"{stamps[0]}.png", size=512)
+    assert mask[0, 0] == 255 and set(np.unique(mask)) <= {0, 1, 255}
+    no_resolution = segment(str(real_sample / "radar"), "--out", str(tmp_path / "x"), "--model", model)
+    assert no_resolution.returncode == 2 and "--range-resolution" in no_resolution.stderr
+    sequence = lake / "raw" / "test" / "test-01-short"
+    simulated = segment(str(sequence), "--out", str(tmp_path / "sim"), "--model", model, "--cart-width", "256")
+    assert simulated.returncode == 0, simulated.stderr  # range resolution from sequence.json
+    evaluated = subprocess.run(
+        [
+            str(Path(sys.executable).parent / "keepoff"),
+            "evaluate",
+            str(tmp_path / "sim"),
+            str(sequence / "ground_truth" / "masks"),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert evaluated.returncode == 0, evaluated.stderr
+    assert 0.0 <= json.loads(evaluated.stdout)["pixel_accuracy"] <= 1.0

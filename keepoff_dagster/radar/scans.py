@@ -128,4 +128,3 @@ def label_scan(
         float(np.degrees(motion.turn[-1])),
         float(np.hypot(motion.forward[-1], motion.right[-1])),
     )
-

@@ -19,6 +19,7 @@ class Compute(ConfigurableResource):
     device: Literal["cpu", "cuda"] = "cpu"
     threads: int = Field(default_factory=lambda: os.cpu_count() or 1, gt=0)
     seed: int = 0
+    training_preset: str = Field("demo", description="route segmenter training sizes: tiny | demo | paper (GPU)")
 
     def torch_device(self) -> torch.device:
         """Set torch's threads and seed, and return the configured device (an error if CUDA is asked for but absent)."""

@@ -1,0 +1,301 @@
+"""Training group: the two-stage curriculum (stage 1 on crops, pseudo-labels, stage 2 on whole scans) and the baseline."""
+
+import tempfile
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pandas as pd
+from dagster import AssetExecutionContext, Config, MaterializeResult, MetadataValue, Output, asset
+from pydantic import Field
+
+from keepoff_dagster.assets.partitions import sequence_partitions
+from keepoff_dagster.assets.radar import SHARDS, labelled_radar_shards
+from keepoff_dagster.resources import Compute, DataLake, MlflowTracking
+from keepoff_dagster.viz import image_grid_png, overlay, png_markdown, pyplot, save_figure
+
+if TYPE_CHECKING:
+    from keepoff_dagster.segmentation.data import ScanSet
+
+PSEUDO = "assets/pseudo_labels"
+
+
+def sequences_of(recording_catalogue: pd.DataFrame, split: str) -> list[str]:
+    rows = recording_catalogue[(recording_catalogue["kind"] == "sequence") & (recording_catalogue["split"] == split)]
+    return sorted(rows["recording_id"])
+
+
+def shard_folders(lake: DataLake, recording_catalogue: pd.DataFrame, split: str) -> list[Path]:
+    """The labelled shard folders of a split's sequences (an error naming the ones not yet materialised)."""
+    folders = [lake.local_path(SHARDS, key) for key in sequences_of(recording_catalogue, split)]
+    missing = [str(f) for f in folders if not f.is_dir()]
+    if missing or not folders:
+        raise FileNotFoundError(f"labelled radar shards missing for the {split} split: {missing or 'no sequences'}")
+    return folders
+
+
+class StageSettings(Config):
+    iterations: int = Field(0, description="0: the training preset's number (compute.training_preset)")
+
+
+def history_png(histories: dict[str, list[dict]], path: Path) -> Path:
+    """Loss and label IoU against training step, a line per stage."""
+    fig, axes = pyplot().subplots(1, 2, figsize=(8, 3))
+    for name, history in histories.items():
+        steps = [h["step"] for h in history]
+        axes[0].plot(steps, [h["loss"] for h in history], label=name)
+        axes[1].plot(steps, [h["label_iou"] for h in history], label=name)
+    axes[0].set_ylabel("masked loss")
+    axes[1].set_ylabel("route IoU on its labels")
+    for ax in axes:
+        ax.set_xlabel("iteration")
+        ax.legend(fontsize=8)
+    return save_figure(fig, path)
+
+
+def _train(
+    context: AssetExecutionContext,
+    compute: Compute,
+    mlflow: MlflowTracking,
+    name: str,
+    scans: "ScanSet",
+    labels: np.ndarray,
+    stage_name: str,
+    iterations: int,
+    start: dict | None = None,
+) -> tuple[dict, dict]:
+    """Train one stage with an MLflow run (params, per-log metrics, the model file); (artifact, metadata)."""
+    import mlflow as mlflow_api
+
+    from keepoff_dagster.segmentation import unet
+    from keepoff_dagster.segmentation.data import normalise
+    from keepoff_dagster.segmentation.presets import curriculum
+    from keepoff_dagster.segmentation.training import new_model, train_stage
+
+    config = curriculum(compute.training_preset, **{stage_name: iterations})
+    stage = getattr(config, stage_name)
+    device = compute.torch_device()
+    model = unet.from_artifact(start)[0] if start else new_model(config.unet, compute.seed)
+    geometry = {"train_width": config.train_width, "preset": compute.training_preset}
+
+    def on_log(step: int, row: dict) -> None:
+        mlflow_api.log_metrics({"loss": row["loss"], "label_iou": row["label_iou"]}, step=step)
+        context.log.info(f"{name}: iteration {step}/{stage.iterations}, loss {row['loss']:.4f}, label IoU {row['label_iou']:.3f}")
+
+    with mlflow.start_run(context) as run:
+        mlflow_api.log_params(
+            {
+                "preset": compute.training_preset,
+                "train_width": config.train_width,
+                "crop": stage.crop,
+                "iterations": stage.iterations,
+                "batch_size": stage.batch_size,
+                "learning_rate": stage.learning_rate,
+                "unet_depth": config.unet.depth,
+                "unet_width": config.unet.width,
+                "scans": len(scans),
+                "fine_tuned_from_stage1": bool(start),
+            }
+        )
+        history = train_stage(
+            model, normalise(scans.images), labels, stage, compute.seed, on_log, device, list(scans.range_modes)
+        )
+        artifact = unet.to_artifact(model, geometry)
+        with tempfile.TemporaryDirectory() as tmp:
+            import torch
+
+            torch.save(artifact, Path(tmp) / f"{name}.pt")
+            mlflow_api.log_artifact(str(Path(tmp) / f"{name}.pt"))
+            picture = history_png({name: history}, Path(tmp) / "training.png")
+            mlflow_api.log_artifact(str(picture))
+            image = png_markdown(picture, "training curves")
+        link = mlflow.run_link(run)
+    metadata = {
+        "iterations": stage.iterations,
+        "final_loss": history[-1]["loss"],
+        "final_label_iou": history[-1]["label_iou"],
+        "scans": len(scans),
+        "route_labels": int((labels == 1).sum()),
+        "not_route_labels": int((labels == 0).sum()),
+        "training": MetadataValue.md(image),
+        "mlflow_run": MetadataValue.url(link),
+        "mlflow_run_id": run.info.run_id,
+    }
+    return artifact, metadata
+
+
+@asset(
+    group_name="training",
+    code_version="1",
+    io_manager_key="model_io_manager",
+    kinds={"pytorch", "mlflow"},
+    deps=[labelled_radar_shards],
+)
+def stage1_route_model(
+    context: AssetExecutionContext,
+    config: StageSettings,
+    lake: DataLake,
+    compute: Compute,
+    mlflow: MlflowTracking,
+    recording_catalogue: pd.DataFrame,
+) -> Output[dict]:
+    """Stage 1: the U-Net on small augmented crops of the training scans' sparse audio labels."""
+    from keepoff_dagster.segmentation.data import load_scans
+    from keepoff_dagster.segmentation.presets import curriculum
+
+    scans = load_scans(shard_folders(lake, recording_catalogue, "train"), curriculum(compute.training_preset).train_width)
+    artifact, metadata = _train(context, compute, mlflow, "stage1_route_model", scans, scans.labels, "stage1", config.iterations)
+    return Output(artifact, metadata=metadata)
+
+
+@asset(
+    group_name="training",
+    code_version="1",
+    kinds={"parquet"},
+    partitions_def=sequence_partitions,
+    deps=[labelled_radar_shards],
+)
+def pseudo_labels(
+    context: AssetExecutionContext, lake: DataLake, compute: Compute, recording_catalogue: pd.DataFrame, stage1_route_model: dict
+) -> MaterializeResult:
+    """Stage-1 predictions of a training sequence's scans (tiled, rotation-averaged) merged with its audio labels."""
+    from keepoff_dagster.formats.shards import write_shards
+    from keepoff_dagster.radar.labels import label_precision, summarise_precision
+    from keepoff_dagster.radar.shards import png_bytes
+    from keepoff_dagster.segmentation import unet
+    from keepoff_dagster.segmentation.data import load_scans, normalise
+    from keepoff_dagster.segmentation.presets import curriculum
+    from keepoff_dagster.segmentation.pseudo import merge_labels, pseudo_probability
+
+    key = context.partition_key
+    if key not in sequences_of(recording_catalogue, "train"):
+        return MaterializeResult(metadata={"skipped": f"{key} is not a training sequence: no pseudo-labels"})
+    config = curriculum(compute.training_preset)
+    compute.torch_device()
+    model, _ = unet.from_artifact(stage1_route_model)
+    scans = load_scans([lake.local_path(SHARDS, key)], config.train_width)
+    rng = compute.rng(sorted(sequences_of(recording_catalogue, "train")).index(key))
+    rows, audio_q, pseudo_q, merged_q, previews = [], [], [], [], []
+    images = normalise(scans.images)
+    for k in range(len(scans)):
+        probability = pseudo_probability(model, images[k], config.pseudo, rng)
+        merged = merge_labels(probability, scans.labels[k], config.pseudo)
+        only_pseudo = np.where(scans.labels[k] == 255, merged, 255).astype(np.uint8)
+        if scans.hand_labels is not None:
+            audio_q.append(label_precision(scans.labels[k], scans.hand_labels[k]))
+            pseudo_q.append(label_precision(only_pseudo, scans.hand_labels[k]))
+            merged_q.append(label_precision(merged, scans.hand_labels[k]))
+        rows.append(
+            {
+                "sequence_id": key,
+                "timestamp": int(scans.timestamps[k]),
+                "train_width": config.train_width,
+                "pseudo_label_png": png_bytes(merged),
+                "probability_png": png_bytes(np.round(probability * 255).astype(np.uint8)),
+                "audio_labelled": int((scans.labels[k] != 255).sum()),
+                "pseudo_labelled": int((only_pseudo != 255).sum()),
+            }
+        )
+        if k in (0, len(scans) // 2):
+            previews += [
+                (f"{scans.timestamps[k]}: audio labels", overlay(scans.images[k], scans.labels[k])),
+                ("with pseudo-labels", overlay(scans.images[k], merged)),
+            ]
+            if scans.hand_labels is not None:
+                previews.append(("hand labels", overlay(scans.images[k], scans.hand_labels[k])))
+        if (k + 1) % 20 == 0:
+            context.log.info(f"{key}: pseudo-labelled {k + 1}/{len(scans)} scans")
+    table = pd.DataFrame(rows)
+    folder = lake.local_path(PSEUDO, key)
+    files = write_shards(table, folder, rows_per_file=256)
+    metadata = {
+        "scans": len(table),
+        "shard_files": len(files),
+        "path": MetadataValue.path(str(folder)),
+        "audio_labelled_pixels": int(table["audio_labelled"].sum()),
+        "pseudo_labelled_pixels": int(table["pseudo_labelled"].sum()),
+    }
+    if audio_q:
+        sources = pd.DataFrame(
+            [
+                {
+                    "labels": name,
+                    "pixels labelled": int(pd.DataFrame(q)[["route_labelled", "non_route_labelled"]].sum().sum()),
+                    **summarise_precision(pd.DataFrame(q)),
+                }
+                for name, q in (("audio", audio_q), ("pseudo (where the audio said nothing)", pseudo_q), ("merged", merged_q))
+            ]
+        )
+        metadata["label_sources"] = MetadataValue.md(sources.to_markdown(index=False, floatfmt=".3f"))
+        for _, row in sources.iterrows():
+            prefix = row["labels"].split(" ")[0]
+            metadata[f"{prefix}_route_precision"] = float(row["route_precision"])
+            metadata[f"{prefix}_non_route_precision"] = float(row["non_route_precision"])
+            metadata[f"{prefix}_route_coverage"] = float(row["route_coverage"])
+    with tempfile.TemporaryDirectory() as tmp:
+        grid = image_grid_png(previews, Path(tmp) / "pseudo.png", columns=3 if scans.hand_labels is not None else 2)
+        metadata["pseudo_labelled_scans"] = MetadataValue.md(png_markdown(grid, "audio labels, pseudo-labels, hand labels"))
+    return MaterializeResult(metadata=metadata)
+
+
+@asset(
+    group_name="training",
+    code_version="1",
+    io_manager_key="model_io_manager",
+    kinds={"pytorch", "mlflow"},
+    deps=[pseudo_labels],
+)
+def stage2_route_model(
+    context: AssetExecutionContext,
+    config: StageSettings,
+    lake: DataLake,
+    compute: Compute,
+    mlflow: MlflowTracking,
+    recording_catalogue: pd.DataFrame,
+    stage1_route_model: dict,
+) -> Output[dict]:
+    """Stage 2: the stage-1 model fine-tuned on whole training scans with audio labels plus pseudo-labels."""
+    from keepoff_dagster.formats.shards import read_shards
+    from keepoff_dagster.radar.shards import png_image
+    from keepoff_dagster.segmentation.data import load_scans
+    from keepoff_dagster.segmentation.presets import curriculum
+
+    train = sequences_of(recording_catalogue, "train")
+    scans = load_scans(shard_folders(lake, recording_catalogue, "train"), curriculum(compute.training_preset).train_width)
+    pseudo = pd.concat([read_shards(lake.local_path(PSEUDO, key)) for key in train]).set_index(["sequence_id", "timestamp"])
+    merged = np.stack(
+        [png_image(pseudo.loc[(s, t), "pseudo_label_png"]) for s, t in zip(scans.sequence_ids, scans.timestamps, strict=True)]
+    )
+    artifact, metadata = _train(
+        context, compute, mlflow, "stage2_route_model", scans, merged, "stage2", config.iterations, stage1_route_model
+    )
+    return Output(artifact, metadata=metadata)
+
+
+@asset(
+    group_name="training",
+    code_version="1",
+    io_manager_key="model_io_manager",
+    kinds={"pytorch", "mlflow"},
+    deps=[labelled_radar_shards],
+)
+def no_curriculum_baseline(
+    context: AssetExecutionContext,
+    config: StageSettings,
+    lake: DataLake,
+    compute: Compute,
+    mlflow: MlflowTracking,
+    recording_catalogue: pd.DataFrame,
+) -> Output[dict]:
+    """The baseline: the same U-Net trained from scratch on whole scans with the sparse audio labels only."""
+    from keepoff_dagster.segmentation.data import load_scans
+    from keepoff_dagster.segmentation.presets import curriculum
+
+    scans = load_scans(shard_folders(lake, recording_catalogue, "train"), curriculum(compute.training_preset).train_width)
+    artifact, metadata = _train(
+        context, compute, mlflow, "no_curriculum_baseline", scans, scans.labels, "baseline", config.iterations
+    )
+    return Output(artifact, metadata=metadata)
+
+
+TRAINING_ASSETS = [stage1_route_model, pseudo_labels, stage2_route_model, no_curriculum_baseline]

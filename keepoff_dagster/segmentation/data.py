@@ -1,0 +1,108 @@
+"""Labelled radar shards as training arrays at the training geometry (no torch here)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow.dataset as ds
+
+from keepoff_dagster.formats.cartesian import pixel_coordinates
+from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
+from keepoff_dagster.radar.shards import png_image
+
+
+@dataclass(frozen=True)
+class ScanSet:
+    """Scans of one or more sequences at the training width: uint8 images, weak labels, hand labels, never-driven paths."""
+
+    sequence_ids: np.ndarray
+    timestamps: np.ndarray
+    range_modes: np.ndarray
+    images: np.ndarray  # [n, W, W] uint8 Cartesian power
+    labels: np.ndarray  # [n, W, W] uint8 weak labels
+    hand_labels: np.ndarray | None  # [n, W, W] uint8, or None when any scan lacks them
+    undriven: np.ndarray | None  # [n, W, W] uint8 1 on never-driven paths, or None
+
+    def __len__(self) -> int:
+        return len(self.timestamps)
+
+
+def reduce_labels(mask: np.ndarray, factor: int) -> np.ndarray:
+    """Weak labels at 1/factor the width: a block takes the one label its pixels carry; conflicting or empty blocks are 255."""
+    if factor == 1:
+        return mask
+    w = mask.shape[0] // factor
+    blocks = mask[: w * factor, : w * factor].reshape(w, factor, w, factor)
+    route, other = (blocks == ROUTE).any(axis=(1, 3)), (blocks == NOT_ROUTE).any(axis=(1, 3))
+    out = np.full((w, w), UNKNOWN, np.uint8)
+    out[route & ~other], out[other & ~route] = ROUTE, NOT_ROUTE
+    return out
+
+
+def reduce_truth(mask: np.ndarray, factor: int) -> np.ndarray:
+    """A true mask at 1/factor the width by majority of the known pixels of a block (ties: not route; none known: 255)."""
+    if factor == 1:
+        return mask
+    w = mask.shape[0] // factor
+    blocks = mask[: w * factor, : w * factor].reshape(w, factor, w, factor)
+    route, other = (blocks == ROUTE).sum(axis=(1, 3)), (blocks == NOT_ROUTE).sum(axis=(1, 3))
+    out = np.where(route > other, ROUTE, NOT_ROUTE).astype(np.uint8)
+    out[route + other == 0] = UNKNOWN
+    return out
+
+
+def reduce_any(mask: np.ndarray, factor: int) -> np.ndarray:
+    """A 0/1 mask at 1/factor the width: 1 where any pixel of the block is 1."""
+    if factor == 1:
+        return mask
+    w = mask.shape[0] // factor
+    return mask[: w * factor, : w * factor].reshape(w, factor, w, factor).max(axis=(1, 3))
+
+
+def reduce_image(image: np.ndarray, factor: int) -> np.ndarray:
+    return image if factor == 1 else cv2.resize(image, (image.shape[1] // factor,) * 2, interpolation=cv2.INTER_AREA)
+
+
+def load_scans(folders: list[Path], width: int) -> ScanSet:
+    """Every scan of the shard folders, reduced to `width` pixels across (an integer factor of the stored width)."""
+    columns = ["sequence_id", "timestamp", "range_mode", "cart_width", "scan_png", "label_png", "hand_label_png", "undriven_png"]
+    files = sorted(str(p) for folder in folders for p in Path(folder).glob("*.parquet"))
+    table = ds.dataset(files, format="parquet").to_table(columns=columns).to_pandas() if files else None
+    table = table.sort_values(["sequence_id", "timestamp"]).reset_index(drop=True)
+    if table is None or table.empty:
+        raise ValueError(f"no labelled scans in {', '.join(map(str, folders))}")
+    factors = table["cart_width"] // width
+    if ((factors * width) != table["cart_width"]).any() or (factors < 1).any():
+        raise ValueError(f"training width {width} does not divide the stored widths {sorted(set(table['cart_width']))}")
+
+    def stack(column: str, reduce) -> np.ndarray | None:
+        if table[column].isna().any():
+            return None
+        return np.stack([reduce(png_image(v), int(f)) for v, f in zip(table[column], factors, strict=True)])
+
+    return ScanSet(
+        table["sequence_id"].to_numpy(),
+        table["timestamp"].to_numpy(),
+        table["range_mode"].to_numpy(),
+        stack("scan_png", reduce_image),
+        stack("label_png", reduce_labels),
+        stack("hand_label_png", reduce_truth),
+        stack("undriven_png", reduce_any),
+    )
+
+
+def normalise(images: np.ndarray) -> np.ndarray:
+    """float32 network input: each scan standardised over its in-range pixels (the PNG is already log power), 0 outside."""
+    images = np.asarray(images, dtype=np.float32)
+    single = images.ndim == 2
+    batch = images[None] if single else images
+    width = batch.shape[-1]
+    forward, right = pixel_coordinates(width, 1.0)
+    inside = np.hypot(forward, right) <= width / 2
+    values = batch[:, inside]
+    mean, std = values.mean(axis=1)[:, None, None], values.std(axis=1)[:, None, None] + 1e-3
+    out = np.where(inside, (batch - mean) / std, 0.0).astype(np.float32)
+    return out[0] if single else out

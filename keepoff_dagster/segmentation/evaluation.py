@@ -1,0 +1,42 @@
+"""The evaluation of route segmenters on hand-labelled test scans, beside the paper's figures and two floors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from keepoff_dagster.formats.cartesian import pixel_coordinates
+from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE
+from keepoff_dagster.segmentation.data import ScanSet
+from keepoff_dagster.segmentation.metrics import evaluate
+from keepoff_dagster.segmentation.threshold import best_threshold_iou, smoothed_ring_normalised
+
+PAPER = {"pixel_accuracy": 0.988, "route_iou": 0.398}
+
+
+def in_range(width: int) -> np.ndarray:
+    forward, right = pixel_coordinates(width, 1.0)
+    return np.hypot(forward, right) <= width / 2
+
+
+def threshold_predictions(scans: ScanSet, box: int) -> tuple[np.ndarray, dict[str, float]]:
+    """The best single threshold on the smoothed, ring-normalised scans (chosen with the truth in hand: a ceiling)."""
+    smoothed = [smoothed_ring_normalised(image, box) for image in scans.images]
+    best = best_threshold_iou(smoothed, list(scans.hand_labels))
+    above = np.stack(smoothed) > best["threshold"]
+    route = above if best["polarity"] > 0 else ~above
+    return np.where(route & in_range(scans.images.shape[-1]), ROUTE, NOT_ROUTE).astype(np.uint8), best
+
+
+def score_table(predictions: dict[str, np.ndarray], scans: ScanSet) -> pd.DataFrame:
+    """One row a method: pooled scores over all test scans, and the route IoU per range mode."""
+    rows = []
+    for method, predicted in predictions.items():
+        row = {"method": method, **evaluate(predicted, scans.hand_labels, scans.undriven)}
+        for mode in sorted(set(scans.range_modes)):
+            pick = scans.range_modes == mode
+            undriven = scans.undriven[pick] if scans.undriven is not None else None
+            row[f"route_iou_{mode}"] = evaluate(predicted[pick], scans.hand_labels[pick], undriven)["route_iou"]
+        rows.append(row)
+    rows.append({"method": "the paper (Williams et al. 2020, real data)", **PAPER})
+    return pd.DataFrame(rows)

@@ -1,0 +1,52 @@
+"""Route masks of Oxford-format scans with a trained model (the `keepoff segment` command's library side)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from keepoff_dagster.formats.cartesian import scan_to_cartesian
+from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
+from keepoff_dagster.formats.radar import RadarScan
+from keepoff_dagster.formats.sequence import read_sequence_config
+from keepoff_dagster.segmentation.data import normalise
+from keepoff_dagster.segmentation.evaluation import in_range
+from keepoff_dagster.segmentation.unet import UNet
+
+
+@torch.no_grad()
+def segment(
+    model: UNet, train_width: int, scan: RadarScan, range_resolution: float, cart_width: int, cart_resolution: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(mask, Cartesian image) of one scan at the requested geometry.
+
+    The model sees the scan at its training width over the same ground (cart_width x
+    cart_resolution metres), and its mask is scaled back up (nearest); beyond range is 255.
+    """
+    extent = cart_width * cart_resolution
+    image = scan_to_cartesian(scan, range_resolution, train_width, extent / train_width)
+    x = torch.from_numpy(normalise(np.clip(np.round(image), 0, 255)))[None, None]
+    route = (torch.sigmoid(model.eval()(x))[0, 0].numpy() > 0.5).astype(np.uint8)
+    mask = np.where(route, ROUTE, NOT_ROUTE).astype(np.uint8)
+    mask = cv2.resize(mask, (cart_width, cart_width), interpolation=cv2.INTER_NEAREST) if cart_width != train_width else mask
+    max_range = scan.num_bins * range_resolution
+    mask[~in_range(cart_width) | ~_within(cart_width, cart_resolution, max_range)] = UNKNOWN
+    full = scan_to_cartesian(scan, range_resolution, cart_width, cart_resolution)
+    return mask, np.clip(np.round(full), 0, 255).astype(np.uint8)
+
+
+def _within(cart_width: int, cart_resolution: float, max_range: float) -> np.ndarray:
+    offsets = (np.arange(cart_width) - cart_width / 2 + 0.5) * cart_resolution
+    return np.hypot(offsets[:, None], offsets[None, :]) <= max_range
+
+
+def range_resolution_for(path: Path) -> float | None:
+    """The range resolution from the sequence.json beside a scan folder or above a scan (None when there is none)."""
+    for folder in (path, path.parent, path.parent.parent):
+        candidate = folder / "sequence.json"
+        if candidate.is_file():
+            return read_sequence_config(candidate).radar.range_resolution_m
+    return None

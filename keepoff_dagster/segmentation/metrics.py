@@ -1,0 +1,59 @@
+"""Route segmentation scores over the known pixels of true masks (255 is never judged)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from keepoff_dagster.formats.masks import ROUTE, UNKNOWN
+
+
+def confusion(predicted: np.ndarray, truth: np.ndarray, region: np.ndarray | None = None) -> dict[str, int]:
+    """Pixel counts tp, fp, fn, tn of the route class over known pixels (and `region`, when given)."""
+    known = truth != UNKNOWN
+    if region is not None:
+        known &= region
+    p, t = (predicted == ROUTE) & known, (truth == ROUTE) & known
+    return {
+        "tp": int((p & t).sum()),
+        "fp": int((p & ~t).sum()),
+        "fn": int((~p & t & known).sum()),
+        "tn": int((~p & ~t & known).sum()),
+    }
+
+
+def scores(counts: dict[str, int]) -> dict[str, float]:
+    """Pixel accuracy, route IoU, precision and recall of pooled counts."""
+    tp, fp, fn, tn = counts["tp"], counts["fp"], counts["fn"], counts["tn"]
+    total = tp + fp + fn + tn
+
+    def ratio(a: int, b: int) -> float:
+        return a / b if b else float("nan")
+
+    return {
+        "pixel_accuracy": ratio(tp + tn, total),
+        "route_iou": ratio(tp, tp + fp + fn),
+        "precision": ratio(tp, tp + fp),
+        "recall": ratio(tp, tp + fn),
+    }
+
+
+def evaluate(predicted: np.ndarray, truth: np.ndarray, undriven: np.ndarray | None = None) -> dict[str, float]:
+    """Scores of [n, W, W] predictions, pooled over scans; with `undriven`, also the route IoU on never-driven paths only.
+
+    That IoU leaves out the pixels of driven paths, so every true route pixel left is one the
+    audio never labelled.
+    """
+    total = {"tp": 0, "fp": 0, "fn": 0, "tn": 0}
+    off_track = {"tp": 0, "fp": 0, "fn": 0, "tn": 0}
+    for k in range(len(predicted)):
+        for key, value in confusion(predicted[k], truth[k]).items():
+            total[key] += value
+        if undriven is not None:
+            region = ~((truth[k] == ROUTE) & (undriven[k] == 0))
+            for key, value in confusion(predicted[k], truth[k], region).items():
+                off_track[key] += value
+    out = scores(total)
+    if undriven is not None:
+        out["undriven_route_iou"] = scores(off_track)["route_iou"]
+    out["scans"] = len(predicted)
+    return out

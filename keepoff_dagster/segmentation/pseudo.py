@@ -1,0 +1,78 @@
+"""Pseudo-labels from the stage-1 model: tiled, rotation-averaged predictions of whole training scans.
+
+Each scan is rotated about its centre (0 and a few random angles), cut into overlapping tiles
+the size stage 1 saw, each tile segmented, the tiles folded back (overlaps averaged), rotated
+back, and the rotations averaged where they saw the pixel. Confident pixels become labels;
+the audio's own labels take precedence.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F  # noqa: N812 (the PyTorch convention)
+
+from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
+from keepoff_dagster.segmentation.unet import UNet
+
+
+@dataclass(frozen=True)
+class PseudoLabelConfig:
+    tile: int = 32
+    stride: int = 16
+    rotations: int = 4
+    route_above: float = 0.9
+    not_route_below: float = 0.1
+
+
+def _rotate(x: torch.Tensor, angle: float, mode: str) -> torch.Tensor:
+    c, s = math.cos(angle), math.sin(angle)
+    theta = torch.tensor([[[c, -s, 0.0], [s, c, 0.0]]], dtype=x.dtype).repeat(len(x), 1, 1)
+    grid = F.affine_grid(theta, list(x.shape), align_corners=False)
+    return F.grid_sample(x, grid, mode=mode, padding_mode="zeros", align_corners=False)
+
+
+@torch.no_grad()
+def tiled_probability(model: UNet, image: torch.Tensor, tile: int, stride: int, batch: int = 64) -> torch.Tensor:
+    """Route probability [1, 1, W, W] of one normalised scan from overlapping tiles (overlaps averaged)."""
+    width = image.shape[-1]
+    pad = (-(width - tile)) % stride
+    padded = F.pad(image, (0, pad, 0, pad))
+    size = padded.shape[-1]
+    tiles = F.unfold(padded, tile, stride=stride)  # [1, tile*tile, L]
+    count = tiles.shape[-1]
+    tiles = tiles[0].T.reshape(count, 1, tile, tile)
+    probs = torch.cat([torch.sigmoid(model(tiles[k : k + batch])) for k in range(0, count, batch)])
+    folded = F.fold(probs.reshape(count, -1).T[None], size, tile, stride=stride)
+    weight = F.fold(torch.ones_like(probs).reshape(count, -1).T[None], size, tile, stride=stride)
+    return (folded / weight.clamp_min(1))[..., :width, :width]
+
+
+@torch.no_grad()
+def pseudo_probability(model: UNet, image: np.ndarray, config: PseudoLabelConfig, rng: np.random.Generator) -> np.ndarray:
+    """Rotation-averaged tiled route probability [W, W] of one normalised scan."""
+    model.eval()
+    x = torch.from_numpy(np.ascontiguousarray(image))[None, None]
+    angles = [0.0, *rng.uniform(0, 2 * math.pi, max(config.rotations - 1, 0)).tolist()]
+    total, seen = torch.zeros_like(x), torch.zeros_like(x)
+    for angle in angles:
+        rotated = _rotate(x, angle, "bilinear") if angle else x
+        probability = tiled_probability(model, rotated, config.tile, config.stride)
+        valid = _rotate(torch.ones_like(x), angle, "nearest") if angle else torch.ones_like(x)
+        back = _rotate(probability * valid, -angle, "bilinear") if angle else probability
+        back_valid = _rotate(valid, -angle, "nearest") if angle else valid
+        total += back * back_valid
+        seen += back_valid
+    return (total / seen.clamp_min(1))[0, 0].numpy()
+
+
+def merge_labels(probability: np.ndarray, audio_labels: np.ndarray, config: PseudoLabelConfig) -> np.ndarray:
+    """Confident pseudo-labels where the audio said nothing; the audio's labels everywhere it did."""
+    merged = np.full(probability.shape, UNKNOWN, np.uint8)
+    merged[probability >= config.route_above] = ROUTE
+    merged[probability <= config.not_route_below] = NOT_ROUTE
+    merged[audio_labels != UNKNOWN] = audio_labels[audio_labels != UNKNOWN]
+    return merged

@@ -1,0 +1,119 @@
+"""Training the route U-Net on weak labels: masked, class-weighted loss; crop (stage 1) and whole-scan (stage 2) loops."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F  # noqa: N812 (the PyTorch convention)
+
+from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
+from keepoff_dagster.segmentation.augment import AugmentConfig, CropSampler
+from keepoff_dagster.segmentation.unet import UNet, UNetConfig
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    """One training stage: crops of `crop` pixels (0: whole scans), iterations, batch, optimiser."""
+
+    crop: int = 32
+    iterations: int = 1500
+    batch_size: int = 32
+    learning_rate: float = 3e-3
+    weight_decay: float = 1e-4
+    log_every: int = 100
+    max_class_weight: float = 30.0
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+
+
+def class_weights(labels: np.ndarray, cap: float) -> tuple[float, float]:
+    """(route, not-route) loss weights that give both labelled classes the same total weight (the rarer one capped).
+
+    Which class is rare depends on the labels: the audio labels mostly route (the vehicle keeps
+    to paths), hand labels and pseudo-labels mostly not.
+    """
+    route, other = int((labels == ROUTE).sum()), int((labels == NOT_ROUTE).sum())
+    total = max(route + other, 1)
+    return float(min(total / (2 * max(route, 1)), cap)), float(min(total / (2 * max(other, 1)), cap))
+
+
+def masked_loss(logits: torch.Tensor, labels: torch.Tensor, weights: tuple[float, float]) -> torch.Tensor:
+    """Binary cross-entropy over labelled pixels only (255 contributes nothing), each class weighted by `weights`."""
+    known = labels != UNKNOWN
+    if not known.any():
+        return logits.sum() * 0.0
+    target = (labels == ROUTE).to(logits.dtype)
+    pixel_weight = torch.where(target > 0, weights[0], weights[1]) * known
+    loss = F.binary_cross_entropy_with_logits(logits, target, weight=pixel_weight, reduction="sum")
+    return loss / pixel_weight.sum()
+
+
+def train_stage(
+    model: UNet,
+    images: np.ndarray,
+    labels: np.ndarray,
+    config: StageConfig,
+    seed: int,
+    on_log: Callable[[int, dict[str, float]], None] | None = None,
+    device: torch.device | str = "cpu",
+    groups: list[str] | None = None,
+) -> list[dict[str, float]]:
+    """Train `model` in place on normalised images [n, W, W] and labels [n, W, W]; returns the logged history.
+
+    Every `log_every` iterations: mean loss, and the route IoU on the labelled pixels of the
+    views of that stretch (how well the model fits its own labels).
+    """
+    torch.manual_seed(seed)
+    sampler = CropSampler(
+        torch.from_numpy(images)[:, None],
+        torch.from_numpy(labels)[:, None],
+        config.crop or images.shape[-1],
+        config.augment,
+        seed,
+    )
+    weights = class_weights(labels, config.max_class_weight)
+    model.to(device)
+    optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=config.learning_rate, total_steps=config.iterations)
+    history, losses, counts = [], [], np.zeros(3)
+    model.train()
+    for step in range(1, config.iterations + 1):
+        x, y = sampler.sample(config.batch_size, whole=config.crop == 0)
+        x, y = x.to(device), y.to(device)
+        logits = model(x)
+        loss = masked_loss(logits, y, weights)
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+        schedule.step()
+        losses.append(loss.item())
+        with torch.no_grad():
+            known = y != UNKNOWN
+            p, t = (logits > 0) & known, (y == ROUTE) & known
+            counts += [float((p & t).sum()), float((p & ~t).sum()), float((~p & t).sum())]
+        if step % config.log_every == 0 or step == config.iterations:
+            row = {"step": step, "loss": float(np.mean(losses)), "label_iou": float(counts[0] / max(counts.sum(), 1.0))}
+            history.append(row)
+            if on_log:
+                on_log(step, row)
+            losses, counts = [], np.zeros(3)
+    model.cpu()
+    return history
+
+
+def new_model(config: UNetConfig, seed: int) -> UNet:
+    torch.manual_seed(seed)
+    return UNet(config)
+
+
+@torch.no_grad()
+def predict(model: UNet, images: np.ndarray, batch_size: int = 8) -> np.ndarray:
+    """Route probabilities [n, W, W] float32 of normalised whole scans."""
+    model.eval()
+    out = []
+    for start in range(0, len(images), batch_size):
+        x = torch.from_numpy(np.ascontiguousarray(images[start : start + batch_size]))[:, None]
+        out.append(torch.sigmoid(model(x))[:, 0].numpy())
+    return np.concatenate(out) if out else np.zeros((0, *images.shape[1:]), np.float32)

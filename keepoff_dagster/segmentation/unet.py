@@ -1,0 +1,81 @@
+"""The route segmenter: a U-Net (Ronneberger et al. 2015) with batch norm, one log-power channel in, one route logit out.
+
+Stored as a state_dict plus its config (and the Cartesian geometry it was trained at), loaded
+with `weights_only=True`, so a model file never runs code.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+
+
+@dataclass(frozen=True)
+class UNetConfig:
+    """Depth (number of 2x poolings) and width (channels of the first level, doubled at each level)."""
+
+    depth: int = 3
+    width: int = 16
+
+    @property
+    def multiple(self) -> int:
+        """Input sides must be multiples of this."""
+        return 2**self.depth
+
+
+def _block(c_in: int, c_out: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(c_in, c_out, 3, padding=1, bias=False),
+        nn.BatchNorm2d(c_out),
+        nn.ReLU(inplace=True),
+        nn.Conv2d(c_out, c_out, 3, padding=1, bias=False),
+        nn.BatchNorm2d(c_out),
+        nn.ReLU(inplace=True),
+    )
+
+
+class UNet(nn.Module):
+    """Down path of conv blocks and max-pools, up path of transposed convs with skip connections, a 1x1 head."""
+
+    def __init__(self, config: UNetConfig = UNetConfig()) -> None:
+        super().__init__()
+        self.config = config
+        channels = [config.width * 2**i for i in range(config.depth + 1)]
+        self.down = nn.ModuleList([_block(1, channels[0])] + [_block(a, b) for a, b in itertools.pairwise(channels)])
+        self.pool = nn.MaxPool2d(2)
+        self.up = nn.ModuleList([nn.ConvTranspose2d(b, a, 2, stride=2) for a, b in itertools.pairwise(channels)])
+        self.merge = nn.ModuleList([_block(2 * a, a) for a in channels[:-1]])
+        self.head = nn.Conv2d(channels[0], 1, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        skips = []
+        for k, block in enumerate(self.down):
+            x = block(x if k == 0 else self.pool(x))
+            skips.append(x)
+        x = skips.pop()
+        for k in reversed(range(self.config.depth)):
+            x = self.merge[k](torch.cat([self.up[k](x), skips.pop()], dim=1))
+        return self.head(x)
+
+
+def to_artifact(model: UNet, geometry: dict) -> dict:
+    """The stored form: state_dict, U-Net config and the training geometry (width, resolution per range mode, ...)."""
+    return {
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "config": {"unet": asdict(model.config), **geometry},
+    }
+
+
+def from_artifact(artifact: dict) -> tuple[UNet, dict]:
+    model = UNet(UNetConfig(**artifact["config"]["unet"]))
+    model.load_state_dict(artifact["state_dict"])
+    return model.eval(), artifact["config"]
+
+
+def load_artifact(path: str | Path) -> dict:
+    """A saved model artifact, read with weights_only=True (no pickled code runs)."""
+    return torch.load(Path(path), map_location="cpu", weights_only=True)
