@@ -5,9 +5,9 @@ from __future__ import annotations
 from dagster import AssetSelection, Definitions, define_asset_job
 
 from keepoff_dagster.assets import ALL_ASSETS, ALL_CHECKS
+from keepoff_dagster.assets.automation import JOBS, SCHEDULES, SENSORS
 from keepoff_dagster.resources import Compute, DataLake, LakeParquetIOManager, LakeTorchIOManager, MlflowTracking
 
-catalogue_job = define_asset_job("catalogue_job", selection=AssetSelection.groups("raw"), description="Catalogue the raw area.")
 audio_job = define_asset_job(
     "audio_job", selection=AssetSelection.groups("audio"), description="Clips, features, classifier, traversal."
 )
@@ -20,7 +20,9 @@ def build_definitions(lake_root: str | None = None, tracking_uri: str = "") -> D
     return Definitions(
         assets=ALL_ASSETS,
         asset_checks=ALL_CHECKS,
-        jobs=[catalogue_job, audio_job, everything_job],
+        jobs=[*JOBS, audio_job, everything_job],
+        schedules=SCHEDULES,
+        sensors=SENSORS,
         resources={
             "lake": lake,
             "io_manager": LakeParquetIOManager(lake=lake),

@@ -11,7 +11,16 @@ import os
 import sys
 from collections.abc import Callable
 
-from dagster import AssetKey, AssetsDefinition, DagsterInstance, Definitions, ExecuteInProcessResult, materialize
+from dagster import (
+    AssetKey,
+    AssetRecordsFilter,
+    AssetsDefinition,
+    DagsterInstance,
+    Definitions,
+    EventLogRecord,
+    ExecuteInProcessResult,
+    materialize,
+)
 
 from keepoff_dagster.assets.partitions import sequence_partitions
 from keepoff_dagster.definitions import build_definitions
@@ -50,25 +59,106 @@ def phases(defs: Definitions) -> list[tuple[bool, list[AssetsDefinition]]]:
     return out
 
 
+def _latest(instance: DagsterInstance, key: AssetKey, partition: str | None) -> EventLogRecord | None:
+    records = instance.fetch_materializations(
+        AssetRecordsFilter(asset_key=key, asset_partitions=[partition] if partition else None), limit=1
+    ).records
+    return records[0] if records else None
+
+
+def up_to_date(defs: Definitions, instance: DagsterInstance, key: AssetKey, partition: str | None) -> bool:
+    """Materialised with the current code version, and after the latest materialisation of every parent it reads.
+
+    A parent with the same partitioning counts for the same partition; a per-sequence parent of
+    an unpartitioned asset counts for all its partitions (fan-in). Code versions are what make a
+    change stale: bump an asset's code_version when its logic changes.
+    """
+    graph = defs.resolve_asset_graph()
+    node = graph.get(key)
+    record = _latest(instance, key, partition)
+    if record is None or record.asset_materialization.tags.get("dagster/code_version") != node.code_version:
+        return False
+    for parent in node.parent_keys:
+        parent_partitioned = graph.get(parent).partitions_def is not None
+        keys = (
+            [partition]
+            if parent_partitioned and partition
+            else (instance.get_dynamic_partitions(sequence_partitions.name) if parent_partitioned else [None])
+        )
+        for parent_key in keys:
+            latest = _latest(instance, parent, parent_key)
+            if latest is not None and latest.storage_id > record.storage_id:
+                return False
+    return True
+
+
+def _to_run(
+    defs: Definitions, instance: DagsterInstance, members: list[AssetsDefinition], key: str | None
+) -> list[AssetsDefinition]:
+    """The phase's assets that are not up to date, with what depends on them in the phase, and the checked parents of those.
+
+    A checked parent is re-run with its child so that its blocking check gates the child again.
+    """
+    graph = defs.resolve_asset_graph()
+    chosen: dict[AssetKey, AssetsDefinition] = {}
+    by_key = {k: a for a in members for k in a.keys}
+    for k in graph.toposorted_asset_keys:
+        if k not in by_key:
+            continue
+        parents_chosen = any(p in chosen for p in graph.get(k).parent_keys)
+        if parents_chosen or not up_to_date(defs, instance, k, key):
+            chosen[k] = by_key[k]
+    for k in list(chosen):
+        for parent in graph.get(k).parent_keys:
+            if parent in by_key and (by_key[parent].check_specs_by_output_name or _has_checks(defs, parent)):
+                chosen[parent] = by_key[parent]
+    return list({id(a): a for a in chosen.values()}.values())
+
+
+def _has_checks(defs: Definitions, key: AssetKey) -> bool:
+    return any(spec.asset_key == key for c in defs.asset_checks or [] for spec in c.check_specs)
+
+
+def stale_assets(defs: Definitions, instance: DagsterInstance) -> list[AssetsDefinition]:
+    """What a pass of `materialise_graph` would recompute, for any partition, in phase order."""
+    out: list[AssetsDefinition] = []
+    for partitioned, members in phases(defs):
+        keys = instance.get_dynamic_partitions(sequence_partitions.name) if partitioned else [None]
+        for key in keys:
+            out += [a for a in _to_run(defs, instance, members, key) if a not in out]
+    return out
+
+
 def materialise_graph(
-    defs: Definitions, instance: DagsterInstance, run_config: dict | None = None, say: Callable[[str], None] = print
+    defs: Definitions,
+    instance: DagsterInstance,
+    run_config: dict | None = None,
+    say: Callable[[str], None] = print,
+    skip_up_to_date: bool = True,
 ) -> list[tuple[str | None, ExecuteInProcessResult]]:
     """Every phase in order, one run a phase (a run a sequence for per-sequence phases); stops at a failed step.
 
-    A failed blocking check stops what depends on it and is reported, but later phases still run.
+    Assets already up to date are not recomputed (see `up_to_date`). A failed blocking check
+    stops what depends on it and is reported, but later phases still run.
     """
     everything = [*(defs.assets or []), *(defs.asset_checks or [])]
     runs: list[tuple[str | None, ExecuteInProcessResult]] = []
     for partitioned, members in phases(defs):
         keys = instance.get_dynamic_partitions(sequence_partitions.name) if partitioned else [None]
         for key in keys:
-            names = ", ".join(a.key.to_user_string() for a in members)
+            stale = _to_run(defs, instance, members, key) if skip_up_to_date else members
+            fresh = [a.key.to_user_string() for a in members if a not in stale]
+            if fresh:
+                say(f"demo: up to date, not recomputed: {', '.join(fresh)}" + (f" [{key}]" if key else ""))
+            if not stale:
+                continue
+            names = ", ".join(a.key.to_user_string() for a in stale)
             say(f"demo: materialising {names}" + (f" [{key}]" if key else ""))
-            nodes = {a.node_def.name for a in members}
+            nodes = {a.node_def.name for a in stale}
             ops = {k: v for k, v in (run_config or {}).get("ops", {}).items() if k in nodes}  # its own ops only
             run = materialize(
                 everything,
-                selection=members,
+                selection=stale,
                 partition_key=key,
                 resources=defs.resources,
                 instance=instance,

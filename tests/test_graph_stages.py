@@ -11,14 +11,15 @@ import numpy as np
 import pyarrow.dataset as ds
 import pytest
 import torch
-from dagster import DagsterInstance, Definitions, materialize
+from dagster import DagsterInstance, Definitions, build_sensor_context, materialize
 
+from keepoff_dagster.assets import automation
 from keepoff_dagster.assets import evaluation as evaluation_assets
 from keepoff_dagster.assets.evaluation import MODEL_NAME
 from keepoff_dagster.definitions import build_definitions
-from keepoff_dagster.demo import materialise_graph
+from keepoff_dagster.demo import materialise_graph, stale_assets, up_to_date
 from keepoff_dagster.formats.masks import read_mask
-from keepoff_dagster.resources import Compute
+from keepoff_dagster.resources import Compute, DataLake
 
 TRAIN = {"epochs": 20, "patience": 6, "width": 8, "batch_size": 16}  # tiny data: small batches so BatchNorm statistics settle
 RUN_CONFIG = {
@@ -196,11 +197,48 @@ def test_evaluation_table_figure_and_the_registered_champion(graph_run) -> None:
     assert metadata["figure"].value.startswith("![") and metadata["test_scans"].value > 0
     assert {e.check_name: e.passed for e in run.get_asset_check_evaluations()} == {"stage2_route_iou_above_bound": True}
     client = mlflow.MlflowClient(defs.resources["mlflow"].resolved_tracking_uri())
+    assert run_of(runs, "registered_route_model").success
     champion = client.get_model_version_by_alias(MODEL_NAME, "champion")
     assert {a.path for a in client.list_artifacts(champion.run_id, "model")} == {
         "model/config.json",
         "model/stage2_route_model.pt",
     }
+
+
+def test_a_second_pass_recomputes_nothing_and_a_code_change_only_what_depends_on_it(graph_run) -> None:
+    _, _, instance, defs = graph_run
+    assert materialise_graph(defs, instance, RUN_CONFIG, say=lambda _: None) == []
+    training = {a.key.to_user_string(): a for a in defs.assets}
+    run = materialize(
+        [*defs.assets, *defs.asset_checks],
+        selection=[training["stage2_route_model"]],
+        resources=defs.resources,
+        instance=instance,
+    )  # stage 2 retrained: what reads it is stale, nothing else
+    assert run.success
+    assert not up_to_date(defs, instance, training["route_segmentation_evaluation"].key, None)
+    assert up_to_date(defs, instance, training["stage1_route_model"].key, None)
+    assert up_to_date(defs, instance, training["labelled_radar_shards"].key, "train-00-short")
+    assert [a.key.to_user_string() for a in stale_assets(defs, instance)] == [
+        "route_segmentation_evaluation",
+        "registered_route_model",
+    ]
+
+
+def test_the_sensor_adds_new_sequences_as_partitions_and_requests_their_runs(graph_run) -> None:
+    lake, *_ = graph_run
+    fresh = DagsterInstance.ephemeral()
+    context = build_sensor_context(instance=fresh, resources={"lake": DataLake(root=str(lake))})
+    result = automation.new_sequence_sensor(context)
+    added = result.dynamic_partitions_requests[0].partition_keys
+    assert sorted(added) == ["test-01-short", "train-00-short"]
+    requests = {(r.job_name, r.partition_key) for r in result.run_requests}
+    assert requests == {("catalogue_job", None), ("sequence_job", "test-01-short"), ("sequence_job", "train-00-short")}
+    fresh.add_dynamic_partitions("sequence", added)
+    assert automation.new_sequence_sensor(
+        build_sensor_context(instance=fresh, resources={"lake": DataLake(root=str(lake))})
+    ).skip_reason
+    assert automation.weekly_retraining.cron_schedule == "0 3 * * 1"
 
 
 def test_a_failing_iou_check_blocks_the_registration(graph_run) -> None:
@@ -254,3 +292,15 @@ def test_segment_cli_on_real_oxford_scans_and_on_a_simulated_sequence(graph_run,
     )
     assert evaluated.returncode == 0, evaluated.stderr
     assert 0.0 <= json.loads(evaluated.stdout)["pixel_accuracy"] <= 1.0
+
+
+def test_stage1_trains_under_torchrun_launched_through_pipes(graph_run) -> None:
+    lake, _, instance, defs = graph_run
+    resources = {**defs.resources, "compute": Compute(threads=2, training_preset="tiny", training_processes=2)}
+    stage1 = next(a for a in defs.assets if a.key.to_user_string() == "stage1_route_model")
+    single = torch.load(lake / "assets" / "stage1_route_model.pt", weights_only=True)
+    run = materialize([*defs.assets, *defs.asset_checks], selection=[stage1], resources=resources, instance=instance)
+    assert run.success
+    ranks = torch.load(lake / "assets" / "stage1_route_model.pt", weights_only=True)
+    assert ranks["config"]["ranks"] == 2
+    assert {k: v.shape for k, v in ranks["state_dict"].items()} == {k: v.shape for k, v in single["state_dict"].items()}

@@ -6,7 +6,17 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from dagster import AssetCheckResult, AssetCheckSpec, AssetExecutionContext, Config, MetadataValue, Output, asset
+from dagster import (
+    AssetCheckResult,
+    AssetCheckSpec,
+    AssetExecutionContext,
+    AutomationCondition,
+    Config,
+    MaterializeResult,
+    MetadataValue,
+    Output,
+    asset,
+)
 from pydantic import Field
 
 from keepoff_dagster.assets.radar import labelled_radar_shards
@@ -24,6 +34,7 @@ class EvaluationSettings(Config):
 
 
 @asset(
+    automation_condition=AutomationCondition.eager(),  # follows retraining_job when the automation sensor is on
     group_name="evaluation",
     code_version="1",
     kinds={"parquet", "mlflow"},
@@ -129,8 +140,14 @@ def route_segmentation_evaluation(
     )
 
 
-@asset(group_name="evaluation", code_version="1", kinds={"mlflow"}, deps=[route_segmentation_evaluation])
-def registered_route_model(context: AssetExecutionContext, mlflow: MlflowTracking, stage2_route_model: dict) -> Output[dict]:
+@asset(
+    automation_condition=AutomationCondition.eager(),  # follows retraining_job when the automation sensor is on
+    group_name="evaluation",
+    code_version="1",
+    kinds={"mlflow"},
+    deps=[route_segmentation_evaluation],
+)
+def registered_route_model(context: AssetExecutionContext, mlflow: MlflowTracking, stage2_route_model: dict) -> MaterializeResult:
     """The stage-2 model in the MLflow model registry, alias `champion` (reached only when the evaluation's check passed)."""
     import mlflow as mlflow_api
     import torch
@@ -149,8 +166,7 @@ def registered_route_model(context: AssetExecutionContext, mlflow: MlflowTrackin
     client.set_registered_model_alias(MODEL_NAME, ALIAS, version.version)
     context.log.info(f"registered {MODEL_NAME} version {version.version} as @{ALIAS}")
     summary = {"name": MODEL_NAME, "version": str(version.version), "alias": ALIAS, "run_id": run.info.run_id}
-    return Output(
-        summary,
+    return MaterializeResult(
         metadata={**summary, "uri": f"models:/{MODEL_NAME}@{ALIAS}", "mlflow_run": MetadataValue.url(mlflow.run_link(run))},
     )
 

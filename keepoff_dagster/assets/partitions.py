@@ -1,16 +1,28 @@
 """Partitions: one dynamic partition per recording sequence (added by the catalogue, and by the sensor)."""
 
+from pathlib import Path
+
 import pandas as pd
 from dagster import DynamicPartitionsDefinition
 
 from keepoff_dagster.formats import Sequence
+from keepoff_dagster.formats.catalogue import SPLITS
 
 sequence_partitions = DynamicPartitionsDefinition(name="sequence")
 
 
 def catalogued_sequence(recording_catalogue: pd.DataFrame, sequence_id: str) -> Sequence:
-    """The sequence folder a partition key names, as the recording catalogue found it."""
-    row = recording_catalogue[(recording_catalogue["kind"] == "sequence") & (recording_catalogue["recording_id"] == sequence_id)]
-    if row.empty:
-        raise ValueError(f"sequence {sequence_id} is not in the recording catalogue")
-    return Sequence(row["path"].iloc[0])
+    """The sequence folder a partition key names, as the recording catalogue found it.
+
+    A sequence newer than the catalogue (the sensor launches its run beside a catalogue refresh)
+    is looked for beside the catalogued ones, under raw/{train,test}/.
+    """
+    sequences = recording_catalogue[recording_catalogue["kind"] == "sequence"]
+    row = sequences[sequences["recording_id"] == sequence_id]
+    if not row.empty:
+        return Sequence(row["path"].iloc[0])
+    raw_roots = {Path(p).parent.parent for p in sequences["path"]}
+    for candidate in (root / split / sequence_id for root in raw_roots for split in SPLITS):
+        if (candidate / "sequence.json").is_file():
+            return Sequence(candidate)
+    raise ValueError(f"sequence {sequence_id} is neither in the recording catalogue nor beside its sequences")

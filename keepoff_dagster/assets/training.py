@@ -1,12 +1,13 @@
 """Training group: the two-stage curriculum (stage 1 on crops, pseudo-labels, stage 2 on whole scans) and the baseline."""
 
+import json
 import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
-from dagster import AssetExecutionContext, Config, MaterializeResult, MetadataValue, Output, asset
+from dagster import AssetExecutionContext, AutomationCondition, Config, MaterializeResult, MetadataValue, Output, asset
 from pydantic import Field
 
 from keepoff_dagster.assets.partitions import sequence_partitions
@@ -63,8 +64,13 @@ def _train(
     stage_name: str,
     iterations: int,
     start: dict | None = None,
+    folders: list[Path] | None = None,
 ) -> tuple[dict, dict]:
-    """Train one stage with an MLflow run (params, per-log metrics, the model file); (artifact, metadata)."""
+    """Train one stage with an MLflow run (params, per-log metrics, the model file); (artifact, metadata).
+
+    With `compute.training_processes` above 1 (stage 1 and the baseline, which read the shard
+    `folders`), the stage runs under torchrun, launched through Dagster Pipes.
+    """
     import mlflow as mlflow_api
 
     from keepoff_dagster.segmentation import unet
@@ -97,10 +103,15 @@ def _train(
                 "fine_tuned_from_stage1": bool(start),
             }
         )
-        history = train_stage(
-            model, normalise(scans.images), labels, stage, compute.seed, on_log, device, list(scans.range_modes)
-        )
-        artifact = unet.to_artifact(model, geometry)
+        if compute.training_processes > 1 and folders is not None and start is None:
+            artifact, history = _train_with_torchrun(context, compute, stage_name, iterations, folders)
+            for row in history:
+                mlflow_api.log_metrics({"loss": row["loss"], "label_iou": row["label_iou"]}, step=row["step"])
+        else:
+            history = train_stage(
+                model, normalise(scans.images), labels, stage, compute.seed, on_log, device, list(scans.range_modes)
+            )
+            artifact = unet.to_artifact(model, geometry)
         with tempfile.TemporaryDirectory() as tmp:
             import torch
 
@@ -124,6 +135,44 @@ def _train(
     return artifact, metadata
 
 
+def _train_with_torchrun(
+    context: AssetExecutionContext, compute: Compute, stage_name: str, iterations: int, folders: list[Path]
+) -> tuple[dict, list[dict]]:
+    """The stage under `torchrun --nproc_per_node N`, launched and logged through Dagster Pipes."""
+    import shutil
+    import sys
+
+    import torch
+    from dagster import PipesSubprocessClient
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "model.pt"
+        spec = {
+            "folders": [str(f) for f in folders],
+            "preset": compute.training_preset,
+            "stage": stage_name,
+            "iterations": iterations,
+            "seed": compute.seed,
+            "device": compute.device,
+            "threads": compute.threads,
+            "out": str(out),
+        }
+        (Path(tmp) / "spec.json").write_text(json.dumps(spec))
+        torchrun = shutil.which("torchrun", path=str(Path(sys.executable).parent)) or "torchrun"
+        command = [
+            torchrun,
+            "--standalone",
+            f"--nproc_per_node={compute.training_processes}",
+            "-m",
+            "keepoff_dagster.segmentation.distributed",
+            str(Path(tmp) / "spec.json"),
+        ]
+        PipesSubprocessClient().run(command=command, context=context).get_results()
+        artifact = torch.load(out, weights_only=True)
+        history = json.loads(out.with_suffix(".history.json").read_text())
+    return artifact, history
+
+
 @asset(
     group_name="training",
     code_version="1",
@@ -143,12 +192,16 @@ def stage1_route_model(
     from keepoff_dagster.segmentation.data import load_scans
     from keepoff_dagster.segmentation.presets import curriculum
 
-    scans = load_scans(shard_folders(lake, recording_catalogue, "train"), curriculum(compute.training_preset).train_width)
-    artifact, metadata = _train(context, compute, mlflow, "stage1_route_model", scans, scans.labels, "stage1", config.iterations)
+    folders = shard_folders(lake, recording_catalogue, "train")
+    scans = load_scans(folders, curriculum(compute.training_preset).train_width)
+    artifact, metadata = _train(
+        context, compute, mlflow, "stage1_route_model", scans, scans.labels, "stage1", config.iterations, folders=folders
+    )
     return Output(artifact, metadata=metadata)
 
 
 @asset(
+    automation_condition=AutomationCondition.eager(),  # follows retraining_job when the automation sensor is on
     group_name="training",
     code_version="1",
     kinds={"parquet"},
@@ -239,6 +292,7 @@ def pseudo_labels(
 
 
 @asset(
+    automation_condition=AutomationCondition.eager(),  # follows retraining_job when the automation sensor is on
     group_name="training",
     code_version="1",
     io_manager_key="model_io_manager",
@@ -291,9 +345,10 @@ def no_curriculum_baseline(
     from keepoff_dagster.segmentation.data import load_scans
     from keepoff_dagster.segmentation.presets import curriculum
 
-    scans = load_scans(shard_folders(lake, recording_catalogue, "train"), curriculum(compute.training_preset).train_width)
+    folders = shard_folders(lake, recording_catalogue, "train")
+    scans = load_scans(folders, curriculum(compute.training_preset).train_width)
     artifact, metadata = _train(
-        context, compute, mlflow, "no_curriculum_baseline", scans, scans.labels, "baseline", config.iterations
+        context, compute, mlflow, "no_curriculum_baseline", scans, scans.labels, "baseline", config.iterations, folders=folders
     )
     return Output(artifact, metadata=metadata)
 

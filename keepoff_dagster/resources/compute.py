@@ -20,6 +20,9 @@ class Compute(ConfigurableResource):
     threads: int = Field(default_factory=lambda: os.cpu_count() or 1, gt=0)
     seed: int = 0
     training_preset: str = Field("demo", description="route segmenter training sizes: tiny | demo | paper (GPU)")
+    training_processes: int = Field(
+        1, gt=0, description="above 1: stage 1 and the baseline train under torchrun with this many ranks (Dagster Pipes)"
+    )
 
     def torch_device(self) -> torch.device:
         """Set torch's threads and seed, and return the configured device (an error if CUDA is asked for but absent)."""

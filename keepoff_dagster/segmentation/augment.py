@@ -58,8 +58,9 @@ def warp(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Sample [B, 1, crop, crop] views of `images` [B, 1, W, W] float and `masks` [B, 1, W, W] uint8.
 
-    centres [B, 2] (row, column, pixels of the source), angles [B] radians, flips [B] +-1,
-    scales [B] (>1 zooms out), elastic [B, crop, crop, 2] displacement in output pixels or None.
+    centres [B, 2]: row, column of the source pixel that lands on output pixel (crop // 2, crop // 2);
+    angles [B] radians, flips [B] +-1, scales [B] (>1 zooms out), elastic [B, crop, crop, 2]
+    displacement in output pixels or None.
     """
     width = images.shape[-1]
     half = scales * crop / width
@@ -67,8 +68,11 @@ def warp(
     theta = torch.zeros(len(images), 2, 3, dtype=images.dtype)
     theta[:, 0, 0], theta[:, 0, 1] = cos * flips, -sin
     theta[:, 1, 0], theta[:, 1, 1] = sin * flips, cos
-    theta[:, 0, 2] = (centres[:, 1] + 0.5) / width * 2 - 1
-    theta[:, 1, 2] = (centres[:, 0] + 0.5) / width * 2 - 1
+    # The centre pixel lands on output pixel (crop // 2, crop // 2), not on a corner between four,
+    # so that a one-pixel label at the centre survives any rotation under nearest sampling.
+    u0 = (crop // 2 + 0.5) / crop * 2 - 1
+    theta[:, 0, 2] = (centres[:, 1] + 0.5) / width * 2 - 1 - (theta[:, 0, 0] + theta[:, 0, 1]) * u0
+    theta[:, 1, 2] = (centres[:, 0] + 0.5) / width * 2 - 1 - (theta[:, 1, 0] + theta[:, 1, 1]) * u0
     grid = F.affine_grid(theta, [len(images), 1, crop, crop], align_corners=False)
     if elastic is not None:
         grid = grid + elastic * (2 * scales / width).view(-1, 1, 1, 1)
@@ -127,7 +131,7 @@ class CropSampler:
         index = torch.randint(len(self.images), (batch,), generator=g)
         crop = width if whole else self.crop
         if whole:
-            centres = torch.full((batch, 2), (width - 1) / 2)
+            centres = torch.full((batch, 2), float(width // 2))  # lands on output pixel W // 2: no shift
             scales = torch.ones(batch)
         else:
             centres = torch.rand(batch, 2, generator=g) * width

@@ -1,0 +1,58 @@
+"""Automation: a sensor that adds new sequence folders as partitions and materialises them, and weekly retraining."""
+
+from dagster import (
+    AssetSelection,
+    DefaultSensorStatus,
+    RunRequest,
+    ScheduleDefinition,
+    SensorEvaluationContext,
+    SensorResult,
+    define_asset_job,
+    sensor,
+)
+
+from keepoff_dagster.assets.audio import traversal_terrain
+from keepoff_dagster.assets.partitions import sequence_partitions
+from keepoff_dagster.assets.radar import labelled_radar_shards
+from keepoff_dagster.assets.raw import recording_catalogue
+from keepoff_dagster.assets.training import no_curriculum_baseline, stage1_route_model
+from keepoff_dagster.assets.trajectory import fused_trajectory, terrain_labelled_trajectory
+from keepoff_dagster.formats.catalogue import SPLITS
+from keepoff_dagster.resources import DataLake
+
+catalogue_job = define_asset_job(
+    "catalogue_job", selection=AssetSelection.assets(recording_catalogue), description="Catalogue the raw area."
+)
+sequence_job = define_asset_job(
+    "sequence_job",
+    selection=AssetSelection.assets(traversal_terrain, fused_trajectory, terrain_labelled_trajectory, labelled_radar_shards),
+    description="One sequence: terrain from its audio, fused trajectory, wheel tracks, labelled radar shards.",
+)
+retraining_job = define_asset_job(
+    "retraining_job",
+    selection=AssetSelection.assets(stage1_route_model, no_curriculum_baseline),
+    description="Stage 1 and the baseline on every labelled training sequence; what follows is automated (eager).",
+)
+weekly_retraining = ScheduleDefinition(
+    name="weekly_retraining", job=retraining_job, cron_schedule="0 3 * * 1", execution_timezone="UTC"
+)
+
+
+@sensor(jobs=[catalogue_job, sequence_job], minimum_interval_seconds=60, default_status=DefaultSensorStatus.STOPPED)
+def new_sequence_sensor(context: SensorEvaluationContext, lake: DataLake) -> SensorResult:
+    """New sequence folders under raw/{train,test}/: a partition each, a catalogue refresh, and a sequence_job run each."""
+    raw = lake.local_path("raw")
+    found = sorted({p.parent.name for split in SPLITS for p in (raw / split).glob("*/sequence.json")})
+    known = set(context.instance.get_dynamic_partitions(sequence_partitions.name))
+    new = [key for key in found if key not in known]
+    if not new:
+        return SensorResult(skip_reason=f"no new sequence folders under {raw}")
+    context.log.info(f"new sequences: {', '.join(new)}")
+    requests = [RunRequest(job_name="catalogue_job", run_key=f"catalogue:{'+'.join(new)}")]
+    requests += [RunRequest(job_name="sequence_job", partition_key=key, run_key=f"sequence:{key}") for key in new]
+    return SensorResult(run_requests=requests, dynamic_partitions_requests=[sequence_partitions.build_add_request(new)])
+
+
+JOBS = [catalogue_job, sequence_job, retraining_job]
+SCHEDULES = [weekly_retraining]
+SENSORS = [new_sequence_sensor]

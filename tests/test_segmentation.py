@@ -1,0 +1,110 @@
+"""The route segmenter's parts: U-Net shapes and storage, the masked loss, batched augmentation, pseudo-labels, metrics."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from keepoff_dagster.segmentation.augment import AugmentConfig, CropSampler, elastic_field, warp
+from keepoff_dagster.segmentation.data import normalise, reduce_labels, reduce_truth
+from keepoff_dagster.segmentation.metrics import evaluate
+from keepoff_dagster.segmentation.pseudo import PseudoLabelConfig, merge_labels, pseudo_probability, tiled_probability
+from keepoff_dagster.segmentation.training import class_weights, masked_loss
+from keepoff_dagster.segmentation.unet import UNet, UNetConfig, from_artifact, load_artifact, to_artifact
+
+
+def test_unet_keeps_the_size_and_round_trips_as_a_state_dict(tmp_path: Path) -> None:
+    model = UNet(UNetConfig(depth=3, width=4)).eval()
+    x = torch.randn(2, 1, 64, 64)
+    assert model(x).shape == (2, 1, 64, 64)
+    torch.save(to_artifact(model, {"train_width": 64}), tmp_path / "m.pt")
+    loaded, config = from_artifact(load_artifact(tmp_path / "m.pt"))
+    assert config == {"unet": {"depth": 3, "width": 4}, "train_width": 64}
+    assert torch.equal(loaded(x), model(x))
+
+
+def test_the_loss_ignores_unknown_pixels_and_balances_the_classes() -> None:
+    labels = torch.tensor([[[[1, 1, 1, 0], [255, 255, 255, 255]]]], dtype=torch.uint8)
+    logits = torch.zeros(1, 1, 2, 4)
+    other = logits.clone()
+    other[..., 1, :] = 50.0  # only unknown pixels change
+    weights = class_weights(labels.numpy(), cap=30.0)
+    assert weights == (pytest.approx(4 / 6), pytest.approx(2.0))  # both classes weigh the same in total
+    assert masked_loss(logits, labels, weights) == pytest.approx(masked_loss(other, labels, weights))
+    assert masked_loss(logits, torch.full_like(labels, 255), weights) == 0.0
+
+
+def test_warp_identity_rotation_and_corners() -> None:
+    image = torch.arange(64.0).view(1, 1, 8, 8)
+    mask = (torch.arange(64) % 3).view(1, 1, 8, 8).to(torch.uint8)
+    centre = torch.tensor([[4.0, 4.0]])  # pixel 4 lands on output pixel 8 // 2
+    one, zero = torch.ones(1), torch.zeros(1)
+    x, y = warp(image, mask, centre, zero, one, one, 8)
+    assert torch.allclose(x, image, atol=1e-4) and torch.equal(y, mask)
+    odd = (torch.arange(81) % 3).view(1, 1, 9, 9).to(torch.uint8)  # an odd size turns about a pixel centre
+    _, y = warp(odd.float(), odd, torch.tensor([[4.0, 4.0]]), torch.tensor([math.pi / 2]), one, one, 9)
+    turned = [torch.from_numpy(np.rot90(odd[0, 0].numpy(), k=k).copy()) for k in (1, -1)]
+    assert any(torch.equal(y[0, 0], t) for t in turned)  # a quarter turn moves every pixel, none is lost
+    _, y = warp(image, mask, centre, torch.tensor([math.pi / 4]), one, one, 8)
+    assert y[0, 0, 0, 0] == 255 and y[0, 0, 4, 4] != 255  # rotated corners come from outside: unknown
+    _, y = warp(odd.float(), odd, torch.tensor([[4.0, 4.0]]), zero, -one, one, 9)
+    assert torch.equal(y[0, 0], odd[0, 0].flip(-1))
+
+
+def test_crops_centre_on_labels_of_both_classes_and_are_seeded() -> None:
+    images = torch.randn(3, 1, 64, 64)
+    masks = torch.full((3, 1, 64, 64), 255, dtype=torch.uint8)
+    masks[0, 0, 10, 10] = 1
+    masks[2, 0, 50, 40] = 0
+    config = AugmentConfig(labelled_centre_share=1.0, scale_range=(1.0, 1.0), elastic_alpha_px=0.0)
+    sampler = CropSampler(images, masks, 16, config, seed=3, groups=["a", "a", "b"])
+    x, y = sampler.sample(64)
+    assert x.shape == (64, 1, 16, 16) and y.dtype == torch.uint8
+    centre = y[:, 0, 8, 8]  # the centre pixel lands on output pixel (crop // 2, crop // 2) whatever the rotation
+    route, other = (centre == 1).float().mean(), (centre == 0).float().mean()
+    assert 0.3 < route < 0.7 and 0.3 < other < 0.7 and route + other == 1  # half on each class, however rare
+    again = CropSampler(images, masks, 16, config, seed=3, groups=["a", "a", "b"]).sample(64)
+    assert torch.equal(again[1], y)
+    field = elastic_field(2, 16, AugmentConfig(elastic_alpha_px=3.0, elastic_sigma_px=2.0), torch.Generator().manual_seed(0))
+    assert field.shape == (2, 16, 16, 2) and field.abs().max() == pytest.approx(3.0)
+
+
+class Brightness(torch.nn.Module):
+    """A stand-in segmenter: the logit is the pixel value."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x
+
+
+def test_tiles_fold_back_and_rotations_average_back_into_place() -> None:
+    image = np.linspace(-3, 3, 64 * 64, dtype=np.float32).reshape(64, 64)
+    tiled = tiled_probability(Brightness(), torch.from_numpy(image)[None, None], tile=16, stride=8)
+    assert np.allclose(tiled[0, 0].numpy(), 1 / (1 + np.exp(-image)), atol=1e-6)
+    rotated = pseudo_probability(Brightness(), image, PseudoLabelConfig(tile=16, stride=8, rotations=3), np.random.default_rng(0))
+    inner = slice(16, 48)
+    assert np.abs(rotated[inner, inner] - 1 / (1 + np.exp(-image[inner, inner]))).max() < 0.05
+
+
+def test_merge_keeps_audio_labels_and_confident_pseudo_labels() -> None:
+    probability = np.array([[0.95, 0.5, 0.05, 0.95]])
+    audio = np.array([[255, 255, 255, 0]], np.uint8)
+    assert merge_labels(probability, audio, PseudoLabelConfig()).tolist() == [[1, 255, 0, 0]]
+
+
+def test_label_and_truth_reduction() -> None:
+    labels = np.array([[1, 255, 0, 255], [255, 255, 255, 1], [255, 255, 0, 0], [255, 255, 0, 255]], np.uint8)
+    assert reduce_labels(labels, 2).tolist() == [[1, 255], [255, 0]]  # a block with both labels is unknown
+    truth = np.array([[1, 1, 0, 255], [1, 0, 0, 255], [255, 255, 1, 0], [255, 255, 0, 1]], np.uint8)
+    assert reduce_truth(truth, 2).tolist() == [[1, 0], [255, 0]]
+
+
+def test_metrics_pool_over_scans_and_leave_driven_paths_out_of_the_undriven_iou() -> None:
+    truth = np.array([[[1, 1, 0, 0, 255, 1]]], np.uint8)
+    predicted = np.array([[[1, 0, 1, 0, 1, 1]]], np.uint8)
+    undriven = np.array([[[0, 0, 0, 0, 0, 1]]], np.uint8)
+    scores = evaluate(predicted, truth, undriven)
+    assert scores["route_iou"] == pytest.approx(2 / 4) and scores["pixel_accuracy"] == pytest.approx(3 / 5)
+    assert scores["undriven_route_iou"] == pytest.approx(1 / 2)  # the undriven route pixel right, one false alarm
+    assert normalise(np.full((8, 8), 7, np.uint8)).max() == 0.0
