@@ -9,7 +9,7 @@ export DAGSTER_HOME ?= $(LAKE)/dagster_home
 UI_PORT ?= 3000
 MLFLOW_PORT ?= 5000
 
-.PHONY: demo test lint ui mlflow bench install constraints clean-lake
+.PHONY: demo test test-ui lint ui mlflow bench install constraints clean-lake
 
 # Reinstall only when the dependency set changed since the last install (the stamp).
 $(STAMP): pyproject.toml constraints.txt
@@ -24,6 +24,12 @@ demo: $(STAMP) dagster-home
 
 test: $(STAMP) lint
 	$(BIN)/python -m pytest -q
+
+# The Dagster UI in headless Chromium (Debian's package, installed here when missing and allowed).
+test-ui: $(STAMP)
+	@command -v chromium >/dev/null || { [ "$$(id -u)" = 0 ] && apt-get install -y -qq chromium >/dev/null; } || \
+	  echo "test-ui: chromium missing and not installable here; the test will skip"
+	$(BIN)/python -m pytest -q -m ui tests/ui
 
 lint: $(STAMP)
 	$(BIN)/ruff check keepoff_dagster tests bench
