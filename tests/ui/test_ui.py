@@ -101,6 +101,7 @@ def test_the_asset_graph_and_the_latest_materialisation_metadata_show_in_chromiu
         page.screenshot(path=str(SCREENSHOTS / "ui_asset_graph.png"), full_page=True)  # kept when a wait below fails
         for asset in ("simulated_recordings", "recording_catalogue"):
             page.get_by_text(asset, exact=True).first.wait_for(timeout=60_000)
+        page.get_by_text("Loading...").first.wait_for(state="hidden", timeout=60_000)  # the nodes' latest events
         page.screenshot(path=str(SCREENSHOTS / "ui_asset_graph.png"), full_page=True)
         page.goto(f"{dagster_ui}/assets/recording_catalogue", wait_until="networkidle", timeout=120_000)
         page.get_by_text("terrain_sessions").first.wait_for(timeout=60_000)  # a metadata key of the latest materialisation
