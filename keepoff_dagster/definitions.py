@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from dagster import AssetSelection, Definitions, define_asset_job
+import os
+
+from dagster import AssetSelection, Definitions, ExecutorDefinition, define_asset_job, multiprocess_executor
 
 from keepoff_dagster.assets import ALL_ASSETS, ALL_CHECKS
 from keepoff_dagster.assets.automation import JOBS, SCHEDULES, SENSORS
@@ -14,6 +16,20 @@ audio_job = define_asset_job(
 everything_job = define_asset_job("everything_job", selection=AssetSelection.all(), description="Materialise the whole graph.")
 
 
+def executor_from_environment() -> ExecutorDefinition:
+    """The multiprocess executor, or with KEEPOFF_EXECUTOR=k8s the k8s job executor (a pod a step; needs dagster-k8s)."""
+    choice = os.environ.get("KEEPOFF_EXECUTOR", "multiprocess")
+    if choice == "multiprocess":
+        return multiprocess_executor
+    if choice == "k8s":
+        try:
+            from dagster_k8s import k8s_job_executor
+        except ImportError as error:
+            raise RuntimeError("KEEPOFF_EXECUTOR=k8s needs dagster-k8s: pip install -e '.[deploy]'") from error
+        return k8s_job_executor
+    raise ValueError(f"KEEPOFF_EXECUTOR={choice!r}: expected multiprocess or k8s")
+
+
 def build_definitions(lake_root: str | None = None, tracking_uri: str = "") -> Definitions:
     """The Definitions over a data lake (default: `$KEEPOFF_DATA_LAKE` or `./data_lake`); tests pass a temporary one."""
     lake = DataLake(root=lake_root) if lake_root else DataLake()
@@ -22,6 +38,7 @@ def build_definitions(lake_root: str | None = None, tracking_uri: str = "") -> D
         asset_checks=ALL_CHECKS,
         jobs=[*JOBS, audio_job, everything_job],
         schedules=SCHEDULES,
+        executor=executor_from_environment(),
         sensors=SENSORS,
         resources={
             "lake": lake,

@@ -1,6 +1,7 @@
 """The whole graph in Dagster, in process on the tiny preset: audio, trajectory, radar, training, evaluation, registry."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -11,7 +12,7 @@ import numpy as np
 import pyarrow.dataset as ds
 import pytest
 import torch
-from dagster import DagsterInstance, Definitions, build_sensor_context, materialize
+from dagster import AssetKey, DagsterInstance, Definitions, build_sensor_context, materialize
 
 from keepoff_dagster.assets import automation
 from keepoff_dagster.assets import evaluation as evaluation_assets
@@ -239,6 +240,54 @@ def test_the_sensor_adds_new_sequences_as_partitions_and_requests_their_runs(gra
         build_sensor_context(instance=fresh, resources={"lake": DataLake(root=str(lake))})
     ).skip_reason
     assert automation.weekly_retraining.cron_schedule == "0 3 * * 1"
+
+
+def test_two_sequence_partitions_at_once_under_the_multiprocess_executor(graph_run, tmp_path: Path) -> None:
+    """Two `dagster asset materialize` runs side by side on a persistent instance, each a process a step."""
+    lake, *_ = graph_run
+    home = tmp_path / "dagster_home"
+    home.mkdir()
+    instance = DagsterInstance.from_config(str(home))
+    keys = ["train-00-short", "test-01-short"]
+    instance.add_dynamic_partitions("sequence", keys)
+    env = {**os.environ, "KEEPOFF_DATA_LAKE": str(lake), "DAGSTER_HOME": str(home)}
+    selection = "traversal_terrain,fused_trajectory,terrain_labelled_trajectory,labelled_radar_shards"
+    config = json.dumps(
+        {
+            "ops": {
+                "fused_trajectory": {"config": {"ate_ratio_bound": 1.0}},
+                "labelled_radar_shards": {"config": {"cart_width": 256}},
+            }
+        }
+    )
+    dagster = str(Path(sys.executable).parent / "dagster")
+    runs = [
+        subprocess.Popen(
+            [
+                dagster,
+                "asset",
+                "materialize",
+                "-m",
+                "keepoff_dagster.definitions",
+                "--select",
+                selection,
+                "--partition",
+                key,
+                "--config-json",
+                config,
+            ],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for key in keys
+    ]
+    outputs = [run.communicate(timeout=600)[0] for run in runs]
+    assert [run.returncode for run in runs] == [0, 0], outputs[0][-3000:] + outputs[1][-3000:]
+    assert all("multiprocess executor" in out for out in outputs)
+    assert instance.get_materialized_partitions(AssetKey("labelled_radar_shards")) == set(keys)
+    instance.dispose()
 
 
 def test_a_failing_iou_check_blocks_the_registration(graph_run) -> None:

@@ -19,6 +19,13 @@ if TYPE_CHECKING:
     from keepoff_dagster.segmentation.data import ScanSet
 
 PSEUDO = "assets/pseudo_labels"
+GPU_POOL = "gpu_training"  # a concurrency pool: its limit (dagster.yaml) is how many trainings share the GPUs
+# Where the k8s job executor runs a step a pod: what a training pod asks for (ignored by other executors).
+TRAINING_RESOURCES = {
+    "dagster-k8s/config": {
+        "container_config": {"resources": {"requests": {"cpu": "4", "memory": "16Gi"}, "limits": {"nvidia.com/gpu": "1"}}}
+    }
+}
 
 
 def sequences_of(recording_catalogue: pd.DataFrame, split: str) -> list[str]:
@@ -174,6 +181,8 @@ def _train_with_torchrun(
 
 
 @asset(
+    pool=GPU_POOL,
+    op_tags=TRAINING_RESOURCES,
     group_name="training",
     code_version="1",
     io_manager_key="model_io_manager",
@@ -292,6 +301,8 @@ def pseudo_labels(
 
 
 @asset(
+    pool=GPU_POOL,
+    op_tags=TRAINING_RESOURCES,
     automation_condition=AutomationCondition.eager(),  # follows retraining_job when the automation sensor is on
     group_name="training",
     code_version="1",
@@ -327,6 +338,8 @@ def stage2_route_model(
 
 
 @asset(
+    pool=GPU_POOL,
+    op_tags=TRAINING_RESOURCES,
     group_name="training",
     code_version="1",
     io_manager_key="model_io_manager",
