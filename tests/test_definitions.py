@@ -68,3 +68,21 @@ def test_code_location_loads_from_the_command_line(command: list[str], tmp_path:
     env = {**os.environ, "DAGSTER_HOME": str(tmp_path), "KEEPOFF_DATA_LAKE": str(tmp_path / "lake")}
     done = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=240)
     assert done.returncode == 0, done.stdout + done.stderr
+
+
+def test_the_executor_comes_from_the_environment(monkeypatch) -> None:
+    from dagster import multiprocess_executor
+
+    from keepoff_dagster.definitions import executor_from_environment
+
+    monkeypatch.delenv("KEEPOFF_EXECUTOR", raising=False)
+    assert executor_from_environment() is multiprocess_executor
+    monkeypatch.setenv("KEEPOFF_EXECUTOR", "k8s")
+    try:
+        import dagster_k8s  # noqa: F401
+    except ImportError:
+        with pytest.raises(RuntimeError, match=r"dagster-k8s"):
+            executor_from_environment()
+    monkeypatch.setenv("KEEPOFF_EXECUTOR", "spark")
+    with pytest.raises(ValueError, match="spark"):
+        executor_from_environment()

@@ -61,12 +61,13 @@ def postgres(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict]:
         run(pg_ctl, "-D", str(data), "-m", "fast", "-w", "stop")
 
 
-def test_per_sequence_assets_and_a_sensor_tick_on_a_postgres_instance(postgres: dict, tmp_path: Path) -> None:
+def test_per_sequence_assets_and_a_sensor_tick_on_a_postgres_instance(
+    postgres: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     home = tmp_path / "dagster_home"
     home.mkdir()
-    # SQLAlchemy 2.1 defaults postgresql:// to psycopg 3; dagster-postgres ships psycopg2, so the URL names it.
-    url = f"postgresql+psycopg2://dagster@127.0.0.1:{postgres['port']}/dagster"
-    (home / "dagster.yaml").write_text(f"storage:\n  postgres:\n    postgres_url: {url}\ntelemetry:\n  enabled: false\n")
+    shutil.copy(Path(__file__).resolve().parents[1] / "deploy" / "dagster.postgres.yaml", home / "dagster.yaml")  # as documented
+    monkeypatch.setenv("DAGSTER_POSTGRES_URL", f"postgresql+psycopg2://dagster@127.0.0.1:{postgres['port']}/dagster")
     instance = DagsterInstance.from_ref(InstanceRef.from_dir(str(home)))
     try:
         assert type(instance.event_log_storage).__name__ == "PostgresEventLogStorage"

@@ -1,0 +1,16 @@
+# A Postgres-backed Dagster instance (dagster-postgres: pip install -e '.[deploy]').
+# Copy into $DAGSTER_HOME/dagster.yaml on the webserver, the daemon and every run worker.
+# SQLAlchemy 2.1 maps postgresql:// to psycopg 3; dagster-postgres ships psycopg2, hence the driver in the URL.
+storage:
+  postgres:
+    postgres_url:
+      env: DAGSTER_POSTGRES_URL   # e.g. postgresql+psycopg2://dagster:secret@postgres:5432/dagster
+concurrency:
+  pools:
+    default_limit: 4
+    granularity: op
+run_coordinator:
+  module: dagster.core.run_coordinator
+  class: QueuedRunCoordinator
+telemetry:
+  enabled: false
