@@ -180,6 +180,28 @@ def _train_with_torchrun(
     return artifact, history
 
 
+def _train_on_audio_labels(
+    context: AssetExecutionContext,
+    config: StageSettings,
+    lake: DataLake,
+    compute: Compute,
+    mlflow: MlflowTracking,
+    recording_catalogue: pd.DataFrame,
+    stage_name: str,
+) -> Output[dict]:
+    """Stage 1 or the baseline: a U-Net from scratch on the training sequences' shards and their audio labels."""
+    from keepoff_dagster.segmentation.data import load_scans
+    from keepoff_dagster.segmentation.presets import curriculum
+
+    folders = shard_folders(lake, recording_catalogue, "train")
+    scans = load_scans(folders, curriculum(compute.training_preset).train_width)
+    name = context.asset_key.to_user_string()
+    artifact, metadata = _train(
+        context, compute, mlflow, name, scans, scans.labels, stage_name, config.iterations, folders=folders
+    )
+    return Output(artifact, metadata=metadata)
+
+
 @asset(
     pool=GPU_POOL,
     op_tags=TRAINING_RESOURCES,
@@ -198,15 +220,7 @@ def stage1_route_model(
     recording_catalogue: pd.DataFrame,
 ) -> Output[dict]:
     """Stage 1: the U-Net on small augmented crops of the training scans' sparse audio labels."""
-    from keepoff_dagster.segmentation.data import load_scans
-    from keepoff_dagster.segmentation.presets import curriculum
-
-    folders = shard_folders(lake, recording_catalogue, "train")
-    scans = load_scans(folders, curriculum(compute.training_preset).train_width)
-    artifact, metadata = _train(
-        context, compute, mlflow, "stage1_route_model", scans, scans.labels, "stage1", config.iterations, folders=folders
-    )
-    return Output(artifact, metadata=metadata)
+    return _train_on_audio_labels(context, config, lake, compute, mlflow, recording_catalogue, "stage1")
 
 
 @asset(
@@ -355,15 +369,7 @@ def no_curriculum_baseline(
     recording_catalogue: pd.DataFrame,
 ) -> Output[dict]:
     """The baseline: the same U-Net trained from scratch on whole scans with the sparse audio labels only."""
-    from keepoff_dagster.segmentation.data import load_scans
-    from keepoff_dagster.segmentation.presets import curriculum
-
-    folders = shard_folders(lake, recording_catalogue, "train")
-    scans = load_scans(folders, curriculum(compute.training_preset).train_width)
-    artifact, metadata = _train(
-        context, compute, mlflow, "no_curriculum_baseline", scans, scans.labels, "baseline", config.iterations, folders=folders
-    )
-    return Output(artifact, metadata=metadata)
+    return _train_on_audio_labels(context, config, lake, compute, mlflow, recording_catalogue, "baseline")
 
 
 TRAINING_ASSETS = [stage1_route_model, pseudo_labels, stage2_route_model, no_curriculum_baseline]
