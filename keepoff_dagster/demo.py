@@ -12,6 +12,7 @@ import sys
 from collections.abc import Callable
 
 from dagster import (
+    AssetCheckKey,
     AssetKey,
     AssetRecordsFilter,
     AssetsDefinition,
@@ -21,6 +22,7 @@ from dagster import (
     ExecuteInProcessResult,
     materialize,
 )
+from dagster._core.storage.asset_check_execution_record import AssetCheckExecutionRecordStatus  # no public import
 
 from keepoff_dagster.assets.partitions import sequence_partitions
 from keepoff_dagster.definitions import build_definitions
@@ -110,13 +112,24 @@ def _to_run(
             chosen[k] = by_key[k]
     for k in list(chosen):
         for parent in graph.get(k).parent_keys:
-            if parent in by_key and (by_key[parent].check_specs_by_output_name or _has_checks(defs, parent)):
-                chosen[parent] = by_key[parent]
+            if parent not in by_key or not _check_keys(defs, parent):
+                continue
+            if parent not in chosen and key is None and _latest_check_failed(defs, instance, parent):
+                chosen.pop(k)  # its up-to-date parent's blocking check failed: it stays blocked until the parent changes
+                break
+            chosen[parent] = by_key[parent]
     return list({id(a): a for a in chosen.values()}.values())
 
 
-def _has_checks(defs: Definitions, key: AssetKey) -> bool:
-    return any(spec.asset_key == key for c in defs.asset_checks or [] for spec in c.check_specs)
+def _check_keys(defs: Definitions, key: AssetKey) -> list[AssetCheckKey]:
+    """The checks on an asset: its own check specs and separate @asset_check definitions."""
+    specs = [*(s for a in defs.assets or [] for s in a.check_specs), *(s for c in defs.asset_checks or [] for s in c.check_specs)]
+    return [s.key for s in specs if s.asset_key == key]
+
+
+def _latest_check_failed(defs: Definitions, instance: DagsterInstance, key: AssetKey) -> bool:
+    latest = instance.event_log_storage.get_latest_asset_check_execution_by_key(_check_keys(defs, key))
+    return any(record.status == AssetCheckExecutionRecordStatus.FAILED for record in latest.values())
 
 
 def stale_assets(defs: Definitions, instance: DagsterInstance) -> list[AssetsDefinition]:
@@ -247,6 +260,8 @@ def main() -> int:
     registered = _metadata(instance, "registered_route_model")
     if registered:
         print(f"registered model: {registered['uri']} (version {registered['version']})")
+    elif evaluation:
+        print("registered model: none; the stage-2 route IoU check (stage2_route_iou_above_bound) did not pass")
     return 0
 
 

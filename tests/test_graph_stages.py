@@ -307,6 +307,7 @@ def test_a_failing_iou_check_blocks_the_registration(graph_run) -> None:
     assert {e.check_name: e.passed for e in run.get_asset_check_evaluations()} == {"stage2_route_iou_above_bound": False}
     assert not run.asset_materializations_for_node("registered_route_model")
     assert client.get_model_version_by_alias(MODEL_NAME, "champion").version == before
+    assert stale_assets(defs, instance) == []  # blocked, not stale: a pass will not register it past the failed check
 
 
 def segment(*args: str) -> subprocess.CompletedProcess:
