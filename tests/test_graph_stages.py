@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+import uuid
 from pathlib import Path
 
 import cv2
@@ -354,3 +355,25 @@ def test_stage1_trains_under_torchrun_launched_through_pipes(graph_run) -> None:
     ranks = torch.load(lake / "assets" / "stage1_route_model.pt", weights_only=True)
     assert ranks["config"]["ranks"] == 2
     assert {k: v.shape for k, v in ranks["state_dict"].items()} == {k: v.shape for k, v in single["state_dict"].items()}
+
+
+def test_the_whole_graph_on_a_memory_lake(tmp_path: Path) -> None:
+    """A non-local fsspec lake: IO managers write to memory://, file tools work in a local mirror and publish to it."""
+    root = f"memory://keepoff-{uuid.uuid4().hex}"
+    base = build_definitions(root, tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")  # the mirror: a temp folder
+    resources = {**base.resources, "compute": Compute(threads=2, training_preset="tiny")}
+    defs = Definitions(assets=base.assets, asset_checks=base.asset_checks, resources=resources)
+    lake = resources["lake"]
+    instance = DagsterInstance.ephemeral()
+    try:
+        runs = materialise_graph(defs, instance, RUN_CONFIG, say=lambda _: None)
+        assert all(run.success for _, run in runs)
+        assert (
+            lake.path("assets", "stage2_route_model.pt").exists() and lake.path("assets", "recording_catalogue.parquet").exists()
+        )
+        shards = lake.path("assets", "labelled_radar_shards", "train-00-short")
+        assert [p.name for p in shards.iterdir()] == ["part-00000.parquet"]
+        assert ds.dataset(shards.path, filesystem=shards.fs, format="parquet").count_rows() > 0
+        assert lake.path("raw", "train", "train-00-short", "sequence.json").exists()
+    finally:
+        instance.dispose()

@@ -78,7 +78,7 @@ class ClassifierSettings(TrainingSettings):
 
 
 def _load_features(lake: DataLake, feature: str) -> tuple[pd.DataFrame, ClipSet]:
-    frame = read_shards(lake.local_path("assets", FEATURE_ASSETS[feature]))
+    frame = read_shards(lake.fetch("assets", FEATURE_ASSETS[feature]))
     shape = (int(frame["bands"].iloc[0]), int(frame["frames"].iloc[0]))
     return frame, ClipSet(decode_arrays(frame["feature"], "float16", shape), frame["label"].to_numpy(), frame["split"].to_numpy())
 
@@ -88,7 +88,7 @@ def terrain_audio_clips(
     context: AssetExecutionContext, config: ClipSettings, lake: DataLake, compute: Compute
 ) -> Output[pd.DataFrame]:
     """Clips of every terrain session and channel with their terrain label and leak-free split (PCM16 bytes)."""
-    clips = session_clips(lake.local_path("raw"), config.clip_s, config.block_s, seed=compute.seed)
+    clips = session_clips(lake.fetch("raw"), config.clip_s, config.block_s, seed=compute.seed)
     samples = np.stack(clips["samples"].to_numpy())
     frame = clips.drop(columns="samples")
     frame["pcm16"] = encode_arrays(np.round(np.clip(samples, -1, 1) * 32767), "int16")
@@ -116,6 +116,7 @@ def _feature_asset(feature: str, name: str, title: str):
         frame["feature"] = encode_arrays(x, "float16")
         frame["bands"], frame["frames"] = x.shape[1], x.shape[2]
         files = write_shards(frame, lake.local_path("assets", name))
+        lake.publish("assets", name)
         examples = {t: x[np.flatnonzero(frame["terrain"].to_numpy() == t)[0]] for t in TERRAINS if (frame["terrain"] == t).any()}
         with tempfile.TemporaryDirectory() as tmp:
             picture = feature_examples_png(examples, Path(tmp) / "examples.png", f"{title}: one clip a terrain")
@@ -127,7 +128,7 @@ def _feature_asset(feature: str, name: str, title: str):
                 "bands": int(x.shape[1]),
                 "frames": int(x.shape[2]),
                 "shards": len(files),
-                "path": MetadataValue.path(str(lake.local_path("assets", name))),
+                "path": MetadataValue.path(str(lake.path("assets", name))),
                 "encoding": "feature: float16 little-endian bytes of [bands, frames], log-normalised",
                 "examples": MetadataValue.md(image),
             }
@@ -156,7 +157,7 @@ def audio_feature_comparison(
     datasets = {feature: _load_features(lake, feature)[1] for feature in feat.FEATURES}
     features = experiments.feature_comparison(datasets, config.seeds, train_config, report=context.log.info)
     lengths = experiments.clip_length_study(
-        lake.local_path("raw"),
+        lake.fetch("raw"),
         config.clip_lengths,
         config.seeds,
         train_config,

@@ -41,8 +41,8 @@ weekly_retraining = ScheduleDefinition(
 @sensor(jobs=[catalogue_job, sequence_job], minimum_interval_seconds=60, default_status=DefaultSensorStatus.STOPPED)
 def new_sequence_sensor(context: SensorEvaluationContext, lake: DataLake) -> SensorResult:
     """New sequence folders under raw/{train,test}/: a partition each, a catalogue refresh, and a sequence_job run each."""
-    raw = lake.local_path("raw")
-    found = sorted({p.parent.name for split in SPLITS for p in (raw / split).glob("*/sequence.json")})
+    raw = lake.path("raw")  # listed through fsspec: local, s3:// and memory:// alike
+    found = sorted({p.parent.name for split in SPLITS for p in raw.joinpath(split).glob("*/sequence.json")})
     known = set(context.instance.get_dynamic_partitions(sequence_partitions.name))
     new = [key for key in found if key not in known]
     if not new:

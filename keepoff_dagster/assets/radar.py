@@ -140,6 +140,7 @@ def labelled_radar_shards(
                 Path(tmp) / "compensation.png",
             )
             metadata["motion_compensation"] = MetadataValue.md(png_markdown(before_after, "before and after motion compensation"))
+    lake.publish(SHARDS, context.partition_key)
     yield MaterializeResult(metadata=metadata)
     labelled_share = float((scans["labelled"] >= config.min_labelled_pixels).mean())
     yield AssetCheckResult(

@@ -34,6 +34,7 @@ def simulated_recordings(context: AssetExecutionContext, config: SimulationSetti
     results = simulate(sim_config, raw, seed=config.seed, workers=config.workers)
     sequences = pd.DataFrame([r for r in results if "sequence_id" in r])
     preview = write_preview(raw, raw / "preview.png")
+    lake.publish("raw")  # a remote lake gets what was written into its local mirror
     return MaterializeResult(
         metadata={
             "raw_area": MetadataValue.path(str(raw)),
@@ -51,7 +52,7 @@ def simulated_recordings(context: AssetExecutionContext, config: SimulationSetti
 @asset(group_name="raw", code_version="1", kinds={"parquet"}, deps=[simulated_recordings])
 def recording_catalogue(context: AssetExecutionContext, lake: DataLake) -> Output[pd.DataFrame]:
     """Terrain audio sessions and recording sequences found under `raw/` (headers only, no bulk reads)."""
-    raw = lake.local_path("raw")
+    raw = lake.fetch("raw")
     catalogue = discover_recordings(raw)
     sessions = catalogue[catalogue["kind"] == "terrain_session"]
     sequences = catalogue[catalogue["kind"] == "sequence"]

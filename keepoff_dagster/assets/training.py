@@ -35,7 +35,7 @@ def sequences_of(recording_catalogue: pd.DataFrame, split: str) -> list[str]:
 
 def shard_folders(lake: DataLake, recording_catalogue: pd.DataFrame, split: str) -> list[Path]:
     """The labelled shard folders of a split's sequences (an error naming the ones not yet materialised)."""
-    folders = [lake.local_path(SHARDS, key) for key in sequences_of(recording_catalogue, split)]
+    folders = [lake.fetch(SHARDS, key) for key in sequences_of(recording_catalogue, split)]
     missing = [str(f) for f in folders if not f.is_dir()]
     if missing or not folders:
         raise FileNotFoundError(f"labelled radar shards missing for the {split} split: {missing or 'no sequences'}")
@@ -249,7 +249,7 @@ def pseudo_labels(
     config = curriculum(compute.training_preset)
     compute.torch_device()
     model, _ = unet.from_artifact(stage1_route_model)
-    scans = load_scans([lake.local_path(SHARDS, key)], config.train_width)
+    scans = load_scans([lake.fetch(SHARDS, key)], config.train_width)
     rng = compute.rng(sorted(sequences_of(recording_catalogue, "train")).index(key))
     rows, audio_q, pseudo_q, merged_q, previews = [], [], [], [], []
     images = normalise(scans.images)
@@ -284,6 +284,7 @@ def pseudo_labels(
     table = pd.DataFrame(rows)
     folder = lake.local_path(PSEUDO, key)
     files = write_shards(table, folder, rows_per_file=256)
+    lake.publish(PSEUDO, key)
     metadata = {
         "scans": len(table),
         "shard_files": len(files),
@@ -341,7 +342,7 @@ def stage2_route_model(
 
     train = sequences_of(recording_catalogue, "train")
     scans = load_scans(shard_folders(lake, recording_catalogue, "train"), curriculum(compute.training_preset).train_width)
-    pseudo = pd.concat([read_shards(lake.local_path(PSEUDO, key)) for key in train]).set_index(["sequence_id", "timestamp"])
+    pseudo = pd.concat([read_shards(lake.fetch(PSEUDO, key)) for key in train]).set_index(["sequence_id", "timestamp"])
     merged = np.stack(
         [png_image(pseudo.loc[(s, t), "pseudo_label_png"]) for s, t in zip(scans.sequence_ids, scans.timestamps, strict=True)]
     )

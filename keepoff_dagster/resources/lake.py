@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
 import io
 import os
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +28,9 @@ class DataLake(ConfigurableResource):
     """Root of the data lake: raw recordings, asset files, the MLflow store and DAGSTER_HOME live under it."""
 
     root: str = Field(default_factory=default_lake_root, description="Local path or fsspec URL (s3://, memory://).")
+    mirror: str = Field(
+        "", description="Local folder mirroring a non-local lake's files for the tools that need a filesystem (default: temp)"
+    )
 
     def path(self, *parts: str) -> UPath:
         return UPath(self.root).joinpath(*parts)
@@ -40,10 +45,45 @@ class DataLake(ConfigurableResource):
         return UPath(self.root).protocol in ("", "file", "local")
 
     def local_path(self, *parts: str) -> Path:
-        """A local filesystem path under the lake, for tools that need one (SQLite, the sensor readers)."""
+        """A local path for `parts`, for tools that need a filesystem (the sensor readers, pyarrow writers, SQLite).
+
+        In the lake itself when it is local; for a remote lake, in the local mirror: `fetch` fills it
+        from the lake, `publish` sends what was written there to the lake.
+        """
+        if self.is_local:
+            return Path(self.path(*parts).path)
+        base = Path(self.mirror) if self.mirror else Path(tempfile.gettempdir()) / "keepoff-lake-mirror"
+        return base.joinpath(hashlib.sha1(self.root.encode()).hexdigest()[:12], *parts)
+
+    def fetch(self, *parts: str) -> Path:
+        """The lake's file or folder at `parts` as a local path (for a remote lake, downloaded over the mirror's copy).
+
+        Files are overwritten in place rather than the folder replaced, so that a reader in another
+        process never finds the folder missing; files deleted from the lake stay in the mirror.
+        """
+        local = self.local_path(*parts)
+        remote = self.path(*parts)
+        if not self.is_local and remote.exists():
+            if remote.is_dir():
+                local.mkdir(parents=True, exist_ok=True)
+                remote.fs.get(remote.path.rstrip("/") + "/", str(local) + "/", recursive=True)
+            else:
+                local.parent.mkdir(parents=True, exist_ok=True)
+                remote.fs.get(remote.path, str(local))
+        return local
+
+    def publish(self, *parts: str) -> UPath:
+        """Send the mirror's file or folder at `parts` to a remote lake, replacing what was there (local lakes: nothing to do)."""
+        remote = self.path(*parts)
         if not self.is_local:
-            raise ValueError(f"the data lake {self.root} is not on the local filesystem; {'/'.join(parts)} needs a local path")
-        return Path(self.path(*parts).path)
+            local = self.local_path(*parts)
+            if remote.exists():
+                remote.fs.rm(remote.path, recursive=True)
+            if local.is_dir():
+                remote.fs.put(str(local) + "/", remote.path.rstrip("/") + "/", recursive=True)
+            else:
+                remote.fs.put(str(local), remote.path)
+        return remote
 
 
 def _write_atomic(path: UPath, data: bytes) -> None:
