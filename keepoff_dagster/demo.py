@@ -33,10 +33,10 @@ from keepoff_dagster.resources import default_lake_root
 DEMO_RUN_CONFIG = {"ops": {"audio_feature_comparison": {"config": {"seeds": [0]}}}}
 
 
-def _metadata(instance: DagsterInstance, key: str) -> dict:
-    """The latest materialisation's metadata of an unpartitioned asset, as plain values."""
-    event = instance.get_latest_materialization_event(AssetKey(key))
-    return {k: v.value for k, v in event.asset_materialization.metadata.items()} if event else {}
+def _metadata(instance: DagsterInstance, key: str, partition: str | None = None) -> dict:
+    """The latest materialisation's metadata of an asset (of one partition), as plain values."""
+    record = _latest(instance, AssetKey(key), partition)
+    return {k: v.value for k, v in record.asset_materialization.metadata.items()} if record else {}
 
 
 def phases(defs: Definitions) -> list[tuple[bool, list[AssetsDefinition]]]:
@@ -96,13 +96,15 @@ def up_to_date(defs: Definitions, instance: DagsterInstance, key: AssetKey, part
 
 def _to_run(
     defs: Definitions, instance: DagsterInstance, members: list[AssetsDefinition], key: str | None
-) -> list[AssetsDefinition]:
-    """The phase's assets that are not up to date, with what depends on them in the phase, and the checked parents of those.
+) -> tuple[list[AssetsDefinition], list[AssetsDefinition]]:
+    """(to run, blocked): the phase's assets that are not up to date, with what depends on them in the phase and the
+    checked parents of those; and those held back because an up-to-date parent's blocking check failed.
 
     A checked parent is re-run with its child so that its blocking check gates the child again.
     """
     graph = defs.resolve_asset_graph()
     chosen: dict[AssetKey, AssetsDefinition] = {}
+    blocked: list[AssetsDefinition] = []
     by_key = {k: a for a in members for k in a.keys}
     for k in graph.toposorted_asset_keys:
         if k not in by_key:
@@ -116,9 +118,10 @@ def _to_run(
                 continue
             if parent not in chosen and key is None and _latest_check_failed(defs, instance, parent):
                 chosen.pop(k)  # its up-to-date parent's blocking check failed: it stays blocked until the parent changes
+                blocked.append(by_key[k])
                 break
             chosen[parent] = by_key[parent]
-    return list({id(a): a for a in chosen.values()}.values())
+    return list({id(a): a for a in chosen.values()}.values()), blocked
 
 
 def _check_keys(defs: Definitions, key: AssetKey) -> list[AssetCheckKey]:
@@ -138,7 +141,7 @@ def stale_assets(defs: Definitions, instance: DagsterInstance) -> list[AssetsDef
     for partitioned, members in phases(defs):
         keys = instance.get_dynamic_partitions(sequence_partitions.name) if partitioned else [None]
         for key in keys:
-            out += [a for a in _to_run(defs, instance, members, key) if a not in out]
+            out += [a for a in _to_run(defs, instance, members, key)[0] if a not in out]
     return out
 
 
@@ -159,10 +162,13 @@ def materialise_graph(
     for partitioned, members in phases(defs):
         keys = instance.get_dynamic_partitions(sequence_partitions.name) if partitioned else [None]
         for key in keys:
-            stale = _to_run(defs, instance, members, key) if skip_up_to_date else members
-            fresh = [a.key.to_user_string() for a in members if a not in stale]
+            stale, blocked = _to_run(defs, instance, members, key) if skip_up_to_date else (members, [])
+            fresh = [a.key.to_user_string() for a in members if a not in stale and a not in blocked]
+            where = f" [{key}]" if key else ""
             if fresh:
-                say(f"demo: up to date, not recomputed: {', '.join(fresh)}" + (f" [{key}]" if key else ""))
+                say(f"demo: up to date, not recomputed: {', '.join(fresh)}{where}")
+            if blocked:
+                say(f"demo: blocked by a failed check upstream: {', '.join(a.key.to_user_string() for a in blocked)}{where}")
             if not stale:
                 continue
             names = ", ".join(a.key.to_user_string() for a in stale)
@@ -198,15 +204,13 @@ def main() -> int:
     if any(not run.success and all(e.passed for e in run.get_asset_check_evaluations()) for _, run in runs):
         print("demo: a step failed; see the Dagster UI (make ui) for its logs", file=sys.stderr)
         return 1
-    result = runs[0][1]
-    per_sequence: dict[str, dict[str, dict]] = {}
-    for key, run in runs:
-        if key:
-            for node in ("traversal_terrain", "fused_trajectory", "labelled_radar_shards"):
-                if events := run.asset_materializations_for_node(node):
-                    per_sequence.setdefault(key, {})[node] = {k: v.value for k, v in events[0].metadata.items()}
+    # The summary is read from the instance, so a pass that recomputed nothing prints the same one.
+    per_sequence = {
+        key: {node: _metadata(instance, node, key) for node in ("traversal_terrain", "fused_trajectory", "labelled_radar_shards")}
+        for key in instance.get_dynamic_partitions(sequence_partitions.name)
+    }
     simulated = _metadata(instance, "simulated_recordings")
-    catalogue = result.output_for_node("recording_catalogue")
+    catalogue = _metadata(instance, "recording_catalogue")
     classifier = _metadata(instance, "audio_terrain_classifier")
     comparison = _metadata(instance, "audio_feature_comparison")
     print(f"data lake:        {lake_root}")
@@ -215,10 +219,7 @@ def main() -> int:
             f"simulated:        preset {simulated['preset']}, seed {simulated['seed']}, {simulated['scans']} scans; "
             f"preview {lake_root}/raw/preview.png"
         )
-    print(
-        f"raw recordings:   {(catalogue['kind'] == 'terrain_session').sum()} terrain sessions, "
-        f"{(catalogue['kind'] == 'sequence').sum()} sequences"
-    )
+    print(f"raw recordings:   {catalogue.get('terrain_sessions')} terrain sessions, {catalogue.get('sequences')} sequences")
     accuracy = classifier.get("test_accuracy", float("nan"))
     print(f"audio classifier: {classifier.get('feature')} CNN, held-out test accuracy {accuracy:.4f}")
     print(f"  MLflow run:     {classifier.get('mlflow_run')}")
