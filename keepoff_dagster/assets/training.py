@@ -236,12 +236,11 @@ def pseudo_labels(
 ) -> MaterializeResult:
     """Stage-1 predictions of a training sequence's scans (tiled, rotation-averaged) merged with its audio labels."""
     from keepoff_dagster.formats.shards import write_shards
-    from keepoff_dagster.radar.labels import label_precision, summarise_precision
-    from keepoff_dagster.radar.shards import png_bytes
+    from keepoff_dagster.radar.shards import png_image
     from keepoff_dagster.segmentation import unet
-    from keepoff_dagster.segmentation.data import load_scans, normalise
+    from keepoff_dagster.segmentation.data import load_scans
     from keepoff_dagster.segmentation.presets import curriculum
-    from keepoff_dagster.segmentation.pseudo import merge_labels, pseudo_probability
+    from keepoff_dagster.segmentation.pseudo import pseudo_label_scans
 
     key = context.partition_key
     if key not in sequences_of(recording_catalogue, "train"):
@@ -251,64 +250,36 @@ def pseudo_labels(
     model, _ = unet.from_artifact(stage1_route_model)
     scans = load_scans([lake.fetch(SHARDS, key)], config.train_width)
     rng = compute.rng(sorted(sequences_of(recording_catalogue, "train")).index(key))
-    rows, audio_q, pseudo_q, merged_q, previews = [], [], [], [], []
-    images = normalise(scans.images)
-    for k in range(len(scans)):
-        probability = pseudo_probability(model, images[k], config.pseudo, rng)
-        merged = merge_labels(probability, scans.labels[k], config.pseudo)
-        only_pseudo = np.where(scans.labels[k] == 255, merged, 255).astype(np.uint8)
-        if scans.hand_labels is not None:
-            audio_q.append(label_precision(scans.labels[k], scans.hand_labels[k]))
-            pseudo_q.append(label_precision(only_pseudo, scans.hand_labels[k]))
-            merged_q.append(label_precision(merged, scans.hand_labels[k]))
-        rows.append(
-            {
-                "sequence_id": key,
-                "timestamp": int(scans.timestamps[k]),
-                "train_width": config.train_width,
-                "pseudo_label_png": png_bytes(merged),
-                "probability_png": png_bytes(np.round(probability * 255).astype(np.uint8)),
-                "audio_labelled": int((scans.labels[k] != 255).sum()),
-                "pseudo_labelled": int((only_pseudo != 255).sum()),
-            }
-        )
-        if k in (0, len(scans) // 2):
-            previews += [
-                (f"{scans.timestamps[k]}: audio labels", overlay(scans.images[k], scans.labels[k])),
-                ("with pseudo-labels", overlay(scans.images[k], merged)),
-            ]
-            if scans.hand_labels is not None:
-                previews.append(("hand labels", overlay(scans.images[k], scans.hand_labels[k])))
-        if (k + 1) % 20 == 0:
-            context.log.info(f"{key}: pseudo-labelled {k + 1}/{len(scans)} scans")
-    table = pd.DataFrame(rows)
+
+    def progress(done: int) -> None:
+        if done % 20 == 0 or done == len(scans):
+            context.log.info(f"{key}: pseudo-labelled {done}/{len(scans)} scans")
+
+    table, sources = pseudo_label_scans(model, scans, config.pseudo, rng, progress)
     folder = lake.local_path(PSEUDO, key)
     files = write_shards(table, folder, rows_per_file=256)
     lake.publish(PSEUDO, key)
     metadata = {
         "scans": len(table),
         "shard_files": len(files),
-        "path": MetadataValue.path(str(folder)),
+        "path": MetadataValue.path(str(lake.path(PSEUDO, key))),
         "audio_labelled_pixels": int(table["audio_labelled"].sum()),
         "pseudo_labelled_pixels": int(table["pseudo_labelled"].sum()),
     }
-    if audio_q:
-        sources = pd.DataFrame(
-            [
-                {
-                    "labels": name,
-                    "pixels labelled": int(pd.DataFrame(q)[["route_labelled", "non_route_labelled"]].sum().sum()),
-                    **summarise_precision(pd.DataFrame(q)),
-                }
-                for name, q in (("audio", audio_q), ("pseudo (where the audio said nothing)", pseudo_q), ("merged", merged_q))
-            ]
-        )
+    if sources is not None:
         metadata["label_sources"] = MetadataValue.md(sources.to_markdown(index=False, floatfmt=".3f"))
         for _, row in sources.iterrows():
             prefix = row["labels"].split(" ")[0]
-            metadata[f"{prefix}_route_precision"] = float(row["route_precision"])
-            metadata[f"{prefix}_non_route_precision"] = float(row["non_route_precision"])
-            metadata[f"{prefix}_route_coverage"] = float(row["route_coverage"])
+            for column in ("route_precision", "non_route_precision", "route_coverage"):
+                metadata[f"{prefix}_{column}"] = float(row[column])
+    previews = []
+    for k in (0, len(scans) // 2):
+        previews += [
+            (f"{scans.timestamps[k]}: audio labels", overlay(scans.images[k], scans.labels[k])),
+            ("with pseudo-labels", overlay(scans.images[k], png_image(table["pseudo_label_png"][k]))),
+        ]
+        if scans.hand_labels is not None:
+            previews.append(("hand labels", overlay(scans.images[k], scans.hand_labels[k])))
     with tempfile.TemporaryDirectory() as tmp:
         grid = image_grid_png(previews, Path(tmp) / "pseudo.png", columns=3 if scans.hand_labels is not None else 2)
         metadata["pseudo_labelled_scans"] = MetadataValue.md(png_markdown(grid, "audio labels, pseudo-labels, hand labels"))

@@ -9,13 +9,18 @@ the audio's own labels take precedence.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+import pandas as pd
 import torch
 import torch.nn.functional as F  # noqa: N812 (the PyTorch convention)
 
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
+from keepoff_dagster.radar.labels import label_precision, summarise_precision
+from keepoff_dagster.radar.shards import png_bytes
+from keepoff_dagster.segmentation.data import ScanSet, normalise
 from keepoff_dagster.segmentation.unet import UNet
 
 
@@ -76,3 +81,55 @@ def merge_labels(probability: np.ndarray, audio_labels: np.ndarray, config: Pseu
     merged[probability <= config.not_route_below] = NOT_ROUTE
     merged[audio_labels != UNKNOWN] = audio_labels[audio_labels != UNKNOWN]
     return merged
+
+
+SOURCES = ("audio", "pseudo (where the audio said nothing)", "merged")
+
+
+def pseudo_label_scans(
+    model: UNet,
+    scans: ScanSet,
+    config: PseudoLabelConfig,
+    rng: np.random.Generator,
+    on_progress: Callable[[int], None] | None = None,
+) -> tuple[pd.DataFrame, pd.DataFrame | None]:
+    """Pseudo-label every scan of a set: (a shard table a row a scan, the label sources' pixels and precision or None).
+
+    The table holds the merged labels and the averaged probability as PNG bytes with the pixel
+    counts of each source; the sources table needs the scans' hand labels.
+    """
+    images = normalise(scans.images)
+    rows, quality = [], {name: [] for name in SOURCES}
+    for k in range(len(scans)):
+        probability = pseudo_probability(model, images[k], config, rng)
+        merged = merge_labels(probability, scans.labels[k], config)
+        only_pseudo = np.where(scans.labels[k] == UNKNOWN, merged, UNKNOWN).astype(np.uint8)
+        if scans.hand_labels is not None:
+            for name, labels in zip(SOURCES, (scans.labels[k], only_pseudo, merged), strict=True):
+                quality[name].append(label_precision(labels, scans.hand_labels[k]))
+        rows.append(
+            {
+                "sequence_id": str(scans.sequence_ids[k]),
+                "timestamp": int(scans.timestamps[k]),
+                "train_width": int(scans.images.shape[-1]),
+                "pseudo_label_png": png_bytes(merged),
+                "probability_png": png_bytes(np.round(probability * 255).astype(np.uint8)),
+                "audio_labelled": int((scans.labels[k] != UNKNOWN).sum()),
+                "pseudo_labelled": int((only_pseudo != UNKNOWN).sum()),
+            }
+        )
+        if on_progress:
+            on_progress(k + 1)
+    if scans.hand_labels is None:
+        return pd.DataFrame(rows), None
+    sources = pd.DataFrame(
+        [
+            {
+                "labels": name,
+                "pixels labelled": int(pd.DataFrame(q)[["route_labelled", "non_route_labelled"]].sum().sum()),
+                **summarise_precision(pd.DataFrame(q)),
+            }
+            for name, q in quality.items()
+        ]
+    )
+    return pd.DataFrame(rows), sources
