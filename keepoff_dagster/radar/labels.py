@@ -16,7 +16,7 @@ import pandas as pd
 
 from keepoff_dagster.formats.cartesian import metric_to_pixel, pixel_coordinates
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
-from keepoff_dagster.radar.motion import world_to_frame
+from keepoff_dagster.trajectory.frames import world_to_vehicle
 
 ROUTE_TERRAINS = ("gravel",)
 QUALITY_COUNTS = (
@@ -54,7 +54,7 @@ def paint_labels(
         rows = confident[confident["terrain"].isin(ROUTE_TERRAINS) == is_route]
         points = []
         for suffix in ("_start", "", "_end"):
-            forward, right = world_to_frame(rows[f"x{suffix}"].to_numpy(), rows[f"y{suffix}"].to_numpy(), reference)
+            forward, right = world_to_vehicle(rows[f"x{suffix}"].to_numpy(), rows[f"y{suffix}"].to_numpy(), reference)
             i, j = metric_to_pixel(forward, right, cart_width, cart_resolution)
             points.append(np.stack([j, i], axis=1))  # cv2 points are (column, row)
         swaths = np.round(np.stack(points, axis=1) * (1 << _SHIFT)).astype(np.int32)  # [clips, 3, 2]

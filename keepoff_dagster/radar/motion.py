@@ -19,8 +19,8 @@ import pandas as pd
 
 from keepoff_dagster.formats.cartesian import metric_to_pixel, pixel_coordinates
 from keepoff_dagster.formats.sequence import Extrinsics
+from keepoff_dagster.trajectory.frames import vehicle_to_world, world_to_vehicle
 from keepoff_dagster.trajectory.fusion import interpolate_poses
-from keepoff_dagster.trajectory.terrain_track import body_to_world
 
 
 @dataclass(frozen=True)
@@ -41,22 +41,14 @@ class SweepMotion:
 def radar_poses(fused: pd.DataFrame, timestamps_us: np.ndarray, mount: Extrinsics) -> pd.DataFrame:
     """World poses (x east, y north, yaw CCW) of the radar at the given times, from the vehicle's fused trajectory."""
     vehicle = interpolate_poses(fused, timestamps_us)
-    east, north = body_to_world(vehicle, mount.x, mount.y)
+    east, north = vehicle_to_world(vehicle["x"].to_numpy(), vehicle["y"].to_numpy(), vehicle["yaw"].to_numpy(), mount.x, mount.y)
     return pd.DataFrame({"timestamp": vehicle["timestamp"], "x": east, "y": north, "yaw": vehicle["yaw"] - mount.yaw})
-
-
-def world_to_frame(east: np.ndarray, north: np.ndarray, pose: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray]:
-    """(forward, right) metres of world points in the frame of a pose (x east, y north, yaw CCW from east)."""
-    x0, y0, yaw = pose
-    de, dn = np.asarray(east) - x0, np.asarray(north) - y0
-    c, s = np.cos(yaw), np.sin(yaw)
-    return de * c + dn * s, de * s - dn * c
 
 
 def sweep_motion(poses: pd.DataFrame) -> SweepMotion:
     """The motion of a sweep from its per-azimuth radar poses (row 0 first)."""
     reference = (float(poses["x"].iloc[0]), float(poses["y"].iloc[0]), float(poses["yaw"].iloc[0]))
-    forward, right = world_to_frame(poses["x"].to_numpy(), poses["y"].to_numpy(), reference)
+    forward, right = world_to_vehicle(poses["x"].to_numpy(), poses["y"].to_numpy(), reference)
     turn = np.unwrap(poses["yaw"].to_numpy()) - reference[2]
     return SweepMotion(forward, right, turn, reference)
 

@@ -17,6 +17,7 @@ from keepoff_dagster.formats.radar import RadarScan
 from keepoff_dagster.formats.sequence import Sequence
 from keepoff_dagster.radar.labels import LabelConfig, label_precision, paint_labels
 from keepoff_dagster.radar.motion import compensated_cartesian, radar_poses, sweep_motion, uncompensated_view
+from keepoff_dagster.trajectory.frames import vehicle_to_world
 
 
 @dataclass(frozen=True)
@@ -77,9 +78,7 @@ def undriven_paths(
         return None
     raster, resolution, size = world
     forward, right = pixel_coordinates(cart_width, cart_resolution)
-    x0, y0, yaw = reference
-    east = x0 + forward * np.cos(yaw) + right * np.sin(yaw)
-    north = y0 + forward * np.sin(yaw) - right * np.cos(yaw)
+    east, north = vehicle_to_world(*reference, forward, right)
     col, row = (east + size / 2) / resolution - 0.5, (size / 2 - north) / resolution - 0.5  # PNG row 0 is north
     return cv2.remap(raster, col.astype(np.float32), row.astype(np.float32), cv2.INTER_NEAREST, borderValue=0)
 

@@ -14,6 +14,7 @@ from scipy.special import ndtr
 
 from keepoff_dagster.sim.config import VehicleConfig
 from keepoff_dagster.sim.world import Path, raster_at
+from keepoff_dagster.trajectory.frames import vehicle_to_world
 
 POSE_RATE_HZ = 100.0
 STEP_M = 0.5
@@ -35,8 +36,7 @@ class Trajectory:
 
     def body_points(self, t: np.ndarray, forward: float, right: float) -> tuple[np.ndarray, np.ndarray]:
         """World position of a point fixed on the vehicle (x forward, y right) at times t."""
-        x, y, yaw = self.at(t)
-        return x + forward * np.cos(yaw) + right * np.sin(yaw), y + forward * np.sin(yaw) - right * np.cos(yaw)
+        return vehicle_to_world(*self.at(t), forward, right)
 
 
 def _offset_points(path: Path, offset: float) -> np.ndarray:

@@ -10,11 +10,7 @@ from keepoff_dagster.sim.config import RadarSimConfig
 from keepoff_dagster.sim.radar import shadow_and_obstacles
 from keepoff_dagster.sim.route import Trajectory
 from keepoff_dagster.sim.world import GRAVEL, World
-
-
-def vehicle_to_world(x: float, y: float, yaw: float, forward: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World (east, north) of vehicle-frame points (x forward, y right) at pose (x, y, yaw CCW from east)."""
-    return x + forward * np.cos(yaw) + right * np.sin(yaw), y + forward * np.sin(yaw) - right * np.cos(yaw)
+from keepoff_dagster.trajectory.frames import vehicle_to_world
 
 
 def scan_mask(

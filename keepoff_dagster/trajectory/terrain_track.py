@@ -13,13 +13,8 @@ import numpy as np
 import pandas as pd
 
 from keepoff_dagster.formats.sequence import TERRAINS, Microphone
+from keepoff_dagster.trajectory.frames import vehicle_to_world
 from keepoff_dagster.trajectory.fusion import interpolate_poses
-
-
-def body_to_world(poses: pd.DataFrame, forward: float, right: float) -> tuple[np.ndarray, np.ndarray]:
-    """World (east, north) of a point fixed on the vehicle (x forward, y right) at each pose (yaw CCW from east)."""
-    c, s = np.cos(poses["yaw"].to_numpy()), np.sin(poses["yaw"].to_numpy())
-    return poses["x"].to_numpy() + forward * c + right * s, poses["y"].to_numpy() + forward * s - right * c
 
 
 def label_track(predictions: pd.DataFrame, fused: pd.DataFrame, microphones: Seq[Microphone]) -> pd.DataFrame:
@@ -42,7 +37,9 @@ def label_track(predictions: pd.DataFrame, fused: pd.DataFrame, microphones: Seq
     right = np.array([mounts[c].mount.y for c in out["channel"]])
     for suffix, stamps in (("_start", frame["t_start_us"].to_numpy()), ("", centre), ("_end", frame["t_end_us"].to_numpy())):
         poses = interpolate_poses(fused, stamps)
-        out[f"x{suffix}"], out[f"y{suffix}"] = body_to_world(poses, forward, right)
+        out[f"x{suffix}"], out[f"y{suffix}"] = vehicle_to_world(
+            poses["x"].to_numpy(), poses["y"].to_numpy(), poses["yaw"].to_numpy(), forward, right
+        )
         if not suffix:
             out["yaw"] = poses["yaw"].to_numpy()
     out["terrain"] = frame["terrain"].to_numpy()
