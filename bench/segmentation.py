@@ -80,8 +80,7 @@ def run_one(runtime: str, width: int) -> dict:
 
 
 def test_iou(model: torch.nn.Module, width: int, runtime: str) -> float:
-    from keepoff_dagster.segmentation.data import load_scans, normalise
-    from keepoff_dagster.segmentation.evaluation import in_range
+    from keepoff_dagster.segmentation.data import in_range, load_scans, normalise
     from keepoff_dagster.segmentation.metrics import evaluate
 
     folders = sorted((LAKE / "assets" / "labelled_radar_shards").glob("test-*"))

@@ -63,8 +63,8 @@ def route_segmentation_evaluation(
     import mlflow as mlflow_api
 
     from keepoff_dagster.segmentation import unet
-    from keepoff_dagster.segmentation.data import load_scans, normalise
-    from keepoff_dagster.segmentation.evaluation import in_range, score_table, threshold_predictions
+    from keepoff_dagster.segmentation.data import in_range, load_scans, normalise
+    from keepoff_dagster.segmentation.evaluation import score_table, threshold_predictions
     from keepoff_dagster.segmentation.presets import curriculum
     from keepoff_dagster.segmentation.training import predict
 

@@ -28,10 +28,22 @@ def metric_to_pixel(x: np.ndarray, y: np.ndarray, cart_width: int, cart_resoluti
 
 
 @lru_cache(maxsize=32)
+def pixel_ranges(cart_width: int, cart_resolution: float = 1.0) -> np.ndarray:
+    """Distance from the radar to every pixel centre [W, W] (metres; pixels at resolution 1). Cached, read-only."""
+    x, y = pixel_coordinates(cart_width, cart_resolution)
+    return _frozen(np.hypot(x, y))
+
+
+def within_range(cart_width: int, cart_resolution: float, max_range: float) -> np.ndarray:
+    """Pixels whose centre is at most `max_range` metres from the radar: bool [W, W]."""
+    return pixel_ranges(cart_width, cart_resolution) <= max_range
+
+
+@lru_cache(maxsize=32)
 def _polar_grid(num_bins: int, range_resolution: float, cart_width: int, cart_resolution: float) -> tuple[np.ndarray, np.ndarray]:
     """Per pixel: fractional range bin (-1 beyond range) and azimuth in [0, 2 pi). Cached: computed once per geometry."""
     x, y = pixel_coordinates(cart_width, cart_resolution)
-    bins = np.hypot(x, y) / range_resolution - 0.5
+    bins = pixel_ranges(cart_width, cart_resolution) / range_resolution - 0.5
     bins = np.where(bins > num_bins - 1, -1.0, np.clip(bins, 0.0, None)).astype(np.float32)
     azimuth = np.mod(np.arctan2(y, x), 2 * np.pi)
     return _frozen(bins), _frozen(azimuth)

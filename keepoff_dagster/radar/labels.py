@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from keepoff_dagster.formats.cartesian import metric_to_pixel, pixel_coordinates
+from keepoff_dagster.formats.cartesian import metric_to_pixel, within_range
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.trajectory.frames import world_to_vehicle
 
@@ -69,8 +69,7 @@ def paint_labels(
     mask = np.full((cart_width, cart_width), UNKNOWN, np.uint8)
     mask[route & ~other] = ROUTE
     mask[other & ~route] = NOT_ROUTE
-    forward, right = pixel_coordinates(cart_width, cart_resolution)
-    mask[np.hypot(forward, right) > max_range_m] = UNKNOWN
+    mask[~within_range(cart_width, cart_resolution, max_range_m)] = UNKNOWN
     return mask
 
 

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pyarrow.dataset as ds
 
-from keepoff_dagster.formats.cartesian import pixel_coordinates
+from keepoff_dagster.formats.cartesian import within_range
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.radar.shards import png_image
 
@@ -94,14 +94,17 @@ def load_scans(folders: list[Path], width: int) -> ScanSet:
     )
 
 
+def in_range(width: int) -> np.ndarray:
+    """The disc the scan covers in a W x W training image (its inscribed circle): bool [W, W]."""
+    return within_range(width, 1.0, width / 2)
+
+
 def normalise(images: np.ndarray) -> np.ndarray:
     """float32 network input: each scan standardised over its in-range pixels (the PNG is already log power), 0 outside."""
     images = np.asarray(images, dtype=np.float32)
     single = images.ndim == 2
     batch = images[None] if single else images
-    width = batch.shape[-1]
-    forward, right = pixel_coordinates(width, 1.0)
-    inside = np.hypot(forward, right) <= width / 2
+    inside = in_range(batch.shape[-1])
     values = batch[:, inside]
     mean, std = values.mean(axis=1)[:, None, None], values.std(axis=1)[:, None, None] + 1e-3
     out = np.where(inside, (batch - mean) / std, 0.0).astype(np.float32)

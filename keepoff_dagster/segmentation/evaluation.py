@@ -5,18 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from keepoff_dagster.formats.cartesian import pixel_coordinates
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE
-from keepoff_dagster.segmentation.data import ScanSet
+from keepoff_dagster.segmentation.data import ScanSet, in_range
 from keepoff_dagster.segmentation.metrics import evaluate
 from keepoff_dagster.segmentation.threshold import best_threshold_iou, smoothed_ring_normalised
 
 PAPER = {"pixel_accuracy": 0.988, "route_iou": 0.398}
-
-
-def in_range(width: int) -> np.ndarray:
-    forward, right = pixel_coordinates(width, 1.0)
-    return np.hypot(forward, right) <= width / 2
 
 
 def threshold_predictions(scans: ScanSet, box: int) -> tuple[np.ndarray, dict[str, float]]:

@@ -8,12 +8,11 @@ import cv2
 import numpy as np
 import torch
 
-from keepoff_dagster.formats.cartesian import scan_to_cartesian
+from keepoff_dagster.formats.cartesian import scan_to_cartesian, within_range
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.formats.radar import RadarScan
 from keepoff_dagster.formats.sequence import read_sequence_config
-from keepoff_dagster.segmentation.data import normalise
-from keepoff_dagster.segmentation.evaluation import in_range
+from keepoff_dagster.segmentation.data import in_range, normalise
 from keepoff_dagster.segmentation.unet import UNet
 
 
@@ -33,14 +32,9 @@ def segment(
     mask = np.where(route, ROUTE, NOT_ROUTE).astype(np.uint8)
     mask = cv2.resize(mask, (cart_width, cart_width), interpolation=cv2.INTER_NEAREST) if cart_width != train_width else mask
     max_range = scan.num_bins * range_resolution
-    mask[~in_range(cart_width) | ~_within(cart_width, cart_resolution, max_range)] = UNKNOWN
+    mask[~in_range(cart_width) | ~within_range(cart_width, cart_resolution, max_range)] = UNKNOWN
     full = scan_to_cartesian(scan, range_resolution, cart_width, cart_resolution)
     return mask, np.clip(np.round(full), 0, 255).astype(np.uint8)
-
-
-def _within(cart_width: int, cart_resolution: float, max_range: float) -> np.ndarray:
-    offsets = (np.arange(cart_width) - cart_width / 2 + 0.5) * cart_resolution
-    return np.hypot(offsets[:, None], offsets[None, :]) <= max_range
 
 
 def range_resolution_for(path: Path) -> float | None:

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from keepoff_dagster.formats.cartesian import polar_to_cartesian
+from keepoff_dagster.formats.cartesian import pixel_ranges, polar_to_cartesian
 from keepoff_dagster.formats.masks import ROUTE, UNKNOWN
 from keepoff_dagster.formats.radar import RadarScan
 
@@ -51,9 +51,7 @@ def best_threshold_iou(images: list[np.ndarray], masks: list[np.ndarray], bins: 
 
 def smoothed_ring_normalised(image: np.ndarray, box: int = 5) -> np.ndarray:
     """The same baseline from a Cartesian scan alone: each one-pixel range ring's median subtracted, then box-smoothed."""
-    width = image.shape[0]
-    offsets = np.arange(width) - width / 2 + 0.5
-    ring = np.hypot(offsets[:, None], offsets[None, :]).astype(np.int64)
+    ring = pixel_ranges(image.shape[0]).astype(np.int64)
     values = image.astype(np.float32)
     medians = ndimage.median(values, labels=ring, index=np.arange(ring.max() + 1))
     return cv2.blur(values - np.asarray(medians, np.float32)[ring], (box, box))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from keepoff_dagster.formats.cartesian import pixel_coordinates
+from keepoff_dagster.formats.cartesian import pixel_coordinates, pixel_ranges
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.sim.config import RadarSimConfig
 from keepoff_dagster.sim.radar import shadow_and_obstacles
@@ -33,7 +33,7 @@ def scan_mask(
     for walker in world.walkers:
         wx, wy = walker.position(np.array([t_s]))[0]
         obstacle |= np.hypot(east - wx, north - wy) < 0.3
-    radius = np.hypot(forward, right)
+    radius = pixel_ranges(width, resolution)
     step = resolution / 2
     shadow_polar, _ = shadow_and_obstacles(world, radar, x0, y0, yaw, t_s, min(max_range, radius.max()) + step, step)
     azimuth = np.mod(np.arctan2(right, forward), 2 * np.pi)
