@@ -11,7 +11,7 @@ from dagster import AssetCheckResult, AssetCheckSpec, AssetExecutionContext, Con
 from pydantic import Field
 
 from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
-from keepoff_dagster.formats import Sequence
+from keepoff_dagster.formats import RadarScan, scan_to_cartesian
 from keepoff_dagster.formats.masks import ROUTE
 from keepoff_dagster.radar.labels import QUALITY_COUNTS, LabelConfig, summarise_precision
 from keepoff_dagster.radar.scans import CartesianConfig, LabelledScan, label_scan
@@ -95,6 +95,7 @@ def labelled_radar_shards(
     resolution = cartesian.resolution(radar.range_mode)
     folder = lake.local_path(SHARDS, context.partition_key)
     stats, previews = [], []
+    most_turning: tuple[RadarScan, LabelledScan] | None = None  # for the before/after picture
     total = len(sequence.scan_timestamps)
     preview_at = set(np.linspace(0, total - 1, 3).round().astype(int).tolist())
     with ShardWriter(folder) as writer:
@@ -104,6 +105,8 @@ def labelled_radar_shards(
             stats.append(_scan_stats(labelled))
             if k in preview_at:
                 previews.append(labelled)
+            if most_turning is None or abs(labelled.sweep_turn_deg) > abs(most_turning[1].sweep_turn_deg):
+                most_turning = (scan, labelled)
             if (k + 1) % 20 == 0 or k + 1 == total:
                 context.log.info(f"{context.partition_key}: {k + 1}/{total} scans labelled, {len(writer.files)} shard files")
     scans = pd.DataFrame(stats)
@@ -129,15 +132,8 @@ def labelled_radar_shards(
             for key, value in quality.iloc[0].items():
                 if key not in ("scans", "image"):
                     metadata[key] = float(value)
-            turning = int(scans["turn_deg"].abs().idxmax())
             before_after = _compensation_picture(
-                sequence,
-                fused_trajectory,
-                terrain_labelled_trajectory,
-                cartesian,
-                labels,
-                int(scans["timestamp"].iloc[turning]),
-                Path(tmp) / "compensation.png",
+                *most_turning, radar.range_resolution_m, resolution, Path(tmp) / "compensation.png"
             )
             metadata["motion_compensation"] = MetadataValue.md(png_markdown(before_after, "before and after motion compensation"))
     lake.publish(SHARDS, context.partition_key)
@@ -162,25 +158,15 @@ def _scan_stats(s: LabelledScan) -> dict:
     return stats
 
 
-def _compensation_picture(
-    sequence: Sequence,
-    fused: pd.DataFrame,
-    track: pd.DataFrame,
-    cartesian: CartesianConfig,
-    labels: LabelConfig,
-    timestamp: int,
-    path: Path,
-) -> Path:
-    """The scan that turned most, without and with motion compensation, the true route edges drawn on both."""
-    scan = sequence.read_scan(timestamp)
-    after = label_scan(scan, sequence, fused, track, cartesian, labels)
-    before = label_scan(scan, sequence, fused, track, cartesian, labels, compensate=False)
+def _compensation_picture(scan: RadarScan, after: LabelledScan, range_resolution: float, resolution: float, path: Path) -> Path:
+    """A scan without and with motion compensation, the true route edges drawn on both."""
+    before = np.clip(np.round(scan_to_cartesian(scan, range_resolution, after.image.shape[0], resolution)), 0, 255)
     edges = _truth_edges(after.hand_labels)
     return image_grid_png(
         [
             (
                 f"not compensated (turn {after.sweep_turn_deg:.1f} deg, {after.sweep_travel_m:.2f} m in the sweep)",
-                _with_edges(before.image, edges),
+                _with_edges(before.astype(np.uint8), edges),
             ),
             ("motion-compensated", _with_edges(after.image, edges)),
         ],

@@ -50,7 +50,7 @@ def fused_trajectory(context: AssetExecutionContext, config: FusionSettings, rec
         gps, vo, frame, FusionConfig(gps_sigma_scale=config.gps_sigma_scale, gate_chi2=config.gate_chi2)
     )
     gps_xy, _, gps_us = gps_in_frame(gps, frame)
-    truth = sequence.true_poses() if (sequence.root / "ground_truth" / "poses.csv").exists() else None
+    truth = sequence.true_poses() if sequence.truth_path("poses.csv").exists() else None
     start = fused.iloc[0]
     dead_reckoned = integrate_vo(vo, float(start["x"]), float(start["y"]), float(start["yaw"]))
     tracks = {"GPS": (gps_xy[:, 0], gps_xy[:, 1]), "VO alone": (dead_reckoned["x"], dead_reckoned["y"])}

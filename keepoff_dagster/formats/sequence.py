@@ -162,21 +162,28 @@ class Sequence:
 
     @property
     def has_ground_truth(self) -> bool:
-        return (self.root / "ground_truth").is_dir()
+        return self.truth_path().is_dir()
+
+    def truth_path(self, *parts: str) -> Path:
+        """A path under `ground_truth/` (simulator truth, read only by evaluation and label-quality figures)."""
+        return self.root.joinpath("ground_truth", *parts)
+
+    def true_mask_path(self, timestamp_us: int) -> Path:
+        return self.truth_path("masks", f"{int(timestamp_us)}.png")
 
     def true_poses(self) -> pd.DataFrame:
         """Simulator truth: timestamp, x, y, yaw (east, north of the origin; yaw CCW from east)."""
-        return _read_truth_csv(self.root / "ground_truth" / "poses.csv", ("timestamp", "x", "y", "yaw"))
+        return _read_truth_csv(self.truth_path("poses.csv"), ("timestamp", "x", "y", "yaw"))
 
     def true_terrain(self) -> pd.DataFrame:
         """Simulator truth: the terrain under each wheel at every GPS timestamp."""
-        frame = _read_truth_csv(self.root / "ground_truth" / "terrain.csv", ("timestamp", "terrain_left", "terrain_right"))
+        frame = _read_truth_csv(self.truth_path("terrain.csv"), ("timestamp", "terrain_left", "terrain_right"))
         for column in ("terrain_left", "terrain_right"):
             bad = ~frame[column].isin(TERRAINS)
             if bad.any():
                 row = int(np.argmax(bad.to_numpy()))
                 raise BadDataError(
-                    self.root / "ground_truth" / "terrain.csv",
+                    self.truth_path("terrain.csv"),
                     f"unknown terrain {frame[column].iloc[row]!r}",
                     row=row + 2,
                     column=column,
@@ -185,7 +192,7 @@ class Sequence:
 
     def true_mask(self, timestamp_us: int) -> np.ndarray:
         """The "hand-labelled" route mask of one scan (formats.md section 5)."""
-        return read_mask(self.root / "ground_truth" / "masks" / f"{int(timestamp_us)}.png")
+        return read_mask(self.true_mask_path(timestamp_us))
 
 
 def _read_truth_csv(path: Path, columns: tuple[str, ...]) -> pd.DataFrame:

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from keepoff_dagster.formats.cartesian import pixel_coordinates, scan_to_cartesian
+from keepoff_dagster.formats.cartesian import pixel_coordinates
 from keepoff_dagster.formats.errors import BadDataError
 from keepoff_dagster.formats.radar import RadarScan
 from keepoff_dagster.formats.sequence import Sequence
@@ -73,7 +73,7 @@ def undriven_paths(
     sequence: Sequence, reference: tuple[float, float, float], cart_width: int, cart_resolution: float
 ) -> np.ndarray | None:
     """uint8 [W, W], 1 where the scan sees a path the vehicle never drove (simulator truth; None without it)."""
-    world = _undriven_raster(str(sequence.root / "ground_truth" / "world"))
+    world = _undriven_raster(str(sequence.truth_path("world")))
     if world is None:
         return None
     raster, resolution, size = world
@@ -90,23 +90,16 @@ def label_scan(
     track: pd.DataFrame,
     cartesian: CartesianConfig,
     labels: LabelConfig,
-    *,
-    compensate: bool = True,
 ) -> LabelledScan:
     """Motion-compensate one scan with the fused poses and paint the sequence's wheel tracks into its frame."""
     radar = sequence.config.radar
     resolution = cartesian.resolution(radar.range_mode)
     poses = radar_poses(fused, scan.timestamps_us, radar.mount)
     motion = sweep_motion(poses)
-    if compensate:
-        image = compensated_cartesian(
-            scan.power, scan.azimuths_rad, motion, radar.range_resolution_m, cartesian.width, resolution
-        )
-    else:
-        image = scan_to_cartesian(scan, radar.range_resolution_m, cartesian.width, resolution)
+    image = compensated_cartesian(scan.power, scan.azimuths_rad, motion, radar.range_resolution_m, cartesian.width, resolution)
     mask = paint_labels(track, motion.reference, cartesian.width, resolution, scan.num_bins * radar.range_resolution_m, labels)
-    truth_path = sequence.root / "ground_truth" / "masks" / f"{scan.timestamp_us}.png"
-    truth = resize_mask(sequence.true_mask(scan.timestamp_us), cartesian.width) if truth_path.exists() else None
+    has_truth = sequence.true_mask_path(scan.timestamp_us).exists()
+    truth = resize_mask(sequence.true_mask(scan.timestamp_us), cartesian.width) if has_truth else None
     undriven = undriven_paths(sequence, motion.reference, cartesian.width, resolution) if truth is not None else None
     quality, uncompensated = {}, {}
     if truth is not None:
