@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F  # noqa: N812 (the PyTorch convention)
 
-UNKNOWN = 255
+from keepoff_dagster.formats.masks import UNKNOWN
 
 
 @dataclass(frozen=True)

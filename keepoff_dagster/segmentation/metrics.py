@@ -8,7 +8,7 @@ from keepoff_dagster.formats.masks import ROUTE, UNKNOWN
 
 
 def confusion(predicted: np.ndarray, truth: np.ndarray, region: np.ndarray | None = None) -> dict[str, int]:
-    """Pixel counts tp, fp, fn, tn of the route class over known pixels (and `region`, when given)."""
+    """Pixel counts tp, fp, fn, tn of the route class over known pixels (and `region`, when given), of masks of any shape."""
     known = truth != UNKNOWN
     if region is not None:
         known &= region
@@ -43,17 +43,8 @@ def evaluate(predicted: np.ndarray, truth: np.ndarray, undriven: np.ndarray | No
     That IoU leaves out the pixels of driven paths, so every true route pixel left is one the
     audio never labelled.
     """
-    total = {"tp": 0, "fp": 0, "fn": 0, "tn": 0}
-    off_track = {"tp": 0, "fp": 0, "fn": 0, "tn": 0}
-    for k in range(len(predicted)):
-        for key, value in confusion(predicted[k], truth[k]).items():
-            total[key] += value
-        if undriven is not None:
-            region = ~((truth[k] == ROUTE) & (undriven[k] == 0))
-            for key, value in confusion(predicted[k], truth[k], region).items():
-                off_track[key] += value
-    out = scores(total)
+    out = scores(confusion(predicted, truth))  # counts pool over the whole stack at once
     if undriven is not None:
-        out["undriven_route_iou"] = scores(off_track)["route_iou"]
+        out["undriven_route_iou"] = scores(confusion(predicted, truth, ~((truth == ROUTE) & (undriven == 0))))["route_iou"]
     out["scans"] = len(predicted)
     return out
