@@ -42,22 +42,21 @@ def _metadata(instance: DagsterInstance, key: str, partition: str | None = None)
 def phases(defs: Definitions) -> list[tuple[bool, list[AssetsDefinition]]]:
     """The graph cut into runs: consecutive layers of unpartitioned or per-sequence assets, in dependency order.
 
-    An asset joins the latest phase of its parents, or the next one where the partitioning changes.
+    Even phases hold unpartitioned assets, odd ones per-sequence assets; an asset takes the first
+    phase of its kind at or after its parents' latest.
     """
     graph = defs.resolve_asset_graph()
     by_key = {key: a for a in defs.assets or [] for key in a.keys}
     phase: dict = {}
     for key in graph.toposorted_asset_keys:
-        partitioned = by_key[key].partitions_def is not None
-        parents = [p for p in graph.get(key).parent_keys if p in by_key]
-        phase[key] = max([phase[p] + ((by_key[p].partitions_def is not None) != partitioned) for p in parents], default=0)
-        if not parents and partitioned:
-            phase[key] = 1
+        partitioned = int(by_key[key].partitions_def is not None)
+        latest = max((phase[p] for p in graph.get(key).parent_keys if p in by_key), default=0)
+        phase[key] = latest + (latest % 2 != partitioned)
     out: list[tuple[bool, list[AssetsDefinition]]] = []
     for number in range(max(phase.values()) + 1):
         members = list({id(by_key[k]): by_key[k] for k, p in phase.items() if p == number}.values())
         if members:
-            out.append((members[0].partitions_def is not None, members))
+            out.append((number % 2 == 1, members))
     return out
 
 
