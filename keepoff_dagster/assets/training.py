@@ -26,6 +26,15 @@ TRAINING_RESOURCES = {
         "container_config": {"resources": {"requests": {"cpu": "4", "memory": "16Gi"}, "limits": {"nvidia.com/gpu": "1"}}}
     }
 }
+# What the three trained-model assets share: the GPU pool and pod, the group, storage and kinds.
+TRAINED_MODEL = {
+    "pool": GPU_POOL,
+    "op_tags": TRAINING_RESOURCES,
+    "group_name": "training",
+    "code_version": "1",
+    "io_manager_key": "model_io_manager",
+    "kinds": {"pytorch", "mlflow"},
+}
 
 
 def sequences_of(recording_catalogue: pd.DataFrame, split: str) -> list[str]:
@@ -88,8 +97,6 @@ def _train(
     config = curriculum(compute.training_preset, **{stage_name: iterations})
     stage = getattr(config, stage_name)
     device = compute.torch_device()
-    model = unet.from_artifact(start)[0] if start else new_model(config.unet, compute.seed)
-    geometry = {"train_width": config.train_width, "preset": compute.training_preset}
 
     def on_log(step: int, row: dict) -> None:
         mlflow_api.log_metrics({"loss": row["loss"], "label_iou": row["label_iou"]}, step=step)
@@ -115,10 +122,11 @@ def _train(
             for row in history:
                 mlflow_api.log_metrics({"loss": row["loss"], "label_iou": row["label_iou"]}, step=row["step"])
         else:
+            model = unet.from_artifact(start)[0] if start else new_model(config.unet, compute.seed)
             history = train_stage(
                 model, normalise(scans.images), labels, stage, compute.seed, on_log, device, list(scans.range_modes)
             )
-            artifact = unet.to_artifact(model, geometry)
+            artifact = unet.to_artifact(model, {"train_width": config.train_width, "preset": compute.training_preset})
         with tempfile.TemporaryDirectory() as tmp:
             import torch
 
@@ -202,15 +210,7 @@ def _train_on_audio_labels(
     return Output(artifact, metadata=metadata)
 
 
-@asset(
-    pool=GPU_POOL,
-    op_tags=TRAINING_RESOURCES,
-    group_name="training",
-    code_version="1",
-    io_manager_key="model_io_manager",
-    kinds={"pytorch", "mlflow"},
-    deps=[labelled_radar_shards],
-)
+@asset(**TRAINED_MODEL, deps=[labelled_radar_shards])
 def stage1_route_model(
     context: AssetExecutionContext,
     config: StageSettings,
@@ -287,13 +287,8 @@ def pseudo_labels(
 
 
 @asset(
-    pool=GPU_POOL,
-    op_tags=TRAINING_RESOURCES,
+    **TRAINED_MODEL,
     automation_condition=AutomationCondition.eager(),  # follows retraining_job when the automation sensor is on
-    group_name="training",
-    code_version="1",
-    io_manager_key="model_io_manager",
-    kinds={"pytorch", "mlflow"},
     deps=[pseudo_labels],
 )
 def stage2_route_model(
@@ -323,15 +318,7 @@ def stage2_route_model(
     return Output(artifact, metadata=metadata)
 
 
-@asset(
-    pool=GPU_POOL,
-    op_tags=TRAINING_RESOURCES,
-    group_name="training",
-    code_version="1",
-    io_manager_key="model_io_manager",
-    kinds={"pytorch", "mlflow"},
-    deps=[labelled_radar_shards],
-)
+@asset(**TRAINED_MODEL, deps=[labelled_radar_shards])
 def no_curriculum_baseline(
     context: AssetExecutionContext,
     config: StageSettings,
