@@ -9,7 +9,7 @@ import pytest
 from keepoff_dagster.sim.config import VoConfig
 from keepoff_dagster.sim.navigation import simulate_vo
 from keepoff_dagster.sim.route import Trajectory
-from keepoff_dagster.trajectory.fusion import fuse, interpolate_poses
+from keepoff_dagster.trajectory.fusion import FusionConfig, fuse, interpolate_poses
 from keepoff_dagster.trajectory.odometry import absolute_trajectory_error
 
 
@@ -54,3 +54,29 @@ def test_heading_interpolates_on_the_circle() -> None:
     track = pd.DataFrame({"timestamp": [0, 10], "x": [0.0, 1.0], "y": [0.0, 0.0], "yaw": [np.pi - 0.1, -np.pi + 0.1]})
     mid = interpolate_poses(track, np.array([5]))
     assert abs(abs(mid["yaw"].iloc[0]) - np.pi) < 1e-9  # through pi, not through 0
+
+
+def test_correlated_gps_error_is_modelled_and_the_heading_uncertainty_is_honest() -> None:
+    """GPS with a slowly wandering bias: the Gauss-Markov states keep the heading within its stated uncertainty."""
+    truth = drive(240.0)
+    rng = np.random.default_rng(3)
+    t_gps = np.arange(0.5, truth.t[-1], 1.0)
+    bias = np.zeros((len(t_gps), 2))
+    for k in range(1, len(t_gps)):  # first-order Gauss-Markov, 1.5 m, 20 s
+        bias[k] = bias[k - 1] * np.exp(-1 / 20) + rng.normal(0, 1.5 * np.sqrt(1 - np.exp(-2 / 20)), 2)
+    x, y, _ = truth.at(t_gps)
+    xy = np.stack([x, y], axis=1) + bias + rng.normal(0, 1.0, (len(t_gps), 2))
+    vo = simulate_vo(truth, VoConfig(), 0, rng)
+    stamps = np.round(t_gps * 1e6).astype(np.int64)
+    _, smoothed, _ = fuse(
+        xy,
+        np.full((len(t_gps), 2), 1.0),
+        stamps,
+        vo,
+        FusionConfig(gps_sigma_scale=1.0, gps_bias_sigma_m=1.5, gps_bias_time_s=20.0),
+    )
+    true_yaw = np.interp(smoothed["timestamp"] / 1e6, truth.t, truth.yaw)
+    error = np.abs(np.angle(np.exp(1j * (smoothed["yaw"].to_numpy() - true_yaw))))
+    # Fixes taken as independent (gps_bias_sigma_m ~ 0) give 2.3 deg RMS here, half of it outside 2 sigma.
+    assert np.degrees(np.sqrt(np.mean(error**2))) < 1.2
+    assert (error <= 2 * smoothed["sigma_yaw"].to_numpy()).mean() > 0.95

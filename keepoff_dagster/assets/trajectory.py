@@ -17,7 +17,9 @@ from keepoff_dagster.viz import png_markdown, trajectory_png
 
 
 class FusionSettings(Config):
-    gps_sigma_scale: float = Field(1.5, description="GPS sigmas are inflated by this (their errors are correlated)")
+    gps_sigma_scale: float = Field(1.5, description="the receiver's sigmas are inflated by this")
+    gps_bias_sigma_m: float = Field(1.0, description="the GPS's slowly wandering error (Gauss-Markov), per axis")
+    gps_bias_time_s: float = Field(15.0, description="its correlation time")
     gate_chi2: float = Field(13.8, description="Mahalanobis gate on GPS innovations (13.8: 99.9 % for 2 dof)")
     ate_ratio_bound: float = Field(
         0.75,
@@ -28,7 +30,7 @@ class FusionSettings(Config):
 
 @asset(
     group_name="trajectory",
-    code_version="1",
+    code_version="2",
     kinds={"parquet"},
     partitions_def=sequence_partitions,
     check_specs=[
@@ -47,7 +49,15 @@ def fused_trajectory(context: AssetExecutionContext, config: FusionSettings, rec
     frame = LocalFrame(origin.latitude, origin.longitude, origin.altitude)
     gps, vo = sequence.gps(), sequence.vo()
     fused, counts = fuse_recording(
-        gps, vo, frame, FusionConfig(gps_sigma_scale=config.gps_sigma_scale, gate_chi2=config.gate_chi2)
+        gps,
+        vo,
+        frame,
+        FusionConfig(
+            gps_sigma_scale=config.gps_sigma_scale,
+            gate_chi2=config.gate_chi2,
+            gps_bias_sigma_m=config.gps_bias_sigma_m,
+            gps_bias_time_s=config.gps_bias_time_s,
+        ),
     )
     gps_xy, _, gps_us = gps_in_frame(gps, frame)
     truth = sequence.true_poses() if sequence.truth_path("poses.csv").exists() else None

@@ -1,9 +1,11 @@
 """GPS and visual odometry fused into the vehicle's trajectory: an EKF, then an RTS smoother.
 
-State: east, north (m), heading (rad, CCW from east), speed (m/s), and the VO's scale and
-yaw-rate bias, which GPS makes observable over a drive. VO increments drive the prediction on
-a time grid that also holds every GPS epoch; GPS fixes correct it with the receiver's sigmas
-(inflated: its errors are correlated), after a Mahalanobis gate that rejects outliers. Dropouts
+State: east, north (m), heading (rad, CCW from east), speed (m/s), the VO's scale and
+yaw-rate bias, which GPS makes observable over a drive, and the GPS's own slowly wandering
+error (east, north: a first-order Gauss-Markov process), so that correlated fixes are not
+taken for independent ones and the heading's uncertainty stays honest. VO increments drive the
+prediction on a time grid that also holds every GPS epoch; GPS fixes correct it with the
+receiver's sigmas, after a Mahalanobis gate that rejects outliers. Dropouts
 are ridden through on VO alone. Labelling is offline, so the smoothed trajectory is the one to use.
 """
 
@@ -18,7 +20,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 from keepoff_dagster.trajectory.geodesy import LocalFrame
 from keepoff_dagster.trajectory.odometry import integrate_vo
 
-X, Y, YAW, SPEED, SCALE, BIAS = range(6)
+X, Y, YAW, SPEED, SCALE, BIAS, GPS_EAST, GPS_NORTH = range(8)
 
 
 @dataclass(frozen=True)
@@ -36,6 +38,8 @@ class FusionConfig:
     initial_scale_sigma: float = 0.03
     initial_bias_sigma_rad_s: float = np.radians(0.2)
     alignment_distance_m: float = 15.0
+    gps_bias_sigma_m: float = 1.0  # the receiver's slowly wandering error (first-order Gauss-Markov), per axis
+    gps_bias_time_s: float = 15.0
 
 
 def _wrap(angle: np.ndarray | float) -> np.ndarray | float:
@@ -63,8 +67,8 @@ def _initial_heading(gps_xy: np.ndarray, gps_us: np.ndarray, vo_path: pd.DataFra
     return float(np.arctan2(gps_d[1], gps_d[0]) - np.arctan2(vo_dy, vo_dx))
 
 
-def _motion(x: np.ndarray, step: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Predicted state after a VO step, and the Jacobian of the motion model."""
+def _motion(x: np.ndarray, step: np.ndarray, dt: float, decay: float) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted state after a VO step (the GPS bias decaying by `decay`), and the Jacobian of the motion model."""
     forward, right, d_yaw_vo = step
     scale, bias = x[SCALE], x[BIAS]
     d_yaw = d_yaw_vo - bias * dt
@@ -77,7 +81,9 @@ def _motion(x: np.ndarray, step: np.ndarray, dt: float) -> tuple[np.ndarray, np.
     out[Y] += north
     out[YAW] = x[YAW] + d_yaw
     out[SPEED] = scale * np.hypot(forward, right) / max(dt, 1e-6)
-    jac = np.eye(6)
+    out[[GPS_EAST, GPS_NORTH]] *= decay
+    jac = np.eye(len(x))
+    jac[GPS_EAST, GPS_EAST] = jac[GPS_NORTH, GPS_NORTH] = decay
     jac[X, YAW], jac[Y, YAW] = -north, east
     jac[X, SCALE], jac[Y, SCALE] = east / max(scale, 1e-6), north / max(scale, 1e-6)
     jac[X, BIAS], jac[Y, BIAS] = north * dt / 2, -east * dt / 2
@@ -93,7 +99,7 @@ def fuse(
     """Filter and smooth: (filtered, smoothed) trajectories on the VO + GPS time grid, and gate counts.
 
     gps_xy [n, 2] local east/north, gps_sigma [n, 2] the receiver's sigmas, gps_us [n] timestamps.
-    Columns: timestamp, x, y, yaw, speed, scale, yaw_bias, sigma_xy.
+    Columns: timestamp, x, y, yaw, speed, scale, yaw_bias, sigma_xy (m), sigma_yaw (rad).
     """
     vo_path = integrate_vo(vo, 0.0, 0.0, 0.0)
     start, end = max(vo_path["timestamp"].iloc[0], gps_us[0]), vo_path["timestamp"].iloc[-1]
@@ -102,7 +108,8 @@ def fuse(
     steps = _relative_steps(vo_path, grid)
     fix_at = {int(t): k for k, t in enumerate(gps_us)}
 
-    ekf = ExtendedKalmanFilter(dim_x=6, dim_z=2)
+    states = GPS_NORTH + 1
+    ekf = ExtendedKalmanFilter(dim_x=states, dim_z=2)
     first = fix_at.get(int(grid[0]), 0)
     ekf.x = np.array(
         [
@@ -111,6 +118,8 @@ def fuse(
             _initial_heading(gps_xy, gps_us, vo_path, config.alignment_distance_m),
             0.0,
             1.0,
+            0.0,
+            0.0,
             0.0,
         ]
     )
@@ -122,18 +131,21 @@ def fuse(
             1.0,
             config.initial_scale_sigma**2,
             config.initial_bias_sigma_rad_s**2,
+            config.gps_bias_sigma_m**2,
+            config.gps_bias_sigma_m**2,
         ]
     )
-    h = np.zeros((2, 6))
-    h[0, X] = h[1, Y] = 1.0
+    h = np.zeros((2, states))
+    h[0, X] = h[1, Y] = h[0, GPS_EAST] = h[1, GPS_NORTH] = 1.0
     n = len(grid)
-    filtered, covariances = np.zeros((n, 6)), np.zeros((n, 6, 6))
-    predicted, predicted_cov, jacobians = np.zeros((n, 6)), np.zeros((n, 6, 6)), np.zeros((n, 6, 6))
+    filtered, covariances = np.zeros((n, states)), np.zeros((n, states, states))
+    predicted, predicted_cov, jacobians = np.zeros((n, states)), np.zeros((n, states, states)), np.zeros((n, states, states))
     counts = {"gps_used": 0, "gps_rejected": 0}
     for k in range(n):
         if k > 0:
             dt = (grid[k] - grid[k - 1]) / 1e6
-            ekf.x, jac = _motion(ekf.x, steps[k - 1], dt)
+            decay = np.exp(-dt / config.gps_bias_time_s)
+            ekf.x, jac = _motion(ekf.x, steps[k - 1], dt, decay)
             step_len = np.hypot(*steps[k - 1, :2])
             q = np.diag(
                 [(config.vo_step_sigma * step_len + config.vo_step_floor_m) ** 2] * 2
@@ -143,18 +155,19 @@ def fuse(
                     config.scale_walk**2 * dt,
                     config.bias_walk_rad_s**2 * dt,
                 ]
+                + [config.gps_bias_sigma_m**2 * (1 - decay**2)] * 2
             )
             ekf.P = jac @ ekf.P @ jac.T + q
             predicted[k], predicted_cov[k], jacobians[k] = ekf.x, ekf.P, jac
         else:
-            predicted[k], predicted_cov[k], jacobians[k] = ekf.x, ekf.P, np.eye(6)
+            predicted[k], predicted_cov[k], jacobians[k] = ekf.x, ekf.P, np.eye(states)
         j = fix_at.get(int(grid[k]))
         if j is not None:
             r = np.diag((config.gps_sigma_scale * gps_sigma[j]) ** 2)
-            innovation = gps_xy[j] - ekf.x[[X, Y]]
+            innovation = gps_xy[j] - h @ ekf.x
             s = h @ ekf.P @ h.T + r
             if innovation @ np.linalg.solve(s, innovation) <= config.gate_chi2:
-                ekf.update(gps_xy[j], HJacobian=lambda _x: h, Hx=lambda x_: x_[[X, Y]], R=r)
+                ekf.update(gps_xy[j], HJacobian=lambda _x: h, Hx=lambda x_: h @ x_, R=r)
                 counts["gps_used"] += 1
             else:
                 counts["gps_rejected"] += 1
@@ -192,6 +205,7 @@ def _frame(grid: np.ndarray, states: np.ndarray, covariances: np.ndarray) -> pd.
             "scale": states[:, SCALE],
             "yaw_bias": states[:, BIAS],
             "sigma_xy": np.sqrt(np.maximum(covariances[:, X, X] + covariances[:, Y, Y], 0)),
+            "sigma_yaw": np.sqrt(np.maximum(covariances[:, YAW, YAW], 0)),
         }
     )
 
