@@ -126,7 +126,7 @@ def test_label_precision_counts_against_the_truth() -> None:
 
 def test_wheel_tracks_sit_on_their_wheels() -> None:
     stamps = np.arange(0, 11_000_000, 100_000)
-    fused = pd.DataFrame({"timestamp": stamps, "x": stamps / 1e6, "y": 0.0, "yaw": 0.0, "sigma_xy": 0.5})
+    fused = pd.DataFrame({"timestamp": stamps, "x": stamps / 1e6, "y": 0.0, "yaw": 0.0, "sigma_xy": 0.5, "sigma_yaw": 0.0})
     predictions = pd.DataFrame(
         {
             "t_start_us": [1_000_000, 1_000_000, 20_000_000],
@@ -172,3 +172,10 @@ def test_shards_split_by_size_read_with_pyarrow_and_are_written_atomically(tmp_p
         raise RuntimeError("crash half way")
     assert ds.dataset(folder, format="parquet").count_rows() == 8  # the old shards are intact
     assert not any(p.name.endswith(".staging") for p in tmp_path.iterdir())
+
+
+def test_labels_reach_as_far_as_the_heading_uncertainty_allows() -> None:
+    config = LabelConfig(max_misplacement_m=1.5, heading_sigmas=2.0)
+    assert config.label_range_m(0.0, 150.0) == 150.0
+    assert config.label_range_m(np.radians(1.0), 150.0) == pytest.approx(1.5 / np.tan(np.radians(2.0)))
+    assert config.label_range_m(np.radians(5.0), 150.0) < config.label_range_m(np.radians(1.0), 150.0)

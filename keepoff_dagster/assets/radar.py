@@ -28,6 +28,11 @@ class LabellingSettings(Config):
     long_range_resolution_m: float = 0.78
     min_confidence: float = Field(0.9, description="audio predictions below this stay unknown (255)")
     wheel_width_m: float = 0.25
+    max_misplacement_m: float = Field(
+        1.5,
+        description="labels stop at the range where heading_sigmas of the scan pose's heading uncertainty moves them this far",
+    )
+    heading_sigmas: float = 2.0
     min_labelled_pixels: int = Field(20, description="the coverage check: a scan with fewer labelled pixels counts as unlabelled")
     min_labelled_share: float = Field(0.9, description="the coverage check: at least this share of scans labelled")
     turning_deg: float = Field(2.0, description="scans turning more than this over their sweep are reported apart")
@@ -61,7 +66,7 @@ def _quality_table(scans: pd.DataFrame, turning_deg: float) -> pd.DataFrame:
 
 @asset(
     group_name="radar",
-    code_version="1",
+    code_version="2",
     kinds={"parquet"},
     partitions_def=sequence_partitions,
     check_specs=[
@@ -91,7 +96,7 @@ def labelled_radar_shards(
     sequence = catalogued_sequence(recording_catalogue, context.partition_key)
     radar = sequence.config.radar
     cartesian = config.cartesian()
-    labels = LabelConfig(config.min_confidence, config.wheel_width_m)
+    labels = LabelConfig(config.min_confidence, config.wheel_width_m, config.max_misplacement_m, config.heading_sigmas)
     resolution = cartesian.resolution(radar.range_mode)
     folder = lake.local_path(SHARDS, context.partition_key)
     stats, previews = [], []

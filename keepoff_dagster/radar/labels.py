@@ -36,6 +36,15 @@ class LabelConfig:
 
     min_confidence: float = 0.9
     wheel_width_m: float = 0.25
+    # A heading error rotates every label about the radar: labels are painted out to the range at
+    # which `heading_sigmas` of the scan pose's heading uncertainty would move them `max_misplacement_m`.
+    max_misplacement_m: float = 1.5
+    heading_sigmas: float = 2.0
+
+    def label_range_m(self, sigma_yaw_rad: float, max_range_m: float) -> float:
+        """How far from the radar labels can be trusted, given the heading uncertainty of the scan's pose."""
+        spread = np.tan(min(self.heading_sigmas * sigma_yaw_rad, np.pi / 4))
+        return float(min(max_range_m, self.max_misplacement_m / spread)) if spread > 0 else max_range_m
 
 
 def paint_labels(

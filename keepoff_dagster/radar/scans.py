@@ -97,7 +97,9 @@ def label_scan(
     poses = radar_poses(fused, scan.timestamps_us, radar.mount)
     motion = sweep_motion(poses)
     image = compensated_cartesian(scan.power, scan.azimuths_rad, motion, radar.range_resolution_m, cartesian.width, resolution)
-    mask = paint_labels(track, motion.reference, cartesian.width, resolution, scan.num_bins * radar.range_resolution_m, labels)
+    sigma_yaw = float(np.interp(scan.timestamp_us, fused["timestamp"], fused["sigma_yaw"]))
+    label_range = labels.label_range_m(sigma_yaw, scan.num_bins * radar.range_resolution_m)
+    mask = paint_labels(track, motion.reference, cartesian.width, resolution, label_range, labels)
     has_truth = sequence.true_mask_path(scan.timestamp_us).exists()
     truth = resize_mask(sequence.true_mask(scan.timestamp_us), cartesian.width) if has_truth else None
     undriven = undriven_paths(sequence, motion.reference, cartesian.width, resolution) if truth is not None else None
