@@ -80,19 +80,18 @@ def run_one(runtime: str, width: int) -> dict:
 
 
 def test_iou(model: torch.nn.Module, width: int, runtime: str) -> float:
-    from keepoff_dagster.segmentation.data import in_range, load_scans, normalise
+    from keepoff_dagster.segmentation.data import load_scans, normalise
     from keepoff_dagster.segmentation.metrics import evaluate
 
     folders = sorted((LAKE / "assets" / "labelled_radar_shards").glob("test-*"))
     scans = load_scans(folders, width)
-    inside = in_range(width)
     predictions = []
     with torch.inference_mode():
         for image in normalise(scans.images):
             x = torch.from_numpy(image)[None, None]
             if runtime == "channels_last":
                 x = x.contiguous(memory_format=torch.channels_last)
-            predictions.append(((model(x)[0, 0] > 0).numpy() & inside).astype(np.uint8))
+            predictions.append((model(x)[0, 0] > 0).numpy().astype(np.uint8))
     return evaluate(np.stack(predictions), scans.hand_labels)["route_iou"]
 
 

@@ -36,7 +36,7 @@ class EvaluationSettings(Config):
 @asset(
     automation_condition=AutomationCondition.eager(),  # follows retraining_job when the automation sensor is on
     group_name="evaluation",
-    code_version="1",
+    code_version="3",
     kinds={"parquet", "mlflow"},
     deps=[labelled_radar_shards],
     check_specs=[
@@ -63,7 +63,7 @@ def route_segmentation_evaluation(
     import mlflow as mlflow_api
 
     from keepoff_dagster.segmentation import unet
-    from keepoff_dagster.segmentation.data import in_range, load_scans, normalise
+    from keepoff_dagster.segmentation.data import load_scans, normalise
     from keepoff_dagster.segmentation.evaluation import score_table, threshold_predictions
     from keepoff_dagster.segmentation.presets import curriculum
     from keepoff_dagster.segmentation.training import predict
@@ -73,7 +73,7 @@ def route_segmentation_evaluation(
     scans = load_scans(shard_folders(lake, recording_catalogue, "test"), preset.train_width)
     if scans.hand_labels is None:
         raise ValueError("the test sequences have no hand-labelled masks to evaluate against")
-    images, inside = normalise(scans.images), in_range(preset.train_width)
+    images = normalise(scans.images)
     predictions, probabilities = {}, {}
     for name, artifact in (
         ("stage 1 (whole scans)", stage1_route_model),
@@ -82,9 +82,9 @@ def route_segmentation_evaluation(
     ):
         model, _ = unet.from_artifact(artifact)
         probabilities[name] = predict(model, images)
-        predictions[name] = ((probabilities[name] > 0.5) & inside).astype(np.uint8)
+        predictions[name] = (probabilities[name] > 0.5).astype(np.uint8)
     predictions["best single threshold (smoothed scan)"], best = threshold_predictions(scans, preset.threshold_box)
-    predictions["all route"] = inside.astype(np.uint8)[None].repeat(len(scans), axis=0)
+    predictions["all route"] = np.ones_like(scans.hand_labels)
     table = score_table(predictions, scans)
     stage2 = table.set_index("method").loc["stage 2"]
     context.log.info("\n" + table.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
@@ -97,12 +97,12 @@ def route_segmentation_evaluation(
                 overlay(scans.images[k], np.full(scans.images[k].shape, 255, np.uint8)),
             ),
             ("hand labels", overlay(scans.images[k], scans.hand_labels[k])),
-            ("stage 2", overlay(scans.images[k], np.where(inside, predictions["stage 2"][k], 255).astype(np.uint8))),
+            ("stage 2", overlay(scans.images[k], predictions["stage 2"][k])),
             (
                 "no curriculum",
                 overlay(
                     scans.images[k],
-                    np.where(inside, predictions["no curriculum (sparse labels, whole scans)"][k], 255).astype(np.uint8),
+                    predictions["no curriculum (sparse labels, whole scans)"][k],
                 ),
             ),
         ]

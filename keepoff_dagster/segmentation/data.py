@@ -9,7 +9,6 @@ import cv2
 import numpy as np
 import pyarrow.dataset as ds
 
-from keepoff_dagster.formats.cartesian import within_range
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.radar.shards import png_image
 
@@ -94,18 +93,13 @@ def load_scans(folders: list[Path], width: int) -> ScanSet:
     )
 
 
-def in_range(width: int) -> np.ndarray:
-    """The disc the scan covers in a W x W training image (its inscribed circle): bool [W, W]."""
-    return within_range(width, 1.0, width / 2)
-
-
 def normalise(images: np.ndarray) -> np.ndarray:
-    """float32 network input: each scan standardised over its in-range pixels (the PNG is already log power), 0 outside."""
+    """float32 network input: each scan [.., W, W] standardised over its pixels (the PNG is already log power).
+
+    The whole square counts: at the Cartesian geometries used here the radar reaches every pixel
+    (its corners included), and the labels and truth mark anything beyond its reach 255.
+    """
     images = np.asarray(images, dtype=np.float32)
-    single = images.ndim == 2
-    batch = images[None] if single else images
-    inside = in_range(batch.shape[-1])
-    values = batch[:, inside]
-    mean, std = values.mean(axis=1)[:, None, None], values.std(axis=1)[:, None, None] + 1e-3
-    out = np.where(inside, (batch - mean) / std, 0.0).astype(np.float32)
-    return out[0] if single else out
+    mean = images.mean(axis=(-2, -1), keepdims=True)
+    std = images.std(axis=(-2, -1), keepdims=True) + 1e-3
+    return ((images - mean) / std).astype(np.float32)

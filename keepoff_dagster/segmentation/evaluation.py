@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE
-from keepoff_dagster.segmentation.data import ScanSet, in_range
+from keepoff_dagster.segmentation.data import ScanSet
 from keepoff_dagster.segmentation.metrics import evaluate
 from keepoff_dagster.segmentation.threshold import best_threshold_iou, smoothed_ring_normalised
 
@@ -19,7 +19,7 @@ def threshold_predictions(scans: ScanSet, box: int) -> tuple[np.ndarray, dict[st
     best = best_threshold_iou(smoothed, list(scans.hand_labels))
     above = np.stack(smoothed) > best["threshold"]
     route = above if best["polarity"] > 0 else ~above
-    return np.where(route & in_range(scans.images.shape[-1]), ROUTE, NOT_ROUTE).astype(np.uint8), best
+    return np.where(route, ROUTE, NOT_ROUTE).astype(np.uint8), best
 
 
 def score_table(predictions: dict[str, np.ndarray], scans: ScanSet) -> pd.DataFrame:

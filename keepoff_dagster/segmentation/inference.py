@@ -12,7 +12,7 @@ from keepoff_dagster.formats.cartesian import scan_to_cartesian, within_range
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.formats.radar import RadarScan
 from keepoff_dagster.formats.sequence import read_sequence_config
-from keepoff_dagster.segmentation.data import in_range, normalise
+from keepoff_dagster.segmentation.data import normalise
 from keepoff_dagster.segmentation.unet import UNet
 
 
@@ -32,7 +32,7 @@ def segment(
     mask = np.where(route, ROUTE, NOT_ROUTE).astype(np.uint8)
     mask = cv2.resize(mask, (cart_width, cart_width), interpolation=cv2.INTER_NEAREST) if cart_width != train_width else mask
     max_range = scan.num_bins * range_resolution
-    mask[~in_range(cart_width) | ~within_range(cart_width, cart_resolution, max_range)] = UNKNOWN
+    mask[~within_range(cart_width, cart_resolution, max_range)] = UNKNOWN
     full = scan_to_cartesian(scan, range_resolution, cart_width, cart_resolution)
     return mask, np.clip(np.round(full), 0, 255).astype(np.uint8)
 

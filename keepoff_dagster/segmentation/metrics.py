@@ -38,13 +38,16 @@ def scores(counts: dict[str, int]) -> dict[str, float]:
 
 
 def evaluate(predicted: np.ndarray, truth: np.ndarray, undriven: np.ndarray | None = None) -> dict[str, float]:
-    """Scores of [n, W, W] predictions, pooled over scans; with `undriven`, also the route IoU on never-driven paths only.
+    """Scores of [n, W, W] predictions, pooled over scans; with `undriven`, also the route IoU and recall on never-driven paths.
 
-    That IoU leaves out the pixels of driven paths, so every true route pixel left is one the
-    audio never labelled.
+    Those leave out the pixels of driven paths, so every true route pixel left is one the audio
+    never labelled, and pool over the scans that see a never-driven path (NaN when none does).
     """
     out = scores(confusion(predicted, truth))  # counts pool over the whole stack at once
     if undriven is not None:
-        out["undriven_route_iou"] = scores(confusion(predicted, truth, ~((truth == ROUTE) & (undriven == 0))))["route_iou"]
+        seen = undriven.reshape(len(undriven), -1).any(axis=1)
+        region = ~((truth[seen] == ROUTE) & (undriven[seen] == 0))
+        found = scores(confusion(predicted[seen], truth[seen], region))
+        out["undriven_route_iou"], out["undriven_route_recall"] = found["route_iou"], found["recall"]
     out["scans"] = len(predicted)
     return out
