@@ -11,7 +11,7 @@ from keepoff_dagster.segmentation.augment import AugmentConfig, CropSampler, ela
 from keepoff_dagster.segmentation.data import normalise, reduce_labels, reduce_truth
 from keepoff_dagster.segmentation.metrics import evaluate
 from keepoff_dagster.segmentation.pseudo import PseudoLabelConfig, merge_labels, pseudo_probability, tiled_probability
-from keepoff_dagster.segmentation.training import class_weights, masked_loss
+from keepoff_dagster.segmentation.training import UNLABELLED, class_weights, masked_loss
 from keepoff_dagster.segmentation.unet import UNet, UNetConfig, from_artifact, load_artifact, to_artifact
 
 
@@ -34,6 +34,10 @@ def test_the_loss_ignores_unknown_pixels_and_balances_the_classes() -> None:
     assert weights == (pytest.approx(4 / 6), pytest.approx(2.0))  # both classes weigh the same in total
     assert masked_loss(logits, labels, weights) == pytest.approx(masked_loss(other, labels, weights))
     assert masked_loss(logits, torch.full_like(labels, 255), weights) == 0.0
+    # Unlabelled in-range pixels count only when asked to, as weak not-route evidence.
+    unlabelled = torch.where(labels == 255, UNLABELLED, labels).to(torch.uint8)
+    assert masked_loss(other, unlabelled, weights) == pytest.approx(masked_loss(other, labels, weights))
+    assert masked_loss(other, unlabelled, weights, 0.5) > masked_loss(other, labels, weights) + 10.0
 
 
 def test_warp_identity_rotation_and_corners() -> None:
@@ -107,4 +111,12 @@ def test_metrics_pool_over_scans_and_leave_driven_paths_out_of_the_undriven_iou(
     scores = evaluate(predicted, truth, undriven)
     assert scores["route_iou"] == pytest.approx(2 / 4) and scores["pixel_accuracy"] == pytest.approx(3 / 5)
     assert scores["undriven_route_iou"] == pytest.approx(1 / 2)  # the undriven route pixel right, one false alarm
+    assert scores["undriven_route_recall"] == 1.0
+    # A scan that sees no never-driven path adds nothing to those scores (its false alarms are elsewhere).
+    pair = evaluate(
+        np.concatenate([predicted, np.ones_like(predicted)]),
+        np.concatenate([truth, truth * 0]),
+        np.concatenate([undriven, undriven * 0]),
+    )
+    assert pair["undriven_route_iou"] == pytest.approx(1 / 2) and pair["scans"] == 2
     assert normalise(np.full((8, 8), 7, np.uint8)).max() == 0.0

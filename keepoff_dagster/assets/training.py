@@ -31,7 +31,7 @@ TRAINED_MODEL = {
     "pool": GPU_POOL,
     "op_tags": TRAINING_RESOURCES,
     "group_name": "training",
-    "code_version": "1",
+    "code_version": "3",
     "io_manager_key": "model_io_manager",
     "kinds": {"pytorch", "mlflow"},
 }
@@ -226,7 +226,7 @@ def stage1_route_model(
 @asset(
     automation_condition=AutomationCondition.eager(),  # follows retraining_job when the automation sensor is on
     group_name="training",
-    code_version="1",
+    code_version="2",
     kinds={"parquet"},
     partitions_def=sequence_partitions,
     deps=[labelled_radar_shards],

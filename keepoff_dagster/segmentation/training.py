@@ -13,6 +13,8 @@ from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.segmentation.augment import AugmentConfig, CropSampler
 from keepoff_dagster.segmentation.unet import UNet, UNetConfig
 
+UNLABELLED = 2  # inside the training views only: an in-range pixel that no source labelled
+
 
 @dataclass(frozen=True)
 class StageConfig:
@@ -25,6 +27,10 @@ class StageConfig:
     weight_decay: float = 1e-4
     log_every: int = 100
     max_class_weight: float = 30.0
+    # 0: the masked loss (255 counts for nothing). Above 0: unlabelled pixels of the scan count as
+    # not-route evidence with this weight (positive-unlabelled learning: routes cover a few
+    # per cent of a scan). Off in every preset; experiments/label_supervision.py measures it.
+    unlabelled_weight: float = 0.0
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
 
@@ -39,15 +45,24 @@ def class_weights(labels: np.ndarray, cap: float) -> tuple[float, float]:
     return float(min(total / (2 * max(route, 1)), cap)), float(min(total / (2 * max(other, 1)), cap))
 
 
-def masked_loss(logits: torch.Tensor, labels: torch.Tensor, weights: tuple[float, float]) -> torch.Tensor:
-    """Binary cross-entropy over labelled pixels only (255 contributes nothing), each class weighted by `weights`."""
-    known = labels != UNKNOWN
-    if not known.any():
-        return logits.sum() * 0.0
+def masked_loss(
+    logits: torch.Tensor, labels: torch.Tensor, weights: tuple[float, float], unlabelled_weight: float = 0.0
+) -> torch.Tensor:
+    """Binary cross-entropy over labelled pixels only (255 contributes nothing), each class weighted by `weights`.
+
+    With `unlabelled_weight`, pixels marked UNLABELLED add that weight times their mean
+    cross-entropy against not-route.
+    """
+    known = (labels == ROUTE) | (labels == NOT_ROUTE)
     target = (labels == ROUTE).to(logits.dtype)
-    pixel_weight = torch.where(target > 0, weights[0], weights[1]) * known
-    loss = F.binary_cross_entropy_with_logits(logits, target, weight=pixel_weight, reduction="sum")
-    return loss / pixel_weight.sum()
+    loss = logits.sum() * 0.0
+    if known.any():
+        pixel_weight = torch.where(target > 0, weights[0], weights[1]) * known
+        loss = F.binary_cross_entropy_with_logits(logits, target, weight=pixel_weight, reduction="sum") / pixel_weight.sum()
+    unlabelled = labels == UNLABELLED
+    if unlabelled_weight > 0 and unlabelled.any():
+        loss = loss + unlabelled_weight * F.binary_cross_entropy_with_logits(logits[unlabelled], target[unlabelled])
+    return loss
 
 
 def train_stage(
@@ -66,14 +81,17 @@ def train_stage(
     views of that stretch (how well the model fits its own labels).
     """
     torch.manual_seed(seed)
+    weights = class_weights(labels, config.max_class_weight)
+    if config.unlabelled_weight > 0:
+        labels = np.where(labels == UNKNOWN, UNLABELLED, labels).astype(np.uint8)
     sampler = CropSampler(
         torch.from_numpy(images)[:, None],
         torch.from_numpy(labels)[:, None],
         config.crop or images.shape[-1],
         config.augment,
         seed,
+        groups,
     )
-    weights = class_weights(labels, config.max_class_weight)
     model.to(device)
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=config.learning_rate, total_steps=config.iterations)
@@ -83,14 +101,14 @@ def train_stage(
         x, y = sampler.sample(config.batch_size, whole=config.crop == 0)
         x, y = x.to(device), y.to(device)
         logits = model(x)
-        loss = masked_loss(logits, y, weights)
+        loss = masked_loss(logits, y, weights, config.unlabelled_weight)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         optimiser.step()
         schedule.step()
         losses.append(loss.item())
         with torch.no_grad():
-            known = y != UNKNOWN
+            known = (y == ROUTE) | (y == NOT_ROUTE)
             p, t = (logits > 0) & known, (y == ROUTE) & known
             counts += [float((p & t).sum()), float((p & ~t).sum()), float((~p & t).sum())]
         if step % config.log_every == 0 or step == config.iterations:
