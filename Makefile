@@ -32,7 +32,7 @@ test-ui: $(STAMP)
 	$(BIN)/python -m pytest -q -m ui tests/ui
 
 lint: $(STAMP)
-	$(BIN)/ruff check keepoff_dagster tests bench
+	$(BIN)/ruff check keepoff_dagster tests bench experiments
 
 ui: $(STAMP) dagster-home
 	$(BIN)/dagster dev -w workspace.yaml -h 127.0.0.1 -p $(UI_PORT)
