@@ -7,7 +7,7 @@ supervision: an upper bound for this model and budget), each with and without un
 in-range pixels as weak not-route evidence, and at a few crop sizes. Reports, on the
 short-range test scans, the route IoU at p >= 0.5 and at the best threshold on the model's
 probability (chosen with the truth in hand: how well it ranks pixels), beside the best single
-threshold on the smoothed scan. Single seed; a run takes about 15 minutes on two cores.
+threshold on the smoothed scan. Single seed; a run takes about 10 minutes on two cores.
 
     .venv/bin/python experiments/label_supervision.py [--quick]
 """
@@ -42,6 +42,7 @@ RUNS = [
     ("audio, right ones only", 0.3, 32, 1000),
     ("hand", 0.0, 32, 1000),
     ("audio", 0.0, 64, 700),
+    ("audio", 0.3, 64, 700),
     ("hand", 0.0, 64, 700),
     ("hand", 0.0, 128, 250),
 ]
