@@ -30,7 +30,7 @@ RUN_CONFIG = {
         "terrain_audio_clips": {"config": {"block_s": 1.0}},
         "audio_terrain_classifier": {"config": {**TRAIN, "accuracy_bound": 0.5}},
         "audio_feature_comparison": {"config": {**TRAIN, "epochs": 2, "seeds": [0], "clip_lengths": [0.5, 1.0], "block_s": 1.0}},
-        "fused_trajectory": {"config": {"ate_ratio_bound": 1.0}},  # 24 s drives: too short to average the GPS bias away
+        "fused_trajectory": {"config": {"ate_ratio_bound": 1.1}},  # 16 s to 24 s drives: too short to average the GPS bias away
         "labelled_radar_shards": {"config": {"cart_width": 256}},
         "route_segmentation_evaluation": {"config": {"iou_bound": 0.0}},  # a 40-iteration model: the gate's mechanics only
     }
@@ -256,7 +256,7 @@ def test_two_sequence_partitions_at_once_under_the_multiprocess_executor(graph_r
     config = json.dumps(
         {
             "ops": {
-                "fused_trajectory": {"config": {"ate_ratio_bound": 1.0}},
+                "fused_trajectory": {"config": {"ate_ratio_bound": 1.1}},
                 "labelled_radar_shards": {"config": {"cart_width": 256}},
             }
         }
@@ -318,14 +318,25 @@ def segment(*args: str) -> subprocess.CompletedProcess:
 def test_segment_cli_on_real_oxford_scans_and_on_a_simulated_sequence(graph_run, real_sample: Path, tmp_path: Path) -> None:
     lake, *_ = graph_run
     model = str(lake / "assets" / "stage2_route_model.pt")
-    done = segment(str(real_sample / "radar"), "--out", str(tmp_path / "real"), "--model", model, "--range-resolution", "0.0432")
+    # 512 px at 0.5 m: the corners (181 m away) lie beyond the real scans' 163 m, the centre well within.
+    done = segment(
+        str(real_sample / "radar"),
+        "--out",
+        str(tmp_path / "real"),
+        "--model",
+        model,
+        "--range-resolution",
+        "0.0432",
+        "--cart-resolution",
+        "0.5",
+    )
     assert done.returncode == 0, done.stderr
     stamps = sorted(p.stem for p in (real_sample / "radar").glob("*.png"))
     assert sorted(p.name for p in (tmp_path / "real").iterdir()) == sorted(
         [f"{s}.png" for s in stamps] + [f"{s}_overlay.png" for s in stamps]
     )
     mask = read_mask(tmp_path / "real" / f"{stamps[0]}.png", size=512)
-    assert mask[0, 0] == 255 and set(np.unique(mask)) <= {0, 1, 255}
+    assert mask[0, 0] == 255 and mask[256, 256] != 255 and set(np.unique(mask)) <= {0, 1, 255}
     no_resolution = segment(str(real_sample / "radar"), "--out", str(tmp_path / "x"), "--model", model)
     assert no_resolution.returncode == 2 and "--range-resolution" in no_resolution.stderr
     sequence = lake / "raw" / "test" / "test-01-short"

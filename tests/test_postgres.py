@@ -97,7 +97,7 @@ def test_per_sequence_assets_and_a_sensor_tick_on_a_postgres_instance(
                 partition_key=key,
                 resources=defs.resources,
                 instance=instance,
-                run_config={"ops": {"fused_trajectory": {"config": {"ate_ratio_bound": 1.0}}}},
+                run_config={"ops": {"fused_trajectory": {"config": {"ate_ratio_bound": 1.1}}}},
             )
             assert run.success
         stored = instance.get_materialized_partitions(trajectory_assets.fused_trajectory.key)
