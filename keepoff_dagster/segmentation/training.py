@@ -13,7 +13,7 @@ from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.segmentation.augment import AugmentConfig, CropSampler
 from keepoff_dagster.segmentation.unet import UNet, UNetConfig
 
-UNLABELLED = 2  # inside the training views only: an in-range pixel that no source labelled
+UNLABELLED = 2  # inside the training views only: a pixel of the scan that no source labelled
 
 
 @dataclass(frozen=True)
