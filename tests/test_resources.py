@@ -76,3 +76,11 @@ def test_compute_seeds_are_reproducible() -> None:
     assert np.array_equal(compute.rng(3).random(4), Compute(seed=7).rng(3).random(4))
     assert not np.array_equal(compute.rng(3).random(4), compute.rng(4).random(4))
     assert isinstance(DataLake(root="memory://x").path("a"), UPath) and Definitions is not None
+
+
+def test_a_sqlite_tracking_uri_keeps_its_artifacts_beside_the_database(tmp_path: Path) -> None:
+    """Not in MLflow's default ./mlruns, which would be wherever the process happens to run."""
+    lake = DataLake(root=str(tmp_path / "lake"))
+    tracking = MlflowTracking(lake=lake, tracking_uri=f"sqlite:///{tmp_path / 'store' / 'mlflow.db'}")
+    assert tracking.artifact_location() == (tmp_path / "store" / "artifacts").as_uri()
+    assert MlflowTracking(lake=lake, tracking_uri="http://mlflow.example:5000").artifact_location() == ""

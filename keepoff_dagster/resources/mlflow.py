@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 from dagster import AssetExecutionContext, ConfigurableResource
@@ -35,10 +36,15 @@ class MlflowTracking(ConfigurableResource):
         return f"sqlite:///{self.lake.local_path('mlflow', 'mlflow.db')}"
 
     def artifact_location(self) -> str:
-        """Artifacts sit beside the store: under the lake, or wherever the tracking server puts them."""
-        if self.tracking_uri:
-            return ""
-        return self.lake.local_path("mlflow", "artifacts").as_uri()
+        """Artifacts sit beside the store: under the lake, beside a SQLite file, or wherever a tracking server puts them.
+
+        (MLflow's own default for a database store is ./mlruns under the working directory.)
+        """
+        if not self.tracking_uri:
+            return self.lake.local_path("mlflow", "artifacts").as_uri()
+        if self.tracking_uri.startswith("sqlite:///"):
+            return (Path(self.tracking_uri.removeprefix("sqlite:///")).resolve().parent / "artifacts").as_uri()
+        return ""
 
     def experiment_id(self) -> str:
         """The experiment's id, created on first use (with its artifacts under the lake)."""
