@@ -29,14 +29,19 @@ class ScanSet:
         return len(self.timestamps)
 
 
+def _blocks(mask: np.ndarray, factor: int) -> np.ndarray:
+    """A square mask as [w, factor, w, factor] blocks of factor x factor pixels (w = its width // factor)."""
+    w = mask.shape[0] // factor
+    return mask[: w * factor, : w * factor].reshape(w, factor, w, factor)
+
+
 def reduce_labels(mask: np.ndarray, factor: int) -> np.ndarray:
     """Weak labels at 1/factor the width: a block takes the one label its pixels carry; conflicting or empty blocks are 255."""
     if factor == 1:
         return mask
-    w = mask.shape[0] // factor
-    blocks = mask[: w * factor, : w * factor].reshape(w, factor, w, factor)
+    blocks = _blocks(mask, factor)
     route, other = (blocks == ROUTE).any(axis=(1, 3)), (blocks == NOT_ROUTE).any(axis=(1, 3))
-    out = np.full((w, w), UNKNOWN, np.uint8)
+    out = np.full(route.shape, UNKNOWN, np.uint8)
     out[route & ~other], out[other & ~route] = ROUTE, NOT_ROUTE
     return out
 
@@ -45,8 +50,7 @@ def reduce_truth(mask: np.ndarray, factor: int) -> np.ndarray:
     """A true mask at 1/factor the width by majority of the known pixels of a block (ties: not route; none known: 255)."""
     if factor == 1:
         return mask
-    w = mask.shape[0] // factor
-    blocks = mask[: w * factor, : w * factor].reshape(w, factor, w, factor)
+    blocks = _blocks(mask, factor)
     route, other = (blocks == ROUTE).sum(axis=(1, 3)), (blocks == NOT_ROUTE).sum(axis=(1, 3))
     out = np.where(route > other, ROUTE, NOT_ROUTE).astype(np.uint8)
     out[route + other == 0] = UNKNOWN
@@ -57,8 +61,7 @@ def reduce_any(mask: np.ndarray, factor: int) -> np.ndarray:
     """A 0/1 mask at 1/factor the width: 1 where any pixel of the block is 1."""
     if factor == 1:
         return mask
-    w = mask.shape[0] // factor
-    return mask[: w * factor, : w * factor].reshape(w, factor, w, factor).max(axis=(1, 3))
+    return _blocks(mask, factor).max(axis=(1, 3))
 
 
 def reduce_image(image: np.ndarray, factor: int) -> np.ndarray:
