@@ -12,7 +12,7 @@ from pydantic import Field
 
 from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
 from keepoff_dagster.formats import RadarScan, scan_to_cartesian
-from keepoff_dagster.formats.masks import ROUTE
+from keepoff_dagster.formats.masks import ROUTE, UNKNOWN
 from keepoff_dagster.radar.labels import QUALITY_COUNTS, LabelConfig, summarise_precision
 from keepoff_dagster.radar.scans import CartesianConfig, LabelledScan, label_scan
 from keepoff_dagster.radar.shards import MAX_SHARD_BYTES, SCHEMA, ShardWriter, shard_row
@@ -36,6 +36,14 @@ class LabellingSettings(Config):
     min_labelled_pixels: int = Field(20, description="the coverage check: a scan with fewer labelled pixels counts as unlabelled")
     min_labelled_share: float = Field(0.9, description="the coverage check: at least this share of scans labelled")
     turning_deg: float = Field(2.0, description="scans turning more than this over their sweep are reported apart")
+
+    def labels(self) -> LabelConfig:
+        return LabelConfig(
+            min_confidence=self.min_confidence,
+            wheel_width_m=self.wheel_width_m,
+            max_misplacement_m=self.max_misplacement_m,
+            heading_sigmas=self.heading_sigmas,
+        )
 
     def cartesian(self) -> CartesianConfig:
         return CartesianConfig(self.cart_width, {"short": self.short_range_resolution_m, "long": self.long_range_resolution_m})
@@ -96,7 +104,7 @@ def labelled_radar_shards(
     sequence = catalogued_sequence(recording_catalogue, context.partition_key)
     radar = sequence.config.radar
     cartesian = config.cartesian()
-    labels = LabelConfig(config.min_confidence, config.wheel_width_m, config.max_misplacement_m, config.heading_sigmas)
+    labels = config.labels()
     resolution = cartesian.resolution(radar.range_mode)
     folder = lake.local_path(SHARDS, context.partition_key)
     stats, previews = [], []
@@ -157,7 +165,7 @@ def labelled_radar_shards(
 
 
 def _scan_stats(s: LabelledScan) -> dict:
-    stats = {"timestamp": s.timestamp_us, "labelled": int((s.labels != 255).sum()), "route": int((s.labels == ROUTE).sum())}
+    stats = {"timestamp": s.timestamp_us, "labelled": int((s.labels != UNKNOWN).sum()), "route": int((s.labels == ROUTE).sum())}
     stats.update({"turn_deg": s.sweep_turn_deg, "travel_m": s.sweep_travel_m, **s.quality})
     stats.update({f"raw_{k}": v for k, v in s.quality_without_compensation.items()})
     return stats

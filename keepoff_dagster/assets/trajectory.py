@@ -27,6 +27,14 @@ class FusionSettings(Config):
         " exists; VO from the true start is reported too, but no real system knows its start)",
     )
 
+    def fusion(self) -> FusionConfig:
+        return FusionConfig(
+            gps_sigma_scale=self.gps_sigma_scale,
+            gate_chi2=self.gate_chi2,
+            gps_bias_sigma_m=self.gps_bias_sigma_m,
+            gps_bias_time_s=self.gps_bias_time_s,
+        )
+
 
 @asset(
     group_name="trajectory",
@@ -48,17 +56,7 @@ def fused_trajectory(context: AssetExecutionContext, config: FusionSettings, rec
     origin = sequence.config.origin
     frame = LocalFrame(origin.latitude, origin.longitude, origin.altitude)
     gps, vo = sequence.gps(), sequence.vo()
-    fused, counts = fuse_recording(
-        gps,
-        vo,
-        frame,
-        FusionConfig(
-            gps_sigma_scale=config.gps_sigma_scale,
-            gate_chi2=config.gate_chi2,
-            gps_bias_sigma_m=config.gps_bias_sigma_m,
-            gps_bias_time_s=config.gps_bias_time_s,
-        ),
-    )
+    fused, counts = fuse_recording(gps, vo, frame, config.fusion())
     gps_xy, _, gps_us = gps_in_frame(gps, frame)
     truth = sequence.true_poses() if sequence.truth_path("poses.csv").exists() else None
     start = fused.iloc[0]
