@@ -34,6 +34,9 @@ class PseudoLabelConfig:
 
 
 def _rotate(x: torch.Tensor, angle: float, mode: str) -> torch.Tensor:
+    """`x` [B, C, H, W] turned by `angle` about its centre (corners from outside are 0); angle 0 returns `x` itself."""
+    if not angle:
+        return x
     c, s = math.cos(angle), math.sin(angle)
     theta = torch.tensor([[[c, -s, 0.0], [s, c, 0.0]]], dtype=x.dtype).repeat(len(x), 1, 1)
     grid = F.affine_grid(theta, list(x.shape), align_corners=False)
@@ -64,11 +67,10 @@ def pseudo_probability(model: UNet, image: np.ndarray, config: PseudoLabelConfig
     angles = [0.0, *rng.uniform(0, 2 * math.pi, max(config.rotations - 1, 0)).tolist()]
     total, seen = torch.zeros_like(x), torch.zeros_like(x)
     for angle in angles:
-        rotated = _rotate(x, angle, "bilinear") if angle else x
-        probability = tiled_probability(model, rotated, config.tile, config.stride)
-        valid = _rotate(torch.ones_like(x), angle, "nearest") if angle else torch.ones_like(x)
-        back = _rotate(probability * valid, -angle, "bilinear") if angle else probability
-        back_valid = _rotate(valid, -angle, "nearest") if angle else valid
+        probability = tiled_probability(model, _rotate(x, angle, "bilinear"), config.tile, config.stride)
+        valid = _rotate(torch.ones_like(x), angle, "nearest")
+        back = _rotate(probability * valid, -angle, "bilinear")
+        back_valid = _rotate(valid, -angle, "nearest")
         total += back * back_valid
         seen += back_valid
     return (total / seen.clamp_min(1))[0, 0].numpy()
@@ -122,14 +124,15 @@ def pseudo_label_scans(
             on_progress(k + 1)
     if scans.hand_labels is None:
         return pd.DataFrame(rows), None
+    counts_of = {name: pd.DataFrame(q) for name, q in quality.items()}
     sources = pd.DataFrame(
         [
             {
                 "labels": name,
-                "pixels labelled": int(pd.DataFrame(q)[["route_labelled", "non_route_labelled"]].sum().sum()),
-                **summarise_precision(pd.DataFrame(q)),
+                "pixels labelled": int(counts[["route_labelled", "non_route_labelled"]].sum().sum()),
+                **summarise_precision(counts),
             }
-            for name, q in quality.items()
+            for name, counts in counts_of.items()
         ]
     )
     return pd.DataFrame(rows), sources
