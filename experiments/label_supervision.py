@@ -26,9 +26,10 @@ import torch
 
 from keepoff_dagster.formats.masks import UNKNOWN
 from keepoff_dagster.segmentation.data import load_scans, normalise
+from keepoff_dagster.segmentation.evaluation import threshold_predictions
 from keepoff_dagster.segmentation.metrics import evaluate
 from keepoff_dagster.segmentation.presets import curriculum
-from keepoff_dagster.segmentation.threshold import best_threshold_iou, smoothed_ring_normalised
+from keepoff_dagster.segmentation.threshold import best_threshold_iou
 from keepoff_dagster.segmentation.training import new_model, predict, train_stage
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -56,16 +57,15 @@ def main() -> None:
     preset = curriculum("demo")
     train = load_scans(sorted(p for p in SHARDS.iterdir() if p.name.startswith("train")), preset.train_width)
     test = load_scans(sorted(p for p in SHARDS.iterdir() if p.name.startswith("test")), preset.train_width)
-    short = test.range_modes == "short"
-    truth = test.hand_labels[short]
-    smoothed = np.stack([smoothed_ring_normalised(image, preset.threshold_box) for image in test.images[short]])
-    threshold = best_threshold_iou(list(smoothed), list(truth))["iou"]
+    short = test.select(test.range_modes == "short")
+    truth = short.hand_labels
+    threshold = threshold_predictions(short, preset.threshold_box)[1]["iou"]
     labels = {
         "audio": train.labels,
         "audio, right ones only": np.where(train.labels == train.hand_labels, train.labels, UNKNOWN).astype(np.uint8),
         "hand": train.hand_labels,
     }
-    images, test_images = normalise(train.images), normalise(test.images[short])
+    images, test_images = normalise(train.images), normalise(short.images)
     rows = []
     for name, unlabelled, crop, iterations in RUNS:
         iterations = max(iterations // 10, 10) if args.quick else iterations
@@ -88,7 +88,7 @@ def main() -> None:
             }
         )
         print(json.dumps(rows[-1]), flush=True)
-    print(f"\nshort-range test scans: {int(short.sum())}; best single threshold on the smoothed scan: IoU {threshold:.3f}\n")
+    print(f"\nshort-range test scans: {len(short)}; best single threshold on the smoothed scan: IoU {threshold:.3f}\n")
     print("| labels | unlabelled weight | crop | iterations | IoU at 0.5 | precision at 0.5 | IoU, best threshold |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from keepoff_dagster.segmentation.augment import AugmentConfig, CropSampler, elastic_field, warp
-from keepoff_dagster.segmentation.data import normalise, reduce_labels, reduce_truth
+from keepoff_dagster.segmentation.data import ScanSet, normalise, reduce_labels, reduce_truth
 from keepoff_dagster.segmentation.metrics import evaluate
 from keepoff_dagster.segmentation.pseudo import PseudoLabelConfig, merge_labels, pseudo_probability, tiled_probability
 from keepoff_dagster.segmentation.training import UNLABELLED, class_weights, masked_loss
@@ -120,3 +120,13 @@ def test_metrics_pool_over_scans_and_leave_driven_paths_out_of_the_undriven_iou(
     )
     assert pair["undriven_route_iou"] == pytest.approx(1 / 2) and pair["scans"] == 2
     assert normalise(np.full((8, 8), 7, np.uint8)).max() == 0.0
+
+
+def test_a_scan_set_selects_every_per_scan_array_alike() -> None:
+    scans = ScanSet(
+        np.array(["a", "b", "c"]), np.arange(3), np.array(["short", "long", "short"]), np.zeros((3, 4, 4), np.uint8),
+        np.full((3, 4, 4), 255, np.uint8), None, None,
+    )  # fmt: skip
+    short = scans.select(scans.range_modes == "short")
+    assert len(short) == 2 and short.sequence_ids.tolist() == ["a", "c"] and short.images.shape == (2, 4, 4)
+    assert short.hand_labels is None

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import cv2
@@ -27,6 +27,11 @@ class ScanSet:
 
     def __len__(self) -> int:
         return len(self.timestamps)
+
+    def select(self, which: np.ndarray) -> ScanSet:
+        """The scans a boolean or index array picks (every per-scan array sliced alike)."""
+        values = {f.name: getattr(self, f.name) for f in fields(self)}
+        return ScanSet(**{name: None if v is None else v[which] for name, v in values.items()})
 
 
 def _blocks(mask: np.ndarray, factor: int) -> np.ndarray:
