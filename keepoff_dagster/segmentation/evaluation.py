@@ -29,8 +29,7 @@ def score_table(predictions: dict[str, np.ndarray], scans: ScanSet) -> pd.DataFr
         row = {"method": method, **evaluate(predicted, scans.hand_labels, scans.undriven)}
         for mode in sorted(set(scans.range_modes)):
             pick = scans.range_modes == mode
-            undriven = scans.undriven[pick] if scans.undriven is not None else None
-            row[f"route_iou_{mode}"] = evaluate(predicted[pick], scans.hand_labels[pick], undriven)["route_iou"]
+            row[f"route_iou_{mode}"] = evaluate(predicted[pick], scans.hand_labels[pick])["route_iou"]
         rows.append(row)
     rows.append({"method": "the paper (Williams et al. 2020, real data)", **PAPER})
     return pd.DataFrame(rows)
