@@ -8,6 +8,7 @@ export KEEPOFF_DATA_LAKE := $(LAKE)
 export DAGSTER_HOME ?= $(LAKE)/dagster_home
 UI_PORT ?= 3000
 MLFLOW_PORT ?= 5000
+SEED ?= 0
 
 .PHONY: demo test test-ui lint ui mlflow bench install constraints clean-lake
 
@@ -20,7 +21,7 @@ $(STAMP): pyproject.toml constraints.txt
 install: $(STAMP)
 
 demo: $(STAMP) dagster-home
-	$(BIN)/python -m keepoff_dagster.demo
+	KEEPOFF_DEMO_SEED=$(SEED) $(BIN)/python -m keepoff_dagster.demo
 
 test: $(STAMP) lint
 	$(BIN)/python -m pytest -q

@@ -31,6 +31,13 @@ from keepoff_dagster.resources import default_lake_root
 # The demo's one change to the assets' defaults: the feature comparison trains one seed, not three,
 # to keep `make demo` inside its 20 minutes (the README's three-seed figures come from the defaults).
 DEMO_RUN_CONFIG = {"ops": {"audio_feature_comparison": {"config": {"seeds": [0]}}}}
+SEED_ENV = "KEEPOFF_DEMO_SEED"  # `make demo SEED=1 LAKE=/tmp/other`: the same graph on a park the tuning never saw
+
+
+def demo_run_config(seed: int) -> dict:
+    """The demo's run config, simulating the demo preset with `seed` (0 unless told)."""
+    ops = {**DEMO_RUN_CONFIG["ops"], "simulated_recordings": {"config": {"preset": "demo", "seed": seed}}}
+    return {"ops": ops}
 
 
 def _metadata(instance: DagsterInstance, key: str, partition: str | None = None) -> dict:
@@ -199,7 +206,8 @@ def main() -> int:
     defs = build_definitions(lake_root)
     instance = DagsterInstance.get()
     graph = defs.resolve_asset_graph()
-    runs = materialise_graph(defs, instance, DEMO_RUN_CONFIG, lambda line: print(line, flush=True))
+    run_config = demo_run_config(int(os.environ.get(SEED_ENV, "0")))
+    runs = materialise_graph(defs, instance, run_config, lambda line: print(line, flush=True))
     if any(not run.success and all(e.passed for e in run.get_asset_check_evaluations()) for _, run in runs):
         print("demo: a step failed; see the Dagster UI (make ui) for its logs", file=sys.stderr)
         return 1
@@ -256,12 +264,15 @@ def main() -> int:
     if evaluation:
         print(f"route segmentation on {evaluation['test_scans']} hand-labelled test scans (unseen places):")
         print(evaluation["evaluation"])
+        if "goals" in evaluation:
+            print("goals of the registered (stage-2) model:")
+            print(evaluation["goals"])
         print(f"  MLflow run:     {evaluation['mlflow_run']}")
     registered = _metadata(instance, "registered_route_model")
     if registered:
         print(f"registered model: {registered['uri']} (version {registered['version']})")
     elif evaluation:
-        print("registered model: none; the stage-2 route IoU check (stage2_route_iou_above_bound) did not pass")
+        print("registered model: none; the stage-2 goals check (stage2_route_iou_above_bound) did not pass")
     return 0
 
 

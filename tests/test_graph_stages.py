@@ -23,6 +23,14 @@ from keepoff_dagster.demo import materialise_graph, stale_assets, up_to_date
 from keepoff_dagster.formats.masks import read_mask
 from keepoff_dagster.resources import Compute, DataLake
 
+OPEN_GATE = {
+    "short_iou_bound": 0.0,
+    "long_iou_bound": 0.0,
+    "short_over_threshold": -1.0,
+    "long_over_threshold": -1.0,
+    "share_of_reference": 0.0,
+    "undriven_recall_bound": 0.0,
+}
 TRAIN = {"epochs": 20, "patience": 6, "width": 8, "batch_size": 16}  # tiny data: small batches so BatchNorm statistics settle
 RUN_CONFIG = {
     "ops": {
@@ -32,7 +40,8 @@ RUN_CONFIG = {
         "audio_feature_comparison": {"config": {**TRAIN, "epochs": 2, "seeds": [0], "clip_lengths": [0.5, 1.0], "block_s": 1.0}},
         "fused_trajectory": {"config": {"ate_ratio_bound": 1.1}},  # 16 s to 24 s drives: too short to average the GPS bias away
         "labelled_radar_shards": {"config": {"cart_width": 256}},
-        "route_segmentation_evaluation": {"config": {"iou_bound": 0.0}},  # a 40-iteration model: the gate's mechanics only
+        # a 40-iteration model: the gate's mechanics only (every goal at or below what any model reaches)
+        "route_segmentation_evaluation": {"config": OPEN_GATE},
     }
 }
 
@@ -175,7 +184,7 @@ def test_labelled_radar_shards_read_with_pyarrow_alone(radar_run) -> None:
 
 def test_the_curriculum_trains_pseudo_labels_and_models(graph_run) -> None:
     lake, runs, _, _ = graph_run
-    for node in ("stage1_route_model", "stage2_route_model", "no_curriculum_baseline"):
+    for node in ("stage1_route_model", "stage2_route_model", "no_curriculum_baseline", "full_supervision_reference"):
         artifact = torch.load(lake / "assets" / f"{node}.pt", weights_only=True)
         assert set(artifact) == {"state_dict", "config"} and artifact["config"]["train_width"] == 64
         metadata = run_of(runs, node).asset_materializations_for_node(node)[0].metadata
@@ -194,8 +203,12 @@ def test_evaluation_table_figure_and_the_registered_champion(graph_run) -> None:
     run = run_of(runs, "route_segmentation_evaluation")
     metadata = run.asset_materializations_for_node("route_segmentation_evaluation")[0].metadata
     table = metadata["evaluation"].value
-    for method in ("stage 1 (whole scans)", "stage 2", "no curriculum", "best single threshold", "all route", "0.398"):
+    methods = ("stage 1 (whole scans)", "stage 2", "no curriculum", "full supervision", "best single threshold", "all route")
+    for method in (*methods, "0.398"):
         assert method in table
+    goals = metadata["goals"].value
+    for goal in ("route IoU, short range", "over the best single threshold", "share of full supervision"):
+        assert goal in goals
     assert metadata["figure"].value.startswith("![") and metadata["test_scans"].value > 0
     assert {e.check_name: e.passed for e in run.get_asset_check_evaluations()} == {"stage2_route_iou_above_bound": True}
     client = mlflow.MlflowClient(defs.resources["mlflow"].resolved_tracking_uri())
@@ -295,7 +308,7 @@ def test_a_failing_iou_check_blocks_the_registration(graph_run) -> None:
     _, _, instance, defs = graph_run
     client = mlflow.MlflowClient(defs.resources["mlflow"].resolved_tracking_uri())
     before = client.get_model_version_by_alias(MODEL_NAME, "champion").version
-    strict = {"ops": {"route_segmentation_evaluation": {"config": {"iou_bound": 1.01}}}}
+    strict = {"ops": {"route_segmentation_evaluation": {"config": {**OPEN_GATE, "short_iou_bound": 1.01}}}}
     run = materialize(
         [*defs.assets, *defs.asset_checks],
         selection=[evaluation_assets.route_segmentation_evaluation, evaluation_assets.registered_route_model],

@@ -4,14 +4,16 @@ import math
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 
 from keepoff_dagster.segmentation.augment import AugmentConfig, CropSampler, elastic_field, warp
 from keepoff_dagster.segmentation.data import ScanSet, normalise, reduce_labels, reduce_truth
+from keepoff_dagster.segmentation.evaluation import Goals, goal_table, upsampled_predictions
 from keepoff_dagster.segmentation.metrics import evaluate
 from keepoff_dagster.segmentation.pseudo import PseudoLabelConfig, merge_labels, pseudo_probability, tiled_probability
-from keepoff_dagster.segmentation.training import UNLABELLED, class_weights, masked_loss
+from keepoff_dagster.segmentation.training import UNLABELLED, class_weights, masked_loss, pu_loss
 from keepoff_dagster.segmentation.unet import UNet, UNetConfig, from_artifact, load_artifact, to_artifact
 
 
@@ -111,7 +113,7 @@ def test_metrics_pool_over_scans_and_leave_driven_paths_out_of_the_undriven_iou(
     scores = evaluate(predicted, truth, undriven)
     assert scores["route_iou"] == pytest.approx(2 / 4) and scores["pixel_accuracy"] == pytest.approx(3 / 5)
     assert scores["undriven_route_iou"] == pytest.approx(1 / 2)  # the undriven route pixel right, one false alarm
-    assert scores["undriven_route_recall"] == 1.0
+    assert scores["undriven_route_recall"] == 1.0 and scores["undriven_route_precision"] == pytest.approx(1 / 2)
     # A scan that sees no never-driven path adds nothing to those scores (its false alarms are elsewhere).
     pair = evaluate(
         np.concatenate([predicted, np.ones_like(predicted)]),
@@ -130,3 +132,56 @@ def test_a_scan_set_selects_every_per_scan_array_alike() -> None:
     short = scans.select(scans.range_modes == "short")
     assert len(short) == 2 and short.sequence_ids.tolist() == ["a", "c"] and short.images.shape == (2, 4, 4)
     assert short.hand_labels is None
+
+
+def test_the_pu_loss_corrects_the_unlabelled_risk_and_stays_non_negative() -> None:
+    # Two route labels, two unlabelled pixels (one of them an unlabelled route pixel), one not-route label.
+    labels = torch.tensor([[[[1, 1, UNLABELLED, UNLABELLED, 0]]]], dtype=torch.uint8)
+    confident = torch.tensor([[[[5.0, 5.0, 5.0, -5.0, -5.0]]]])  # calls the unlabelled route pixel route
+    timid = torch.tensor([[[[5.0, 5.0, -5.0, -5.0, -5.0]]]])  # calls every unlabelled pixel not route
+    assert pu_loss(confident, labels, prior=0.5) < pu_loss(timid, labels, prior=0.5)  # a prior of half: one is route
+    assert pu_loss(timid, labels, prior=0.05) < pu_loss(confident, labels, prior=0.05)  # a small prior: likely not
+    # Where the corrected unlabelled risk goes negative (an over-fitted model), the loss still counts it positively.
+    overfit = torch.tensor([[[[-1.0, -1.0, -30.0, -30.0, -30.0]]]], requires_grad=True)
+    softplus = torch.nn.functional.softplus
+    corrected = softplus(torch.tensor(-30.0)) - 0.9 * softplus(torch.tensor(-1.0))
+    assert corrected < 0
+    expected = 0.9 * softplus(torch.tensor(1.0)) + 0.5 * -corrected + 0.5 * 0.1 * softplus(torch.tensor(-30.0))
+    assert pu_loss(overfit, labels, prior=0.9).item() == pytest.approx(expected.item(), rel=1e-5)
+    # No class weights: with only labelled pixels it is the prior-weighted cross-entropy.
+    both = torch.tensor([[[[1, 0]]]], dtype=torch.uint8)
+    zero = torch.zeros(1, 1, 1, 2)
+    assert pu_loss(zero, both, prior=0.2).item() == pytest.approx(0.2 * math.log(2) + 0.8 * math.log(2))
+
+
+def test_normalise_removes_the_local_background() -> None:
+    ramp = np.tile(np.linspace(0, 100, 64, dtype=np.float32), (64, 1))  # a slow trend, as grass brightness wanders
+    path = ramp.copy()
+    path[:, 30:34] -= 10.0  # a darker band on it
+    out = normalise(path)
+    band, beside = out[:, 30:34].mean(), out[:, 20:28].mean()
+    assert band < beside - 1.0  # the band stands out against the ground beside it
+    assert abs(out[:, 5:15].mean() - out[:, 45:55].mean()) < 0.5  # the trend is gone
+
+
+def test_predictions_scale_up_before_the_decision_and_the_goals_are_each_checked() -> None:
+    probability = np.zeros((1, 4, 4), np.float32)
+    probability[0, 1:3, 1:3] = 1.0
+    up = upsampled_predictions(probability, 8)
+    assert up.shape == (1, 8, 8) and up[0, 3:5, 3:5].all() and not up[0, 0, 0]
+    table = pd.DataFrame(
+        [
+            {"method": "stage 2", "route_iou_short": 0.42, "route_iou_long": 0.12, "undriven_route_recall": 0.6},
+            {"method": "full", "route_iou_short": 0.45, "route_iou_long": 0.20, "undriven_route_recall": 0.9},
+            {"method": "threshold", "route_iou_short": 0.24, "route_iou_long": 0.03, "undriven_route_recall": 0.0},
+        ]
+    )
+    goals = goal_table(table, "stage 2", "full", "threshold", Goals())
+    failed = goals.loc[~goals["passed"], "goal"].tolist()
+    assert failed == [  # 0.12 < 0.15, < 0.03 + 0.10, < 0.85 x 0.20; the short range and the never-driven recall pass
+        "route IoU, long range",
+        "route IoU, long range, over the best single threshold",
+        "route IoU, long range, share of full supervision",
+    ]
+    over = goals["goal"] == "route IoU, short range, over the best single threshold"
+    assert goals.loc[over, "bound"].item() == pytest.approx(0.39)

@@ -3,6 +3,7 @@
 import json
 import tempfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -24,19 +25,42 @@ from keepoff_dagster.assets.training import shard_folders
 from keepoff_dagster.resources import Compute, DataLake, MlflowTracking
 from keepoff_dagster.viz import image_grid_png, overlay, png_markdown
 
+if TYPE_CHECKING:
+    from keepoff_dagster.segmentation.evaluation import Goals
+
 MODEL_NAME = "keepoff-route-segmenter"
 ALIAS = "champion"
 
 
+REGISTERED = "stage 2"
+REFERENCE = "full supervision (hand labels: an oracle, never registered)"
+THRESHOLD = "best single threshold (smoothed scan)"
+
+
 class EvaluationSettings(Config):
-    iou_bound: float = Field(0.45, description="the blocking check: stage-2 route IoU on the test scans at least this")
+    short_iou_bound: float = Field(0.40, description="short-range route IoU the registered model must reach (the paper's 39.8 %)")
+    long_iou_bound: float = Field(0.15, description="long-range route IoU the registered model must reach")
+    short_over_threshold: float = Field(0.15, description="short range: at least the best single threshold plus this")
+    long_over_threshold: float = Field(0.10, description="long range: at least the best single threshold plus this")
+    share_of_reference: float = Field(0.85, description="at each range, at least this share of the full-supervision IoU")
+    undriven_recall_bound: float = Field(0.5, description="recall on the paths the vehicle never drove")
     figure_scans: int = Field(4, description="test scans in the figure grid")
+
+    def goals(self) -> "Goals":
+        from keepoff_dagster.segmentation.evaluation import Goals
+
+        return Goals(
+            iou={"short": self.short_iou_bound, "long": self.long_iou_bound},
+            over_threshold={"short": self.short_over_threshold, "long": self.long_over_threshold},
+            share_of_reference=self.share_of_reference,
+            undriven_recall=self.undriven_recall_bound,
+        )
 
 
 @asset(
     automation_condition=AutomationCondition.eager(),  # follows retraining_job when the automation sensor is on
     group_name="evaluation",
-    code_version="3",
+    code_version="4",
     kinds={"parquet", "mlflow"},
     deps=[labelled_radar_shards],
     check_specs=[
@@ -44,7 +68,9 @@ class EvaluationSettings(Config):
             "stage2_route_iou_above_bound",
             asset="route_segmentation_evaluation",
             blocking=True,
-            description="The stage-2 model's route IoU on the hand-labelled test scans reaches the bound.",
+            description="The stage-2 model reaches every goal on the hand-labelled test scans, at short and long range: "
+            "the IoU bounds, the margins over the best single threshold, the share of the full-supervision "
+            "reference and the never-driven-path recall.",
         )
     ],
 )
@@ -58,36 +84,42 @@ def route_segmentation_evaluation(
     stage1_route_model: dict,
     stage2_route_model: dict,
     no_curriculum_baseline: dict,
+    full_supervision_reference: dict,
 ):
-    """Pixel accuracy, route IoU, precision, recall and never-driven-path IoU on the test sequences' hand-labelled scans."""
+    """Pixel accuracy, route IoU (per range mode), precision, recall and never-driven-path scores on the test
+    sequences' hand-labelled scans, at the stored Cartesian geometry; the goals the registration is gated on."""
     import mlflow as mlflow_api
 
     from keepoff_dagster.segmentation import unet
-    from keepoff_dagster.segmentation.data import load_scans, normalise
-    from keepoff_dagster.segmentation.evaluation import score_table, threshold_predictions
+    from keepoff_dagster.segmentation.data import load_scans, normalise, reduce_image
+    from keepoff_dagster.segmentation.evaluation import goal_table, score_table, threshold_predictions, upsampled_predictions
     from keepoff_dagster.segmentation.presets import curriculum
     from keepoff_dagster.segmentation.training import predict
 
     preset = curriculum(compute.training_preset)
-    compute.torch_device()
-    scans = load_scans(shard_folders(lake, recording_catalogue, "test"), preset.train_width)
+    device = compute.torch_device()
+    scans = load_scans(shard_folders(lake, recording_catalogue, "test"), None)  # the stored geometry: what is scored
     if scans.hand_labels is None:
         raise ValueError("the test sequences have no hand-labelled masks to evaluate against")
-    images = normalise(scans.images)
-    predictions, probabilities = {}, {}
+    stored = scans.images.shape[-1]
+    factor = stored // preset.train_width
+    images = normalise(np.stack([reduce_image(image, factor) for image in scans.images]))
+    predictions = {}
     for name, artifact in (
         ("stage 1 (whole scans)", stage1_route_model),
-        ("stage 2", stage2_route_model),
+        (REGISTERED, stage2_route_model),
         ("no curriculum (sparse labels, whole scans)", no_curriculum_baseline),
+        (REFERENCE, full_supervision_reference),
     ):
         model, _ = unet.from_artifact(artifact)
-        probabilities[name] = predict(model, images)
-        predictions[name] = (probabilities[name] > 0.5).astype(np.uint8)
-    predictions["best single threshold (smoothed scan)"], best = threshold_predictions(scans, preset.threshold_box)
+        predictions[name] = upsampled_predictions(predict(model, images, device=device), stored)
+    predictions[THRESHOLD], best = threshold_predictions(scans, preset.threshold_box * factor)
     predictions["all route"] = np.ones_like(scans.hand_labels)
     table = score_table(predictions, scans)
-    stage2 = table.set_index("method").loc["stage 2"]
+    goals = goal_table(table, REGISTERED, REFERENCE, THRESHOLD, config.goals())
+    stage2 = table.set_index("method").loc[REGISTERED]
     context.log.info("\n" + table.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    context.log.info("\n" + goals.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     picks = np.linspace(0, len(scans) - 1, config.figure_scans).round().astype(int)
     panels = []
     for k in picks:
@@ -97,46 +129,56 @@ def route_segmentation_evaluation(
                 overlay(scans.images[k], np.full(scans.images[k].shape, 255, np.uint8)),
             ),
             ("hand labels", overlay(scans.images[k], scans.hand_labels[k])),
-            ("stage 2", overlay(scans.images[k], predictions["stage 2"][k])),
-            (
-                "no curriculum",
-                overlay(
-                    scans.images[k],
-                    predictions["no curriculum (sparse labels, whole scans)"][k],
-                ),
-            ),
+            ("weak (audio) labels", overlay(scans.images[k], scans.labels[k])),
+            (REGISTERED, overlay(scans.images[k], predictions[REGISTERED][k])),
         ]
     markdown = table.to_markdown(index=False, floatfmt=".3f")
+    goals_markdown = goals.to_markdown(index=False, floatfmt=".3f")
     with mlflow.start_run(context) as run, tempfile.TemporaryDirectory() as tmp:
         grid = image_grid_png(panels, Path(tmp) / "test_scans.png", columns=4, size=2.8)
-        (Path(tmp) / "evaluation.md").write_text(markdown + "\n")
+        (Path(tmp) / "evaluation.md").write_text(markdown + "\n\n" + goals_markdown + "\n")
         mlflow_api.log_params({"test_scans": len(scans), "preset": compute.training_preset, "threshold": best["threshold"]})
         mlflow_api.log_metrics(
             {
                 f"stage2_{k}": float(stage2[k])
-                for k in ("pixel_accuracy", "route_iou", "precision", "recall", "undriven_route_iou")
+                for k in (
+                    "pixel_accuracy",
+                    "route_iou",
+                    "route_iou_short",
+                    "route_iou_long",
+                    "precision",
+                    "recall",
+                    "undriven_route_iou",
+                )
                 if k in stage2 and pd.notna(stage2[k])
             }
         )
         mlflow_api.log_artifact(str(grid))
         mlflow_api.log_artifact(str(Path(tmp) / "evaluation.md"))
-        image = png_markdown(grid, "test scans: scan, hand labels, stage 2, no curriculum", max_width=1100)
+        image = png_markdown(grid, "test scans: scan, hand labels, weak labels, stage 2", max_width=1100)
         link = mlflow.run_link(run)
+    figures = {
+        f"stage2_{k}": float(stage2[k])
+        for k in ("route_iou", "route_iou_short", "route_iou_long", "pixel_accuracy")
+        if k in stage2
+    }
     yield Output(
         table,
         metadata={
             "evaluation": MetadataValue.md(markdown),
+            "goals": MetadataValue.md(goals_markdown),
             "test_scans": len(scans),
-            "stage2_route_iou": float(stage2["route_iou"]),
-            "stage2_pixel_accuracy": float(stage2["pixel_accuracy"]),
+            "geometry": f"{stored} px stored, models at {preset.train_width} px, predictions scaled up before the decision",
+            **figures,
             "figure": MetadataValue.md(image),
             "mlflow_run": MetadataValue.url(link),
         },
     )
     yield AssetCheckResult(
         check_name="stage2_route_iou_above_bound",
-        passed=bool(stage2["route_iou"] >= config.iou_bound),
-        metadata={"stage2_route_iou": float(stage2["route_iou"]), "bound": config.iou_bound},
+        passed=bool(goals["passed"].all()),
+        description="; ".join(f"{g.goal}: {g.figure:.3f} {'>=' if g.passed else '<'} {g.bound:.3f}" for g in goals.itertuples()),
+        metadata={**figures, "goals": MetadataValue.md(goals_markdown), "failed": int((~goals["passed"]).sum())},
     )
 
 

@@ -81,8 +81,9 @@ def _train(
     iterations: int,
     start: dict | None = None,
     folders: list[Path] | None = None,
+    then: str | None = None,
 ) -> tuple[dict, dict]:
-    """Train one stage with an MLflow run (params, per-log metrics, the model file); (artifact, metadata).
+    """Train one stage (and the stage `then`, on the same labels) with an MLflow run; (artifact, metadata).
 
     With `compute.training_processes` above 1 (stage 1 and the baseline, which read the shard
     `folders`), the stage runs under torchrun, launched through Dagster Pipes.
@@ -96,11 +97,13 @@ def _train(
 
     config = curriculum(compute.training_preset, **{stage_name: iterations})
     stage = getattr(config, stage_name)
+    stages = [stage, *([getattr(config, then)] if then else [])]
+    total = sum(s.iterations for s in stages)
     device = compute.torch_device()
 
     def on_log(step: int, row: dict) -> None:
         mlflow_api.log_metrics({"loss": row["loss"], "label_iou": row["label_iou"]}, step=step)
-        context.log.info(f"{name}: iteration {step}/{stage.iterations}, loss {row['loss']:.4f}, label IoU {row['label_iou']:.3f}")
+        context.log.info(f"{name}: iteration {step}/{total}, loss {row['loss']:.4f}, label IoU {row['label_iou']:.3f}")
 
     with mlflow.start_run(context) as run:
         mlflow_api.log_params(
@@ -108,7 +111,7 @@ def _train(
                 "preset": compute.training_preset,
                 "train_width": config.train_width,
                 "crop": stage.crop,
-                "iterations": stage.iterations,
+                "iterations": total,
                 "batch_size": stage.batch_size,
                 "learning_rate": stage.learning_rate,
                 "unet_depth": config.unet.depth,
@@ -123,9 +126,20 @@ def _train(
                 mlflow_api.log_metrics({"loss": row["loss"], "label_iou": row["label_iou"]}, step=row["step"])
         else:
             model = unet.from_artifact(start)[0] if start else new_model(config.unet, compute.seed)
-            history = train_stage(
-                model, normalise(scans.images), labels, stage, compute.seed, on_log, device, list(scans.range_modes)
-            )
+            history, done = [], 0
+            for step_config in stages:
+                rows = train_stage(
+                    model,
+                    normalise(scans.images),
+                    labels,
+                    step_config,
+                    compute.seed,
+                    lambda step, row, done=done: on_log(done + step, {**row, "step": done + step}),
+                    device,
+                    list(scans.range_modes),
+                )
+                history += [{**row, "step": done + row["step"]} for row in rows]
+                done += step_config.iterations
             artifact = unet.to_artifact(model, {"train_width": config.train_width, "preset": compute.training_preset})
         with tempfile.TemporaryDirectory() as tmp:
             import torch
@@ -137,7 +151,7 @@ def _train(
             image = png_markdown(picture, "training curves")
         link = mlflow.run_link(run)
     metadata = {
-        "iterations": stage.iterations,
+        "iterations": total,
         "final_loss": history[-1]["loss"],
         "final_label_iou": history[-1]["label_iou"],
         "scans": len(scans),
@@ -331,4 +345,28 @@ def no_curriculum_baseline(
     return _train_on_audio_labels(context, config, lake, compute, mlflow, recording_catalogue, "baseline")
 
 
-TRAINING_ASSETS = [stage1_route_model, pseudo_labels, stage2_route_model, no_curriculum_baseline]
+@asset(**TRAINED_MODEL, deps=[labelled_radar_shards])
+def full_supervision_reference(
+    context: AssetExecutionContext,
+    config: StageSettings,
+    lake: DataLake,
+    compute: Compute,
+    mlflow: MlflowTracking,
+    recording_catalogue: pd.DataFrame,
+) -> Output[dict]:
+    """An oracle: the same U-Net and budget (stage 1's crops, then stage 2's whole scans) on the training drives'
+    hand labels. Only the evaluation reads it, to say how far weak labels fall short; nothing registered uses it."""
+    from keepoff_dagster.segmentation.data import load_scans
+    from keepoff_dagster.segmentation.presets import curriculum
+
+    scans = load_scans(shard_folders(lake, recording_catalogue, "train"), curriculum(compute.training_preset).train_width)
+    if scans.hand_labels is None:
+        raise ValueError("the training sequences have no hand-labelled masks: no full-supervision reference")
+    name = context.asset_key.to_user_string()
+    artifact, metadata = _train(
+        context, compute, mlflow, name, scans, scans.hand_labels, "stage1", config.iterations, then="stage2"
+    )
+    return Output(artifact, metadata={**metadata, "oracle": "trained on hand labels; never registered"})
+
+
+TRAINING_ASSETS = [stage1_route_model, pseudo_labels, stage2_route_model, no_curriculum_baseline, full_supervision_reference]

@@ -8,6 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pyarrow.dataset as ds
+from scipy import ndimage
 
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.radar.shards import png_image
@@ -73,14 +74,20 @@ def reduce_image(image: np.ndarray, factor: int) -> np.ndarray:
     return image if factor == 1 else cv2.resize(image, (image.shape[1] // factor,) * 2, interpolation=cv2.INTER_AREA)
 
 
-def load_scans(folders: list[Path], width: int) -> ScanSet:
-    """Every scan of the shard folders, reduced to `width` pixels across (an integer factor of the stored width)."""
+def load_scans(folders: list[Path], width: int | None) -> ScanSet:
+    """Every scan of the shard folders, reduced to `width` pixels across (an integer factor of the stored width;
+    None: the stored width, which must then be the same for every scan)."""
     columns = ["sequence_id", "timestamp", "range_mode", "cart_width", "scan_png", "label_png", "hand_label_png", "undriven_png"]
     files = sorted(str(p) for folder in folders for p in Path(folder).glob("*.parquet"))
     table = ds.dataset(files, format="parquet").to_table(columns=columns).to_pandas() if files else None
     table = table.sort_values(["sequence_id", "timestamp"]).reset_index(drop=True)
     if table is None or table.empty:
         raise ValueError(f"no labelled scans in {', '.join(map(str, folders))}")
+    if width is None:
+        widths = sorted(set(table["cart_width"]))
+        if len(widths) > 1:
+            raise ValueError(f"scans of several stored widths {widths} in {', '.join(map(str, folders))}: give a width")
+        width = int(widths[0])
     factors = table["cart_width"] // width
     if ((factors * width) != table["cart_width"]).any() or (factors < 1).any():
         raise ValueError(f"training width {width} does not divide the stored widths {sorted(set(table['cart_width']))}")
@@ -101,13 +108,22 @@ def load_scans(folders: list[Path], width: int) -> ScanSet:
     )
 
 
-def normalise(images: np.ndarray) -> np.ndarray:
-    """float32 network input: each scan [.., W, W] standardised over its pixels (the PNG is already log power).
+BACKGROUND_SIGMA = 0.1  # of the scan width: 10 m over the 100 m of a short-range scan, 40 m at long range
 
-    The whole square counts: at the Cartesian geometries used here the radar reaches every pixel
-    (its corners included), and the labels and truth mark anything beyond its reach 255.
+
+def normalise(images: np.ndarray) -> np.ndarray:
+    """float32 network input: each scan [.., W, W] less its local background, standardised over its pixels.
+
+    The background is a Gaussian blur of `BACKGROUND_SIGMA` of the width: grass brightness
+    wanders by about 1.5 dB over tens of metres, as much as a path's contrast, so a path is
+    darker than the ground around it, not darker than a fixed level. Measured on the demo:
+    the stage-1 route IoU 0.252 -> 0.281 with the weak labels, 0.214 -> 0.373 with hand labels
+    (README). The PNG is already log power; the whole square counts (the radar reaches its
+    corners, and the labels mark anything beyond its reach 255).
     """
     images = np.asarray(images, dtype=np.float32)
-    mean = images.mean(axis=(-2, -1), keepdims=True)
-    std = images.std(axis=(-2, -1), keepdims=True) + 1e-3
-    return ((images - mean) / std).astype(np.float32)
+    sigma = BACKGROUND_SIGMA * images.shape[-1]
+    background = ndimage.gaussian_filter(images, (0,) * (images.ndim - 2) + (sigma, sigma), mode="reflect", truncate=3.0)
+    detail = images - background
+    std = detail.std(axis=(-2, -1), keepdims=True) + 1e-3
+    return (detail / std).astype(np.float32)

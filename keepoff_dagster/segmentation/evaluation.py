@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
+import cv2
 import numpy as np
 import pandas as pd
 
@@ -33,3 +36,45 @@ def score_table(predictions: dict[str, np.ndarray], scans: ScanSet) -> pd.DataFr
         rows.append(row)
     rows.append({"method": "the paper (Williams et al. 2020, real data)", **PAPER})
     return pd.DataFrame(rows)
+
+
+def upsampled_predictions(probability: np.ndarray, width: int, threshold: float = 0.5) -> np.ndarray:
+    """Route masks [n, width, width] from probabilities at the training width, scaled up bilinearly before the decision."""
+    if probability.shape[-1] == width:
+        return (probability >= threshold).astype(np.uint8)
+    size = (width, width)
+    return np.stack([cv2.resize(p, size, interpolation=cv2.INTER_LINEAR) >= threshold for p in probability]).astype(np.uint8)
+
+
+@dataclass(frozen=True)
+class Goals:
+    """What the registered model must reach on the test scans, at each range mode (issue 17's goals)."""
+
+    iou: dict[str, float] = field(default_factory=lambda: {"short": 0.40, "long": 0.15})
+    over_threshold: dict[str, float] = field(default_factory=lambda: {"short": 0.15, "long": 0.10})
+    share_of_reference: float = 0.85
+    undriven_recall: float = 0.5
+
+
+def goal_table(table: pd.DataFrame, method: str, reference: str, threshold: str, goals: Goals) -> pd.DataFrame:
+    """One row a goal: the method's figure, the bound it must reach and whether it does."""
+    by_method = table.set_index("method")
+    rows = []
+    for mode in goals.iou:
+        column = f"route_iou_{mode}"
+        if column not in by_method:
+            continue
+        figure = float(by_method.loc[method, column])
+        bounds = {
+            f"route IoU, {mode} range": goals.iou[mode],
+            f"route IoU, {mode} range, over the best single threshold": by_method.loc[threshold, column]
+            + goals.over_threshold[mode],
+            f"route IoU, {mode} range, share of full supervision": goals.share_of_reference * by_method.loc[reference, column],
+        }
+        rows += [{"goal": name, "figure": figure, "bound": float(bound)} for name, bound in bounds.items()]
+    recall = by_method.loc[method].get("undriven_route_recall", float("nan"))
+    if pd.notna(recall):
+        rows.append({"goal": "never-driven path recall", "figure": float(recall), "bound": goals.undriven_recall})
+    out = pd.DataFrame(rows, columns=["goal", "figure", "bound"])
+    out["passed"] = out["figure"] >= out["bound"]
+    return out

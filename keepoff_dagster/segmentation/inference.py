@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
@@ -13,6 +12,7 @@ from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.formats.radar import RadarScan
 from keepoff_dagster.formats.sequence import read_sequence_config
 from keepoff_dagster.segmentation.data import normalise
+from keepoff_dagster.segmentation.evaluation import upsampled_predictions
 from keepoff_dagster.segmentation.unet import UNet
 
 
@@ -23,14 +23,15 @@ def segment(
     """(mask, Cartesian image) of one scan at the requested geometry.
 
     The model sees the scan at its training width over the same ground (cart_width x
-    cart_resolution metres), and its mask is scaled back up (nearest); beyond range is 255.
+    cart_resolution metres), and its probability is scaled back up (bilinear) before the
+    p >= 0.5 decision, as in the evaluation; beyond range is 255.
     """
     extent = cart_width * cart_resolution
     image = scan_to_cartesian(scan, range_resolution, train_width, extent / train_width)
     x = torch.from_numpy(normalise(np.clip(np.round(image), 0, 255)))[None, None]
-    route = (torch.sigmoid(model.eval()(x))[0, 0].numpy() > 0.5).astype(np.uint8)
+    probability = torch.sigmoid(model.eval()(x))[0].numpy()
+    route = upsampled_predictions(probability, cart_width)[0]  # as the evaluation decides: scaled up, then p >= 0.5
     mask = np.where(route, ROUTE, NOT_ROUTE).astype(np.uint8)
-    mask = cv2.resize(mask, (cart_width, cart_width), interpolation=cv2.INTER_NEAREST) if cart_width != train_width else mask
     max_range = scan.num_bins * range_resolution
     mask[~within_range(cart_width, cart_resolution, max_range)] = UNKNOWN
     full = scan_to_cartesian(scan, range_resolution, cart_width, cart_resolution)

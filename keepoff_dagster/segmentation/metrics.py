@@ -38,7 +38,7 @@ def scores(counts: dict[str, int]) -> dict[str, float]:
 
 
 def evaluate(predicted: np.ndarray, truth: np.ndarray, undriven: np.ndarray | None = None) -> dict[str, float]:
-    """Scores of [n, W, W] predictions, pooled over scans; with `undriven`, also the route IoU and recall on never-driven paths.
+    """Scores of [n, W, W] predictions, pooled over scans; with `undriven`, also never-driven-path IoU, recall, precision.
 
     Those leave out the pixels of driven paths, so every true route pixel left is one the audio
     never labelled, and pool over the scans that see a never-driven path (NaN when none does).
@@ -49,5 +49,6 @@ def evaluate(predicted: np.ndarray, truth: np.ndarray, undriven: np.ndarray | No
         region = ~((truth[seen] == ROUTE) & (undriven[seen] == 0))
         found = scores(confusion(predicted[seen], truth[seen], region))
         out["undriven_route_iou"], out["undriven_route_recall"] = found["route_iou"], found["recall"]
+        out["undriven_route_precision"] = found["precision"]
     out["scans"] = len(predicted)
     return out

@@ -27,6 +27,13 @@ class CurriculumConfig:
     notes: dict[str, str] = field(default_factory=dict)
 
 
+# The route share the positive-unlabelled loss assumes among unlabelled pixels: the specification's
+# parks put 2 % to 10 % of a short-range scan on paths, and crops centred on labelled pixels see
+# more route than the scan as a whole. Measured on the demo's stage 1 (README): 0.05 finds a third
+# as much route as 0.10 (IoU 0.124 vs 0.252), 0.15 over-calls it (0.220).
+ROUTE_PRIOR = 0.10
+
+
 def _whole(iterations: int, batch: int, lr: float) -> StageConfig:
     """Whole scans: rotations and flips about the centre, no crops, no elastic deformation, no rescaling."""
     return StageConfig(
@@ -35,6 +42,7 @@ def _whole(iterations: int, batch: int, lr: float) -> StageConfig:
         batch_size=batch,
         learning_rate=lr,
         log_every=max(iterations // 10, 1),
+        route_prior=ROUTE_PRIOR,
         augment=AugmentConfig(elastic_alpha_px=0.0, scale_range=(1.0, 1.0)),
     )
 
@@ -44,7 +52,12 @@ PRESETS = {
         train_width=64,
         unet=UNetConfig(depth=2, width=8),
         stage1=StageConfig(
-            crop=16, iterations=40, batch_size=16, log_every=10, augment=AugmentConfig(elastic_alpha_px=1.0, elastic_sigma_px=2.0)
+            crop=16,
+            iterations=40,
+            batch_size=16,
+            log_every=10,
+            route_prior=ROUTE_PRIOR,
+            augment=AugmentConfig(elastic_alpha_px=1.0, elastic_sigma_px=2.0),
         ),
         pseudo=PseudoLabelConfig(tile=16, stride=8, rotations=2),
         stage2=_whole(10, 4, 1e-3),
@@ -53,8 +66,9 @@ PRESETS = {
     "demo": CurriculumConfig(
         train_width=256,
         unet=UNetConfig(depth=3, width=8),
-        stage1=StageConfig(crop=32, iterations=3000, batch_size=32, log_every=100),
-        pseudo=PseudoLabelConfig(tile=32, stride=16, rotations=4),
+        # 64-pixel crops (25 m at short range: a path's bend in view) beat 32 and 96 at the same compute
+        stage1=StageConfig(crop=64, iterations=700, batch_size=32, log_every=70, route_prior=ROUTE_PRIOR),
+        pseudo=PseudoLabelConfig(tile=64, stride=32, rotations=2, route_above=0.7, not_route_below=0.1),
         stage2=_whole(150, 4, 1e-3),
         baseline=_whole(300, 4, 3e-3),
     ),
@@ -66,6 +80,7 @@ PRESETS = {
             iterations=20000,
             batch_size=64,
             log_every=500,
+            route_prior=ROUTE_PRIOR,
             augment=AugmentConfig(elastic_alpha_px=4.0, elastic_sigma_px=6.0),
         ),
         pseudo=PseudoLabelConfig(tile=64, stride=32, rotations=8),

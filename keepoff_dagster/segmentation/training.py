@@ -31,6 +31,9 @@ class StageConfig:
     # not-route evidence with this weight (positive-unlabelled learning: routes cover a few
     # per cent of a scan). Off in every preset; experiments/label_supervision.py measures it.
     unlabelled_weight: float = 0.0
+    # Above 0: the non-negative positive-unlabelled risk (Kiryo et al. 2017) with this route prior
+    # among the unlabelled pixels, in place of the class-balanced masked loss (see `pu_loss`).
+    route_prior: float = 0.0
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
 
@@ -65,6 +68,34 @@ def masked_loss(
     return loss
 
 
+def pu_loss(logits: torch.Tensor, labels: torch.Tensor, prior: float, labelled_negative_share: float = 0.5) -> torch.Tensor:
+    """Non-negative PU risk (nnPU) with the labelled negatives as a second estimate of the not-route risk.
+
+    Route labels are a sample of route pixels, unlabelled pixels a mix with route share `prior`;
+    the not-route risk is estimated from the unlabelled pixels minus the route labels' share of
+    it (clamped at zero: the correction that keeps a flexible model from over-fitting) and from
+    the not-route labels, mixed by `labelled_negative_share`. No class weights: the minimiser is
+    the posterior at the prior, so p >= 0.5 is the decision with the prior built in.
+    """
+    route, other, unlabelled = labels == ROUTE, labels == NOT_ROUTE, labels == UNLABELLED
+    positive_as_route = F.softplus(-logits)
+    as_not_route = F.softplus(logits)
+    loss = logits.sum() * 0.0
+    if route.any():
+        loss = loss + prior * positive_as_route[route].mean()
+    if unlabelled.any():
+        correction = prior * as_not_route[route].mean() if route.any() else 0.0
+        from_unlabelled = as_not_route[unlabelled].mean() - correction
+        share = labelled_negative_share if other.any() else 0.0
+        # Below zero the estimate has over-fitted: step back up its gradient instead (Kiryo's trick).
+        loss = loss + (1 - share) * (from_unlabelled if from_unlabelled >= 0 else -from_unlabelled)
+    else:
+        share = 1.0 if other.any() else 0.0
+    if other.any():
+        loss = loss + share * (1 - prior) * as_not_route[other].mean()
+    return loss
+
+
 def train_stage(
     model: UNet,
     images: np.ndarray,
@@ -82,7 +113,7 @@ def train_stage(
     """
     torch.manual_seed(seed)
     weights = class_weights(labels, config.max_class_weight)
-    if config.unlabelled_weight > 0:
+    if config.unlabelled_weight > 0 or config.route_prior > 0:
         labels = np.where(labels == UNKNOWN, UNLABELLED, labels).astype(np.uint8)
     sampler = CropSampler(
         torch.from_numpy(images)[:, None],
@@ -101,7 +132,10 @@ def train_stage(
         x, y = sampler.sample(config.batch_size, whole=config.crop == 0)
         x, y = x.to(device), y.to(device)
         logits = model(x)
-        loss = masked_loss(logits, y, weights, config.unlabelled_weight)
+        if config.route_prior > 0:
+            loss = pu_loss(logits, y, config.route_prior)
+        else:
+            loss = masked_loss(logits, y, weights, config.unlabelled_weight)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         optimiser.step()
@@ -127,11 +161,12 @@ def new_model(config: UNetConfig, seed: int) -> UNet:
 
 
 @torch.no_grad()
-def predict(model: UNet, images: np.ndarray, batch_size: int = 8) -> np.ndarray:
-    """Route probabilities [n, W, W] float32 of normalised whole scans."""
-    model.eval()
+def predict(model: UNet, images: np.ndarray, batch_size: int = 8, device: torch.device | str = "cpu") -> np.ndarray:
+    """Route probabilities [n, W, W] float32 of normalised whole scans, computed on `device`."""
+    model.eval().to(device)
     out = []
     for start in range(0, len(images), batch_size):
-        x = torch.from_numpy(np.ascontiguousarray(images[start : start + batch_size]))[:, None]
-        out.append(torch.sigmoid(model(x))[:, 0].numpy())
+        x = torch.from_numpy(np.ascontiguousarray(images[start : start + batch_size]))[:, None].to(device)
+        out.append(torch.sigmoid(model(x))[:, 0].cpu().numpy())
+    model.cpu()
     return np.concatenate(out) if out else np.zeros((0, *images.shape[1:]), np.float32)
