@@ -68,6 +68,29 @@ def _classify_audio(args: argparse.Namespace) -> int:
     return 0
 
 
+def _registered_model(lake: Path) -> Path:
+    """The model file of the registry's champion in the lake's MLflow store; else, said on stderr, the lake's stage-2 model."""
+    database = lake / "mlflow" / "mlflow.db"
+    if database.is_file():
+        import mlflow
+
+        from keepoff_dagster.assets.evaluation import ALIAS, MODEL_NAME
+
+        client = mlflow.MlflowClient(f"sqlite:///{database}")
+        if client.search_registered_models(filter_string=f"name = '{MODEL_NAME}'"):
+            try:
+                version = client.get_model_version_by_alias(MODEL_NAME, ALIAS)
+            except mlflow.exceptions.MlflowException:
+                version = None
+            if version is not None:
+                folder = mlflow.artifacts.download_artifacts(f"{version.source}", tracking_uri=f"sqlite:///{database}")
+                print(f"keepoff segment: model {MODEL_NAME}@{ALIAS} (version {version.version})", file=sys.stderr)
+                return Path(folder) / "stage2_route_model.pt"
+    fallback = lake / "assets" / "stage2_route_model.pt"
+    print(f"keepoff segment: no registered model in {lake}; using the lake's stage-2 model {fallback}", file=sys.stderr)
+    return fallback
+
+
 def _segment(args: argparse.Namespace) -> int:
     """A route mask and an overlay PNG a scan, named by the scan's timestamp (formats.md sections 5 and 6)."""
     import cv2
@@ -93,7 +116,7 @@ def _segment(args: argparse.Namespace) -> int:
     if range_resolution is None:
         print(f"keepoff segment: {source}: no sequence.json beside the scans; give --range-resolution", file=sys.stderr)
         return 2
-    model_path = Path(args.model) if args.model else Path(default_lake_root()) / "assets" / "stage2_route_model.pt"
+    model_path = Path(args.model) if args.model else _registered_model(Path(default_lake_root()))
     if not model_path.is_file():
         print(f"keepoff segment: {model_path}: no model (materialise stage2_route_model or pass --model)", file=sys.stderr)
         return 2
@@ -177,7 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
     segment = commands.add_parser("segment", help="route mask and overlay PNGs of radar scans")
     segment.add_argument("scans", metavar="PNG_OR_DIR")
     segment.add_argument("--out", required=True)
-    segment.add_argument("--model", help="stage-2 model file (default: the data lake's newest)")
+    segment.add_argument("--model", help="model file (default: the registered champion, else the lake's stage-2 model)")
     segment.add_argument("--cart-width", type=int, default=512)
     segment.add_argument("--cart-resolution", type=float, default=0.2)
     segment.add_argument("--range-resolution", type=float, help="metres a bin (default: from sequence.json)")

@@ -324,8 +324,11 @@ def test_a_failing_iou_check_blocks_the_registration(graph_run) -> None:
     assert stale_assets(defs, instance) == []  # blocked, not stale: a pass will not register it past the failed check
 
 
-def segment(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([str(Path(sys.executable).parent / "keepoff"), "segment", *args], capture_output=True, text=True)
+def segment(*args: str, lake: Path | None = None) -> subprocess.CompletedProcess:
+    """`keepoff segment ARGS`, over the data lake `lake` when given (where its default model is found)."""
+    env = {**os.environ, "KEEPOFF_DATA_LAKE": str(lake)} if lake else None
+    command = [str(Path(sys.executable).parent / "keepoff"), "segment", *args]
+    return subprocess.run(command, capture_output=True, text=True, env=env)
 
 
 def test_segment_cli_on_real_oxford_scans_and_on_a_simulated_sequence(graph_run, real_sample: Path, tmp_path: Path) -> None:
@@ -353,8 +356,9 @@ def test_segment_cli_on_real_oxford_scans_and_on_a_simulated_sequence(graph_run,
     no_resolution = segment(str(real_sample / "radar"), "--out", str(tmp_path / "x"), "--model", model)
     assert no_resolution.returncode == 2 and "--range-resolution" in no_resolution.stderr
     sequence = lake / "raw" / "test" / "test-01-short"
-    simulated = segment(str(sequence), "--out", str(tmp_path / "sim"), "--model", model, "--cart-width", "256")
+    simulated = segment(str(sequence), "--out", str(tmp_path / "sim"), "--cart-width", "256", lake=lake)
     assert simulated.returncode == 0, simulated.stderr  # range resolution from sequence.json
+    assert f"model {MODEL_NAME}@champion" in simulated.stderr  # the registered model by default
     evaluated = subprocess.run(
         [
             str(Path(sys.executable).parent / "keepoff"),

@@ -31,7 +31,7 @@ TRAINED_MODEL = {
     "pool": GPU_POOL,
     "op_tags": TRAINING_RESOURCES,
     "group_name": "training",
-    "code_version": "3",
+    "code_version": "5",
     "io_manager_key": "model_io_manager",
     "kinds": {"pytorch", "mlflow"},
 }
@@ -114,6 +114,7 @@ def _train(
                 "iterations": total,
                 "batch_size": stage.batch_size,
                 "learning_rate": stage.learning_rate,
+                "route_prior": stages[0].route_prior,
                 "unet_depth": config.unet.depth,
                 "unet_width": config.unet.width,
                 "scans": len(scans),
@@ -240,7 +241,7 @@ def stage1_route_model(
 @asset(
     automation_condition=AutomationCondition.eager(),  # follows retraining_job when the automation sensor is on
     group_name="training",
-    code_version="2",
+    code_version="3",
     kinds={"parquet"},
     partitions_def=sequence_partitions,
     deps=[labelled_radar_shards],
@@ -345,7 +346,7 @@ def no_curriculum_baseline(
     return _train_on_audio_labels(context, config, lake, compute, mlflow, recording_catalogue, "baseline")
 
 
-@asset(**TRAINED_MODEL, deps=[labelled_radar_shards])
+@asset(**{**TRAINED_MODEL, "code_version": "6"}, deps=[labelled_radar_shards])  # 6: the curriculum's own loss, not plain BCE
 def full_supervision_reference(
     context: AssetExecutionContext,
     config: StageSettings,
@@ -354,8 +355,12 @@ def full_supervision_reference(
     mlflow: MlflowTracking,
     recording_catalogue: pd.DataFrame,
 ) -> Output[dict]:
-    """An oracle: the same U-Net and budget (stage 1's crops, then stage 2's whole scans) on the training drives'
-    hand labels. Only the evaluation reads it, to say how far weak labels fall short; nothing registered uses it."""
+    """An oracle: the same U-Net, loss and budget (stage 1's crops, then stage 2's whole scans) on the training drives'
+    hand labels. Only the evaluation reads it, to say how far weak labels fall short; nothing registered uses it.
+
+    Its 255 (obstacles, shadows, beyond range) are unlabelled to the PU loss as the weak labels' are: on the demo
+    that reference scores 0.428 short-range IoU, the plain cross-entropy on the known pixels only 0.311 (it
+    under-calls the rare class at p >= 0.5), and the stronger of the two is the honest bar."""
     from keepoff_dagster.segmentation.data import load_scans
     from keepoff_dagster.segmentation.presets import curriculum
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -22,20 +23,22 @@ def segment(
 ) -> tuple[np.ndarray, np.ndarray]:
     """(mask, Cartesian image) of one scan at the requested geometry.
 
-    The model sees the scan at its training width over the same ground (cart_width x
-    cart_resolution metres), and its probability is scaled back up (bilinear) before the
-    p >= 0.5 decision, as in the evaluation; beyond range is 255.
+    The scan is converted at the requested geometry (cart_width x cart_resolution), then
+    area-averaged down to the model's training width, as the training scans were from their
+    stored Cartesian form (sampling the polar scan at the coarser width directly keeps more
+    speckle, and a model trained on averaged pixels mistakes it: demo short-range test IoU 0.04
+    instead of 0.27). The probability is scaled back up (bilinear) before the p >= 0.5 decision,
+    as in the evaluation; beyond range is 255.
     """
-    extent = cart_width * cart_resolution
-    image = scan_to_cartesian(scan, range_resolution, train_width, extent / train_width)
-    x = torch.from_numpy(normalise(np.clip(np.round(image), 0, 255)))[None, None]
+    full = np.clip(np.round(scan_to_cartesian(scan, range_resolution, cart_width, cart_resolution)), 0, 255).astype(np.uint8)
+    image = full if cart_width == train_width else cv2.resize(full, (train_width, train_width), interpolation=cv2.INTER_AREA)
+    x = torch.from_numpy(normalise(image))[None, None]
     probability = torch.sigmoid(model.eval()(x))[0].numpy()
     route = upsampled_predictions(probability, cart_width)[0]  # as the evaluation decides: scaled up, then p >= 0.5
     mask = np.where(route, ROUTE, NOT_ROUTE).astype(np.uint8)
     max_range = scan.num_bins * range_resolution
     mask[~within_range(cart_width, cart_resolution, max_range)] = UNKNOWN
-    full = scan_to_cartesian(scan, range_resolution, cart_width, cart_resolution)
-    return mask, np.clip(np.round(full), 0, 255).astype(np.uint8)
+    return mask, full
 
 
 def range_resolution_for(path: Path) -> float | None:
