@@ -34,9 +34,6 @@ class StageConfig:
     # Above 0: the non-negative positive-unlabelled risk (Kiryo et al. 2017) with this route prior
     # among the unlabelled pixels, in place of the class-balanced masked loss (see `pu_loss`).
     route_prior: float = 0.0
-    # With the PU loss: whether 255 pixels are unlabelled scan (weak labels) or not evidence at all (hand labels,
-    # whose 255 marks obstacles, shadows and beyond range).
-    unknown_is_unlabelled: bool = True
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
 
@@ -116,7 +113,7 @@ def train_stage(
     """
     torch.manual_seed(seed)
     weights = class_weights(labels, config.max_class_weight)
-    if config.unlabelled_weight > 0 or (config.route_prior > 0 and config.unknown_is_unlabelled):
+    if config.unlabelled_weight > 0 or config.route_prior > 0:
         labels = np.where(labels == UNKNOWN, UNLABELLED, labels).astype(np.uint8)
     sampler = CropSampler(
         torch.from_numpy(images)[:, None],
