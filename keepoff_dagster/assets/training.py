@@ -203,7 +203,7 @@ def _train_with_torchrun(
     return artifact, history
 
 
-def _train_on_audio_labels(
+def _train_from_scratch(
     context: AssetExecutionContext,
     config: StageSettings,
     lake: DataLake,
@@ -211,16 +211,31 @@ def _train_on_audio_labels(
     mlflow: MlflowTracking,
     recording_catalogue: pd.DataFrame,
     stage_name: str,
+    hand_labels: bool = False,
+    then: str | None = None,
 ) -> Output[dict]:
-    """Stage 1 or the baseline: a U-Net from scratch on the training sequences' shards and their audio labels."""
+    """A U-Net from scratch on the training sequences' shards: stage 1 or the baseline on their audio labels, or
+    (`hand_labels`) the full-supervision reference on their hand labels, in process (torchrun reads audio labels)."""
     from keepoff_dagster.segmentation.data import load_scans
     from keepoff_dagster.segmentation.presets import curriculum
 
     folders = shard_folders(lake, recording_catalogue, "train")
     scans = load_scans(folders, curriculum(compute.training_preset).train_width)
+    if hand_labels and scans.hand_labels is None:
+        raise ValueError("the training sequences have no hand-labelled masks: no full-supervision reference")
+    labels = scans.hand_labels if hand_labels else scans.labels
     name = context.asset_key.to_user_string()
     artifact, metadata = _train(
-        context, compute, mlflow, name, scans, scans.labels, stage_name, config.iterations, folders=folders
+        context,
+        compute,
+        mlflow,
+        name,
+        scans,
+        labels,
+        stage_name,
+        config.iterations,
+        folders=None if hand_labels else folders,  # the torchrun path reads the shards' audio labels itself
+        then=then,
     )
     return Output(artifact, metadata=metadata)
 
@@ -235,7 +250,7 @@ def stage1_route_model(
     recording_catalogue: pd.DataFrame,
 ) -> Output[dict]:
     """Stage 1: the U-Net on small augmented crops of the training scans' sparse audio labels."""
-    return _train_on_audio_labels(context, config, lake, compute, mlflow, recording_catalogue, "stage1")
+    return _train_from_scratch(context, config, lake, compute, mlflow, recording_catalogue, "stage1")
 
 
 @asset(
@@ -343,7 +358,7 @@ def no_curriculum_baseline(
     recording_catalogue: pd.DataFrame,
 ) -> Output[dict]:
     """The baseline: the same U-Net trained from scratch on whole scans with the sparse audio labels only."""
-    return _train_on_audio_labels(context, config, lake, compute, mlflow, recording_catalogue, "baseline")
+    return _train_from_scratch(context, config, lake, compute, mlflow, recording_catalogue, "baseline")
 
 
 @asset(**{**TRAINED_MODEL, "code_version": "6"}, deps=[labelled_radar_shards])  # 6: the curriculum's own loss, not plain BCE
@@ -361,17 +376,10 @@ def full_supervision_reference(
     Its 255 (obstacles, shadows, beyond range) are unlabelled to the PU loss as the weak labels' are: on the demo
     that reference scores 0.428 short-range IoU, the plain cross-entropy on the known pixels only 0.311 (it
     under-calls the rare class at p >= 0.5), and the stronger of the two is the honest bar."""
-    from keepoff_dagster.segmentation.data import load_scans
-    from keepoff_dagster.segmentation.presets import curriculum
-
-    scans = load_scans(shard_folders(lake, recording_catalogue, "train"), curriculum(compute.training_preset).train_width)
-    if scans.hand_labels is None:
-        raise ValueError("the training sequences have no hand-labelled masks: no full-supervision reference")
-    name = context.asset_key.to_user_string()
-    artifact, metadata = _train(
-        context, compute, mlflow, name, scans, scans.hand_labels, "stage1", config.iterations, then="stage2"
+    result = _train_from_scratch(
+        context, config, lake, compute, mlflow, recording_catalogue, "stage1", hand_labels=True, then="stage2"
     )
-    return Output(artifact, metadata={**metadata, "oracle": "trained on hand labels; never registered"})
+    return Output(result.value, metadata={**result.metadata, "oracle": "trained on hand labels; never registered"})
 
 
 TRAINING_ASSETS = [stage1_route_model, pseudo_labels, stage2_route_model, no_curriculum_baseline, full_supervision_reference]
