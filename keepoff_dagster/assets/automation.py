@@ -15,7 +15,7 @@ from keepoff_dagster.assets.audio import traversal_terrain
 from keepoff_dagster.assets.partitions import sequence_partitions
 from keepoff_dagster.assets.radar import labelled_radar_shards
 from keepoff_dagster.assets.raw import recording_catalogue
-from keepoff_dagster.assets.training import no_curriculum_baseline, stage1_route_model
+from keepoff_dagster.assets.training import full_supervision_reference, no_curriculum_baseline, stage1_route_model
 from keepoff_dagster.assets.trajectory import fused_trajectory, terrain_labelled_trajectory
 from keepoff_dagster.formats.catalogue import SPLITS
 from keepoff_dagster.resources import DataLake
@@ -30,8 +30,8 @@ sequence_job = define_asset_job(
 )
 retraining_job = define_asset_job(
     "retraining_job",
-    selection=AssetSelection.assets(stage1_route_model, no_curriculum_baseline),
-    description="Stage 1 and the baseline on every labelled training sequence; what follows is automated (eager).",
+    selection=AssetSelection.assets(stage1_route_model, no_curriculum_baseline, full_supervision_reference),
+    description="Stage 1, the baseline and the full-supervision reference on the labelled training sequences; then eager.",
 )
 weekly_retraining = ScheduleDefinition(
     name="weekly_retraining", job=retraining_job, cron_schedule="0 3 * * 1", execution_timezone="UTC"
