@@ -29,8 +29,9 @@ class CurriculumConfig:
 
 # The route share the positive-unlabelled loss assumes among unlabelled pixels: the specification's
 # parks put 2 % to 10 % of a short-range scan on paths, and crops centred on labelled pixels see
-# more route than the scan as a whole. Measured on the demo's stage 1 (README): 0.05 finds a third
-# as much route as 0.10 (IoU 0.124 vs 0.252), 0.15 over-calls it (0.220).
+# more route than the scan as a whole. Measured on the demo's stage 1 (README): 0.05 finds too
+# little route (IoU 0.139 vs 0.258); 0.15 scored 0.220 and 0.276 in two runs, within the spread
+# between runs, so the middle of the specification's range stays.
 ROUTE_PRIOR = 0.10
 
 
