@@ -76,16 +76,15 @@ def _registered_model(lake: Path) -> Path:
 
         from keepoff_dagster.assets.evaluation import ALIAS, MODEL_NAME
 
-        client = mlflow.MlflowClient(f"sqlite:///{database}")
-        if client.search_registered_models(filter_string=f"name = '{MODEL_NAME}'"):
-            try:
-                version = client.get_model_version_by_alias(MODEL_NAME, ALIAS)
-            except mlflow.exceptions.MlflowException:
-                version = None
-            if version is not None:
-                folder = mlflow.artifacts.download_artifacts(f"{version.source}", tracking_uri=f"sqlite:///{database}")
-                print(f"keepoff segment: model {MODEL_NAME}@{ALIAS} (version {version.version})", file=sys.stderr)
-                return Path(folder) / "stage2_route_model.pt"
+        uri = f"sqlite:///{database}"
+        try:  # no registered model, or none with the alias: an MlflowException
+            version = mlflow.MlflowClient(uri).get_model_version_by_alias(MODEL_NAME, ALIAS)
+        except mlflow.exceptions.MlflowException:
+            version = None
+        if version is not None:
+            folder = mlflow.artifacts.download_artifacts(version.source, tracking_uri=uri)
+            print(f"keepoff segment: model {MODEL_NAME}@{ALIAS} (version {version.version})", file=sys.stderr)
+            return Path(folder) / "stage2_route_model.pt"
     fallback = lake / "assets" / "stage2_route_model.pt"
     print(f"keepoff segment: no registered model in {lake}; using the lake's stage-2 model {fallback}", file=sys.stderr)
     return fallback

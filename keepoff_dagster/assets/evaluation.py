@@ -132,36 +132,22 @@ def route_segmentation_evaluation(
             ("weak (audio) labels", overlay(scans.images[k], scans.labels[k])),
             (REGISTERED, overlay(scans.images[k], predictions[REGISTERED][k])),
         ]
+    figures = {  # the stage-2 figures a run compares by: MLflow metrics, asset and check metadata
+        f"stage2_{k}": float(stage2[k])
+        for k in ("pixel_accuracy", "route_iou", "route_iou_short", "route_iou_long", "precision", "recall", "undriven_route_iou")
+        if k in stage2 and pd.notna(stage2[k])
+    }
     markdown = table.to_markdown(index=False, floatfmt=".3f")
     goals_markdown = goals.to_markdown(index=False, floatfmt=".3f")
     with mlflow.start_run(context) as run, tempfile.TemporaryDirectory() as tmp:
         grid = image_grid_png(panels, Path(tmp) / "test_scans.png", columns=4, size=2.8)
         (Path(tmp) / "evaluation.md").write_text(markdown + "\n\n" + goals_markdown + "\n")
         mlflow_api.log_params({"test_scans": len(scans), "preset": compute.training_preset, "threshold": best["threshold"]})
-        mlflow_api.log_metrics(
-            {
-                f"stage2_{k}": float(stage2[k])
-                for k in (
-                    "pixel_accuracy",
-                    "route_iou",
-                    "route_iou_short",
-                    "route_iou_long",
-                    "precision",
-                    "recall",
-                    "undriven_route_iou",
-                )
-                if k in stage2 and pd.notna(stage2[k])
-            }
-        )
+        mlflow_api.log_metrics(figures)
         mlflow_api.log_artifact(str(grid))
         mlflow_api.log_artifact(str(Path(tmp) / "evaluation.md"))
         image = png_markdown(grid, "test scans: scan, hand labels, weak labels, stage 2", max_width=1100)
         link = mlflow.run_link(run)
-    figures = {
-        f"stage2_{k}": float(stage2[k])
-        for k in ("route_iou", "route_iou_short", "route_iou_long", "pixel_accuracy")
-        if k in stage2
-    }
     yield Output(
         table,
         metadata={
