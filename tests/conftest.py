@@ -10,6 +10,9 @@ import pytest
 
 from keepoff_dagster.formats import (
     ENCODER_SIZE,
+    Extrinsics,
+    GeodeticOrigin,
+    Microphone,
     RadarConfig,
     RadarScan,
     SequenceConfig,
@@ -21,6 +24,10 @@ from keepoff_dagster.formats import (
     write_wav,
 )
 
+MICROPHONES = (
+    Microphone(name="front_left", channel=0, mount=Extrinsics(x=0.26, y=-0.28)),
+    Microphone(name="front_right", channel=1, mount=Extrinsics(x=0.26, y=0.28)),
+)
 REAL_SAMPLE = Path(__file__).resolve().parents[1] / ".." / "shared" / "real" / "oxford-radar-robotcar-sample"
 
 
@@ -83,7 +90,12 @@ def vo_frame(timestamps_us: np.ndarray) -> pd.DataFrame:
 def write_small_sequence(folder: Path, sequence_id: str = "seq-a", num_scans: int = 3) -> Path:
     """Write a complete small sequence folder through the project's writers."""
     start = 1_700_000_000_000_000
-    config = SequenceConfig(sequence_id=sequence_id, radar=RadarConfig(num_azimuths=40, num_bins=64, range_resolution_m=0.5))
+    config = SequenceConfig(
+        sequence_id=sequence_id,
+        radar=RadarConfig(num_azimuths=40, num_bins=64, range_resolution_m=0.5),
+        microphones=MICROPHONES,
+        origin=GeodeticOrigin(latitude=51.7596, longitude=-1.2536, altitude=60.0),
+    )
     write_sequence_config(folder / "sequence.json", config)
     stamps = start + np.arange(num_scans, dtype=np.int64) * 250_000
     for i, stamp in enumerate(stamps):

@@ -47,3 +47,19 @@ def test_not_a_wav_and_wrong_channels(tmp_path: Path) -> None:
     write_wav(tmp_path / "mono.wav", tone(44_100, 0.1, 440.0, channels=1), 44_100)
     with pytest.raises(BadDataError, match="1 channels, expected 2"):
         read_wav(tmp_path / "mono.wav", channels=2)
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
+def test_non_finite_samples_are_refused_naming_the_sample(tmp_path: Path, value: float) -> None:
+    samples = tone(44_100, 0.1, 440.0)
+    samples[123, 1] = value
+    sf.write(tmp_path / "f.wav", samples, 44_100, subtype="FLOAT")
+    with pytest.raises(BadDataError, match=r"f\.wav: sample 123 of channel 1 is .* \(not a finite number\)"):
+        read_wav(tmp_path / "f.wav")
+
+
+def test_a_rate_below_the_features_is_refused_where_asked(tmp_path: Path) -> None:
+    sf.write(tmp_path / "low.wav", tone(8_000, 0.5, 440.0), 8_000)
+    with pytest.raises(BadDataError, match=r"low\.wav: recorded at 8000 Hz, below the 44100 Hz the features need"):
+        read_wav(tmp_path / "low.wav", min_rate=44_100)
+    assert read_wav(tmp_path / "low.wav")[1] == 44_100  # a plain read still resamples

@@ -3,18 +3,44 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
 
-from keepoff_dagster.formats import BadDataError, Sequence, SequenceConfig, discover_recordings, read_sequence_config
+from keepoff_dagster.formats import BadDataError, Sequence, discover_recordings, read_sequence_config
 
 
-def test_config_round_trip_and_defaults(small_sequence: Path) -> None:
+def test_config_round_trip(small_sequence: Path) -> None:
     config = read_sequence_config(small_sequence / "sequence.json")
     assert config.sequence_id == "seq-a" and config.radar.num_bins == 64
     assert [m.mount.y for m in config.microphones] == [-0.28, 0.28]
-    assert SequenceConfig(sequence_id="x").radar.range_resolution_m == 0.0438
+
+
+@pytest.mark.parametrize(
+    ("drop", "field"),
+    [(("radar", "range_resolution_m"), "radar.range_resolution_m"), (("origin",), "origin"), (("microphones",), "microphones")],
+)
+def test_config_without_geometry_origin_or_microphones_is_an_error_not_a_default(
+    small_sequence: Path, drop: tuple[str, ...], field: str
+) -> None:
+    path = small_sequence / "sequence.json"
+    raw = json.loads(path.read_text())
+    *parents, last = drop
+    holder = raw
+    for key in parents:
+        holder = holder[key]
+    del holder[last]
+    path.write_text(json.dumps(raw))
+    with pytest.raises(BadDataError, match=rf"sequence\.json: invalid sequence config: {field}: Field required"):
+        read_sequence_config(path)
+
+
+def test_config_rejects_non_finite_numbers(small_sequence: Path) -> None:
+    path = small_sequence / "sequence.json"
+    path.write_text(path.read_text().replace('"range_resolution_m": 0.5', '"range_resolution_m": NaN'))
+    with pytest.raises(BadDataError, match="radar.range_resolution_m: Input should be a finite number"):
+        read_sequence_config(path)
 
 
 def test_config_errors_name_the_field(tmp_path: Path) -> None:
@@ -52,11 +78,40 @@ def test_sequence_checks_scan_names_and_sizes(small_sequence: Path) -> None:
 
 
 def test_catalogue_of_a_raw_area(raw_area: Path) -> None:
-    catalogue = discover_recordings(raw_area)
+    catalogue, skipped = discover_recordings(raw_area)
+    assert skipped.empty
     sessions = catalogue[catalogue["kind"] == "terrain_session"]
     sequences = catalogue[catalogue["kind"] == "sequence"]
     assert sorted(sessions["terrain"]) == ["asphalt", "grass", "gravel"]
     assert sessions["duration_s"].tolist() == [0.5, 0.5, 0.5]
     assert sequences.set_index("recording_id")["num_scans"].to_dict() == {"seq-train": 3, "seq-test": 2}
     assert sequences.set_index("recording_id")["split"].to_dict() == {"seq-train": "train", "seq-test": "test"}
-    assert len(discover_recordings(raw_area / "nothing-here")) == 0
+    assert len(discover_recordings(raw_area / "nothing-here")[0]) == 0
+
+
+def test_the_catalogue_keeps_the_good_sequences_and_names_the_bad(raw_area: Path) -> None:
+    (raw_area / "test" / "seq-test" / "sequence.json").write_text("{corrupt")
+    twin = raw_area / "test" / "seq-twin"
+    shutil.copytree(raw_area / "train" / "seq-train", twin)
+    unfinished = raw_area / "train" / "seq-unfinished"
+    shutil.copytree(raw_area / "train" / "seq-train", unfinished)
+    (unfinished / "sequence.json").unlink()
+    catalogue, skipped = discover_recordings(raw_area)
+    assert catalogue.loc[catalogue["kind"] == "sequence", "recording_id"].tolist() == []  # seq-train has a twin
+    problems = dict(zip(skipped["path"].map(lambda p: Path(p).name), skipped["problem"], strict=True))
+    assert "not valid JSON" in problems["seq-test"]
+    assert "incomplete sequence: no sequence.json" in problems["seq-unfinished"]
+    assert problems["seq-train"] == f"sequence_id 'seq-train' is also that of {twin}"
+    assert str(raw_area / "train" / "seq-train") in problems["seq-twin"]
+    assert len(catalogue[catalogue["kind"] == "terrain_session"]) == 3
+
+
+def test_a_listing_that_disagrees_with_the_scans_is_named(small_sequence: Path) -> None:
+    listing = small_sequence / "radar.timestamps"
+    first = listing.read_text().splitlines()[0]
+    listing.write_text(first + "\n")
+    with pytest.raises(BadDataError, match=r"radar\.timestamps: lists 1 scans, radar/ holds 3 PNGs: 2 PNGs of radar/ are not"):
+        _ = Sequence(small_sequence).scan_timestamps
+    listing.write_text(first + "\n" + "1999999999999999 1\n")
+    with pytest.raises(BadDataError, match="1 listed scans have no PNG"):
+        _ = Sequence(small_sequence).scan_timestamps

@@ -77,3 +77,31 @@ def test_vo_ignores_extra_columns_and_checks_order(tmp_path: Path) -> None:
     path.write_text("source_timestamp,x\n1,0.1\n")
     with pytest.raises(BadDataError, match="missing columns"):
         read_vo(path)
+
+
+@pytest.mark.parametrize(
+    ("column", "value", "problem"),
+    [
+        ("latitude", np.inf, "is not finite"),
+        ("latitude", 999.0, r"outside \[-90, 90\] degrees"),
+        ("longitude", -181.0, r"outside \[-180, 180\] degrees"),
+        ("altitude", -np.inf, "is not finite"),
+        ("timestamp", 2_000_000.5, "not a whole number of microseconds"),
+    ],
+)
+def test_gps_rejects_impossible_values_naming_the_row(tmp_path: Path, column: str, value: float, problem: str) -> None:
+    frame = gps_frame(np.arange(5, dtype=np.int64) * 1_000_000)
+    frame[column] = frame[column].astype(float)
+    frame.loc[2, column] = value
+    frame.to_csv(tmp_path / "gps.csv", index=False, float_format="%.6f")
+    with pytest.raises(BadDataError, match=rf"gps\.csv \(row 4, column {column}\): value .* {problem}"):
+        read_gps(tmp_path / "gps.csv")
+
+
+def test_vo_rejects_fractional_timestamps_naming_the_row(tmp_path: Path) -> None:
+    frame = vo_frame(np.arange(6, dtype=np.int64) * 100_000)
+    frame["destination_timestamp"] = frame["destination_timestamp"].astype(float)
+    frame.loc[1, "destination_timestamp"] = 100_000.25
+    frame.to_csv(tmp_path / "vo.csv", index=False)
+    with pytest.raises(BadDataError, match=r"row 3, column destination_timestamp\): value .* whole number"):
+        read_vo(tmp_path / "vo.csv")

@@ -10,7 +10,7 @@ import pandas as pd
 
 from keepoff_dagster.audio import features as feat
 from keepoff_dagster.audio.clips import ClipSet, block_split, cut_clips
-from keepoff_dagster.formats import TERRAINS, read_wav
+from keepoff_dagster.formats import PIPELINE_SAMPLE_RATE, TERRAINS, read_wav
 
 if TYPE_CHECKING:
     from keepoff_dagster.audio.model import TerrainCNN
@@ -27,7 +27,7 @@ def session_clips(raw: str | Path, clip_s: float = 0.5, block_s: float = 10.0, s
     rows = []
     for label, terrain in enumerate(TERRAINS):
         for wav in sorted((Path(raw) / "terrain_audio" / terrain).glob("*.wav")):
-            samples, rate = read_wav(wav)
+            samples, rate = read_wav(wav, min_rate=PIPELINE_SAMPLE_RATE)
             clips = cut_clips(samples, rate, clip_s)
             split = block_split(len(clips), clip_s, block_s=block_s, seed=seed)
             for i in range(len(clips)):

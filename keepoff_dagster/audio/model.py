@@ -14,6 +14,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from keepoff_dagster.formats.artifacts import load_model_file
 from keepoff_dagster.formats.sequence import TERRAINS
 
 
@@ -77,7 +78,8 @@ def save_artifact(path: str | Path, artifact: dict[str, Any]) -> None:
 
 
 def load_artifact(path: str | Path) -> dict[str, Any]:
-    return torch.load(path, weights_only=True, map_location="cpu")
+    """A saved terrain classifier, read with weights_only=True; BadDataError if it is none."""
+    return load_model_file(path, "cnn", "terrain classifier")
 
 
 def cnn_config_dict(config: CnnConfig) -> dict[str, Any]:

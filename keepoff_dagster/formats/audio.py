@@ -17,12 +17,19 @@ PIPELINE_SAMPLE_RATE = 44_100
 
 
 def read_wav(
-    path: str | os.PathLike[str], *, sample_rate: int | None = PIPELINE_SAMPLE_RATE, channels: int | None = None
+    path: str | os.PathLike[str],
+    *,
+    sample_rate: int | None = PIPELINE_SAMPLE_RATE,
+    channels: int | None = None,
+    min_rate: int | None = None,
 ) -> tuple[np.ndarray, int]:
     """Read a WAV as float32 [samples, channels] in [-1, 1] and its rate.
 
     When `sample_rate` is given and differs from the file's, the audio is resampled with a
     polyphase filter (scipy's resample_poly, anti-aliased). `channels`, when given, is enforced.
+    `min_rate` refuses recordings made at a lower rate: upsampling cannot restore the high
+    frequencies they never held, and features computed from them would be confidently wrong.
+    NaN or infinite samples (possible in float WAVs) are refused.
     """
     try:
         samples, rate = sf.read(path, dtype="float32", always_2d=True)
@@ -34,6 +41,16 @@ def read_wav(
         raise BadDataError(path, "audio file holds no samples")
     if channels is not None and samples.shape[1] != channels:
         raise BadDataError(path, f"{samples.shape[1]} channels, expected {channels}")
+    finite = np.isfinite(samples)
+    if not finite.all():
+        frame, channel = np.argwhere(~finite)[0]
+        raise BadDataError(path, f"sample {frame} of channel {channel} is {samples[frame, channel]} (not a finite number)")
+    if min_rate is not None and rate < min_rate:
+        raise BadDataError(
+            path,
+            f"recorded at {rate} Hz, below the {min_rate} Hz the features need: it holds nothing above {rate // 2} Hz, "
+            "so the upper gammatone channels would be empty",
+        )
     if sample_rate is not None and rate != sample_rate:
         divisor = gcd(int(rate), int(sample_rate))
         samples = resample_poly(samples, sample_rate // divisor, rate // divisor, axis=0).astype(np.float32)

@@ -8,6 +8,7 @@ from pathlib import Path
 import pandas as pd
 
 from keepoff_dagster.formats.audio import wav_info
+from keepoff_dagster.formats.errors import BadDataError
 from keepoff_dagster.formats.sequence import TERRAINS, Sequence
 
 SPLITS = ("train", "test")
@@ -27,17 +28,28 @@ CATALOGUE_COLUMNS = {
 }
 
 
-def discover_recordings(raw_root: str | os.PathLike[str]) -> pd.DataFrame:
-    """One row per terrain session (`terrain_audio/<terrain>/*.wav`) and sequence (`<split>/<id>/`).
+SKIPPED_COLUMNS = {"path": "string", "problem": "string"}
+
+
+def discover_recordings(raw_root: str | os.PathLike[str]) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """One row per terrain session (`terrain_audio/<terrain>/*.wav`) and sequence (`<split>/<id>/`); and what was skipped.
 
     Reads headers and configs only, never the bulk data, so it is cheap on a large raw area.
-    A malformed file raises BadDataError naming it.
+    A recording that cannot be used (an unreadable header or sequence.json, a sequence folder
+    without its sequence.json, which is written last and so marks it complete, two folders
+    with one sequence_id) is left out and listed with its problem in the second frame, so one
+    bad folder never hides the good ones.
     """
     root = Path(raw_root)
     rows: list[dict[str, object]] = []
+    skipped: list[dict[str, str]] = []
     for terrain in TERRAINS:
         for wav in sorted((root / "terrain_audio" / terrain).glob("*.wav")):
-            info = wav_info(wav)
+            try:
+                info = wav_info(wav)
+            except BadDataError as error:
+                skipped.append({"path": str(wav), "problem": error.problem})
+                continue
             rows.append(
                 {
                     "kind": "terrain_session",
@@ -50,25 +62,44 @@ def discover_recordings(raw_root: str | os.PathLike[str]) -> pd.DataFrame:
                     "channels": info.channels,
                 }
             )
+    sequences: list[dict[str, object]] = []
     for split in SPLITS:
-        for folder in sorted(p.parent for p in (root / split).glob("*/sequence.json")):
-            sequence = Sequence(folder)
-            audio = [wav_info(p) for p in sequence.audio_paths]
-            rows.append(
-                {
-                    "kind": "sequence",
-                    "split": split,
-                    "recording_id": sequence.sequence_id,
-                    "terrain": "",
-                    "path": str(folder),
-                    "duration_s": sum(a.duration_s for a in audio),
-                    "sample_rate": audio[0].sample_rate if audio else None,
-                    "channels": audio[0].channels if audio else None,
-                    "num_scans": len(sequence.scan_timestamps),
-                    "range_mode": sequence.config.radar.range_mode,
-                    "range_resolution_m": sequence.config.radar.range_resolution_m,
-                    "has_ground_truth": sequence.has_ground_truth,
-                }
-            )
-    frame = pd.DataFrame(rows, columns=list(CATALOGUE_COLUMNS))
-    return frame.astype(CATALOGUE_COLUMNS)
+        for folder in sorted(p for p in (root / split).glob("*") if p.is_dir() and not p.name.startswith(".")):
+            try:
+                sequences.append(_sequence_row(folder, split))
+            except BadDataError as error:
+                skipped.append({"path": str(folder), "problem": str(error)})
+    folders: dict[object, list[str]] = {}
+    for row in sequences:
+        folders.setdefault(row["recording_id"], []).append(str(row["path"]))
+    for row in sequences:
+        twins = folders[row["recording_id"]]
+        if len(twins) > 1:
+            others = ", ".join(p for p in twins if p != row["path"])
+            skipped.append({"path": str(row["path"]), "problem": f"sequence_id {row['recording_id']!r} is also that of {others}"})
+        else:
+            rows.append(row)
+    frame = pd.DataFrame(rows, columns=list(CATALOGUE_COLUMNS)).astype(CATALOGUE_COLUMNS)
+    return frame, pd.DataFrame(skipped, columns=list(SKIPPED_COLUMNS)).astype(SKIPPED_COLUMNS)
+
+
+def _sequence_row(folder: Path, split: str) -> dict[str, object]:
+    """A sequence's catalogue row; BadDataError when it is incomplete or unreadable."""
+    if not (folder / "sequence.json").is_file():
+        raise BadDataError(folder, "incomplete sequence: no sequence.json (it is written last)")
+    sequence = Sequence(folder)
+    audio = [wav_info(p) for p in sequence.audio_paths]
+    return {
+        "kind": "sequence",
+        "split": split,
+        "recording_id": sequence.sequence_id,
+        "terrain": "",
+        "path": str(folder),
+        "duration_s": sum(a.duration_s for a in audio),
+        "sample_rate": audio[0].sample_rate if audio else None,
+        "channels": audio[0].channels if audio else None,
+        "num_scans": len(sequence.scan_timestamps),
+        "range_mode": sequence.config.radar.range_mode,
+        "range_resolution_m": sequence.config.radar.range_resolution_m,
+        "has_ground_truth": sequence.has_ground_truth,
+    }

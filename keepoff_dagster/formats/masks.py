@@ -9,19 +9,23 @@ import cv2
 import numpy as np
 
 from keepoff_dagster.formats.errors import BadDataError, write_bytes_atomic
+from keepoff_dagster.formats.png import decode_png
 
 ROUTE = 1
 NOT_ROUTE = 0
 UNKNOWN = 255
 MASK_VALUES = (NOT_ROUTE, ROUTE, UNKNOWN)
+MAX_MASK_WIDTH = 16_384
+"""Wider than any Cartesian scan the pipeline makes: a PNG header beyond it is refused before decoding."""
 
 
 def read_mask(path: str | os.PathLike[str], *, size: int | None = None) -> np.ndarray:
     """Read a route mask PNG as uint8 [H, W]; raise BadDataError for other values or sizes."""
-    data = Path(path).read_bytes() if Path(path).exists() else b""
-    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED) if data else None
-    if image is None:
-        raise BadDataError(path, "missing, empty or undecodable mask PNG")
+    try:
+        data = Path(path).read_bytes()
+    except OSError as error:
+        raise BadDataError(path, f"cannot read mask: {error.strerror}") from error
+    image = decode_png(data, path, max_width=MAX_MASK_WIDTH, max_height=MAX_MASK_WIDTH)
     if image.ndim != 2 or image.dtype != np.uint8:
         raise BadDataError(path, f"expected an 8-bit single-channel mask, got shape {image.shape} dtype {image.dtype}")
     if size is not None and image.shape != (size, size):

@@ -14,11 +14,14 @@ import cv2
 import numpy as np
 
 from keepoff_dagster.formats.errors import BadDataError, write_bytes_atomic, write_text_atomic
+from keepoff_dagster.formats.png import decode_png
 
 ENCODER_SIZE = 5600
 """Encoder counts a revolution of a Navtech CTS350-X: azimuth = count * 2 pi / 5600."""
 HEADER_COLUMNS = 11
 """Metadata columns before the power bins: 8 timestamp, 2 encoder, 1 valid flag."""
+MAX_BINS = 65_536
+"""More range bins than any Navtech mode has: a PNG header beyond it is refused before decoding."""
 
 
 @dataclass(frozen=True)
@@ -64,15 +67,7 @@ def decode_scan(
 
     `num_azimuths` and `num_bins`, when given (from sequence.json), are enforced.
     """
-    if not data:
-        raise BadDataError(path, "empty file, not a PNG")
-    if not data.startswith(b"\x89PNG\r\n\x1a\n"):
-        raise BadDataError(path, "not a PNG file (bad signature)")
-    if not data.rstrip(b"\x00").endswith(b"IEND\xaeB`\x82"):
-        raise BadDataError(path, "truncated PNG (no IEND chunk at the end)")
-    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise BadDataError(path, "PNG could not be decoded (corrupt or truncated data)")
+    image = decode_png(data, path, max_width=HEADER_COLUMNS + MAX_BINS, max_height=ENCODER_SIZE)
     if image.ndim != 2 or image.dtype != np.uint8:
         raise BadDataError(path, f"expected an 8-bit greyscale PNG, got shape {image.shape} dtype {image.dtype}")
     rows, cols = image.shape

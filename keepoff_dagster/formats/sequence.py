@@ -24,7 +24,7 @@ Terrain = Literal["grass", "gravel", "asphalt"]
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class Extrinsics(_Strict):
@@ -43,7 +43,7 @@ class RadarConfig(_Strict):
     range_mode: Literal["short", "long"] = "short"
     num_azimuths: int = Field(400, gt=0)
     num_bins: int = Field(3600, gt=0)
-    range_resolution_m: float = Field(0.0438, gt=0)
+    range_resolution_m: float = Field(gt=0, description="metres a range bin: no default, a wrong one scales every map")
     rotation_hz: float = Field(4.0, gt=0)
     beam_width_deg: float = Field(1.8, gt=0)
     mount: Extrinsics = Extrinsics(z=-0.8)
@@ -60,27 +60,28 @@ class Microphone(_Strict):
 class GeodeticOrigin(_Strict):
     """The WGS84 point that local metric coordinates (east, north) are measured from."""
 
-    latitude: float = Field(51.7596, ge=-90, le=90)
-    longitude: float = Field(-1.2536, ge=-180, le=180)
-    altitude: float = 60.0
+    latitude: float = Field(ge=-90, le=90)
+    longitude: float = Field(ge=-180, le=180)
+    altitude: float
 
 
 class SequenceConfig(_Strict):
-    """Contents of `sequence.json`: radar config, microphones and extrinsics, origin, provenance."""
+    """Contents of `sequence.json`: radar config, microphones and extrinsics, origin, provenance.
 
-    sequence_id: str
-    radar: RadarConfig = RadarConfig()
-    microphones: tuple[Microphone, ...] = (
-        Microphone(name="front_left", channel=0, mount=Extrinsics(x=0.26, y=-0.28)),
-        Microphone(name="front_right", channel=1, mount=Extrinsics(x=0.26, y=0.28)),
-    )
+    The radar's range resolution, the origin and the microphones have no defaults: a silent
+    default (the Oxford 0.0438 m, an Oxford origin) would give confident wrong maps and labels.
+    """
+
+    sequence_id: str = Field(min_length=1)
+    radar: RadarConfig
+    microphones: tuple[Microphone, ...] = Field(min_length=1)
     audio_sample_rate: int = Field(PIPELINE_SAMPLE_RATE, gt=0)
     wheel_width_m: float = Field(0.25, gt=0)
     vehicle_length_m: float = Field(0.99, gt=0)
     vehicle_width_m: float = Field(0.67, gt=0)
     gps_antenna: Extrinsics = Extrinsics()
     camera: Extrinsics = Extrinsics(x=0.4, z=-0.5)
-    origin: GeodeticOrigin = GeodeticOrigin()
+    origin: GeodeticOrigin
     provenance: dict[str, Any] = Field(default_factory=dict)
 
 
@@ -119,12 +120,23 @@ class Sequence:
 
     @cached_property
     def scan_timestamps(self) -> np.ndarray:
-        """Scan timestamps (us) from `radar.timestamps`, or from the PNG names when it is absent."""
+        """Scan timestamps (us) from `radar.timestamps`, or from the PNG names when it is absent.
+
+        A listing and a radar/ folder that disagree are an error: silently using the listed
+        scans would drop the others, and a listed scan without its PNG fails later.
+        """
         listing = self.root / "radar.timestamps"
-        if listing.exists():
-            return read_radar_timestamps(listing)[0]
         names = sorted(int(p.stem) for p in (self.root / "radar").glob("*.png") if p.stem.isdigit())
-        return np.asarray(names, dtype=np.int64)
+        if not listing.exists():
+            return np.asarray(names, dtype=np.int64)
+        listed = read_radar_timestamps(listing)[0]
+        unlisted = sorted(set(names) - set(listed.tolist()))
+        missing = sorted(set(listed.tolist()) - set(names))
+        if unlisted or missing:
+            problems = [f"{len(unlisted)} PNGs of radar/ are not listed (first {unlisted[0]})"] if unlisted else []
+            problems += [f"{len(missing)} listed scans have no PNG (first {missing[0]})"] if missing else []
+            raise BadDataError(listing, f"lists {len(listed)} scans, radar/ holds {len(names)} PNGs: {'; '.join(problems)}")
+        return listed
 
     def scan_path(self, timestamp_us: int) -> Path:
         return self.root / "radar" / f"{int(timestamp_us)}.png"
@@ -158,7 +170,8 @@ class Sequence:
         return sorted(paths, key=lambda p: int(p.stem))
 
     def read_audio(self, path: Path) -> tuple[np.ndarray, int]:
-        return read_wav(path, sample_rate=self.config.audio_sample_rate, channels=len(self.config.microphones))
+        channels = len(self.config.microphones)
+        return read_wav(path, sample_rate=self.config.audio_sample_rate, channels=channels, min_rate=PIPELINE_SAMPLE_RATE)
 
     @property
     def has_ground_truth(self) -> bool:

@@ -51,7 +51,24 @@ def _read_csv(path: str | os.PathLike[str], columns: tuple[str, ...], numeric_co
             row = int(np.argmax(bad.to_numpy()))
             raise BadDataError(path, f"value {frame[column].iloc[row]!r} is not a number", row=row + 2, column=column)
         frame[column] = numeric
+        _first_bad(path, frame[column], np.isinf(numeric.to_numpy(dtype=float)), "is not finite")
     return frame
+
+
+def _first_bad(path: str | os.PathLike[str], values: pd.Series, bad: np.ndarray, problem: str) -> None:
+    """Raise naming the first row (1-based, after the header) where `bad` holds."""
+    if np.any(bad):
+        row = int(np.argmax(bad))
+        raise BadDataError(path, f"value {values.iloc[row]!r} {problem}", row=row + 2, column=str(values.name))
+
+
+def _check_timestamps_integer(path: str | os.PathLike[str], frame: pd.DataFrame, columns: tuple[str, ...]) -> None:
+    """Timestamps are whole microseconds: a fractional one is a wrong unit or a corrupt row, not something to round."""
+    for column in columns:
+        values = frame[column].to_numpy(dtype=float)
+        _first_bad(
+            path, frame[column], np.isfinite(values) & (values != np.round(values)), "is not a whole number of microseconds"
+        )
 
 
 def _check_increasing(path: str | os.PathLike[str], stamps: np.ndarray, column: str, first_row: np.ndarray) -> None:
@@ -71,6 +88,14 @@ def read_gps(path: str | os.PathLike[str]) -> pd.DataFrame:
     """
     frame = _read_csv(path, GPS_COLUMNS, GPS_COLUMNS[:-1])
     frame = frame.loc[:, list(GPS_COLUMNS)]
+    _check_timestamps_integer(path, frame, ("timestamp",))
+    for column, bound in (("latitude", 90.0), ("longitude", 180.0)):
+        _first_bad(
+            path,
+            frame[column],
+            np.abs(frame[column].to_numpy(dtype=float)) > bound,
+            f"is outside [-{bound:g}, {bound:g}] degrees",
+        )
     file_rows = np.arange(len(frame)) + 2  # 1-based, after the header line
     keep = frame.drop(columns="utm_zone").notna().all(axis=1) & (frame["num_satellites"] >= MIN_SATELLITES)
     dropped = int((~keep).sum())
@@ -96,6 +121,7 @@ def read_vo(path: str | os.PathLike[str]) -> pd.DataFrame:
     """
     frame = _read_csv(path, VO_COLUMNS, VO_COLUMNS)
     frame = frame.loc[:, list(VO_COLUMNS)]
+    _check_timestamps_integer(path, frame, ("source_timestamp", "destination_timestamp"))
     file_rows = np.arange(len(frame)) + 2
     keep = frame.notna().all(axis=1)
     dropped = int((~keep).sum())

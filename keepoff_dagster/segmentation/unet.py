@@ -13,6 +13,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from keepoff_dagster.formats.artifacts import load_model_file
+
 
 @dataclass(frozen=True)
 class UNetConfig:
@@ -77,5 +79,5 @@ def from_artifact(artifact: dict) -> tuple[UNet, dict]:
 
 
 def load_artifact(path: str | Path) -> dict:
-    """A saved model artifact, read with weights_only=True (no pickled code runs)."""
-    return torch.load(Path(path), map_location="cpu", weights_only=True)
+    """A saved route model, read with weights_only=True (no pickled code runs); BadDataError if it is none."""
+    return load_model_file(path, "unet", "route segmentation model")

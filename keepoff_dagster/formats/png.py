@@ -1,0 +1,36 @@
+"""PNG decoding that checks the header before allocating: an absurd size is bad data, not an OpenCV crash."""
+
+from __future__ import annotations
+
+import os
+import struct
+
+import cv2
+import numpy as np
+
+from keepoff_dagster.formats.errors import BadDataError
+
+SIGNATURE = b"\x89PNG\r\n\x1a\n"
+IEND = b"IEND\xaeB`\x82"
+
+
+def decode_png(data: bytes, path: str | os.PathLike[str], *, max_width: int, max_height: int) -> np.ndarray:
+    """Decode PNG bytes as OpenCV does (IMREAD_UNCHANGED), refusing bad signatures, truncation and oversize headers."""
+    if not data:
+        raise BadDataError(path, "empty file, not a PNG")
+    if not data.startswith(SIGNATURE):
+        raise BadDataError(path, "not a PNG file (bad signature)")
+    if len(data) < 24 or data[12:16] != b"IHDR":
+        raise BadDataError(path, "not a PNG file (no IHDR header chunk)")
+    width, height = struct.unpack(">II", data[16:24])
+    if not (0 < width <= max_width and 0 < height <= max_height):
+        raise BadDataError(path, f"PNG header says {width} x {height} pixels, beyond the {max_width} x {max_height} allowed")
+    if not data.rstrip(b"\x00").endswith(IEND):
+        raise BadDataError(path, "truncated PNG (no IEND chunk at the end)")
+    try:
+        image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    except cv2.error as error:
+        raise BadDataError(path, f"PNG could not be decoded ({error.err})") from error
+    if image is None:
+        raise BadDataError(path, "PNG could not be decoded (corrupt or truncated data)")
+    return image
