@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -23,7 +24,7 @@ from sklearn.preprocessing import StandardScaler
 from keepoff_dagster.audio.clips import block_split, cut_clips
 from keepoff_dagster.formats import TERRAINS, Sequence, read_wav
 from keepoff_dagster.segmentation.threshold import best_threshold_iou, smoothed_normalised_cartesian
-from keepoff_dagster.sim import preset, simulate
+from keepoff_dagster.sim import preset, simulate, simulation_info
 from keepoff_dagster.trajectory.geodesy import LocalFrame
 from keepoff_dagster.trajectory.odometry import absolute_trajectory_error, integrate_vo
 
@@ -33,10 +34,10 @@ CART = {"short": (512, 0.2), "long": (512, 0.78)}
 
 def demo_raw(seed: int) -> Path:
     raw = RESULTS / f"demo-raw-seed{seed}"
-    if not (raw / ".complete").exists():
+    if simulation_info(raw) is None:  # absent, or an older bench folder without the simulator's marker
         print(f"simulating the demo preset (seed {seed}) into {raw} ...", flush=True)
+        shutil.rmtree(raw, ignore_errors=True)
         simulate(preset("demo"), raw, seed=seed, workers=2)
-        (raw / ".complete").write_text("ok\n")
     return raw
 
 

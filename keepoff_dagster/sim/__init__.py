@@ -1,6 +1,6 @@
-"""The simulated park: world, vehicle, sensors and presets, writing the real sensor formats."""
+"""The simulated park: the paper's setting written in the real sensor formats (simulation.md)."""
 
 from keepoff_dagster.sim.config import PRESET_NAMES, SimulationConfig, parse_override, preset
-from keepoff_dagster.sim.dataset import simulate
+from keepoff_dagster.sim.dataset import SimulationOutputError, simulate, simulation_info
 
-__all__ = ["PRESET_NAMES", "SimulationConfig", "parse_override", "preset", "simulate"]
+__all__ = ["PRESET_NAMES", "SimulationConfig", "SimulationOutputError", "parse_override", "preset", "simulate", "simulation_info"]

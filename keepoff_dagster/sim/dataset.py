@@ -1,16 +1,22 @@
 """Write a simulated dataset in the real sensor formats: terrain_audio/, train/ and test/ sequences.
 
-Every file goes through keepoff_dagster.formats writers (atomic); a sequence is written into
-a staging folder and renamed into place when complete. Each sequence and session draws from
-its own seed, so the output is byte-identical for the same config and seed, in any order.
+Every file goes through keepoff_dagster.formats writers (atomic). The whole dataset is written
+into a staging folder beside `out`, unique to the run, and swapped into place when complete;
+within it each sequence's `sequence.json` is written last (a folder without one is incomplete),
+and the dataset's `simulation.json` marker last of all. A folder that is not empty is replaced
+only when it holds a previous simulation and the caller asks for it (`force`). Workers die with
+the process that started them. Each sequence and session draws from its own seed, so the output
+is byte-identical for the same config and seed, in any order.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
 import shutil
-from concurrent.futures import ProcessPoolExecutor
+import threading
+import time
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -47,6 +53,13 @@ log = logging.getLogger(__name__)
 TILE_SPACING_M = 800.0
 ROUTE_MARGIN = 1.8
 AUDIO_TERRAIN_STEP_S = 0.005  # how often the terrain under each wheel is looked up for the audio
+MARKER = "simulation.json"
+"""Written last into a simulated dataset's root: what made it; its presence says the dataset is whole."""
+SOURCE = "keepoff simulator"
+
+
+class SimulationOutputError(ValueError):
+    """`out` cannot take a simulated dataset without losing what is there."""
 
 
 @dataclass(frozen=True)
@@ -134,11 +147,7 @@ def write_sequence(config: SimulationConfig, plan: SequencePlan, seed: int, out:
     world, trajectory = build_tile(config, plan, seed)
     frame = tile_frame(config, plan)
     start_us = config.start_time_us + plan.index * 3_600_000_000
-    final = out / plan.spec.split / plan.sequence_id
-    stage = out / plan.spec.split / ".staging" / plan.sequence_id
-    shutil.rmtree(stage, ignore_errors=True)
-    seq_config = sequence_config(config, plan, frame, seed)
-    write_sequence_config(stage / "sequence.json", seq_config)
+    folder = out / plan.spec.split / plan.sequence_id
 
     rng = np.random.default_rng([seed, 3, plan.index])
     bins, resolution = range_settings(config.radar, plan.spec.range_mode)
@@ -147,18 +156,18 @@ def write_sequence(config: SimulationConfig, plan: SequencePlan, seed: int, out:
     for t0 in scan_start_times(config, plan.spec.duration_s):
         stamp = start_us + round(t0 * 1e6)
         scan = render_scan(world, trajectory, float(t0), stamp, config.radar, plan.spec.range_mode, rng)
-        write_scan(stage / "radar" / f"{stamp}.png", scan)
+        write_scan(folder / "radar" / f"{stamp}.png", scan)
         pose = tuple(float(v[0]) for v in trajectory.at(np.array([t0])))
         mask = scan_mask(world, config.radar, pose, float(t0), width, cart_res, bins * resolution)
-        write_mask(stage / "ground_truth" / "masks" / f"{stamp}.png", mask)
+        write_mask(folder / "ground_truth" / "masks" / f"{stamp}.png", mask)
         stamps.append(stamp)
-    write_radar_timestamps(stage / "radar.timestamps", np.asarray(stamps), np.ones(len(stamps), dtype=bool))
+    write_radar_timestamps(folder / "radar.timestamps", np.asarray(stamps), np.ones(len(stamps), dtype=bool))
 
     write_gps(
-        stage / "gps" / "gps.csv",
+        folder / "gps" / "gps.csv",
         simulate_gps(trajectory, config.gps, frame, start_us, np.random.default_rng([seed, 4, plan.index])),
     )
-    write_vo(stage / "vo" / "vo.csv", simulate_vo(trajectory, config.vo, start_us, np.random.default_rng([seed, 5, plan.index])))
+    write_vo(folder / "vo" / "vo.csv", simulate_vo(trajectory, config.vo, start_us, np.random.default_rng([seed, 5, plan.index])))
 
     v = config.vehicle
     rate = config.audio.sample_rate
@@ -169,9 +178,9 @@ def write_sequence(config: SimulationConfig, plan: SequencePlan, seed: int, out:
     )
     speed = np.interp(t_audio, trajectory.t, trajectory.speed)
     samples = sim_audio.traversal(codes, AUDIO_TERRAIN_STEP_S, speed, config.audio, np.random.default_rng([seed, 6, plan.index]))
-    write_wav(stage / "audio" / f"{start_us}.wav", samples, rate)
+    write_wav(folder / "audio" / f"{start_us}.wav", samples, rate)
 
-    truth = stage / "ground_truth"
+    truth = folder / "ground_truth"
     poses = pd.DataFrame(
         {
             "timestamp": start_us + np.round(trajectory.t * 1e6).astype(np.int64),
@@ -196,10 +205,7 @@ def write_sequence(config: SimulationConfig, plan: SequencePlan, seed: int, out:
         terrain.to_csv(tmp, index=False)
     write_world(truth / "world", world)
 
-    shutil.rmtree(final, ignore_errors=True)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    stage.rename(final)
-    shutil.rmtree(stage.parent, ignore_errors=True) if not any(stage.parent.iterdir()) else None
+    write_sequence_config(folder / "sequence.json", sequence_config(config, plan, frame, seed))  # last: the sequence is whole
     gravel_share = float(np.mean(np.concatenate([left, right]) == TERRAIN_NAMES.index("gravel")))
     log.info(
         "%s: %d scans, %.0f s, wheels on gravel %.0f%% of the time",
@@ -242,13 +248,128 @@ def write_session(config: SimulationConfig, terrain: str, index: int, seed: int,
     return {"terrain": terrain, "session": index, "seconds": config.audio.session_s}
 
 
-def simulate(config: SimulationConfig, out: str | Path, seed: int = 0, workers: int = 1) -> list[dict[str, object]]:
-    """Write the whole dataset under `out` (a raw area); `workers` > 1 simulates in parallel processes."""
-    out = Path(out)
+def simulation_info(folder: str | Path) -> dict[str, object] | None:
+    """What `folder`'s simulation marker says (source, version, preset, seed), or None if it is no whole simulation.
+
+    A raw area simulated before the marker existed counts too when it holds nothing but the
+    simulator's folders and every sequence.json there names the simulator.
+    """
+    folder = Path(folder)
+    try:
+        info = json.loads((folder / MARKER).read_text())
+    except FileNotFoundError:
+        return _unmarked_simulation(folder)
+    except (OSError, ValueError):
+        return None
+    return info if isinstance(info, dict) and info.get("source") == SOURCE else None
+
+
+def _unmarked_simulation(folder: Path) -> dict[str, object] | None:
+    if not folder.is_dir() or {p.name for p in folder.iterdir()} - {"terrain_audio", "train", "test", "preview.png"}:
+        return None
+    provenance = []
+    for path in sorted(folder.glob("*/*/sequence.json")):
+        try:
+            provenance.append(json.loads(path.read_text()).get("provenance", {}))
+        except (OSError, ValueError, AttributeError):
+            return None
+    if not provenance or any(p.get("source") != SOURCE for p in provenance):
+        return None
+    return {"source": SOURCE, "preset": provenance[0].get("preset"), "seed": provenance[0].get("seed")}
+
+
+def check_output(out: Path, force: bool) -> None:
+    """Raise SimulationOutputError unless writing into `out` loses nothing a user kept there."""
+    if out.exists() and not out.is_dir():
+        raise SimulationOutputError(f"{out}: a file, not a folder")
+    if not out.exists() or not any(out.iterdir()):
+        return
+    previous = simulation_info(out)
+    if previous is None:
+        raise SimulationOutputError(f"{out}: not empty and not a keepoff simulation; give an empty or new folder")
+    if not force:
+        raise SimulationOutputError(
+            f"{out}: holds a simulation (preset {previous.get('preset')}, seed {previous.get('seed')}); "
+            "pass --force to replace it whole"
+        )
+
+
+def simulate(
+    config: SimulationConfig, out: str | Path, seed: int = 0, workers: int = 1, force: bool = False
+) -> list[dict[str, object]]:
+    """Write the whole dataset as `out` (a raw area); `workers` > 1 simulates in parallel processes.
+
+    A previous simulation in `out` is replaced whole when `force` is set; anything else there is refused.
+    """
+    out = Path(out).absolute()
+    check_output(out, force)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale_staging(out)
+    staging = out.with_name(f".{out.name}.staging-{os.getpid()}")
+    shutil.rmtree(staging, ignore_errors=True)
+    try:
+        results = _run_jobs(config, staging, seed, workers)
+        marker = {"source": SOURCE, "version": __version__, "preset": config.preset, "seed": seed}
+        write_text_atomic(staging / MARKER, json.dumps(marker, indent=2, sort_keys=True) + "\n")
+        _swap_into_place(staging, out)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return results
+
+
+def _run_jobs(config: SimulationConfig, out: Path, seed: int, workers: int) -> list[dict[str, object]]:
+    """Every session and sequence, in process or in a pool of spawned workers that die with this process."""
     jobs = [(write_session, (config, t, k, seed, out)) for t in TERRAIN_NAMES for k in range(config.audio.sessions_per_terrain)]
     jobs += [(write_sequence, (config, plan, seed, out)) for plan in sequence_plans(config)]
     if workers <= 1:
         return [fn(*args) for fn, args in jobs]
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(fn, *args) for fn, args in sorted(jobs, key=lambda j: j[0] is write_session)]
-        return [f.result() for f in futures]
+    pool = get_context("spawn").Pool(workers, initializer=_die_with_parent, initargs=(os.getpid(),))
+    try:
+        order = sorted(range(len(jobs)), key=lambda k: jobs[k][0] is write_session)  # the long sequences first
+        pending = {k: pool.apply_async(jobs[k][0], jobs[k][1]) for k in order}
+        results = [pending[k].get() for k in range(len(jobs))]
+        pool.close()
+        return results
+    finally:
+        pool.terminate()  # on an error or a signal too: no worker outlives the run
+        pool.join()
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Pool initializer: exit when the parent is gone (killed with SIGKILL, it cannot stop its workers itself)."""
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(0.2)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="die-with-parent").start()
+
+
+def _remove_stale_staging(out: Path) -> None:
+    """Staging folders of earlier runs into `out` whose process is gone (killed before it could clean up)."""
+    for folder in out.parent.glob(f".{out.name}.staging-*"):
+        pid = folder.name.rsplit("-", 1)[-1]
+        if pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(folder, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _swap_into_place(staging: Path, out: Path) -> None:
+    """Rename the finished dataset onto `out`; a previous one is moved aside first and removed after."""
+    if not out.exists():
+        staging.rename(out)
+        return
+    old = out.with_name(f".{out.name}.replaced-{os.getpid()}")
+    out.rename(old)
+    staging.rename(out)
+    shutil.rmtree(old)
