@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
+import signal
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 from keepoff_dagster.formats import BadDataError
@@ -14,11 +16,44 @@ from keepoff_dagster.formats import BadDataError
 Handler = Callable[[argparse.Namespace], int]
 
 
+class RefusedError(Exception):
+    """A request that would lose data or cannot be what the user meant: exit 2, one line, nothing written."""
+
+
+def _refuse_overwriting(inputs: Iterable[Path], outputs: Iterable[Path]) -> None:
+    """Refuse when an output path is (or, through links, would overwrite) an input file."""
+    sources = {p.resolve() for p in inputs}
+    for output in outputs:
+        linked = output.exists() and any(source.exists() and output.samefile(source) for source in sources)
+        if output.resolve() in sources or linked:
+            raise RefusedError(f"{output}: would overwrite an input; choose another --out")
+
+
+def _number(kind: type, test: Callable[[float], bool], wanted: str) -> Callable[[str], float]:
+    """An argparse type: `kind` parsed from the text and `test`ed, else argparse's one-line usage error."""
+
+    def parse(text: str) -> float:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not math.isfinite(value) or not test(value):
+            raise argparse.ArgumentTypeError(f"{text!r}: must be {wanted}")
+        return value
+
+    return parse
+
+
+_positive_int = _number(int, lambda v: v > 0, "a whole number above 0")
+_positive_float = _number(float, lambda v: v > 0, "a number above 0")
+
+
 def _simulate(args: argparse.Namespace) -> int:
     """Write a simulated dataset (and its preview) in the real sensor formats."""
     from pydantic import ValidationError
 
     from keepoff_dagster.sim import parse_override, preset, simulate
+    from keepoff_dagster.sim.dataset import SimulationOutputError, check_output
     from keepoff_dagster.sim.preview import write_preview
 
     try:
@@ -27,8 +62,17 @@ def _simulate(args: argparse.Namespace) -> int:
         first = str(error).splitlines()
         print(f"keepoff simulate: bad configuration: {' '.join(first[:3])}", file=sys.stderr)
         return 2
+    try:
+        check_output(Path(args.out).absolute(), args.force)
+    except SimulationOutputError as error:
+        raise RefusedError(str(error)) from error
+    # SIGTERM unwinds like Ctrl-C: the worker pool is terminated and the staging folder removed
+    previous = signal.signal(signal.SIGTERM, lambda number, frame: sys.exit(128 + number))
     started = time.perf_counter()
-    results = simulate(config, args.out, seed=args.seed, workers=args.workers)
+    try:
+        results = simulate(config, args.out, seed=args.seed, workers=args.workers, force=args.force)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     sequences = [r for r in results if "sequence_id" in r]
     print(f"simulated preset {args.preset} (seed {args.seed}) into {args.out} in {time.perf_counter() - started:.0f} s:")
     print(f"  terrain audio: {len(results) - len(sequences)} sessions")
@@ -48,23 +92,24 @@ def _classify_audio(args: argparse.Namespace) -> int:
     from keepoff_dagster.formats.errors import atomic_path
     from keepoff_dagster.resources.lake import default_lake_root
 
+    wav, out = Path(args.wav), Path(args.out)
     model_path = Path(args.model) if args.model else Path(default_lake_root()) / "assets" / "audio_terrain_classifier.pt"
-    if not model_path.is_file():
-        print(
-            f"keepoff classify-audio: {model_path}: no classifier (materialise audio_terrain_classifier or pass --model)",
-            file=sys.stderr,
-        )
-        return 2
+    _refuse_overwriting([wav, model_path], [out])
+    if not model_path.exists():
+        raise RefusedError(f"{model_path}: no classifier (materialise audio_terrain_classifier or pass --model)")
     model, config = from_artifact(load_artifact(model_path))
     config = {**config, "clip_s": args.clip}
-    samples, rate = read_wav(args.wav, sample_rate=int(config["features"]["sample_rate"]))
-    stem = Path(args.wav).stem
-    start_us = int(stem) if stem.isdigit() else 0
+    rate = int(config["features"]["sample_rate"])
+    samples, rate = read_wav(wav, sample_rate=rate, min_rate=rate)
+    if samples.shape[0] < round(args.clip * rate):
+        raise BadDataError(wav, f"{samples.shape[0] / rate:.3f} s of audio, shorter than one {args.clip} s clip")
+    start_us = int(wav.stem) if wav.stem.isdigit() else 0
     predictions = classify_samples(model, config, samples, rate, start_us)
-    with atomic_path(args.out) as tmp:
+    with atomic_path(out) as tmp:
         predictions.to_csv(tmp, index=False, float_format="%.5f")
     counts = predictions["terrain"].value_counts().to_dict()
-    print(f"{args.wav}: {len(predictions)} clips of {args.clip} s ({counts}) -> {args.out}")
+    clips, channels = predictions["t_start_us"].nunique(), predictions["channel"].nunique()
+    print(f"{wav}: {clips} clips of {args.clip} s on {channels} channels ({counts}) -> {out}")
     return 0
 
 
@@ -90,68 +135,114 @@ def _registered_model(lake: Path) -> Path:
     return fallback
 
 
+def _scans_to_segment(source: Path) -> tuple[list[Path], Callable[[Path], object], float | None]:
+    """The scan files of PNG_OR_DIR, a reader that checks each against its sequence.json, and the range resolution there.
+
+    Inside a sequence (its folder, its radar/ folder or one of its scans) every scan must have
+    the azimuths and range bins sequence.json gives, and the sequence's radar.timestamps must
+    agree with radar/; a loose folder of PNGs is read as it is.
+    """
+    from keepoff_dagster.formats import Sequence, read_scan
+
+    if not source.exists():
+        raise BadDataError(source, "no such scan or folder")
+    root = next((f for f in (source, source.parent, source.parent.parent) if (f / "sequence.json").is_file()), None)
+    if root is None:
+        folder = source / "radar" if source.is_dir() and (source / "radar").is_dir() else source
+        scans = sorted(folder.glob("*.png")) if folder.is_dir() else [source]
+        return scans, read_scan, None
+    sequence = Sequence(root)
+    radar = sequence.config.radar
+    scans = [sequence.scan_path(t) for t in sequence.scan_timestamps] if source.is_dir() else [source]
+
+    def read(path: Path) -> object:
+        return read_scan(path, num_azimuths=radar.num_azimuths, num_bins=radar.num_bins)
+
+    return scans, read, radar.range_resolution_m
+
+
 def _segment(args: argparse.Namespace) -> int:
-    """A route mask and an overlay PNG a scan, named by the scan's timestamp (formats.md sections 5 and 6)."""
+    """A route mask and an overlay PNG a scan, named by the scan's timestamp (formats.md sections 5 and 6).
+
+    A bad scan among good ones is named at the end (exit 1); the good ones are still segmented.
+    """
     import cv2
     import numpy as np
 
-    from keepoff_dagster.formats import read_scan
     from keepoff_dagster.formats.errors import write_bytes_atomic
     from keepoff_dagster.formats.masks import write_mask
     from keepoff_dagster.resources.lake import default_lake_root
-    from keepoff_dagster.segmentation.inference import range_resolution_for, segment
+    from keepoff_dagster.segmentation.inference import segment
     from keepoff_dagster.segmentation.unet import from_artifact, load_artifact
     from keepoff_dagster.viz import overlay
 
-    source = Path(args.scans)
-    if not source.exists():
-        raise BadDataError(source, "no such scan or folder")
-    scans = sorted(source.glob("*.png")) if source.is_dir() else [source]
-    if source.is_dir() and not scans and (source / "radar").is_dir():
-        scans = sorted((source / "radar").glob("*.png"))
+    source, out = Path(args.scans), Path(args.out)
+    scans, read, sequence_resolution = _scans_to_segment(source)
     if not scans:
         raise BadDataError(source, "no scan PNGs in the folder")
-    range_resolution = args.range_resolution or range_resolution_for(source)
+    if out.resolve() in {p.parent.resolve() for p in scans}:
+        raise RefusedError(f"{out}: the input scans' folder; masks would land among (and replace) them, choose another --out")
+    range_resolution = args.range_resolution or sequence_resolution
     if range_resolution is None:
-        print(f"keepoff segment: {source}: no sequence.json beside the scans; give --range-resolution", file=sys.stderr)
-        return 2
+        raise RefusedError(f"{source}: no sequence.json beside the scans; give --range-resolution")
     model_path = Path(args.model) if args.model else _registered_model(Path(default_lake_root()))
-    if not model_path.is_file():
-        print(f"keepoff segment: {model_path}: no model (materialise stage2_route_model or pass --model)", file=sys.stderr)
-        return 2
+    if not model_path.exists():
+        raise RefusedError(f"{model_path}: no model (materialise stage2_route_model or pass --model)")
     model, config = from_artifact(load_artifact(model_path))
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
-    route_share = []
+    route_share, bad = [], []
     for path in scans:
-        scan = read_scan(path)
+        try:
+            scan = read(path)
+        except BadDataError as error:
+            bad.append(error)
+            continue
+        targets = [out / f"{scan.timestamp_us}.png", out / f"{scan.timestamp_us}_overlay.png"]
+        _refuse_overwriting(scans, targets)
         mask, image = segment(model, int(config["train_width"]), scan, range_resolution, args.cart_width, args.cart_resolution)
-        write_mask(out / f"{scan.timestamp_us}.png", mask)
+        write_mask(targets[0], mask)
         ok, encoded = cv2.imencode(".png", overlay(image, mask)[:, :, ::-1])  # RGB -> OpenCV's BGR
         if not ok:
             raise RuntimeError("OpenCV failed to encode the overlay")
-        write_bytes_atomic(out / f"{scan.timestamp_us}_overlay.png", encoded.tobytes())
+        write_bytes_atomic(targets[1], encoded.tobytes())
         known = mask != 255
         route_share.append(float((mask[known] == 1).mean()) if known.any() else 0.0)
     seconds = time.perf_counter() - started
-    print(f"{len(scans)} scans segmented in {seconds:.1f} s (route share {np.mean(route_share):.3f}) -> {out}")
-    return 0
+    share = f"route share {np.mean(route_share):.3f}" if route_share else "none written"
+    print(f"{len(route_share)} of {len(scans)} scans segmented in {seconds:.1f} s ({share}) -> {out}")
+    for error in bad:
+        print(f"keepoff segment: {error}", file=sys.stderr)
+    if bad:
+        print(f"keepoff segment: {len(bad)} of {len(scans)} scans could not be read (named above)", file=sys.stderr)
+    return 1 if bad else 0
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    """Pixel accuracy, route IoU, precision and recall of predicted masks against true ones, matched by file name."""
+    """Pixel accuracy, route IoU, precision and recall of predicted masks against true ones, matched by file name.
+
+    Known pixels a prediction leaves unknown (255) count as wrong, and are reported; ratios with
+    no pixels are null; predictions with no true mask are listed, not silently dropped.
+    """
     import json
 
     from keepoff_dagster.formats.masks import read_mask
     from keepoff_dagster.segmentation.metrics import confusion, scores
 
-    truths = sorted(p for p in Path(args.gt_dir).glob("*.png") if not p.stem.endswith("_overlay"))
+    predicted_dir, truth_dir = Path(args.pred_dir), Path(args.gt_dir)
+    for folder in (predicted_dir, truth_dir):
+        if not folder.is_dir():
+            raise BadDataError(folder, "not a folder of mask PNGs")
+    if any(truth_dir.glob("*_overlay.png")):
+        raise RefusedError(f"{truth_dir}: holds keepoff segment overlays (predictions); the order is PRED_DIR GT_DIR")
+    truths = sorted(truth_dir.glob("*.png"))
     if not truths:
-        raise BadDataError(args.gt_dir, "no mask PNGs to evaluate against")
-    total = {"tp": 0, "fp": 0, "fn": 0, "tn": 0}
+        raise BadDataError(truth_dir, "no mask PNGs to evaluate against")
+    predictions = {p.name for p in predicted_dir.glob("*.png") if not p.stem.endswith("_overlay")}
+    unmatched = sorted(predictions - {p.name for p in truths})
+    total: dict[str, int] = {}
     for truth_path in truths:
-        predicted_path = Path(args.pred_dir) / truth_path.name
+        predicted_path = predicted_dir / truth_path.name
         if not predicted_path.is_file():
             raise BadDataError(predicted_path, f"no prediction for {truth_path.name}")
         truth = read_mask(truth_path)
@@ -163,8 +254,13 @@ def _evaluate(args: argparse.Namespace) -> int:
                 f"is {truth.shape[1]} x {truth.shape[0]}",
             )
         for key, value in confusion(predicted, truth).items():
-            total[key] += value
-    print(json.dumps({**scores(total), "masks": len(truths), **total}, indent=2))
+            total[key] = total.get(key, 0) + value
+    measured = {k: (v if math.isfinite(v) else None) for k, v in scores(total).items()}  # JSON has no NaN
+    unknown = total["unknown_route"] + total["unknown_not_route"]
+    result = {**measured, "masks": len(truths), **total, "unknown_predictions": unknown, "unmatched_predictions": unmatched}
+    print(json.dumps(result, indent=2, allow_nan=False))
+    if unmatched:
+        print(f"keepoff evaluate: {len(unmatched)} predictions have no true mask in {truth_dir} (see the JSON)", file=sys.stderr)
     return 0
 
 
@@ -176,7 +272,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     simulate = commands.add_parser("simulate", help="write a simulated park dataset (terrain_audio/, train/, test/)")
     simulate.add_argument("--preset", choices=("tiny", "demo", "paper"), default="demo")
-    simulate.add_argument("--out", required=True, help="raw area to write, e.g. data_lake/raw")
+    simulate.add_argument("--out", required=True, help="raw area to write (a new or empty folder), e.g. data_lake/raw")
+    simulate.add_argument("--force", action="store_true", help="replace a previous simulation in --out, whole and atomically")
     simulate.add_argument("--seed", type=int, default=0)
     simulate.add_argument("--preview", action="store_true", help="also write preview.png beside the data")
     simulate.add_argument(
@@ -186,13 +283,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SECTION.FIELD=VALUE",
         help="override a preset field, e.g. radar.gravel_db=-3 (repeatable)",
     )
-    simulate.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parallel processes")
+    simulate.add_argument("--workers", type=_positive_int, default=min(2, os.cpu_count() or 1), help="parallel processes")
     simulate.set_defaults(handler=_simulate)
 
     classify = commands.add_parser("classify-audio", help="terrain of each clip of a wheel-microphone WAV, per channel")
     classify.add_argument("wav")
     classify.add_argument("--out", required=True, help="CSV: t_start_us,t_end_us,channel,terrain,p_grass,p_gravel,p_asphalt")
-    classify.add_argument("--clip", type=float, default=0.5, help="clip length in seconds")
+    classify.add_argument("--clip", type=_positive_float, default=0.5, help="clip length in seconds")
     classify.add_argument("--model", help="classifier file (default: the data lake's latest)")
     classify.set_defaults(handler=_classify_audio)
 
@@ -200,9 +297,9 @@ def build_parser() -> argparse.ArgumentParser:
     segment.add_argument("scans", metavar="PNG_OR_DIR")
     segment.add_argument("--out", required=True)
     segment.add_argument("--model", help="model file (default: the registered champion, else the lake's stage-2 model)")
-    segment.add_argument("--cart-width", type=int, default=512)
-    segment.add_argument("--cart-resolution", type=float, default=0.2)
-    segment.add_argument("--range-resolution", type=float, help="metres a bin (default: from sequence.json)")
+    segment.add_argument("--cart-width", type=_positive_int, default=512, help="Cartesian width in pixels")
+    segment.add_argument("--cart-resolution", type=_positive_float, default=0.2, help="metres a Cartesian pixel")
+    segment.add_argument("--range-resolution", type=_positive_float, help="metres a bin (default: from sequence.json)")
     segment.set_defaults(handler=_segment)
 
     evaluate = commands.add_parser("evaluate", help="pixel accuracy, route IoU, precision and recall as JSON")
@@ -213,12 +310,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run one command; bad input gives one line on stderr and a non-zero exit."""
+    """Run one command; what a user can get wrong gives one line on stderr and a non-zero exit, never a traceback.
+
+    Bad data exits 1, a refused request 2 (as argparse's usage errors), an operating-system error
+    (an unwritable --out, a full disk) 1, naming the path.
+    """
     args = build_parser().parse_args(argv)
     try:
         return args.handler(args)
     except BadDataError as error:
         print(f"keepoff {args.command}: {error}", file=sys.stderr)
+        return 1
+    except RefusedError as error:
+        print(f"keepoff {args.command}: {error}", file=sys.stderr)
+        return 2
+    except OSError as error:
+        where = " -> ".join(str(f) for f in (error.filename, error.filename2) if f is not None)
+        print(f"keepoff {args.command}: {where or 'error'}: {error.strerror or error}", file=sys.stderr)
         return 1
 
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import cv2
 import numpy as np
 import torch
@@ -11,7 +9,6 @@ import torch
 from keepoff_dagster.formats.cartesian import scan_to_cartesian, within_range
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.formats.radar import RadarScan
-from keepoff_dagster.formats.sequence import read_sequence_config
 from keepoff_dagster.segmentation.data import normalise
 from keepoff_dagster.segmentation.evaluation import upsampled_predictions
 from keepoff_dagster.segmentation.unet import UNet
@@ -39,12 +36,3 @@ def segment(
     max_range = scan.num_bins * range_resolution
     mask[~within_range(cart_width, cart_resolution, max_range)] = UNKNOWN
     return mask, full
-
-
-def range_resolution_for(path: Path) -> float | None:
-    """The range resolution from the sequence.json beside a scan folder or above a scan (None when there is none)."""
-    for folder in (path, path.parent, path.parent.parent):
-        candidate = folder / "sequence.json"
-        if candidate.is_file():
-            return read_sequence_config(candidate).radar.range_resolution_m
-    return None

@@ -8,32 +8,40 @@ from keepoff_dagster.formats.masks import ROUTE, UNKNOWN
 
 
 def confusion(predicted: np.ndarray, truth: np.ndarray, region: np.ndarray | None = None) -> dict[str, int]:
-    """Pixel counts tp, fp, fn, tn of the route class over known pixels (and `region`, when given), of masks of any shape."""
+    """Pixel counts of the route class over known pixels (and `region`, when given), of masks of any shape.
+
+    tp, fp, fn, tn, and the known pixels a prediction leaves unknown (255): `unknown_route` (a
+    route missed) and `unknown_not_route`. An unknown prediction is never right.
+    """
     known = truth != UNKNOWN
     if region is not None:
         known &= region
     p, t = (predicted == ROUTE) & known, (truth == ROUTE) & known
+    abstain = (predicted == UNKNOWN) & known
     return {
         "tp": int((p & t).sum()),
         "fp": int((p & ~t).sum()),
-        "fn": int((~p & t & known).sum()),
-        "tn": int((~p & ~t & known).sum()),
+        "fn": int((~p & t & ~abstain).sum()),
+        "tn": int((~p & ~t & known & ~abstain).sum()),
+        "unknown_route": int((abstain & t).sum()),
+        "unknown_not_route": int((abstain & ~t).sum()),
     }
 
 
 def scores(counts: dict[str, int]) -> dict[str, float]:
-    """Pixel accuracy, route IoU, precision and recall of pooled counts."""
+    """Pixel accuracy, route IoU, precision and recall of pooled counts (NaN where a ratio has no pixels)."""
     tp, fp, fn, tn = counts["tp"], counts["fp"], counts["fn"], counts["tn"]
-    total = tp + fp + fn + tn
+    missed = fn + counts.get("unknown_route", 0)
+    total = tp + fp + missed + tn + counts.get("unknown_not_route", 0)
 
     def ratio(a: int, b: int) -> float:
         return a / b if b else float("nan")
 
     return {
         "pixel_accuracy": ratio(tp + tn, total),
-        "route_iou": ratio(tp, tp + fp + fn),
+        "route_iou": ratio(tp, tp + fp + missed),
         "precision": ratio(tp, tp + fp),
-        "recall": ratio(tp, tp + fn),
+        "recall": ratio(tp, tp + missed),
     }
 
 

@@ -1,0 +1,344 @@
+"""Bad input and faults at the command line: nothing lost, nothing silently wrong, one line and never a traceback.
+
+Each test is a row of the README's "Bad input and faults" table.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import struct
+import subprocess
+import sys
+import time
+import zlib
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import soundfile as sf
+import torch
+from conftest import synthetic_scan, write_small_sequence
+
+from keepoff_dagster.audio import model as audio_model
+from keepoff_dagster.audio.features import FeatureConfig
+from keepoff_dagster.cli import main
+from keepoff_dagster.formats import write_mask, write_scan, write_wav
+from keepoff_dagster.segmentation.unet import UNet, UNetConfig, to_artifact
+
+KEEPOFF = Path(sys.executable).parent / "keepoff"
+
+
+def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    """`keepoff ARGV` in process: (exit status, stdout, stderr); argparse's own exits are caught too."""
+    try:
+        code = main(list(argv))
+    except SystemExit as stop:
+        code = int(stop.code or 0)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def one_line(err: str) -> str:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+def digest(folder: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()
+    }
+
+
+@pytest.fixture
+def route_model(tmp_path: Path) -> Path:
+    path = tmp_path / "route.pt"
+    torch.manual_seed(0)
+    torch.save(to_artifact(UNet(UNetConfig(depth=2, width=4)).eval(), {"train_width": 64}), path)
+    return path
+
+
+@pytest.fixture
+def terrain_model(tmp_path: Path) -> Path:
+    path = tmp_path / "terrain.pt"
+    torch.manual_seed(0)
+    cnn = audio_model.CnnConfig(width=2, blocks=1)
+    config = {"feature": "mel", "clip_s": 0.5, "features": asdict(FeatureConfig()), "cnn": asdict(cnn), "terrains": []}
+    audio_model.save_artifact(path, audio_model.to_artifact(audio_model.TerrainCNN(cnn).eval(), config))
+    return path
+
+
+@pytest.fixture
+def wav(tmp_path: Path) -> Path:
+    path = tmp_path / "1700000000000000.wav"
+    rng = np.random.default_rng(0)
+    write_wav(path, 0.1 * rng.standard_normal((44_100, 2)).astype(np.float32), 44_100)
+    return path
+
+
+# --- data loss -------------------------------------------------------------------------------
+
+
+def test_segment_refuses_an_out_that_is_the_scans_folder(capsys, small_sequence: Path, route_model: Path) -> None:
+    before = digest(small_sequence)
+    for out in (small_sequence / "radar", small_sequence / "radar" / "." / ""):
+        code, _, err = run(capsys, "segment", str(small_sequence), "--out", str(out), "--model", str(route_model))
+        assert code == 2 and "would land among (and replace) them" in one_line(err)
+    assert digest(small_sequence) == before
+
+
+def test_classify_audio_refuses_to_write_over_its_wav(capsys, wav: Path, terrain_model: Path, tmp_path: Path) -> None:
+    before = wav.read_bytes()
+    (tmp_path / "link.csv").symlink_to(wav)
+    for out in (wav, tmp_path / "." / wav.name, tmp_path / "link.csv"):
+        code, _, err = run(capsys, "classify-audio", str(wav), "--out", str(out), "--model", str(terrain_model))
+        assert code == 2 and "would overwrite an input" in one_line(err)
+    assert wav.read_bytes() == before
+
+
+def test_simulate_refuses_a_folder_it_did_not_write(capsys, tmp_path: Path) -> None:
+    kept = tmp_path / "mine" / "train" / "train-00-short"
+    kept.mkdir(parents=True)
+    (kept / "notes.txt").write_text("my field notes")
+    code, _, err = run(capsys, "simulate", "--preset", "tiny", "--out", str(tmp_path / "mine"))
+    assert code == 2 and "not empty and not a keepoff simulation" in one_line(err)
+    code, _, err = run(capsys, "simulate", "--preset", "tiny", "--out", str(tmp_path / "mine"), "--force")
+    assert code == 2 and (kept / "notes.txt").read_text() == "my field notes"
+
+
+def test_simulate_replaces_a_previous_simulation_whole_only_with_force(capsys, tmp_path: Path) -> None:
+    out = tmp_path / "raw"
+    two = ["--set", 'sequences=[{"split": "train", "duration_s": 6}, {"split": "test", "duration_s": 6}]']
+    small = ["--set", "audio.session_s=1", "--set", "audio.sessions_per_terrain=1", "--workers", "1"]
+    assert run(capsys, "simulate", "--preset", "tiny", "--out", str(out), *two, *small)[0] == 0
+    code, _, err = run(capsys, "simulate", "--preset", "tiny", "--out", str(out), "--seed", "1", *small)
+    assert code == 2 and "holds a simulation (preset tiny, seed 0); pass --force" in one_line(err)
+    one = ["--set", 'sequences=[{"split": "test", "duration_s": 6}]']
+    assert run(capsys, "simulate", "--preset", "tiny", "--out", str(out), "--seed", "1", "--force", *one, *small)[0] == 0
+    assert sorted(p.name for p in out.glob("*/*-*")) == ["test-00-short"]  # no stale sequence of the other run
+    assert json.loads((out / "simulation.json").read_text())["seed"] == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["raw"]  # no staging or replaced folder left beside it
+
+
+def test_a_sequence_without_its_sequence_json_is_incomplete(small_sequence: Path) -> None:
+    from keepoff_dagster.formats import BadDataError, Sequence
+
+    (small_sequence / "sequence.json").unlink()
+    with pytest.raises(BadDataError, match="sequence.json is missing"):
+        Sequence(small_sequence)
+
+
+# --- confident wrong answers -----------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("bins", "azimuths", "problem"), [(5, 40, "expected 75 \\(64 bins\\)"), (64, 37, "height 37 azimuths, expected 40")]
+)
+def test_segment_checks_each_scan_against_sequence_json(
+    capsys, small_sequence: Path, route_model: Path, tmp_path: Path, bins: int, azimuths: int, problem: str
+) -> None:
+    stamp = int((small_sequence / "radar.timestamps").read_text().split()[0])
+    write_scan(small_sequence / "radar" / f"{stamp}.png", synthetic_scan(stamp, num_azimuths=azimuths, num_bins=bins))
+    code, out, err = run(capsys, "segment", str(small_sequence), "--out", str(tmp_path / "out"), "--model", str(route_model))
+    assert code == 1 and "2 of 3 scans segmented" in out
+    lines = err.strip().splitlines()
+    assert len(lines) == 2 and f"{stamp}.png" in lines[0] and __import__("re").search(problem, lines[0])
+    assert "1 of 3 scans could not be read" in lines[1]
+    assert len(list((tmp_path / "out").glob("*_overlay.png"))) == 2  # the good scans after the bad one were segmented
+
+
+def test_segment_reads_the_geometry_from_sequence_json_and_never_guesses(
+    capsys, small_sequence: Path, route_model: Path, tmp_path: Path
+) -> None:
+    path = small_sequence / "sequence.json"
+    raw = json.loads(path.read_text())
+    del raw["radar"]["range_resolution_m"]
+    path.write_text(json.dumps(raw))
+    code, _, err = run(capsys, "segment", str(small_sequence), "--out", str(tmp_path / "out"), "--model", str(route_model))
+    assert code == 1 and "radar.range_resolution_m: Field required" in one_line(err)
+
+
+def test_segment_names_a_listing_that_disagrees_with_radar(
+    capsys, small_sequence: Path, route_model: Path, tmp_path: Path
+) -> None:
+    listing = small_sequence / "radar.timestamps"
+    listing.write_text(listing.read_text().splitlines()[0] + "\n")
+    code, _, err = run(capsys, "segment", str(small_sequence), "--out", str(tmp_path / "out"), "--model", str(route_model))
+    assert code == 1 and "radar.timestamps: lists 1 scans, radar/ holds 3 PNGs" in one_line(err)
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf])
+def test_classify_audio_rejects_non_finite_samples(capsys, tmp_path: Path, terrain_model: Path, value: float) -> None:
+    samples = np.zeros((44_100, 2), np.float32)
+    samples[1000, 0] = value
+    sf.write(tmp_path / "bad.wav", samples, 44_100, subtype="FLOAT")
+    code, _, err = run(
+        capsys, "classify-audio", str(tmp_path / "bad.wav"), "--out", str(tmp_path / "p.csv"), "--model", str(terrain_model)
+    )
+    assert code == 1 and "sample 1000 of channel 0" in one_line(err) and not (tmp_path / "p.csv").exists()
+
+
+def test_classify_audio_refuses_a_rate_the_features_cannot_use(capsys, tmp_path: Path, terrain_model: Path) -> None:
+    sf.write(tmp_path / "phone.wav", np.zeros((8_000, 2), np.float32), 8_000)
+    code, _, err = run(
+        capsys, "classify-audio", str(tmp_path / "phone.wav"), "--out", str(tmp_path / "p.csv"), "--model", str(terrain_model)
+    )
+    assert code == 1 and "recorded at 8000 Hz, below the 44100 Hz the features need" in one_line(err)
+
+
+def test_classify_audio_names_a_recording_shorter_than_a_clip(capsys, tmp_path: Path, terrain_model: Path) -> None:
+    write_wav(tmp_path / "blip.wav", np.zeros((4_410, 2), np.float32), 44_100)
+    code, _, err = run(
+        capsys, "classify-audio", str(tmp_path / "blip.wav"), "--out", str(tmp_path / "p.csv"), "--model", str(terrain_model)
+    )
+    assert code == 1 and "0.100 s of audio, shorter than one 0.5 s clip" in one_line(err)
+
+
+def test_classify_audio_writes_its_csv(capsys, wav: Path, terrain_model: Path, tmp_path: Path) -> None:
+    code, out, _ = run(capsys, "classify-audio", str(wav), "--out", str(tmp_path / "p.csv"), "--model", str(terrain_model))
+    assert code == 0 and "2 clips of 0.5 s" in out
+    assert (tmp_path / "p.csv").read_text().splitlines()[0] == "t_start_us,t_end_us,channel,terrain,p_grass,p_gravel,p_asphalt"
+
+
+def test_evaluate_gives_valid_json_scores_unknown_predictions_and_lists_extras(capsys, tmp_path: Path) -> None:
+    truth, predicted = tmp_path / "gt", tmp_path / "pred"
+    write_mask(truth / "1.png", np.array([[1, 0, 0, 255]], np.uint8))
+    write_mask(predicted / "1.png", np.array([[255, 255, 0, 1]], np.uint8))
+    write_mask(predicted / "2.png", np.zeros((1, 4), np.uint8))
+    code, out, err = run(capsys, "evaluate", str(predicted), str(truth))
+    result = json.loads(out)
+    assert code == 0 and result["unknown_predictions"] == 2 and result["unmatched_predictions"] == ["2.png"]
+    assert result["pixel_accuracy"] == pytest.approx(1 / 3)  # two of the three known pixels were left unknown: wrong
+    assert result["recall"] == 0.0 and result["precision"] is None and "1 predictions have no true mask" in one_line(err)
+    write_mask(truth / "1.png", np.full((1, 4), 255, np.uint8))
+    code, out, _ = run(capsys, "evaluate", str(predicted), str(truth))
+    assert code == 0 and json.loads(out)["route_iou"] is None and "NaN" not in out
+
+
+def test_evaluate_notices_swapped_arguments(capsys, tmp_path: Path) -> None:
+    truth, predicted = tmp_path / "gt", tmp_path / "pred"
+    write_mask(truth / "1.png", np.array([[1, 0]], np.uint8))
+    write_mask(predicted / "1.png", np.array([[1, 0]], np.uint8))
+    (predicted / "1_overlay.png").write_bytes((predicted / "1.png").read_bytes())
+    code, _, err = run(capsys, "evaluate", str(truth), str(predicted))
+    assert code == 2 and "the order is PRED_DIR GT_DIR" in one_line(err)
+
+
+def test_simulate_rejects_non_finite_configuration(capsys, tmp_path: Path) -> None:
+    for value in ("NaN", "Infinity", "-Infinity"):
+        code, _, err = run(
+            capsys, "simulate", "--preset", "tiny", "--out", str(tmp_path / "x"), "--set", f"radar.gravel_db={value}"
+        )
+        assert code == 2 and "radar.gravel_db" in one_line(err) and "finite number" in err
+    assert not (tmp_path / "x").exists()
+
+
+# --- one line, never a traceback -------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["segment", "SCANS", "--out", "OUT", "--cart-width", "0"],
+        ["segment", "SCANS", "--out", "OUT", "--cart-resolution", "0"],
+        ["segment", "SCANS", "--out", "OUT", "--range-resolution", "nan"],
+        ["classify-audio", "a.wav", "--out", "a.csv", "--clip", "-1"],
+        ["simulate", "--out", "OUT", "--workers", "two"],
+    ],
+    ids=["cart-width 0", "cart-resolution 0", "range-resolution nan", "clip -1", "workers two"],
+)
+def test_numeric_flags_are_checked_by_argparse(capsys, argv: list[str]) -> None:
+    code, _, err = run(capsys, *argv)
+    assert code == 2 and "Traceback" not in err and "error: argument" in err.strip().splitlines()[-1]
+
+
+def _png_header(width: int, height: int) -> bytes:
+    """A PNG whose header claims width x height 8-bit greyscale pixels (and one empty data chunk)."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0))
+        + chunk(b"IDAT", zlib.compress(b""))
+        + chunk(b"IEND", b"")
+    )
+
+
+def test_a_folder_with_bad_scans_segments_the_good_and_names_the_bad(capsys, tmp_path: Path, route_model: Path) -> None:
+    scans = tmp_path / "scans"
+    for k in range(3):
+        write_scan(scans / f"{1000 + k}.png", synthetic_scan(1000 + k, num_bins=64))
+    (scans / "0999.png").write_bytes(_png_header(200_000, 200_000))
+    (scans / "1001.png").write_text("not a png")
+    code, out, err = run(
+        capsys, "segment", str(scans), "--out", str(tmp_path / "out"), "--model", str(route_model), "--range-resolution", "0.5"
+    )
+    assert code == 1 and "2 of 4 scans segmented" in out
+    lines = err.strip().splitlines()
+    assert "0999.png: PNG header says 200000 x 200000 pixels" in lines[0] and "1001.png: not a PNG file" in lines[1]
+    assert "2 of 4 scans could not be read" in lines[2] and "Traceback" not in err
+
+
+def test_a_text_file_as_model_is_one_line(capsys, tmp_path: Path, small_sequence: Path, wav: Path, route_model: Path) -> None:
+    (tmp_path / "model.pt").write_text("not a model")
+    code, _, err = run(
+        capsys, "segment", str(small_sequence), "--out", str(tmp_path / "out"), "--model", str(tmp_path / "model.pt")
+    )
+    assert code == 1 and "model.pt: not a torch model file" in one_line(err)
+    code, _, err = run(capsys, "classify-audio", str(wav), "--out", str(tmp_path / "p.csv"), "--model", str(route_model))
+    assert code == 1 and "route.pt: a torch file, but not a keepoff terrain classifier" in one_line(err)
+
+
+def test_an_out_that_cannot_be_a_folder_is_one_line(capsys, tmp_path: Path, small_sequence: Path, route_model: Path) -> None:
+    (tmp_path / "taken").write_text("a file")
+    code, _, err = run(capsys, "segment", str(small_sequence), "--out", str(tmp_path / "taken"), "--model", str(route_model))
+    assert code == 1 and "taken" in one_line(err)
+    code, _, err = run(capsys, "simulate", "--preset", "tiny", "--out", str(tmp_path / "taken"))
+    assert code == 2 and "taken: a file, not a folder" in one_line(err)
+
+
+def test_segment_writes_masks_named_by_timestamp(capsys, tmp_path: Path, route_model: Path) -> None:
+    sequence = write_small_sequence(tmp_path / "seq")
+    code, out, err = run(capsys, "segment", str(sequence), "--out", str(tmp_path / "out"), "--model", str(route_model))
+    assert code == 0 and "3 of 3 scans segmented" in out and "Traceback" not in err
+    assert len(list((tmp_path / "out").glob("*_overlay.png"))) == 3
+
+
+# --- faults ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("signal_number", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
+def test_a_killed_simulate_leaves_no_process_and_a_rerun_is_byte_identical(tmp_path: Path, signal_number: int) -> None:
+    out = tmp_path / "raw"
+    command = [str(KEEPOFF), "simulate", "--preset", "tiny", "--out", str(out), "--workers", "2"]
+    victim = subprocess.Popen(command, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.glob(".raw.staging-*/train/*/radar/*.png")):  # mid-run: scans are being written
+        assert victim.poll() is None and time.monotonic() < deadline, "simulate ended before it could be killed"
+        time.sleep(0.05)
+    os.kill(victim.pid, signal_number)
+    victim.wait(timeout=30)
+    deadline = time.monotonic() + 10
+    while _group_alive(victim.pid):  # the workers notice within a fraction of a second; 10 s is the bound
+        assert time.monotonic() < deadline, "processes of the killed simulate survived"
+        time.sleep(0.1)
+    assert not out.exists()  # nothing half-written where the dataset goes
+    subprocess.run(command, check=True, capture_output=True, timeout=300)
+    subprocess.run([*command[:-4], "--out", str(tmp_path / "reference"), "--workers", "1"], check=True, capture_output=True)
+    assert digest(out) == digest(tmp_path / "reference")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["raw", "reference"]  # the killed run's staging is gone too
+
+
+def _group_alive(group: int) -> bool:
+    try:
+        os.killpg(group, 0)
+    except ProcessLookupError:
+        return False
+    return True
