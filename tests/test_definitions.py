@@ -39,6 +39,19 @@ def test_recording_catalogue_materialises_in_process(raw_area: Path) -> None:
     assert (lake / "assets" / "recording_catalogue.parquet").is_file()
 
 
+def test_a_corrupt_sequence_fails_only_the_catalogue_check(raw_area: Path) -> None:
+    (raw_area / "test" / "seq-test" / "sequence.json").write_text("{corrupt")
+    local_defs = build_definitions(str(raw_area.parent))
+    with DagsterInstance.ephemeral() as instance:
+        result = materialize([recording_catalogue], resources=local_defs.resources, instance=instance)
+        assert result.success  # the good sequence is catalogued and registered
+        assert instance.get_dynamic_partitions("sequence") == ["seq-train"]
+        (check,) = result.get_asset_check_evaluations()
+        assert not check.passed and "seq-test" in check.description and "not valid JSON" in check.description
+        metadata = result.asset_materializations_for_node("recording_catalogue")[0].metadata
+        assert metadata["skipped"].value == 1 and "seq-test" in metadata["skipped_recordings"].value
+
+
 def test_simulated_recordings_then_catalogue_on_the_tiny_preset(tmp_path: Path) -> None:
     local_defs = build_definitions(str(tmp_path / "lake"))
     run_config = {"ops": {"simulated_recordings": {"config": {"preset": "tiny", "seed": 1, "workers": 1}}}}

@@ -1,7 +1,19 @@
 """Raw group: the simulated recordings (when a simulator preset is chosen) and the catalogue of the raw area."""
 
+from collections.abc import Iterator
+
 import pandas as pd
-from dagster import AssetExecutionContext, Config, MaterializeResult, MetadataValue, Output, asset
+from dagster import (
+    AssetCheckResult,
+    AssetCheckSeverity,
+    AssetCheckSpec,
+    AssetExecutionContext,
+    Config,
+    MaterializeResult,
+    MetadataValue,
+    Output,
+    asset,
+)
 from pydantic import Field
 
 from keepoff_dagster.assets.partitions import sequence_partitions
@@ -31,7 +43,7 @@ def simulated_recordings(context: AssetExecutionContext, config: SimulationSetti
         return MaterializeResult(metadata={"raw_area": MetadataValue.path(str(raw)), "simulated": False})
     sim_config = preset(config.preset, dict(parse_override(item) for item in config.overrides))
     context.log.info(f"simulating preset {config.preset} (seed {config.seed}) into {raw}")
-    results = simulate(sim_config, raw, seed=config.seed, workers=config.workers)
+    results = simulate(sim_config, raw, seed=config.seed, workers=config.workers, force=True)  # raw/ is this asset's own
     sequences = pd.DataFrame([r for r in results if "sequence_id" in r])
     preview = write_preview(raw, raw / "preview.png")
     lake.publish("raw")  # a remote lake gets what was written into its local mirror
@@ -49,21 +61,43 @@ def simulated_recordings(context: AssetExecutionContext, config: SimulationSetti
     )
 
 
-@asset(group_name="raw", code_version="1", kinds={"parquet"}, deps=[simulated_recordings])
-def recording_catalogue(context: AssetExecutionContext, lake: DataLake) -> Output[pd.DataFrame]:
-    """Terrain audio sessions and recording sequences found under `raw/` (headers only, no bulk reads)."""
+READABLE_CHECK = "every_recording_is_readable"
+
+
+@asset(
+    group_name="raw",
+    code_version="2",
+    kinds={"parquet"},
+    deps=[simulated_recordings],
+    check_specs=[
+        AssetCheckSpec(
+            READABLE_CHECK,
+            asset="recording_catalogue",
+            description="Every folder and session of raw/ could be catalogued; the ones that could not are named.",
+        )
+    ],
+)
+def recording_catalogue(context: AssetExecutionContext, lake: DataLake) -> Iterator[Output[pd.DataFrame] | AssetCheckResult]:
+    """Terrain audio sessions and recording sequences found under `raw/` (headers only, no bulk reads).
+
+    A recording that cannot be read is left out and named, and fails only this asset's own
+    check, so the good sequences are still registered and processed.
+    """
     raw = lake.fetch("raw")
-    catalogue = discover_recordings(raw)
+    catalogue, skipped = discover_recordings(raw)
     sessions = catalogue[catalogue["kind"] == "terrain_session"]
     sequences = catalogue[catalogue["kind"] == "sequence"]
     context.log.info(f"{raw}: {len(sessions)} terrain sessions, {len(sequences)} sequences")
+    for row in skipped.itertuples():
+        context.log.warning(f"skipped {row.path}: {row.problem}")
     known = set(context.instance.get_dynamic_partitions(sequence_partitions.name))
     new = [key for key in sequences["recording_id"] if key not in known]
     if new:
         context.instance.add_dynamic_partitions(sequence_partitions.name, new)
         context.log.info(f"added sequence partitions: {', '.join(new)}")
     summary = catalogue.drop(columns="path").to_markdown(index=False) if len(catalogue) else "_the raw area is empty_"
-    return Output(
+    problems = skipped.to_markdown(index=False) if len(skipped) else "_none_"
+    yield Output(
         catalogue,
         metadata={
             "raw_area": MetadataValue.path(str(raw)),
@@ -72,5 +106,14 @@ def recording_catalogue(context: AssetExecutionContext, lake: DataLake) -> Outpu
             "scans": int(sequences["num_scans"].sum()) if len(sequences) else 0,
             "terrain_audio_minutes": round(float(sessions["duration_s"].sum()) / 60, 2),
             "catalogue": MetadataValue.md(summary),
+            "skipped": len(skipped),
+            "skipped_recordings": MetadataValue.md(problems),
         },
+    )
+    yield AssetCheckResult(
+        check_name=READABLE_CHECK,
+        passed=skipped.empty,
+        severity=AssetCheckSeverity.ERROR,
+        description="; ".join(f"{row.path}: {row.problem}" for row in skipped.itertuples()) or "every recording was catalogued",
+        metadata={"skipped": len(skipped)},
     )
