@@ -197,7 +197,8 @@ def test_same_seed_gives_byte_identical_files(tiny_raw: Path, tmp_path: Path) ->
 
 
 def test_the_tiny_dataset_reads_through_the_real_readers(tiny_raw: Path) -> None:
-    catalogue = discover_recordings(tiny_raw)
+    catalogue, skipped = discover_recordings(tiny_raw)
+    assert skipped.empty
     assert sorted(catalogue.loc[catalogue["kind"] == "terrain_session", "terrain"]) == ["asphalt", "grass", "gravel"]
     for folder in sorted(tiny_raw.glob("*/*/sequence.json")):
         sequence = Sequence(folder.parent)
@@ -217,3 +218,22 @@ def test_the_tiny_dataset_reads_through_the_real_readers(tiny_raw: Path) -> None
         assert any(not p["driven"] for p in world["paths"])  # a path the robot never drives
     train = Sequence(next((tiny_raw / "train").iterdir()))
     assert set(train.true_terrain()[["terrain_left", "terrain_right"]].stack()) >= {"grass", "gravel"}
+
+
+def test_the_tiny_drives_pass_the_tests_ate_bound(tiny_raw: Path) -> None:
+    """Seed 0's 24 s drive once started 123 degrees off (two noisy fixes set the heading) and failed the check."""
+    from keepoff_dagster.assets.trajectory import FusionSettings
+    from keepoff_dagster.trajectory.fusion import fuse_recording, gps_in_frame
+    from keepoff_dagster.trajectory.odometry import trajectory_errors
+
+    for folder in sorted(tiny_raw.glob("*/*/sequence.json")):
+        sequence = Sequence(folder.parent)
+        origin = sequence.config.origin
+        frame = LocalFrame(origin.latitude, origin.longitude, origin.altitude)
+        fused, _ = fuse_recording(sequence.gps(), sequence.vo(), frame, FusionSettings().fusion())
+        gps_xy, _, gps_us = gps_in_frame(sequence.gps(), frame)
+        truth = sequence.true_poses()
+        errors = trajectory_errors(gps_xy, gps_us, sequence.vo(), fused, truth)
+        assert errors["smoothed_over_gps"] <= 1.1, (sequence.sequence_id, errors)  # the graph tests' ate_ratio_bound
+        heading_error = np.angle(np.exp(1j * (fused["filtered_yaw"].iloc[0] - truth["yaw"].iloc[0])))
+        assert abs(np.degrees(heading_error)) < 15, sequence.sequence_id

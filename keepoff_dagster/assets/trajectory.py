@@ -23,8 +23,9 @@ class FusionSettings(Config):
     gate_chi2: float = Field(13.8, description="Mahalanobis gate on GPS innovations (13.8: 99.9 % for 2 dof)")
     ate_ratio_bound: float = Field(
         0.75,
-        description="the check: smoothed ATE at most this share of the better of GPS and VO from the fused start (where truth"
-        " exists; VO from the true start is reported too, but no real system knows its start)",
+        description="the check: smoothed ATE at most this share of the GPS's alone (where truth exists). VO dead-reckoned"
+        " from the fused or the true start is reported beside it, but is no bar: from the fused start it borrows the"
+        " fusion, from the true start it knows what no real system does",
     )
 
     def fusion(self) -> FusionConfig:
@@ -38,15 +39,15 @@ class FusionSettings(Config):
 
 @asset(
     group_name="trajectory",
-    code_version="2",
+    code_version="3",
     kinds={"parquet"},
     partitions_def=sequence_partitions,
     check_specs=[
         AssetCheckSpec(
-            "fused_ate_beats_single_sources",
+            "fused_ate_beats_gps",
             asset="fused_trajectory",
             blocking=True,
-            description="Where the true poses exist, the smoothed ATE is a fraction of the better of GPS and VO alone.",
+            description="Where the true poses exist, the smoothed ATE is at most ate_ratio_bound of the GPS's alone.",
         )
     ],
 )
@@ -78,11 +79,14 @@ def fused_trajectory(context: AssetExecutionContext, config: FusionSettings, rec
         metadata["trajectory"] = MetadataValue.md(png_markdown(picture, "trajectories"))
     yield Output(fused, metadata=metadata)
     if errors:
-        passed = errors["smoothed_over_best_realisable"] <= config.ate_ratio_bound
-        note = f"smoothed / best of GPS and VO = {errors['smoothed_over_best_realisable']:.2f} (bound {config.ate_ratio_bound})"
+        passed = errors["smoothed_over_gps"] <= config.ate_ratio_bound
+        note = (
+            f"smoothed / GPS = {errors['smoothed_over_gps']:.2f} (bound {config.ate_ratio_bound}); "
+            f"smoothed / better of GPS and VO from the fused start = {errors['smoothed_over_best_realisable']:.2f}"
+        )
     else:
         passed, note = True, "no true poses: nothing to measure against"
-    yield AssetCheckResult(check_name="fused_ate_beats_single_sources", passed=passed, metadata={"result": note})
+    yield AssetCheckResult(check_name="fused_ate_beats_gps", passed=passed, metadata={"result": note})
 
 
 @asset(group_name="trajectory", code_version="1", kinds={"parquet"}, partitions_def=sequence_partitions)

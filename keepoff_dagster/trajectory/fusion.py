@@ -57,14 +57,20 @@ def _relative_steps(vo_path: pd.DataFrame, grid_us: np.ndarray) -> np.ndarray:
 
 
 def _initial_heading(gps_xy: np.ndarray, gps_us: np.ndarray, vo_path: pd.DataFrame, distance: float) -> float:
-    """The rotation from the VO's frame to the world: GPS course against VO course over the first `distance` metres."""
-    moved = np.flatnonzero(np.hypot(*(gps_xy - gps_xy[0]).T) > distance)
-    k = int(moved[0]) if len(moved) else len(gps_xy) - 1
+    """The rotation from the VO's frame to the world: a least-squares (2-D Kabsch) fit of the VO path onto the GPS fixes.
+
+    It uses every fix of the first `distance` metres the VO travels (all of them on a shorter
+    drive). Comparing two fixes' course alone is at the mercy of their noise on a short or
+    winding drive: 123 degrees off on the tiny preset's 24 s seed-0 drive, where this is 1.
+    """
     t = vo_path["timestamp"].to_numpy()
-    vo_dx = np.interp(gps_us[k], t, vo_path["x"]) - np.interp(gps_us[0], t, vo_path["x"])
-    vo_dy = np.interp(gps_us[k], t, vo_path["y"]) - np.interp(gps_us[0], t, vo_path["y"])
-    gps_d = gps_xy[k] - gps_xy[0]
-    return float(np.arctan2(gps_d[1], gps_d[0]) - np.arctan2(vo_dy, vo_dx))
+    travelled = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(vo_path["x"]), np.diff(vo_path["y"])))])
+    inside = (gps_us >= t[0]) & (gps_us <= t[-1]) & (np.interp(gps_us, t, travelled) <= distance)
+    if inside.sum() < 3:
+        inside = (gps_us >= t[0]) & (gps_us <= t[-1])
+    vo_xy = np.stack([np.interp(gps_us[inside], t, vo_path["x"]), np.interp(gps_us[inside], t, vo_path["y"])], axis=1)
+    a, b = vo_xy - vo_xy.mean(axis=0), gps_xy[inside] - gps_xy[inside].mean(axis=0)
+    return float(np.arctan2(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), np.sum(a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1])))
 
 
 def _motion(x: np.ndarray, step: np.ndarray, dt: float, decay: float) -> tuple[np.ndarray, np.ndarray]:

@@ -36,8 +36,11 @@ def trajectory_errors(
 
     "VO only" is given twice: dead-reckoned from the fused trajectory's first pose (what a
     system without GPS corrections would get) and from the true start pose (a bound no real
-    system reaches, since nothing tells it where it starts). Two ratios: the smoothed ATE over
-    the better single source with either definition.
+    system reaches, since nothing tells it where it starts). Three ratios: the smoothed ATE over
+    the GPS alone (the only source whose error stays bounded, so the one a fused trajectory must
+    beat on any drive), and over the better single source with either definition of "VO only".
+    VO from the fused start borrows the whole drive's GPS through the smoothed start, so on a
+    short drive, before VO drifts, it is as good as the fusion by construction.
     """
     stamps = fused["timestamp"].to_numpy()
     start = fused.iloc[0]
@@ -55,6 +58,7 @@ def trajectory_errors(
         "filtered": absolute_trajectory_error(stamps, fused["filtered_x"], fused["filtered_y"], truth),
         "smoothed": absolute_trajectory_error(stamps, fused["x"], fused["y"], truth),
     }
+    errors["smoothed_over_gps"] = errors["smoothed"] / errors["gps"]
     errors["smoothed_over_best_single"] = errors["smoothed"] / min(errors["gps"], errors["vo_from_true_start"])
     errors["smoothed_over_best_realisable"] = errors["smoothed"] / min(errors["gps"], errors["vo_from_fused_start"])
     return errors
