@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import os
 import signal
@@ -11,7 +12,7 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
-from keepoff_dagster.formats import BadDataError
+from keepoff_dagster.formats import BadDataError, RadarScan, read_scan
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -20,12 +21,15 @@ class RefusedError(Exception):
     """A request that would lose data or cannot be what the user meant: exit 2, one line, nothing written."""
 
 
-def _refuse_overwriting(inputs: Iterable[Path], outputs: Iterable[Path]) -> None:
-    """Refuse when an output path is (or, through links, would overwrite) an input file."""
-    sources = {p.resolve() for p in inputs}
+def _file_ids(paths: Iterable[Path]) -> set[tuple[int, int]]:
+    """(device, inode) of each existing file: every name of one file (`.`, `..`, symlinks, hard links) shares it."""
+    return {(s.st_dev, s.st_ino) for s in (p.stat() for p in paths if p.exists())}
+
+
+def _refuse_overwriting(inputs: set[tuple[int, int]], outputs: Iterable[Path]) -> None:
+    """Refuse when an output path names one of the `inputs` files (their `_file_ids`)."""
     for output in outputs:
-        linked = output.exists() and any(source.exists() and output.samefile(source) for source in sources)
-        if output.resolve() in sources or linked:
+        if _file_ids([output]) & inputs:
             raise RefusedError(f"{output}: would overwrite an input; choose another --out")
 
 
@@ -52,8 +56,7 @@ def _simulate(args: argparse.Namespace) -> int:
     """Write a simulated dataset (and its preview) in the real sensor formats."""
     from pydantic import ValidationError
 
-    from keepoff_dagster.sim import parse_override, preset, simulate
-    from keepoff_dagster.sim.dataset import SimulationOutputError, check_output
+    from keepoff_dagster.sim import SimulationOutputError, parse_override, preset, simulate
     from keepoff_dagster.sim.preview import write_preview
 
     try:
@@ -62,15 +65,13 @@ def _simulate(args: argparse.Namespace) -> int:
         first = str(error).splitlines()
         print(f"keepoff simulate: bad configuration: {' '.join(first[:3])}", file=sys.stderr)
         return 2
-    try:
-        check_output(Path(args.out).absolute(), args.force)
-    except SimulationOutputError as error:
-        raise RefusedError(str(error)) from error
     # SIGTERM unwinds like Ctrl-C: the worker pool is terminated and the staging folder removed
     previous = signal.signal(signal.SIGTERM, lambda number, frame: sys.exit(128 + number))
     started = time.perf_counter()
     try:
         results = simulate(config, args.out, seed=args.seed, workers=args.workers, force=args.force)
+    except SimulationOutputError as error:  # raised before anything is written
+        raise RefusedError(str(error)) from error
     finally:
         signal.signal(signal.SIGTERM, previous)
     sequences = [r for r in results if "sequence_id" in r]
@@ -94,7 +95,7 @@ def _classify_audio(args: argparse.Namespace) -> int:
 
     wav, out = Path(args.wav), Path(args.out)
     model_path = Path(args.model) if args.model else Path(default_lake_root()) / "assets" / "audio_terrain_classifier.pt"
-    _refuse_overwriting([wav, model_path], [out])
+    _refuse_overwriting(_file_ids([wav, model_path]), [out])
     if not model_path.exists():
         raise RefusedError(f"{model_path}: no classifier (materialise audio_terrain_classifier or pass --model)")
     model, config = from_artifact(load_artifact(model_path))
@@ -135,14 +136,14 @@ def _registered_model(lake: Path) -> Path:
     return fallback
 
 
-def _scans_to_segment(source: Path) -> tuple[list[Path], Callable[[Path], object], float | None]:
+def _scans_to_segment(source: Path) -> tuple[list[Path], Callable[[Path], RadarScan], float | None]:
     """The scan files of PNG_OR_DIR, a reader that checks each against its sequence.json, and the range resolution there.
 
     Inside a sequence (its folder, its radar/ folder or one of its scans) every scan must have
     the azimuths and range bins sequence.json gives, and the sequence's radar.timestamps must
     agree with radar/; a loose folder of PNGs is read as it is.
     """
-    from keepoff_dagster.formats import Sequence, read_scan
+    from keepoff_dagster.formats import Sequence
 
     if not source.exists():
         raise BadDataError(source, "no such scan or folder")
@@ -154,10 +155,7 @@ def _scans_to_segment(source: Path) -> tuple[list[Path], Callable[[Path], object
     sequence = Sequence(root)
     radar = sequence.config.radar
     scans = [sequence.scan_path(t) for t in sequence.scan_timestamps] if source.is_dir() else [source]
-
-    def read(path: Path) -> object:
-        return read_scan(path, num_azimuths=radar.num_azimuths, num_bins=radar.num_bins)
-
+    read = functools.partial(read_scan, num_azimuths=radar.num_azimuths, num_bins=radar.num_bins)
     return scans, read, radar.range_resolution_m
 
 
@@ -192,6 +190,7 @@ def _segment(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     route_share, bad = [], []
+    inputs = _file_ids(scans)
     for path in scans:
         try:
             scan = read(path)
@@ -199,7 +198,7 @@ def _segment(args: argparse.Namespace) -> int:
             bad.append(error)
             continue
         targets = [out / f"{scan.timestamp_us}.png", out / f"{scan.timestamp_us}_overlay.png"]
-        _refuse_overwriting(scans, targets)
+        _refuse_overwriting(inputs, targets)
         mask, image = segment(model, int(config["train_width"]), scan, range_resolution, args.cart_width, args.cart_resolution)
         write_mask(targets[0], mask)
         ok, encoded = cv2.imencode(".png", overlay(image, mask)[:, :, ::-1])  # RGB -> OpenCV's BGR

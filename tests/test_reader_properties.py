@@ -29,11 +29,15 @@ def _mutations(valid: bytes) -> st.SearchStrategy[bytes]:
     )
 
 
-def _in_file(data: bytes, name: str, call):
+def _read(data: bytes, name: str, reader):
+    """`reader` on `data` written as a file called `name`; None when it refuses it with BadDataError."""
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / name
         path.write_bytes(data)
-        return call(path)
+        try:
+            return reader(path)
+        except BadDataError:
+            return None
 
 
 @SETTINGS
@@ -51,9 +55,8 @@ def test_any_bytes_as_a_scan(data: bytes) -> None:
 @SETTINGS
 @given(_mutations(VALID_SCAN))
 def test_any_bytes_as_a_mask(data: bytes) -> None:
-    try:
-        mask = _in_file(data, "mask.png", read_mask)
-    except BadDataError:
+    mask = _read(data, "mask.png", read_mask)
+    if mask is None:
         return
     assert mask.dtype == np.uint8 and mask.ndim == 2 and np.isin(mask, (0, 1, 255)).all()
 
@@ -71,9 +74,8 @@ VALID_VO = _csv(vo_frame(np.arange(5, dtype=np.int64) * 100_000))
 @SETTINGS
 @given(_mutations(VALID_GPS))
 def test_any_bytes_as_gps_csv(data: bytes) -> None:
-    try:
-        gps = _in_file(data, "gps.csv", read_gps)
-    except BadDataError:
+    gps = _read(data, "gps.csv", read_gps)
+    if gps is None:
         return
     assert len(gps) > 0 and gps["timestamp"].dtype == np.int64 and np.all(np.diff(gps["timestamp"]) > 0)
     assert gps["latitude"].abs().max() <= 90 and gps["longitude"].abs().max() <= 180
@@ -83,9 +85,8 @@ def test_any_bytes_as_gps_csv(data: bytes) -> None:
 @SETTINGS
 @given(_mutations(VALID_VO))
 def test_any_bytes_as_vo_csv(data: bytes) -> None:
-    try:
-        vo = _in_file(data, "vo.csv", read_vo)
-    except BadDataError:
+    vo = _read(data, "vo.csv", read_vo)
+    if vo is None:
         return
     assert len(vo) > 0 and np.isfinite(vo.to_numpy(dtype=float)).all() and np.all(np.diff(vo["source_timestamp"]) > 0)
 
@@ -99,8 +100,8 @@ def _wav() -> bytes:
 @SETTINGS
 @given(_mutations(_wav()))
 def test_any_bytes_as_a_wav(data: bytes) -> None:
-    try:
-        samples, rate = _in_file(data, "a.wav", lambda p: read_wav(p, sample_rate=None))
-    except BadDataError:
+    read = _read(data, "a.wav", lambda p: read_wav(p, sample_rate=None))
+    if read is None:
         return
+    samples, rate = read
     assert samples.dtype == np.float32 and samples.ndim == 2 and len(samples) > 0 and rate > 0 and np.isfinite(samples).all()

@@ -127,11 +127,11 @@ def _train(
                 mlflow_api.log_metrics({"loss": row["loss"], "label_iou": row["label_iou"]}, step=row["step"])
         else:
             model = unet.from_artifact(start)[0] if start else new_model(config.unet, compute.seed)
-            history, done = [], 0
+            history, done, images = [], 0, normalise(scans.images)  # once, for every stage
             for step_config in stages:
                 rows = train_stage(
                     model,
-                    normalise(scans.images),
+                    images,
                     labels,
                     step_config,
                     compute.seed,
@@ -374,8 +374,8 @@ def full_supervision_reference(
     hand labels. Only the evaluation reads it, to say how far weak labels fall short; nothing registered uses it.
 
     Its 255 (obstacles, shadows, beyond range) are unlabelled to the PU loss as the weak labels' are: on the demo
-    that reference scores 0.428 short-range IoU, the plain cross-entropy on the known pixels only 0.311 (it
-    under-calls the rare class at p >= 0.5), and the stronger of the two is the honest bar."""
+    that reference scored 0.428 short-range IoU, the plain cross-entropy on the known pixels 0.311 (it under-calls the
+    rare class at p >= 0.5), in one pair of runs (runs spread by up to 0.09); the stronger of the two is the honest bar."""
     result = _train_from_scratch(
         context, config, lake, compute, mlflow, recording_catalogue, "stage1", hand_labels=True, then="stage2"
     )

@@ -24,7 +24,7 @@ def segment(
     area-averaged down to the model's training width, as the training scans were from their
     stored Cartesian form (sampling the polar scan at the coarser width directly keeps more
     speckle, and a model trained on averaged pixels mistakes it: demo short-range test IoU 0.04
-    instead of 0.27). The probability is scaled back up (bilinear) before the p >= 0.5 decision,
+    instead of 0.27 with the model it was measured on). The probability is scaled back up (bilinear) before the p >= 0.5 decision,
     as in the evaluation; beyond range is 255.
     """
     full = np.clip(np.round(scan_to_cartesian(scan, range_resolution, cart_width, cart_resolution)), 0, 255).astype(np.uint8)
