@@ -114,25 +114,18 @@ def _classify_audio(args: argparse.Namespace) -> int:
     return 0
 
 
-def _registered_model(lake: Path) -> Path:
+def _registered_model(lake: Path, command: str) -> Path:
     """The model file of the registry's champion in the lake's MLflow store; else, said on stderr, the lake's stage-2 model."""
     database = lake / "mlflow" / "mlflow.db"
     if database.is_file():
-        import mlflow
+        from keepoff_dagster.resources.mlflow import ALIAS, MODEL_NAME, download_champion
 
-        from keepoff_dagster.assets.evaluation import ALIAS, MODEL_NAME
-
-        uri = f"sqlite:///{database}"
-        try:  # no registered model, or none with the alias: an MlflowException
-            version = mlflow.MlflowClient(uri).get_model_version_by_alias(MODEL_NAME, ALIAS)
-        except mlflow.exceptions.MlflowException:
-            version = None
-        if version is not None:
-            folder = mlflow.artifacts.download_artifacts(version.source, tracking_uri=uri)
-            print(f"keepoff segment: model {MODEL_NAME}@{ALIAS} (version {version.version})", file=sys.stderr)
-            return Path(folder) / "stage2_route_model.pt"
+        champion = download_champion(f"sqlite:///{database}")
+        if champion is not None:
+            print(f"keepoff {command}: model {MODEL_NAME}@{ALIAS} (version {champion[1]})", file=sys.stderr)
+            return champion[0]
     fallback = lake / "assets" / "stage2_route_model.pt"
-    print(f"keepoff segment: no registered model in {lake}; using the lake's stage-2 model {fallback}", file=sys.stderr)
+    print(f"keepoff {command}: no registered model in {lake}; using the lake's stage-2 model {fallback}", file=sys.stderr)
     return fallback
 
 
@@ -183,7 +176,7 @@ def _segment(args: argparse.Namespace) -> int:
     range_resolution = args.range_resolution or sequence_resolution
     if range_resolution is None:
         raise RefusedError(f"{source}: no sequence.json beside the scans; give --range-resolution")
-    model_path = Path(args.model) if args.model else _registered_model(Path(default_lake_root()))
+    model_path = Path(args.model) if args.model else _registered_model(Path(default_lake_root()), "segment")
     if not model_path.exists():
         raise RefusedError(f"{model_path}: no model (materialise stage2_route_model or pass --model)")
     model, config = from_artifact(load_artifact(model_path))
@@ -215,6 +208,66 @@ def _segment(args: argparse.Namespace) -> int:
     if bad:
         print(f"keepoff segment: {len(bad)} of {len(scans)} scans could not be read (named above)", file=sys.stderr)
     return 1 if bad else 0
+
+
+def _per_range_mode(value: float | None, defaults: dict[str, float]) -> dict[str, float]:
+    """A flag's one value for every range mode, or the per-mode defaults when it is not given."""
+    return {mode: value for mode in defaults} if value else defaults
+
+
+def _route_map(args: argparse.Namespace) -> int:
+    """A drive's route map in the ROS map_server layout: its GPS and VO fused, every scan segmented and fused.
+
+    Where the sequence carries the simulator's world truth the map is scored too (evaluation.json).
+    """
+    import dataclasses
+    import json
+
+    from keepoff_dagster.formats import Sequence
+    from keepoff_dagster.formats.errors import write_text_atomic
+    from keepoff_dagster.mapping.drive import map_drive, save_drive_map
+    from keepoff_dagster.mapping.grid import RouteMapConfig
+    from keepoff_dagster.radar.scans import CartesianConfig
+    from keepoff_dagster.resources.lake import default_lake_root
+    from keepoff_dagster.segmentation.unet import from_artifact, load_artifact
+    from keepoff_dagster.trajectory.fusion import fuse_recording
+    from keepoff_dagster.trajectory.geodesy import LocalFrame
+
+    source, out = Path(args.sequence), Path(args.out)
+    if not (source / "sequence.json").is_file():
+        raise BadDataError(source, "not a sequence folder (no sequence.json)")
+    if out.resolve() == source.resolve() or source.resolve() in out.resolve().parents:
+        raise RefusedError(f"{out}: inside the sequence {source}; the map goes beside the recording, choose another --out")
+    sequence = Sequence(source)
+    model_path = Path(args.model) if args.model else _registered_model(Path(default_lake_root()), "route-map")
+    if not model_path.exists():
+        raise RefusedError(f"{model_path}: no model (materialise stage2_route_model or pass --model)")
+    model, config = from_artifact(load_artifact(model_path))
+    origin = sequence.config.origin
+    fused, _ = fuse_recording(sequence.gps(), sequence.vo(), LocalFrame(origin.latitude, origin.longitude, origin.altitude))
+    defaults, geometry = RouteMapConfig(), CartesianConfig()
+    route_config = dataclasses.replace(
+        defaults, resolution_m=_per_range_mode(args.resolution, defaults.resolution_m), extent_m=args.extent, clamp=args.clamp
+    )
+    cartesian = CartesianConfig(args.cart_width, _per_range_mode(args.cart_resolution, geometry.resolution_m))
+    started = time.perf_counter()
+    drive = map_drive(sequence, fused, model, int(config["train_width"]), cartesian, route_config)
+    yaml_path = save_drive_map(out, drive, origin, route_config.route_threshold)
+    route_map = drive.route_map
+    print(
+        f"{drive.sequence_id}: {len(drive.track)} scans fused in {time.perf_counter() - started:.1f} s into "
+        f"{route_map.shape[1]} x {route_map.shape[0]} cells of {route_map.resolution:g} m "
+        f"({route_map.observed.mean():.0%} observed) -> {yaml_path}"
+    )
+    if drive.scores is not None:
+        scores = {k: (v if not isinstance(v, float) or math.isfinite(v) else None) for k, v in drive.scores.items()}
+        write_text_atomic(out / "evaluation.json", json.dumps(scores, indent=2, allow_nan=False) + "\n")
+        print(
+            f"  against the world truth: route IoU fused {drive.scores['fused_route_iou']:.3f}, single scans "
+            f"{drive.scores['single_scan_route_iou']:.3f}; shadow false routes {scores['shadow_false_routes_fused']} fused, "
+            f"{scores['shadow_false_routes_single']} single -> {out / 'evaluation.json'}"
+        )
+    return 0
 
 
 def _evaluate(args: argparse.Namespace) -> int:
@@ -300,6 +353,21 @@ def build_parser() -> argparse.ArgumentParser:
     segment.add_argument("--cart-resolution", type=_positive_float, default=0.2, help="metres a Cartesian pixel")
     segment.add_argument("--range-resolution", type=_positive_float, help="metres a bin (default: from sequence.json)")
     segment.set_defaults(handler=_segment)
+
+    route_map = commands.add_parser("route-map", help="a drive's route map (ROS map_server PGM + YAML) from its scans")
+    route_map.add_argument("sequence", metavar="SEQUENCE_DIR")
+    route_map.add_argument("--out", required=True, help="folder for route_map.yaml/.pgm, the probability and look counts")
+    route_map.add_argument("--model", help="model file (default: the registered champion, else the lake's stage-2 model)")
+    route_map.add_argument("--resolution", type=_positive_float, help="metres a cell (default 0.4 short range, 1.0 long)")
+    route_map.add_argument(
+        "--extent", type=_positive_float, help="side in metres of a square map on the origin (default: what the scans reach)"
+    )
+    route_map.add_argument("--clamp", type=_positive_float, default=8.0, help="bound on each cell's |log-odds|")
+    route_map.add_argument("--cart-width", type=_positive_int, default=512, help="Cartesian width the model's scans had")
+    route_map.add_argument(
+        "--cart-resolution", type=_positive_float, help="metres a Cartesian pixel (default 0.2 short range, 0.78 long)"
+    )
+    route_map.set_defaults(handler=_route_map)
 
     evaluate = commands.add_parser("evaluate", help="pixel accuracy, route IoU, precision and recall as JSON")
     evaluate.add_argument("pred_dir")

@@ -104,7 +104,8 @@ def _to_run(
     defs: Definitions, instance: DagsterInstance, members: list[AssetsDefinition], key: str | None
 ) -> tuple[list[AssetsDefinition], list[AssetsDefinition]]:
     """(to run, blocked): the phase's assets that are not up to date, with what depends on them in the phase and the
-    checked parents of those; and those held back because an up-to-date parent's blocking check failed.
+    checked parents of those; and those held back because an up-to-date parent's blocking check failed, or because
+    a parent of an earlier phase was never materialised (held back there).
 
     A checked parent is re-run with its child so that its blocking check gates the child again.
     """
@@ -120,6 +121,11 @@ def _to_run(
             chosen[k] = by_key[k]
     for k in list(chosen):
         for parent in graph.get(k).parent_keys:
+            parent_key = key if graph.get(parent).partitions_def is not None else None
+            if parent not in by_key and _latest(instance, parent, parent_key) is None:
+                chosen.pop(k)  # never materialised: an earlier phase held it back (a failed blocking check), so this too
+                blocked.append(by_key[k])
+                break
             if parent not in by_key or not _check_keys(defs, parent):
                 continue
             if parent not in chosen and key is None and _latest_check_failed(defs, instance, parent):
@@ -273,6 +279,15 @@ def main() -> int:
         print(f"registered model: {registered['uri']} (version {registered['version']})")
     elif evaluation:
         print("registered model: none; the stage-2 goals check (stage2_route_iou_above_bound) did not pass")
+    maps = {key: _metadata(instance, "route_map", key) for key in instance.get_dynamic_partitions(sequence_partitions.name)}
+    for key, found in maps.items():
+        if "fused_route_iou" in found:
+            print(
+                f"route map {key}: route IoU fused {found['fused_route_iou']:.3f}, single scans "
+                f"{found['single_scan_route_iou']:.3f}; {found['map']}"
+            )
+    if not any(maps.values()):
+        print("route maps:       none; they wait on a registered model (keepoff route-map maps a drive with any model)")
     return 0
 
 

@@ -115,9 +115,39 @@ def image_grid_png(panels: list[tuple[str, np.ndarray]], path: str | Path, colum
 
 
 def save_figure(fig: Figure, path: str | Path, dpi: int = 80) -> Path:
-    """Lay out, write as PNG atomically, and close a matplotlib figure."""
-    fig.tight_layout()
+    """Lay out (unless the figure has its own layout engine), write as PNG atomically, and close a matplotlib figure."""
+    if fig.get_layout_engine() is None:
+        fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=dpi, format="png")
     pyplot().close(fig)
     return Path(path)
+
+
+def route_map_png(
+    panels: dict[str, tuple[np.ndarray, np.ndarray]],
+    extent: tuple[float, float, float, float],
+    track: np.ndarray,
+    path: str | Path,
+    title: str,
+) -> Path:
+    """Route maps (probability [rows, columns], row 0 north; known bool) over the drive's track, east and north in metres.
+
+    Never-observed cells are light grey; the probability runs from dark (not route) to light (route).
+    """
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.0 * len(panels), 4.8), squeeze=False)
+    cmap = plt.get_cmap("cividis").with_extremes(bad="#d9d9d9")
+    for ax, (name, (probability, known)) in zip(axes[0], panels.items(), strict=True):
+        shown = ax.imshow(
+            np.ma.masked_where(~known, probability), cmap=cmap, vmin=0, vmax=1, extent=extent, interpolation="nearest"
+        )
+        ax.plot(track[:, 0], track[:, 1], color="#e0301e", lw=1.2, label="radar track (fused)")
+        ax.set_xlabel("east (m)")
+        ax.set_ylabel("north (m)")
+        ax.set_title(name, fontsize=9)
+        ax.legend(fontsize=7, loc="lower right")
+    fig.colorbar(shown, ax=axes[0].tolist(), shrink=0.8, label="route probability")
+    fig.suptitle(title, fontsize=10)
+    fig.set_layout_engine("constrained")  # keeps the shared colour bar clear of the panels
+    return save_figure(fig, path, dpi=80)

@@ -19,8 +19,9 @@ from keepoff_dagster.assets import automation
 from keepoff_dagster.assets import evaluation as evaluation_assets
 from keepoff_dagster.assets.evaluation import MODEL_NAME
 from keepoff_dagster.definitions import build_definitions
-from keepoff_dagster.demo import materialise_graph, stale_assets, up_to_date
+from keepoff_dagster.demo import _to_run, materialise_graph, phases, stale_assets, up_to_date
 from keepoff_dagster.formats.masks import read_mask
+from keepoff_dagster.formats.ros_map import read_ros_map
 from keepoff_dagster.resources import Compute, DataLake
 
 OPEN_GATE = {
@@ -219,6 +220,44 @@ def test_evaluation_table_figure_and_the_registered_champion(graph_run) -> None:
         "model/config.json",
         "model/stage2_route_model.pt",
     }
+
+
+def test_each_drive_has_a_route_map_in_the_map_server_layout_and_the_cli_draws_the_same(graph_run, tmp_path: Path) -> None:
+    lake, runs, _, defs = graph_run
+    metadata = run_of(runs, "route_map", "test-01-short").asset_materializations_for_node("route_map")[0].metadata
+    assert metadata["route_map"].value.startswith("![") and metadata["observed_share"].value > 0
+    assert 0 <= metadata["fused_route_iou"].value <= 1 and 0 <= metadata["single_scan_route_iou"].value <= 1
+    folder = lake / "assets" / "route_map" / "test-01-short"
+    loaded = read_ros_map(folder / "route_map.yaml")
+    assert set(np.unique(loaded.cells)) == {-1, 0, 100}  # unknown, route (free), not route (occupied)
+    client = mlflow.MlflowClient(defs.resources["mlflow"].resolved_tracking_uri())
+    run_id = metadata["mlflow_run"].value.rsplit("/", 1)[-1]
+    assert client.get_run(run_id).data.metrics["map_fused_route_iou"] == metadata["fused_route_iou"].value
+    assert {"route_map.png", "route_map.yaml"} <= {a.path for a in client.list_artifacts(run_id)}
+    keepoff = str(Path(sys.executable).parent / "keepoff")
+    sequence = lake / "raw" / "test" / "test-01-short"
+    done = subprocess.run(
+        [keepoff, "route-map", str(sequence), "--out", str(tmp_path / "map"), "--cart-width", "256"],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "KEEPOFF_DATA_LAKE": str(lake)},
+    )
+    assert done.returncode == 0, done.stderr
+    assert f"model {MODEL_NAME}@champion" in done.stderr and "route IoU fused" in done.stdout
+    for name in ("observations.npy", "route_probability.npy"):  # the same fusion, model and geometry as the asset
+        assert np.array_equal(np.load(tmp_path / "map" / name), np.load(folder / name), equal_nan=True)
+    assert json.loads((tmp_path / "map" / "evaluation.json").read_text())["fused_route_iou"] == pytest.approx(
+        metadata["fused_route_iou"].value, abs=5e-4
+    )
+
+
+def test_route_maps_wait_on_a_registered_model(graph_run) -> None:
+    _, _, _, defs = graph_run
+    mapping = next(members for _, members in phases(defs) if any(a.key.to_user_string() == "route_map" for a in members))
+    fresh = DagsterInstance.ephemeral()  # nothing ever registered (as when the evaluation's check failed)
+    to_run, blocked = _to_run(defs, fresh, mapping, "test-01-short")
+    assert to_run == [] and [a.key.to_user_string() for a in blocked] == ["route_map"]
+    fresh.dispose()
 
 
 def test_a_second_pass_recomputes_nothing_and_a_code_change_only_what_depends_on_it(graph_run) -> None:

@@ -2,6 +2,7 @@
 
 from keepoff_dagster.assets.audio import AUDIO_ASSETS, AUDIO_CHECKS
 from keepoff_dagster.assets.evaluation import EVALUATION_ASSETS
+from keepoff_dagster.assets.mapping import MAPPING_ASSETS
 from keepoff_dagster.assets.radar import RADAR_ASSETS
 from keepoff_dagster.assets.raw import SimulationSettings, recording_catalogue, simulated_recordings
 from keepoff_dagster.assets.training import TRAINING_ASSETS
@@ -15,6 +16,7 @@ ALL_ASSETS = [
     *RADAR_ASSETS,
     *TRAINING_ASSETS,
     *EVALUATION_ASSETS,
+    *MAPPING_ASSETS,
 ]
 ALL_CHECKS = [*AUDIO_CHECKS]
 

@@ -23,13 +23,11 @@ from pydantic import Field
 from keepoff_dagster.assets.radar import labelled_radar_shards
 from keepoff_dagster.assets.training import shard_folders
 from keepoff_dagster.resources import Compute, DataLake, MlflowTracking
+from keepoff_dagster.resources.mlflow import ALIAS, CHAMPION_FILE, MODEL_NAME
 from keepoff_dagster.viz import image_grid_png, overlay, png_markdown
 
 if TYPE_CHECKING:
     from keepoff_dagster.segmentation.evaluation import Goals
-
-MODEL_NAME = "keepoff-route-segmenter"
-ALIAS = "champion"
 
 
 REGISTERED = "stage 2"
@@ -183,7 +181,7 @@ def registered_route_model(context: AssetExecutionContext, mlflow: MlflowTrackin
     with mlflow.start_run(context) as run, tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp) / "model"
         folder.mkdir()
-        torch.save(stage2_route_model, folder / "stage2_route_model.pt")
+        torch.save(stage2_route_model, folder / CHAMPION_FILE)
         (folder / "config.json").write_text(json.dumps(stage2_route_model["config"], indent=2) + "\n")
         mlflow_api.log_artifacts(str(folder), artifact_path="model")
         source = f"{run.info.artifact_uri}/model"

@@ -2,21 +2,18 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
-from functools import lru_cache
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pandas as pd
 
 from keepoff_dagster.formats.cartesian import pixel_coordinates
-from keepoff_dagster.formats.errors import BadDataError
 from keepoff_dagster.formats.radar import RadarScan
 from keepoff_dagster.formats.sequence import Sequence
+from keepoff_dagster.formats.world import read_world_truth
 from keepoff_dagster.radar.labels import LabelConfig, label_precision, paint_labels
-from keepoff_dagster.radar.motion import compensated_cartesian, radar_poses, sweep_motion, uncompensated_view
+from keepoff_dagster.radar.motion import SweepMotion, compensated_cartesian, radar_poses, sweep_motion, uncompensated_view
 from keepoff_dagster.trajectory.frames import vehicle_to_world
 
 
@@ -55,32 +52,27 @@ def resize_mask(mask: np.ndarray, width: int) -> np.ndarray:
     return cv2.resize(mask, (width, width), interpolation=cv2.INTER_NEAREST)
 
 
-@lru_cache(maxsize=4)
-def _undriven_raster(world_dir: str) -> tuple[np.ndarray, float, float] | None:
-    """(1 on paths never driven, else 0; north-up raster), its resolution and size, from ground_truth/world/."""
-    folder = Path(world_dir)
-    if not (folder / "world.json").exists():
-        return None
-    meta = json.loads((folder / "world.json").read_text())
-    path_id = cv2.imread(str(folder / "path_id.png"), cv2.IMREAD_UNCHANGED)
-    if path_id is None:
-        raise BadDataError(folder / "path_id.png", "missing or undecodable path-id raster")
-    never = [p["path_id"] for p in meta["paths"] if not p["driven"]]
-    return np.isin(path_id, never).astype(np.uint8), float(meta["resolution_m"]), float(meta["size_m"])
-
-
 def undriven_paths(
     sequence: Sequence, reference: tuple[float, float, float], cart_width: int, cart_resolution: float
 ) -> np.ndarray | None:
     """uint8 [W, W], 1 where the scan sees a path the vehicle never drove (simulator truth; None without it)."""
-    world = _undriven_raster(str(sequence.truth_path("world")))
+    world = read_world_truth(sequence.truth_path("world"))
     if world is None:
         return None
-    raster, resolution, size = world
     forward, right = pixel_coordinates(cart_width, cart_resolution)
-    east, north = vehicle_to_world(*reference, forward, right)
-    col, row = (east + size / 2) / resolution - 0.5, (size / 2 - north) / resolution - 0.5  # PNG row 0 is north
-    return cv2.remap(raster, col.astype(np.float32), row.astype(np.float32), cv2.INTER_NEAREST, borderValue=0)
+    return world.sample(world.undriven, *vehicle_to_world(*reference, forward, right), outside=0)
+
+
+def compensated_scan(
+    scan: RadarScan, sequence: Sequence, fused: pd.DataFrame, cartesian: CartesianConfig
+) -> tuple[np.ndarray, SweepMotion]:
+    """A scan's motion-compensated Cartesian image (uint8, in its first azimuth's frame) and its sweep's motion."""
+    radar = sequence.config.radar
+    motion = sweep_motion(radar_poses(fused, scan.timestamps_us, radar.mount))
+    image = compensated_cartesian(
+        scan.power, scan.azimuths_rad, motion, radar.range_resolution_m, cartesian.width, cartesian.resolution(radar.range_mode)
+    )
+    return np.clip(np.round(image), 0, 255).astype(np.uint8), motion
 
 
 def label_scan(
@@ -94,9 +86,7 @@ def label_scan(
     """Motion-compensate one scan with the fused poses and paint the sequence's wheel tracks into its frame."""
     radar = sequence.config.radar
     resolution = cartesian.resolution(radar.range_mode)
-    poses = radar_poses(fused, scan.timestamps_us, radar.mount)
-    motion = sweep_motion(poses)
-    image = compensated_cartesian(scan.power, scan.azimuths_rad, motion, radar.range_resolution_m, cartesian.width, resolution)
+    image, motion = compensated_scan(scan, sequence, fused, cartesian)
     sigma_yaw = float(np.interp(scan.timestamp_us, fused["timestamp"], fused["sigma_yaw"]))
     label_range = labels.label_range_m(sigma_yaw, scan.num_bins * radar.range_resolution_m)
     mask = paint_labels(track, motion.reference, cartesian.width, resolution, label_range, labels)
@@ -113,7 +103,7 @@ def label_scan(
         scan.timestamp_us,
         motion.reference,
         sigma,
-        np.clip(np.round(image), 0, 255).astype(np.uint8),
+        image,
         mask,
         truth,
         undriven,

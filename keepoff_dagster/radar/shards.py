@@ -17,10 +17,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pyarrow as pa
+import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE
-from keepoff_dagster.radar.scans import LabelledScan
+from keepoff_dagster.radar.scans import CartesianConfig, LabelledScan
 
 MAX_SHARD_BYTES = 128 * 1024 * 1024
 SCHEMA = pa.schema(
@@ -136,3 +137,12 @@ class ShardWriter:
             return
         shutil.rmtree(self.folder, ignore_errors=True)
         self.staging.rename(self.folder)
+
+
+def shard_geometry(folder: str | Path) -> CartesianConfig:
+    """The Cartesian geometry a sequence's shards were labelled at (its width, and its range mode's resolution)."""
+    table = ds.dataset(folder, format="parquet").head(1, columns=["range_mode", "cart_width", "cart_resolution_m"])
+    if table.num_rows == 0:
+        raise ValueError(f"no labelled scans in {folder}")
+    row = table.to_pylist()[0]
+    return CartesianConfig(int(row["cart_width"]), {row["range_mode"]: float(row["cart_resolution_m"])})

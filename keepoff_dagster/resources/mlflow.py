@@ -20,6 +20,21 @@ if TYPE_CHECKING:
     import mlflow
 
 DEFAULT_UI = "http://127.0.0.1:5000"
+MODEL_NAME = "keepoff-route-segmenter"
+ALIAS = "champion"
+CHAMPION_FILE = "stage2_route_model.pt"  # the state_dict + config file inside the registered model's artifacts
+
+
+def download_champion(tracking_uri: str) -> tuple[Path, str] | None:
+    """(local model file, version) of the registry's `MODEL_NAME@ALIAS`, or None when nothing holds the alias."""
+    import mlflow
+
+    try:  # no registered model, or none with the alias: an MlflowException
+        version = mlflow.MlflowClient(tracking_uri).get_model_version_by_alias(MODEL_NAME, ALIAS)
+    except mlflow.exceptions.MlflowException:
+        return None
+    folder = mlflow.artifacts.download_artifacts(version.source, tracking_uri=tracking_uri)
+    return Path(folder) / CHAMPION_FILE, str(version.version)
 
 
 class MlflowTracking(ConfigurableResource):

@@ -9,8 +9,9 @@ import torch
 from keepoff_dagster.formats.cartesian import scan_to_cartesian, within_range
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.formats.radar import RadarScan
-from keepoff_dagster.segmentation.data import normalise
+from keepoff_dagster.segmentation.data import normalise, reduce_image
 from keepoff_dagster.segmentation.evaluation import upsampled_predictions
+from keepoff_dagster.segmentation.training import predict
 from keepoff_dagster.segmentation.unet import UNet
 
 
@@ -36,3 +37,17 @@ def segment(
     max_range = scan.num_bins * range_resolution
     mask[~within_range(cart_width, cart_resolution, max_range)] = UNKNOWN
     return mask, full
+
+
+def route_probability(
+    model: UNet, train_width: int, images: np.ndarray, device: torch.device | str = "cpu", batch_size: int = 8
+) -> np.ndarray:
+    """Route probability [n, W, W] float32 of uint8 Cartesian scans [n, W, W], as the evaluation computes it: the
+    scans area-averaged to the training width, predicted on `device`, the probability scaled back up bilinearly."""
+    width = images.shape[-1]
+    factor = width // train_width
+    reduced = normalise(np.stack([reduce_image(image, factor) for image in images]))
+    probability = predict(model, reduced, batch_size=batch_size, device=device)
+    if factor == 1:
+        return probability
+    return np.stack([cv2.resize(p, (width, width), interpolation=cv2.INTER_LINEAR) for p in probability])

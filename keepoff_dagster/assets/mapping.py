@@ -1,0 +1,132 @@
+"""Mapping group: each drive's scans segmented by the registered route model and fused into a route map."""
+
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from dagster import AssetExecutionContext, Config, MaterializeResult, MetadataValue, asset
+from pydantic import Field
+
+from keepoff_dagster.assets.evaluation import registered_route_model
+from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
+from keepoff_dagster.assets.radar import SHARDS, labelled_radar_shards
+from keepoff_dagster.mapping.drive import DriveMap, map_drive, save_drive_map
+from keepoff_dagster.mapping.grid import RouteMapConfig
+from keepoff_dagster.radar.shards import shard_geometry
+from keepoff_dagster.resources import Compute, DataLake, MlflowTracking
+from keepoff_dagster.resources.mlflow import ALIAS, MODEL_NAME
+from keepoff_dagster.viz import png_markdown
+
+ROUTE_MAPS = "assets/route_map"
+
+
+class RouteMapSettings(Config):
+    short_resolution_m: float = Field(0.4, gt=0, description="cell size of short-range maps (scans at 0.2 m a pixel)")
+    long_resolution_m: float = Field(1.0, gt=0, description="cell size of long-range maps (scans at 0.78 m a pixel)")
+    extent_m: float | None = Field(
+        None, gt=0, description="side of a square map centred on the origin; unset: what the scans reach"
+    )
+    clamp: float = Field(8.0, gt=0, description="bound on each cell's |log-odds|, so later looks can still turn it")
+    probability_floor: float = Field(0.02, gt=0, lt=0.5, description="one look moves a cell by at most logit(1 - floor)")
+    range_decay: float | None = Field(
+        0.2, gt=0, description="a look at range r weighs exp(-r / (range_decay x the scan's reach)); unset: all weigh 1"
+    )
+    route_threshold: float = Field(0.5, gt=0, lt=1, description="fused probability at and above which a cell is route (free)")
+    shadow_depth_m: float = Field(30.0, gt=0, description="evaluation: how far behind an obstacle a shadow false route counts")
+
+    def route_map(self) -> RouteMapConfig:
+        return RouteMapConfig(
+            resolution_m={"short": self.short_resolution_m, "long": self.long_resolution_m},
+            extent_m=self.extent_m,
+            clamp=self.clamp,
+            probability_floor=self.probability_floor,
+            range_decay=self.range_decay,
+            route_threshold=self.route_threshold,
+        )
+
+
+def _rounded(scores: dict[str, float]) -> dict[str, float | int]:
+    """Scores as they mean something: ratios to 3 places, counts whole; NaN (no such cells) left out."""
+    return {k: (round(v, 3) if isinstance(v, float) else int(v)) for k, v in scores.items() if not pd.isna(v)}
+
+
+@asset(
+    group_name="mapping",
+    code_version="1",
+    kinds={"numpy", "mlflow"},
+    partitions_def=sequence_partitions,
+    deps=[registered_route_model, labelled_radar_shards],  # the champion; the Cartesian geometry the scans were labelled at
+)
+def route_map(
+    context: AssetExecutionContext,
+    config: RouteMapSettings,
+    lake: DataLake,
+    compute: Compute,
+    mlflow: MlflowTracking,
+    recording_catalogue: pd.DataFrame,
+    fused_trajectory: pd.DataFrame,
+) -> MaterializeResult:
+    """The drive's route map in the ROS map_server layout (route free, not route occupied, unobserved unknown), in the
+    local frame at sequence.json's origin, from the registered champion's per-scan probabilities fused as log-odds.
+    Waits on registered_route_model: while the evaluation's blocking check fails, there is no champion and no map."""
+    from keepoff_dagster.resources.mlflow import download_champion
+    from keepoff_dagster.segmentation.unet import from_artifact, load_artifact
+
+    champion = download_champion(mlflow.resolved_tracking_uri())
+    if champion is None:
+        raise RuntimeError(f"no {MODEL_NAME}@{ALIAS} in the registry: materialise registered_route_model (its check must pass)")
+    model, model_config = from_artifact(load_artifact(champion[0]))
+    sequence = catalogued_sequence(recording_catalogue, context.partition_key)
+    drive = map_drive(
+        sequence,
+        fused_trajectory,
+        model,
+        int(model_config["train_width"]),
+        shard_geometry(lake.fetch(SHARDS, context.partition_key)),
+        config=config.route_map(),
+        device=compute.torch_device(),
+        shadow_depth_m=config.shadow_depth_m,
+        progress=lambda done, total: _log_progress(context, done, total),
+    )
+    folder = lake.local_path(ROUTE_MAPS, context.partition_key)
+    yaml_path = save_drive_map(folder, drive, sequence.config.origin, config.route_threshold)
+    lake.publish(ROUTE_MAPS, context.partition_key)
+    metadata = _map_metadata(drive, folder, champion[1])
+    with mlflow.start_run(context) as run:
+        import mlflow as mlflow_api
+
+        mlflow_api.log_params({"model_version": champion[1], **asdict(config.route_map())})
+        mlflow_api.log_metrics({f"map_{k}": v for k, v in _rounded(drive.scores or {}).items()})
+        mlflow_api.log_artifact(str(folder / "route_map.png"))
+        mlflow_api.log_artifact(str(yaml_path))
+        metadata["mlflow_run"] = MetadataValue.url(mlflow.run_link(run))
+    return MaterializeResult(metadata=metadata)
+
+
+def _log_progress(context: AssetExecutionContext, done: int, total: int) -> None:
+    if done % 40 == 0 or done == total:
+        context.log.info(f"{context.partition_key}: {done}/{total} scans segmented and fused")
+
+
+def _map_metadata(drive: DriveMap, folder: Path, model_version: str) -> dict:
+    route_map = drive.route_map
+    observed = route_map.observed
+    metadata: dict = {
+        "map": MetadataValue.path(str(folder / "route_map.yaml")),
+        "model": f"{MODEL_NAME} version {model_version}",
+        "cells": f"{route_map.shape[1]} x {route_map.shape[0]} at {route_map.resolution:g} m",
+        "observed_share": round(float(observed.mean()), 3),
+        "route_share_of_observed": round(float(route_map.route().sum() / max(int(observed.sum()), 1)), 3),
+        "median_looks": float(np.median(route_map.observations[observed])) if observed.any() else 0.0,
+    }
+    if drive.scores is not None:
+        metadata.update(_rounded(drive.scores))
+        metadata["fused_minus_single_iou"] = round(drive.scores["fused_route_iou"] - drive.scores["single_scan_route_iou"], 3)
+    metadata["route_map"] = MetadataValue.md(
+        png_markdown(folder / "route_map.png", f"{drive.sequence_id}: route map over the track")
+    )
+    return metadata
+
+
+MAPPING_ASSETS = [route_map]

@@ -1,0 +1,123 @@
+"""A drive's route map: each scan motion-compensated with the fused poses, segmented, and fused into the grid."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from keepoff_dagster.formats.errors import atomic_path
+from keepoff_dagster.formats.ros_map import write_ros_map
+from keepoff_dagster.formats.sequence import GeodeticOrigin, Sequence
+from keepoff_dagster.formats.world import read_world_truth
+from keepoff_dagster.mapping.grid import PlacedScan, RouteMap, RouteMapConfig
+from keepoff_dagster.mapping.truth import ShadowTally, map_scores, truth_on_map
+from keepoff_dagster.radar.motion import radar_poses
+from keepoff_dagster.radar.scans import CartesianConfig, compensated_scan, resize_mask
+from keepoff_dagster.segmentation.inference import route_probability
+from keepoff_dagster.segmentation.unet import UNet
+from keepoff_dagster.viz import route_map_png
+
+
+@dataclass
+class DriveMap:
+    """A sequence's route map, the radar's track (x, y per scan) and, with world truth, its scores."""
+
+    sequence_id: str
+    range_mode: str
+    route_map: RouteMap
+    track: np.ndarray
+    scores: dict[str, float] | None
+
+
+def map_drive(
+    sequence: Sequence,
+    fused: pd.DataFrame,
+    model: UNet,
+    train_width: int,
+    cartesian: CartesianConfig | None = None,
+    config: RouteMapConfig | None = None,
+    *,
+    device: torch.device | str = "cpu",
+    batch_size: int = 8,
+    shadow_depth_m: float = 30.0,
+    progress: Callable[[int, int], None] | None = None,
+) -> DriveMap:
+    """Fuse every scan of `sequence` into a route map; score it where ground_truth/world/ exists.
+
+    Scans are segmented `batch_size` at a time and never all held at once (a long drive has
+    thousands). The shadow figures need the hand-labelled masks too (they mark obstacle shadows).
+    Defaults: the labelled shards' Cartesian geometry and RouteMapConfig's grid.
+    """
+    cartesian, config = cartesian or CartesianConfig(), config or RouteMapConfig()
+    radar = sequence.config.radar
+    resolution = cartesian.resolution(radar.range_mode)
+    stamps = sequence.scan_timestamps
+    poses = radar_poses(fused, stamps, radar.mount)
+    track = poses[["x", "y"]].to_numpy()
+    max_range = radar.num_bins * radar.range_resolution_m
+    reach = min(max_range, cartesian.width / 2 * resolution)
+    route_map = RouteMap.covering(track, reach, config.resolution(radar.range_mode), config.extent_m)
+    world = read_world_truth(sequence.truth_path("world")) if sequence.has_ground_truth else None
+    truth = truth_on_map(route_map, world) if world is not None else None
+    shadows = ShadowTally(shadow_depth_m, config.route_threshold)
+    for start in range(0, len(stamps), batch_size):
+        compensated = [
+            compensated_scan(sequence.read_scan(int(t)), sequence, fused, cartesian) for t in stamps[start : start + batch_size]
+        ]
+        probabilities = route_probability(model, train_width, np.stack([image for image, _ in compensated]), device)
+        for t, (_, motion), probability in zip(stamps[start : start + batch_size], compensated, probabilities, strict=True):
+            footprint = route_map.add(PlacedScan(int(t), probability, motion.reference, resolution, max_range), config)
+            if truth is not None and sequence.true_mask_path(int(t)).exists():
+                hand = resize_mask(sequence.true_mask(int(t)), cartesian.width)
+                shadows.add(footprint, hand, truth["grass"].reshape(-1)[footprint.cells], resolution, reach)
+        if progress is not None:
+            progress(min(start + batch_size, len(stamps)), len(stamps))
+    scores = None
+    if truth is not None:
+        scores = {**map_scores(route_map, truth, config.route_threshold), **shadows.counts(route_map)}
+    return DriveMap(sequence.sequence_id, radar.range_mode, route_map, track, scores)
+
+
+MAP_FILES = ("route_map.yaml", "route_map.pgm", "route_probability.npy", "observations.npy", "route_map.png")
+
+
+def save_drive_map(folder: str | Path, drive: DriveMap, origin: GeodeticOrigin, route_threshold: float = 0.5) -> Path:
+    """Write the map as ROS map_server loads it (route free, not route occupied, never observed unknown), the
+    probability (float32, NaN unobserved) and look counts (int32) at full precision beside it, both north-up
+    like the image, and a picture over the track. Returns the YAML (written last of the map files)."""
+    folder = Path(folder)
+    route_map = drive.route_map
+    for name, array in (("route_probability.npy", route_map.probability), ("observations.npy", route_map.observations)):
+        with atomic_path(folder / name) as tmp:
+            np.save(tmp, array)
+    rows, columns = route_map.shape
+    east, north = route_map.origin
+    extent = (east, east + columns * route_map.resolution, north, north + rows * route_map.resolution)
+    route_map_png(
+        {"fused route map": (route_map.probability, route_map.observed)},
+        extent,
+        drive.track,
+        folder / "route_map.png",
+        f"{drive.sequence_id}: route probability ({drive.range_mode} range, {route_map.resolution:g} m cells)",
+    )
+    comments = [
+        f"keepoff route map of {drive.sequence_id} ({drive.range_mode} range)",
+        "frame: the local tangent plane (x east, y north, metres) at sequence.json's origin (a transverse Mercator",
+        "  plane centred there at scale 1, the fused trajectory's frame: within millimetres of the tangent plane in a park)",
+        f"  latitude {origin.latitude:.8f}, longitude {origin.longitude:.8f}, altitude {origin.altitude:.3f} m (WGS84)",
+        f"free (254): route, fused probability >= {route_threshold:g}; occupied (0): not route; unknown (205): never observed",
+        "beside it: route_probability.npy (float32, NaN unobserved) and observations.npy (int32 looks), row 0 north",
+    ]
+    return write_ros_map(
+        folder / "route_map.yaml",
+        route_map.route(route_threshold),
+        route_map.observed,
+        route_map.resolution,
+        route_map.origin,
+        comments,
+    )
