@@ -21,7 +21,7 @@ import pandas as pd
 import torch
 
 from keepoff_dagster.formats import Sequence
-from keepoff_dagster.mapping.grid import PlacedScan, RouteMap, RouteMapConfig
+from keepoff_dagster.mapping.grid import PlacedScan, RouteMap, RouteMapConfig, scan_reach
 from keepoff_dagster.radar.scans import CartesianConfig, compensated_scan
 from keepoff_dagster.segmentation.inference import route_probability
 from keepoff_dagster.segmentation.presets import curriculum
@@ -78,10 +78,10 @@ def rate(work, count: int) -> float:
 
 def fuse_drive(probabilities: np.ndarray, poses: list, resolution: float, max_range: float, mode: str) -> RouteMap:
     """What map_drive does with a drive's probabilities: size the grid, add every scan."""
-    reach = min(max_range, probabilities.shape[-1] / 2 * resolution)
+    reach = scan_reach(probabilities.shape[-1], resolution, max_range)
     route_map = RouteMap.covering(np.array([p[:2] for p in poses]), reach, CONFIG.resolution(mode))
     for probability, pose in zip(probabilities, poses, strict=True):
-        route_map.add(PlacedScan(0, probability, pose, resolution, max_range), CONFIG)
+        route_map.add(PlacedScan(probability, pose, resolution, max_range), CONFIG)
     return route_map
 
 

@@ -28,11 +28,11 @@ def scan_of_the_path(pose: tuple[float, float, float]) -> PlacedScan:
     """What a perfect segmenter sees from `pose`: 0.9 on the path, 0.1 elsewhere, in the scan's own frame."""
     east, _ = vehicle_to_world(*pose, *pixel_coordinates(WIDTH, PIXEL))
     probability = np.where(np.abs(east - PATH_EAST) <= PATH_HALF_WIDTH, 0.9, 0.1).astype(np.float32)
-    return PlacedScan(0, probability, pose, PIXEL, max_range_m=25.0)
+    return PlacedScan(probability, pose, PIXEL, max_range_m=25.0)
 
 
 def fused(poses: list[tuple[float, float, float]], config: RouteMapConfig = CONFIG) -> RouteMap:
-    route_map = RouteMap.covering(np.array([p[:2] for p in poses]), 25.6, config.resolution("short"))
+    route_map = RouteMap.covering(np.array([p[:2] for p in poses]), 36.3, config.resolution("short"))
     for pose in poses:
         route_map.add(scan_of_the_path(pose), config)
     return route_map
@@ -61,11 +61,11 @@ def test_a_near_look_outweighs_a_far_one_and_unobserved_cells_stay_unknown() -> 
     target = route_map.cell_of(np.array([100.5]), np.array([100.5]))
     for pose, p in (((95.0, 100.5, 0.0), 0.8), ((60.0, 100.5, 0.0), 0.2)):  # 5.5 m and 40.5 m before the cell
         probability = np.full((512, 512), p, np.float32)
-        route_map.add(PlacedScan(0, probability, pose, 0.2, 50.0), RouteMapConfig(resolution_m={"short": 1.0}))
+        route_map.add(PlacedScan(probability, pose, 0.2, 50.0), RouteMapConfig(resolution_m={"short": 1.0}))
     assert route_map.route()[target][0]
     plain = RouteMap.empty((0.0, 0.0), 1.0, (200, 200))
     for pose, p in (((95.0, 100.5, 0.0), 0.8), ((60.0, 100.5, 0.0), 0.2)):
-        plain.add(PlacedScan(0, np.full((512, 512), p, np.float32), pose, 0.2, 50.0), RouteMapConfig(range_decay=None))
+        plain.add(PlacedScan(np.full((512, 512), p, np.float32), pose, 0.2, 50.0), RouteMapConfig(range_decay=None))
     assert plain.log_odds[target][0] == pytest.approx(0.0, abs=1e-5)  # equal weights: the looks cancel
     assert not route_map.observed[0, 0] and np.isnan(route_map.probability[0, 0])
 

@@ -14,7 +14,7 @@ from keepoff_dagster.formats.errors import atomic_path
 from keepoff_dagster.formats.ros_map import write_ros_map
 from keepoff_dagster.formats.sequence import GeodeticOrigin, Sequence
 from keepoff_dagster.formats.world import read_world_truth
-from keepoff_dagster.mapping.grid import PlacedScan, RouteMap, RouteMapConfig
+from keepoff_dagster.mapping.grid import PlacedScan, RouteMap, RouteMapConfig, scan_reach
 from keepoff_dagster.mapping.truth import ShadowTally, map_scores, truth_on_map
 from keepoff_dagster.radar.motion import radar_poses
 from keepoff_dagster.radar.scans import CartesianConfig, compensated_scan, resize_mask
@@ -51,7 +51,7 @@ def map_drive(
 
     Scans are segmented `batch_size` at a time and never all held at once (a long drive has
     thousands). The shadow figures need the hand-labelled masks too (they mark obstacle shadows).
-    Defaults: the labelled shards' Cartesian geometry and RouteMapConfig's grid.
+    Defaults: formats.md's Cartesian geometry (512 px; 0.2 m a pixel short range, 0.78 m long) and RouteMapConfig.
     """
     cartesian, config = cartesian or CartesianConfig(), config or RouteMapConfig()
     radar = sequence.config.radar
@@ -60,7 +60,7 @@ def map_drive(
     poses = radar_poses(fused, stamps, radar.mount)
     track = poses[["x", "y"]].to_numpy()
     max_range = radar.num_bins * radar.range_resolution_m
-    reach = min(max_range, cartesian.width / 2 * resolution)
+    reach = scan_reach(cartesian.width, resolution, max_range)
     route_map = RouteMap.covering(track, reach, config.resolution(radar.range_mode), config.extent_m)
     world = read_world_truth(sequence.truth_path("world")) if sequence.has_ground_truth else None
     truth = truth_on_map(route_map, world) if world is not None else None
@@ -71,10 +71,10 @@ def map_drive(
         ]
         probabilities = route_probability(model, train_width, np.stack([image for image, _ in compensated]), device)
         for t, (_, motion), probability in zip(stamps[start : start + batch_size], compensated, probabilities, strict=True):
-            footprint = route_map.add(PlacedScan(int(t), probability, motion.reference, resolution, max_range), config)
+            footprint = route_map.add(PlacedScan(probability, motion.reference, resolution, max_range), config)
             if truth is not None and sequence.true_mask_path(int(t)).exists():
                 hand = resize_mask(sequence.true_mask(int(t)), cartesian.width)
-                shadows.add(footprint, hand, truth["grass"].reshape(-1)[footprint.cells], resolution, reach)
+                shadows.add(footprint, hand, truth["grass"].reshape(-1)[footprint.cells], resolution, max_range)
         if progress is not None:
             progress(min(start + batch_size, len(stamps)), len(stamps))
     scores = None
@@ -99,7 +99,10 @@ def save_drive_map(folder: str | Path, drive: DriveMap, origin: GeodeticOrigin, 
     east, north = route_map.origin
     extent = (east, east + columns * route_map.resolution, north, north + rows * route_map.resolution)
     route_map_png(
-        {"fused route map": (route_map.probability, route_map.observed)},
+        {
+            "fused route map": (route_map.probability, route_map.observed),
+            "each cell's latest scan (no fusion)": (route_map.latest, route_map.observed),
+        },
         extent,
         drive.track,
         folder / "route_map.png",

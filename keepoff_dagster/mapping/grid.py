@@ -11,14 +11,13 @@ placement the fusion is measured against.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
 from keepoff_dagster.formats.cartesian import metric_to_pixel
-from keepoff_dagster.trajectory.frames import world_to_vehicle
+from keepoff_dagster.trajectory.frames import vehicle_to_world, world_to_vehicle
 
 
 @dataclass(frozen=True)
@@ -29,7 +28,7 @@ class RouteMapConfig:
     extent_m: float | None = None  # side of a square centred on the origin; None: just what the drive's scans reach
     clamp: float = 8.0  # |log-odds| bound: no cell gets so sure that a few later looks cannot turn it
     probability_floor: float = 0.02  # one look moves a cell by at most logit(0.98) = 3.9
-    # A look at range r weighs exp(-r / (range_decay * reach)): a scan's nearby pixels are the sharpest (the beam
+    # A look at range r weighs exp(-r / (range_decay * the scan's radius)): nearby pixels are the sharpest (the beam
     # widens with range) and its route IoU falls from 0.33 within 10 m to 0.16 beyond (demo seed 0, short range).
     # None: every look weighs 1. Chosen on the demo's seed-0 test drives, held on seed 1 (README "Route map").
     range_decay: float | None = 0.2
@@ -39,28 +38,37 @@ class RouteMapConfig:
         return float(self.resolution_m[range_mode])
 
 
+def scan_reach(width: int, cart_resolution: float, max_range_m: float) -> float:
+    """How far from the radar a Cartesian scan sees: its square's corners, or the radar's range if that is shorter."""
+    return min(max_range_m, width / 2 * cart_resolution * np.sqrt(2))
+
+
 @dataclass(frozen=True)
 class PlacedScan:
     """One scan's route probability [W, W] in the frame of its radar pose (x east, y north, yaw CCW from east)."""
 
-    timestamp_us: int
     probability: np.ndarray
     pose: tuple[float, float, float]
     cart_resolution: float
     max_range_m: float
 
+    @property
+    def radius_m(self) -> float:
+        """Half the scan's width on the ground (or the radar's range, if shorter): the scale of the range weighting."""
+        return min(self.max_range_m, self.probability.shape[0] / 2 * self.cart_resolution)
+
 
 @dataclass(frozen=True)
 class Footprint:
     """The cells one scan observed: flat cell indices, the scan pixel (row, column) each was read at, its range
-    from the radar (m) and the scan's probability there."""
+    from the radar (m) and the scan's probability there; and the scan's radius (PlacedScan.radius_m)."""
 
     cells: np.ndarray
     rows: np.ndarray
     columns: np.ndarray
     range_m: np.ndarray
     probability: np.ndarray
-    reach_m: float
+    radius_m: float
 
 
 @dataclass
@@ -125,7 +133,7 @@ class RouteMap:
         """Fuse one scan; returns what it observed (for evaluation)."""
         footprint = self.footprint(scan)
         p = np.clip(footprint.probability, config.probability_floor, 1 - config.probability_floor)
-        weight = 1.0 if config.range_decay is None else np.exp(-footprint.range_m / (config.range_decay * footprint.reach_m))
+        weight = 1.0 if config.range_decay is None else np.exp(-footprint.range_m / (config.range_decay * footprint.radius_m))
         flat = self.log_odds.reshape(-1)
         flat[footprint.cells] = np.clip(flat[footprint.cells] + weight * _logit(p), -config.clamp, config.clamp)
         self.observations.reshape(-1)[footprint.cells] += 1
@@ -133,43 +141,40 @@ class RouteMap:
         return footprint
 
     def footprint(self, scan: PlacedScan) -> Footprint:
-        """The cells within the scan's reach, each read from the scan's probability at its centre (bilinear)."""
+        """The cells the scan covers (its Cartesian square, within the radar's range), each read from the scan's
+        probability at the cell's centre (bilinear). Only the bounding box of the scan's square is computed, in
+        float32, with row and column vectors broadcast (a long-range scan covers 300 000 cells of 1 m)."""
         width = scan.probability.shape[0]
-        reach = min(scan.max_range_m, width / 2 * scan.cart_resolution)
-        x, y, _ = scan.pose
-        (top, bottom), (left, right) = self.cell_of(np.array([x - reach, x + reach]), np.array([y + reach, y - reach]))
+        half = width / 2 * scan.cart_resolution
+        x, y, yaw = scan.pose
+        corners_east, corners_north = vehicle_to_world(
+            x, y, yaw, np.array([half, half, -half, -half]), np.array([half, -half, half, -half])
+        )
+        reach = scan.max_range_m
+        east_low, east_high = max(corners_east.min(), x - reach), min(corners_east.max(), x + reach)
+        north_low, north_high = max(corners_north.min(), y - reach), min(corners_north.max(), y + reach)
+        (top, bottom), (left, right) = self.cell_of(np.array([east_low, east_high]), np.array([north_high, north_low]))
         top, left = max(int(top), 0), max(int(left), 0)
         bottom, right = min(int(bottom), self.shape[0] - 1), min(int(right), self.shape[1] - 1)
         if bottom < top or right < left:
             empty = np.zeros(0, np.int64)
-            return Footprint(empty, empty, empty, np.zeros(0), np.zeros(0, np.float32), reach)
-        rows, columns = np.mgrid[top : bottom + 1, left : right + 1]
-        forward, rightward = world_to_vehicle(*self.cell_centres(rows, columns), scan.pose)
-        i, j = metric_to_pixel(forward, rightward, width, scan.cart_resolution)
+            return Footprint(empty, empty, empty, np.zeros(0, np.float32), np.zeros(0, np.float32), scan.radius_m)
+        rows, columns = np.arange(top, bottom + 1)[:, None], np.arange(left, right + 1)[None, :]
+        east, north = (np.asarray(v, np.float32) for v in self.cell_centres(rows, columns))
+        forward, rightward = world_to_vehicle(east, north, (np.float32(x), np.float32(y), np.float32(yaw)))
+        i, j = (np.asarray(v, np.float32) for v in metric_to_pixel(forward, rightward, width, scan.cart_resolution))
         distance = np.hypot(forward, rightward)
         seen = (distance <= reach) & (i >= 0) & (i <= width - 1) & (j >= 0) & (j <= width - 1)
-        probability = cv2.remap(
-            np.ascontiguousarray(scan.probability, np.float32), j.astype(np.float32), i.astype(np.float32), cv2.INTER_LINEAR
-        )
+        probability = cv2.remap(np.ascontiguousarray(scan.probability, np.float32), j, i, cv2.INTER_LINEAR)
         return Footprint(
-            np.ravel_multi_index((rows[seen], columns[seen]), self.shape),
+            (rows * self.shape[1] + columns)[seen],
             np.round(i[seen]).astype(np.int64),
             np.round(j[seen]).astype(np.int64),
             distance[seen],
             probability[seen],
-            reach,
+            scan.radius_m,
         )
 
 
 def _logit(p: np.ndarray | float) -> np.ndarray | float:
     return np.log(p) - np.log1p(-p)
-
-
-def fuse_scans(scans: Iterable[PlacedScan], poses: np.ndarray, range_mode: str, config: RouteMapConfig) -> RouteMap:
-    """The route map of a drive's scans (poses: every scan's radar (x, y), to size the grid)."""
-    scans = list(scans)
-    reach = max((min(s.max_range_m, s.probability.shape[0] / 2 * s.cart_resolution) for s in scans), default=0.0)
-    route_map = RouteMap.covering(poses, reach, config.resolution(range_mode), config.extent_m)
-    for scan in scans:
-        route_map.add(scan, config)
-    return route_map

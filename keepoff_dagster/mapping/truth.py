@@ -53,7 +53,7 @@ def shadows_behind(blocked: np.ndarray, cart_resolution: float, depth_m: float =
 class ShadowTally:
     """Per scan, the true-grass cells it sees within `depth_m` behind an obstacle, and which of them it calls route.
 
-    The hand-labelled mask marks obstacles and their shadows 255 within the radar's reach, so it
+    The hand-labelled mask marks obstacles and their shadows 255 within the radar's range, so it
     gives the shadows as the simulator cast them; the fused map is judged on the same cells later.
     """
 
@@ -62,10 +62,13 @@ class ShadowTally:
     cells: list[np.ndarray] = field(default_factory=list)
     single_route: list[np.ndarray] = field(default_factory=list)
 
-    def add(self, footprint: Footprint, hand_mask: np.ndarray, grass: np.ndarray, cart_resolution: float, reach_m: float) -> None:
-        """One scan: its footprint, hand mask [W, W], and whether each footprint cell is true grass."""
+    def add(
+        self, footprint: Footprint, hand_mask: np.ndarray, grass: np.ndarray, cart_resolution: float, max_range_m: float
+    ) -> None:
+        """One scan: its footprint, hand mask [W, W] (255 beyond `max_range_m`, the radar's range), and whether each
+        footprint cell is true grass."""
         width = hand_mask.shape[0]
-        blocked = (hand_mask == UNKNOWN) & (pixel_ranges(width, cart_resolution) <= reach_m)
+        blocked = (hand_mask == UNKNOWN) & (pixel_ranges(width, cart_resolution) <= max_range_m)
         shadow = shadows_behind(blocked, cart_resolution, self.depth_m)[footprint.rows, footprint.columns] & grass
         self.cells.append(footprint.cells[shadow])
         self.single_route.append(footprint.probability[shadow] >= self.threshold)
