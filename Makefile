@@ -9,6 +9,7 @@ export DAGSTER_HOME ?= $(LAKE)/dagster_home
 UI_PORT ?= 3000
 MLFLOW_PORT ?= 5000
 SEED ?= 0
+export UI_PORT MLFLOW_PORT  # the demo's summary and the MLflow links in metadata name these ports
 
 .PHONY: demo test test-ui lint ui mlflow bench install constraints clean-lake
 

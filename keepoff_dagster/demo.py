@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import os
 import sys
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
 
 from dagster import (
     AssetCheckKey,
@@ -27,6 +30,7 @@ from dagster._core.storage.asset_check_execution_record import AssetCheckExecuti
 from keepoff_dagster.assets.partitions import sequence_partitions
 from keepoff_dagster.definitions import build_definitions
 from keepoff_dagster.resources import default_lake_root
+from keepoff_dagster.resources.tables import table_frame
 
 # The demo's one change to the assets' defaults: the feature comparison trains one seed, not three,
 # to keep `make demo` inside its 20 minutes (the README's three-seed figures come from the defaults).
@@ -157,52 +161,111 @@ def stale_assets(defs: Definitions, instance: DagsterInstance) -> list[AssetsDef
     return out
 
 
+PHASE_TAG = "keepoff/phase"  # on every run the demo launches: the Runs page says which phase ran
+
+
+def phase_name(members: list[AssetsDefinition], partitioned: bool) -> str:
+    """A phase named by its asset groups in graph order, e.g. `raw + audio` or `audio + trajectory + radar, per sequence`."""
+    groups = list(dict.fromkeys(a.group_names_by_key[k] for a in members for k in a.keys))
+    return " + ".join(groups) + (", per sequence" if partitioned else "")
+
+
+@contextmanager
+def dagster_logs_to(log: Path | None) -> Iterator[None]:
+    """Send everything written to stdout and stderr (Dagster's console logs, worker processes') to `log` meanwhile.
+
+    File-descriptor level, so subprocesses (the simulator's pool, torchrun) are caught too. None: leave them be.
+    """
+    if log is None:
+        yield
+        return
+    log.parent.mkdir(parents=True, exist_ok=True)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = os.dup(1), os.dup(2)
+    with open(log, "a") as sink:
+        os.dup2(sink.fileno(), 1)
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield
+        finally:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            for fd, original in zip((1, 2), saved, strict=True):
+                os.dup2(original, fd)
+                os.close(original)
+
+
+def _progress(done: int, total: int, started: float) -> str:
+    """`[#####.....] 5/10 phases, 3 min 02 s, about 3 min left` (the estimate: the mean phase so far)."""
+    elapsed = time.perf_counter() - started
+    bar = "#" * round(10 * done / total) + "." * (10 - round(10 * done / total))
+    left = "" if done in (0, total) else f", about {_minutes(elapsed / done * (total - done))} left"
+    return f"[{bar}] {done}/{total} phases, {_minutes(elapsed)}{left}"
+
+
+def _minutes(seconds: float) -> str:
+    return f"{int(seconds // 60)} min {int(seconds % 60):02d} s" if seconds >= 60 else f"{seconds:.0f} s"
+
+
 def materialise_graph(
     defs: Definitions,
     instance: DagsterInstance,
     run_config: dict | None = None,
     say: Callable[[str], None] = print,
     skip_up_to_date: bool = True,
+    log: Path | None = None,
 ) -> list[tuple[str | None, ExecuteInProcessResult]]:
     """Every phase in order, one run a phase (a run a sequence for per-sequence phases); stops at a failed step.
 
     Assets already up to date are not recomputed (see `up_to_date`). A failed blocking check
-    stops what depends on it and is reported, but later phases still run.
+    stops what depends on it and is reported, but later phases still run. Each run is tagged with
+    its phase (`PHASE_TAG`); `say` gets a line a run with the progress, and with `log` Dagster's own
+    logs go to that file instead of the terminal.
     """
     everything = [*(defs.assets or []), *(defs.asset_checks or [])]
     runs: list[tuple[str | None, ExecuteInProcessResult]] = []
-    for partitioned, members in phases(defs):
+    plan, started = phases(defs), time.perf_counter()
+    for number, (partitioned, members) in enumerate(plan):
         keys = instance.get_dynamic_partitions(sequence_partitions.name) if partitioned else [None]
+        name = phase_name(members, partitioned)
         for key in keys:
             stale, blocked = _to_run(defs, instance, members, key) if skip_up_to_date else (members, [])
-            fresh = [a.key.to_user_string() for a in members if a not in stale and a not in blocked]
             where = f" [{key}]" if key else ""
-            if fresh:
-                say(f"demo: up to date, not recomputed: {', '.join(fresh)}{where}")
-            if blocked:
-                say(f"demo: blocked by a failed check upstream: {', '.join(a.key.to_user_string() for a in blocked)}{where}")
+            held = f"; {_names(blocked)} blocked by a failed check upstream" if blocked else ""
             if not stale:
+                fresh = "up to date" if len(blocked) < len(members) else "nothing to run"
+                say(f"demo {_progress(number, len(plan), started)}: {name}{where}: {fresh}{held}")
                 continue
-            names = ", ".join(a.key.to_user_string() for a in stale)
-            say(f"demo: materialising {names}" + (f" [{key}]" if key else ""))
             nodes = {a.node_def.name for a in stale}
             ops = {k: v for k, v in (run_config or {}).get("ops", {}).items() if k in nodes}  # its own ops only
-            run = materialize(
-                everything,
-                selection=stale,
-                partition_key=key,
-                resources=defs.resources,
-                instance=instance,
-                run_config={"ops": ops},
-                raise_on_error=False,
-            )
+            began = time.perf_counter()
+            with dagster_logs_to(log):
+                run = materialize(
+                    everything,
+                    selection=stale,
+                    partition_key=key,
+                    resources=defs.resources,
+                    instance=instance,
+                    run_config={"ops": ops},
+                    tags={PHASE_TAG: name},
+                    raise_on_error=False,
+                )
             runs.append((key, run))
-            if not run.success:
-                failed = [e.check_name for e in run.get_asset_check_evaluations() if not e.passed]
-                say(f"demo: the run of {names} stopped ({'failed checks: ' + ', '.join(failed) if failed else 'a step failed'})")
-                if not failed:
-                    return runs
+            failed = [e.check_name for e in run.get_asset_check_evaluations() if not e.passed]
+            outcome = "materialised" if run.success else ("stopped by failed checks " + ", ".join(failed) if failed else "FAILED")
+            say(
+                f"demo {_progress(number, len(plan), started)}: {name}{where}: {_names(stale)} {outcome} "
+                f"in {_minutes(time.perf_counter() - began)}{held}"
+            )
+            if not run.success and not failed:
+                return runs
+    say(f"demo {_progress(len(plan), len(plan), started)}: done")
     return runs
+
+
+def _names(assets: list[AssetsDefinition]) -> str:
+    return ", ".join(a.key.to_user_string() for a in assets)
 
 
 def main() -> int:
@@ -213,9 +276,13 @@ def main() -> int:
     instance = DagsterInstance.get()
     graph = defs.resolve_asset_graph()
     run_config = demo_run_config(int(os.environ.get(SEED_ENV, "0")))
-    runs = materialise_graph(defs, instance, run_config, lambda line: print(line, flush=True))
+    log = Path(lake_root) / "logs" / "demo.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "a") as sink:
+        sink.write(f"\n==== make demo, {time.strftime('%Y-%m-%d %H:%M:%S')} ====\n")
+    runs = materialise_graph(defs, instance, run_config, lambda line: print(line, flush=True), log=log)
     if any(not run.success and all(e.passed for e in run.get_asset_check_evaluations()) for _, run in runs):
-        print("demo: a step failed; see the Dagster UI (make ui) for its logs", file=sys.stderr)
+        print(f"demo: a step failed; its logs are in {log} and the Dagster UI (make ui)", file=sys.stderr)
         return 1
     # The summary is read from the instance, so a pass that recomputed nothing prints the same one.
     per_sequence = {
@@ -261,18 +328,20 @@ def main() -> int:
                 f"route coverage {shards.get('route_coverage', nan):.4f}"
             )
     print(
-        f"Dagster instance: {os.environ['DAGSTER_HOME']} (open with `make ui`, http://127.0.0.1:3000; "
+        f"Dagster instance: {os.environ['DAGSTER_HOME']} "
+        f"(open with `make ui`, http://127.0.0.1:{os.environ.get('UI_PORT', '3000')}; "
         f"{len(list(graph.get_all_asset_keys()))} assets)"
     )
-    print("MLflow:           `make mlflow`, http://127.0.0.1:5000")
+    print(f"MLflow:           `make mlflow`, {defs.resources['mlflow'].ui_url}")
     print("difficulty:       `make bench` (bench/difficulty.py) measures the simulator's bounds")
+    print(f"Dagster's logs:   {log}")
     evaluation = _metadata(instance, "route_segmentation_evaluation")
     if evaluation:
         print(f"route segmentation on {evaluation['test_scans']} hand-labelled test scans (unseen places):")
-        print(evaluation["evaluation"])
+        print(table_frame(evaluation["evaluation"]).to_markdown(index=False, floatfmt=".3f"))
         if "goals" in evaluation:
             print("goals of the registered (stage-2) model:")
-            print(evaluation["goals"])
+            print(table_frame(evaluation["goals"]).to_markdown(index=False, floatfmt=".3f"))
         print(f"  MLflow run:     {evaluation['mlflow_run']}")
     registered = _metadata(instance, "registered_route_model")
     if registered:

@@ -12,6 +12,7 @@ from dagster import DagsterInstance, materialize
 
 from keepoff_dagster.assets import recording_catalogue, simulated_recordings
 from keepoff_dagster.definitions import build_definitions, defs
+from keepoff_dagster.resources.tables import table_frame
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -35,7 +36,7 @@ def test_recording_catalogue_materialises_in_process(raw_area: Path) -> None:
         assert sorted(catalogue["recording_id"]) == ["seq-test", "seq-train", "session-0", "session-0", "session-0"]
         metadata = result.asset_materializations_for_node("recording_catalogue")[0].metadata
         assert metadata["sequences"].value == 2 and metadata["terrain_sessions"].value == 3
-        assert "seq-train" in metadata["catalogue"].value
+        assert "seq-train" in set(table_frame(metadata["catalogue"].value)["recording_id"])
     assert (lake / "assets" / "recording_catalogue.parquet").is_file()
 
 
@@ -49,7 +50,7 @@ def test_a_corrupt_sequence_fails_only_the_catalogue_check(raw_area: Path) -> No
         (check,) = result.get_asset_check_evaluations()
         assert not check.passed and "seq-test" in check.description and "not valid JSON" in check.description
         metadata = result.asset_materializations_for_node("recording_catalogue")[0].metadata
-        assert metadata["skipped"].value == 1 and "seq-test" in metadata["skipped_recordings"].value
+        assert metadata["skipped"].value == 1 and "seq-test" in table_frame(metadata["skipped_recordings"].value)["path"][0]
 
 
 def test_simulated_recordings_then_catalogue_on_the_tiny_preset(tmp_path: Path) -> None:
@@ -99,3 +100,12 @@ def test_the_executor_comes_from_the_environment(monkeypatch) -> None:
     monkeypatch.setenv("KEEPOFF_EXECUTOR", "spark")
     with pytest.raises(ValueError, match="spark"):
         executor_from_environment()
+
+
+def test_every_definition_says_what_it_is_in_a_line() -> None:
+    graph = defs.resolve_asset_graph()
+    assert not [k.to_user_string() for k in graph.get_all_asset_keys() if not graph.get(k).description]
+    checks = [spec for a in defs.assets for spec in a.check_specs] + [s for c in defs.asset_checks for s in c.check_specs]
+    assert checks and not [c.name for c in checks if not c.description]
+    for definition in (*defs.jobs, *defs.sensors, *defs.schedules):
+        assert definition.description, definition.name

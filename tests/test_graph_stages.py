@@ -23,6 +23,7 @@ from keepoff_dagster.demo import _to_run, materialise_graph, phases, stale_asset
 from keepoff_dagster.formats.masks import read_mask
 from keepoff_dagster.formats.ros_map import read_ros_map
 from keepoff_dagster.resources import Compute, DataLake
+from keepoff_dagster.resources.tables import table_frame
 
 OPEN_GATE = {
     "short_iou_bound": 0.0,
@@ -181,7 +182,10 @@ def test_labelled_radar_shards_read_with_pyarrow_alone(radar_run) -> None:
     # The tiny preset's classifier (8 s of audio a terrain) hears one class on the drive: label precision is
     # measured on the demo preset (README); here only that it is reported.
     assert all(0.0 <= metadata[k].value <= 1.0 or np.isnan(metadata[k].value) for k in ("route_precision", "non_route_precision"))
-    assert "motion-compensated" in metadata["label_quality"].value and metadata["motion_compensation"].value.startswith("![")
+    assert "motion-compensated" in set(table_frame(metadata["label_quality"].value)["image"])
+    assert metadata["motion_compensation"].value.startswith("![")
+    assert metadata["dagster/row_count"].value == metadata["scans"].value  # the Columns view and row count of the shards
+    assert "scan_png" in {c.name for c in metadata["dagster/column_schema"].value.columns}
 
 
 def test_the_curriculum_trains_pseudo_labels_and_models(graph_run) -> None:
@@ -191,8 +195,11 @@ def test_the_curriculum_trains_pseudo_labels_and_models(graph_run) -> None:
         assert set(artifact) == {"state_dict", "config"} and artifact["config"]["train_width"] == 64
         metadata = run_of(runs, node).asset_materializations_for_node(node)[0].metadata
         assert metadata["training"].value.startswith("![") and metadata["mlflow_run"].value.startswith("http")
+        logged = mlflow.pyfunc.load_model(metadata["mlflow_model"].value)  # an MLflow model with its signature
+        assert tuple(logged.metadata.signature.inputs.to_dict()[0]["tensor-spec"]["shape"]) == (-1, 1, 64, 64)
+        assert logged.predict(np.zeros((2, 1, 64, 64), np.float32)).shape == (2, 64, 64)
     pseudo = run_of(runs, "pseudo_labels", "train-00-short").asset_materializations_for_node("pseudo_labels")[0].metadata
-    assert "pseudo (where the audio said nothing)" in pseudo["label_sources"].value
+    assert "pseudo (where the audio said nothing)" in set(table_frame(pseudo["label_sources"].value)["labels"])
     assert pseudo["audio_labelled_pixels"].value > 0 and pseudo["pseudo_labelled_scans"].value.startswith("![")
     skipped = run_of(runs, "pseudo_labels", "test-01-short").asset_materializations_for_node("pseudo_labels")[0].metadata
     assert "not a training sequence" in skipped["skipped"].value
@@ -204,22 +211,26 @@ def test_evaluation_table_figure_and_the_registered_champion(graph_run) -> None:
     _, runs, _, defs = graph_run
     run = run_of(runs, "route_segmentation_evaluation")
     metadata = run.asset_materializations_for_node("route_segmentation_evaluation")[0].metadata
-    table = metadata["evaluation"].value
+    table = table_frame(metadata["evaluation"].value)  # Dagster's own table, rendered inline, to 3 places
     methods = ("stage 1 (whole scans)", "stage 2", "no curriculum", "full supervision", "best single threshold", "all route")
-    for method in (*methods, "0.398"):
-        assert method in table
-    goals = metadata["goals"].value
+    for method in methods:
+        assert table["method"].str.startswith(method).any()
+    assert 0.398 in set(table["route_iou"]) and all(round(v, 3) == v for v in table["route_iou"].dropna())
+    goals = " ".join(table_frame(metadata["goals"].value)["goal"])
     for goal in ("route IoU, short range", "over the best single threshold", "share of full supervision"):
         assert goal in goals
     assert metadata["figure"].value.startswith("![") and metadata["test_scans"].value > 0
     assert {e.check_name: e.passed for e in run.get_asset_check_evaluations()} == {"stage2_route_iou_above_bound": True}
     client = mlflow.MlflowClient(defs.resources["mlflow"].resolved_tracking_uri())
+    evaluation_run = client.get_run(metadata["mlflow_run"].value.rsplit("/", 1)[-1])
+    for prefix in ("stage1", "stage2", "no_curriculum", "full_supervision", "threshold", "all_route"):  # side by side
+        assert f"{prefix}_route_iou" in evaluation_run.data.metrics
+    assert evaluation_run.data.tags["registration"] == "allowed: every goal met"
     assert run_of(runs, "registered_route_model").success
     champion = client.get_model_version_by_alias(MODEL_NAME, "champion")
-    assert {a.path for a in client.list_artifacts(champion.run_id, "model")} == {
-        "model/config.json",
-        "model/stage2_route_model.pt",
-    }
+    stage2 = run_of(runs, "stage2_route_model").asset_materializations_for_node("stage2_route_model")[0].metadata
+    assert champion.source == stage2["mlflow_model"].value  # registered from the model stage 2's training logged
+    assert mlflow.pyfunc.load_model(f"models:/{MODEL_NAME}@champion").metadata.signature is not None
 
 
 def test_each_drive_has_a_route_map_in_the_map_server_layout_and_the_cli_draws_the_same(graph_run, tmp_path: Path) -> None:
@@ -233,6 +244,7 @@ def test_each_drive_has_a_route_map_in_the_map_server_layout_and_the_cli_draws_t
     client = mlflow.MlflowClient(defs.resources["mlflow"].resolved_tracking_uri())
     run_id = metadata["mlflow_run"].value.rsplit("/", 1)[-1]
     assert client.get_run(run_id).data.metrics["map_fused_route_iou"] == metadata["fused_route_iou"].value
+    assert client.get_run(run_id).data.tags["dagster.partition"] == "test-01-short"
     assert {"route_map.png", "route_map.yaml"} <= {a.path for a in client.list_artifacts(run_id)}
     keepoff = str(Path(sys.executable).parent / "keepoff")
     sequence = lake / "raw" / "test" / "test-01-short"
@@ -360,6 +372,9 @@ def test_a_failing_iou_check_blocks_the_registration(graph_run) -> None:
     assert not run.success
     assert {e.check_name: e.passed for e in run.get_asset_check_evaluations()} == {"stage2_route_iou_above_bound": False}
     assert not run.asset_materializations_for_node("registered_route_model")
+    (failure,) = run.get_step_failure_events()  # the failure says which check, with its figure and bound
+    message = failure.step_failure_data.user_failure_data.description
+    assert "stage2_route_iou_above_bound" in message and "route IoU, short range" in message and "< 1.010" in message
     assert client.get_model_version_by_alias(MODEL_NAME, "champion").version == before
     assert stale_assets(defs, instance) == []  # blocked, not stale: a pass will not register it past the failed check
 

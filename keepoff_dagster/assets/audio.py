@@ -29,6 +29,8 @@ from keepoff_dagster.formats import TERRAINS
 from keepoff_dagster.formats.audio import PIPELINE_SAMPLE_RATE
 from keepoff_dagster.formats.shards import decode_arrays, encode_arrays, read_shards, write_shards
 from keepoff_dagster.resources import Compute, DataLake, MlflowTracking
+from keepoff_dagster.resources.mlflow import log_network
+from keepoff_dagster.resources.tables import parquet_metadata, table_metadata
 from keepoff_dagster.viz import confusion_png, feature_examples_png, png_markdown
 
 if TYPE_CHECKING:
@@ -101,13 +103,15 @@ def terrain_audio_clips(
             "clips": len(frame),
             "sessions": int(frame["session"].nunique()),
             "clip_s": config.clip_s,
-            "split_by_terrain": MetadataValue.md(counts.to_markdown()),
+            "split_by_terrain": table_metadata(counts.reset_index()),
         },
     )
 
 
 def _feature_asset(feature: str, name: str, title: str):
-    @asset(name=name, group_name="audio", code_version="1", kinds={"parquet"})
+    description = f"{title} of every clip (10 ms window, 5 ms hop, up to fs/2; dB, per-clip standardised), as Parquet shards."
+
+    @asset(name=name, group_name="audio", code_version="1", kinds={"parquet"}, description=description)
     def _features(context: AssetExecutionContext, lake: DataLake, terrain_audio_clips: pd.DataFrame) -> MaterializeResult:
         samples = decode_arrays(terrain_audio_clips["pcm16"], "int16", (-1,)).astype(np.float32) / 32767
         config = feat.FeatureConfig()
@@ -128,15 +132,13 @@ def _feature_asset(feature: str, name: str, title: str):
                 "bands": int(x.shape[1]),
                 "frames": int(x.shape[2]),
                 "shards": len(files),
+                **parquet_metadata(frame, len(frame)),
                 "path": MetadataValue.path(str(lake.path("assets", name))),
                 "encoding": "feature: float16 little-endian bytes of [bands, frames], log-normalised",
                 "examples": MetadataValue.md(image),
             }
         )
 
-    _features.__doc__ = (
-        f"{title} of every clip (10 ms window, 5 ms hop, up to fs/2; dB, per-clip standardised), as Parquet shards."
-    )
     return _features
 
 
@@ -178,16 +180,14 @@ def audio_feature_comparison(
         metadata={
             "feature_table": MetadataValue.md(experiments.markdown_comparison(features)),
             "confusion_matrices": MetadataValue.md(confusions),
-            "clip_length_table": MetadataValue.md(
-                clip_lengths[["clip_s", "accuracy_mean", "accuracy_std", "seeds"]].to_markdown(index=False, floatfmt=".4f")
-            ),
+            "clip_length_table": table_metadata(clip_lengths[["clip_s", "accuracy_mean", "accuracy_std", "seeds"]], digits=4),
             **{f"accuracy_{k}": float(v) for k, v in mean_accuracy.items()},
         },
     )
 
 
 @asset(
-    group_name="audio", code_version="1", kinds={"pytorch", "mlflow"}, io_manager_key="model_io_manager", deps=[gammatonegrams]
+    group_name="audio", code_version="2", kinds={"pytorch", "mlflow"}, io_manager_key="model_io_manager", deps=[gammatonegrams]
 )
 def audio_terrain_classifier(
     context: AssetExecutionContext, config: ClassifierSettings, lake: DataLake, compute: Compute, mlflow: MlflowTracking
@@ -231,6 +231,7 @@ def audio_terrain_classifier(
             mlflow_api.log_artifact(str(picture))
             mlflow_api.log_artifact(str(Path(tmp) / "audio_terrain_classifier.pt"))
             image = png_markdown(picture, "confusion matrix")
+        model_uri = log_network(artifact, data.x[:1, None].astype(np.float32))  # one clip: the input example
         link = mlflow.run_link(run)
     return Output(
         artifact,
@@ -239,6 +240,7 @@ def audio_terrain_classifier(
             "test_clips": result["test_clips"],
             "epochs": len(history),
             "accuracy_bound": config.accuracy_bound,
+            "mlflow_model": model_uri,
             "feature": config.feature,
             "confusion_matrix": MetadataValue.md(image),
             "mlflow_run": MetadataValue.url(link),

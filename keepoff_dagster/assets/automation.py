@@ -2,6 +2,7 @@
 
 from dagster import (
     AssetSelection,
+    AutomationConditionSensorDefinition,
     DefaultSensorStatus,
     RunRequest,
     ScheduleDefinition,
@@ -34,11 +35,20 @@ retraining_job = define_asset_job(
     description="Stage 1, the baseline and the full-supervision reference on the labelled training sequences; then eager.",
 )
 weekly_retraining = ScheduleDefinition(
-    name="weekly_retraining", job=retraining_job, cron_schedule="0 3 * * 1", execution_timezone="UTC"
+    name="weekly_retraining",
+    job=retraining_job,
+    cron_schedule="0 3 * * 1",
+    execution_timezone="UTC",
+    description="Mondays 03:00 UTC: retraining_job on the sequences labelled so far (stage 2 and the evaluation follow).",
 )
 
 
-@sensor(jobs=[catalogue_job, sequence_job], minimum_interval_seconds=60, default_status=DefaultSensorStatus.STOPPED)
+@sensor(
+    jobs=[catalogue_job, sequence_job],
+    minimum_interval_seconds=60,
+    default_status=DefaultSensorStatus.STOPPED,
+    description="Every minute: new sequence folders under raw/{train,test}/ become partitions, each with a sequence_job run.",
+)
 def new_sequence_sensor(context: SensorEvaluationContext, lake: DataLake) -> SensorResult:
     """New sequence folders under raw/{train,test}/: a partition each, a catalogue refresh, and a sequence_job run each."""
     raw = lake.path("raw")  # listed through fsspec: local, s3:// and memory:// alike
@@ -55,4 +65,10 @@ def new_sequence_sensor(context: SensorEvaluationContext, lake: DataLake) -> Sen
 
 JOBS = [catalogue_job, sequence_job, retraining_job]
 SCHEDULES = [weekly_retraining]
-SENSORS = [new_sequence_sensor]
+automation_sensor = AutomationConditionSensorDefinition(
+    "default_automation_condition_sensor",
+    target=AssetSelection.all(),
+    default_status=DefaultSensorStatus.STOPPED,
+    description="Evaluates the assets' automation conditions: after retraining_job, stage 2 and the evaluation follow (eager).",
+)
+SENSORS = [new_sequence_sensor, automation_sensor]

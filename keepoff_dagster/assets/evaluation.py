@@ -1,6 +1,5 @@
 """Evaluation group: the segmenters on the unseen test places, and the stage-2 model registered when it passes."""
 
-import json
 import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -11,8 +10,10 @@ from dagster import (
     AssetCheckResult,
     AssetCheckSpec,
     AssetExecutionContext,
+    AssetKey,
     AutomationCondition,
     Config,
+    Failure,
     MaterializeResult,
     MetadataValue,
     Output,
@@ -23,7 +24,8 @@ from pydantic import Field
 from keepoff_dagster.assets.radar import labelled_radar_shards
 from keepoff_dagster.assets.training import shard_folders
 from keepoff_dagster.resources import Compute, DataLake, MlflowTracking
-from keepoff_dagster.resources.mlflow import ALIAS, CHAMPION_FILE, MODEL_NAME
+from keepoff_dagster.resources.mlflow import ALIAS, MODEL_NAME
+from keepoff_dagster.resources.tables import table_metadata
 from keepoff_dagster.viz import image_grid_png, overlay, png_markdown
 
 if TYPE_CHECKING:
@@ -33,6 +35,17 @@ if TYPE_CHECKING:
 REGISTERED = "stage 2"
 REFERENCE = "full supervision (hand labels: an oracle, never registered)"
 THRESHOLD = "best single threshold (smoothed scan)"
+STAGE1, BASELINE, ALL_ROUTE = "stage 1 (whole scans)", "no curriculum (sparse labels, whole scans)", "all route"
+# MLflow metric prefixes of the table's methods (the compare view shows them side by side); the paper's row is no run's
+METRIC_PREFIX = {
+    STAGE1: "stage1",
+    REGISTERED: "stage2",
+    BASELINE: "no_curriculum",
+    REFERENCE: "full_supervision",
+    THRESHOLD: "threshold",
+    ALL_ROUTE: "all_route",
+}
+CHECK = "stage2_route_iou_above_bound"
 
 
 class EvaluationSettings(Config):
@@ -58,12 +71,12 @@ class EvaluationSettings(Config):
 @asset(
     automation_condition=AutomationCondition.eager(),  # follows retraining_job when the automation sensor is on
     group_name="evaluation",
-    code_version="4",
+    code_version="5",
     kinds={"parquet", "mlflow"},
     deps=[labelled_radar_shards],
     check_specs=[
         AssetCheckSpec(
-            "stage2_route_iou_above_bound",
+            CHECK,
             asset="route_segmentation_evaluation",
             blocking=True,
             description="The stage-2 model reaches every goal on the hand-labelled test scans, at short and long range: "
@@ -104,15 +117,15 @@ def route_segmentation_evaluation(
     images = normalise(np.stack([reduce_image(image, factor) for image in scans.images]))
     predictions = {}
     for name, artifact in (
-        ("stage 1 (whole scans)", stage1_route_model),
+        (STAGE1, stage1_route_model),
         (REGISTERED, stage2_route_model),
-        ("no curriculum (sparse labels, whole scans)", no_curriculum_baseline),
+        (BASELINE, no_curriculum_baseline),
         (REFERENCE, full_supervision_reference),
     ):
         model, _ = unet.from_artifact(artifact)
         predictions[name] = upsampled_predictions(predict(model, images, device=device), stored)
     predictions[THRESHOLD], best = threshold_predictions(scans, preset.threshold_box * factor)
-    predictions["all route"] = np.ones_like(scans.hand_labels)
+    predictions[ALL_ROUTE] = np.ones_like(scans.hand_labels)
     table = score_table(predictions, scans)
     goals = goal_table(table, REGISTERED, REFERENCE, THRESHOLD, config.goals())
     stage2 = table.set_index("method").loc[REGISTERED]
@@ -130,18 +143,26 @@ def route_segmentation_evaluation(
             ("weak (audio) labels", overlay(scans.images[k], scans.labels[k])),
             (REGISTERED, overlay(scans.images[k], predictions[REGISTERED][k])),
         ]
-    figures = {  # the stage-2 figures a run compares by: MLflow metrics, asset and check metadata
-        f"stage2_{k}": float(stage2[k])
+    figures = {  # the stage-2 figures a run compares by: asset and check metadata, to 3 places
+        f"stage2_{k}": round(float(stage2[k]), 3)
         for k in ("pixel_accuracy", "route_iou", "route_iou_short", "route_iou_long", "precision", "recall", "undriven_route_iou")
         if k in stage2 and pd.notna(stage2[k])
     }
-    markdown = table.to_markdown(index=False, floatfmt=".3f")
-    goals_markdown = goals.to_markdown(index=False, floatfmt=".3f")
+    metrics = {  # every method's scores, prefixed by method, at full precision
+        f"{METRIC_PREFIX[row['method']]}_{column}": float(value)
+        for row in table.to_dict("records")
+        if row["method"] in METRIC_PREFIX
+        for column, value in row.items()
+        if column not in ("method", "scans") and pd.notna(value)
+    }
+    passed = bool(goals["passed"].all())
     with mlflow.start_run(context) as run, tempfile.TemporaryDirectory() as tmp:
         grid = image_grid_png(panels, Path(tmp) / "test_scans.png", columns=4, size=2.8)
-        (Path(tmp) / "evaluation.md").write_text(markdown + "\n\n" + goals_markdown + "\n")
+        markdown = table.to_markdown(index=False, floatfmt=".3f") + "\n\n" + goals.to_markdown(index=False, floatfmt=".3f")
+        (Path(tmp) / "evaluation.md").write_text(markdown + "\n")
         mlflow_api.log_params({"test_scans": len(scans), "preset": compute.training_preset, "threshold": best["threshold"]})
-        mlflow_api.log_metrics(figures)
+        mlflow_api.log_metrics(metrics)
+        mlflow_api.set_tag("registration", "allowed: every goal met" if passed else f"blocked by {CHECK}")
         mlflow_api.log_artifact(str(grid))
         mlflow_api.log_artifact(str(Path(tmp) / "evaluation.md"))
         image = png_markdown(grid, "test scans: scan, hand labels, weak labels, stage 2", max_width=1100)
@@ -149,8 +170,8 @@ def route_segmentation_evaluation(
     yield Output(
         table,
         metadata={
-            "evaluation": MetadataValue.md(markdown),
-            "goals": MetadataValue.md(goals_markdown),
+            "evaluation": table_metadata(table),
+            "goals": table_metadata(goals),
             "test_scans": len(scans),
             "geometry": f"{stored} px stored, models at {preset.train_width} px, predictions scaled up before the decision",
             **figures,
@@ -159,41 +180,53 @@ def route_segmentation_evaluation(
         },
     )
     yield AssetCheckResult(
-        check_name="stage2_route_iou_above_bound",
-        passed=bool(goals["passed"].all()),
+        check_name=CHECK,
+        passed=passed,
         description="; ".join(f"{g.goal}: {g.figure:.3f} {'>=' if g.passed else '<'} {g.bound:.3f}" for g in goals.itertuples()),
-        metadata={**figures, "goals": MetadataValue.md(goals_markdown), "failed": int((~goals["passed"]).sum())},
+        metadata={**figures, "goals": table_metadata(goals), "failed": int((~goals["passed"]).sum())},
     )
+    if not passed:  # the run's failure names the check and its figures, not only "1 blocking asset check failed"
+        missed = "; ".join(f"{g.goal} {g.figure:.3f} < {g.bound:.3f}" for g in goals.itertuples() if not g.passed)
+        raise Failure(description=f"blocking check {CHECK} failed, so the model is not registered: {missed}")
 
 
 @asset(
     automation_condition=AutomationCondition.eager(),  # follows retraining_job when the automation sensor is on
     group_name="evaluation",
-    code_version="1",
+    code_version="2",
     kinds={"mlflow"},
-    deps=[route_segmentation_evaluation],
+    deps=[route_segmentation_evaluation, "stage2_route_model"],
 )
-def registered_route_model(context: AssetExecutionContext, mlflow: MlflowTracking, stage2_route_model: dict) -> MaterializeResult:
-    """The stage-2 model in the MLflow model registry, alias `champion` (reached only when the evaluation's check passed)."""
+def registered_route_model(context: AssetExecutionContext, mlflow: MlflowTracking) -> MaterializeResult:
+    """The stage-2 model's MLflow model (logged by its training run) registered as `keepoff-route-segmenter@champion`;
+    reached only when the evaluation's blocking check passed."""
     import mlflow as mlflow_api
-    import torch
 
-    with mlflow.start_run(context) as run, tempfile.TemporaryDirectory() as tmp:
-        folder = Path(tmp) / "model"
-        folder.mkdir()
-        torch.save(stage2_route_model, folder / CHAMPION_FILE)
-        (folder / "config.json").write_text(json.dumps(stage2_route_model["config"], indent=2) + "\n")
-        mlflow_api.log_artifacts(str(folder), artifact_path="model")
-        source = f"{run.info.artifact_uri}/model"
+    stage2 = context.instance.get_latest_materialization_event(AssetKey("stage2_route_model"))
+    if stage2 is None or "mlflow_model" not in stage2.asset_materialization.metadata:
+        raise RuntimeError("stage2_route_model has no logged MLflow model: materialise it again")
+    model_uri = stage2.asset_materialization.metadata["mlflow_model"].value
+    run_id = stage2.asset_materialization.metadata["mlflow_run_id"].value
     client = mlflow_api.MlflowClient(mlflow.resolved_tracking_uri())
     if not client.search_registered_models(filter_string=f"name = '{MODEL_NAME}'"):
-        client.create_registered_model(MODEL_NAME, description="keepoff stage-2 route segmenter (state_dict + config)")
-    version = client.create_model_version(MODEL_NAME, source=source, run_id=run.info.run_id)
+        client.create_registered_model(MODEL_NAME, description="keepoff stage-2 route segmenter (pyfunc: state_dict + config)")
+    version = client.create_model_version(
+        MODEL_NAME, source=model_uri, run_id=run_id, model_id=model_uri.removeprefix("models:/")
+    )
     client.set_registered_model_alias(MODEL_NAME, ALIAS, version.version)
-    context.log.info(f"registered {MODEL_NAME} version {version.version} as @{ALIAS}")
-    summary = {"name": MODEL_NAME, "version": str(version.version), "alias": ALIAS, "run_id": run.info.run_id}
+    context.log.info(f"registered {MODEL_NAME} version {version.version} ({model_uri}) as @{ALIAS}")
+    run = client.get_run(run_id)
     return MaterializeResult(
-        metadata={**summary, "uri": f"models:/{MODEL_NAME}@{ALIAS}", "mlflow_run": MetadataValue.url(mlflow.run_link(run))},
+        metadata={
+            "name": MODEL_NAME,
+            "version": str(version.version),
+            "alias": ALIAS,
+            "uri": f"models:/{MODEL_NAME}@{ALIAS}",
+            "logged_model": model_uri,
+            "run_id": run_id,
+            "mlflow_run": MetadataValue.url(mlflow.run_link(run)),
+            "mlflow_model": MetadataValue.url(f"{mlflow.ui_url}/#/models/{MODEL_NAME}/versions/{version.version}"),
+        },
     )
 
 

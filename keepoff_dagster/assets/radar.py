@@ -17,6 +17,7 @@ from keepoff_dagster.radar.labels import QUALITY_COUNTS, LabelConfig, summarise_
 from keepoff_dagster.radar.scans import CartesianConfig, LabelledScan, label_scan
 from keepoff_dagster.radar.shards import MAX_SHARD_BYTES, SCHEMA, ShardWriter, shard_row
 from keepoff_dagster.resources import DataLake
+from keepoff_dagster.resources.tables import parquet_metadata, table_metadata
 from keepoff_dagster.viz import image_grid_png, overlay, png_markdown
 
 SHARDS = "assets/labelled_radar_shards"
@@ -126,7 +127,8 @@ def labelled_radar_shards(
     metadata = {
         "scans": len(scans),
         "shard_files": len(writer.files),
-        "shard_bytes": sum(p.stat().st_size for p in writer.files),
+        "shard_mb": round(sum(p.stat().st_size for p in writer.files) / 1e6, 1),
+        **parquet_metadata(SCHEMA, len(scans)),
         "path": MetadataValue.path(str(folder)),
         "median_labelled_pixels": float(scans["labelled"].median()),
         "route_pixels_per_scan": float(scans["route"].mean()),
@@ -141,10 +143,10 @@ def labelled_radar_shards(
         metadata["labelled_scans"] = MetadataValue.md(png_markdown(grid, "scans with weak labels"))
         if previews[0].hand_labels is not None:
             quality = _quality_table(scans, config.turning_deg)
-            metadata["label_quality"] = MetadataValue.md(quality.to_markdown(index=False, floatfmt=".3f"))
+            metadata["label_quality"] = table_metadata(quality)
             for key, value in quality.iloc[0].items():
                 if key not in ("scans", "image"):
-                    metadata[key] = float(value)
+                    metadata[key] = round(float(value), 4)
             before_after = _compensation_picture(
                 *most_turning, radar.range_resolution_m, resolution, Path(tmp) / "compensation.png"
             )

@@ -19,6 +19,7 @@ from pydantic import Field
 from keepoff_dagster.assets.partitions import sequence_partitions
 from keepoff_dagster.formats import discover_recordings
 from keepoff_dagster.resources import DataLake
+from keepoff_dagster.resources.tables import table_metadata
 from keepoff_dagster.sim import PRESET_NAMES, parse_override, preset, simulate
 from keepoff_dagster.sim.preview import write_preview
 from keepoff_dagster.viz import png_markdown
@@ -54,7 +55,7 @@ def simulated_recordings(context: AssetExecutionContext, config: SimulationSetti
             "preset": config.preset,
             "seed": config.seed,
             "terrain_sessions": len(results) - len(sequences),
-            "sequences": MetadataValue.md(sequences.to_markdown(index=False, floatfmt=".2f")),
+            "sequences": table_metadata(sequences, digits=2),
             "scans": int(sequences["scans"].sum()),
             "preview": MetadataValue.md(png_markdown(preview, "preview of the simulated park")),
         }
@@ -95,8 +96,6 @@ def recording_catalogue(context: AssetExecutionContext, lake: DataLake) -> Itera
     if new:
         context.instance.add_dynamic_partitions(sequence_partitions.name, new)
         context.log.info(f"added sequence partitions: {', '.join(new)}")
-    summary = catalogue.drop(columns="path").to_markdown(index=False) if len(catalogue) else "_the raw area is empty_"
-    problems = skipped.to_markdown(index=False) if len(skipped) else "_none_"
     yield Output(
         catalogue,
         metadata={
@@ -105,9 +104,9 @@ def recording_catalogue(context: AssetExecutionContext, lake: DataLake) -> Itera
             "sequences": len(sequences),
             "scans": int(sequences["num_scans"].sum()) if len(sequences) else 0,
             "terrain_audio_minutes": round(float(sessions["duration_s"].sum()) / 60, 2),
-            "catalogue": MetadataValue.md(summary),
+            "catalogue": table_metadata(catalogue.drop(columns="path")),
             "skipped": len(skipped),
-            "skipped_recordings": MetadataValue.md(problems),
+            "skipped_recordings": table_metadata(skipped),
         },
     )
     yield AssetCheckResult(

@@ -13,6 +13,8 @@ from pydantic import Field
 from keepoff_dagster.assets.partitions import sequence_partitions
 from keepoff_dagster.assets.radar import SHARDS, labelled_radar_shards
 from keepoff_dagster.resources import Compute, DataLake, MlflowTracking
+from keepoff_dagster.resources.mlflow import log_network
+from keepoff_dagster.resources.tables import parquet_metadata, table_metadata
 from keepoff_dagster.viz import image_grid_png, overlay, png_markdown, pyplot, save_figure
 
 if TYPE_CHECKING:
@@ -31,7 +33,7 @@ TRAINED_MODEL = {
     "pool": GPU_POOL,
     "op_tags": TRAINING_RESOURCES,
     "group_name": "training",
-    "code_version": "5",
+    "code_version": "6",  # 6: logged as an MLflow model too
     "io_manager_key": "model_io_manager",
     "kinds": {"pytorch", "mlflow"},
 }
@@ -150,6 +152,7 @@ def _train(
             picture = history_png({name: history}, Path(tmp) / "training.png")
             mlflow_api.log_artifact(str(picture))
             image = png_markdown(picture, "training curves")
+        model_uri = log_network(artifact, normalise(scans.images[:1])[:, None])  # one training scan: the input example
         link = mlflow.run_link(run)
     metadata = {
         "iterations": total,
@@ -161,6 +164,7 @@ def _train(
         "training": MetadataValue.md(image),
         "mlflow_run": MetadataValue.url(link),
         "mlflow_run_id": run.info.run_id,
+        "mlflow_model": model_uri,
     }
     return artifact, metadata
 
@@ -295,9 +299,10 @@ def pseudo_labels(
         "path": MetadataValue.path(str(lake.path(PSEUDO, key))),
         "audio_labelled_pixels": int(table["audio_labelled"].sum()),
         "pseudo_labelled_pixels": int(table["pseudo_labelled"].sum()),
+        **parquet_metadata(table, len(table)),
     }
     if sources is not None:
-        metadata["label_sources"] = MetadataValue.md(sources.to_markdown(index=False, floatfmt=".3f"))
+        metadata["label_sources"] = table_metadata(sources)
         for _, row in sources.iterrows():
             prefix = row["labels"].split(" ")[0]
             for column in ("route_precision", "non_route_precision", "route_coverage"):
@@ -361,7 +366,7 @@ def no_curriculum_baseline(
     return _train_from_scratch(context, config, lake, compute, mlflow, recording_catalogue, "baseline")
 
 
-@asset(**{**TRAINED_MODEL, "code_version": "6"}, deps=[labelled_radar_shards])  # 6: the curriculum's own loss, not plain BCE
+@asset(**{**TRAINED_MODEL, "code_version": "7"}, deps=[labelled_radar_shards])  # 6: the curriculum's loss; 7: MLflow model
 def full_supervision_reference(
     context: AssetExecutionContext,
     config: StageSettings,

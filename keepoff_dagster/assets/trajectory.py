@@ -9,6 +9,7 @@ from pydantic import Field
 
 from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
 from keepoff_dagster.formats import TERRAINS
+from keepoff_dagster.resources.tables import table_metadata
 from keepoff_dagster.trajectory.fusion import FusionConfig, fuse_recording, gps_in_frame
 from keepoff_dagster.trajectory.geodesy import LocalFrame
 from keepoff_dagster.trajectory.odometry import integrate_vo, trajectory_errors
@@ -72,7 +73,7 @@ def fused_trajectory(context: AssetExecutionContext, config: FusionSettings, rec
         metadata.update({k if k.startswith("smoothed_over") else f"ate_{k}_m": round(v, 3) for k, v in errors.items()})
         sources = [k for k in errors if not k.startswith("smoothed_over")]
         table = pd.DataFrame({"source": sources, "ATE (m)": [errors[k] for k in sources]})
-        metadata["ate_table"] = MetadataValue.md(table.to_markdown(index=False, floatfmt=".2f"))
+        metadata["ate_table"] = table_metadata(table, digits=2)
         context.log.info(f"{context.partition_key}: ATE " + ", ".join(f"{k} {v:.2f}" for k, v in errors.items()))
     with tempfile.TemporaryDirectory() as tmp:
         picture = trajectory_png(tracks, Path(tmp) / "trajectory.png", f"{context.partition_key}: GPS, VO, fused, truth")

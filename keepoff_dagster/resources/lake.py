@@ -14,6 +14,8 @@ from dagster import ConfigurableIOManagerFactory, ConfigurableResource, InputCon
 from pydantic import Field
 from upath import UPath
 
+from keepoff_dagster.resources.tables import parquet_metadata
+
 DEFAULT_LAKE = "data_lake"
 LAKE_ENV = "KEEPOFF_DATA_LAKE"
 
@@ -103,6 +105,7 @@ class ParquetIOManager(UPathIOManager):
         buffer = io.BytesIO()
         obj.to_parquet(buffer, compression="zstd", index=False)
         _write_atomic(path, buffer.getvalue())
+        context.add_output_metadata(parquet_metadata(obj, len(obj)))  # the asset's Columns view and row count
 
     def load_from_path(self, context: InputContext, path: UPath) -> pd.DataFrame:
         with path.open("rb") as handle:

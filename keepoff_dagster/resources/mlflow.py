@@ -6,11 +6,13 @@ tagged with the Dagster run id, asset key and partition, so a model leads back t
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
 from dagster import AssetExecutionContext, ConfigurableResource
 from pydantic import Field
 
@@ -19,10 +21,15 @@ from keepoff_dagster.resources.lake import DataLake
 if TYPE_CHECKING:
     import mlflow
 
-DEFAULT_UI = "http://127.0.0.1:5000"
+DEFAULT_UI = f"http://127.0.0.1:{os.environ.get('MLFLOW_PORT', '5000')}"  # where `make mlflow` serves (its MLFLOW_PORT)
+EXPERIMENT_NOTE = (
+    "keepoff: permissible driving routes from radar with weak audio supervision. One run a model or evaluation that a "
+    "Dagster asset materialised, tagged with its Dagster run id, asset key and (per-sequence assets) partition; named "
+    "<asset>[<partition>] <code version> <Dagster run id prefix>."
+)
 MODEL_NAME = "keepoff-route-segmenter"
 ALIAS = "champion"
-CHAMPION_FILE = "stage2_route_model.pt"  # the state_dict + config file inside the registered model's artifacts
+CHAMPION_FILE = "network.pt"  # the state_dict + config file among a logged model's artifacts (log_network)
 
 
 def download_champion(tracking_uri: str) -> tuple[Path, str] | None:
@@ -33,8 +40,8 @@ def download_champion(tracking_uri: str) -> tuple[Path, str] | None:
         version = mlflow.MlflowClient(tracking_uri).get_model_version_by_alias(MODEL_NAME, ALIAS)
     except mlflow.exceptions.MlflowException:
         return None
-    folder = mlflow.artifacts.download_artifacts(version.source, tracking_uri=tracking_uri)
-    return Path(folder) / CHAMPION_FILE, str(version.version)
+    folder = Path(mlflow.artifacts.download_artifacts(version.source, tracking_uri=tracking_uri))
+    return next(folder.rglob(CHAMPION_FILE), folder / CHAMPION_FILE), str(version.version)
 
 
 class MlflowTracking(ConfigurableResource):
@@ -71,22 +78,64 @@ class MlflowTracking(ConfigurableResource):
         client = mlflow.MlflowClient()
         found = client.get_experiment_by_name(self.experiment)
         if found is not None:
+            if "mlflow.note.content" not in found.tags:  # an experiment made before it had a description
+                client.set_experiment_tag(found.experiment_id, "mlflow.note.content", EXPERIMENT_NOTE)
             return found.experiment_id
-        return client.create_experiment(self.experiment, artifact_location=self.artifact_location() or None)
+        return client.create_experiment(
+            self.experiment,
+            artifact_location=self.artifact_location() or None,
+            tags={"mlflow.note.content": EXPERIMENT_NOTE},
+        )
 
     @contextmanager
-    def start_run(self, context: AssetExecutionContext, run_name: str | None = None) -> Iterator[mlflow.ActiveRun]:
-        """Start a run tagged with the Dagster run id, asset key and partition; end it when the block ends."""
+    def start_run(self, context: AssetExecutionContext) -> Iterator[mlflow.ActiveRun]:
+        """Start a run tagged with the Dagster run id, asset key, code version and (if any) partition; end it with the block.
+
+        The name, `<asset>[<partition>] v<code version> <run id prefix>`, tells reruns apart in the runs list.
+        """
         import mlflow
 
         experiment_id = self.experiment_id()
         asset = context.asset_key.to_user_string()
-        partition = context.partition_key if context.has_partition_key else ""
-        tags = {"dagster.run_id": context.run.run_id, "dagster.asset_key": asset, "dagster.partition": partition}
-        name = run_name or (f"{asset}[{partition}]" if partition else asset)
+        version = context.assets_def.code_versions_by_key.get(context.asset_key) or "unversioned"
+        tags = {"dagster.run_id": context.run.run_id, "dagster.asset_key": asset, "dagster.code_version": version}
+        where = asset
+        if context.has_partition_key:
+            tags["dagster.partition"] = context.partition_key
+            where = f"{asset}[{context.partition_key}]"
+        name = f"{where} v{version} {context.run.run_id[:8]}"
         with mlflow.start_run(experiment_id=experiment_id, run_name=name, tags=tags) as run:
             yield run
 
-    def run_link(self, run: mlflow.ActiveRun) -> str:
-        """URL of a run in the MLflow UI (for asset metadata)."""
+    def run_link(self, run: mlflow.ActiveRun | mlflow.entities.Run) -> str:
+        """URL of a run in the MLflow UI at the configured `ui_url` (for asset metadata)."""
         return f"{self.ui_url}/#/experiments/{run.info.experiment_id}/runs/{run.info.run_id}"
+
+
+def log_network(artifact: dict, example: np.ndarray, name: str = "model") -> str:
+    """Log a state_dict + config network as an MLflow model of the active run, with an input example and the
+    signature inferred from it and the output on it; returns the logged model's URI.
+
+    The model is `mlflow_model.py` run as code and the network file read with weights_only (nothing pickled).
+    """
+    import tempfile
+
+    import mlflow
+    import torch
+    from mlflow.models import infer_signature
+
+    from keepoff_dagster.resources.mlflow_networks import network_of, probabilities
+
+    output = probabilities(*network_of(artifact), example)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "network.pt"
+        torch.save(artifact, path)
+        info = mlflow.pyfunc.log_model(
+            name=name,
+            python_model=str(Path(__file__).with_name("mlflow_model.py")),
+            artifacts={"model": str(path)},
+            signature=infer_signature(example, output),
+            input_example=example,
+            pip_requirements=[f"torch=={torch.__version__.split('+')[0]}", f"mlflow=={mlflow.__version__}", "keepoff-dagster"],
+        )
+    return info.model_uri
