@@ -197,11 +197,11 @@ def dagster_logs_to(log: Path | None) -> Iterator[None]:
 
 
 def _progress(done: int, total: int, started: float) -> str:
-    """`[#####.....] 5/10 phases, 3 min 02 s, about 3 min left` (the estimate: the mean phase so far)."""
+    """`[#####.....] 9/18 runs, 3 min 02 s, about 3 min left` (the estimate: the mean run so far)."""
     elapsed = time.perf_counter() - started
-    bar = "#" * round(10 * done / total) + "." * (10 - round(10 * done / total))
+    filled = round(10 * done / max(total, 1))
     left = "" if done in (0, total) else f", about {_minutes(elapsed / done * (total - done))} left"
-    return f"[{bar}] {done}/{total} phases, {_minutes(elapsed)}{left}"
+    return f"[{'#' * filled}{'.' * (10 - filled)}] {done}/{total} runs, {_minutes(elapsed)}{left}"
 
 
 def _minutes(seconds: float) -> str:
@@ -225,17 +225,23 @@ def materialise_graph(
     """
     everything = [*(defs.assets or []), *(defs.asset_checks or [])]
     runs: list[tuple[str | None, ExecuteInProcessResult]] = []
-    plan, started = phases(defs), time.perf_counter()
-    for number, (partitioned, members) in enumerate(plan):
+    plan, started, done = phases(defs), time.perf_counter(), 0
+
+    def progress() -> str:  # the partitions are known once the catalogue has run
+        sequences = len(instance.get_dynamic_partitions(sequence_partitions.name))
+        return _progress(done, sum(sequences if partitioned else 1 for partitioned, _ in plan), started)
+
+    for partitioned, members in plan:
         keys = instance.get_dynamic_partitions(sequence_partitions.name) if partitioned else [None]
         name = phase_name(members, partitioned)
         for key in keys:
+            done += 1
             stale, blocked = _to_run(defs, instance, members, key) if skip_up_to_date else (members, [])
             where = f" [{key}]" if key else ""
             held = f"; {_names(blocked)} blocked by a failed check upstream" if blocked else ""
             if not stale:
                 fresh = "up to date" if len(blocked) < len(members) else "nothing to run"
-                say(f"demo {_progress(number, len(plan), started)}: {name}{where}: {fresh}{held}")
+                say(f"demo {progress()}: {name}{where}: {fresh}{held}")
                 continue
             nodes = {a.node_def.name for a in stale}
             ops = {k: v for k, v in (run_config or {}).get("ops", {}).items() if k in nodes}  # its own ops only
@@ -254,13 +260,10 @@ def materialise_graph(
             runs.append((key, run))
             failed = [e.check_name for e in run.get_asset_check_evaluations() if not e.passed]
             outcome = "materialised" if run.success else ("stopped by failed checks " + ", ".join(failed) if failed else "FAILED")
-            say(
-                f"demo {_progress(number, len(plan), started)}: {name}{where}: {_names(stale)} {outcome} "
-                f"in {_minutes(time.perf_counter() - began)}{held}"
-            )
+            say(f"demo {progress()}: {name}{where}: {_names(stale)} {outcome} in {_minutes(time.perf_counter() - began)}{held}")
             if not run.success and not failed:
                 return runs
-    say(f"demo {_progress(len(plan), len(plan), started)}: done")
+    say(f"demo {progress()}: done")
     return runs
 
 

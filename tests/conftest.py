@@ -28,6 +28,28 @@ MICROPHONES = (
     Microphone(name="front_left", channel=0, mount=Extrinsics(x=0.26, y=-0.28)),
     Microphone(name="front_right", channel=1, mount=Extrinsics(x=0.26, y=0.28)),
 )
+# The whole graph on the tiny preset, as the graph tests and the UI test materialise it.
+OPEN_GATE = {
+    "short_iou_bound": 0.0,
+    "long_iou_bound": 0.0,
+    "short_over_threshold": -1.0,
+    "long_over_threshold": -1.0,
+    "share_of_reference": 0.0,
+    "undriven_recall_bound": 0.0,
+}
+TRAIN = {"epochs": 20, "patience": 6, "width": 8, "batch_size": 16}  # tiny data: small batches so BatchNorm statistics settle
+RUN_CONFIG = {
+    "ops": {
+        "simulated_recordings": {"config": {"preset": "tiny", "seed": 2, "workers": 1}},
+        "terrain_audio_clips": {"config": {"block_s": 1.0}},
+        "audio_terrain_classifier": {"config": {**TRAIN, "accuracy_bound": 0.5}},
+        "audio_feature_comparison": {"config": {**TRAIN, "epochs": 2, "seeds": [0], "clip_lengths": [0.5, 1.0], "block_s": 1.0}},
+        "fused_trajectory": {"config": {"ate_ratio_bound": 1.1}},  # 16 s to 24 s drives: too short to average the GPS bias away
+        "labelled_radar_shards": {"config": {"cart_width": 256}},
+        # a 40-iteration model: the gate's mechanics only (every goal at or below what any model reaches)
+        "route_segmentation_evaluation": {"config": OPEN_GATE},
+    }
+}
 REAL_SAMPLE = Path(__file__).resolve().parents[1] / ".." / "shared" / "real" / "oxford-radar-robotcar-sample"
 
 

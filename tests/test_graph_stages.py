@@ -13,6 +13,7 @@ import numpy as np
 import pyarrow.dataset as ds
 import pytest
 import torch
+from conftest import OPEN_GATE, RUN_CONFIG
 from dagster import AssetKey, DagsterInstance, Definitions, build_sensor_context, materialize
 
 from keepoff_dagster.assets import automation
@@ -24,28 +25,6 @@ from keepoff_dagster.formats.masks import read_mask
 from keepoff_dagster.formats.ros_map import read_ros_map
 from keepoff_dagster.resources import Compute, DataLake
 from keepoff_dagster.resources.tables import table_frame
-
-OPEN_GATE = {
-    "short_iou_bound": 0.0,
-    "long_iou_bound": 0.0,
-    "short_over_threshold": -1.0,
-    "long_over_threshold": -1.0,
-    "share_of_reference": 0.0,
-    "undriven_recall_bound": 0.0,
-}
-TRAIN = {"epochs": 20, "patience": 6, "width": 8, "batch_size": 16}  # tiny data: small batches so BatchNorm statistics settle
-RUN_CONFIG = {
-    "ops": {
-        "simulated_recordings": {"config": {"preset": "tiny", "seed": 2, "workers": 1}},
-        "terrain_audio_clips": {"config": {"block_s": 1.0}},
-        "audio_terrain_classifier": {"config": {**TRAIN, "accuracy_bound": 0.5}},
-        "audio_feature_comparison": {"config": {**TRAIN, "epochs": 2, "seeds": [0], "clip_lengths": [0.5, 1.0], "block_s": 1.0}},
-        "fused_trajectory": {"config": {"ate_ratio_bound": 1.1}},  # 16 s to 24 s drives: too short to average the GPS bias away
-        "labelled_radar_shards": {"config": {"cart_width": 256}},
-        # a 40-iteration model: the gate's mechanics only (every goal at or below what any model reaches)
-        "route_segmentation_evaluation": {"config": OPEN_GATE},
-    }
-}
 
 
 @pytest.fixture(scope="module")
@@ -197,6 +176,8 @@ def test_the_curriculum_trains_pseudo_labels_and_models(graph_run) -> None:
         assert metadata["training"].value.startswith("![") and metadata["mlflow_run"].value.startswith("http")
         logged = mlflow.pyfunc.load_model(metadata["mlflow_model"].value)  # an MLflow model with its signature
         assert tuple(logged.metadata.signature.inputs.to_dict()[0]["tensor-spec"]["shape"]) == (-1, 1, 64, 64)
+        client = mlflow.MlflowClient(tracking_uri=mlflow.get_tracking_uri())
+        assert "training.png" in {a.path for a in client.list_artifacts(metadata["mlflow_run_id"].value)}
         assert logged.predict(np.zeros((2, 1, 64, 64), np.float32)).shape == (2, 64, 64)
     pseudo = run_of(runs, "pseudo_labels", "train-00-short").asset_materializations_for_node("pseudo_labels")[0].metadata
     assert "pseudo (where the audio said nothing)" in set(table_frame(pseudo["label_sources"].value)["labels"])
@@ -375,6 +356,13 @@ def test_a_failing_iou_check_blocks_the_registration(graph_run) -> None:
     (failure,) = run.get_step_failure_events()  # the failure says which check, with its figure and bound
     message = failure.step_failure_data.user_failure_data.description
     assert "stage2_route_iou_above_bound" in message and "route IoU, short range" in message and "< 1.010" in message
+    (latest,) = client.search_runs(
+        [client.get_experiment_by_name("keepoff").experiment_id],
+        "tags.`dagster.asset_key` = 'route_segmentation_evaluation'",
+        order_by=["attributes.start_time DESC"],
+        max_results=1,
+    )
+    assert latest.data.tags["registration"] == "blocked by stage2_route_iou_above_bound"  # why the registry stays as it was
     assert client.get_model_version_by_alias(MODEL_NAME, "champion").version == before
     assert stale_assets(defs, instance) == []  # blocked, not stale: a pass will not register it past the failed check
 

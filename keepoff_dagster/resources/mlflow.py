@@ -24,8 +24,8 @@ if TYPE_CHECKING:
 DEFAULT_UI = f"http://127.0.0.1:{os.environ.get('MLFLOW_PORT', '5000')}"  # where `make mlflow` serves (its MLFLOW_PORT)
 EXPERIMENT_NOTE = (
     "keepoff: permissible driving routes from radar with weak audio supervision. One run a model or evaluation that a "
-    "Dagster asset materialised, tagged with its Dagster run id, asset key and (per-sequence assets) partition; named "
-    "<asset>[<partition>] <code version> <Dagster run id prefix>."
+    "Dagster asset materialised, tagged with its Dagster run id, asset key, code version and (per-sequence assets) "
+    "partition, and named by them: asset[partition] v(code version) (the Dagster run id's first 8 characters)."
 )
 MODEL_NAME = "keepoff-route-segmenter"
 ALIAS = "champion"
@@ -78,7 +78,8 @@ class MlflowTracking(ConfigurableResource):
         client = mlflow.MlflowClient()
         found = client.get_experiment_by_name(self.experiment)
         if found is not None:
-            if "mlflow.note.content" not in found.tags:  # an experiment made before it had a description
+            note = found.tags.get("mlflow.note.content", "")
+            if note != EXPERIMENT_NOTE and (not note or note.startswith(EXPERIMENT_NOTE[:20])):  # none, or an older one of ours
                 client.set_experiment_tag(found.experiment_id, "mlflow.note.content", EXPERIMENT_NOTE)
             return found.experiment_id
         return client.create_experiment(

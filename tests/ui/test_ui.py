@@ -1,4 +1,6 @@
-"""The Dagster UI in a real browser: `dagster dev` on a free port over a tiny data lake, headless Chromium via Playwright.
+"""The Dagster and MLflow UIs in a real browser, headless Chromium via Playwright, over a tiny data lake whose whole
+graph was materialised as `make demo` does it (its registration gate open): `dagster dev` and `mlflow server` on free
+loopback ports. Screenshots go to test-results/.
 
 Run by `make test-ui` (and CI); skipped with the reason when Debian's chromium is not installed.
 """
@@ -13,10 +15,13 @@ import urllib.request
 from pathlib import Path
 
 import pytest
-from dagster import DagsterInstance, materialize
+from conftest import RUN_CONFIG
+from dagster import DagsterInstance, Definitions
 
-from keepoff_dagster.assets import raw as raw_assets
 from keepoff_dagster.definitions import build_definitions
+from keepoff_dagster.demo import materialise_graph
+from keepoff_dagster.resources import Compute
+from keepoff_dagster.resources.mlflow import MODEL_NAME
 
 pytestmark = pytest.mark.ui
 ROOT = Path(__file__).resolve().parents[2]
@@ -32,80 +37,142 @@ def _free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def dagster_ui(tmp_path_factory: pytest.TempPathFactory):
-    """A tiny lake with the raw group materialised into a persistent instance, and `dagster dev` serving it."""
+def tiny_lake(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """(lake, DAGSTER_HOME): the whole tiny graph materialised phase by phase as `make demo` runs it, its gate open."""
     if CHROMIUM is None:
         pytest.skip("Debian's chromium is not installed (apt-get install chromium; `make test-ui` does it)")
     root = tmp_path_factory.mktemp("ui")
     lake, home = root / "lake", root / "dagster_home"
     home.mkdir()
     shutil.copy(ROOT / "deploy" / "dagster.yaml", home / "dagster.yaml")
-    env = {**os.environ, "KEEPOFF_DATA_LAKE": str(lake), "DAGSTER_HOME": str(home)}
     instance = DagsterInstance.from_config(str(home))
-    defs = build_definitions(str(lake))
-    config = {"ops": {"simulated_recordings": {"config": {"preset": "tiny", "seed": 3, "workers": 1}}}}
-    result = materialize(
-        [raw_assets.simulated_recordings, raw_assets.recording_catalogue],
-        resources=defs.resources,
-        instance=instance,
-        run_config=config,
-    )
-    assert result.success
+    base = build_definitions(str(lake))
+    resources = {**base.resources, "compute": Compute(threads=2, training_preset="tiny")}
+    defs = Definitions(assets=base.assets, asset_checks=base.asset_checks, resources=resources)
+    runs = materialise_graph(defs, instance, RUN_CONFIG, say=lambda _: None)
+    assert runs and all(run.success for _, run in runs)
     instance.dispose()
-    port = _free_port()
+    return lake, home
+
+
+def _serve(command: list[str], env: dict, ready: str) -> subprocess.Popen:
+    """Start a UI server in its own process group and wait (3 minutes at most) until `ready` answers."""
     server = subprocess.Popen(
-        [
-            str(Path(sys.executable).parent / "dagster"),
-            "dev",
-            "-w",
-            str(ROOT / "workspace.yaml"),
-            "-h",
-            "127.0.0.1",
-            "-p",
-            str(port),
-        ],
-        cwd=ROOT,
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.STDOUT,
-        start_new_session=True,
+        command, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, start_new_session=True
     )
+    deadline = time.time() + 180
+    while True:
+        try:
+            with urllib.request.urlopen(ready, timeout=5):
+                return server
+        except OSError:
+            if time.time() > deadline or server.poll() is not None:
+                os.killpg(server.pid, 15)
+                raise RuntimeError(f"{command[0]} did not start") from None
+            time.sleep(1)
+
+
+@pytest.fixture(scope="module")
+def dagster_ui(tiny_lake: tuple[Path, Path]):
+    """`dagster dev` serving the tiny lake's instance on a free loopback port."""
+    lake, home = tiny_lake
+    env = {**os.environ, "KEEPOFF_DATA_LAKE": str(lake), "DAGSTER_HOME": str(home)}
+    port = _free_port()
+    dagster = str(Path(sys.executable).parent / "dagster")
     url = f"http://127.0.0.1:{port}"
+    server = _serve(
+        [dagster, "dev", "-w", str(ROOT / "workspace.yaml"), "-h", "127.0.0.1", "-p", str(port)], env, f"{url}/server_info"
+    )
     try:
-        deadline = time.time() + 180
-        while True:
-            try:
-                with urllib.request.urlopen(f"{url}/server_info", timeout=5):
-                    break
-            except OSError:
-                if time.time() > deadline or server.poll() is not None:
-                    raise RuntimeError("dagster dev did not start") from None
-                time.sleep(1)
         yield url
     finally:
         os.killpg(server.pid, 15)
         server.wait(timeout=60)
 
 
-def test_the_asset_graph_and_the_latest_materialisation_metadata_show_in_chromium(dagster_ui: str) -> None:
+@pytest.fixture(scope="module")
+def mlflow_ui(tiny_lake: tuple[Path, Path]):
+    """The MLflow UI over the tiny lake's store on a free loopback port, as `make mlflow` serves it."""
+    lake, _ = tiny_lake
+    port = _free_port()
+    command = [
+        str(Path(sys.executable).parent / "mlflow"),
+        "server",
+        "--backend-store-uri",
+        f"sqlite:///{lake / 'mlflow' / 'mlflow.db'}",
+        "--default-artifact-root",
+        str(lake / "mlflow" / "artifacts"),
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+    ]
+    url = f"http://127.0.0.1:{port}"
+    server = _serve(command, dict(os.environ), f"{url}/health")
+    try:
+        yield url
+    finally:
+        os.killpg(server.pid, 15)
+        server.wait(timeout=60)
+
+
+@pytest.fixture
+def page():
+    """A headless Chromium page, 1600 x 1000."""
     from playwright.sync_api import sync_playwright
 
     SCREENSHOTS.mkdir(exist_ok=True)
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=["--no-sandbox"])
-        page = browser.new_page(viewport={"width": 1600, "height": 1000})
-        page.goto(f"{dagster_ui}/locations/{LOCATION}/asset-groups/raw", wait_until="networkidle", timeout=120_000)
-        skip = page.get_by_role("button", name="Skip")  # the first-visit community dialog
-        if skip.count():
-            skip.first.click()
-        page.screenshot(path=str(SCREENSHOTS / "ui_asset_graph.png"), full_page=True)  # kept when a wait below fails
-        for asset in ("simulated_recordings", "recording_catalogue"):
-            page.get_by_text(asset, exact=True).first.wait_for(timeout=60_000)
-        page.get_by_text("Loading...").first.wait_for(state="hidden", timeout=60_000)  # the nodes' latest events
-        page.screenshot(path=str(SCREENSHOTS / "ui_asset_graph.png"), full_page=True)
-        page.goto(f"{dagster_ui}/assets/recording_catalogue", wait_until="networkidle", timeout=120_000)
-        page.get_by_text("terrain_sessions").first.wait_for(timeout=60_000)  # a metadata key of the latest materialisation
-        page.get_by_text("raw_area").first.wait_for(timeout=60_000)
-        page.screenshot(path=str(SCREENSHOTS / "ui_recording_catalogue.png"), full_page=True)
+        yield browser.new_page(viewport={"width": 1600, "height": 1000})
         browser.close()
+
+
+def _dagster_page(page, url: str) -> None:
+    page.goto(url, wait_until="networkidle", timeout=120_000)
+    skip = page.get_by_role("button", name="Skip")  # the first-visit community dialog
+    if skip.count():
+        skip.first.click()
+
+
+def test_the_asset_graph_and_the_latest_materialisation_metadata_show_in_chromium(dagster_ui: str, page) -> None:
+    _dagster_page(page, f"{dagster_ui}/locations/{LOCATION}/asset-groups/raw")
+    page.screenshot(path=str(SCREENSHOTS / "ui_asset_graph.png"), full_page=True)  # kept when a wait below fails
+    for asset in ("simulated_recordings", "recording_catalogue"):
+        page.get_by_text(asset, exact=True).first.wait_for(timeout=60_000)
+    page.get_by_text("Loading...").first.wait_for(state="hidden", timeout=60_000)  # the nodes' latest events
+    page.screenshot(path=str(SCREENSHOTS / "ui_asset_graph.png"), full_page=True)
+    _dagster_page(page, f"{dagster_ui}/assets/recording_catalogue")
+    page.get_by_text("terrain_sessions").first.wait_for(timeout=60_000)  # a metadata key of the latest materialisation
+    page.get_by_text("raw_area").first.wait_for(timeout=60_000)
+    page.screenshot(path=str(SCREENSHOTS / "ui_recording_catalogue.png"), full_page=True)
     assert (SCREENSHOTS / "ui_asset_graph.png").stat().st_size > 10_000
+
+
+def test_the_runs_page_names_the_demo_phases(dagster_ui: str, page) -> None:
+    _dagster_page(page, f"{dagster_ui}/runs")
+    page.screenshot(path=str(SCREENSHOTS / "ui_runs.png"), full_page=True)
+    for phase in ("raw + audio", "training + evaluation", "mapping, per sequence"):
+        page.get_by_text(phase).first.wait_for(timeout=60_000)  # each run's keepoff/phase tag
+    page.screenshot(path=str(SCREENSHOTS / "ui_runs.png"), full_page=True)
+
+
+def test_the_evaluation_table_renders_inline(dagster_ui: str, page) -> None:
+    _dagster_page(page, f"{dagster_ui}/assets/route_segmentation_evaluation")
+    # rows of the table, in the page as it opens (markdown metadata would hide them behind "Show Markdown")
+    page.get_by_text("best single threshold (smoothed scan)").first.wait_for(timeout=60_000)
+    paper = page.get_by_text("the paper (Williams et al. 2020, real data)").first
+    paper.wait_for(timeout=60_000)
+    paper.scroll_into_view_if_needed()  # the page scrolls inside its frame: bring the table into the screenshot
+    page.screenshot(path=str(SCREENSHOTS / "ui_evaluation_table.png"))
+
+
+def test_mlflow_shows_the_logged_models_and_the_champion(mlflow_ui: str, page) -> None:
+    # MLflow's pages keep polling, so "networkidle" never comes: wait for what must be on them instead
+    page.goto(f"{mlflow_ui}/#/models/{MODEL_NAME}", wait_until="domcontentloaded", timeout=120_000)
+    page.get_by_text("champion").first.wait_for(timeout=60_000)  # the registered version's alias
+    page.screenshot(path=str(SCREENSHOTS / "mlflow_registered_model.png"), full_page=True)
+    page.goto(f"{mlflow_ui}/#/experiments/1/models", wait_until="domcontentloaded", timeout=120_000)
+    for run in ("stage2_route_model v", "audio_terrain_classifier v"):  # logged models, by their source runs
+        page.get_by_text(run).first.wait_for(timeout=60_000)
+    page.screenshot(path=str(SCREENSHOTS / "mlflow_logged_models.png"), full_page=True)
