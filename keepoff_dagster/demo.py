@@ -279,7 +279,7 @@ def main() -> int:
     instance = DagsterInstance.get()
     graph = defs.resolve_asset_graph()
     run_config = demo_run_config(int(os.environ.get(SEED_ENV, "0")))
-    log = Path(lake_root) / "logs" / "demo.log"
+    log = defs.resources["lake"].local_path("logs", "demo.log")  # a remote lake: its local mirror
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "a") as sink:
         sink.write(f"\n==== make demo, {time.strftime('%Y-%m-%d %H:%M:%S')} ====\n")
