@@ -2,6 +2,7 @@
 
 from dataclasses import asdict
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -11,12 +12,14 @@ from pydantic import Field
 from keepoff_dagster.assets.evaluation import registered_route_model
 from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
 from keepoff_dagster.assets.radar import SHARDS, labelled_radar_shards
-from keepoff_dagster.mapping.drive import DriveMap, map_drive, save_drive_map
 from keepoff_dagster.mapping.grid import RouteMapConfig
 from keepoff_dagster.radar.shards import shard_geometry
 from keepoff_dagster.resources import Compute, DataLake, MlflowTracking
 from keepoff_dagster.resources.mlflow import ALIAS, MODEL_NAME
 from keepoff_dagster.viz import png_markdown
+
+if TYPE_CHECKING:
+    from keepoff_dagster.mapping.drive import DriveMap
 
 ROUTE_MAPS = "assets/route_map"
 
@@ -70,6 +73,7 @@ def route_map(
     """The drive's route map in the ROS map_server layout (route free, not route occupied, unobserved unknown), in the
     local frame at sequence.json's origin, from the registered champion's per-scan probabilities fused as log-odds.
     Waits on registered_route_model: while the evaluation's blocking check fails, there is no champion and no map."""
+    from keepoff_dagster.mapping.drive import map_drive, save_drive_map  # torch: imported when a map is made
     from keepoff_dagster.resources.mlflow import download_champion
     from keepoff_dagster.segmentation.unet import from_artifact, load_artifact
 
@@ -109,7 +113,7 @@ def _log_progress(context: AssetExecutionContext, done: int, total: int) -> None
         context.log.info(f"{context.partition_key}: {done}/{total} scans segmented and fused")
 
 
-def _map_metadata(drive: DriveMap, folder: Path, model_version: str) -> dict:
+def _map_metadata(drive: "DriveMap", folder: Path, model_version: str) -> dict:
     route_map = drive.route_map
     observed = route_map.observed
     metadata: dict = {
