@@ -20,9 +20,11 @@ from dagster import (
     AssetRecordsFilter,
     AssetsDefinition,
     DagsterInstance,
+    DagsterRunStatus,
     Definitions,
     EventLogRecord,
     ExecuteInProcessResult,
+    RunsFilter,
     materialize,
 )
 from dagster._core.storage.asset_check_execution_record import AssetCheckExecutionRecordStatus  # no public import
@@ -196,12 +198,21 @@ def dagster_logs_to(log: Path | None) -> Iterator[None]:
                 os.close(original)
 
 
-def _progress(done: int, total: int, started: float) -> str:
-    """`[#####.....] 9/18 runs, 3 min 02 s, about 3 min left` (the estimate: the mean run so far)."""
-    elapsed = time.perf_counter() - started
+def _progress(done: int, total: int, started: float, left_s: float | None) -> str:
+    """`[#####.....] 9/18 runs, 3 min 02 s, up to about 3 min left` (up to: runs found up to date take no time)."""
     filled = round(10 * done / max(total, 1))
-    left = "" if done in (0, total) else f", about {_minutes(elapsed / done * (total - done))} left"
-    return f"[{'#' * filled}{'.' * (10 - filled)}] {done}/{total} runs, {_minutes(elapsed)}{left}"
+    left = "" if left_s is None or done == total else f", up to about {_minutes(left_s)} left"
+    return f"[{'#' * filled}{'.' * (10 - filled)}] {done}/{total} runs, {_minutes(time.perf_counter() - started)}{left}"
+
+
+def _previous_seconds(instance: DagsterInstance, phase: str, key: str | None) -> float | None:
+    """How long the last run of this phase (and partition) took, from the instance's run records; None if none ran."""
+    tags = {PHASE_TAG: phase, **({"dagster/partition": key} if key else {})}
+    finished = [DagsterRunStatus.SUCCESS, DagsterRunStatus.FAILURE]  # a run stopped by a failed check took its time too
+    records = instance.get_run_records(RunsFilter(tags=tags, statuses=finished), limit=1)
+    if not records or records[0].start_time is None or records[0].end_time is None:
+        return None
+    return records[0].end_time - records[0].start_time
 
 
 def _minutes(seconds: float) -> str:
@@ -220,16 +231,29 @@ def materialise_graph(
 
     Assets already up to date are not recomputed (see `up_to_date`). A failed blocking check
     stops what depends on it and is reported, but later phases still run. Each run is tagged with
-    its phase (`PHASE_TAG`); `say` gets a line a run with the progress, and with `log` Dagster's own
-    logs go to that file instead of the terminal.
+    its phase (`PHASE_TAG`); `say` gets a line as each run starts and as it ends (one for a run with
+    nothing to do), with the progress; with `log` Dagster's own logs go to that file instead of the terminal.
     """
     everything = [*(defs.assets or []), *(defs.asset_checks or [])]
     runs: list[tuple[str | None, ExecuteInProcessResult]] = []
     plan, started, done = phases(defs), time.perf_counter(), 0
+    history: dict[tuple[str, str | None], float | None] = {}  # the previous pass's durations, looked up once each
+    durations: list[float] = []  # this pass's runs that did work, after the first (which holds the simulation)
 
-    def progress() -> str:  # the partitions are known once the catalogue has run
-        sequences = len(instance.get_dynamic_partitions(sequence_partitions.name))
-        return _progress(done, sum(sequences if partitioned else 1 for partitioned, _ in plan), started)
+    def progress(finished: int | None = None) -> str:
+        """The bar over every run (the partitions are known once the catalogue has run) and an estimate of what is
+        left: each run to come as long as it took last time, or, never run, as long as this pass's mean run."""
+        finished = done if finished is None else finished
+        sequences = instance.get_dynamic_partitions(sequence_partitions.name)
+        schedule = [(phase_name(m, p), key) for p, m in plan for key in (sequences if p else [None])]
+        for run in schedule[finished:]:
+            if run not in history:
+                history[run] = _previous_seconds(instance, *run)
+        before = [history[run] for run in schedule[finished:]]
+        known = [b for b in before if b is not None]
+        mean = sum(durations) / len(durations) if durations else 0.0
+        left = sum(known) + mean * (len(before) - len(known)) if known or durations else None
+        return _progress(finished, len(schedule), started, left)
 
     for partitioned, members in plan:
         keys = instance.get_dynamic_partitions(sequence_partitions.name) if partitioned else [None]
@@ -246,6 +270,7 @@ def materialise_graph(
             nodes = {a.node_def.name for a in stale}
             ops = {k: v for k, v in (run_config or {}).get("ops", {}).items() if k in nodes}  # its own ops only
             began = time.perf_counter()
+            say(f"demo {progress(done - 1)}: {name}{where}: materialising {_names(stale)} ...")  # a long run shows what it is
             with dagster_logs_to(log):
                 run = materialize(
                     everything,
@@ -258,9 +283,11 @@ def materialise_graph(
                     raise_on_error=False,
                 )
             runs.append((key, run))
+            if done > 1:
+                durations.append(time.perf_counter() - began)
             failed = [e.check_name for e in run.get_asset_check_evaluations() if not e.passed]
             outcome = "materialised" if run.success else ("stopped by failed checks " + ", ".join(failed) if failed else "FAILED")
-            say(f"demo {progress()}: {name}{where}: {_names(stale)} {outcome} in {_minutes(time.perf_counter() - began)}{held}")
+            say(f"demo {progress()}: {name}{where}: {outcome} in {_minutes(time.perf_counter() - began)}{held}")
             if not run.success and not failed:
                 return runs
     say(f"demo {progress()}: done")
