@@ -237,6 +237,7 @@ def materialise_graph(
     everything = [*(defs.assets or []), *(defs.asset_checks or [])]
     runs: list[tuple[str | None, ExecuteInProcessResult]] = []
     plan, started, done = phases(defs), time.perf_counter(), 0
+    names = [phase_name(members, partitioned) for partitioned, members in plan]
     history: dict[tuple[str, str | None], float | None] = {}  # the previous pass's durations, looked up once each
     durations: list[float] = []  # this pass's runs that did work, after the first (which holds the simulation)
 
@@ -245,7 +246,7 @@ def materialise_graph(
         left: each run to come as long as it took last time, or, never run, as long as this pass's mean run."""
         finished = done if finished is None else finished
         sequences = instance.get_dynamic_partitions(sequence_partitions.name)
-        schedule = [(phase_name(m, p), key) for p, m in plan for key in (sequences if p else [None])]
+        schedule = [(name, key) for name, (p, _) in zip(names, plan, strict=True) for key in (sequences if p else [None])]
         for run in schedule[finished:]:
             if run not in history:
                 history[run] = _previous_seconds(instance, *run)
@@ -255,9 +256,8 @@ def materialise_graph(
         left = sum(known) + mean * (len(before) - len(known)) if known or durations else None
         return _progress(finished, len(schedule), started, left)
 
-    for partitioned, members in plan:
+    for name, (partitioned, members) in zip(names, plan, strict=True):
         keys = instance.get_dynamic_partitions(sequence_partitions.name) if partitioned else [None]
-        name = phase_name(members, partitioned)
         for key in keys:
             done += 1
             stale, blocked = _to_run(defs, instance, members, key) if skip_up_to_date else (members, [])

@@ -82,13 +82,14 @@ def route_map(
         raise RuntimeError(f"no {MODEL_NAME}@{ALIAS} in the registry: materialise registered_route_model (its check must pass)")
     model, model_config = from_artifact(load_artifact(champion[0]))
     sequence = catalogued_sequence(recording_catalogue, context.partition_key)
+    route_config = config.route_map()
     drive = map_drive(
         sequence,
         fused_trajectory,
         model,
         int(model_config["train_width"]),
         shard_geometry(lake.fetch(SHARDS, context.partition_key)),
-        config=config.route_map(),
+        config=route_config,
         device=compute.torch_device(),
         shadow_depth_m=config.shadow_depth_m,
         progress=lambda done, total: _log_progress(context, done, total),
@@ -100,7 +101,7 @@ def route_map(
     with mlflow.start_run(context) as run:
         import mlflow as mlflow_api
 
-        mlflow_api.log_params({"model_version": champion[1], **asdict(config.route_map())})
+        mlflow_api.log_params({"model_version": champion[1], **asdict(route_config)})
         mlflow_api.log_metrics({f"map_{k}": v for k, v in _rounded(drive.scores or {}).items()})
         mlflow_api.log_artifact(str(folder / "route_map.png"))
         mlflow_api.log_artifact(str(yaml_path))

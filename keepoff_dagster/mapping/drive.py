@@ -66,14 +66,13 @@ def map_drive(
     truth = truth_on_map(route_map, world) if world is not None else None
     shadows = ShadowTally(shadow_depth_m, config.route_threshold)
     for start in range(0, len(stamps), batch_size):
-        compensated = [
-            compensated_scan(sequence.read_scan(int(t)), sequence, fused, cartesian) for t in stamps[start : start + batch_size]
-        ]
+        batch = [int(t) for t in stamps[start : start + batch_size]]
+        compensated = [compensated_scan(sequence.read_scan(t), sequence, fused, cartesian) for t in batch]
         probabilities = route_probability(model, train_width, np.stack([image for image, _ in compensated]), device)
-        for t, (_, motion), probability in zip(stamps[start : start + batch_size], compensated, probabilities, strict=True):
+        for t, (_, motion), probability in zip(batch, compensated, probabilities, strict=True):
             footprint = route_map.add(PlacedScan(probability, motion.reference, resolution, max_range), config)
-            if truth is not None and sequence.true_mask_path(int(t)).exists():
-                hand = resize_mask(sequence.true_mask(int(t)), cartesian.width)
+            if truth is not None and sequence.true_mask_path(t).exists():
+                hand = resize_mask(sequence.true_mask(t), cartesian.width)
                 shadows.add(footprint, hand, truth["grass"].reshape(-1)[footprint.cells], resolution, max_range)
         if progress is not None:
             progress(min(start + batch_size, len(stamps)), len(stamps))

@@ -34,9 +34,12 @@ def _cell(value: object, digits: int) -> str | int | float | bool | None:
 
 def table_metadata(frame: pd.DataFrame, digits: int = 3) -> TableMetadataValue:
     """A DataFrame as Dagster's native table (rendered inline, sortable), floats to `digits` places."""
-    schema = TableSchema(columns=[TableColumn(str(name), _column_type(dtype)) for name, dtype in frame.dtypes.items()])
     records = [TableRecord({str(k): _cell(v, digits) for k, v in row.items()}) for row in frame.to_dict("records")]
-    return MetadataValue.table(records, schema)
+    return MetadataValue.table(records, _frame_schema(frame))
+
+
+def _frame_schema(frame: pd.DataFrame) -> TableSchema:
+    return TableSchema(columns=[TableColumn(str(name), _column_type(dtype)) for name, dtype in frame.dtypes.items()])
 
 
 def table_frame(table: TableMetadataValue) -> pd.DataFrame:
@@ -57,7 +60,7 @@ def _arrow_type(kind: pa.DataType) -> str:
 def parquet_metadata(schema: pa.Schema | pd.DataFrame, rows: int) -> dict[str, object]:
     """`dagster/row_count` and `dagster/column_schema` (the asset's Columns view) of Parquet data."""
     if isinstance(schema, pd.DataFrame):
-        columns = [TableColumn(str(name), _column_type(dtype)) for name, dtype in schema.dtypes.items()]
+        columns = _frame_schema(schema)
     else:
-        columns = [TableColumn(field.name, _arrow_type(field.type)) for field in schema]
-    return {"dagster/row_count": int(rows), "dagster/column_schema": TableSchema(columns=columns)}
+        columns = TableSchema(columns=[TableColumn(field.name, _arrow_type(field.type)) for field in schema])
+    return {"dagster/row_count": int(rows), "dagster/column_schema": columns}

@@ -9,13 +9,11 @@ import torch
 from keepoff_dagster.formats.cartesian import scan_to_cartesian, within_range
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.formats.radar import RadarScan
-from keepoff_dagster.segmentation.data import normalise, reduce_image
-from keepoff_dagster.segmentation.evaluation import upsampled_predictions
+from keepoff_dagster.segmentation.data import normalise
 from keepoff_dagster.segmentation.training import predict
 from keepoff_dagster.segmentation.unet import UNet
 
 
-@torch.no_grad()
 def segment(
     model: UNet, train_width: int, scan: RadarScan, range_resolution: float, cart_width: int, cart_resolution: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -29,10 +27,7 @@ def segment(
     as in the evaluation; beyond range is 255.
     """
     full = np.clip(np.round(scan_to_cartesian(scan, range_resolution, cart_width, cart_resolution)), 0, 255).astype(np.uint8)
-    image = full if cart_width == train_width else cv2.resize(full, (train_width, train_width), interpolation=cv2.INTER_AREA)
-    x = torch.from_numpy(normalise(image))[None, None]
-    probability = torch.sigmoid(model.eval()(x))[0].numpy()
-    route = upsampled_predictions(probability, cart_width)[0]  # as the evaluation decides: scaled up, then p >= 0.5
+    route = route_probability(model, train_width, full[None])[0] >= 0.5  # as the evaluation decides: scaled up, then p >= 0.5
     mask = np.where(route, ROUTE, NOT_ROUTE).astype(np.uint8)
     max_range = scan.num_bins * range_resolution
     mask[~within_range(cart_width, cart_resolution, max_range)] = UNKNOWN
@@ -45,9 +40,9 @@ def route_probability(
     """Route probability [n, W, W] float32 of uint8 Cartesian scans [n, W, W], as the evaluation computes it: the
     scans area-averaged to the training width, predicted on `device`, the probability scaled back up bilinearly."""
     width = images.shape[-1]
-    factor = width // train_width
-    reduced = normalise(np.stack([reduce_image(image, factor) for image in images]))
+    if width == train_width:
+        return predict(model, normalise(images), batch_size=batch_size, device=device)
+    size = (train_width, train_width)
+    reduced = normalise(np.stack([cv2.resize(image, size, interpolation=cv2.INTER_AREA) for image in images]))
     probability = predict(model, reduced, batch_size=batch_size, device=device)
-    if factor == 1:
-        return probability
     return np.stack([cv2.resize(p, (width, width), interpolation=cv2.INTER_LINEAR) for p in probability])
