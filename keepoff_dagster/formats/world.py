@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from pathlib import Path
 
 import cv2
@@ -50,9 +50,9 @@ class WorldTruth:
             borderValue=outside,
         )
 
-    @property
+    @cached_property
     def undriven(self) -> np.ndarray:
-        """uint8 raster, 1 on the paths the vehicle never drove."""
+        """uint8 raster, 1 on the paths the vehicle never drove (computed once: each labelled scan samples it)."""
         return np.isin(self.path_id, self.never_driven).astype(np.uint8)
 
     def code(self, terrain: str) -> int:
