@@ -35,7 +35,7 @@ class SimulationSettings(Config):
     workers: int = 2
 
 
-@asset(group_name="raw", code_version="sim-1", kinds={"python"})
+@asset(group_name="raw", code_version="sim-2", kinds={"python"})
 def simulated_recordings(context: AssetExecutionContext, config: SimulationSettings, lake: DataLake) -> MaterializeResult:
     """Terrain audio sessions and train/test sequences of the simulated park, in the real sensor formats."""
     raw = lake.local_path("raw")

@@ -5,6 +5,10 @@ grass: softer broadband swishing at the wheel's rotation rate, with occasional s
 asphalt: low rolling noise with tread tones whose frequency follows the speed.
 Shared by all terrains and varying between sessions: motor and gearbox whine following the
 speed, wind rumble, microphone gain, and distractors (birdsong, voices, a clunk).
+A terrain session is as varied as a drive: it cruises at speeds across the whole range with
+accelerations and braking between them, and its motor (pitch and load), wind, hiss and gain
+are drawn afresh every `session_change_s` seconds, so that no level or motor is heard on one
+terrain only (a drive keeps one draw of each, wandering, for its whole length).
 """
 
 from __future__ import annotations
@@ -12,7 +16,6 @@ from __future__ import annotations
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 from scipy.signal import butter, fftconvolve, sosfilt
-from scipy.special import ndtr
 
 from keepoff_dagster.sim.config import AudioSimConfig
 from keepoff_dagster.sim.world import TERRAIN_NAMES
@@ -72,37 +75,73 @@ def asphalt(speed: np.ndarray, rate: int, rng: np.random.Generator) -> np.ndarra
 CONTACT = {"grass": grass, "gravel": gravel, "asphalt": asphalt}
 
 
-def smooth_speed(rng: np.random.Generator, duration_s: float, rate: int, low: float, high: float) -> np.ndarray:
-    """A speed profile wandering smoothly within [low, high], one value a sample."""
-    coarse = gaussian_filter1d(rng.standard_normal(int(duration_s * 10) + 20), 15.0)
-    coarse = low + (high - low) * ndtr(coarse / coarse.std())
-    return np.interp(np.arange(int(duration_s * rate)) / rate, np.arange(len(coarse)) / 10.0, coarse)
+def session_speed(
+    rng: np.random.Generator, duration_s: float, rate: int, config: AudioSimConfig, low: float, high: float
+) -> np.ndarray:
+    """Cruises at speeds drawn evenly in [low, high], joined by linear accelerations and braking; one value a sample."""
+    step = 0.1  # s: the profile is built at 10 Hz, then interpolated
+    knots_t, knots_v, t = [0.0], [rng.uniform(low, high)], 0.0
+    while t < duration_s:
+        t += rng.uniform(*config.session_cruise_s)
+        knots_t.append(t)
+        knots_v.append(knots_v[-1])
+        target = rng.uniform(low, high)
+        t += abs(target - knots_v[-1]) / rng.uniform(*config.session_acceleration_mps2)
+        knots_t.append(t)
+        knots_v.append(target)
+    coarse_t = np.arange(0.0, duration_s + step, step)
+    coarse = np.interp(coarse_t, knots_t, knots_v)
+    return np.interp(np.arange(int(duration_s * rate)) / rate, coarse_t, coarse)
 
 
-def _drift_db(rng: np.random.Generator, n: int, rate: int, level_db: tuple[float, float], wander_db: float) -> np.ndarray:
-    """A linear gain: a session level drawn in `level_db`, wandering by about `wander_db` over tens of seconds."""
+def _schedule(rng: np.random.Generator, n: int, rate: int, low: float, high: float, change_s: float) -> np.ndarray:
+    """A value a sample, drawn afresh in [low, high] every `change_s` seconds and ramped over about a second."""
+    draws = rng.uniform(low, high, int(n / rate / change_s) + 2)
+    coarse = gaussian_filter1d(np.repeat(draws, max(1, round(change_s))).astype(np.float64), 0.5)
+    return np.interp(np.arange(n) / rate, np.arange(len(coarse)), coarse)
+
+
+def _drift_db(
+    rng: np.random.Generator, n: int, rate: int, level_db: tuple[float, float], wander_db: float, change_s: float | None = None
+) -> np.ndarray:
+    """A linear gain: a level drawn in `level_db` (once, or every `change_s` s), wandering by about `wander_db`."""
     coarse = gaussian_filter1d(rng.standard_normal(n // rate + 40), 8.0)
-    coarse = coarse / max(coarse.std(), 1e-9) * wander_db + rng.uniform(*level_db)
-    return 10 ** (np.interp(np.arange(n) / rate, np.arange(len(coarse)), coarse) / 20)
+    coarse = coarse / max(coarse.std(), 1e-9) * wander_db
+    wander = np.interp(np.arange(n) / rate, np.arange(len(coarse)), coarse)
+    if change_s is None:
+        return 10 ** ((wander + rng.uniform(*level_db)) / 20)
+    return 10 ** ((wander + _schedule(rng, n, rate, *level_db, change_s)) / 20)
 
 
 def shared_sounds(
-    speed: np.ndarray, rate: int, config: AudioSimConfig, rng: np.random.Generator
+    speed: np.ndarray, rate: int, config: AudioSimConfig, rng: np.random.Generator, change_s: float | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(motor [n], noise [n, 2]): the motor is heard by both microphones; wind partly, hiss not at all, shared."""
+    """(motor [n], noise [n, 2]): the motor is heard by both microphones; wind partly, hiss not at all, shared.
+
+    With `change_s`, the motor's idle pitch, its pitch per m/s and every level are redrawn that often.
+    """
     n = len(speed)
-    fundamental = rng.uniform(90, 160) + rng.uniform(250, 500) * speed
+    if change_s is None:
+        fundamental = rng.uniform(90, 160) + rng.uniform(250, 500) * speed
+    else:
+        fundamental = _schedule(rng, n, rate, 90, 160, change_s) + _schedule(rng, n, rate, 250, 500, change_s) * speed
     phase = 2 * np.pi * np.cumsum(fundamental) / rate
     weights = rng.uniform(0.2, 1.0, 8) / np.arange(1, 9) ** 0.7
     motor = sum(w * np.sin((h + 1) * phase + rng.uniform(0, 2 * np.pi)) for h, w in enumerate(weights))
     gear = 0.3 * np.sin(rng.uniform(2.8, 3.6) * phase)
-    motor = (motor + gear) * 0.08 * (0.5 + speed) * _drift_db(rng, n, rate, config.motor_level_db, config.level_wander_db)
+    motor = (
+        (motor + gear) * 0.08 * (0.5 + speed) * _drift_db(rng, n, rate, config.motor_level_db, config.level_wander_db, change_s)
+    )
     gust = 0.4 + gaussian_filter1d(np.abs(rng.standard_normal(n // 4410 + 2)), 3.0)
     gust = np.interp(np.arange(n), np.arange(len(gust)) * 4410, gust)
     common = _band(rng.standard_normal(n), rate, None, 180)
     wind = np.stack([0.75 * common + 0.45 * _band(rng.standard_normal(n), rate, None, 180) for _ in range(2)], axis=1)
-    wind *= (gust * 0.8 * _drift_db(rng, n, rate, config.wind_level_db, config.level_wander_db))[:, None]
-    hiss = rng.standard_normal((n, 2)) * 0.02 * _drift_db(rng, n, rate, config.hiss_level_db, config.level_wander_db)[:, None]
+    wind *= (gust * 0.8 * _drift_db(rng, n, rate, config.wind_level_db, config.level_wander_db, change_s))[:, None]
+    hiss = (
+        rng.standard_normal((n, 2))
+        * 0.02
+        * _drift_db(rng, n, rate, config.hiss_level_db, config.level_wander_db, change_s)[:, None]
+    )
     return motor, wind + hiss
 
 
@@ -133,11 +172,22 @@ def distractors(n: int, rate: int, config: AudioSimConfig, rng: np.random.Genera
     return out
 
 
-def mix(contact: np.ndarray, speed: np.ndarray, rate: int, config: AudioSimConfig, rng: np.random.Generator) -> np.ndarray:
-    """Contact sounds [n, 2] (one a wheel) plus shared sounds, with a session gain: float32 [n, 2]."""
-    motor, noise = shared_sounds(speed, rate, config, rng)
-    gain = 10 ** ((rng.uniform(-config.gain_db, config.gain_db) + rng.normal(0, 0.5, 2)) / 20)
-    signal = (contact + motor[:, None] + noise + distractors(len(speed), rate, config, rng)) * gain[None, :]
+def mix(
+    contact: np.ndarray,
+    speed: np.ndarray,
+    rate: int,
+    config: AudioSimConfig,
+    rng: np.random.Generator,
+    change_s: float | None = None,
+) -> np.ndarray:
+    """Contact sounds [n, 2] (one a wheel) plus shared sounds, with a gain (drawn once, or every `change_s` s): float32 [n, 2]."""
+    motor, noise = shared_sounds(speed, rate, config, rng, change_s)
+    if change_s is None:
+        gain = (10 ** ((rng.uniform(-config.gain_db, config.gain_db) + rng.normal(0, 0.5, 2)) / 20))[None, :]
+    else:
+        common = _schedule(rng, len(speed), rate, -config.gain_db, config.gain_db, change_s)
+        gain = 10 ** ((common[:, None] + rng.normal(0, 0.5, 2)[None, :]) / 20)
+    signal = (contact + motor[:, None] + noise + distractors(len(speed), rate, config, rng)) * gain
     return (signal * OUTPUT_SCALE).astype(np.float32)
 
 
@@ -146,9 +196,9 @@ def terrain_session(
 ) -> np.ndarray:
     """Minutes of one terrain: a two-channel session for the classifier's training audio."""
     rate = config.sample_rate
-    speed = smooth_speed(rng, config.session_s, rate, *speed_range)
+    speed = session_speed(rng, config.session_s, rate, config, *speed_range)
     contact = np.stack([CONTACT[terrain](speed, rate, rng) for _ in range(2)], axis=1)
-    return mix(contact, speed, rate, config, rng)
+    return mix(contact, speed, rate, config, rng, config.session_change_s)
 
 
 def traversal(

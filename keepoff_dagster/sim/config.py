@@ -104,6 +104,11 @@ class AudioSimConfig(_Model):
     level_wander_db: float = 3.0
     distractors_per_min: float = 4.0
     crossfade_s: float = 0.05
+    session_cruise_s: Range = Field(
+        (2.0, 12.0), description="a terrain session holds each speed this long (a drive's slow bends last up to ~30 s)"
+    )
+    session_acceleration_mps2: Range = Field((0.1, 0.5), description="accelerating and braking between a session's speeds")
+    session_change_s: float = Field(12.0, gt=0, description="a session's motor, wind, hiss and gain are redrawn this often")
 
 
 class GpsConfig(_Model):
