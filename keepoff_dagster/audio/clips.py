@@ -6,6 +6,7 @@ seconds of audio (nor the other microphone's clip of the same seconds) appear on
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,11 +16,17 @@ SPLITS = ("train", "validation", "test")
 
 @dataclass
 class ClipSet:
-    """Features of labelled clips with their split: x [n, bands, frames], y [n], split [n]."""
+    """Features of labelled clips with their split: x [n, bands, frames], y [n], split [n].
+
+    `samples` [n, clip samples], where given, are the clips' waveforms and `recompute` turns such
+    waveforms into x again: together they allow training-time augmentation.
+    """
 
     x: np.ndarray
     y: np.ndarray
     split: np.ndarray
+    samples: np.ndarray | None = None
+    recompute: Callable[[np.ndarray], np.ndarray] | None = None
 
     def part(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         keep = self.split == name

@@ -11,6 +11,7 @@ import torch
 from torch import nn
 
 from keepoff_dagster.audio import features as feat
+from keepoff_dagster.audio.augment import AugmentConfig, augment
 from keepoff_dagster.audio.clips import ClipSet
 from keepoff_dagster.audio.model import CnnConfig, TerrainCNN, to_artifact
 from keepoff_dagster.formats.sequence import TERRAINS
@@ -29,6 +30,7 @@ class TrainConfig:
     learning_rate: float = 2e-3
     weight_decay: float = 1e-4
     cnn: CnnConfig = field(default_factory=CnnConfig)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)  # used where the clip set keeps its waveforms
 
 
 def balanced_batches(labels: np.ndarray, batch_size: int, rng: np.random.Generator) -> list[np.ndarray]:
@@ -61,6 +63,8 @@ def train(
     loss_fn = nn.CrossEntropyLoss()
     x_train, y_train = data.part("train")
     x_val, y_val = data.part("validation")
+    waves = data.samples[data.split == "train"] if data.samples is not None and data.recompute else None
+    augmenting = waves is not None and config.augment.probability > 0
     if len(x_train) == 0 or len(x_val) == 0:
         raise ValueError(
             f"{len(x_train)} training and {len(x_val)} validation clips: the sessions are too short for the split blocks"
@@ -70,7 +74,13 @@ def train(
         model.train()
         losses = []
         for batch in balanced_batches(y_train, config.batch_size, rng):
-            xb = torch.from_numpy(x_train[batch])[:, None]
+            x = x_train[batch]
+            if augmenting:
+                changed = rng.random(len(batch)) < config.augment.probability
+                if changed.any():
+                    picked = batch[changed]
+                    x[changed] = data.recompute(augment(waves[picked], y_train[picked], waves, y_train, rng, config.augment))
+            xb = torch.from_numpy(x)[:, None]
             yb = torch.from_numpy(y_train[batch]).long()
             optimiser.zero_grad()
             loss = loss_fn(model(xb), yb)
