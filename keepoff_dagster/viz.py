@@ -14,6 +14,7 @@ import numpy as np
 from keepoff_dagster.formats.errors import atomic_path
 
 if TYPE_CHECKING:
+    import pandas as pd
     from matplotlib.figure import Figure
 
 
@@ -66,6 +67,25 @@ def feature_examples_png(examples: dict[str, np.ndarray], path: str | Path, titl
         ax.set_xlabel("frame (5 ms)")
     axes[0, 0].set_ylabel("band")
     fig.suptitle(title, fontsize=10)
+    return save_figure(fig, path, dpi=80)
+
+
+def reliability_png(table: pd.DataFrame, ece: float, path: str | Path, title: str) -> Path:
+    """A reliability diagram: accuracy against mean confidence per bin (the diagonal is calibrated), clips per bin below."""
+    fig, (top, bottom) = pyplot().subplots(2, 1, figsize=(4.2, 4.6), sharex=True, gridspec_kw={"height_ratios": [3, 1]})
+    width = table["high"] - table["low"]
+    top.bar(table["low"], table["accuracy"], width=width, align="edge", color="#4c72b0", edgecolor="white", label="accuracy")
+    top.plot([0, 1], [0, 1], "k--", lw=1, label="calibrated")
+    top.plot(table["confidence"], table["accuracy"], "o", color="#dd8452", ms=4, label="mean confidence")
+    top.set_ylim(0, 1.02)
+    top.set_ylabel("accuracy")
+    top.legend(fontsize=7, loc="upper left")
+    top.set_title(f"{title}\nECE {ece:.4f}", fontsize=9)
+    bottom.bar(table["low"], table["clips"], width=width, align="edge", color="#999999", edgecolor="white")
+    bottom.set_yscale("log")
+    bottom.set_xlim(0, 1)
+    bottom.set_xlabel("confidence")
+    bottom.set_ylabel("points")
     return save_figure(fig, path, dpi=80)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -9,6 +10,7 @@ import numpy as np
 import pandas as pd
 
 from keepoff_dagster.audio import features as feat
+from keepoff_dagster.audio.calibration import expected_calibration_error, reliability
 from keepoff_dagster.audio.clips import ClipSet, block_split, cut_clips
 from keepoff_dagster.formats import PIPELINE_SAMPLE_RATE, TERRAINS, read_wav
 
@@ -53,8 +55,15 @@ def featurise(samples: np.ndarray, feature: feat.Feature, config: feat.FeatureCo
 
 
 def clip_set(clips: pd.DataFrame, feature: feat.Feature, config: feat.FeatureConfig) -> ClipSet:
+    """Features of session clips (rows of `session_clips`), with their waveforms kept for augmentation."""
     samples = np.stack(clips["samples"].to_numpy()) if len(clips) else np.zeros((0, 1))
-    return ClipSet(featurise(samples, feature, config), clips["label"].to_numpy(), clips["split"].to_numpy())
+    return ClipSet(
+        featurise(samples, feature, config),
+        clips["label"].to_numpy(),
+        clips["split"].to_numpy(),
+        samples,
+        partial(featurise, feature=feature, config=config),
+    )
 
 
 def classify_samples(model: TerrainCNN, model_config: dict, samples: np.ndarray, rate: int, start_us: int) -> pd.DataFrame:
@@ -82,21 +91,51 @@ def classify_samples(model: TerrainCNN, model_config: dict, samples: np.ndarray,
     return frame
 
 
-def traversal_accuracy(
+def traversal_matches(
     predictions: pd.DataFrame, truth: pd.DataFrame, wheel_columns: tuple[str, str] = ("terrain_left", "terrain_right")
-) -> dict:
-    """Compare 2 Hz per-channel predictions with the true terrain under each wheel at the GPS timestamps."""
-    hits, total = 0, 0
-    per_wheel = {}
+) -> pd.DataFrame:
+    """Per GPS timestamp and wheel inside a clip of its microphone: the true and predicted terrain, the confidence."""
+    parts = []
     for channel, column in enumerate(wheel_columns):
         own = predictions[predictions["channel"] == channel].sort_values("t_start_us")
         starts, ends = own["t_start_us"].to_numpy(), own["t_end_us"].to_numpy()
         stamps = truth["timestamp"].to_numpy()
         index = np.searchsorted(starts, stamps, side="right") - 1
         inside = (index >= 0) & (stamps < ends[np.clip(index, 0, len(ends) - 1)])
-        predicted = own["terrain"].to_numpy()[index[inside]]
-        correct = predicted == truth[column].to_numpy()[inside]
-        per_wheel[column] = float(correct.mean()) if len(correct) else float("nan")
-        hits += int(correct.sum())
-        total += len(correct)
-    return {"accuracy": hits / max(total, 1), "points": total, **{f"accuracy_{k}": v for k, v in per_wheel.items()}}
+        probabilities = own[[f"p_{t}" for t in TERRAINS]].to_numpy()[index[inside]]
+        parts.append(
+            pd.DataFrame(
+                {
+                    "timestamp": stamps[inside],
+                    "wheel": column,
+                    "true": truth[column].to_numpy()[inside],
+                    "predicted": own["terrain"].to_numpy()[index[inside]],
+                    "confidence": probabilities.max(axis=1) if len(probabilities) else np.zeros(0),
+                }
+            )
+        )
+    return pd.concat(parts, ignore_index=True)
+
+
+def traversal_accuracy(
+    predictions: pd.DataFrame, truth: pd.DataFrame, wheel_columns: tuple[str, str] = ("terrain_left", "terrain_right")
+) -> dict:
+    """Compare 2 Hz per-channel predictions with the true terrain under each wheel at the GPS timestamps.
+
+    Also how well the confidence is calibrated: the expected calibration error and the reliability table.
+    """
+    matches = traversal_matches(predictions, truth, wheel_columns)
+    correct = (matches["true"] == matches["predicted"]).to_numpy()
+    per_wheel = {
+        f"accuracy_{column}": float(correct[matches["wheel"] == column].mean())
+        if (matches["wheel"] == column).any()
+        else float("nan")
+        for column in wheel_columns
+    }
+    return {
+        "accuracy": float(correct.mean()) if len(correct) else 0.0,
+        "points": len(correct),
+        **per_wheel,
+        "ece": expected_calibration_error(matches["confidence"].to_numpy(), correct),
+        "reliability": reliability(matches["confidence"].to_numpy(), correct),
+    }
