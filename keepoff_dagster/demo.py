@@ -344,7 +344,7 @@ def main() -> int:
         if "traversal_accuracy" in audio:
             print(
                 f"  traversal audio accuracy {audio['traversal_accuracy']:.4f} "
-                f"at {audio['ground_truth_points']} GPS epochs x wheels"
+                f"at {audio['ground_truth_points']} GPS epochs x wheels, ECE {audio.get('traversal_ece', nan):.4f}"
             )
         if "ate_smoothed_m" in fused:
             print(

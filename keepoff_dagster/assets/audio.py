@@ -2,6 +2,8 @@
 terrain classifier (MLflow), and per-sequence terrain predictions of the traversal audio."""
 
 import tempfile
+from dataclasses import asdict
+from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -31,7 +33,7 @@ from keepoff_dagster.formats.shards import decode_arrays, encode_arrays, read_sh
 from keepoff_dagster.resources import Compute, DataLake, MlflowTracking
 from keepoff_dagster.resources.mlflow import log_network
 from keepoff_dagster.resources.tables import parquet_metadata, table_metadata
-from keepoff_dagster.viz import confusion_png, feature_examples_png, png_markdown
+from keepoff_dagster.viz import confusion_png, feature_examples_png, png_markdown, reliability_png
 
 if TYPE_CHECKING:
     from keepoff_dagster.audio.training import TrainConfig
@@ -54,8 +56,12 @@ class TrainingSettings(Config):
     batch_size: int = 64
     learning_rate: float = 2e-3
     width: int = 8
+    augment_probability: float = Field(
+        0.5, ge=0, le=1, description="share of training clips changed (speed-like resampling, background, gain); 0: none"
+    )
 
     def train_config(self) -> "TrainConfig":
+        from keepoff_dagster.audio.augment import AugmentConfig
         from keepoff_dagster.audio.model import CnnConfig
         from keepoff_dagster.audio.training import TrainConfig
 
@@ -65,6 +71,7 @@ class TrainingSettings(Config):
             batch_size=self.batch_size,
             learning_rate=self.learning_rate,
             cnn=CnnConfig(width=self.width),
+            augment=AugmentConfig(probability=self.augment_probability),
         )
 
 
@@ -79,10 +86,22 @@ class ClassifierSettings(TrainingSettings):
     accuracy_bound: float = Field(0.95, description="the blocking check's bound on held-out test accuracy")
 
 
-def _load_features(lake: DataLake, feature: str) -> tuple[pd.DataFrame, ClipSet]:
-    frame = read_shards(lake.fetch("assets", FEATURE_ASSETS[feature]))
+def _clip_samples(clips: pd.DataFrame) -> np.ndarray:
+    """The clips' waveforms [n, samples], float32 in [-1, 1]."""
+    return decode_arrays(clips["pcm16"], "int16", (-1,)).astype(np.float32) / 32767
+
+
+def _load_features(lake: DataLake, feature: str, clips: pd.DataFrame) -> ClipSet:
+    """A feature asset's clip set, with the waveforms of the clips it was computed from (for augmentation)."""
+    name = FEATURE_ASSETS[feature]
+    frame = read_shards(lake.fetch("assets", name))
     shape = (int(frame["bands"].iloc[0]), int(frame["frames"].iloc[0]))
-    return frame, ClipSet(decode_arrays(frame["feature"], "float16", shape), frame["label"].to_numpy(), frame["split"].to_numpy())
+    data = ClipSet(decode_arrays(frame["feature"], "float16", shape), frame["label"].to_numpy(), frame["split"].to_numpy())
+    if not frame[KEY_COLUMNS].reset_index(drop=True).equals(clips[KEY_COLUMNS].reset_index(drop=True)):
+        raise ValueError(f"{name} does not hold the clips of terrain_audio_clips in their order: materialise it again")
+    data.samples = _clip_samples(clips)
+    data.recompute = partial(featurise, feature=feature, config=feat.FeatureConfig())
+    return data
 
 
 @asset(group_name="audio", code_version="1", kinds={"parquet"}, deps=["recording_catalogue"])
@@ -113,7 +132,7 @@ def _feature_asset(feature: str, name: str, title: str):
 
     @asset(name=name, group_name="audio", code_version="1", kinds={"parquet"}, description=description)
     def _features(context: AssetExecutionContext, lake: DataLake, terrain_audio_clips: pd.DataFrame) -> MaterializeResult:
-        samples = decode_arrays(terrain_audio_clips["pcm16"], "int16", (-1,)).astype(np.float32) / 32767
+        samples = _clip_samples(terrain_audio_clips)
         config = feat.FeatureConfig()
         x = featurise(samples, feature, config)
         frame = terrain_audio_clips[KEY_COLUMNS].copy()
@@ -147,16 +166,20 @@ mel_spectrograms = _feature_asset("mel", "mel_spectrograms", "mel spectrograms")
 gammatonegrams = _feature_asset("gammatone", "gammatonegrams", "gammatonegrams")
 
 
-@asset(group_name="audio", code_version="1", kinds={"parquet"}, deps=[spectrograms, mel_spectrograms, gammatonegrams])
+@asset(group_name="audio", code_version="2", kinds={"parquet"}, deps=[spectrograms, mel_spectrograms, gammatonegrams])
 def audio_feature_comparison(
-    context: AssetExecutionContext, config: ComparisonSettings, lake: DataLake, compute: Compute
+    context: AssetExecutionContext,
+    config: ComparisonSettings,
+    lake: DataLake,
+    compute: Compute,
+    terrain_audio_clips: pd.DataFrame,
 ) -> Output[pd.DataFrame]:
-    """The paper's table: test accuracy of the CNN on each feature over seeds, and the clip-length study."""
+    """The paper's table: the CNN's test accuracy on each feature over seeds (trained alike), and the clip-length study."""
     from keepoff_dagster.audio import experiments
 
     compute.torch_device()
     train_config = config.train_config()
-    datasets = {feature: _load_features(lake, feature)[1] for feature in feat.FEATURES}
+    datasets = {feature: _load_features(lake, feature, terrain_audio_clips) for feature in feat.FEATURES}
     features = experiments.feature_comparison(datasets, config.seeds, train_config, report=context.log.info)
     lengths = experiments.clip_length_study(
         lake.fetch("raw"),
@@ -187,12 +210,17 @@ def audio_feature_comparison(
 
 
 @asset(
-    group_name="audio", code_version="2", kinds={"pytorch", "mlflow"}, io_manager_key="model_io_manager", deps=[gammatonegrams]
+    group_name="audio", code_version="3", kinds={"pytorch", "mlflow"}, io_manager_key="model_io_manager", deps=[gammatonegrams]
 )
 def audio_terrain_classifier(
-    context: AssetExecutionContext, config: ClassifierSettings, lake: DataLake, compute: Compute, mlflow: MlflowTracking
+    context: AssetExecutionContext,
+    config: ClassifierSettings,
+    lake: DataLake,
+    compute: Compute,
+    mlflow: MlflowTracking,
+    terrain_audio_clips: pd.DataFrame,
 ) -> Output[dict]:
-    """The terrain CNN on the chosen feature: state_dict plus config, with its MLflow run (params, epochs, confusion matrix)."""
+    """The terrain CNN on the chosen feature, trained with augmented clips: state_dict plus config, with its MLflow run."""
     import mlflow as mlflow_api
 
     from keepoff_dagster.audio import experiments
@@ -200,7 +228,7 @@ def audio_terrain_classifier(
     from keepoff_dagster.audio.training import artifact as classifier_artifact
 
     compute.torch_device()
-    _, data = _load_features(lake, config.feature)
+    data = _load_features(lake, config.feature, terrain_audio_clips)
     train_config = config.train_config()
     with mlflow.start_run(context) as run:
         mlflow_api.log_params(
@@ -213,6 +241,7 @@ def audio_terrain_classifier(
                 "batch_size": train_config.batch_size,
                 "learning_rate": train_config.learning_rate,
                 "width": train_config.cnn.width,
+                **{f"augment_{k}": v for k, v in asdict(train_config.augment).items()},
             }
         )
 
@@ -249,11 +278,14 @@ def audio_terrain_classifier(
     )
 
 
-@asset(group_name="audio", code_version="1", kinds={"parquet"}, partitions_def=sequence_partitions)
+@asset(group_name="audio", code_version="2", kinds={"parquet"}, partitions_def=sequence_partitions)
 def traversal_terrain(
     context: AssetExecutionContext, recording_catalogue: pd.DataFrame, audio_terrain_classifier: dict
 ) -> Output[pd.DataFrame]:
-    """Terrain under each wheel from the sequence's traversal audio, at 2 Hz (0.5 s clips), per microphone."""
+    """Terrain under each wheel from the sequence's traversal audio, at 2 Hz (0.5 s clips), per microphone.
+
+    Where the sequence has ground truth: the accuracy, and how far the confidence can be trusted (ECE, reliability).
+    """
     from keepoff_dagster.audio import experiments
     from keepoff_dagster.audio.model import from_artifact
 
@@ -263,9 +295,23 @@ def traversal_terrain(
     predictions.insert(0, "sequence_id", context.partition_key)
     metadata = {"clips": len(predictions), **{f"share_{t}": float((predictions["terrain"] == t).mean()) for t in TERRAINS}}
     if result:
-        metadata.update({"traversal_accuracy": result["accuracy"], "ground_truth_points": result["points"]})
+        with tempfile.TemporaryDirectory() as tmp:
+            title = f"{context.partition_key}: traversal predictions against the true terrain"
+            diagram = png_markdown(
+                reliability_png(result["reliability"], result["ece"], Path(tmp) / "reliability.png", title), title
+            )
+        metadata.update(
+            {
+                "traversal_accuracy": result["accuracy"],
+                "ground_truth_points": result["points"],
+                "traversal_ece": result["ece"],
+                "reliability": table_metadata(result["reliability"]),
+                "reliability_diagram": MetadataValue.md(diagram),
+            }
+        )
         context.log.info(
-            f"{context.partition_key}: traversal accuracy {result['accuracy']:.4f} at {result['points']} GPS epochs x wheels"
+            f"{context.partition_key}: traversal accuracy {result['accuracy']:.4f} at {result['points']} GPS epochs x wheels,"
+            f" expected calibration error {result['ece']:.4f}"
         )
     return Output(predictions, metadata=metadata)
 
