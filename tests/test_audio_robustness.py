@@ -1,0 +1,113 @@
+"""Terrain sessions as varied as the drives, training-time augmentation, and calibration of the traversal labels."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from keepoff_dagster.audio.augment import AugmentConfig, augment, resample
+from keepoff_dagster.audio.calibration import expected_calibration_error, reliability
+from keepoff_dagster.audio.dataset import traversal_accuracy
+from keepoff_dagster.sim.audio import _drift_db, session_speed
+from keepoff_dagster.sim.config import AudioSimConfig
+
+RATE = 44_100
+
+
+def _peak_hz(signal: np.ndarray) -> float:
+    spectrum = np.abs(np.fft.rfft(signal * np.hanning(len(signal))))
+    return float(np.fft.rfftfreq(len(signal), 1 / RATE)[spectrum.argmax()])
+
+
+@pytest.mark.parametrize("factor", [0.8, 1.0, 1.25])
+def test_resampling_moves_a_tone_by_its_factor(factor: float) -> None:
+    tone = np.sin(2 * np.pi * 1000 * np.arange(RATE // 2) / RATE).astype(np.float32)
+    out = resample(tone[None, :], np.array([factor]))[0]
+    assert out.shape == tone.shape
+    assert _peak_hz(out) == pytest.approx(1000 * factor, abs=4)
+
+
+def test_reading_past_the_end_continues_the_clip_mirrored_without_a_jump() -> None:
+    ramp = np.linspace(0, 1, 1000, dtype=np.float32)[None, :]
+    out = resample(ramp, np.array([1.25]))[0]
+    assert out.max() <= 1.0 and np.abs(np.diff(out)).max() < 2 * 1.25 / 999  # no click where it turns back
+    assert out[-1] == pytest.approx(1 - (1.25 * 999 - 999) / 999, abs=1e-3)
+
+
+def test_the_background_comes_from_clips_of_the_same_terrain_only() -> None:
+    rng = np.random.default_rng(0)
+    pool = rng.standard_normal((12, 2000)).astype(np.float32)
+    pool_labels = np.repeat([0, 1, 2], 4)
+    pool[pool_labels != 1] = np.nan  # any other terrain's clip would poison the result
+    out = augment(pool[pool_labels == 1], np.ones(4, dtype=int), pool, pool_labels, rng, AugmentConfig())
+    assert np.isfinite(out).all() and out.shape == (4, 2000) and out.dtype == np.float32
+
+
+def test_augmentation_is_a_function_of_its_seed() -> None:
+    clips = np.random.default_rng(1).standard_normal((6, 4000)).astype(np.float32)
+    labels = np.array([0, 0, 1, 1, 2, 2])
+    first = augment(clips, labels, clips, labels, np.random.default_rng(7), AugmentConfig())
+    second = augment(clips, labels, clips, labels, np.random.default_rng(7), AugmentConfig())
+    other = augment(clips, labels, clips, labels, np.random.default_rng(8), AugmentConfig())
+    assert np.array_equal(first, second) and not np.array_equal(first, other)
+
+
+def test_a_session_cruises_slow_and_fast_and_changes_speed_no_faster_than_its_braking() -> None:
+    config = AudioSimConfig(session_s=240.0)
+    rate = 100  # a value every 10 ms is enough to see the profile
+    speed = session_speed(np.random.default_rng(3), config.session_s, rate, config, 0.3, 1.5)
+    assert speed.min() >= 0.3 and speed.max() <= 1.5
+    assert (speed < 0.45).mean() > 0.05 and (speed > 1.3).mean() > 0.05  # slow stretches are heard, not only fast ones
+    acceleration = np.abs(np.diff(speed)) * rate
+    assert acceleration.max() <= config.session_acceleration_mps2[1] + 0.05
+    assert (acceleration < 1e-9).mean() > 0.3  # it holds its speeds (cruises), as a drive along a path does
+
+
+def test_session_levels_are_redrawn_while_a_drive_keeps_one() -> None:
+    rng = np.random.default_rng(5)
+    n = 240 * 100
+    changing = 20 * np.log10(_drift_db(rng, n, 100, (-12.0, 6.0), 0.0, change_s=12.0))
+    fixed = 20 * np.log10(_drift_db(rng, n, 100, (-12.0, 6.0), 0.0))
+    assert changing.max() - changing.min() > 12.0  # a session spans most of the range
+    assert fixed.max() - fixed.min() < 1e-9
+
+
+def test_calibrated_confidence_has_a_small_ece_and_overconfidence_a_large_one() -> None:
+    rng = np.random.default_rng(0)
+    confidence = rng.uniform(0.5, 1.0, 20_000)
+    calibrated = rng.random(confidence.size) < confidence
+    assert expected_calibration_error(confidence, calibrated) < 0.01
+    overconfident = rng.random(confidence.size) < confidence - 0.2
+    assert expected_calibration_error(confidence, overconfident) == pytest.approx(0.2, abs=0.01)
+    table = reliability(confidence, calibrated)
+    assert table["clips"].sum() == confidence.size and (table["low"] >= 0.5).all()
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.0, 1.0), st.booleans()), min_size=1, max_size=40))
+def test_ece_lies_between_zero_and_one(points: list[tuple[float, bool]]) -> None:
+    confidence, correct = map(np.array, zip(*points, strict=True))
+    assert 0.0 <= expected_calibration_error(confidence, correct) <= 1.0
+
+
+def test_traversal_accuracy_reports_the_calibration_of_its_points() -> None:
+    starts = np.arange(4) * 500_000
+    predictions = pd.DataFrame(
+        {
+            "t_start_us": np.repeat(starts, 2),
+            "t_end_us": np.repeat(starts + 500_000, 2),
+            "channel": np.tile([0, 1], 4),
+            "terrain": ["grass"] * 8,
+            "p_grass": [0.9] * 8,
+            "p_gravel": [0.05] * 8,
+            "p_asphalt": [0.05] * 8,
+        }
+    )
+    truth = pd.DataFrame({"timestamp": [0, 1_000_000], "terrain_left": ["grass", "gravel"], "terrain_right": ["grass", "grass"]})
+    result = traversal_accuracy(predictions, truth)
+    assert result["accuracy"] == 0.75 and result["points"] == 4
+    assert result["ece"] == pytest.approx(0.15)  # 0.9 confident, 0.75 right
+    assert result["reliability"]["clips"].tolist() == [4]
