@@ -93,12 +93,13 @@ def test_the_classifier_is_a_state_dict_with_its_mlflow_run(audio_run) -> None:
     client = mlflow.MlflowClient(defs.resources["mlflow"].resolved_tracking_uri())
     run = client.get_run(run_id)
     assert run.data.params["feature"] == "gammatone" and "test_accuracy" in run.data.metrics
+    assert float(run.data.params["augment_probability"]) > 0  # trained on augmented clips
     assert len(client.get_metric_history(run_id, "val_accuracy")) >= 1  # per-epoch metrics
     assert {a.path for a in client.list_artifacts(run_id)} >= {"confusion_matrix.png", "audio_terrain_classifier.pt"}
     assert run.data.tags["dagster.asset_key"] == "audio_terrain_classifier"
 
 
-def test_traversal_terrain_is_per_sequence_with_accuracy(audio_run) -> None:
+def test_traversal_terrain_is_per_sequence_with_accuracy_and_calibration(audio_run) -> None:
     lake, _, traversal, _, _ = audio_run
     assert traversal.success
     predictions = traversal.output_for_node("traversal_terrain")
@@ -106,6 +107,10 @@ def test_traversal_terrain_is_per_sequence_with_accuracy(audio_run) -> None:
     assert (predictions["t_end_us"] - predictions["t_start_us"] == 500_000).all()  # 2 Hz clips
     metadata = traversal.asset_materializations_for_node("traversal_terrain")[0].metadata
     assert 0.0 <= metadata["traversal_accuracy"].value <= 1.0 and metadata["ground_truth_points"].value > 0
+    assert 0.0 <= metadata["traversal_ece"].value <= 1.0  # how far the labels' confidence can be trusted
+    reliability = metadata["reliability"].records
+    assert sum(r.data["clips"] for r in reliability) == metadata["ground_truth_points"].value
+    assert "data:image/png;base64," in metadata["reliability_diagram"].value
     assert (lake / "assets" / "traversal_terrain" / "test-01-short.parquet").is_file()
 
 
