@@ -19,8 +19,8 @@ from keepoff_dagster.formats import TERRAINS, Sequence
 
 log = logging.getLogger(__name__)
 
-PAPER = {"gammatone clip accuracy": 0.994, "gammatone traversal accuracy": 0.984}
-"""What the paper reports (Williams et al. 2020): 99.4 % on held-out clips, 98.4 % on a drive, gammatonegram."""
+PAPER = {"stft": 0.985, "mel": 0.988, "gammatone": 0.994, "gammatone traversal accuracy": 0.984}
+"""What the paper reports (Williams et al. 2020): held-out clip accuracy per feature, and the gammatonegram's on a drive."""
 
 
 def evaluate_on(
@@ -106,7 +106,7 @@ def markdown_comparison(features: pd.DataFrame) -> str:
     header = ["feature", "ours: test accuracy (mean +- std)", *[c.replace("_", " ") for c in per_class], "seeds", "paper"]
     lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     for _, row in table.iterrows():
-        paper = f"{PAPER['gammatone clip accuracy']:.3f}" if row["feature"] == "gammatone" else "—"
+        paper = f"{PAPER[row['feature']]:.3f}" if row["feature"] in PAPER else "—"
         cells = [
             row["feature"],
             f"{row['accuracy_mean']:.4f} +- {row['accuracy_std']:.4f}",
@@ -117,7 +117,8 @@ def markdown_comparison(features: pd.DataFrame) -> str:
         lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
     lines.append(
-        "Paper: the gammatonegram CNN's 99.4 % on clips (98.4 % on a drive); its STFT and mel figures are not restated here."
+        "Paper: 98.5 % (STFT), 98.8 % (mel) and 99.4 % (gammatonegram) on clips; the gammatonegram CNN 98.4 % on a drive."
+        " The drives tell the features apart where the clips do not: `experiments/audio_drives.py`."
     )
     return "\n".join(lines)
 
