@@ -10,7 +10,9 @@ from hypothesis import strategies as st
 
 from keepoff_dagster.audio.augment import AugmentConfig, augment, resample
 from keepoff_dagster.audio.calibration import expected_calibration_error, reliability
+from keepoff_dagster.audio.clips import ClipSet
 from keepoff_dagster.audio.dataset import traversal_accuracy
+from keepoff_dagster.audio.training import augmented_copies
 from keepoff_dagster.sim.audio import _drift_db, session_speed
 from keepoff_dagster.sim.config import AudioSimConfig
 
@@ -111,3 +113,22 @@ def test_traversal_accuracy_reports_the_calibration_of_its_points() -> None:
     assert result["accuracy"] == 0.75 and result["points"] == 4
     assert result["ece"] == pytest.approx(0.15)  # 0.9 confident, 0.75 right
     assert result["reliability"]["clips"].tolist() == [4]
+
+
+def test_augmented_copies_are_featurised_once_per_training_clip_and_only_with_waveforms() -> None:
+    rng = np.random.default_rng(0)
+    samples = rng.standard_normal((10, 800)).astype(np.float32)
+    split = np.array(["train"] * 6 + ["validation"] * 2 + ["test"] * 2)
+    labels = np.array([0, 1, 2] * 3 + [0])
+    calls = []
+
+    def recompute(clips: np.ndarray) -> np.ndarray:
+        calls.append(len(clips))
+        return np.abs(clips[:, None, :40])
+
+    data = ClipSet(recompute(samples), labels, split, samples, recompute)
+    calls.clear()
+    copies = augmented_copies(data, AugmentConfig(copies=2), rng)
+    assert copies.shape == (2, 6, 1, 40) and copies.dtype == np.float16 and sum(calls) == 12
+    assert augmented_copies(ClipSet(data.x, labels, split), AugmentConfig(), rng) is None
+    assert augmented_copies(data, AugmentConfig(probability=0.0), rng) is None

@@ -25,7 +25,8 @@ import numpy as np
 class AugmentConfig:
     """How often and how far training clips are changed; 0 probability turns augmentation off."""
 
-    probability: float = 0.5  # share of each batch's clips augmented: the rest stay as recorded
+    probability: float = 0.5  # share of each batch's clips swapped for an augmented copy: the rest stay as recorded
+    copies: int = 3  # augmented copies of each training clip, drawn once before training
     gain_change_db: float = 6.0  # a linear-in-dB ramp across the clip of up to +- this
     background_db: tuple[float, float] = (-12.0, -3.0)  # level of the clip beneath, relative to the clip
     stretch: tuple[float, float] = (0.8, 1.25)  # resampling factor, drawn evenly on a log scale

@@ -17,6 +17,7 @@ from keepoff_dagster.audio.model import CnnConfig, TerrainCNN, to_artifact
 from keepoff_dagster.formats.sequence import TERRAINS
 
 log = logging.getLogger(__name__)
+AUGMENT_CHUNK = 256  # clips augmented and featurised at a time
 
 
 @dataclass(frozen=True)
@@ -42,6 +43,25 @@ def balanced_batches(labels: np.ndarray, batch_size: int, rng: np.random.Generat
     return [order[i : i + batch_size] for i in range(0, len(order), batch_size)]
 
 
+def augmented_copies(data: ClipSet, config: AugmentConfig, rng: np.random.Generator) -> np.ndarray | None:
+    """Features of `config.copies` augmented versions of every training clip [copies, n, bands, frames], float16.
+
+    Computed once before the epochs (featurising is dearer than a CNN step), in chunks of clips to
+    bound memory; a batch then swaps a clip for one of its copies. None where the clip set keeps no
+    waveforms or augmentation is off.
+    """
+    if data.samples is None or data.recompute is None or config.probability <= 0 or config.copies < 1:
+        return None
+    keep = data.split == "train"
+    waves, labels = data.samples[keep], data.y[keep]
+    out = np.empty((config.copies, *data.x[keep].shape), dtype=np.float16)
+    for copy in range(config.copies):
+        for start in range(0, len(waves), AUGMENT_CHUNK):
+            part = slice(start, start + AUGMENT_CHUNK)
+            out[copy, part] = data.recompute(augment(waves[part], labels[part], waves, labels, rng, config))
+    return out
+
+
 def predict_proba(model: TerrainCNN, x: np.ndarray, batch_size: int = 256) -> np.ndarray:
     model.eval()
     with torch.inference_mode():
@@ -63,23 +83,20 @@ def train(
     loss_fn = nn.CrossEntropyLoss()
     x_train, y_train = data.part("train")
     x_val, y_val = data.part("validation")
-    waves = data.samples[data.split == "train"] if data.samples is not None and data.recompute else None
-    augmenting = waves is not None and config.augment.probability > 0
     if len(x_train) == 0 or len(x_val) == 0:
         raise ValueError(
             f"{len(x_train)} training and {len(x_val)} validation clips: the sessions are too short for the split blocks"
         )
+    copies = augmented_copies(data, config.augment, rng)
     best, best_loss, waited, history = None, np.inf, 0, []
     for epoch in range(config.epochs):
         model.train()
         losses = []
         for batch in balanced_batches(y_train, config.batch_size, rng):
             x = x_train[batch]
-            if augmenting:
-                changed = rng.random(len(batch)) < config.augment.probability
-                if changed.any():
-                    picked = batch[changed]
-                    x[changed] = data.recompute(augment(waves[picked], y_train[picked], waves, y_train, rng, config.augment))
+            if copies is not None:
+                changed = np.flatnonzero(rng.random(len(batch)) < config.augment.probability)
+                x[changed] = copies[rng.integers(0, len(copies), len(changed)), batch[changed]]
             xb = torch.from_numpy(x)[:, None]
             yb = torch.from_numpy(y_train[batch]).long()
             optimiser.zero_grad()
