@@ -37,11 +37,9 @@ from keepoff_dagster.audio.clips import cut_clips
 from keepoff_dagster.audio.dataset import clip_set, featurise, session_clips
 from keepoff_dagster.audio.training import TrainConfig, predict_proba
 from keepoff_dagster.formats import TERRAINS
-from keepoff_dagster.sim import audio as sim_audio
 from keepoff_dagster.sim import preset
-from keepoff_dagster.sim.dataset import AUDIO_TERRAIN_STEP_S, build_tile, sequence_plans, write_session
+from keepoff_dagster.sim.dataset import build_tile, sequence_plans, traversal_audio, wheel_terrain_at, write_session
 from keepoff_dagster.sim.navigation import nominal_gps_times
-from keepoff_dagster.sim.truth import wheel_terrain
 from keepoff_dagster.sim.world import TERRAIN_NAMES
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -60,18 +58,12 @@ def _drive(job: tuple[int, int]) -> str:
     if out.exists():
         return str(out)
     world, trajectory = build_tile(config, plan, seed)
-    v, rate = config.vehicle, config.audio.sample_rate
-    t_coarse = np.arange(0, plan.spec.duration_s, AUDIO_TERRAIN_STEP_S)
-    codes = np.stack(
-        [wheel_terrain(world, trajectory, t_coarse, v.microphone_x_m, side * v.microphone_y_m) for side in (-1, 1)], axis=1
-    )
-    speed = np.interp(np.arange(int(plan.spec.duration_s * rate)) / rate, trajectory.t, trajectory.speed)
-    samples = sim_audio.traversal(codes, AUDIO_TERRAIN_STEP_S, speed, config.audio, np.random.default_rng([seed, 6, plan.index]))
+    samples = traversal_audio(config, plan, world, trajectory, seed)
     t_gps = nominal_gps_times(config.gps, plan.spec.duration_s)
-    truth = np.stack(
-        [wheel_terrain(world, trajectory, t_gps, v.microphone_x_m, side * v.microphone_y_m) for side in (-1, 1)], axis=1
+    truth = wheel_terrain_at(config, world, trajectory, t_gps)
+    clip_speed = np.interp(
+        (np.arange(len(samples) // round(CLIP_S * config.audio.sample_rate)) + 0.5) * CLIP_S, trajectory.t, trajectory.speed
     )
-    clip_speed = np.interp((np.arange(len(samples) // round(CLIP_S * rate)) + 0.5) * CLIP_S, trajectory.t, trajectory.speed)
     out.parent.mkdir(parents=True, exist_ok=True)
     np.savez(out.with_suffix(".tmp.npz"), samples=samples, t_gps=t_gps, truth=TO_PIPELINE[truth], clip_speed=clip_speed)
     out.with_suffix(".tmp.npz").rename(out)

@@ -169,16 +169,8 @@ def write_sequence(config: SimulationConfig, plan: SequencePlan, seed: int, out:
     )
     write_vo(folder / "vo" / "vo.csv", simulate_vo(trajectory, config.vo, start_us, np.random.default_rng([seed, 5, plan.index])))
 
-    v = config.vehicle
     rate = config.audio.sample_rate
-    t_audio = np.arange(int(plan.spec.duration_s * rate)) / rate
-    t_coarse = np.arange(0, plan.spec.duration_s, AUDIO_TERRAIN_STEP_S)
-    codes = np.stack(
-        [wheel_terrain(world, trajectory, t_coarse, v.microphone_x_m, side * v.microphone_y_m) for side in (-1, 1)], axis=1
-    )
-    speed = np.interp(t_audio, trajectory.t, trajectory.speed)
-    samples = sim_audio.traversal(codes, AUDIO_TERRAIN_STEP_S, speed, config.audio, np.random.default_rng([seed, 6, plan.index]))
-    write_wav(folder / "audio" / f"{start_us}.wav", samples, rate)
+    write_wav(folder / "audio" / f"{start_us}.wav", traversal_audio(config, plan, world, trajectory, seed), rate)
 
     truth = folder / "ground_truth"
     poses = pd.DataFrame(
@@ -192,8 +184,7 @@ def write_sequence(config: SimulationConfig, plan: SequencePlan, seed: int, out:
     with atomic_path(truth / "poses.csv") as tmp:
         poses.to_csv(tmp, index=False, float_format="%.6f")
     t_gps = nominal_gps_times(config.gps, plan.spec.duration_s)
-    left = wheel_terrain(world, trajectory, t_gps, v.microphone_x_m, -v.microphone_y_m)
-    right = wheel_terrain(world, trajectory, t_gps, v.microphone_x_m, v.microphone_y_m)
+    left, right = wheel_terrain_at(config, world, trajectory, t_gps).T
     terrain = pd.DataFrame(
         {
             "timestamp": start_us + np.round(t_gps * 1e6).astype(np.int64),
@@ -215,6 +206,20 @@ def write_sequence(config: SimulationConfig, plan: SequencePlan, seed: int, out:
         100 * gravel_share,
     )
     return {"sequence_id": plan.sequence_id, "split": plan.spec.split, "scans": len(stamps), "gravel_share": gravel_share}
+
+
+def wheel_terrain_at(config: SimulationConfig, world: World, trajectory: Trajectory, t: np.ndarray) -> np.ndarray:
+    """The terrain code under each microphone's wheel at times `t` (s): [len(t), 2], left then right."""
+    v = config.vehicle
+    return np.stack([wheel_terrain(world, trajectory, t, v.microphone_x_m, side * v.microphone_y_m) for side in (-1, 1)], axis=1)
+
+
+def traversal_audio(config: SimulationConfig, plan: SequencePlan, world: World, trajectory: Trajectory, seed: int) -> np.ndarray:
+    """The drive's two-channel wheel-microphone audio [samples, 2], each wheel hearing the terrain under it."""
+    rate = config.audio.sample_rate
+    codes = wheel_terrain_at(config, world, trajectory, np.arange(0, plan.spec.duration_s, AUDIO_TERRAIN_STEP_S))
+    speed = np.interp(np.arange(int(plan.spec.duration_s * rate)) / rate, trajectory.t, trajectory.speed)
+    return sim_audio.traversal(codes, AUDIO_TERRAIN_STEP_S, speed, config.audio, np.random.default_rng([seed, 6, plan.index]))
 
 
 def write_world(folder: Path, world: World) -> None:
