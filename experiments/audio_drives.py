@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import asdict
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -33,9 +34,8 @@ from keepoff_dagster.audio import experiments
 from keepoff_dagster.audio import features as feat
 from keepoff_dagster.audio.augment import AugmentConfig
 from keepoff_dagster.audio.calibration import expected_calibration_error
-from keepoff_dagster.audio.clips import cut_clips
-from keepoff_dagster.audio.dataset import clip_set, featurise, session_clips
-from keepoff_dagster.audio.training import TrainConfig, predict_proba
+from keepoff_dagster.audio.dataset import classify_samples, clip_set, session_clips, traversal_matches
+from keepoff_dagster.audio.training import TrainConfig
 from keepoff_dagster.formats import TERRAINS
 from keepoff_dagster.sim import preset
 from keepoff_dagster.sim.dataset import build_tile, sequence_plans, traversal_audio, wheel_terrain_at, write_session
@@ -46,6 +46,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CACHE = ROOT / "experiments" / "results" / "audio_drives"
 CLIP_S = 0.5
 SWITCH_M = 5.0  # the speed prior: a wheel changes terrain about once in this many metres
+WHEELS = ("terrain_left", "terrain_right")  # the ground-truth columns, channel 0 then 1
 TO_PIPELINE = np.array([TERRAINS.index(name) for name in TERRAIN_NAMES])  # simulator codes -> classifier labels
 
 
@@ -105,29 +106,39 @@ def speed_prior(probabilities: np.ndarray, metres: np.ndarray) -> np.ndarray:
 
 
 def score_drives(model, feature: str, seed: int, prior: bool) -> dict:
-    """Traversal accuracy per drive at the GPS epochs, the worst drive, and the ECE of all the drives' predictions."""
-    config = feat.FeatureConfig()
-    confidences, hits, per_drive = [], [], {}
+    """Traversal accuracy per drive at the GPS epochs, the worst drive, and the ECE of all the drives' predictions.
+
+    The clips are classified and matched to the GPS epochs by the functions `traversal_terrain` uses.
+    """
+    features = feat.FeatureConfig()
+    model_config = {"feature": feature, "clip_s": CLIP_S, "features": asdict(features)}
+    columns = [f"p_{t}" for t in TERRAINS]
+    matches, per_drive = [], {}
     for path in sorted((CACHE / f"seed{seed}").glob("*.npz")):
         drive = np.load(path)
-        clips = cut_clips(drive["samples"], config.sample_rate, CLIP_S)
-        count, channels = clips.shape[:2]
-        p = predict_proba(model, featurise(clips.reshape(count * channels, -1), feature, config)).reshape(count, channels, -1)
+        predictions = classify_samples(model, model_config, drive["samples"], features.sample_rate, 0)
         if prior:
-            metres = drive["clip_speed"][:count] * CLIP_S
-            p = np.stack([speed_prior(p[:, c].astype(np.float64), metres) for c in range(channels)], axis=1)
-        at = np.minimum((drive["t_gps"] / CLIP_S).astype(int), count - 1)
-        predicted, truth = p[at].reshape(-1, p.shape[-1]), drive["truth"].reshape(-1)
-        hit = predicted.argmax(1) == truth
-        per_drive[path.stem] = float(hit.mean())
-        confidences.append(predicted.max(1))
-        hits.append(hit)
-    confidence, hit = np.concatenate(confidences), np.concatenate(hits)
+            predictions[columns] = predictions[columns].astype(np.float64)
+            for rows in predictions.groupby("channel").groups.values():  # each wheel in time order
+                metres = drive["clip_speed"][: len(rows)] * CLIP_S
+                predictions.loc[rows, columns] = speed_prior(predictions.loc[rows, columns].to_numpy(np.float64), metres)
+            predictions["terrain"] = np.asarray(TERRAINS)[predictions[columns].to_numpy().argmax(1)]
+        truth = pd.DataFrame(
+            {
+                "timestamp": np.round(drive["t_gps"] * 1e6).astype(np.int64),
+                **{column: np.asarray(TERRAINS)[drive["truth"][:, k]] for k, column in enumerate(WHEELS)},
+            }
+        )
+        found = traversal_matches(predictions, truth, WHEELS)
+        per_drive[path.stem] = float((found["true"] == found["predicted"]).mean())
+        matches.append(found)
+    found = pd.concat(matches, ignore_index=True)
+    hit = (found["true"] == found["predicted"]).to_numpy()
     return {
         "traversal_accuracy": float(hit.mean()),
         "worst_drive": min(per_drive.values()),
         "worst_drive_id": min(per_drive, key=per_drive.get),
-        "ece": expected_calibration_error(confidence, hit),
+        "ece": expected_calibration_error(found["confidence"].to_numpy(), hit),
         **{f"drive_{k}": v for k, v in per_drive.items()},
     }
 
