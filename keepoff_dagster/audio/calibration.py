@@ -15,18 +15,17 @@ def reliability(confidence: np.ndarray, correct: np.ndarray, bins: int = 10) -> 
     confidence = np.asarray(confidence, dtype=np.float64)
     correct = np.asarray(correct, dtype=bool)
     index = np.minimum((confidence * bins).astype(int), bins - 1)
-    rows = [
+    clips = np.bincount(index, minlength=bins)
+    seen = np.flatnonzero(clips)
+    return pd.DataFrame(
         {
-            "low": b / bins,
-            "high": (b + 1) / bins,
-            "clips": int((index == b).sum()),
-            "confidence": float(confidence[index == b].mean()),
-            "accuracy": float(correct[index == b].mean()),
+            "low": seen / bins,
+            "high": (seen + 1) / bins,
+            "clips": clips[seen],
+            "confidence": np.bincount(index, confidence, bins)[seen] / clips[seen],
+            "accuracy": np.bincount(index, correct, bins)[seen] / clips[seen],
         }
-        for b in range(bins)
-        if (index == b).any()
-    ]
-    return pd.DataFrame(rows, columns=["low", "high", "clips", "confidence", "accuracy"])
+    )
 
 
 def expected_calibration_error(confidence: np.ndarray, correct: np.ndarray, bins: int = 10) -> float:
