@@ -40,14 +40,13 @@ from keepoff_dagster.formats import TERRAINS
 from keepoff_dagster.sim import preset
 from keepoff_dagster.sim.dataset import build_tile, sequence_plans, traversal_audio, wheel_terrain_at, write_session
 from keepoff_dagster.sim.navigation import nominal_gps_times
-from keepoff_dagster.sim.world import TERRAIN_NAMES
 
 ROOT = Path(__file__).resolve().parents[1]
 CACHE = ROOT / "experiments" / "results" / "audio_drives"
 CLIP_S = 0.5
 SWITCH_M = 5.0  # the speed prior: a wheel changes terrain about once in this many metres
 WHEELS = ("terrain_left", "terrain_right")  # the ground-truth columns, channel 0 then 1
-TO_PIPELINE = np.array([TERRAINS.index(name) for name in TERRAIN_NAMES])  # simulator codes -> classifier labels
+TO_PIPELINE = np.array([TERRAINS.index(name) for name in TERRAINS])  # simulator codes -> classifier labels
 
 
 def _drive(job: tuple[int, int]) -> str:
@@ -80,7 +79,7 @@ def _session(job: tuple[int, str, int]) -> None:
 
 def simulate(seeds: list[int]) -> None:
     sessions = preset("demo").audio.sessions_per_terrain
-    jobs = [(s, t, k) for s in seeds for t in TERRAIN_NAMES for k in range(sessions)]
+    jobs = [(s, t, k) for s in seeds for t in TERRAINS for k in range(sessions)]
     with get_context("spawn").Pool(2) as pool:
         pool.map(_session, jobs)
         pool.map(_drive, [(s, i) for s in seeds for i in range(len(sequence_plans(preset("demo"))))])

@@ -90,7 +90,7 @@ def _classify_audio(args: argparse.Namespace) -> int:
     from keepoff_dagster.audio.dataset import classify_samples
     from keepoff_dagster.audio.model import from_artifact, load_artifact
     from keepoff_dagster.formats import read_wav
-    from keepoff_dagster.formats.errors import atomic_path
+    from keepoff_dagster.formats.files import atomic_path
     from keepoff_dagster.resources.lake import default_lake_root
 
     wav, out = Path(args.wav), Path(args.out)
@@ -157,11 +157,11 @@ def _segment(args: argparse.Namespace) -> int:
 
     A bad scan among good ones is named at the end (exit 1); the good ones are still segmented.
     """
-    import cv2
     import numpy as np
 
-    from keepoff_dagster.formats.errors import write_bytes_atomic
+    from keepoff_dagster.formats.files import write_bytes_atomic
     from keepoff_dagster.formats.masks import write_mask
+    from keepoff_dagster.formats.png import encode_image
     from keepoff_dagster.resources.lake import default_lake_root
     from keepoff_dagster.segmentation.inference import segment
     from keepoff_dagster.segmentation.unet import from_artifact, load_artifact
@@ -194,10 +194,7 @@ def _segment(args: argparse.Namespace) -> int:
         _refuse_overwriting(inputs, targets)
         mask, image = segment(model, int(config["train_width"]), scan, range_resolution, args.cart_width, args.cart_resolution)
         write_mask(targets[0], mask)
-        ok, encoded = cv2.imencode(".png", overlay(image, mask)[:, :, ::-1])  # RGB -> OpenCV's BGR
-        if not ok:
-            raise RuntimeError("OpenCV failed to encode the overlay")
-        write_bytes_atomic(targets[1], encoded.tobytes())
+        write_bytes_atomic(targets[1], encode_image(overlay(image, mask)[:, :, ::-1], "the overlay"))  # RGB -> BGR
         known = mask != 255
         route_share.append(float((mask[known] == 1).mean()) if known.any() else 0.0)
     seconds = time.perf_counter() - started
@@ -224,7 +221,7 @@ def _route_map(args: argparse.Namespace) -> int:
     import json
 
     from keepoff_dagster.formats import Sequence
-    from keepoff_dagster.formats.errors import write_text_atomic
+    from keepoff_dagster.formats.files import write_text_atomic
     from keepoff_dagster.mapping.drive import map_drive, save_drive_map
     from keepoff_dagster.mapping.grid import RouteMapConfig
     from keepoff_dagster.radar.scans import CartesianConfig

@@ -11,7 +11,8 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from keepoff_dagster.formats.errors import atomic_path
+from keepoff_dagster.formats.files import atomic_path
+from keepoff_dagster.formats.png import encode_image
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -37,10 +38,8 @@ def png_markdown(image: str | Path | np.ndarray, alt: str, max_width: int = 900)
     if pixels.shape[1] > max_width:
         scale = max_width / pixels.shape[1]
         pixels = cv2.resize(pixels, (max_width, round(pixels.shape[0] * scale)), interpolation=cv2.INTER_AREA)
-    ok, data = cv2.imencode(".png", pixels)
-    if not ok:
-        raise RuntimeError("OpenCV failed to encode the image")
-    return f"![{alt}](data:image/png;base64,{base64.b64encode(data.tobytes()).decode('ascii')})"
+    data = encode_image(pixels, "the image")
+    return f"![{alt}](data:image/png;base64,{base64.b64encode(data).decode('ascii')})"
 
 
 def confusion_png(matrices: dict[str, np.ndarray], labels: list[str], path: str | Path) -> Path:

@@ -1,1 +1,1 @@
-"""Audio: clips and leak-free splits now; features and the terrain CNN arrive with their issue."""
+"""Audio: clips with leak-free splits, STFT, mel and gammatone features, the terrain CNN, augmentation, calibration."""

@@ -7,7 +7,7 @@ Saved as a state_dict plus its config, and loaded with weights_only=True.
 from __future__ import annotations
 
 import io
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -70,7 +70,7 @@ def from_artifact(artifact: dict[str, Any]) -> tuple[TerrainCNN, dict[str, Any]]
 
 
 def save_artifact(path: str | Path, artifact: dict[str, Any]) -> None:
-    from keepoff_dagster.formats.errors import write_bytes_atomic
+    from keepoff_dagster.formats.files import write_bytes_atomic
 
     buffer = io.BytesIO()
     torch.save(artifact, buffer)
@@ -80,7 +80,3 @@ def save_artifact(path: str | Path, artifact: dict[str, Any]) -> None:
 def load_artifact(path: str | Path) -> dict[str, Any]:
     """A saved terrain classifier, read with weights_only=True; BadDataError if it is none."""
     return load_model_file(path, "cnn", "terrain classifier")
-
-
-def cnn_config_dict(config: CnnConfig) -> dict[str, Any]:
-    return asdict(config)

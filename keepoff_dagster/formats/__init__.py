@@ -6,7 +6,8 @@ Real recordings and simulated ones go through these same functions.
 from keepoff_dagster.formats.audio import PIPELINE_SAMPLE_RATE, read_wav, wav_info, write_wav
 from keepoff_dagster.formats.cartesian import metric_to_pixel, pixel_coordinates, polar_to_cartesian, scan_to_cartesian
 from keepoff_dagster.formats.catalogue import discover_recordings
-from keepoff_dagster.formats.errors import BadDataError, atomic_path
+from keepoff_dagster.formats.errors import BadDataError
+from keepoff_dagster.formats.files import atomic_path
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN, read_mask, write_mask
 from keepoff_dagster.formats.radar import (
     ENCODER_SIZE,

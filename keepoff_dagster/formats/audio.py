@@ -10,7 +10,8 @@ import numpy as np
 import soundfile as sf
 from scipy.signal import resample_poly
 
-from keepoff_dagster.formats.errors import BadDataError, atomic_path
+from keepoff_dagster.formats.errors import BadDataError
+from keepoff_dagster.formats.files import atomic_path
 
 PIPELINE_SAMPLE_RATE = 44_100
 """The rate every audio stage works at (the paper's microphones: 44.1 kHz)."""

@@ -5,11 +5,11 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from keepoff_dagster.formats.errors import BadDataError, write_bytes_atomic
-from keepoff_dagster.formats.png import decode_png
+from keepoff_dagster.formats.errors import BadDataError
+from keepoff_dagster.formats.files import write_bytes_atomic
+from keepoff_dagster.formats.png import decode_png, encode_image
 
 ROUTE = 1
 NOT_ROUTE = 0
@@ -42,7 +42,4 @@ def write_mask(path: str | os.PathLike[str], mask: np.ndarray) -> None:
     mask = np.asarray(mask)
     if mask.dtype != np.uint8 or mask.ndim != 2 or not np.isin(mask, MASK_VALUES).all():
         raise ValueError("a route mask is a 2-D uint8 array of 0, 1 and 255")
-    ok, encoded = cv2.imencode(".png", mask)
-    if not ok:
-        raise RuntimeError("OpenCV failed to encode the mask as PNG")
-    write_bytes_atomic(path, encoded.tobytes())
+    write_bytes_atomic(path, encode_image(mask, "the mask"))

@@ -1,4 +1,5 @@
-"""PNG decoding that checks the header before allocating: an absurd size is bad data, not an OpenCV crash."""
+"""Image encoding through OpenCV, and PNG decoding that checks the header before allocating (an absurd size is bad
+data, not an OpenCV crash)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,14 @@ from keepoff_dagster.formats.errors import BadDataError
 
 SIGNATURE = b"\x89PNG\r\n\x1a\n"
 IEND = b"IEND\xaeB`\x82"
+
+
+def encode_image(image: np.ndarray, what: str, extension: str = ".png") -> bytes:
+    """`image` encoded by OpenCV (".png", or ".pgm" for binary P5); an error naming `what` if OpenCV fails."""
+    ok, encoded = cv2.imencode(extension, np.ascontiguousarray(image))
+    if not ok:
+        raise RuntimeError(f"OpenCV failed to encode {what} as {extension.lstrip('.').upper()}")
+    return encoded.tobytes()
 
 
 def decode_png(data: bytes, path: str | os.PathLike[str], *, max_width: int, max_height: int) -> np.ndarray:

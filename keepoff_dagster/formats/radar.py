@@ -10,11 +10,11 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from keepoff_dagster.formats.errors import BadDataError, write_bytes_atomic, write_text_atomic
-from keepoff_dagster.formats.png import decode_png
+from keepoff_dagster.formats.errors import BadDataError
+from keepoff_dagster.formats.files import write_bytes_atomic, write_text_atomic
+from keepoff_dagster.formats.png import decode_png, encode_image
 
 ENCODER_SIZE = 5600
 """Encoder counts a revolution of a Navtech CTS350-X: azimuth = count * 2 pi / 5600."""
@@ -127,10 +127,7 @@ def encode_scan(scan: RadarScan) -> bytes:
     image[:, 8:10] = np.asarray(scan.encoder_counts, dtype="<u2").reshape(n, 1).view(np.uint8)
     image[:, 10] = np.where(scan.valid, 255, 0).astype(np.uint8)
     image[:, HEADER_COLUMNS:] = scan.power
-    ok, encoded = cv2.imencode(".png", image)
-    if not ok:
-        raise RuntimeError("OpenCV failed to encode the scan as PNG")
-    return encoded.tobytes()
+    return encode_image(image, "the scan")
 
 
 def write_scan(path: str | os.PathLike[str], scan: RadarScan) -> None:

@@ -16,7 +16,9 @@ import cv2
 import numpy as np
 import yaml
 
-from keepoff_dagster.formats.errors import BadDataError, write_bytes_atomic, write_text_atomic
+from keepoff_dagster.formats.errors import BadDataError
+from keepoff_dagster.formats.files import write_bytes_atomic, write_text_atomic
+from keepoff_dagster.formats.png import encode_image
 
 FREE, OCCUPIED, UNKNOWN_CELL = 254, 0, 205
 OCCUPIED_THRESH, FREE_THRESH = 0.65, 0.196
@@ -46,10 +48,7 @@ def write_ros_map(
     yaml_path = Path(yaml_path)
     image_path = yaml_path.with_suffix(".pgm")
     image = np.where(known, np.where(free, FREE, OCCUPIED), UNKNOWN_CELL).astype(np.uint8)
-    ok, encoded = cv2.imencode(".pgm", image)  # binary P5
-    if not ok:
-        raise RuntimeError("OpenCV failed to encode the map as PGM")
-    write_bytes_atomic(image_path, encoded.tobytes())
+    write_bytes_atomic(image_path, encode_image(image, "the map", ".pgm"))  # binary P5
     fields = {
         "image": image_path.name,
         "mode": "trinary",

@@ -7,20 +7,21 @@ import os
 from collections.abc import Iterator
 from functools import cached_property
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from keepoff_dagster.formats.audio import PIPELINE_SAMPLE_RATE, read_wav
-from keepoff_dagster.formats.errors import BadDataError, write_text_atomic
+from keepoff_dagster.formats.errors import BadDataError
+from keepoff_dagster.formats.files import write_text_atomic
 from keepoff_dagster.formats.masks import read_mask
 from keepoff_dagster.formats.radar import RadarScan, read_radar_timestamps, read_scan
 from keepoff_dagster.formats.tables import read_gps, read_vo
 
-TERRAINS = ("grass", "gravel", "asphalt")
-Terrain = Literal["grass", "gravel", "asphalt"]
+Terrain = Literal["grass", "gravel", "asphalt"]  # the terrains, in the order of their codes
+TERRAINS: tuple[str, ...] = get_args(Terrain)
 
 
 class _Strict(BaseModel):

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from keepoff_dagster.formats.errors import BadDataError, atomic_path
+from keepoff_dagster.formats.errors import BadDataError
+from keepoff_dagster.formats.files import atomic_path
 
 log = logging.getLogger(__name__)
 

@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from keepoff_dagster.formats.errors import atomic_path
+from keepoff_dagster.formats.files import atomic_path
 from keepoff_dagster.formats.ros_map import write_ros_map
 from keepoff_dagster.formats.sequence import GeodeticOrigin, Sequence
 from keepoff_dagster.formats.world import read_world_truth

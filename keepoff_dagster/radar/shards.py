@@ -21,6 +21,7 @@ import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE
+from keepoff_dagster.formats.png import encode_image
 from keepoff_dagster.radar.scans import CartesianConfig, LabelledScan
 
 MAX_SHARD_BYTES = 128 * 1024 * 1024
@@ -48,10 +49,7 @@ SCHEMA = pa.schema(
 
 def png_bytes(image: np.ndarray) -> bytes:
     """An 8-bit single-channel image as PNG bytes (lossless; what cv2.imdecode or PIL read back)."""
-    ok, encoded = cv2.imencode(".png", np.ascontiguousarray(image, dtype=np.uint8))
-    if not ok:
-        raise RuntimeError("OpenCV failed to encode an image as PNG")
-    return encoded.tobytes()
+    return encode_image(np.asarray(image, dtype=np.uint8), "an image")
 
 
 def png_image(data: bytes) -> np.ndarray:

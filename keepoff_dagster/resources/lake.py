@@ -14,6 +14,7 @@ from dagster import ConfigurableIOManagerFactory, ConfigurableResource, InputCon
 from pydantic import Field
 from upath import UPath
 
+from keepoff_dagster.formats.files import write_bytes_atomic
 from keepoff_dagster.resources.tables import parquet_metadata
 
 DEFAULT_LAKE = "data_lake"
@@ -36,11 +37,6 @@ class DataLake(ConfigurableResource):
 
     def path(self, *parts: str) -> UPath:
         return UPath(self.root).joinpath(*parts)
-
-    @property
-    def raw(self) -> UPath:
-        """Where recordings live: terrain_audio/, train/, test/ (formats.md section 1)."""
-        return self.path("raw")
 
     @property
     def is_local(self) -> bool:
@@ -88,14 +84,6 @@ class DataLake(ConfigurableResource):
         return remote
 
 
-def _write_atomic(path: UPath, data: bytes) -> None:
-    """Write bytes to a temporary sibling, then rename it onto `path` (local, memory and object stores)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    tmp.rename(path)
-
-
 class ParquetIOManager(UPathIOManager):
     """pandas DataFrames as zstd Parquet files, one per asset (or per partition)."""
 
@@ -104,7 +92,7 @@ class ParquetIOManager(UPathIOManager):
     def dump_to_path(self, context: OutputContext, obj: pd.DataFrame, path: UPath) -> None:
         buffer = io.BytesIO()
         obj.to_parquet(buffer, compression="zstd", index=False)
-        _write_atomic(path, buffer.getvalue())
+        write_bytes_atomic(path, buffer.getvalue())
         context.add_output_metadata(parquet_metadata(obj, len(obj)))  # the asset's Columns view and row count
 
     def load_from_path(self, context: InputContext, path: UPath) -> pd.DataFrame:
@@ -124,7 +112,7 @@ class TorchModelIOManager(UPathIOManager):
             raise TypeError(f"{context.asset_key.to_user_string()}: a model output is a dict with keys state_dict and config")
         buffer = io.BytesIO()
         torch.save(obj, buffer)
-        _write_atomic(path, buffer.getvalue())
+        write_bytes_atomic(path, buffer.getvalue())
 
     def load_from_path(self, context: InputContext, path: UPath) -> dict[str, Any]:
         import torch

@@ -1,1 +1,2 @@
-"""Route segmentation: the single-threshold baseline now; the U-Net and curriculum arrive with their issue."""
+"""Route segmentation: the U-Net, its training curriculum (stage 1, pseudo-labels, stage 2), the single-threshold
+baseline, evaluation and inference."""

@@ -17,8 +17,8 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 from scipy.signal import butter, fftconvolve, sosfilt
 
+from keepoff_dagster.formats.sequence import TERRAINS
 from keepoff_dagster.sim.config import AudioSimConfig
-from keepoff_dagster.sim.world import TERRAIN_NAMES
 
 WHEEL_RADIUS_M = 0.165
 TREAD_PITCH_M = 0.035
@@ -206,7 +206,7 @@ def traversal(
 ) -> np.ndarray:
     """A drive's audio: each wheel's sound follows the terrain under it.
 
-    terrain_codes [m, 2]: codes into TERRAIN_NAMES every `code_step_s` seconds, one column a wheel;
+    terrain_codes [m, 2]: codes into TERRAINS every `code_step_s` seconds, one column a wheel;
     the change between terrains is a crossfade of `crossfade_s`, computed on that coarse grid.
     """
     rate = config.sample_rate
@@ -215,7 +215,7 @@ def traversal(
     t_samples = np.arange(len(speed)) / rate
     sigma = max(config.crossfade_s / 2 / code_step_s, 0.5)
     for channel in range(2):
-        for code, name in enumerate(TERRAIN_NAMES):
+        for code, name in enumerate(TERRAINS):
             weight = gaussian_filter1d((terrain_codes[:, channel] == code).astype(np.float64), sigma)
             if weight.max() > 1e-4:
                 contact[:, channel] += np.interp(t_samples, t_codes, weight) * CONTACT[name](speed, rate, rng)

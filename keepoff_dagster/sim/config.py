@@ -34,8 +34,21 @@ class WorldConfig(_Model):
     tree_radius_m: Range = (0.15, 0.6)
     hedges: int = 6
     hedge_length_m: Range = (10.0, 40.0)
+    hedge_depth_m: float = 1.2
+    hedge_step_m: float = Field(8.0, gt=0, description="a hedge's control points are this far apart")
+    hedge_turn_sigma: float = Field(0.15, description="radians a hedge's heading wanders between control points")
+    hedge_extent_share: float = Field(0.9, gt=0, le=1, description="hedges start within this share of the half-tile")
+    avenue_length_m: float = Field(120.0, gt=0, description="the stretch of a main path an avenue of trees lines")
+    avenue_tree_spacing_m: float = 8.0
+    avenue_offset_m: float = Field(2.5, description="an avenue's trunks stand this far beyond the path's edge")
+    avenue_tree_radius_m: Range = (0.3, 0.6)
     benches: int = 12
+    bench_length_m: float = 1.6
+    bench_depth_m: float = 0.6
+    bench_offset_m: float = Field(1.0, description="a bench stands this far beyond its path's edge")
     lamp_spacing_m: float = 28.0
+    lamp_offset_m: float = Field(0.7, description="a lamp post stands this far beyond the path's edge")
+    lamp_radius_m: float = 0.08
     pedestrians: int = 14
     pedestrian_speed_mps: float = 1.2
 

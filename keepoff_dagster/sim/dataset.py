@@ -39,14 +39,16 @@ from keepoff_dagster.formats import (
     write_vo,
     write_wav,
 )
-from keepoff_dagster.formats.errors import atomic_path, write_text_atomic
+from keepoff_dagster.formats.files import atomic_path, write_text_atomic
+from keepoff_dagster.formats.png import encode_image
+from keepoff_dagster.formats.sequence import TERRAINS
 from keepoff_dagster.sim import audio as sim_audio
 from keepoff_dagster.sim.config import SequenceSpec, SimulationConfig
 from keepoff_dagster.sim.navigation import nominal_gps_times, simulate_gps, simulate_vo
 from keepoff_dagster.sim.radar import range_settings, render_scan
 from keepoff_dagster.sim.route import Trajectory, drive, plan_route
 from keepoff_dagster.sim.truth import scan_mask, wheel_terrain
-from keepoff_dagster.sim.world import TERRAIN_NAMES, World, generate_world
+from keepoff_dagster.sim.world import World, generate_world
 from keepoff_dagster.trajectory.geodesy import LocalFrame
 
 log = logging.getLogger(__name__)
@@ -188,8 +190,8 @@ def write_sequence(config: SimulationConfig, plan: SequencePlan, seed: int, out:
     terrain = pd.DataFrame(
         {
             "timestamp": start_us + np.round(t_gps * 1e6).astype(np.int64),
-            "terrain_left": np.asarray(TERRAIN_NAMES)[left],
-            "terrain_right": np.asarray(TERRAIN_NAMES)[right],
+            "terrain_left": np.asarray(TERRAINS)[left],
+            "terrain_right": np.asarray(TERRAINS)[right],
         }
     )
     with atomic_path(truth / "terrain.csv") as tmp:
@@ -197,7 +199,7 @@ def write_sequence(config: SimulationConfig, plan: SequencePlan, seed: int, out:
     write_world(truth / "world", world)
 
     write_sequence_config(folder / "sequence.json", sequence_config(config, plan, frame, seed))  # last: the sequence is whole
-    gravel_share = float(np.mean(np.concatenate([left, right]) == TERRAIN_NAMES.index("gravel")))
+    gravel_share = float(np.mean(np.concatenate([left, right]) == TERRAINS.index("gravel")))
     log.info(
         "%s: %d scans, %.0f s, wheels on gravel %.0f%% of the time",
         plan.sequence_id,
@@ -224,19 +226,16 @@ def traversal_audio(config: SimulationConfig, plan: SequencePlan, world: World, 
 
 def write_world(folder: Path, world: World) -> None:
     """The tile itself (evaluation only): terrain and path-id rasters, and the paths with their driven flags."""
-    import cv2
 
     for name, raster in (("terrain", world.terrain), ("path_id", world.path_id)):
-        ok, data = cv2.imencode(".png", np.flipud(raster))  # north up
-        if not ok:
-            raise RuntimeError(f"OpenCV failed to encode the {name} raster")
+        data = encode_image(np.flipud(raster), f"the {name} raster")  # north up
         with atomic_path(folder / f"{name}.png") as tmp:
-            tmp.write_bytes(data.tobytes())
+            tmp.write_bytes(data)
     meta = {
         "size_m": world.size_m,
         "resolution_m": world.resolution_m,
         "frame": "x east, y north, tile centred on the origin; PNG row 0 is north",
-        "terrain_codes": dict(enumerate(TERRAIN_NAMES)),
+        "terrain_codes": dict(enumerate(TERRAINS)),
         "paths": [
             {"path_id": k + 1, "kind": p.kind, "width_m": round(p.width_m, 3), "driven": p.driven}
             for k, p in enumerate(world.paths)
@@ -247,7 +246,7 @@ def write_world(folder: Path, world: World) -> None:
 
 def write_session(config: SimulationConfig, terrain: str, index: int, seed: int, out: Path) -> dict[str, object]:
     """One per-terrain audio session: terrain_audio/<terrain>/<terrain>-<index>.wav."""
-    rng = np.random.default_rng([seed, 2, TERRAIN_NAMES.index(terrain), index])
+    rng = np.random.default_rng([seed, 2, TERRAINS.index(terrain), index])
     samples = sim_audio.terrain_session(terrain, config.audio, config.vehicle.speed_mps, rng)
     write_wav(out / "terrain_audio" / terrain / f"{terrain}-{index:02d}.wav", samples, config.audio.sample_rate)
     return {"terrain": terrain, "session": index, "seconds": config.audio.session_s}
@@ -324,7 +323,7 @@ def simulate(
 
 def _run_jobs(config: SimulationConfig, out: Path, seed: int, workers: int) -> list[dict[str, object]]:
     """Every session and sequence, in process or in a pool of spawned workers that die with this process."""
-    jobs = [(write_session, (config, t, k, seed, out)) for t in TERRAIN_NAMES for k in range(config.audio.sessions_per_terrain)]
+    jobs = [(write_session, (config, t, k, seed, out)) for t in TERRAINS for k in range(config.audio.sessions_per_terrain)]
     jobs += [(write_sequence, (config, plan, seed, out)) for plan in sequence_plans(config)]
     if workers <= 1:
         return [fn(*args) for fn, args in jobs]

@@ -13,7 +13,7 @@ from scipy.ndimage import gaussian_filter1d
 from scipy.special import ndtr
 
 from keepoff_dagster.sim.config import VehicleConfig
-from keepoff_dagster.sim.world import Path, raster_at
+from keepoff_dagster.sim.world import GravelPath, raster_at
 from keepoff_dagster.trajectory.frames import vehicle_to_world
 
 POSE_RATE_HZ = 100.0
@@ -39,7 +39,7 @@ class Trajectory:
         return vehicle_to_world(*self.at(t), forward, right)
 
 
-def _offset_points(path: Path, offset: float) -> np.ndarray:
+def _offset_points(path: GravelPath, offset: float) -> np.ndarray:
     tangent = np.gradient(path.points, axis=0)
     tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
     return path.points + offset * np.stack([-tangent[:, 1], tangent[:, 0]], axis=-1)
@@ -52,7 +52,7 @@ def _crosses(path_id: np.ndarray, start: np.ndarray, end: np.ndarray, forbidden:
 
 
 def plan_route(
-    paths: list[Path], path_id: np.ndarray, rng: np.random.Generator, config: VehicleConfig, length_m: float, size_m: float
+    paths: list[GravelPath], path_id: np.ndarray, rng: np.random.Generator, config: VehicleConfig, length_m: float, size_m: float
 ) -> np.ndarray:
     """Centre-line waypoints ([M, 2], 0.5 m apart, smoothed) of a route of about `length_m` metres.
 
@@ -106,7 +106,7 @@ def plan_route(
 
 
 def _find_crossing(
-    paths: list[Path],
+    paths: list[GravelPath],
     driven: list[int],
     path_id: np.ndarray,
     forbidden: set[int],

@@ -14,10 +14,10 @@ from scipy.interpolate import splev, splprep
 from scipy.ndimage import gaussian_filter
 from scipy.special import gammaincinv, ndtr
 
+from keepoff_dagster.formats.sequence import TERRAINS
 from keepoff_dagster.sim.config import RadarSimConfig, WorldConfig
 
-GRASS, GRAVEL, ASPHALT = 0, 1, 2
-TERRAIN_NAMES = ("grass", "gravel", "asphalt")
+GRASS, GRAVEL, ASPHALT = (TERRAINS.index(name) for name in ("grass", "gravel", "asphalt"))  # raster codes
 HEDGE, BENCH = 1, 2
 TREE, LAMP = 1, 2
 TEXTURE_RESOLUTION_M = 0.25
@@ -25,8 +25,8 @@ VEGETATION_RESOLUTION_M = 2.0
 
 
 @dataclass(frozen=True)
-class Path:
-    """A gravel path: dense centre-line points (0.5 m apart) and a constant width."""
+class GravelPath:
+    """A gravel path: dense centre-line points (POINT_SPACING_M apart) and a constant width."""
 
     points: np.ndarray
     width_m: float
@@ -59,7 +59,7 @@ class World:
     resolution_m: float
     terrain: np.ndarray  # uint8 GRASS | GRAVEL | ASPHALT
     path_id: np.ndarray  # uint8: 0 none, k = paths[k - 1]
-    paths: list[Path]
+    paths: list[GravelPath]
     blockers: np.ndarray  # uint8 raster obstacles: HEDGE | BENCH
     circles: np.ndarray  # [N, 4]: x, y, radius, kind (TREE | LAMP)
     walkers: list[Walker]
@@ -140,7 +140,10 @@ def raster_at(raster: np.ndarray, points: np.ndarray, size_m: float, cell_m: flo
     return raster[idx[:, 1], idx[:, 0]]
 
 
-def _spline(control: np.ndarray, spacing: float = 0.5) -> np.ndarray:
+POINT_SPACING_M = 0.5  # a path's centre-line points
+
+
+def _spline(control: np.ndarray, spacing: float = POINT_SPACING_M) -> np.ndarray:
     """A smooth cubic B-spline through control points, sampled every `spacing` metres."""
     keep = np.concatenate([[True], np.linalg.norm(np.diff(control, axis=0), axis=1) > 1e-3])
     control = control[keep]
@@ -171,7 +174,7 @@ def _main_path(rng: np.random.Generator, half: float) -> np.ndarray:
     return _wandering_line(rng, start, headings[side] + rng.normal(0, 0.35), 2 * half * rng.uniform(1.0, 1.3), turn_sigma=0.22)
 
 
-def _nearest_on(paths: list[Path], point: np.ndarray) -> tuple[float, np.ndarray]:
+def _nearest_on(paths: list[GravelPath], point: np.ndarray) -> tuple[float, np.ndarray]:
     best = (np.inf, point)
     for path in paths:
         d = np.linalg.norm(path.points - point, axis=1)
@@ -181,11 +184,12 @@ def _nearest_on(paths: list[Path], point: np.ndarray) -> tuple[float, np.ndarray
     return best
 
 
-def generate_paths(config: WorldConfig, rng: np.random.Generator) -> list[Path]:
+def generate_paths(config: WorldConfig, rng: np.random.Generator) -> list[GravelPath]:
     """Main paths across the tile, then side paths branching off them: junctions, bends, dead ends."""
     half = config.size_m / 2
     paths = [
-        Path(_spline(_main_path(rng, half)), float(rng.uniform(*config.path_width_m)), "main") for _ in range(config.main_paths)
+        GravelPath(_spline(_main_path(rng, half)), float(rng.uniform(*config.path_width_m)), "main")
+        for _ in range(config.main_paths)
     ]
     for _ in range(config.side_paths):
         parent = paths[rng.integers(len(paths))]
@@ -200,7 +204,7 @@ def generate_paths(config: WorldConfig, rng: np.random.Generator) -> list[Path]:
         distance, target = _nearest_on(paths, control[-1])
         if rng.random() < 0.5 and distance < 30:
             control = np.vstack([control, target])  # ends at a junction; otherwise a dead end
-        paths.append(Path(_spline(control), float(rng.uniform(*config.path_width_m)), "side"))
+        paths.append(GravelPath(_spline(control), float(rng.uniform(*config.path_width_m)), "side"))
     return paths
 
 
@@ -209,7 +213,7 @@ def _draw_polyline(canvas: np.ndarray, points: np.ndarray, width_m: float, value
     cv2.polylines(canvas, [pixels.reshape(-1, 1, 2)], False, value, max(1, round(width_m / res)), cv2.LINE_8, 4)
 
 
-def rasterise_ground(config: WorldConfig, paths: list[Path], rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def rasterise_ground(config: WorldConfig, paths: list[GravelPath], rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Terrain and path-id rasters; never-driven paths are drawn first so shared junctions count as driven."""
     n = round(config.size_m / config.resolution_m)
     terrain = np.zeros((n, n), np.uint8)
@@ -243,7 +247,7 @@ def _gamma_field(rng: np.random.Generator, shape: tuple[int, int], correlation_c
 
 
 def place_obstacles(
-    config: WorldConfig, world_keepout: np.ndarray, paths: list[Path], rng: np.random.Generator, res: float
+    config: WorldConfig, world_keepout: np.ndarray, paths: list[GravelPath], rng: np.random.Generator, res: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Trees in clusters and avenues, lamp posts and benches by paths, hedges; none inside `world_keepout`."""
     half = config.size_m / 2
@@ -262,23 +266,25 @@ def place_obstacles(
         radii = rng.uniform(*config.tree_radius_m, len(trunks))
         circles += [(x, y, r, TREE) for (x, y), r in zip(trunks, radii, strict=True)]
     main = [p for p in paths if p.kind == "main"]
+    avenue_points = int(config.avenue_length_m / POINT_SPACING_M)
+    avenue_step = int(config.avenue_tree_spacing_m / POINT_SPACING_M)
     for _ in range(config.avenues if main else 0):
         path = main[rng.integers(len(main))]
-        start = rng.integers(0, max(1, len(path.points) - 240))
-        pts = path.points[start : start + 240 : 16]
+        start = rng.integers(0, max(1, len(path.points) - avenue_points))
+        pts = path.points[start : start + avenue_points : avenue_step]
         tangent = np.gradient(pts, axis=0)
         normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=-1) / np.linalg.norm(tangent, axis=1, keepdims=True)
         for side in (-1, 1):
-            trunks = pts + side * normal * (path.width_m / 2 + 2.5)
+            trunks = pts + side * normal * (path.width_m / 2 + config.avenue_offset_m)
             trunks = trunks[free(trunks)]
-            circles += [(x, y, rng.uniform(0.3, 0.6), TREE) for x, y in trunks]
+            circles += [(x, y, rng.uniform(*config.avenue_tree_radius_m), TREE) for x, y in trunks]
     lamp_path = paths[0]
-    step = max(1, int(config.lamp_spacing_m / 0.5))
+    step = max(1, int(config.lamp_spacing_m / POINT_SPACING_M))
     pts = lamp_path.points[::step]
     tangent = np.gradient(lamp_path.points, axis=0)[::step]
     normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=-1) / np.linalg.norm(tangent, axis=1, keepdims=True)
-    lamps = pts + normal * (lamp_path.width_m / 2 + 0.7)
-    circles += [(x, y, 0.08, LAMP) for x, y in lamps[free(lamps)]]
+    lamps = pts + normal * (lamp_path.width_m / 2 + config.lamp_offset_m)
+    circles += [(x, y, config.lamp_radius_m, LAMP) for x, y in lamps[free(lamps)]]
 
     blockers = np.zeros((n, n), np.uint8)
     for _ in range(config.benches):
@@ -286,22 +292,23 @@ def place_obstacles(
         i = rng.integers(1, len(path.points) - 1)
         tangent = path.points[i + 1] - path.points[i - 1]
         tangent /= np.linalg.norm(tangent)
-        centre = path.points[i] + np.array([-tangent[1], tangent[0]]) * rng.choice([-1, 1]) * (path.width_m / 2 + 1.0)
+        side = rng.choice([-1, 1])
+        centre = path.points[i] + np.array([-tangent[1], tangent[0]]) * side * (path.width_m / 2 + config.bench_offset_m)
         if not free(centre[None])[0]:
             continue
-        ends = np.stack([centre - tangent * 0.8, centre + tangent * 0.8])
-        _draw_polyline(blockers, ends, 0.6, BENCH, config.size_m, res)
+        ends = np.stack([centre - tangent * config.bench_length_m / 2, centre + tangent * config.bench_length_m / 2])
+        _draw_polyline(blockers, ends, config.bench_depth_m, BENCH, config.size_m, res)
     for _ in range(config.hedges):
-        start = rng.uniform(-half * 0.9, half * 0.9, 2)
-        line = _spline(
-            _wandering_line(rng, start, rng.uniform(0, 2 * np.pi), rng.uniform(*config.hedge_length_m), step=8, turn_sigma=0.15)
-        )
+        start = rng.uniform(-half * config.hedge_extent_share, half * config.hedge_extent_share, 2)
+        heading = rng.uniform(0, 2 * np.pi)
+        length = rng.uniform(*config.hedge_length_m)  # drawn after the heading, as the park's seeds expect
+        line = _spline(_wandering_line(rng, start, heading, length, config.hedge_step_m, config.hedge_turn_sigma))
         if free(line).all():
-            _draw_polyline(blockers, line, 1.2, HEDGE, config.size_m, res)
+            _draw_polyline(blockers, line, config.hedge_depth_m, HEDGE, config.size_m, res)
     return np.asarray(circles, dtype=np.float64).reshape(-1, 4), blockers
 
 
-def generate_walkers(config: WorldConfig, paths: list[Path], rng: np.random.Generator) -> list[Walker]:
+def generate_walkers(config: WorldConfig, paths: list[GravelPath], rng: np.random.Generator) -> list[Walker]:
     """Pedestrians at about 1.2 m/s: most along paths, some across the grass."""
     half = config.size_m / 2
     walkers = []
@@ -324,7 +331,7 @@ def generate_world(config: WorldConfig, radar: RadarSimConfig, rng: np.random.Ge
     """
     paths = generate_paths(config, rng)
     undriven = 1 + int(rng.integers(len(paths) - 1)) if len(paths) > 1 else 0
-    paths = [Path(p.points, p.width_m, p.kind, driven=(k != undriven)) for k, p in enumerate(paths)]
+    paths = [GravelPath(p.points, p.width_m, p.kind, driven=(k != undriven)) for k, p in enumerate(paths)]
     terrain, path_id = rasterise_ground(config, paths, rng)
     route = plan_route(paths, path_id, rng)
     res = config.resolution_m
