@@ -15,24 +15,20 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from dagster import (
-    AssetCheckKey,
-    AssetKey,
-    AssetRecordsFilter,
     AssetsDefinition,
     DagsterInstance,
     DagsterRunStatus,
     Definitions,
-    EventLogRecord,
     ExecuteInProcessResult,
     RunsFilter,
     materialize,
 )
-from dagster._core.storage.asset_check_execution_record import AssetCheckExecutionRecordStatus  # no public import
 
 from keepoff_dagster.assets.partitions import sequence_partitions
 from keepoff_dagster.definitions import build_definitions
+from keepoff_dagster.report import Where, read_report, summary_lines
 from keepoff_dagster.resources import default_lake_root
-from keepoff_dagster.resources.tables import table_frame
+from keepoff_dagster.staleness import Lineage, RunPlan, phases, to_run
 
 # The demo's one change to the assets' defaults: the feature comparison trains one seed, not three,
 # to keep `make demo` inside its 20 minutes (the README's three-seed figures come from the defaults).
@@ -41,135 +37,12 @@ SEED_ENV = "KEEPOFF_DEMO_SEED"  # `make demo SEED=1 LAKE=/tmp/other`: the same g
 
 
 def demo_run_config(seed: int) -> dict:
-    """The demo's run config, simulating the demo preset with `seed` (0 unless told)."""
-    ops = {**DEMO_RUN_CONFIG["ops"], "simulated_recordings": {"config": {"preset": "demo", "seed": seed}}}
+    """The demo's run config, simulating the preset (compute.training_preset: demo) with `seed` (0 unless told)."""
+    ops = {**DEMO_RUN_CONFIG["ops"], "simulated_recordings": {"config": {"seed": seed}}}
     return {"ops": ops}
 
 
-def _metadata(instance: DagsterInstance, key: str, partition: str | None = None) -> dict:
-    """The latest materialisation's metadata of an asset (of one partition), as plain values."""
-    record = _latest(instance, AssetKey(key), partition)
-    return {k: v.value for k, v in record.asset_materialization.metadata.items()} if record else {}
-
-
-def phases(defs: Definitions) -> list[tuple[bool, list[AssetsDefinition]]]:
-    """The graph cut into runs: consecutive layers of unpartitioned or per-sequence assets, in dependency order.
-
-    Even phases hold unpartitioned assets, odd ones per-sequence assets; an asset takes the first
-    phase of its kind at or after its parents' latest.
-    """
-    graph = defs.resolve_asset_graph()
-    by_key = {key: a for a in defs.assets or [] for key in a.keys}
-    phase: dict = {}
-    for key in graph.toposorted_asset_keys:
-        partitioned = int(by_key[key].partitions_def is not None)
-        latest = max((phase[p] for p in graph.get(key).parent_keys if p in by_key), default=0)
-        phase[key] = latest + (latest % 2 != partitioned)
-    out: list[tuple[bool, list[AssetsDefinition]]] = []
-    for number in range(max(phase.values()) + 1):
-        members = list({id(by_key[k]): by_key[k] for k, p in phase.items() if p == number}.values())
-        if members:
-            out.append((number % 2 == 1, members))
-    return out
-
-
-def _latest(instance: DagsterInstance, key: AssetKey, partition: str | None) -> EventLogRecord | None:
-    records = instance.fetch_materializations(
-        AssetRecordsFilter(asset_key=key, asset_partitions=[partition] if partition else None), limit=1
-    ).records
-    return records[0] if records else None
-
-
-def up_to_date(defs: Definitions, instance: DagsterInstance, key: AssetKey, partition: str | None) -> bool:
-    """Materialised with the current code version, and after the latest materialisation of every parent it reads.
-
-    A parent with the same partitioning counts for the same partition; a per-sequence parent of
-    an unpartitioned asset counts for all its partitions (fan-in). Code versions are what make a
-    change stale: bump an asset's code_version when its logic changes.
-    """
-    graph = defs.resolve_asset_graph()
-    node = graph.get(key)
-    record = _latest(instance, key, partition)
-    if record is None or record.asset_materialization.tags.get("dagster/code_version") != node.code_version:
-        return False
-    for parent in node.parent_keys:
-        parent_partitioned = graph.get(parent).partitions_def is not None
-        keys = (
-            [partition]
-            if parent_partitioned and partition
-            else (instance.get_dynamic_partitions(sequence_partitions.name) if parent_partitioned else [None])
-        )
-        for parent_key in keys:
-            latest = _latest(instance, parent, parent_key)
-            if latest is not None and latest.storage_id > record.storage_id:
-                return False
-    return True
-
-
-def _to_run(
-    defs: Definitions, instance: DagsterInstance, members: list[AssetsDefinition], key: str | None
-) -> tuple[list[AssetsDefinition], list[AssetsDefinition]]:
-    """(to run, blocked): the phase's assets that are not up to date, with what depends on them in the phase and the
-    checked parents of those; and those held back because an up-to-date parent's blocking check failed, or because
-    a parent of an earlier phase was never materialised (held back there).
-
-    A checked parent is re-run with its child so that its blocking check gates the child again.
-    """
-    graph = defs.resolve_asset_graph()
-    chosen: dict[AssetKey, AssetsDefinition] = {}
-    blocked: list[AssetsDefinition] = []
-    by_key = {k: a for a in members for k in a.keys}
-    for k in graph.toposorted_asset_keys:
-        if k not in by_key:
-            continue
-        parents_chosen = any(p in chosen for p in graph.get(k).parent_keys)
-        if parents_chosen or not up_to_date(defs, instance, k, key):
-            chosen[k] = by_key[k]
-    for k in list(chosen):
-        for parent in graph.get(k).parent_keys:
-            parent_key = key if graph.get(parent).partitions_def is not None else None
-            if parent not in by_key and _latest(instance, parent, parent_key) is None:
-                chosen.pop(k)  # never materialised: an earlier phase held it back (a failed blocking check), so this too
-                blocked.append(by_key[k])
-                break
-            if parent not in by_key or not _check_keys(defs, parent):
-                continue
-            if parent not in chosen and key is None and _latest_check_failed(defs, instance, parent):
-                chosen.pop(k)  # its up-to-date parent's blocking check failed: it stays blocked until the parent changes
-                blocked.append(by_key[k])
-                break
-            chosen[parent] = by_key[parent]
-    return list({id(a): a for a in chosen.values()}.values()), blocked
-
-
-def _check_keys(defs: Definitions, key: AssetKey) -> list[AssetCheckKey]:
-    """The checks on an asset: its own check specs and separate @asset_check definitions."""
-    specs = [*(s for a in defs.assets or [] for s in a.check_specs), *(s for c in defs.asset_checks or [] for s in c.check_specs)]
-    return [s.key for s in specs if s.asset_key == key]
-
-
-def _latest_check_failed(defs: Definitions, instance: DagsterInstance, key: AssetKey) -> bool:
-    latest = instance.event_log_storage.get_latest_asset_check_execution_by_key(_check_keys(defs, key))
-    return any(record.status == AssetCheckExecutionRecordStatus.FAILED for record in latest.values())
-
-
-def stale_assets(defs: Definitions, instance: DagsterInstance) -> list[AssetsDefinition]:
-    """What a pass of `materialise_graph` would recompute, for any partition, in phase order."""
-    out: list[AssetsDefinition] = []
-    for partitioned, members in phases(defs):
-        keys = instance.get_dynamic_partitions(sequence_partitions.name) if partitioned else [None]
-        for key in keys:
-            out += [a for a in _to_run(defs, instance, members, key)[0] if a not in out]
-    return out
-
-
 PHASE_TAG = "keepoff/phase"  # on every run the demo launches: the Runs page says which phase ran
-
-
-def phase_name(members: list[AssetsDefinition], partitioned: bool) -> str:
-    """A phase named by its asset groups in graph order, e.g. `raw + audio` or `audio + trajectory + radar, per sequence`."""
-    groups = list(dict.fromkeys(a.group_names_by_key[k] for a in members for k in a.keys))
-    return " + ".join(groups) + (", per sequence" if partitioned else "")
 
 
 @contextmanager
@@ -236,8 +109,9 @@ def materialise_graph(
     """
     everything = [*(defs.assets or []), *(defs.asset_checks or [])]
     runs: list[tuple[str | None, ExecuteInProcessResult]] = []
-    plan, started, done = phases(defs), time.perf_counter(), 0
-    names = [phase_name(members, partitioned) for partitioned, members in plan]
+    lineage = Lineage(defs)
+    plan, started, done = phases(defs, lineage), time.perf_counter(), 0
+    names = [phase.name for phase in plan]
     history: dict[tuple[str, str | None], float | None] = {}  # the previous pass's durations, looked up once each
     durations: list[float] = []  # this pass's runs that did work, after the first (which holds the simulation)
 
@@ -260,7 +134,8 @@ def materialise_graph(
         keys = instance.get_dynamic_partitions(sequence_partitions.name) if partitioned else [None]
         for key in keys:
             done += 1
-            stale, blocked = _to_run(defs, instance, members, key) if skip_up_to_date else (members, [])
+            plan_for = to_run(defs, instance, members, key, lineage) if skip_up_to_date else RunPlan(members, [])
+            stale, blocked = plan_for.to_run, plan_for.blocked
             where = f" [{key}]" if key else ""
             held = f"; {_names(blocked)} blocked by a failed check upstream" if blocked else ""
             if not stale:
@@ -304,7 +179,6 @@ def main() -> int:
     os.makedirs(os.environ["DAGSTER_HOME"], exist_ok=True)
     defs = build_definitions(lake_root)
     instance = DagsterInstance.get()
-    graph = defs.resolve_asset_graph()
     run_config = demo_run_config(int(os.environ.get(SEED_ENV, "0")))
     log = defs.resources["lake"].local_path("logs", "demo.log")  # a remote lake: its local mirror
     log.parent.mkdir(parents=True, exist_ok=True)
@@ -314,79 +188,16 @@ def main() -> int:
     if any(not run.success and all(e.passed for e in run.get_asset_check_evaluations()) for _, run in runs):
         print(f"demo: a step failed; its logs are in {log} and the Dagster UI (make ui)", file=sys.stderr)
         return 1
-    # The summary is read from the instance, so a pass that recomputed nothing prints the same one.
-    per_sequence = {
-        key: {node: _metadata(instance, node, key) for node in ("traversal_terrain", "fused_trajectory", "labelled_radar_shards")}
-        for key in instance.get_dynamic_partitions(sequence_partitions.name)
-    }
-    simulated = _metadata(instance, "simulated_recordings")
-    catalogue = _metadata(instance, "recording_catalogue")
-    classifier = _metadata(instance, "audio_terrain_classifier")
-    comparison = _metadata(instance, "audio_feature_comparison")
-    print(f"data lake:        {lake_root}")
-    if simulated.get("simulated"):
-        print(
-            f"simulated:        preset {simulated['preset']}, seed {simulated['seed']}, {simulated['scans']} scans; "
-            f"preview {lake_root}/raw/preview.png"
-        )
-    print(f"raw recordings:   {catalogue.get('terrain_sessions')} terrain sessions, {catalogue.get('sequences')} sequences")
-    accuracy = classifier.get("test_accuracy", float("nan"))
-    print(f"audio classifier: {classifier.get('feature')} CNN, held-out test accuracy {accuracy:.4f}")
-    print(f"  MLflow run:     {classifier.get('mlflow_run')}")
-    print(
-        "audio features:   "
-        + ", ".join(f"{k.removeprefix('accuracy_')} {v:.4f}" for k, v in comparison.items() if k.startswith("accuracy_"))
+    where = Where(
+        lake_root=lake_root,
+        dagster_home=os.environ["DAGSTER_HOME"],
+        ui_port=os.environ.get("UI_PORT", "3000"),
+        assets=len(Lineage(defs).order),
+        mlflow_ui=defs.resources["mlflow"].ui_url,
+        log=str(log),
     )
-    nan = float("nan")
-    for key, found in per_sequence.items():
-        audio, fused, shards = (found.get(n, {}) for n in ("traversal_terrain", "fused_trajectory", "labelled_radar_shards"))
-        print(f"sequence {key}:")
-        if "traversal_accuracy" in audio:
-            print(
-                f"  traversal audio accuracy {audio['traversal_accuracy']:.4f} "
-                f"at {audio['ground_truth_points']} GPS epochs x wheels, ECE {audio.get('traversal_ece', nan):.4f}"
-            )
-        if "ate_smoothed_m" in fused:
-            print(
-                f"  ATE: GPS {fused['ate_gps_m']:.2f} m, VO {fused['ate_vo_from_true_start_m']:.2f} m (from the true start), "
-                f"fused {fused['ate_smoothed_m']:.2f} m (x{fused['smoothed_over_best_single']:.2f} of the better)"
-            )
-        if shards:
-            print(
-                f"  labelled scans {shards['scans']} in {shards['shard_files']} shards; label precision route "
-                f"{shards.get('route_precision', nan):.3f}, not route {shards.get('non_route_precision', nan):.3f}, "
-                f"route coverage {shards.get('route_coverage', nan):.4f}"
-            )
-    print(
-        f"Dagster instance: {os.environ['DAGSTER_HOME']} "
-        f"(open with `make ui`, http://127.0.0.1:{os.environ.get('UI_PORT', '3000')}; "
-        f"{len(list(graph.get_all_asset_keys()))} assets)"
-    )
-    print(f"MLflow:           `make mlflow`, {defs.resources['mlflow'].ui_url}")
-    print("difficulty:       `make bench` (bench/difficulty.py) measures the simulator's bounds")
-    print(f"Dagster's logs:   {log}")
-    evaluation = _metadata(instance, "route_segmentation_evaluation")
-    if evaluation:
-        print(f"route segmentation on {evaluation['test_scans']} hand-labelled test scans (unseen places):")
-        print(table_frame(evaluation["evaluation"]).to_markdown(index=False, floatfmt=".3f"))
-        if "goals" in evaluation:
-            print("goals of the registered (stage-2) model:")
-            print(table_frame(evaluation["goals"]).to_markdown(index=False, floatfmt=".3f"))
-        print(f"  MLflow run:     {evaluation['mlflow_run']}")
-    registered = _metadata(instance, "registered_route_model")
-    if registered:
-        print(f"registered model: {registered['uri']} (version {registered['version']})")
-    elif evaluation:
-        print("registered model: none; the stage-2 goals check (stage2_route_iou_above_bound) did not pass")
-    maps = {key: _metadata(instance, "route_map", key) for key in instance.get_dynamic_partitions(sequence_partitions.name)}
-    for key, found in maps.items():
-        if "fused_route_iou" in found:
-            print(
-                f"route map {key}: route IoU fused {found['fused_route_iou']:.3f}, single scans "
-                f"{found['single_scan_route_iou']:.3f}; {found['map']}"
-            )
-    if not any(maps.values()):
-        print("route maps:       none; they wait on a registered model (keepoff route-map maps a drive with any model)")
+    for line in summary_lines(read_report(instance), where):  # read from the instance: the same after a no-op pass
+        print(line)
     return 0
 
 

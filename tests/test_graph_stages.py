@@ -20,11 +20,12 @@ from keepoff_dagster.assets import automation
 from keepoff_dagster.assets import evaluation as evaluation_assets
 from keepoff_dagster.assets.evaluation import MODEL_NAME
 from keepoff_dagster.definitions import build_definitions
-from keepoff_dagster.demo import _to_run, materialise_graph, phases, stale_assets, up_to_date
+from keepoff_dagster.demo import materialise_graph
 from keepoff_dagster.formats.masks import read_mask
 from keepoff_dagster.formats.ros_map import read_ros_map
 from keepoff_dagster.resources import Compute, DataLake
 from keepoff_dagster.resources.tables import table_frame
+from keepoff_dagster.staleness import phases, stale_assets, to_run, up_to_date
 
 
 @pytest.fixture(scope="module")
@@ -253,8 +254,9 @@ def test_route_maps_wait_on_a_registered_model(graph_run) -> None:
     _, _, _, defs = graph_run
     mapping = next(members for _, members in phases(defs) if any(a.key.to_user_string() == "route_map" for a in members))
     fresh = DagsterInstance.ephemeral()  # nothing ever registered (as when the evaluation's check failed)
-    to_run, blocked = _to_run(defs, fresh, mapping, "test-01-short")
-    assert to_run == [] and [a.key.to_user_string() for a in blocked] == ["route_map"]
+    plan = to_run(defs, fresh, mapping, "test-01-short")
+    to_run_, blocked = plan.to_run, plan.blocked
+    assert to_run_ == [] and [a.key.to_user_string() for a in blocked] == ["route_map"]
     fresh.dispose()
 
 
