@@ -23,8 +23,9 @@ from sklearn.preprocessing import StandardScaler
 
 from keepoff_dagster.audio.clips import block_split, cut_clips
 from keepoff_dagster.formats import TERRAINS, Sequence, read_wav
+from keepoff_dagster.presets import simulation
 from keepoff_dagster.segmentation.threshold import best_threshold_iou, smoothed_normalised_cartesian
-from keepoff_dagster.sim import preset, simulate, simulation_info
+from keepoff_dagster.sim import simulate, simulation_info
 from keepoff_dagster.trajectory.geodesy import LocalFrame
 from keepoff_dagster.trajectory.odometry import absolute_trajectory_error, integrate_vo
 
@@ -37,7 +38,7 @@ def demo_raw(seed: int) -> Path:
     if simulation_info(raw) is None:  # absent, or an older bench folder without the simulator's marker
         print(f"simulating the demo preset (seed {seed}) into {raw} ...", flush=True)
         shutil.rmtree(raw, ignore_errors=True)
-        simulate(preset("demo"), raw, seed=seed, workers=2)
+        simulate(simulation("demo"), raw, seed=seed, workers=2)
     return raw
 
 

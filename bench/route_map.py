@@ -22,9 +22,9 @@ import torch
 
 from keepoff_dagster.formats import Sequence
 from keepoff_dagster.mapping.grid import PlacedScan, RouteMap, RouteMapConfig, scan_reach
-from keepoff_dagster.radar.scans import CartesianConfig, compensated_scan
+from keepoff_dagster.presets import STORED, curriculum
+from keepoff_dagster.radar.scans import compensated_scan
 from keepoff_dagster.segmentation.inference import route_probability
-from keepoff_dagster.segmentation.presets import curriculum
 from keepoff_dagster.segmentation.unet import UNet, from_artifact, load_artifact
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,7 +35,7 @@ CONFIG = RouteMapConfig()
 
 def drives() -> list[tuple[str, np.ndarray, list[tuple[float, float, float]], float, float]]:
     """(range mode, images [n, W, W], poses, cart resolution, max range) of the lake's test drives, else a synthetic one."""
-    cartesian = CartesianConfig()
+    cartesian = STORED
     out = []
     for folder in sorted((LAKE / "raw" / "test").glob("*")):
         fused_path = LAKE / "assets" / "fused_trajectory" / f"{folder.name}.parquet"

@@ -30,7 +30,7 @@ THREADS = 2
 
 
 def load_model() -> tuple[torch.nn.Module, dict, bool]:
-    from keepoff_dagster.segmentation.presets import curriculum
+    from keepoff_dagster.presets import curriculum
     from keepoff_dagster.segmentation.unet import UNet, from_artifact, load_artifact
 
     if MODEL.is_file():

@@ -34,10 +34,10 @@ from keepoff_dagster.audio import experiments
 from keepoff_dagster.audio import features as feat
 from keepoff_dagster.audio.augment import AugmentConfig
 from keepoff_dagster.audio.calibration import expected_calibration_error
-from keepoff_dagster.audio.dataset import classify_samples, clip_set, session_clips, traversal_matches
+from keepoff_dagster.audio.dataset import classify_samples, clip_set, session_clips, terrain_sessions, traversal_matches
 from keepoff_dagster.audio.training import TrainConfig
 from keepoff_dagster.formats import TERRAINS
-from keepoff_dagster.sim import preset
+from keepoff_dagster.presets import simulation
 from keepoff_dagster.sim.dataset import build_tile, sequence_plans, traversal_audio, wheel_terrain_at, write_session
 from keepoff_dagster.sim.navigation import nominal_gps_times
 
@@ -52,7 +52,7 @@ TO_PIPELINE = np.array([TERRAINS.index(name) for name in TERRAINS])  # simulator
 def _drive(job: tuple[int, int]) -> str:
     """One demo drive's audio, wheel terrain at the GPS epochs and speed, cached as .npz."""
     seed, index = job
-    config = preset("demo")
+    config = simulation("demo")
     plan = sequence_plans(config)[index]
     out = CACHE / f"seed{seed}" / f"{plan.sequence_id}.npz"
     if out.exists():
@@ -74,15 +74,15 @@ def _session(job: tuple[int, str, int]) -> None:
     seed, terrain, index = job
     raw = CACHE / f"seed{seed}"
     if not (raw / "terrain_audio" / terrain / f"{terrain}-{index:02d}.wav").exists():
-        write_session(preset("demo"), terrain, index, seed, raw)
+        write_session(simulation("demo"), terrain, index, seed, raw)
 
 
 def simulate(seeds: list[int]) -> None:
-    sessions = preset("demo").audio.sessions_per_terrain
+    sessions = simulation("demo").audio.sessions_per_terrain
     jobs = [(s, t, k) for s in seeds for t in TERRAINS for k in range(sessions)]
     with get_context("spawn").Pool(2) as pool:
         pool.map(_session, jobs)
-        pool.map(_drive, [(s, i) for s in seeds for i in range(len(sequence_plans(preset("demo"))))])
+        pool.map(_drive, [(s, i) for s in seeds for i in range(len(sequence_plans(simulation("demo"))))])
 
 
 def speed_prior(probabilities: np.ndarray, metres: np.ndarray) -> np.ndarray:
@@ -152,7 +152,7 @@ def main() -> None:
     done = CACHE / "rows.jsonl"  # one line a scored model: an interrupted run resumes where it stopped
     rows = [json.loads(line) for line in done.read_text().splitlines()] if done.exists() else []
     for seed in args.seeds:
-        clips = session_clips(CACHE / f"seed{seed}", CLIP_S, block_s=10.0, seed=0)
+        clips = session_clips(terrain_sessions(CACHE / f"seed{seed}"), CLIP_S, block_s=10.0, seed=0)
         for feature in args.features:
             data = clip_set(clips, feature, feat.FeatureConfig())
             for augmented in (True, False) if feature == "gammatone" else (True,):  # augmentation's effect: on gammatone

@@ -25,10 +25,10 @@ import numpy as np
 import torch
 
 from keepoff_dagster.formats.masks import UNKNOWN
+from keepoff_dagster.presets import curriculum
 from keepoff_dagster.segmentation.data import load_scans, normalise
 from keepoff_dagster.segmentation.evaluation import threshold_predictions
 from keepoff_dagster.segmentation.metrics import evaluate
-from keepoff_dagster.segmentation.presets import curriculum
 from keepoff_dagster.segmentation.threshold import best_threshold_iou
 from keepoff_dagster.segmentation.training import new_model, predict, train_stage
 

@@ -24,10 +24,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from keepoff_dagster.presets import curriculum
 from keepoff_dagster.radar.shards import png_image
 from keepoff_dagster.segmentation.data import ScanSet, load_scans, normalise
 from keepoff_dagster.segmentation.metrics import evaluate
-from keepoff_dagster.segmentation.presets import curriculum
 from keepoff_dagster.segmentation.pseudo import pseudo_label_scans
 from keepoff_dagster.segmentation.threshold import best_threshold_iou
 from keepoff_dagster.segmentation.training import new_model, predict, train_stage

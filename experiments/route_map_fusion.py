@@ -24,6 +24,7 @@ import torch
 from keepoff_dagster.formats import Sequence
 from keepoff_dagster.mapping.drive import map_drive
 from keepoff_dagster.mapping.grid import RouteMapConfig
+from keepoff_dagster.presets import STORED
 from keepoff_dagster.segmentation.unet import from_artifact, load_artifact
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -41,7 +42,7 @@ def main() -> None:
         for name in MODELS:
             model, config = from_artifact(load_artifact(lake / "assets" / f"{name}.pt"))
             for weighting, route_config in WEIGHTINGS.items():
-                scores = map_drive(sequence, fused, model, int(config["train_width"]), config=route_config).scores
+                scores = map_drive(sequence, fused, model, int(config["train_width"]), STORED, config=route_config).scores
                 rows.append({"drive": folder.name, "model": name, "looks weigh": weighting, **scores})
                 print(f"{folder.name} {name} {weighting}: fused {scores['fused_route_iou']:.3f}", flush=True)
     table = pd.DataFrame(rows)

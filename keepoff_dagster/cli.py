@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
+from keepoff_dagster import presets
 from keepoff_dagster.formats import BadDataError, RadarScan, read_scan
 
 Handler = Callable[[argparse.Namespace], int]
@@ -56,11 +57,11 @@ def _simulate(args: argparse.Namespace) -> int:
     """Write a simulated dataset (and its preview) in the real sensor formats."""
     from pydantic import ValidationError
 
-    from keepoff_dagster.sim import SimulationOutputError, parse_override, preset, simulate
+    from keepoff_dagster.sim import SimulationOutputError, parse_override, simulate
     from keepoff_dagster.sim.preview import write_preview
 
     try:
-        config = preset(args.preset, dict(parse_override(item) for item in args.set))
+        config = presets.simulation(args.preset, dict(parse_override(item) for item in args.set))
     except (ValidationError, ValueError) as error:
         first = str(error).splitlines()
         print(f"keepoff simulate: bad configuration: {' '.join(first[:3])}", file=sys.stderr)
@@ -81,7 +82,7 @@ def _simulate(args: argparse.Namespace) -> int:
         gravel = 100 * float(r["gravel_share"])
         print(f"  {r['split']}/{r['sequence_id']}: {r['scans']} scans, wheels on gravel {gravel:.0f}% of the time")
     if args.preview:
-        print(f"  preview: {write_preview(args.out, Path(args.out) / 'preview.png')}")
+        print(f"  preview: {write_preview(args.out, Path(args.out) / 'preview.png', config.cartesian)}")
     return 0
 
 
@@ -160,7 +161,7 @@ def _segment(args: argparse.Namespace) -> int:
     import numpy as np
 
     from keepoff_dagster.formats.files import write_bytes_atomic
-    from keepoff_dagster.formats.masks import write_mask
+    from keepoff_dagster.formats.masks import ROUTE, UNKNOWN, write_mask
     from keepoff_dagster.formats.png import encode_image
     from keepoff_dagster.resources.lake import default_lake_root
     from keepoff_dagster.segmentation.inference import segment
@@ -195,8 +196,8 @@ def _segment(args: argparse.Namespace) -> int:
         mask, image = segment(model, int(config["train_width"]), scan, range_resolution, args.cart_width, args.cart_resolution)
         write_mask(targets[0], mask)
         write_bytes_atomic(targets[1], encode_image(overlay(image, mask)[:, :, ::-1], "the overlay"))  # RGB -> BGR
-        known = mask != 255
-        route_share.append(float((mask[known] == 1).mean()) if known.any() else 0.0)
+        known = mask != UNKNOWN
+        route_share.append(float((mask[known] == ROUTE).mean()) if known.any() else 0.0)
     seconds = time.perf_counter() - started
     share = f"route share {np.mean(route_share):.3f}" if route_share else "none written"
     print(f"{len(route_share)} of {len(scans)} scans segmented in {seconds:.1f} s ({share}) -> {out}")
@@ -221,10 +222,10 @@ def _route_map(args: argparse.Namespace) -> int:
     import json
 
     from keepoff_dagster.formats import Sequence
+    from keepoff_dagster.formats.cartesian import CartesianConfig
     from keepoff_dagster.formats.files import write_text_atomic
     from keepoff_dagster.mapping.drive import map_drive, save_drive_map
     from keepoff_dagster.mapping.grid import RouteMapConfig
-    from keepoff_dagster.radar.scans import CartesianConfig
     from keepoff_dagster.resources.lake import default_lake_root
     from keepoff_dagster.segmentation.unet import from_artifact, load_artifact
     from keepoff_dagster.trajectory.fusion import fuse_recording
@@ -242,7 +243,7 @@ def _route_map(args: argparse.Namespace) -> int:
     model, config = from_artifact(load_artifact(model_path))
     origin = sequence.config.origin
     fused, _ = fuse_recording(sequence.gps(), sequence.vo(), LocalFrame(origin.latitude, origin.longitude, origin.altitude))
-    defaults, geometry = RouteMapConfig(), CartesianConfig()
+    defaults, geometry = RouteMapConfig(), presets.STORED
     route_config = dataclasses.replace(
         defaults, resolution_m=_per_range_mode(args.resolution, defaults.resolution_m), extent_m=args.extent, clamp=args.clamp
     )
@@ -320,7 +321,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     simulate = commands.add_parser("simulate", help="write a simulated park dataset (terrain_audio/, train/, test/)")
-    simulate.add_argument("--preset", choices=("tiny", "demo", "paper"), default="demo")
+    simulate.add_argument("--preset", choices=presets.NAMES, default="demo")
     simulate.add_argument("--out", required=True, help="raw area to write (a new or empty folder), e.g. data_lake/raw")
     simulate.add_argument("--force", action="store_true", help="replace a previous simulation in --out, whole and atomically")
     simulate.add_argument("--seed", type=int, default=0)
@@ -346,8 +347,12 @@ def build_parser() -> argparse.ArgumentParser:
     segment.add_argument("scans", metavar="PNG_OR_DIR")
     segment.add_argument("--out", required=True)
     segment.add_argument("--model", help="model file (default: the registered champion, else the lake's stage-2 model)")
-    segment.add_argument("--cart-width", type=_positive_int, default=512, help="Cartesian width in pixels")
-    segment.add_argument("--cart-resolution", type=_positive_float, default=0.2, help="metres a Cartesian pixel")
+    segment.add_argument(
+        "--cart-width", type=_positive_int, default=presets.STORED.width, help="Cartesian width in pixels (formats.md section 5)"
+    )
+    segment.add_argument(
+        "--cart-resolution", type=_positive_float, default=presets.STORED.resolution("short"), help="metres a Cartesian pixel"
+    )
     segment.add_argument("--range-resolution", type=_positive_float, help="metres a bin (default: from sequence.json)")
     segment.set_defaults(handler=_segment)
 
@@ -360,9 +365,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--extent", type=_positive_float, help="side in metres of a square map on the origin (default: what the scans reach)"
     )
     route_map.add_argument("--clamp", type=_positive_float, default=8.0, help="bound on each cell's |log-odds|")
-    route_map.add_argument("--cart-width", type=_positive_int, default=512, help="Cartesian width the model's scans had")
     route_map.add_argument(
-        "--cart-resolution", type=_positive_float, help="metres a Cartesian pixel (default 0.2 short range, 0.78 long)"
+        "--cart-width", type=_positive_int, default=presets.STORED.width, help="Cartesian width the model's scans had"
+    )
+    short, long = (presets.STORED.resolution(mode) for mode in ("short", "long"))
+    route_map.add_argument(
+        "--cart-resolution", type=_positive_float, help=f"metres a Cartesian pixel (default {short} short range, {long} long)"
     )
     route_map.set_defaults(handler=_route_map)
 

@@ -8,7 +8,14 @@ from dagster import AssetSelection, Definitions, ExecutorDefinition, define_asse
 
 from keepoff_dagster.assets import ALL_ASSETS, ALL_CHECKS
 from keepoff_dagster.assets.automation import JOBS, SCHEDULES, SENSORS
-from keepoff_dagster.resources import Compute, DataLake, LakeParquetIOManager, LakeTorchIOManager, MlflowTracking
+from keepoff_dagster.resources import (
+    Compute,
+    DataLake,
+    LakeDatasetIOManager,
+    LakeParquetIOManager,
+    LakeTorchIOManager,
+    MlflowTracking,
+)
 
 audio_job = define_asset_job(
     "audio_job", selection=AssetSelection.groups("audio"), description="Clips, features, classifier, traversal."
@@ -44,6 +51,7 @@ def build_definitions(lake_root: str | None = None, tracking_uri: str = "") -> D
             "lake": lake,
             "io_manager": LakeParquetIOManager(lake=lake),
             "model_io_manager": LakeTorchIOManager(lake=lake),
+            "dataset_io_manager": LakeDatasetIOManager(lake=lake),
             "mlflow": MlflowTracking(lake=lake, tracking_uri=tracking_uri),
             "compute": Compute(),
         },

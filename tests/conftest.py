@@ -40,12 +40,11 @@ OPEN_GATE = {
 TRAIN = {"epochs": 20, "patience": 6, "width": 8, "batch_size": 16}  # tiny data: small batches so BatchNorm statistics settle
 RUN_CONFIG = {
     "ops": {
-        "simulated_recordings": {"config": {"preset": "tiny", "seed": 2, "workers": 1}},
+        "simulated_recordings": {"config": {"seed": 2, "workers": 1}},  # the preset: compute.training_preset (tiny)
         "terrain_audio_clips": {"config": {"block_s": 1.0}},
         "audio_terrain_classifier": {"config": {**TRAIN, "accuracy_bound": 0.5}},
         "audio_feature_comparison": {"config": {**TRAIN, "epochs": 2, "seeds": [0], "clip_lengths": [0.5, 1.0], "block_s": 1.0}},
         "fused_trajectory": {"config": {"ate_ratio_bound": 1.1}},  # 16 s to 24 s drives: too short to average the GPS bias away
-        "labelled_radar_shards": {"config": {"cart_width": 256}},
         # a 40-iteration model: the gate's mechanics only (every goal at or below what any model reaches)
         "route_segmentation_evaluation": {"config": OPEN_GATE},
     }
@@ -126,6 +125,26 @@ def write_small_sequence(folder: Path, sequence_id: str = "seq-a", num_scans: in
     write_gps(folder / "gps" / "gps.csv", gps_frame(start + np.arange(5, dtype=np.int64) * 1_000_000))
     write_vo(folder / "vo" / "vo.csv", vo_frame(start + np.arange(20, dtype=np.int64) * 100_000))
     write_wav(folder / "audio" / f"{start}.wav", np.zeros((44_100, 2), dtype=np.float32), 44_100)
+    return folder
+
+
+def labelled_shards(
+    folder: Path, sequence_id: str = "seq", split: str = "train", hand_labels: bool = False, scans: int = 4
+) -> Path:
+    """A sequence's labelled shard folder: 128-pixel random scans crossed by a road of weak (and, if asked, hand) labels."""
+    from keepoff_dagster.radar.scans import LabelledScan
+    from keepoff_dagster.radar.shards import ShardWriter, shard_row
+
+    rng = np.random.default_rng(0)
+    truth = np.zeros((128, 128), np.uint8)
+    truth[56:72, :] = 1
+    with ShardWriter(folder) as writer:
+        for k in range(scans):
+            image = rng.integers(0, 255, (128, 128), dtype=np.uint8)
+            labels = np.full((128, 128), 255, np.uint8)
+            labels[60:68, 20:100], labels[20:28, 20:100] = 1, 0
+            scan = LabelledScan(k, (0.0, 0.0, 0.0), 0.5, image, labels, truth if hand_labels else None, None, {}, {}, 0.0, 0.0)
+            writer.add(shard_row(scan, sequence_id, split, "short", 0.0438, 0.2))
     return folder
 
 

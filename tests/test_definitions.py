@@ -10,8 +10,11 @@ from pathlib import Path
 import pytest
 from dagster import DagsterInstance, materialize
 
+from keepoff_dagster import presets
 from keepoff_dagster.assets import recording_catalogue, simulated_recordings
+from keepoff_dagster.assets.radar import LabellingSettings
 from keepoff_dagster.definitions import build_definitions, defs
+from keepoff_dagster.resources import Compute
 from keepoff_dagster.resources.tables import table_frame
 
 REPO = Path(__file__).resolve().parents[1]
@@ -21,7 +24,7 @@ BIN = Path(sys.executable).parent
 def test_definitions_resolve_every_job() -> None:
     jobs = {job.name for job in defs.resolve_all_job_defs()}
     assert {"catalogue_job", "everything_job"} <= jobs
-    assert set(defs.resources or {}) >= {"lake", "io_manager", "model_io_manager", "mlflow", "compute"}
+    assert set(defs.resources or {}) >= {"lake", "io_manager", "model_io_manager", "dataset_io_manager", "mlflow", "compute"}
     graph = defs.resolve_asset_graph()
     assert all(graph.get(key).code_version for key in graph.get_all_asset_keys())
 
@@ -54,11 +57,13 @@ def test_a_corrupt_sequence_fails_only_the_catalogue_check(raw_area: Path) -> No
 
 
 def test_simulated_recordings_then_catalogue_on_the_tiny_preset(tmp_path: Path) -> None:
+    """The simulator follows the compute resource's preset when its own settings name none."""
     local_defs = build_definitions(str(tmp_path / "lake"))
-    run_config = {"ops": {"simulated_recordings": {"config": {"preset": "tiny", "seed": 1, "workers": 1}}}}
+    resources = {**local_defs.resources, "compute": Compute(training_preset="tiny")}
+    run_config = {"ops": {"simulated_recordings": {"config": {"seed": 1, "workers": 1}}}}
     with DagsterInstance.ephemeral() as instance:
         result = materialize(
-            [simulated_recordings, recording_catalogue], resources=local_defs.resources, instance=instance, run_config=run_config
+            [simulated_recordings, recording_catalogue], resources=resources, instance=instance, run_config=run_config
         )
         assert result.success
         metadata = result.asset_materializations_for_node("simulated_recordings")[0].metadata
@@ -109,3 +114,23 @@ def test_every_definition_says_what_it_is_in_a_line() -> None:
     assert checks and not [c.name for c in checks if not c.description]
     for definition in (*defs.jobs, *defs.sensors, *defs.schedules):
         assert definition.description, definition.name
+
+
+@pytest.mark.parametrize("name", presets.NAMES)
+def test_one_preset_sets_the_park_the_geometry_and_the_curriculum(name: str) -> None:
+    """The simulated truth masks, the labelled scans and the training width all follow the one preset."""
+    chosen = presets.get(name)
+    simulated = presets.simulation(name).cartesian
+    labelled = LabellingSettings().cartesian(Compute(training_preset=name).preset().geometry)
+    assert simulated.width == labelled.width == chosen.geometry.width
+    assert (simulated.short_range_resolution_m, simulated.long_range_resolution_m) == (
+        labelled.resolution("short"),
+        labelled.resolution("long"),
+    )
+    assert labelled.width % chosen.curriculum.train_width == 0  # the training width divides the stored one
+    assert LabellingSettings(cart_width=128).cartesian(chosen.geometry).width == 128  # overridden on purpose
+
+
+def test_an_unknown_preset_names_the_choices() -> None:
+    with pytest.raises(ValueError, match="tiny, demo, paper"):
+        presets.get("huge")

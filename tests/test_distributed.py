@@ -3,35 +3,24 @@
 import json
 import subprocess
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
-import numpy as np
 import torch
+from conftest import labelled_shards
 
-from keepoff_dagster.radar.scans import LabelledScan
-from keepoff_dagster.radar.shards import ShardWriter, shard_row
+from keepoff_dagster.presets import curriculum
 
 BIN = Path(sys.executable).parent
-
-
-def write_shards(folder: Path) -> None:
-    rng = np.random.default_rng(0)
-    with ShardWriter(folder) as writer:
-        for k in range(4):
-            image = rng.integers(0, 255, (128, 128), dtype=np.uint8)
-            labels = np.full((128, 128), 255, np.uint8)
-            labels[60:68, 20:100] = 1
-            labels[20:28, 20:100] = 0
-            scan = LabelledScan(k, (0.0, 0.0, 0.0), 0.5, image, labels, None, None, {}, {}, 0.0, 0.0)
-            writer.add(shard_row(scan, "seq", "short", 0.0438, 0.2))
 
 
 def train(tmp_path: Path, command: list[str], name: str) -> dict:
     spec = {
         "folders": [str(tmp_path / "shards")],
+        "labels": "audio",
         "preset": "tiny",
-        "stage": "stage1",
-        "iterations": 6,
+        "curriculum": asdict(curriculum("tiny", stage1=6)),
+        "stages": ["stage1"],
         "seed": 0,
         "threads": 2,
         "out": str(tmp_path / f"{name}.pt"),
@@ -48,7 +37,7 @@ def train(tmp_path: Path, command: list[str], name: str) -> dict:
 
 
 def test_torchrun_two_ranks_matches_one_process_in_shape(tmp_path: Path) -> None:
-    write_shards(tmp_path / "shards")
+    labelled_shards(tmp_path / "shards")
     single = train(tmp_path, [str(BIN / "python")], "single")
     ranks = train(tmp_path, [str(BIN / "torchrun"), "--standalone", "--nproc_per_node=2"], "ddp")
     assert single["config"]["ranks"] == 1 and ranks["config"]["ranks"] == 2

@@ -161,14 +161,14 @@ def test_shards_split_by_size_read_with_pyarrow_and_are_written_atomically(tmp_p
     folder = tmp_path / "shards"
     with ShardWriter(folder, max_bytes=60_000, group_rows=2) as writer:
         for k in range(8):
-            writer.add(shard_row(labelled(k, rng), "seq", "short", RANGE_RES, 0.2))
+            writer.add(shard_row(labelled(k, rng), "seq", "train", "short", RANGE_RES, 0.2))
     assert len(writer.files) > 1 and all(p.exists() for p in writer.files)
     dataset = ds.dataset(folder, format="parquet")
     assert dataset.schema.remove_metadata().equals(SCHEMA) and dataset.count_rows() == 8
     table = dataset.to_table().to_pandas().sort_values("timestamp")
     assert png_image(table["scan_png"].iloc[3]).shape == (128, 128) and table["hand_label_png"].isna().all()
     with pytest.raises(RuntimeError), ShardWriter(folder) as broken:
-        broken.add(shard_row(labelled(0, rng), "seq", "short", RANGE_RES, 0.2))
+        broken.add(shard_row(labelled(0, rng), "seq", "train", "short", RANGE_RES, 0.2))
         raise RuntimeError("crash half way")
     assert ds.dataset(folder, format="parquet").count_rows() == 8  # the old shards are intact
     assert not any(p.name.endswith(".staging") for p in tmp_path.iterdir())

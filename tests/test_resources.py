@@ -7,10 +7,18 @@ import mlflow
 import numpy as np
 import pandas as pd
 import torch
-from dagster import AssetExecutionContext, DagsterInstance, Definitions, asset, materialize
+from dagster import AssetExecutionContext, DagsterInstance, Definitions, DynamicPartitionsDefinition, asset, materialize
 from upath import UPath
 
-from keepoff_dagster.resources import Compute, DataLake, LakeParquetIOManager, LakeTorchIOManager, MlflowTracking
+from keepoff_dagster.formats.shards import read_shards, write_shards
+from keepoff_dagster.resources import (
+    Compute,
+    DataLake,
+    LakeDatasetIOManager,
+    LakeParquetIOManager,
+    LakeTorchIOManager,
+    MlflowTracking,
+)
 
 
 def test_lake_paths_follow_the_environment(monkeypatch, tmp_path: Path) -> None:
@@ -44,6 +52,40 @@ def test_parquet_and_torch_io_managers_on_a_memory_lake() -> None:
     assert result.output_for_node("reloaded").to_dict("records") == [{"out": 6, "rows": 6}]
     assert lake.path("assets", "table.parquet").exists() and lake.path("assets", "model.pt").exists()
     assert not [p for p in lake.path("assets").iterdir() if p.name.startswith(".")]  # no temporaries left
+
+
+def test_dataset_folders_on_a_memory_lake_hand_on_local_paths(tmp_path: Path) -> None:
+    """DataFrames and streamed folders go into the lake as shard folders; readers get local folders, one per partition
+    or a dict of them where an unpartitioned asset reads every partition (even when there is only one)."""
+    lake = DataLake(root=f"memory://lake-{uuid.uuid4().hex}", mirror=str(tmp_path / "mirror"))
+    parts = DynamicPartitionsDefinition(name="drive")
+
+    @asset(io_manager_key="dataset_io_manager", partitions_def=parts, metadata={"rows_per_file": 2})
+    def rows(context: AssetExecutionContext) -> pd.DataFrame:
+        return pd.DataFrame({"drive": [context.partition_key] * 5, "k": range(5)})
+
+    @asset(io_manager_key="dataset_io_manager", partitions_def=parts)
+    def streamed(context: AssetExecutionContext, rows: Path) -> Path:
+        folder = lake.staging_folder("streamed")
+        write_shards(read_shards(rows).assign(k=lambda f: f["k"] * 10), folder)
+        return folder
+
+    @asset
+    def summed(streamed: dict[str, Path]) -> pd.DataFrame:
+        return pd.DataFrame({"drive": list(streamed), "total": [int(read_shards(f)["k"].sum()) for f in streamed.values()]})
+
+    resources = {"io_manager": LakeParquetIOManager(lake=lake), "dataset_io_manager": LakeDatasetIOManager(lake=lake)}
+    with DagsterInstance.ephemeral() as instance:
+        instance.add_dynamic_partitions("drive", ["a"])
+        assert materialize([rows, streamed], partition_key="a", resources=resources, instance=instance).success
+        single = materialize([rows, streamed, summed], selection=[summed], resources=resources, instance=instance)
+        assert single.output_for_node("summed").to_dict("records") == [{"drive": "a", "total": 100}]
+        instance.add_dynamic_partitions("drive", ["b"])
+        assert materialize([rows, streamed], partition_key="b", resources=resources, instance=instance).success
+        both = materialize([rows, streamed, summed], selection=[summed], resources=resources, instance=instance)
+        assert both.output_for_node("summed")["drive"].tolist() == ["a", "b"]
+    assert len(list(lake.path("assets", "rows", "a").glob("part-*.parquet"))) == 3  # rows_per_file from the metadata
+    assert lake.path("assets", "streamed", "b").is_dir()  # published to the lake, not only the mirror
 
 
 def test_mlflow_runs_are_tagged_with_run_asset_and_partition(tmp_path: Path) -> None:

@@ -12,7 +12,8 @@ from scipy.signal import welch
 from scipy.stats import kurtosis
 
 from keepoff_dagster.formats import Sequence, discover_recordings, pixel_coordinates, scan_to_cartesian
-from keepoff_dagster.sim import preset, simulate
+from keepoff_dagster.presets import simulation
+from keepoff_dagster.sim import simulate
 from keepoff_dagster.sim.audio import TREAD_PITCH_M, asphalt, grass, gravel
 from keepoff_dagster.sim.config import GpsConfig, RadarSimConfig, VoConfig
 from keepoff_dagster.sim.navigation import simulate_gps, simulate_vo
@@ -177,7 +178,7 @@ def test_each_terrain_has_its_spectral_traits() -> None:
 @pytest.fixture(scope="module")
 def tiny_raw(tmp_path_factory: pytest.TempPathFactory) -> Path:
     raw = tmp_path_factory.mktemp("tiny") / "raw"
-    simulate(preset("tiny"), raw, seed=0, workers=2)
+    simulate(simulation("tiny"), raw, seed=0, workers=2)
     return raw
 
 
@@ -189,10 +190,10 @@ def digest(folder: Path) -> dict[str, str]:
 
 def test_same_seed_gives_byte_identical_files(tiny_raw: Path, tmp_path: Path) -> None:
     again = tmp_path / "again"
-    simulate(preset("tiny"), again, seed=0, workers=1)  # in one process, in another order
+    simulate(simulation("tiny"), again, seed=0, workers=1)  # in one process, in another order
     assert digest(again) == digest(tiny_raw)
     other = tmp_path / "other"
-    simulate(preset("tiny", {"sequences": [{"split": "test", "duration_s": 6.0}], "audio.session_s": 1.0}), other, seed=1)
+    simulate(simulation("tiny", {"sequences": [{"split": "test", "duration_s": 6.0}], "audio.session_s": 1.0}), other, seed=1)
     assert digest(other)["test/test-00-short/radar.timestamps"] != digest(tiny_raw)["test/test-01-short/radar.timestamps"]
 
 

@@ -15,7 +15,6 @@ from dagster import (
     AssetExecutionContext,
     AssetKey,
     Config,
-    MaterializeResult,
     MetadataValue,
     Output,
     asset,
@@ -23,14 +22,14 @@ from dagster import (
 )
 from pydantic import Field
 
-from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
+from keepoff_dagster.assets.partitions import catalogued_sequence, catalogued_sessions, sequence_partitions
 from keepoff_dagster.audio import features as feat
 from keepoff_dagster.audio.clips import ClipSet
 from keepoff_dagster.audio.dataset import featurise, session_clips
 from keepoff_dagster.formats import TERRAINS
 from keepoff_dagster.formats.audio import PIPELINE_SAMPLE_RATE
-from keepoff_dagster.formats.shards import decode_arrays, encode_arrays, read_shards, write_shards
-from keepoff_dagster.resources import Compute, DataLake, MlflowTracking
+from keepoff_dagster.formats.shards import decode_arrays, encode_arrays, read_shards
+from keepoff_dagster.resources import Compute, MlflowTracking
 from keepoff_dagster.resources.mlflow import log_network
 from keepoff_dagster.resources.tables import parquet_metadata, table_metadata
 from keepoff_dagster.viz import confusion_png, feature_examples_png, png_markdown, reliability_png
@@ -91,25 +90,25 @@ def _clip_samples(clips: pd.DataFrame) -> np.ndarray:
     return decode_arrays(clips["pcm16"], "int16", (-1,)).astype(np.float32) / 32767
 
 
-def _load_features(lake: DataLake, feature: str, clips: pd.DataFrame) -> ClipSet:
-    """A feature asset's clip set, with the waveforms of the clips it was computed from (for augmentation)."""
-    name = FEATURE_ASSETS[feature]
-    frame = read_shards(lake.fetch("assets", name))
+def _load_features(folder: Path, feature: str, clips: pd.DataFrame) -> ClipSet:
+    """A feature asset's clip set from its folder, with the waveforms of the clips it was computed from (augmentation)."""
+    frame = read_shards(folder)
     shape = (int(frame["bands"].iloc[0]), int(frame["frames"].iloc[0]))
     data = ClipSet(decode_arrays(frame["feature"], "float16", shape), frame["label"].to_numpy(), frame["split"].to_numpy())
     if not frame[KEY_COLUMNS].reset_index(drop=True).equals(clips[KEY_COLUMNS].reset_index(drop=True)):
+        name = FEATURE_ASSETS[feature]
         raise ValueError(f"{name} does not hold the clips of terrain_audio_clips in their order: materialise it again")
     data.samples = _clip_samples(clips)
     data.recompute = partial(featurise, feature=feature, config=feat.FeatureConfig())
     return data
 
 
-@asset(group_name="audio", code_version="1", kinds={"parquet"}, deps=["recording_catalogue"])
+@asset(group_name="audio", code_version="1", kinds={"parquet"})
 def terrain_audio_clips(
-    context: AssetExecutionContext, config: ClipSettings, lake: DataLake, compute: Compute
+    context: AssetExecutionContext, config: ClipSettings, compute: Compute, recording_catalogue: pd.DataFrame
 ) -> Output[pd.DataFrame]:
-    """Clips of every terrain session and channel with their terrain label and leak-free split (PCM16 bytes)."""
-    clips = session_clips(lake.fetch("raw"), config.clip_s, config.block_s, seed=compute.seed)
+    """Clips of every catalogued terrain session and channel with their terrain label and leak-free split (PCM16 bytes)."""
+    clips = session_clips(catalogued_sessions(recording_catalogue), config.clip_s, config.block_s, seed=compute.seed)
     samples = np.stack(clips["samples"].to_numpy())
     frame = clips.drop(columns="samples")
     frame["pcm16"] = encode_arrays(np.round(np.clip(samples, -1, 1) * 32767), "int16")
@@ -130,32 +129,36 @@ def terrain_audio_clips(
 def _feature_asset(feature: str, name: str, title: str):
     description = f"{title} of every clip (10 ms window, 5 ms hop, up to fs/2; dB, per-clip standardised), as Parquet shards."
 
-    @asset(name=name, group_name="audio", code_version="1", kinds={"parquet"}, description=description)
-    def _features(context: AssetExecutionContext, lake: DataLake, terrain_audio_clips: pd.DataFrame) -> MaterializeResult:
+    @asset(
+        name=name,
+        group_name="audio",
+        code_version="1",
+        kinds={"parquet"},
+        description=description,
+        io_manager_key="dataset_io_manager",  # a folder of Parquet shards, handed on as its path
+    )
+    def _features(context: AssetExecutionContext, terrain_audio_clips: pd.DataFrame) -> Output[pd.DataFrame]:
         samples = _clip_samples(terrain_audio_clips)
         config = feat.FeatureConfig()
         x = featurise(samples, feature, config)
         frame = terrain_audio_clips[KEY_COLUMNS].copy()
         frame["feature"] = encode_arrays(x, "float16")
         frame["bands"], frame["frames"] = x.shape[1], x.shape[2]
-        files = write_shards(frame, lake.local_path("assets", name))
-        lake.publish("assets", name)
         examples = {t: x[np.flatnonzero(frame["terrain"].to_numpy() == t)[0]] for t in TERRAINS if (frame["terrain"] == t).any()}
         with tempfile.TemporaryDirectory() as tmp:
             picture = feature_examples_png(examples, Path(tmp) / "examples.png", f"{title}: one clip a terrain")
             image = png_markdown(picture, title)
-        context.log.info(f"{name}: {len(frame)} clips of {x.shape[1]} x {x.shape[2]} in {len(files)} shards")
-        return MaterializeResult(
+        context.log.info(f"{name}: {len(frame)} clips of {x.shape[1]} x {x.shape[2]}")
+        return Output(
+            frame,
             metadata={
                 "clips": len(frame),
                 "bands": int(x.shape[1]),
                 "frames": int(x.shape[2]),
-                "shards": len(files),
                 **parquet_metadata(frame, len(frame)),
-                "path": MetadataValue.path(str(lake.path("assets", name))),
                 "encoding": "feature: float16 little-endian bytes of [bands, frames], log-normalised",
                 "examples": MetadataValue.md(image),
-            }
+            },
         )
 
     return _features
@@ -166,29 +169,35 @@ mel_spectrograms = _feature_asset("mel", "mel_spectrograms", "mel spectrograms")
 gammatonegrams = _feature_asset("gammatone", "gammatonegrams", "gammatonegrams")
 
 
-@asset(group_name="audio", code_version="2", kinds={"parquet"}, deps=[spectrograms, mel_spectrograms, gammatonegrams])
+@asset(group_name="audio", code_version="2", kinds={"parquet"})
 def audio_feature_comparison(
     context: AssetExecutionContext,
     config: ComparisonSettings,
-    lake: DataLake,
     compute: Compute,
+    recording_catalogue: pd.DataFrame,
     terrain_audio_clips: pd.DataFrame,
+    spectrograms: Path,
+    mel_spectrograms: Path,
+    gammatonegrams: Path,
 ) -> Output[pd.DataFrame]:
-    """The paper's table: the CNN's test accuracy on each feature over seeds (trained alike), and the clip-length study."""
+    """The paper's table: the CNN's test accuracy on each feature over seeds (trained alike), and the clip-length study
+    (the catalogued sessions cut again at other lengths)."""
     from keepoff_dagster.audio import experiments
 
-    compute.torch_device()
+    device = compute.torch_device()
     train_config = config.train_config()
-    datasets = {feature: _load_features(lake, feature, terrain_audio_clips) for feature in feat.FEATURES}
-    features = experiments.feature_comparison(datasets, config.seeds, train_config, report=context.log.info)
+    folders = {"stft": spectrograms, "mel": mel_spectrograms, "gammatone": gammatonegrams}
+    datasets = {feature: _load_features(folders[feature], feature, terrain_audio_clips) for feature in feat.FEATURES}
+    features = experiments.feature_comparison(datasets, config.seeds, train_config, report=context.log.info, device=device)
     lengths = experiments.clip_length_study(
-        lake.fetch("raw"),
+        catalogued_sessions(recording_catalogue),
         config.clip_lengths,
         config.seeds,
         train_config,
         config.block_s,
         skip=(0.5,),
         report=context.log.info,
+        device=device,
     )
     table = pd.concat([features, lengths], ignore_index=True)
     clip_lengths = experiments.summary_table(table[table["feature"] == "gammatone"], "clip_s")
@@ -209,26 +218,28 @@ def audio_feature_comparison(
     )
 
 
-@asset(
-    group_name="audio", code_version="3", kinds={"pytorch", "mlflow"}, io_manager_key="model_io_manager", deps=[gammatonegrams]
-)
+@asset(group_name="audio", code_version="3", kinds={"pytorch", "mlflow"}, io_manager_key="model_io_manager")
 def audio_terrain_classifier(
     context: AssetExecutionContext,
     config: ClassifierSettings,
-    lake: DataLake,
     compute: Compute,
     mlflow: MlflowTracking,
     terrain_audio_clips: pd.DataFrame,
+    spectrograms: Path,
+    mel_spectrograms: Path,
+    gammatonegrams: Path,
 ) -> Output[dict]:
-    """The terrain CNN on the chosen feature, trained with augmented clips: state_dict plus config, with its MLflow run."""
+    """The terrain CNN on the chosen feature (config.feature: one of the three feature sets; the paper's gammatonegram
+    by default), trained with augmented clips: state_dict plus config, with its MLflow run."""
     import mlflow as mlflow_api
 
     from keepoff_dagster.audio import experiments
     from keepoff_dagster.audio.model import save_artifact
     from keepoff_dagster.audio.training import artifact as classifier_artifact
 
-    compute.torch_device()
-    data = _load_features(lake, config.feature, terrain_audio_clips)
+    device = compute.torch_device()
+    folders = {"stft": spectrograms, "mel": mel_spectrograms, "gammatone": gammatonegrams}
+    data = _load_features(folders[config.feature], config.feature, terrain_audio_clips)
     train_config = config.train_config()
     with mlflow.start_run(context) as run:
         mlflow_api.log_params(
@@ -249,7 +260,7 @@ def audio_terrain_classifier(
             mlflow_api.log_metrics({k: v for k, v in row.items() if k != "epoch"}, step=epoch)
             context.log.info(f"epoch {epoch}: train loss {row['train_loss']:.4f}, validation accuracy {row['val_accuracy']:.4f}")
 
-        model, result, matrix, history = experiments.evaluate_on(data, train_config, compute.seed, on_epoch)
+        model, result, matrix, history = experiments.evaluate_on(data, train_config, compute.seed, on_epoch, device)
         mlflow_api.log_metrics({f"test_{k}": v for k, v in result.items() if k not in ("test_clips", "epochs")})
         artifact = classifier_artifact(model, config.feature, 0.5, feat.FeatureConfig(), train_config)
         with tempfile.TemporaryDirectory() as tmp:
@@ -280,7 +291,7 @@ def audio_terrain_classifier(
 
 @asset(group_name="audio", code_version="2", kinds={"parquet"}, partitions_def=sequence_partitions)
 def traversal_terrain(
-    context: AssetExecutionContext, recording_catalogue: pd.DataFrame, audio_terrain_classifier: dict
+    context: AssetExecutionContext, compute: Compute, recording_catalogue: pd.DataFrame, audio_terrain_classifier: dict
 ) -> Output[pd.DataFrame]:
     """Terrain under each wheel from the sequence's traversal audio, at 2 Hz (0.5 s clips), per microphone.
 
@@ -291,7 +302,7 @@ def traversal_terrain(
 
     model, model_config = from_artifact(audio_terrain_classifier)
     sequence = catalogued_sequence(recording_catalogue, context.partition_key)
-    predictions, result = experiments.traversal_test(model, model_config, sequence)
+    predictions, result = experiments.traversal_test(model, model_config, sequence, compute.torch_device())
     predictions.insert(0, "sequence_id", context.partition_key)
     metadata = {"clips": len(predictions), **{f"share_{t}": float((predictions["terrain"] == t).mean()) for t in TERRAINS}}
     if result:

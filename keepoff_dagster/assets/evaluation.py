@@ -21,9 +21,8 @@ from dagster import (
 )
 from pydantic import Field
 
-from keepoff_dagster.assets.radar import labelled_radar_shards
-from keepoff_dagster.assets.training import shard_folders
-from keepoff_dagster.resources import Compute, DataLake, MlflowTracking
+from keepoff_dagster.assets.partitions import of_split
+from keepoff_dagster.resources import Compute, MlflowTracking
 from keepoff_dagster.resources.mlflow import ALIAS, MODEL_NAME
 from keepoff_dagster.resources.tables import table_metadata
 from keepoff_dagster.viz import image_grid_png, overlay, png_markdown
@@ -32,18 +31,15 @@ if TYPE_CHECKING:
     from keepoff_dagster.segmentation.evaluation import Goals
 
 
-REGISTERED = "stage 2"
-REFERENCE = "full supervision (hand labels: an oracle, never registered)"
-THRESHOLD = "best single threshold (smoothed scan)"
-STAGE1, BASELINE, ALL_ROUTE = "stage 1 (whole scans)", "no curriculum (sparse labels, whole scans)", "all route"
-# MLflow metric prefixes of the table's methods (the compare view shows them side by side); the paper's row is no run's
-METRIC_PREFIX = {
-    STAGE1: "stage1",
-    REGISTERED: "stage2",
-    BASELINE: "no_curriculum",
-    REFERENCE: "full_supervision",
-    THRESHOLD: "threshold",
-    ALL_ROUTE: "all_route",
+# The methods scored, by key (their MLflow metric prefix, so the compare view shows them side by side), with the
+# label of their row in the table; the paper's row is no run's.
+METHODS = {
+    "stage1": "stage 1 (whole scans)",
+    "stage2": "stage 2",
+    "no_curriculum": "no curriculum (sparse labels, whole scans)",
+    "full_supervision": "full supervision (hand labels: an oracle, never registered)",
+    "threshold": "best single threshold (smoothed scan)",
+    "all_route": "all route",
 }
 CHECK = "stage2_route_iou_above_bound"
 
@@ -73,7 +69,6 @@ class EvaluationSettings(Config):
     group_name="evaluation",
     code_version="5",
     kinds={"parquet", "mlflow"},
-    deps=[labelled_radar_shards],
     check_specs=[
         AssetCheckSpec(
             CHECK,
@@ -88,10 +83,9 @@ class EvaluationSettings(Config):
 def route_segmentation_evaluation(
     context: AssetExecutionContext,
     config: EvaluationSettings,
-    lake: DataLake,
     compute: Compute,
     mlflow: MlflowTracking,
-    recording_catalogue: pd.DataFrame,
+    labelled_radar_shards: dict[str, Path],
     stage1_route_model: dict,
     stage2_route_model: dict,
     no_curriculum_baseline: dict,
@@ -104,31 +98,32 @@ def route_segmentation_evaluation(
     from keepoff_dagster.segmentation import unet
     from keepoff_dagster.segmentation.data import load_scans, normalise, reduce_image
     from keepoff_dagster.segmentation.evaluation import goal_table, score_table, threshold_predictions, upsampled_predictions
-    from keepoff_dagster.segmentation.presets import curriculum
     from keepoff_dagster.segmentation.training import predict
 
-    preset = curriculum(compute.training_preset)
+    preset = compute.preset().curriculum
     device = compute.torch_device()
-    scans = load_scans(shard_folders(lake, recording_catalogue, "test"), None)  # the stored geometry: what is scored
+    test = of_split(labelled_radar_shards, "test")
+    scans = load_scans(list(test.values()), None)  # the stored geometry: what is scored
     if scans.hand_labels is None:
         raise ValueError("the test sequences have no hand-labelled masks to evaluate against")
     stored = scans.images.shape[-1]
     factor = stored // preset.train_width
     images = normalise(np.stack([reduce_image(image, factor) for image in scans.images]))
     predictions = {}
-    for name, artifact in (
-        (STAGE1, stage1_route_model),
-        (REGISTERED, stage2_route_model),
-        (BASELINE, no_curriculum_baseline),
-        (REFERENCE, full_supervision_reference),
+    for key, artifact in (
+        ("stage1", stage1_route_model),
+        ("stage2", stage2_route_model),
+        ("no_curriculum", no_curriculum_baseline),
+        ("full_supervision", full_supervision_reference),
     ):
         model, _ = unet.from_artifact(artifact)
-        predictions[name] = upsampled_predictions(predict(model, images, device=device), stored)
-    predictions[THRESHOLD], best = threshold_predictions(scans, preset.threshold_box * factor)
-    predictions[ALL_ROUTE] = np.ones_like(scans.hand_labels)
-    table = score_table(predictions, scans)
-    goals = goal_table(table, REGISTERED, REFERENCE, THRESHOLD, config.goals())
-    stage2 = table.set_index("method").loc[REGISTERED]
+        predictions[key] = upsampled_predictions(predict(model, images, device=device), stored)
+    predictions["threshold"], best = threshold_predictions(scans, preset.threshold_box * factor)
+    predictions["all_route"] = np.ones_like(scans.hand_labels)
+    table = score_table({METHODS[key]: predicted for key, predicted in predictions.items()}, scans)
+    goals = goal_table(table, METHODS["stage2"], METHODS["full_supervision"], METHODS["threshold"], config.goals())
+    by_method = table.set_index("method")
+    stage2 = by_method.loc[METHODS["stage2"]]
     context.log.info("\n" + table.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     context.log.info("\n" + goals.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     picks = np.linspace(0, len(scans) - 1, config.figure_scans).round().astype(int)
@@ -141,7 +136,7 @@ def route_segmentation_evaluation(
             ),
             ("hand labels", overlay(scans.images[k], scans.hand_labels[k])),
             ("weak (audio) labels", overlay(scans.images[k], scans.labels[k])),
-            (REGISTERED, overlay(scans.images[k], predictions[REGISTERED][k])),
+            (METHODS["stage2"], overlay(scans.images[k], predictions["stage2"][k])),
         ]
     figures = {  # the stage-2 figures a run compares by: asset and check metadata, to 3 places
         f"stage2_{k}": round(float(stage2[k]), 3)
@@ -149,11 +144,10 @@ def route_segmentation_evaluation(
         if k in stage2 and pd.notna(stage2[k])
     }
     metrics = {  # every method's scores, prefixed by method, at full precision
-        f"{METRIC_PREFIX[row['method']]}_{column}": float(value)
-        for row in table.to_dict("records")
-        if row["method"] in METRIC_PREFIX
-        for column, value in row.items()
-        if column not in ("method", "scans") and pd.notna(value)
+        f"{key}_{column}": float(value)
+        for key in predictions
+        for column, value in by_method.loc[METHODS[key]].items()
+        if column != "scans" and pd.notna(value)
     }
     passed = bool(goals["passed"].all())
     with mlflow.start_run(context) as run, tempfile.TemporaryDirectory() as tmp:

@@ -11,7 +11,6 @@ from pydantic import Field
 
 from keepoff_dagster.assets.evaluation import registered_route_model
 from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
-from keepoff_dagster.assets.radar import SHARDS, labelled_radar_shards
 from keepoff_dagster.mapping.grid import RouteMapConfig
 from keepoff_dagster.radar.shards import shard_geometry
 from keepoff_dagster.resources import Compute, DataLake, MlflowTracking
@@ -59,7 +58,7 @@ def _rounded(scores: dict[str, float]) -> dict[str, float | int]:
     code_version="1",
     kinds={"numpy", "mlflow"},
     partitions_def=sequence_partitions,
-    deps=[registered_route_model, labelled_radar_shards],  # the champion; the Cartesian geometry the scans were labelled at
+    deps=[registered_route_model],  # the champion, read from the MLflow registry
 )
 def route_map(
     context: AssetExecutionContext,
@@ -69,6 +68,7 @@ def route_map(
     mlflow: MlflowTracking,
     recording_catalogue: pd.DataFrame,
     fused_trajectory: pd.DataFrame,
+    labelled_radar_shards: Path,  # the Cartesian geometry the drive's scans were labelled at
 ) -> MaterializeResult:
     """The drive's route map in the ROS map_server layout (route free, not route occupied, unobserved unknown), in the
     local frame at sequence.json's origin, from the registered champion's per-scan probabilities fused as log-odds.
@@ -88,7 +88,7 @@ def route_map(
         fused_trajectory,
         model,
         int(model_config["train_width"]),
-        shard_geometry(lake.fetch(SHARDS, context.partition_key)),
+        shard_geometry(labelled_radar_shards),
         config=route_config,
         device=compute.torch_device(),
         shadow_depth_m=config.shadow_depth_m,

@@ -11,6 +11,30 @@ from keepoff_dagster.formats.catalogue import SPLITS
 sequence_partitions = DynamicPartitionsDefinition(name="sequence")
 
 
+def catalogued_sessions(recording_catalogue: pd.DataFrame) -> list[tuple[str, Path]]:
+    """(terrain, WAV) of every terrain session the recording catalogue found."""
+    sessions = recording_catalogue[recording_catalogue["kind"] == "terrain_session"]
+    return [(str(terrain), Path(path)) for terrain, path in zip(sessions["terrain"], sessions["path"], strict=True)]
+
+
+def sequences_of(recording_catalogue: pd.DataFrame, split: str) -> list[str]:
+    """The catalogued sequences of a split (train or test), sorted."""
+    rows = recording_catalogue[(recording_catalogue["kind"] == "sequence") & (recording_catalogue["split"] == split)]
+    return sorted(rows["recording_id"])
+
+
+def of_split(labelled_radar_shards: dict[str, Path], split: str) -> dict[str, Path]:
+    """The labelled shard folders (a sequence partition each) of a split's sequences, in sequence order (an error if
+    there are none): the split is the one the shards record."""
+    from keepoff_dagster.radar.shards import shard_split
+
+    chosen = {key: labelled_radar_shards[key] for key in sorted(labelled_radar_shards)}
+    chosen = {key: folder for key, folder in chosen.items() if shard_split(folder) == split}
+    if not chosen:
+        raise FileNotFoundError(f"no labelled radar shards of the {split} split among {sorted(labelled_radar_shards)}")
+    return chosen
+
+
 def catalogued_sequence(recording_catalogue: pd.DataFrame, sequence_id: str) -> Sequence:
     """The sequence folder a partition key names, as the recording catalogue found it.
 

@@ -7,26 +7,26 @@ import cv2
 import numpy as np
 import pandas as pd
 import pyarrow.dataset as ds
-from dagster import AssetCheckResult, AssetCheckSpec, AssetExecutionContext, Config, MaterializeResult, MetadataValue, asset
+from dagster import AssetCheckResult, AssetCheckSpec, AssetExecutionContext, Config, MetadataValue, Output, asset
 from pydantic import Field
 
 from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
 from keepoff_dagster.formats import RadarScan, scan_to_cartesian
+from keepoff_dagster.formats.cartesian import CartesianConfig
+from keepoff_dagster.formats.catalogue import SPLITS
 from keepoff_dagster.formats.masks import ROUTE, UNKNOWN
 from keepoff_dagster.radar.labels import QUALITY_COUNTS, LabelConfig, summarise_precision
-from keepoff_dagster.radar.scans import CartesianConfig, LabelledScan, label_scan
+from keepoff_dagster.radar.scans import LabelledScan, label_scan
 from keepoff_dagster.radar.shards import MAX_SHARD_BYTES, SCHEMA, ShardWriter, shard_row
-from keepoff_dagster.resources import DataLake
+from keepoff_dagster.resources import Compute, DataLake
 from keepoff_dagster.resources.tables import parquet_metadata, table_metadata
 from keepoff_dagster.viz import image_grid_png, overlay, png_markdown
 
-SHARDS = "assets/labelled_radar_shards"
-
 
 class LabellingSettings(Config):
-    cart_width: int = Field(512, description="Cartesian width, pixels (formats.md section 5)")
-    short_range_resolution_m: float = 0.2
-    long_range_resolution_m: float = 0.78
+    cart_width: int = Field(0, ge=0, description="Cartesian width, pixels; 0: the preset's (formats.md section 5)")
+    short_range_resolution_m: float = Field(0.0, ge=0, description="metres a pixel at short range; 0: the preset's")
+    long_range_resolution_m: float = Field(0.0, ge=0, description="metres a pixel at long range; 0: the preset's")
     min_confidence: float = Field(0.9, description="audio predictions below this stay unknown (255)")
     wheel_width_m: float = 0.25
     max_misplacement_m: float = Field(
@@ -46,8 +46,12 @@ class LabellingSettings(Config):
             heading_sigmas=self.heading_sigmas,
         )
 
-    def cartesian(self) -> CartesianConfig:
-        return CartesianConfig(self.cart_width, {"short": self.short_range_resolution_m, "long": self.long_range_resolution_m})
+    def cartesian(self, preset: CartesianConfig) -> CartesianConfig:
+        """The geometry to label at: the preset's, with any of these settings that are set in its place."""
+        resolution = {"short": self.short_range_resolution_m, "long": self.long_range_resolution_m}
+        return CartesianConfig(
+            self.cart_width or preset.width, {mode: value or preset.resolution(mode) for mode, value in resolution.items()}
+        )
 
 
 def _truth_edges(truth: np.ndarray) -> np.ndarray:
@@ -75,9 +79,10 @@ def _quality_table(scans: pd.DataFrame, turning_deg: float) -> pd.DataFrame:
 
 @asset(
     group_name="radar",
-    code_version="2",
+    code_version="3",  # 3: the split column
     kinds={"parquet"},
     partitions_def=sequence_partitions,
+    io_manager_key="dataset_io_manager",  # a folder of Parquet shards a sequence, handed on as its path
     check_specs=[
         AssetCheckSpec(
             "labelled_scan_coverage",
@@ -97,17 +102,22 @@ def labelled_radar_shards(
     context: AssetExecutionContext,
     config: LabellingSettings,
     lake: DataLake,
+    compute: Compute,
     recording_catalogue: pd.DataFrame,
     fused_trajectory: pd.DataFrame,
     terrain_labelled_trajectory: pd.DataFrame,
 ):
-    """Every scan in Cartesian, motion-compensated with the fused poses, with the wheel tracks painted in; Parquet shards."""
+    """Every scan in Cartesian, motion-compensated with the fused poses, with the wheel tracks painted in; Parquet shards
+    (streamed through the shard writer into a staging folder, which the dataset IO manager moves into place)."""
     sequence = catalogued_sequence(recording_catalogue, context.partition_key)
+    split = sequence.root.parent.name  # raw/<split>/<sequence_id> (formats.md section 1)
+    if split not in SPLITS:
+        raise ValueError(f"{sequence.root}: not under raw/train or raw/test, so of no split")
     radar = sequence.config.radar
-    cartesian = config.cartesian()
+    cartesian = config.cartesian(compute.preset().geometry)
     labels = config.labels()
     resolution = cartesian.resolution(radar.range_mode)
-    folder = lake.local_path(SHARDS, context.partition_key)
+    folder = lake.staging_folder(f"labelled_radar_shards-{context.partition_key}")
     stats, previews = [], []
     most_turning: tuple[RadarScan, LabelledScan] | None = None  # for the before/after picture
     total = len(sequence.scan_timestamps)
@@ -115,7 +125,8 @@ def labelled_radar_shards(
     with ShardWriter(folder) as writer:
         for k, scan in enumerate(sequence.iter_scans()):
             labelled = label_scan(scan, sequence, fused_trajectory, terrain_labelled_trajectory, cartesian, labels)
-            writer.add(shard_row(labelled, context.partition_key, radar.range_mode, radar.range_resolution_m, resolution))
+            row = shard_row(labelled, context.partition_key, split, radar.range_mode, radar.range_resolution_m, resolution)
+            writer.add(row)
             stats.append(_scan_stats(labelled))
             if k in preview_at:
                 previews.append(labelled)
@@ -129,7 +140,6 @@ def labelled_radar_shards(
         "shard_files": len(writer.files),
         "shard_mb": round(sum(p.stat().st_size for p in writer.files) / 1e6, 1),
         **parquet_metadata(SCHEMA, len(scans)),
-        "path": MetadataValue.path(str(folder)),
         "median_labelled_pixels": float(scans["labelled"].median()),
         "route_pixels_per_scan": float(scans["route"].mean()),
     }
@@ -151,8 +161,8 @@ def labelled_radar_shards(
                 *most_turning, radar.range_resolution_m, resolution, Path(tmp) / "compensation.png"
             )
             metadata["motion_compensation"] = MetadataValue.md(png_markdown(before_after, "before and after motion compensation"))
-    lake.publish(SHARDS, context.partition_key)
-    yield MaterializeResult(metadata=metadata)
+    schema_check = _schema_check(folder, len(scans))  # before the folder moves into place
+    yield Output(folder, metadata=metadata)
     labelled_share = float((scans["labelled"] >= config.min_labelled_pixels).mean())
     yield AssetCheckResult(
         check_name="labelled_scan_coverage",
@@ -163,7 +173,7 @@ def labelled_radar_shards(
             "min_labelled_pixels": int(scans["labelled"].min()),
         },
     )
-    yield _schema_check(folder, len(scans))
+    yield schema_check
 
 
 def _scan_stats(s: LabelledScan) -> dict:

@@ -16,11 +16,12 @@ from dagster import (
 )
 from pydantic import Field
 
+from keepoff_dagster import presets
 from keepoff_dagster.assets.partitions import sequence_partitions
 from keepoff_dagster.formats import discover_recordings
-from keepoff_dagster.resources import DataLake
+from keepoff_dagster.resources import Compute, DataLake
 from keepoff_dagster.resources.tables import table_metadata
-from keepoff_dagster.sim import PRESET_NAMES, parse_override, preset, simulate
+from keepoff_dagster.sim import parse_override, simulate
 from keepoff_dagster.sim.preview import write_preview
 from keepoff_dagster.viz import png_markdown
 
@@ -29,30 +30,37 @@ class SimulationSettings(Config):
     """Which simulated dataset to write into `raw/`; every preset field can be overridden."""
 
     enabled: bool = Field(True, description="False leaves raw/ to real recordings put there by hand.")
-    preset: str = Field("demo", description=f"one of {', '.join(PRESET_NAMES)}")
+    preset: str = Field(
+        "", description=f"one of {', '.join(presets.NAMES)}; empty: the preset of the compute resource (compute.training_preset)"
+    )
     seed: int = 0
     overrides: list[str] = Field(default_factory=list, description="section.field=value, e.g. radar.gravel_db=-3")
     workers: int = 2
 
 
 @asset(group_name="raw", code_version="sim-2", kinds={"python"})
-def simulated_recordings(context: AssetExecutionContext, config: SimulationSettings, lake: DataLake) -> MaterializeResult:
+def simulated_recordings(
+    context: AssetExecutionContext, config: SimulationSettings, lake: DataLake, compute: Compute
+) -> MaterializeResult:
     """Terrain audio sessions and train/test sequences of the simulated park, in the real sensor formats."""
     raw = lake.local_path("raw")
     if not config.enabled:
         context.log.info(f"simulation disabled: {raw} is left as it is")
         return MaterializeResult(metadata={"raw_area": MetadataValue.path(str(raw)), "simulated": False})
-    sim_config = preset(config.preset, dict(parse_override(item) for item in config.overrides))
-    context.log.info(f"simulating preset {config.preset} (seed {config.seed}) into {raw}")
+    name = config.preset or compute.training_preset
+    if name != compute.training_preset:
+        context.log.warning(f"simulating preset {name} while compute.training_preset is {compute.training_preset}")
+    sim_config = presets.simulation(name, dict(parse_override(item) for item in config.overrides))
+    context.log.info(f"simulating preset {name} (seed {config.seed}) into {raw}")
     results = simulate(sim_config, raw, seed=config.seed, workers=config.workers, force=True)  # raw/ is this asset's own
     sequences = pd.DataFrame([r for r in results if "sequence_id" in r])
-    preview = write_preview(raw, raw / "preview.png")
+    preview = write_preview(raw, raw / "preview.png", sim_config.cartesian)
     lake.publish("raw")  # a remote lake gets what was written into its local mirror
     return MaterializeResult(
         metadata={
             "raw_area": MetadataValue.path(str(raw)),
             "simulated": True,
-            "preset": config.preset,
+            "preset": name,
             "seed": config.seed,
             "terrain_sessions": len(results) - len(sequences),
             "sequences": table_metadata(sequences, digits=2),

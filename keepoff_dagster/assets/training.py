@@ -1,26 +1,28 @@
 """Training group: the two-stage curriculum (stage 1 on crops, pseudo-labels, stage 2 on whole scans) and the baseline."""
 
 import json
+import shutil
 import tempfile
+from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
-from dagster import AssetExecutionContext, AutomationCondition, Config, MaterializeResult, MetadataValue, Output, asset
+from dagster import AssetExecutionContext, AssetIn, AutomationCondition, Config, MetadataValue, Output, asset
 from pydantic import Field
 
-from keepoff_dagster.assets.partitions import sequence_partitions
-from keepoff_dagster.assets.radar import SHARDS, labelled_radar_shards
+from keepoff_dagster import presets
+from keepoff_dagster.assets.partitions import of_split, sequence_partitions, sequences_of
 from keepoff_dagster.resources import Compute, DataLake, MlflowTracking
 from keepoff_dagster.resources.mlflow import log_network
 from keepoff_dagster.resources.tables import parquet_metadata, table_metadata
 from keepoff_dagster.viz import image_grid_png, overlay, png_markdown, pyplot, save_figure
 
 if TYPE_CHECKING:
+    from keepoff_dagster.segmentation.config import CurriculumConfig
     from keepoff_dagster.segmentation.data import ScanSet
 
-PSEUDO = "assets/pseudo_labels"
 GPU_POOL = "gpu_training"  # a concurrency pool: its limit (dagster.yaml) is how many trainings share the GPUs
 # Where the k8s job executor runs a step a pod: what a training pod asks for (ignored by other executors).
 TRAINING_RESOURCES = {
@@ -37,20 +39,6 @@ TRAINED_MODEL = {
     "io_manager_key": "model_io_manager",
     "kinds": {"pytorch", "mlflow"},
 }
-
-
-def sequences_of(recording_catalogue: pd.DataFrame, split: str) -> list[str]:
-    rows = recording_catalogue[(recording_catalogue["kind"] == "sequence") & (recording_catalogue["split"] == split)]
-    return sorted(rows["recording_id"])
-
-
-def shard_folders(lake: DataLake, recording_catalogue: pd.DataFrame, split: str) -> list[Path]:
-    """The labelled shard folders of a split's sequences (an error naming the ones not yet materialised)."""
-    folders = [lake.fetch(SHARDS, key) for key in sequences_of(recording_catalogue, split)]
-    missing = [str(f) for f in folders if not f.is_dir()]
-    if missing or not folders:
-        raise FileNotFoundError(f"labelled radar shards missing for the {split} split: {missing or 'no sequences'}")
-    return folders
 
 
 class StageSettings(Config):
@@ -76,32 +64,32 @@ def _train(
     context: AssetExecutionContext,
     compute: Compute,
     mlflow: MlflowTracking,
-    name: str,
+    lake: DataLake,
     scans: "ScanSet",
     labels: np.ndarray,
-    stage_name: str,
+    stages: tuple[str, ...],
     iterations: int,
+    *,
     start: dict | None = None,
-    folders: list[Path] | None = None,
-    then: str | None = None,
+    torchrun_labels: tuple[list[Path], str] | None = None,
 ) -> tuple[dict, dict]:
-    """Train one stage (and the stage `then`, on the same labels) with an MLflow run; (artifact, metadata).
+    """Train the curriculum `stages` (from `start`, else a new U-Net) with an MLflow run; (artifact, metadata).
 
-    With `compute.training_processes` above 1 (stage 1 and the baseline, which read the shard
-    `folders`), the stage runs under torchrun, launched through Dagster Pipes.
+    One entry point (`segmentation.curriculum.train_curriculum`), in process or, with
+    `compute.training_processes` above 1 and `torchrun_labels` (the shard folders and which of
+    their labels), under torchrun through Dagster Pipes. Checkpoints live under the lake's
+    `checkpoints/<asset>` while it trains, so a run started again after an interruption resumes.
     """
     import mlflow as mlflow_api
 
-    from keepoff_dagster.segmentation import unet
+    from keepoff_dagster.segmentation.curriculum import train_curriculum
     from keepoff_dagster.segmentation.data import normalise
-    from keepoff_dagster.segmentation.presets import curriculum
-    from keepoff_dagster.segmentation.training import new_model, train_stage
 
-    config = curriculum(compute.training_preset, **{stage_name: iterations})
-    stage = getattr(config, stage_name)
-    stages = [stage, *([getattr(config, then)] if then else [])]
-    total = sum(s.iterations for s in stages)
-    device = compute.torch_device()
+    name = context.asset_key.to_user_string()
+    config = presets.curriculum(compute.training_preset, **{stages[0]: iterations})  # 0: the preset's
+    total = sum(getattr(config, stage).iterations for stage in stages)
+    first = getattr(config, stages[0])
+    checkpoints = lake.local_path("checkpoints", name)
 
     def on_log(step: int, row: dict) -> None:
         mlflow_api.log_metrics({"loss": row["loss"], "label_iou": row["label_iou"]}, step=step)
@@ -112,38 +100,37 @@ def _train(
             {
                 "preset": compute.training_preset,
                 "train_width": config.train_width,
-                "crop": stage.crop,
+                "crop": first.crop,
                 "iterations": total,
-                "batch_size": stage.batch_size,
-                "learning_rate": stage.learning_rate,
-                "route_prior": stages[0].route_prior,
+                "batch_size": first.batch_size,
+                "learning_rate": first.learning_rate,
+                "route_prior": first.route_prior,
                 "unet_depth": config.unet.depth,
                 "unet_width": config.unet.width,
                 "scans": len(scans),
                 "fine_tuned_from_stage1": bool(start),
             }
         )
-        if compute.training_processes > 1 and folders is not None and start is None:
-            artifact, history = _train_with_torchrun(context, compute, stage_name, iterations, folders)
+        if compute.training_processes > 1 and torchrun_labels is not None and start is None:
+            artifact, history = _train_with_torchrun(context, compute, config, stages, *torchrun_labels, checkpoints)
             for row in history:
                 mlflow_api.log_metrics({"loss": row["loss"], "label_iou": row["label_iou"]}, step=row["step"])
         else:
-            model = unet.from_artifact(start)[0] if start else new_model(config.unet, compute.seed)
-            history, done, images = [], 0, normalise(scans.images)  # once, for every stage
-            for step_config in stages:
-                rows = train_stage(
-                    model,
-                    images,
-                    labels,
-                    step_config,
-                    compute.seed,
-                    lambda step, row, done=done: on_log(done + step, {**row, "step": done + step}),
-                    device,
-                    list(scans.range_modes),
-                )
-                history += [{**row, "step": done + row["step"]} for row in rows]
-                done += step_config.iterations
-            artifact = unet.to_artifact(model, {"train_width": config.train_width, "preset": compute.training_preset})
+            images = normalise(scans.images)
+            artifact, history = train_curriculum(
+                config,
+                stages,
+                images,
+                labels,
+                preset=compute.training_preset,
+                seed=compute.seed,
+                device=compute.torch_device(),
+                groups=list(scans.range_modes),
+                start=start,
+                checkpoints=checkpoints,
+                on_log=on_log,
+            )
+        shutil.rmtree(checkpoints, ignore_errors=True)  # trained: nothing left to resume
         with tempfile.TemporaryDirectory() as tmp:
             import torch
 
@@ -170,10 +157,15 @@ def _train(
 
 
 def _train_with_torchrun(
-    context: AssetExecutionContext, compute: Compute, stage_name: str, iterations: int, folders: list[Path]
+    context: AssetExecutionContext,
+    compute: Compute,
+    config: "CurriculumConfig",
+    stages: tuple[str, ...],
+    folders: list[Path],
+    labels: str,
+    checkpoints: Path,
 ) -> tuple[dict, list[dict]]:
-    """The stage under `torchrun --nproc_per_node N`, launched and logged through Dagster Pipes."""
-    import shutil
+    """The stages under `torchrun --nproc_per_node N` (segmentation.distributed), launched and logged through Pipes."""
     import sys
 
     import torch
@@ -183,12 +175,14 @@ def _train_with_torchrun(
         out = Path(tmp) / "model.pt"
         spec = {
             "folders": [str(f) for f in folders],
+            "labels": labels,
             "preset": compute.training_preset,
-            "stage": stage_name,
-            "iterations": iterations,
+            "curriculum": asdict(config),
+            "stages": list(stages),
             "seed": compute.seed,
             "device": compute.device,
             "threads": compute.threads,
+            "checkpoints": str(checkpoints),
             "out": str(out),
         }
         (Path(tmp) / "spec.json").write_text(json.dumps(spec))
@@ -213,48 +207,44 @@ def _train_from_scratch(
     lake: DataLake,
     compute: Compute,
     mlflow: MlflowTracking,
-    recording_catalogue: pd.DataFrame,
-    stage_name: str,
+    labelled_radar_shards: dict[str, Path],
+    stages: tuple[str, ...],
     hand_labels: bool = False,
-    then: str | None = None,
 ) -> Output[dict]:
     """A U-Net from scratch on the training sequences' shards: stage 1 or the baseline on their audio labels, or
-    (`hand_labels`) the full-supervision reference on their hand labels, in process (torchrun reads audio labels)."""
+    (`hand_labels`) the full-supervision reference on their hand labels."""
     from keepoff_dagster.segmentation.data import load_scans
-    from keepoff_dagster.segmentation.presets import curriculum
 
-    folders = shard_folders(lake, recording_catalogue, "train")
-    scans = load_scans(folders, curriculum(compute.training_preset).train_width)
+    folders = list(of_split(labelled_radar_shards, "train").values())
+    scans = load_scans(folders, compute.preset().curriculum.train_width)
     if hand_labels and scans.hand_labels is None:
         raise ValueError("the training sequences have no hand-labelled masks: no full-supervision reference")
     labels = scans.hand_labels if hand_labels else scans.labels
-    name = context.asset_key.to_user_string()
     artifact, metadata = _train(
         context,
         compute,
         mlflow,
-        name,
+        lake,
         scans,
         labels,
-        stage_name,
+        stages,
         config.iterations,
-        folders=None if hand_labels else folders,  # the torchrun path reads the shards' audio labels itself
-        then=then,
+        torchrun_labels=(folders, "hand" if hand_labels else "audio"),
     )
     return Output(artifact, metadata=metadata)
 
 
-@asset(**TRAINED_MODEL, deps=[labelled_radar_shards])
+@asset(**TRAINED_MODEL)
 def stage1_route_model(
     context: AssetExecutionContext,
     config: StageSettings,
     lake: DataLake,
     compute: Compute,
     mlflow: MlflowTracking,
-    recording_catalogue: pd.DataFrame,
+    labelled_radar_shards: dict[str, Path],
 ) -> Output[dict]:
     """Stage 1: the U-Net on small augmented crops of the training scans' sparse audio labels."""
-    return _train_from_scratch(context, config, lake, compute, mlflow, recording_catalogue, "stage1")
+    return _train_from_scratch(context, config, lake, compute, mlflow, labelled_radar_shards, ("stage1",))
 
 
 @asset(
@@ -263,40 +253,41 @@ def stage1_route_model(
     code_version="3",
     kinds={"parquet"},
     partitions_def=sequence_partitions,
-    deps=[labelled_radar_shards],
+    io_manager_key="dataset_io_manager",  # a folder of Parquet shards a training sequence, handed on as its path
+    metadata={"rows_per_file": 256},
 )
 def pseudo_labels(
-    context: AssetExecutionContext, lake: DataLake, compute: Compute, recording_catalogue: pd.DataFrame, stage1_route_model: dict
-) -> MaterializeResult:
-    """Stage-1 predictions of a training sequence's scans (tiled, rotation-averaged) merged with its audio labels."""
-    from keepoff_dagster.formats.shards import write_shards
+    context: AssetExecutionContext,
+    compute: Compute,
+    recording_catalogue: pd.DataFrame,
+    labelled_radar_shards: Path,
+    stage1_route_model: dict,
+) -> Output[pd.DataFrame | None]:
+    """Stage-1 predictions of a training sequence's scans (tiled, rotation-averaged) merged with its audio labels;
+    none for a test sequence."""
     from keepoff_dagster.radar.shards import png_image
     from keepoff_dagster.segmentation import unet
     from keepoff_dagster.segmentation.data import load_scans
-    from keepoff_dagster.segmentation.presets import curriculum
     from keepoff_dagster.segmentation.pseudo import pseudo_label_scans
 
     key = context.partition_key
-    if key not in sequences_of(recording_catalogue, "train"):
-        return MaterializeResult(metadata={"skipped": f"{key} is not a training sequence: no pseudo-labels"})
-    config = curriculum(compute.training_preset)
-    compute.torch_device()
+    train = sequences_of(recording_catalogue, "train")
+    if key not in train:
+        return Output(None, metadata={"skipped": f"{key} is not a training sequence: no pseudo-labels"})
+    config = compute.preset().curriculum
+    device = compute.torch_device()
     model, _ = unet.from_artifact(stage1_route_model)
-    scans = load_scans([lake.fetch(SHARDS, key)], config.train_width)
-    rng = compute.rng(sorted(sequences_of(recording_catalogue, "train")).index(key))
+    scans = load_scans([labelled_radar_shards], config.train_width)
+    rng = compute.rng(train.index(key))
 
     def progress(done: int) -> None:
         if done % 20 == 0 or done == len(scans):
             context.log.info(f"{key}: pseudo-labelled {done}/{len(scans)} scans")
 
-    table, sources = pseudo_label_scans(model, scans, config.pseudo, rng, progress)
-    folder = lake.local_path(PSEUDO, key)
-    files = write_shards(table, folder, rows_per_file=256)
-    lake.publish(PSEUDO, key)
+    table, sources = pseudo_label_scans(model, scans, config.pseudo, rng, progress, device)
     metadata = {
         "scans": len(table),
-        "shard_files": len(files),
-        "path": MetadataValue.path(str(lake.path(PSEUDO, key))),
+        "shard_files": -(-len(table) // 256),
         "audio_labelled_pixels": int(table["audio_labelled"].sum()),
         "pseudo_labelled_pixels": int(table["pseudo_labelled"].sum()),
         **parquet_metadata(table, len(table)),
@@ -318,13 +309,13 @@ def pseudo_labels(
     with tempfile.TemporaryDirectory() as tmp:
         grid = image_grid_png(previews, Path(tmp) / "pseudo.png", columns=3 if scans.hand_labels is not None else 2)
         metadata["pseudo_labelled_scans"] = MetadataValue.md(png_markdown(grid, "audio labels, pseudo-labels, hand labels"))
-    return MaterializeResult(metadata=metadata)
+    return Output(table, metadata=metadata)
 
 
 @asset(
     **TRAINED_MODEL,
     automation_condition=AutomationCondition.eager(),  # follows retraining_job when the automation sensor is on
-    deps=[pseudo_labels],
+    ins={"pseudo_labels": AssetIn(metadata={"allow_missing_partitions": True})},  # test sequences have none
 )
 def stage2_route_model(
     context: AssetExecutionContext,
@@ -332,48 +323,51 @@ def stage2_route_model(
     lake: DataLake,
     compute: Compute,
     mlflow: MlflowTracking,
-    recording_catalogue: pd.DataFrame,
+    labelled_radar_shards: dict[str, Path],
+    pseudo_labels: dict[str, Path],
     stage1_route_model: dict,
 ) -> Output[dict]:
     """Stage 2: the stage-1 model fine-tuned on whole training scans with audio labels plus pseudo-labels."""
     from keepoff_dagster.formats.shards import read_shards
     from keepoff_dagster.radar.shards import png_image
     from keepoff_dagster.segmentation.data import load_scans
-    from keepoff_dagster.segmentation.presets import curriculum
 
-    train = sequences_of(recording_catalogue, "train")
-    scans = load_scans(shard_folders(lake, recording_catalogue, "train"), curriculum(compute.training_preset).train_width)
-    pseudo = pd.concat([read_shards(lake.fetch(PSEUDO, key)) for key in train]).set_index(["sequence_id", "timestamp"])
+    train = of_split(labelled_radar_shards, "train")
+    missing = sorted(set(train) - set(pseudo_labels))
+    if missing:
+        raise FileNotFoundError(f"no pseudo-labels for the training sequences {missing}: materialise pseudo_labels for them")
+    scans = load_scans(list(train.values()), compute.preset().curriculum.train_width)
+    pseudo = pd.concat([read_shards(pseudo_labels[key]) for key in train]).set_index(["sequence_id", "timestamp"])
     merged = np.stack(
         [png_image(pseudo.loc[(s, t), "pseudo_label_png"]) for s, t in zip(scans.sequence_ids, scans.timestamps, strict=True)]
     )
     artifact, metadata = _train(
-        context, compute, mlflow, "stage2_route_model", scans, merged, "stage2", config.iterations, stage1_route_model
+        context, compute, mlflow, lake, scans, merged, ("stage2",), config.iterations, start=stage1_route_model
     )
     return Output(artifact, metadata=metadata)
 
 
-@asset(**TRAINED_MODEL, deps=[labelled_radar_shards])
+@asset(**TRAINED_MODEL)
 def no_curriculum_baseline(
     context: AssetExecutionContext,
     config: StageSettings,
     lake: DataLake,
     compute: Compute,
     mlflow: MlflowTracking,
-    recording_catalogue: pd.DataFrame,
+    labelled_radar_shards: dict[str, Path],
 ) -> Output[dict]:
     """The baseline: the same U-Net trained from scratch on whole scans with the sparse audio labels only."""
-    return _train_from_scratch(context, config, lake, compute, mlflow, recording_catalogue, "baseline")
+    return _train_from_scratch(context, config, lake, compute, mlflow, labelled_radar_shards, ("baseline",))
 
 
-@asset(**{**TRAINED_MODEL, "code_version": "7"}, deps=[labelled_radar_shards])  # 6: the curriculum's loss; 7: MLflow model
+@asset(**{**TRAINED_MODEL, "code_version": "7"})  # 6: the curriculum's loss; 7: MLflow model
 def full_supervision_reference(
     context: AssetExecutionContext,
     config: StageSettings,
     lake: DataLake,
     compute: Compute,
     mlflow: MlflowTracking,
-    recording_catalogue: pd.DataFrame,
+    labelled_radar_shards: dict[str, Path],
 ) -> Output[dict]:
     """An oracle: the same U-Net, loss and budget (stage 1's crops, then stage 2's whole scans) on the training drives'
     hand labels. Only the evaluation reads it, to say how far weak labels fall short; nothing registered uses it.
@@ -382,7 +376,14 @@ def full_supervision_reference(
     that reference scored 0.428 short-range IoU, the plain cross-entropy on the known pixels 0.311 (it under-calls the
     rare class at p >= 0.5), in one pair of runs (runs spread by up to 0.09); the stronger of the two is the honest bar."""
     result = _train_from_scratch(
-        context, config, lake, compute, mlflow, recording_catalogue, "stage1", hand_labels=True, then="stage2"
+        context,
+        config,
+        lake,
+        compute,
+        mlflow,
+        labelled_radar_shards,
+        ("stage1", "stage2"),
+        hand_labels=True,
     )
     return Output(result.value, metadata={**result.metadata, "oracle": "trained on hand labels; never registered"})
 

@@ -15,36 +15,45 @@ from keepoff_dagster.audio.clips import ClipSet, block_split, cut_clips
 from keepoff_dagster.formats import PIPELINE_SAMPLE_RATE, TERRAINS, read_wav
 
 if TYPE_CHECKING:
+    import torch
+
     from keepoff_dagster.audio.model import TerrainCNN
 
 PREDICTION_COLUMNS = ["t_start_us", "t_end_us", "channel", "terrain", *[f"p_{t}" for t in TERRAINS]]
 
 
-def session_clips(raw: str | Path, clip_s: float = 0.5, block_s: float = 10.0, seed: int = 0) -> pd.DataFrame:
-    """One row per clip and channel of every terrain session: session, terrain, label, split, samples.
+def terrain_sessions(raw: str | Path) -> list[tuple[str, Path]]:
+    """(terrain, WAV) of every session under a raw area's terrain_audio/<terrain>/, terrain by terrain, by name."""
+    return [(terrain, wav) for terrain in TERRAINS for wav in sorted((Path(raw) / "terrain_audio" / terrain).glob("*.wav"))]
+
+
+def session_clips(sessions: list[tuple[str, Path]], clip_s: float = 0.5, block_s: float = 10.0, seed: int = 0) -> pd.DataFrame:
+    """One row per clip and channel of every (terrain, WAV) session: session, terrain, label, split, samples.
 
     Blocks of `block_s` seconds of each session go whole to one split, and a clip's two channels
-    (the same seconds) always share it.
+    (the same seconds) always share it. Sessions are taken terrain by terrain (TERRAINS' order), by file name.
     """
     rows = []
-    for label, terrain in enumerate(TERRAINS):
-        for wav in sorted((Path(raw) / "terrain_audio" / terrain).glob("*.wav")):
-            samples, rate = read_wav(wav, min_rate=PIPELINE_SAMPLE_RATE)
-            clips = cut_clips(samples, rate, clip_s)
-            split = block_split(len(clips), clip_s, block_s=block_s, seed=seed)
-            for i in range(len(clips)):
-                for channel in range(clips.shape[1]):
-                    rows.append(
-                        {
-                            "session": wav.stem,
-                            "terrain": terrain,
-                            "label": label,
-                            "split": split[i],
-                            "clip": i,
-                            "channel": channel,
-                            "samples": clips[i, channel],
-                        }
-                    )
+    ordered = sorted(sessions, key=lambda session: (TERRAINS.index(session[0]), Path(session[1]).name))
+    for terrain, wav in ordered:
+        label = TERRAINS.index(terrain)
+        wav = Path(wav)
+        samples, rate = read_wav(wav, min_rate=PIPELINE_SAMPLE_RATE)
+        clips = cut_clips(samples, rate, clip_s)
+        split = block_split(len(clips), clip_s, block_s=block_s, seed=seed)
+        for i in range(len(clips)):
+            for channel in range(clips.shape[1]):
+                rows.append(
+                    {
+                        "session": wav.stem,
+                        "terrain": terrain,
+                        "label": label,
+                        "split": split[i],
+                        "clip": i,
+                        "channel": channel,
+                        "samples": clips[i, channel],
+                    }
+                )
     return pd.DataFrame(rows)
 
 
@@ -66,8 +75,11 @@ def clip_set(clips: pd.DataFrame, feature: feat.Feature, config: feat.FeatureCon
     )
 
 
-def classify_samples(model: TerrainCNN, model_config: dict, samples: np.ndarray, rate: int, start_us: int) -> pd.DataFrame:
-    """Terrain of every clip of a [samples, channels] recording, per channel (the CLI's CSV columns)."""
+def classify_samples(
+    model: TerrainCNN, model_config: dict, samples: np.ndarray, rate: int, start_us: int, device: torch.device | str = "cpu"
+) -> pd.DataFrame:
+    """Terrain of every clip of a [samples, channels] recording, per channel (the CLI's CSV columns), the CNN on
+    `device`."""
     from keepoff_dagster.audio.training import predict_proba  # torch is imported only when a model runs
 
     features = feat.FeatureConfig(**model_config["features"])
@@ -76,7 +88,9 @@ def classify_samples(model: TerrainCNN, model_config: dict, samples: np.ndarray,
     clip_s = float(model_config["clip_s"])
     clips = cut_clips(samples, rate, clip_s)
     count, channels = clips.shape[:2]
-    probabilities = predict_proba(model, featurise(clips.reshape(count * channels, -1), model_config["feature"], features))
+    probabilities = predict_proba(
+        model, featurise(clips.reshape(count * channels, -1), model_config["feature"], features), device=device
+    )
     starts = start_us + np.round(np.arange(count) * clip_s * 1e6).astype(np.int64)
     frame = pd.DataFrame(
         {

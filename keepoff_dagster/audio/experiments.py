@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import torch
 
 from keepoff_dagster.audio import features as feat
 from keepoff_dagster.audio.clips import ClipSet
@@ -24,32 +25,46 @@ PAPER = {"stft": 0.985, "mel": 0.988, "gammatone": 0.994, "gammatone traversal a
 
 
 def evaluate_on(
-    data: ClipSet, config: TrainConfig, seed: int, on_epoch: Callable[[int, dict[str, float]], None] | None = None
+    data: ClipSet,
+    config: TrainConfig,
+    seed: int,
+    on_epoch: Callable[[int, dict[str, float]], None] | None = None,
+    device: torch.device | str = "cpu",
 ) -> tuple[TerrainCNN, dict, np.ndarray, list]:
-    """Train one model on a clip set; return it, its test scores, its test confusion matrix and its history."""
-    model, history = train(data, config, seed, on_epoch)
+    """Train one model on a clip set (on `device`); return it, its test scores, its test confusion matrix and its
+    history."""
+    model, history = train(data, config, seed, on_epoch, device)
     x, y = data.part("test")
-    predicted = predict_proba(model, x).argmax(1)
+    predicted = predict_proba(model, x, device=device).argmax(1)
     return model, {**scores(y, predicted), "test_clips": len(y), "epochs": len(history)}, confusion(y, predicted), history
 
 
 def run(
-    raw: str | Path, feature: feat.Feature, clip_s: float, seed: int, config: TrainConfig, block_s: float = 10.0
+    sessions: list[tuple[str, Path]],
+    feature: feat.Feature,
+    clip_s: float,
+    seed: int,
+    config: TrainConfig,
+    block_s: float = 10.0,
+    device: torch.device | str = "cpu",
 ) -> tuple[TerrainCNN, dict, np.ndarray, list]:
-    """Cut the raw terrain sessions into clips of `clip_s`, featurise, and evaluate one model."""
-    return evaluate_on(
-        clip_set(session_clips(raw, clip_s, block_s=block_s, seed=seed), feature, feat.FeatureConfig()), config, seed
-    )
+    """Cut the (terrain, WAV) sessions into clips of `clip_s`, featurise, and evaluate one model."""
+    clips = session_clips(sessions, clip_s, block_s=block_s, seed=seed)
+    return evaluate_on(clip_set(clips, feature, feat.FeatureConfig()), config, seed, device=device)
 
 
 def feature_comparison(
-    datasets: dict[str, ClipSet], seeds: list[int], config: TrainConfig, report: Callable[[str], None] = log.info
+    datasets: dict[str, ClipSet],
+    seeds: list[int],
+    config: TrainConfig,
+    report: Callable[[str], None] = log.info,
+    device: torch.device | str = "cpu",
 ) -> pd.DataFrame:
     """Test accuracy (and per-class precision, recall) of each feature's clip set, one row a seed."""
     rows = []
     for feature, data in datasets.items():
         for seed in seeds:
-            _, result, matrix, _ = evaluate_on(data, config, seed)
+            _, result, matrix, _ = evaluate_on(data, config, seed, device=device)
             report(f"{feature} seed {seed}: test accuracy {result['accuracy']:.4f} after {result['epochs']} epochs")
             rows.append(
                 {
@@ -65,13 +80,14 @@ def feature_comparison(
 
 
 def clip_length_study(
-    raw: str | Path,
+    sessions: list[tuple[str, Path]],
     lengths: list[float],
     seeds: list[int],
     config: TrainConfig,
     block_s: float = 10.0,
     skip: tuple[float, ...] = (),
     report: Callable[[str], None] = log.info,
+    device: torch.device | str = "cpu",
 ) -> pd.DataFrame:
     """Gammatonegram test accuracy for other clip lengths (`skip` those already measured)."""
     rows = []
@@ -79,7 +95,7 @@ def clip_length_study(
         if clip_s in skip:
             continue
         for seed in seeds:
-            _, result, _, _ = run(raw, "gammatone", clip_s, seed, config, block_s)
+            _, result, _, _ = run(sessions, "gammatone", clip_s, seed, config, block_s, device)
             report(f"gammatone {clip_s} s seed {seed}: test accuracy {result['accuracy']:.4f}")
             rows.append({"study": "clip_length", "feature": "gammatone", "clip_s": clip_s, "seed": seed, **result})
     return pd.DataFrame(rows)
@@ -123,12 +139,15 @@ def markdown_comparison(features: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
-def traversal_test(model: TerrainCNN, model_config: dict, sequence: Sequence) -> tuple[pd.DataFrame, dict]:
-    """Classify a sequence's traversal audio at 2 Hz; compare with the true terrain under each wheel, if known."""
+def traversal_test(
+    model: TerrainCNN, model_config: dict, sequence: Sequence, device: torch.device | str = "cpu"
+) -> tuple[pd.DataFrame, dict]:
+    """Classify a sequence's traversal audio at 2 Hz (on `device`); compare with the true terrain under each wheel,
+    if known."""
     parts = []
     for path in sequence.audio_paths:
         samples, rate = sequence.read_audio(path)
-        parts.append(classify_samples(model, model_config, samples, rate, int(path.stem)))
+        parts.append(classify_samples(model, model_config, samples, rate, int(path.stem), device))
     predictions = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
     result = traversal_accuracy(predictions, sequence.true_terrain()) if sequence.has_ground_truth else {}
     return predictions, result

@@ -62,23 +62,29 @@ def augmented_copies(data: ClipSet, config: AugmentConfig, rng: np.random.Genera
     return out
 
 
-def predict_proba(model: TerrainCNN, x: np.ndarray, batch_size: int = 256) -> np.ndarray:
-    model.eval()
+def predict_proba(model: TerrainCNN, x: np.ndarray, batch_size: int = 256, device: torch.device | str = "cpu") -> np.ndarray:
+    """Class probabilities [n, terrains] of features [n, bands, frames], computed on `device` (the model moved there)."""
+    model.eval().to(device)
     with torch.inference_mode():
         out = [
-            torch.softmax(model(torch.from_numpy(x[i : i + batch_size])[:, None]), dim=1).numpy()
+            torch.softmax(model(torch.from_numpy(x[i : i + batch_size])[:, None].to(device)), dim=1).cpu().numpy()
             for i in range(0, len(x), batch_size)
         ]
     return np.concatenate(out) if out else np.zeros((0, len(TERRAINS)), np.float32)
 
 
 def train(
-    data: ClipSet, config: TrainConfig, seed: int, on_epoch: Callable[[int, dict[str, float]], None] | None = None
+    data: ClipSet,
+    config: TrainConfig,
+    seed: int,
+    on_epoch: Callable[[int, dict[str, float]], None] | None = None,
+    device: torch.device | str = "cpu",
 ) -> tuple[TerrainCNN, list[dict[str, float]]]:
-    """Train with a seed, class-balanced batches and early stopping; returns the best model and the history."""
+    """Train with a seed, class-balanced batches and early stopping on `device`; returns the best model (on the CPU)
+    and the history."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    model = TerrainCNN(config.cnn)
+    model = TerrainCNN(config.cnn).to(device)
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     loss_fn = nn.CrossEntropyLoss()
     x_train, y_train = data.part("train")
@@ -97,14 +103,14 @@ def train(
             if copies is not None:
                 changed = np.flatnonzero(rng.random(len(batch)) < config.augment.probability)
                 x[changed] = copies[rng.integers(0, len(copies), len(changed)), batch[changed]]
-            xb = torch.from_numpy(x)[:, None]
-            yb = torch.from_numpy(y_train[batch]).long()
+            xb = torch.from_numpy(x)[:, None].to(device)
+            yb = torch.from_numpy(y_train[batch]).long().to(device)
             optimiser.zero_grad()
             loss = loss_fn(model(xb), yb)
             loss.backward()
             optimiser.step()
             losses.append(loss.item())
-        probabilities = predict_proba(model, x_val)
+        probabilities = predict_proba(model, x_val, device=device)
         val_loss = float(
             nn.functional.nll_loss(torch.log(torch.from_numpy(probabilities) + 1e-9), torch.from_numpy(y_val).long())
         )
@@ -132,7 +138,7 @@ def train(
             if waited >= config.patience:
                 break
     model.load_state_dict(best)
-    return model.eval(), history
+    return model.cpu().eval(), history
 
 
 def confusion(y_true: np.ndarray, y_pred: np.ndarray, classes: int = len(TERRAINS)) -> np.ndarray:

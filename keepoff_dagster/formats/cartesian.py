@@ -8,12 +8,25 @@ Written from that convention (the SDK's own code is CC BY-NC-SA and not used).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import lru_cache
 
 import cv2
 import numpy as np
 
 from keepoff_dagster.formats.radar import ENCODER_SIZE, RadarScan
+
+
+@dataclass(frozen=True)
+class CartesianConfig:
+    """The Cartesian geometry scans are stored and labelled at: a width in pixels and metres a pixel per range mode
+    (the presets' numbers: keepoff_dagster.presets)."""
+
+    width: int
+    resolution_m: dict[str, float]
+
+    def resolution(self, range_mode: str) -> float:
+        return float(self.resolution_m[range_mode])
 
 
 def pixel_coordinates(cart_width: int, cart_resolution: float) -> tuple[np.ndarray, np.ndarray]:
@@ -70,8 +83,8 @@ def polar_to_cartesian(
     power: np.ndarray,
     azimuths_rad: np.ndarray,
     range_resolution: float,
-    cart_width: int = 512,
-    cart_resolution: float = 0.2,
+    cart_width: int,
+    cart_resolution: float,
     *,
     use_encoder_angles: bool = False,
 ) -> np.ndarray:
@@ -103,8 +116,8 @@ def polar_to_cartesian(
 def scan_to_cartesian(
     scan: RadarScan,
     range_resolution: float,
-    cart_width: int = 512,
-    cart_resolution: float = 0.2,
+    cart_width: int,
+    cart_resolution: float,
     *,
     use_encoder_angles: bool = False,
 ) -> np.ndarray:

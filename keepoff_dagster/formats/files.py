@@ -2,11 +2,13 @@
 
 The project's one atomic writer: the sensor writers, the figures, the lake's IO managers and the
 training checkpoints all write through it, so a crash leaves the old file (or none), never half a file.
+Folders (Parquet shards, a simulated dataset) are written whole beside their target and swapped in.
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -60,3 +62,24 @@ def write_bytes_atomic(path: str | os.PathLike[str] | Any, data: bytes) -> None:
 def write_text_atomic(path: str | os.PathLike[str], text: str) -> None:
     """Write `text` (UTF-8) to `path` through a temporary file and a rename."""
     write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def replace_folder(staging: str | os.PathLike[str], target: str | os.PathLike[str]) -> Path:
+    """Move the finished folder `staging` onto `target`; a previous `target` is moved aside first and removed after,
+    so a reader finds the old folder or the new one, never a mix (a rename where they share a filesystem)."""
+    staging, target = Path(staging), Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    if staging.parent != target.parent:  # first beside the target, so that the swap is a rename
+        beside = target.with_name(f".{target.name}.incoming-{os.getpid()}")
+        shutil.rmtree(beside, ignore_errors=True)
+        shutil.move(staging, beside)
+        staging = beside
+    if not target.exists():
+        staging.rename(target)
+        return target
+    old = target.with_name(f".{target.name}.replaced-{os.getpid()}")
+    shutil.rmtree(old, ignore_errors=True)
+    target.rename(old)
+    staging.rename(target)
+    shutil.rmtree(old)
+    return target

@@ -14,6 +14,8 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.dataset as ds
 
+from keepoff_dagster.formats.files import replace_folder
+
 
 def write_shards(frame: pd.DataFrame, folder: str | Path, rows_per_file: int = 512) -> list[Path]:
     """Write `frame` as part-*.parquet files (at most `rows_per_file` rows each) under `folder`, atomically."""
@@ -29,8 +31,7 @@ def write_shards(frame: pd.DataFrame, folder: str | Path, rows_per_file: int = 5
         max_rows_per_group=rows_per_file,
         file_options=ds.ParquetFileFormat().make_write_options(compression="zstd"),
     )
-    shutil.rmtree(folder, ignore_errors=True)
-    staging.rename(folder)
+    replace_folder(staging, folder)
     return sorted(folder.glob("part-*.parquet"))
 
 

@@ -10,6 +10,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from keepoff_dagster.formats.cartesian import CartesianConfig
 from keepoff_dagster.formats.files import atomic_path
 from keepoff_dagster.formats.ros_map import write_ros_map
 from keepoff_dagster.formats.sequence import GeodeticOrigin, Sequence
@@ -17,7 +18,7 @@ from keepoff_dagster.formats.world import read_world_truth
 from keepoff_dagster.mapping.grid import PlacedScan, RouteMap, RouteMapConfig, scan_reach
 from keepoff_dagster.mapping.truth import ShadowTally, map_scores, truth_on_map
 from keepoff_dagster.radar.motion import radar_poses
-from keepoff_dagster.radar.scans import CartesianConfig, compensated_scan, resize_mask
+from keepoff_dagster.radar.scans import compensated_scan, resize_mask
 from keepoff_dagster.segmentation.inference import route_probability
 from keepoff_dagster.segmentation.unet import UNet
 from keepoff_dagster.viz import route_map_png
@@ -39,7 +40,7 @@ def map_drive(
     fused: pd.DataFrame,
     model: UNet,
     train_width: int,
-    cartesian: CartesianConfig | None = None,
+    cartesian: CartesianConfig,
     config: RouteMapConfig | None = None,
     *,
     device: torch.device | str = "cpu",
@@ -51,9 +52,9 @@ def map_drive(
 
     Scans are segmented `batch_size` at a time and never all held at once (a long drive has
     thousands). The shadow figures need the hand-labelled masks too (they mark obstacle shadows).
-    Defaults: formats.md's Cartesian geometry (512 px; 0.2 m a pixel short range, 0.78 m long) and RouteMapConfig.
+    `cartesian`: the geometry the model's scans were labelled at (the shards'); `config` defaults to RouteMapConfig.
     """
-    cartesian, config = cartesian or CartesianConfig(), config or RouteMapConfig()
+    config = config or RouteMapConfig()
     radar = sequence.config.radar
     resolution = cartesian.resolution(radar.range_mode)
     stamps = sequence.scan_timestamps

@@ -2,30 +2,19 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 import pandas as pd
 
-from keepoff_dagster.formats.cartesian import pixel_coordinates
+from keepoff_dagster.formats.cartesian import CartesianConfig, pixel_coordinates
 from keepoff_dagster.formats.radar import RadarScan
 from keepoff_dagster.formats.sequence import Sequence
 from keepoff_dagster.formats.world import read_world_truth
 from keepoff_dagster.radar.labels import LabelConfig, label_precision, paint_labels
 from keepoff_dagster.radar.motion import SweepMotion, compensated_cartesian, radar_poses, sweep_motion, uncompensated_view
 from keepoff_dagster.trajectory.frames import vehicle_to_world
-
-
-@dataclass(frozen=True)
-class CartesianConfig:
-    """Cartesian geometry of the labelled scans, per range mode (formats.md section 5 defaults)."""
-
-    width: int = 512
-    resolution_m: dict[str, float] = field(default_factory=lambda: {"short": 0.2, "long": 0.78})
-
-    def resolution(self, range_mode: str) -> float:
-        return float(self.resolution_m[range_mode])
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """Labelled radar shards: one Parquet row a scan, images as PNG bytes, zstd, at most about 128 MB a file.
 
-Schema (README "Labelled radar shards"): sequence_id, timestamp (us, first azimuth), range_mode,
+Schema (README "Labelled radar shards"): sequence_id, split (train or test), timestamp (us, first azimuth), range_mode,
 x, y, yaw (the radar's pose at the first azimuth: metres east and north of the sequence origin,
 radians counter-clockwise from east), pose_sigma_m, range_resolution_m, cart_resolution_m,
 cart_width, scan_png (8-bit Cartesian power), label_png (weak labels: 1 route, 0 not, 255
@@ -20,14 +20,17 @@ import pyarrow as pa
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
+from keepoff_dagster.formats.cartesian import CartesianConfig
+from keepoff_dagster.formats.files import replace_folder
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE
 from keepoff_dagster.formats.png import encode_image
-from keepoff_dagster.radar.scans import CartesianConfig, LabelledScan
+from keepoff_dagster.radar.scans import LabelledScan
 
 MAX_SHARD_BYTES = 128 * 1024 * 1024
 SCHEMA = pa.schema(
     [
         ("sequence_id", pa.string()),
+        ("split", pa.string()),
         ("timestamp", pa.int64()),
         ("range_mode", pa.string()),
         ("x", pa.float64()),
@@ -57,10 +60,13 @@ def png_image(data: bytes) -> np.ndarray:
     return cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
 
 
-def shard_row(scan: LabelledScan, sequence_id: str, range_mode: str, range_resolution_m: float, cart_resolution_m: float) -> dict:
-    """One labelled scan as a shard row."""
+def shard_row(
+    scan: LabelledScan, sequence_id: str, split: str, range_mode: str, range_resolution_m: float, cart_resolution_m: float
+) -> dict:
+    """One labelled scan of a sequence of the `split` (train or test) as a shard row."""
     return {
         "sequence_id": sequence_id,
+        "split": split,
         "timestamp": scan.timestamp_us,
         "range_mode": range_mode,
         "x": scan.pose[0],
@@ -133,8 +139,7 @@ class ShardWriter:
             if kind is None:
                 raise ValueError(f"no labelled scans to write to {self.folder}")
             return
-        shutil.rmtree(self.folder, ignore_errors=True)
-        self.staging.rename(self.folder)
+        replace_folder(self.staging, self.folder)
 
 
 def shard_geometry(folder: str | Path) -> CartesianConfig:
@@ -144,3 +149,11 @@ def shard_geometry(folder: str | Path) -> CartesianConfig:
         raise ValueError(f"no labelled scans in {folder}")
     row = table.to_pylist()[0]
     return CartesianConfig(int(row["cart_width"]), {row["range_mode"]: float(row["cart_resolution_m"])})
+
+
+def shard_split(folder: str | Path) -> str:
+    """The split (train or test) of the sequence a shard folder holds."""
+    table = ds.dataset(folder, format="parquet").head(1, columns=["split"])
+    if table.num_rows == 0:
+        raise ValueError(f"no labelled scans in {folder}")
+    return str(table.column("split")[0].as_py())

@@ -3,6 +3,8 @@
 from keepoff_dagster.resources.compute import Compute
 from keepoff_dagster.resources.lake import (
     DataLake,
+    DatasetFolderIOManager,
+    LakeDatasetIOManager,
     LakeParquetIOManager,
     LakeTorchIOManager,
     ParquetIOManager,
@@ -14,6 +16,8 @@ from keepoff_dagster.resources.mlflow import MlflowTracking
 __all__ = [
     "Compute",
     "DataLake",
+    "DatasetFolderIOManager",
+    "LakeDatasetIOManager",
     "LakeParquetIOManager",
     "LakeTorchIOManager",
     "MlflowTracking",

@@ -1,4 +1,4 @@
-"""Compute settings shared by the numerical assets: device, threads and the seed."""
+"""Compute settings shared by the numerical assets: the preset, device, threads and the seed."""
 
 from __future__ import annotations
 
@@ -9,8 +9,12 @@ import numpy as np
 from dagster import ConfigurableResource
 from pydantic import Field
 
+from keepoff_dagster import presets
+
 if TYPE_CHECKING:
     import torch
+
+    from keepoff_dagster.presets import Preset
 
 
 class Compute(ConfigurableResource):
@@ -19,7 +23,11 @@ class Compute(ConfigurableResource):
     device: Literal["cpu", "cuda"] = "cpu"
     threads: int = Field(default_factory=lambda: os.cpu_count() or 1, gt=0)
     seed: int = 0
-    training_preset: str = Field("demo", description="route segmenter training sizes: tiny | demo | paper (GPU)")
+    training_preset: str = Field(
+        "demo",
+        description="the preset (keepoff_dagster.presets): tiny | demo | paper (GPU). It sets the route curriculum, and the "
+        "simulated park and Cartesian geometry unless simulated_recordings or labelled_radar_shards name their own",
+    )
     training_processes: int = Field(
         1, gt=0, description="above 1: stage 1 and the baseline train under torchrun with this many ranks (Dagster Pipes)"
     )
@@ -33,6 +41,10 @@ class Compute(ConfigurableResource):
         torch.set_num_threads(self.threads)
         torch.manual_seed(self.seed)
         return torch.device(self.device)
+
+    def preset(self) -> Preset:
+        """The named preset: its simulation, Cartesian geometry and curriculum."""
+        return presets.get(self.training_preset)
 
     def rng(self, *salt: int) -> np.random.Generator:
         """A NumPy generator seeded by the compute seed and `salt` (e.g. a partition's index)."""

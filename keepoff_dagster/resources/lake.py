@@ -1,12 +1,19 @@
-"""The data lake: a UPath root (local, s3://, memory://) and the IO managers that write under it."""
+"""The data lake: a UPath root (local, s3://, memory://) and the IO managers that write under it.
+
+Three IO managers: DataFrames as one Parquet file (`io_manager`), models as torch files
+(`model_io_manager`), and dataset folders of Parquet shards (`dataset_io_manager`): the feature
+sets, the labelled radar shards and the pseudo-labels, handed downstream as local folder paths.
+"""
 
 from __future__ import annotations
 
 import hashlib
 import io
 import os
+import shutil
 import tempfile
-from pathlib import Path
+import uuid
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 import pandas as pd
@@ -14,7 +21,8 @@ from dagster import ConfigurableIOManagerFactory, ConfigurableResource, InputCon
 from pydantic import Field
 from upath import UPath
 
-from keepoff_dagster.formats.files import write_bytes_atomic
+from keepoff_dagster.formats.files import replace_folder, write_bytes_atomic
+from keepoff_dagster.formats.shards import write_shards
 from keepoff_dagster.resources.tables import parquet_metadata
 
 DEFAULT_LAKE = "data_lake"
@@ -52,6 +60,17 @@ class DataLake(ConfigurableResource):
             return Path(self.path(*parts).path)
         base = Path(self.mirror) if self.mirror else Path(tempfile.gettempdir()) / "keepoff-lake-mirror"
         return base.joinpath(hashlib.sha1(self.root.encode()).hexdigest()[:12], *parts)
+
+    def staging_folder(self, name: str) -> Path:
+        """A new, empty local folder to write a dataset into before an IO manager moves it into place (a rename: it
+        is on the lake's local filesystem)."""
+        folder = self.local_path(".staging", f"{name}-{uuid.uuid4().hex[:12]}")
+        folder.mkdir(parents=True)
+        return folder
+
+    def parts_of(self, path: UPath) -> tuple[str, ...]:
+        """The parts of a path under the lake's root, e.g. ("assets", "gammatonegrams")."""
+        return PurePosixPath(path.path).relative_to(PurePosixPath(self.path().path)).parts
 
     def fetch(self, *parts: str) -> Path:
         """The lake's file or folder at `parts` as a local path (for a remote lake, downloaded over the mirror's copy).
@@ -120,6 +139,57 @@ class TorchModelIOManager(UPathIOManager):
         return torch.load(io.BytesIO(path.read_bytes()), weights_only=True, map_location="cpu")
 
 
+class DatasetFolderIOManager(UPathIOManager):
+    """Dataset folders: Parquet shards under `assets/<asset key>[/<partition>]`, read by pyarrow.dataset as one table.
+
+    An asset returns a DataFrame (written here as shards of `rows_per_file` rows, from the asset's
+    definition metadata, default 512), or the local folder it wrote its shards into (from
+    `DataLake.staging_folder`, e.g. through the streaming ShardWriter), which is moved into place
+    whole; None writes nothing (a partition with no dataset). Downstream assets get the local
+    folder's path (fetched from a remote lake), or a dict of them, a partition each, when an
+    unpartitioned asset reads a partitioned one.
+    """
+
+    def __init__(self, lake: DataLake) -> None:
+        super().__init__(base_path=lake.path("assets"))
+        self.lake = lake
+
+    def dump_to_path(self, context: OutputContext, obj: pd.DataFrame | Path | None, path: UPath) -> None:
+        parts = self.lake.parts_of(path)
+        target = self.lake.local_path(*parts)
+        if obj is None:
+            shutil.rmtree(target, ignore_errors=True)
+        elif isinstance(obj, pd.DataFrame):
+            rows = int((context.definition_metadata or {}).get("rows_per_file", 512))
+            write_shards(obj, target, rows_per_file=rows)
+        elif isinstance(obj, Path):
+            if not obj.is_dir():
+                raise FileNotFoundError(f"{context.asset_key.to_user_string()}: no dataset folder at {obj}")
+            replace_folder(obj, target)
+        else:
+            raise TypeError(f"{context.asset_key.to_user_string()}: a dataset output is a DataFrame, a folder Path or None")
+        if obj is not None:
+            self.lake.publish(*parts)
+
+    def load_from_path(self, context: InputContext, path: UPath) -> Path:
+        local = self.lake.fetch(*self.lake.parts_of(path))
+        if not local.is_dir():
+            raise FileNotFoundError(f"{path}: no dataset folder here; materialise {context.asset_key.to_user_string()} first")
+        return local
+
+    def load_partitions(self, context: InputContext) -> Path | dict[str, Path]:
+        """One partition's folder for a partitioned reader; a dict, a partition each, for an unpartitioned one (even
+        when there is only one partition, where UPathIOManager would hand over the folder alone)."""
+        loaded = super().load_partitions(context)
+        if context.has_partition_key or isinstance(loaded, dict):
+            return loaded
+        keys = context.asset_partition_keys
+        return {keys[0]: loaded} if loaded is not None else {}
+
+    def get_metadata(self, context: OutputContext, obj: pd.DataFrame | Path | None) -> dict[str, Any]:
+        return {} if obj is not None else {"dataset": "none for this partition"}
+
+
 class LakeParquetIOManager(ConfigurableIOManagerFactory):
     """ParquetIOManager writing `assets/<asset key>[/<partition>].parquet` under the lake."""
 
@@ -136,3 +206,12 @@ class LakeTorchIOManager(ConfigurableIOManagerFactory):
 
     def create_io_manager(self, context: Any) -> TorchModelIOManager:
         return TorchModelIOManager(base_path=self.lake.path("assets"))
+
+
+class LakeDatasetIOManager(ConfigurableIOManagerFactory):
+    """DatasetFolderIOManager writing dataset folders `assets/<asset key>[/<partition>]` under the lake."""
+
+    lake: DataLake
+
+    def create_io_manager(self, context: Any) -> DatasetFolderIOManager:
+        return DatasetFolderIOManager(self.lake)

@@ -10,22 +10,12 @@ pixels of the output crop.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F  # noqa: N812 (the PyTorch convention)
 
 from keepoff_dagster.formats.masks import UNKNOWN
-
-
-@dataclass(frozen=True)
-class AugmentConfig:
-    rotate: bool = True
-    flip: bool = True
-    scale_range: tuple[float, float] = (0.8, 1.25)
-    elastic_alpha_px: float = 2.0
-    elastic_sigma_px: float = 3.0
-    labelled_centre_share: float = 0.8  # crops centred on a labelled pixel: half on a route label, half on a not-route one
+from keepoff_dagster.segmentation.config import AugmentConfig
 
 
 def _gaussian_blur(field: torch.Tensor, sigma: float) -> torch.Tensor:

@@ -1,15 +1,19 @@
-"""One training stage as its own process, single or under `torchrun` (DistributedDataParallel), for Dagster Pipes.
+"""The curriculum's stages as their own process, single or under `torchrun` (DistributedDataParallel), for Dagster Pipes.
 
     torchrun --nproc_per_node N -m keepoff_dagster.segmentation.distributed SPEC.json
 
-SPEC names the shard folders, the preset, the stage (stage1 or baseline: the audio labels),
-the seed, the device and where rank 0 writes the model artifact. Each rank draws its own
-crops (seed + rank); DDP averages the gradients (gloo on the CPU, NCCL on GPUs), so N ranks
-train on N times the batch. Launched by Dagster (Pipes), rank 0 reports progress and metadata.
+SPEC names the shard folders and which of their labels to train on (audio or hand), the
+curriculum (`dataclasses.asdict` of a CurriculumConfig) and its preset's name, the stages (e.g.
+["stage1"]), the seed, the device, a checkpoint folder and where rank 0 writes the model
+artifact. Every rank calls the one training entry point (`curriculum.train_curriculum`): each
+draws its own crops (seed + rank) and DDP averages the gradients (gloo on the CPU, NCCL on GPUs),
+so N ranks train on N times the batch. Launched by Dagster (Pipes), rank 0 reports progress and
+metadata; killed and started again with the same SPEC, it resumes from its checkpoints.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import sys
@@ -17,42 +21,53 @@ from pathlib import Path
 
 import torch
 import torch.distributed as dist
-from torch.nn.parallel import DistributedDataParallel
 
+from keepoff_dagster.formats.files import write_bytes_atomic, write_text_atomic
+from keepoff_dagster.segmentation.config import curriculum_from_dict
+from keepoff_dagster.segmentation.curriculum import train_curriculum
 from keepoff_dagster.segmentation.data import load_scans, normalise
-from keepoff_dagster.segmentation.presets import curriculum
-from keepoff_dagster.segmentation.training import new_model, train_stage
-from keepoff_dagster.segmentation.unet import to_artifact
 
 
 def train_from_spec(spec: dict, say=print) -> dict:
-    """Train one stage from a spec; every rank returns the history, rank 0 also writes the artifact."""
+    """Train the spec's stages; every rank returns the history, rank 0 also writes the artifact and the history."""
     rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
     device = torch.device(spec.get("device", "cpu"))
     if world > 1:
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     try:
-        config = curriculum(spec["preset"], **{spec["stage"]: int(spec.get("iterations", 0))})
-        stage = getattr(config, spec["stage"])
+        stages = tuple(spec["stages"])
+        config = curriculum_from_dict(spec["curriculum"])
         scans = load_scans([Path(f) for f in spec["folders"]], config.train_width)
-        model = new_model(config.unet, int(spec["seed"]))
-        net = DistributedDataParallel(model) if world > 1 else model
+        labels = scans.hand_labels if spec.get("labels", "audio") == "hand" else scans.labels
+        if labels is None:
+            raise ValueError(f"{spec['folders']}: no hand-labelled masks to train on")
         torch.set_num_threads(max(1, int(spec.get("threads", os.cpu_count() or 1)) // world))
+        total = sum(getattr(config, stage).iterations for stage in stages)
 
         def on_log(step: int, row: dict) -> None:
             if rank == 0:
-                say(f"{spec['stage']}: iteration {step}/{stage.iterations}, loss {row['loss']:.4f}, IoU {row['label_iou']:.3f}")
+                say(f"{'+'.join(stages)}: iteration {step}/{total}, loss {row['loss']:.4f}, IoU {row['label_iou']:.3f}")
 
-        history = train_stage(
-            net, normalise(scans.images), scans.labels, stage, int(spec["seed"]) + rank, on_log, device, list(scans.range_modes)
+        artifact, history = train_curriculum(
+            config,
+            stages,
+            normalise(scans.images),
+            labels,
+            preset=spec["preset"],
+            seed=int(spec["seed"]),
+            device=device,
+            groups=list(scans.range_modes),
+            checkpoints=Path(spec["checkpoints"]) if spec.get("checkpoints") else None,
+            on_log=on_log,
+            rank=rank,
+            world=world,
         )
         if rank == 0:
-            artifact = to_artifact(model, {"train_width": config.train_width, "preset": spec["preset"], "ranks": world})
             out = Path(spec["out"])
-            tmp = out.with_name(f".{out.name}.tmp")
-            torch.save(artifact, tmp)
-            os.replace(tmp, out)
-            out.with_suffix(".history.json").write_text(json.dumps(history))
+            buffer = io.BytesIO()
+            torch.save(artifact, buffer)
+            write_bytes_atomic(out, buffer.getvalue())
+            write_text_atomic(out.with_suffix(".history.json"), json.dumps(history))
         return {"history": history, "ranks": world, "rank": rank}
     finally:
         if world > 1:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
@@ -20,17 +19,9 @@ import torch.nn.functional as F  # noqa: N812 (the PyTorch convention)
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.radar.labels import label_precision, summarise_precision
 from keepoff_dagster.radar.shards import png_bytes
+from keepoff_dagster.segmentation.config import PseudoLabelConfig
 from keepoff_dagster.segmentation.data import ScanSet, normalise
 from keepoff_dagster.segmentation.unet import UNet
-
-
-@dataclass(frozen=True)
-class PseudoLabelConfig:
-    tile: int = 32
-    stride: int = 16
-    rotations: int = 4
-    route_above: float = 0.9
-    not_route_below: float = 0.1
 
 
 def _rotate(x: torch.Tensor, angle: float, mode: str) -> torch.Tensor:
@@ -38,7 +29,7 @@ def _rotate(x: torch.Tensor, angle: float, mode: str) -> torch.Tensor:
     if not angle:
         return x
     c, s = math.cos(angle), math.sin(angle)
-    theta = torch.tensor([[[c, -s, 0.0], [s, c, 0.0]]], dtype=x.dtype).repeat(len(x), 1, 1)
+    theta = torch.tensor([[[c, -s, 0.0], [s, c, 0.0]]], dtype=x.dtype, device=x.device).repeat(len(x), 1, 1)
     grid = F.affine_grid(theta, list(x.shape), align_corners=False)
     return F.grid_sample(x, grid, mode=mode, padding_mode="zeros", align_corners=False)
 
@@ -60,10 +51,12 @@ def tiled_probability(model: UNet, image: torch.Tensor, tile: int, stride: int, 
 
 
 @torch.no_grad()
-def pseudo_probability(model: UNet, image: np.ndarray, config: PseudoLabelConfig, rng: np.random.Generator) -> np.ndarray:
-    """Rotation-averaged tiled route probability [W, W] of one normalised scan."""
-    model.eval()
-    x = torch.from_numpy(np.ascontiguousarray(image))[None, None]
+def pseudo_probability(
+    model: UNet, image: np.ndarray, config: PseudoLabelConfig, rng: np.random.Generator, device: torch.device | str = "cpu"
+) -> np.ndarray:
+    """Rotation-averaged tiled route probability [W, W] of one normalised scan, computed on `device`."""
+    model.eval().to(device)
+    x = torch.from_numpy(np.ascontiguousarray(image))[None, None].to(device)
     angles = [0.0, *rng.uniform(0, 2 * math.pi, max(config.rotations - 1, 0)).tolist()]
     total, seen = torch.zeros_like(x), torch.zeros_like(x)
     for angle in angles:
@@ -73,7 +66,7 @@ def pseudo_probability(model: UNet, image: np.ndarray, config: PseudoLabelConfig
         back_valid = _rotate(valid, -angle, "nearest")
         total += back * back_valid
         seen += back_valid
-    return (total / seen.clamp_min(1))[0, 0].numpy()
+    return (total / seen.clamp_min(1))[0, 0].cpu().numpy()
 
 
 def merge_labels(probability: np.ndarray, audio_labels: np.ndarray, config: PseudoLabelConfig) -> np.ndarray:
@@ -94,8 +87,10 @@ def pseudo_label_scans(
     config: PseudoLabelConfig,
     rng: np.random.Generator,
     on_progress: Callable[[int], None] | None = None,
+    device: torch.device | str = "cpu",
 ) -> tuple[pd.DataFrame, pd.DataFrame | None]:
-    """Pseudo-label every scan of a set: (a shard table a row a scan, the label sources' pixels and precision or None).
+    """Pseudo-label every scan of a set on `device`: (a shard table a row a scan, the label sources' pixels and
+    precision or None).
 
     The table holds the merged labels and the averaged probability as PNG bytes with the pixel
     counts of each source; the sources table needs the scans' hand labels.
@@ -103,7 +98,7 @@ def pseudo_label_scans(
     images = normalise(scans.images)
     rows, quality = [], {name: [] for name in SOURCES}
     for k in range(len(scans)):
-        probability = pseudo_probability(model, images[k], config, rng)
+        probability = pseudo_probability(model, images[k], config, rng, device)
         merged = merge_labels(probability, scans.labels[k], config)
         only_pseudo = np.where(scans.labels[k] == UNKNOWN, merged, UNKNOWN).astype(np.uint8)
         if scans.hand_labels is not None:

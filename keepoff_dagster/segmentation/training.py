@@ -3,38 +3,21 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812 (the PyTorch convention)
 
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
-from keepoff_dagster.segmentation.augment import AugmentConfig, CropSampler
-from keepoff_dagster.segmentation.unet import UNet, UNetConfig
+from keepoff_dagster.segmentation.augment import CropSampler
+from keepoff_dagster.segmentation.config import StageConfig, UNetConfig
+from keepoff_dagster.segmentation.unet import UNet
+
+if TYPE_CHECKING:
+    from keepoff_dagster.segmentation.curriculum import Checkpoint
 
 UNLABELLED = 2  # inside the training views only: a pixel of the scan that no source labelled
-
-
-@dataclass(frozen=True)
-class StageConfig:
-    """One training stage: crops of `crop` pixels (0: whole scans), iterations, batch, optimiser."""
-
-    crop: int = 32
-    iterations: int = 1500
-    batch_size: int = 32
-    learning_rate: float = 3e-3
-    weight_decay: float = 1e-4
-    log_every: int = 100
-    max_class_weight: float = 30.0
-    # 0: the masked loss (255 counts for nothing). Above 0: unlabelled pixels of the scan count as
-    # not-route evidence with this weight (positive-unlabelled learning: routes cover a few
-    # per cent of a scan). Off in every preset; experiments/label_supervision.py measures it.
-    unlabelled_weight: float = 0.0
-    # Above 0: the non-negative positive-unlabelled risk (Kiryo et al. 2017) with this route prior
-    # among the unlabelled pixels, in place of the class-balanced masked loss (see `pu_loss`).
-    route_prior: float = 0.0
-    augment: AugmentConfig = field(default_factory=AugmentConfig)
 
 
 def class_weights(labels: np.ndarray, cap: float) -> tuple[float, float]:
@@ -105,11 +88,13 @@ def train_stage(
     on_log: Callable[[int, dict[str, float]], None] | None = None,
     device: torch.device | str = "cpu",
     groups: list[str] | None = None,
+    checkpoint: Checkpoint | None = None,
 ) -> list[dict[str, float]]:
     """Train `model` in place on normalised images [n, W, W] and labels [n, W, W]; returns the logged history.
 
     Every `log_every` iterations: mean loss, and the route IoU on the labelled pixels of the
-    views of that stretch (how well the model fits its own labels).
+    views of that stretch (how well the model fits its own labels). With a `checkpoint`, the
+    state is saved there at each of those points, and a saved state is resumed from.
     """
     torch.manual_seed(seed)
     weights = class_weights(labels, config.max_class_weight)
@@ -127,8 +112,17 @@ def train_stage(
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=config.learning_rate, total_steps=config.iterations)
     history, losses, counts = [], [], np.zeros(3)
+    first = 1
+    saved = checkpoint.load() if checkpoint else None
+    if saved is not None:
+        model.load_state_dict(saved["model"])
+        optimiser.load_state_dict(saved["optimiser"])
+        schedule.load_state_dict(saved["schedule"])
+        sampler.generator.set_state(saved["sampler"])
+        torch.set_rng_state(saved["torch"])
+        history, first = saved["history"], saved["step"] + 1
     model.train()
-    for step in range(1, config.iterations + 1):
+    for step in range(first, config.iterations + 1):
         x, y = sampler.sample(config.batch_size, whole=config.crop == 0)
         x, y = x.to(device), y.to(device)
         logits = model(x)
@@ -151,6 +145,18 @@ def train_stage(
             if on_log:
                 on_log(step, row)
             losses, counts = [], np.zeros(3)
+            if checkpoint:
+                checkpoint.save(
+                    {
+                        "step": step,
+                        "history": history,
+                        "model": model.state_dict(),
+                        "optimiser": optimiser.state_dict(),
+                        "schedule": schedule.state_dict(),
+                        "sampler": sampler.generator.get_state(),
+                        "torch": torch.get_rng_state(),
+                    }
+                )
     model.cpu()
     return history
 

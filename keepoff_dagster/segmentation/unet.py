@@ -7,26 +7,14 @@ with `weights_only=True`, so a model file never runs code.
 from __future__ import annotations
 
 import itertools
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
 from torch import nn
 
 from keepoff_dagster.formats.artifacts import load_model_file
-
-
-@dataclass(frozen=True)
-class UNetConfig:
-    """Depth (number of 2x poolings) and width (channels of the first level, doubled at each level)."""
-
-    depth: int = 3
-    width: int = 16
-
-    @property
-    def multiple(self) -> int:
-        """Input sides must be multiples of this."""
-        return 2**self.depth
+from keepoff_dagster.segmentation.config import UNetConfig
 
 
 def _block(c_in: int, c_out: int) -> nn.Sequential:
@@ -43,9 +31,9 @@ def _block(c_in: int, c_out: int) -> nn.Sequential:
 class UNet(nn.Module):
     """Down path of conv blocks and max-pools, up path of transposed convs with skip connections, a 1x1 head."""
 
-    def __init__(self, config: UNetConfig = UNetConfig()) -> None:
+    def __init__(self, config: UNetConfig | None = None) -> None:
         super().__init__()
-        self.config = config
+        self.config = config = config or UNetConfig()
         channels = [config.width * 2**i for i in range(config.depth + 1)]
         self.down = nn.ModuleList([_block(1, channels[0])] + [_block(a, b) for a, b in itertools.pairwise(channels)])
         self.pool = nn.MaxPool2d(2)

@@ -1,4 +1,5 @@
-"""Simulator configuration: every number of a preset is a field a user can override.
+"""Simulator configuration: every number is a field a user can override; the presets (keepoff_dagster.presets)
+say which differ from these defaults.
 
 The values were calibrated against the difficulty bounds of simulation.md with
 `make bench` (bench/difficulty.py); the README's "Simulated park" section lists them.
@@ -157,11 +158,11 @@ class SequenceSpec(_Model):
 
 
 class CartesianSpec(_Model):
-    """Cartesian geometry of the ground-truth masks, per range mode."""
+    """Cartesian geometry of the ground-truth masks, per range mode (a preset's geometry: keepoff_dagster.presets)."""
 
-    width: int = 512
-    short_range_resolution_m: float = 0.2
-    long_range_resolution_m: float = 0.78
+    width: int
+    short_range_resolution_m: float
+    long_range_resolution_m: float
 
 
 class SimulationConfig(_Model):
@@ -174,7 +175,7 @@ class SimulationConfig(_Model):
     audio: AudioSimConfig = AudioSimConfig()
     gps: GpsConfig = GpsConfig()
     vo: VoConfig = VoConfig()
-    cartesian: CartesianSpec = CartesianSpec()
+    cartesian: CartesianSpec
     sequences: tuple[SequenceSpec, ...] = (SequenceSpec(split="train"), SequenceSpec(split="test"))
     origin_latitude: float = 51.7596
     origin_longitude: float = -1.2536
@@ -182,55 +183,10 @@ class SimulationConfig(_Model):
     start_time_us: int = 1_593_597_600_000_000  # 2020-07-01 10:00 UTC
 
 
-_PRESETS: dict[str, dict[str, Any]] = {
-    "tiny": {
-        "world": {
-            "size_m": 160.0,
-            "main_paths": 2,
-            "side_paths": 2,
-            "tree_clusters": 6,
-            "avenues": 1,
-            "hedges": 2,
-            "benches": 3,
-            "pedestrians": 4,
-        },
-        "radar": {"short_range_bins": 1200, "long_range_bins": 1200, "scan_stride": 8},
-        "vehicle": {"path_stretch_m": (6.0, 14.0), "grass_crossing_m": (8.0, 14.0)},
-        "audio": {"sessions_per_terrain": 1, "session_s": 8.0},
-        "cartesian": {"width": 256},
-        "sequences": [{"split": "train", "duration_s": 24.0}, {"split": "test", "duration_s": 16.0}],
-    },
-    "demo": {
-        "radar": {"scan_stride": 8},
-        "audio": {"sessions_per_terrain": 3, "session_s": 60.0},
-        "sequences": [
-            {"split": "train", "range_mode": "short", "duration_s": 120.0},
-            {"split": "train", "range_mode": "long", "duration_s": 120.0},
-            {"split": "test", "range_mode": "short", "duration_s": 120.0},
-            {"split": "test", "range_mode": "long", "duration_s": 120.0},
-        ],
-    },
-    "paper": {
-        "radar": {"scan_stride": 1},
-        "audio": {"sessions_per_terrain": 3, "session_s": 300.0},
-        "sequences": [
-            {"split": "train", "range_mode": "short", "duration_s": 330.0},
-            {"split": "train", "range_mode": "long", "duration_s": 330.0},
-            {"split": "train", "range_mode": "short", "duration_s": 330.0},
-            {"split": "train", "range_mode": "long", "duration_s": 330.0},
-            {"split": "test", "range_mode": "short", "duration_s": 240.0},
-            {"split": "test", "range_mode": "long", "duration_s": 240.0},
-        ],
-    },
-}
-PRESET_NAMES = tuple(_PRESETS)
-
-
-def preset(name: str, overrides: dict[str, Any] | None = None) -> SimulationConfig:
-    """The named preset with dotted overrides applied, e.g. {"radar.gravel_db": -3.0}."""
-    if name not in _PRESETS:
-        raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESET_NAMES)}")
-    data: dict[str, Any] = {"preset": name, **{k: dict(v) if isinstance(v, dict) else v for k, v in _PRESETS[name].items()}}
+def configure(name: str, sections: dict[str, Any], overrides: dict[str, Any] | None = None) -> SimulationConfig:
+    """A SimulationConfig from a preset's sections (keepoff_dagster.presets) with dotted overrides applied,
+    e.g. {"radar.gravel_db": -3.0}; `name` is recorded as where it came from."""
+    data: dict[str, Any] = {"preset": name, **{k: dict(v) if isinstance(v, dict) else v for k, v in sections.items()}}
     for dotted, value in (overrides or {}).items():
         section, _, field = dotted.partition(".")
         if field:

@@ -39,7 +39,7 @@ from keepoff_dagster.formats import (
     write_vo,
     write_wav,
 )
-from keepoff_dagster.formats.files import atomic_path, write_text_atomic
+from keepoff_dagster.formats.files import atomic_path, replace_folder, write_text_atomic
 from keepoff_dagster.formats.png import encode_image
 from keepoff_dagster.formats.sequence import TERRAINS
 from keepoff_dagster.sim import audio as sim_audio
@@ -315,7 +315,7 @@ def simulate(
         results = _run_jobs(config, staging, seed, workers)
         marker = {"source": SOURCE, "version": __version__, "preset": config.preset, "seed": seed}
         write_text_atomic(staging / MARKER, json.dumps(marker, indent=2, sort_keys=True) + "\n")
-        _swap_into_place(staging, out)
+        replace_folder(staging, out)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return results
@@ -366,14 +366,3 @@ def _alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
-
-
-def _swap_into_place(staging: Path, out: Path) -> None:
-    """Rename the finished dataset onto `out`; a previous one is moved aside first and removed after."""
-    if not out.exists():
-        staging.rename(out)
-        return
-    old = out.with_name(f".{out.name}.replaced-{os.getpid()}")
-    out.rename(old)
-    staging.rename(out)
-    shutil.rmtree(old)

@@ -13,6 +13,7 @@ import numpy as np
 from scipy.signal import spectrogram
 
 from keepoff_dagster.formats import TERRAINS, UNKNOWN, Sequence, read_wav, scan_to_cartesian
+from keepoff_dagster.sim.config import CartesianSpec
 from keepoff_dagster.trajectory.geodesy import LocalFrame
 from keepoff_dagster.trajectory.odometry import integrate_vo
 from keepoff_dagster.viz import pyplot, save_figure
@@ -21,7 +22,6 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
 
 TERRAIN_COLOURS = np.array([[0.42, 0.66, 0.30], [0.85, 0.75, 0.55], [0.35, 0.35, 0.38]])
-CART = {"short": (512, 0.2), "long": (512, 0.78)}
 
 
 def _world_panel(ax: Axes, sequence: Sequence, truth: dict[str, np.ndarray]) -> None:
@@ -39,10 +39,11 @@ def _world_panel(ax: Axes, sequence: Sequence, truth: dict[str, np.ndarray]) -> 
     ax.legend(loc="lower right", fontsize=7)
 
 
-def _scan_panel(ax: Axes, sequence: Sequence, index: int) -> None:
+def _scan_panel(ax: Axes, sequence: Sequence, index: int, cartesian: CartesianSpec) -> None:
     stamp = int(sequence.scan_timestamps[index])
     scan = sequence.read_scan(stamp)
-    width, res = CART[sequence.config.radar.range_mode]
+    width = cartesian.width
+    res = cartesian.short_range_resolution_m if sequence.config.radar.range_mode == "short" else cartesian.long_range_resolution_m
     cart = scan_to_cartesian(scan, sequence.config.radar.range_resolution_m, width, res)
     mask = sequence.true_mask(stamp)
     extent = (-width / 2 * res, width / 2 * res, -width / 2 * res, width / 2 * res)
@@ -83,8 +84,8 @@ def _spectrogram_panel(ax: Axes, wav: Path, terrain: str) -> None:
     ax.set_ylabel("kHz")
 
 
-def write_preview(raw: str | Path, out: str | Path) -> Path:
-    """Draw the preview of a raw area (its first training sequence) into `out` (PNG, atomic)."""
+def write_preview(raw: str | Path, out: str | Path, cartesian: CartesianSpec) -> Path:
+    """Draw the preview of a raw area (its first training sequence, at the simulation's geometry) into `out` (PNG, atomic)."""
     raw = Path(raw)
     folders = sorted(p.parent for p in (raw / "train").glob("*/sequence.json"))
     if not folders:
@@ -94,7 +95,7 @@ def write_preview(raw: str | Path, out: str | Path) -> Path:
     truth = {k: poses[k].to_numpy() for k in poses.columns}
     fig, axes = pyplot().subplots(2, 3, figsize=(16, 10.5))
     _world_panel(axes[0, 0], sequence, truth)
-    _scan_panel(axes[0, 1], sequence, len(sequence.scan_timestamps) // 2)
+    _scan_panel(axes[0, 1], sequence, len(sequence.scan_timestamps) // 2, cartesian)
     _trajectory_panel(axes[0, 2], sequence, truth)
     for ax, terrain in zip(axes[1], TERRAINS, strict=True):
         sessions = sorted((raw / "terrain_audio" / terrain).glob("*.wav"))

@@ -1,0 +1,104 @@
+"""The one way a route U-Net is trained: a curriculum's stages in order, resumable from checkpoints.
+
+In process (the assets, the experiments) and under torchrun (`segmentation.distributed`, one call a
+rank) alike. A stage saves the model, the optimiser, the learning-rate schedule, its crop sampler's
+random state and its step at its log points, so an interrupted run (the paper preset's 20 000
+iterations on a GPU) resumes where it stopped and ends with the weights an uninterrupted run has.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from keepoff_dagster.formats.files import write_bytes_atomic
+from keepoff_dagster.segmentation.config import CurriculumConfig
+from keepoff_dagster.segmentation.training import new_model, train_stage
+from keepoff_dagster.segmentation.unet import from_artifact, to_artifact
+
+STAGES = ("stage1", "stage2", "baseline")
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """Where a stage keeps its state, and the fingerprint of what it trains on (another fingerprint: start afresh)."""
+
+    path: Path
+    fingerprint: str
+
+    def load(self) -> dict | None:
+        """The saved state, or None when there is none or it belongs to other inputs."""
+        if not self.path.is_file():
+            return None
+        state = torch.load(io.BytesIO(self.path.read_bytes()), weights_only=True, map_location="cpu")
+        return state if state.get("fingerprint") == self.fingerprint else None
+
+    def save(self, state: dict) -> None:
+        buffer = io.BytesIO()
+        torch.save({**state, "fingerprint": self.fingerprint}, buffer)
+        write_bytes_atomic(self.path, buffer.getvalue())
+
+
+def fingerprint(config: CurriculumConfig, stages: Sequence[str], images: np.ndarray, labels: np.ndarray, seed: int) -> str:
+    """A digest of what a training run depends on: the curriculum, the stages, the seed, the scans and their labels."""
+    digest = hashlib.sha1(json.dumps([asdict(config), list(stages), seed], sort_keys=True, default=str).encode())
+    for array in (images, labels):
+        digest.update(str(array.shape).encode())
+        digest.update(np.ascontiguousarray(array).tobytes())
+    return digest.hexdigest()
+
+
+def train_curriculum(
+    config: CurriculumConfig,
+    stages: Sequence[str],
+    images: np.ndarray,
+    labels: np.ndarray,
+    *,
+    preset: str,
+    seed: int,
+    device: torch.device | str = "cpu",
+    groups: list[str] | None = None,
+    start: dict | None = None,
+    checkpoints: Path | None = None,
+    on_log: Callable[[int, dict[str, float]], None] | None = None,
+    rank: int = 0,
+    world: int = 1,
+) -> tuple[dict, list[dict[str, float]]]:
+    """Train the stages named (e.g. ("stage1",) or ("stage1", "stage2")) on normalised images and labels [n, W, W].
+
+    From `start` (a model artifact) or a new U-Net seeded by `seed`; each rank of a torchrun world
+    draws its own views (seed + rank) and DistributedDataParallel averages the gradients. With
+    `checkpoints`, a folder, each stage resumes from its checkpoint there. Returns the model artifact
+    and the logged history, `on_log(step, row)` called as it goes, the steps counted across stages.
+    """
+    unknown = [name for name in stages if name not in STAGES]
+    if unknown:
+        raise ValueError(f"unknown training stages {unknown}; choose from {STAGES}")
+    model = from_artifact(start)[0] if start else new_model(config.unet, seed)
+    net = model
+    if world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        net = DistributedDataParallel(model)
+    key = fingerprint(config, stages, images, labels, seed) if checkpoints else ""
+    history: list[dict[str, float]] = []
+    done = 0
+    for number, name in enumerate(stages):
+        stage = getattr(config, name)
+        checkpoint = Checkpoint(checkpoints / f"{number}-{name}.rank{rank}.pt", key) if checkpoints else None
+
+        def log(step: int, row: dict[str, float], done: int = done) -> None:
+            if on_log:
+                on_log(done + step, {**row, "step": done + step})
+
+        rows = train_stage(net, images, labels, stage, seed + rank, log, device, groups, checkpoint=checkpoint)
+        history += [{**row, "step": done + row["step"]} for row in rows]
+        done += stage.iterations
+    return to_artifact(model, {"train_width": config.train_width, "preset": preset, "ranks": world}), history

@@ -1,0 +1,132 @@
+"""The one training entry point resumes from its checkpoints: killed and started again, it ends with the same weights."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import labelled_shards
+
+from keepoff_dagster.presets import curriculum
+from keepoff_dagster.segmentation.config import curriculum_from_dict
+from keepoff_dagster.segmentation.curriculum import train_curriculum
+
+BIN = Path(sys.executable).parent
+
+
+class StoppedError(Exception):
+    """Stands for the process dying: raised from the log callback at a log point, before that step's checkpoint."""
+
+
+def scans(n: int = 4, width: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(0)
+    images = rng.normal(size=(n, width, width)).astype(np.float32)
+    labels = np.full((n, width, width), 255, np.uint8)
+    labels[:, 28:36, 8:56] = 1
+    labels[:, 8:14, 8:56] = 0
+    return images, labels
+
+
+def weights(artifact: dict) -> dict[str, torch.Tensor]:
+    return artifact["state_dict"]
+
+
+def same_weights(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.parametrize(
+    ("stages", "stop_at"),
+    [(("stage1",), 20), (("stage1", "stage2"), 50)],
+    ids=["within stage 1", "within stage 2 of two"],
+)
+def test_an_interrupted_run_resumes_to_the_same_weights(tmp_path: Path, stages: tuple[str, ...], stop_at: int) -> None:
+    config = curriculum("tiny")
+    images, labels = scans()
+    options = {"preset": "tiny", "seed": 3, "groups": ["short"] * len(images)}
+    whole, history = train_curriculum(config, stages, images, labels, **options)
+
+    def interrupt(step: int, row: dict) -> None:
+        if step == stop_at:
+            raise StoppedError
+
+    with pytest.raises(StoppedError):
+        train_curriculum(config, stages, images, labels, checkpoints=tmp_path, on_log=interrupt, **options)
+    assert list(tmp_path.glob("*.pt"))  # the state it stopped in
+    resumed, resumed_history = train_curriculum(config, stages, images, labels, checkpoints=tmp_path, **options)
+    assert same_weights(weights(whole), weights(resumed))
+    assert resumed_history == history
+
+
+def test_a_checkpoint_of_other_inputs_is_not_resumed(tmp_path: Path) -> None:
+    config = curriculum("tiny")
+    images, labels = scans()
+    options = {"preset": "tiny", "seed": 3, "checkpoints": tmp_path}
+    train_curriculum(config, ("stage1",), images, labels, **options)  # leaves its final checkpoint
+    other = labels.copy()
+    other[:, 40:44, 8:56] = 0
+    fresh, _ = train_curriculum(config, ("stage1",), images, other, preset="tiny", seed=3)
+    again, _ = train_curriculum(config, ("stage1",), images, other, **options)
+    assert same_weights(weights(fresh), weights(again))
+
+
+def test_the_curriculum_travels_as_json() -> None:
+    for name in ("tiny", "demo", "paper"):
+        config = curriculum(name)
+        assert curriculum_from_dict(json.loads(json.dumps(asdict(config)))) == config
+
+
+def spec_for(tmp_path: Path, name: str, checkpoints: Path | None) -> Path:
+    config = replace(curriculum("tiny"), stage1=replace(curriculum("tiny").stage1, iterations=300, log_every=5))
+    spec = {
+        "folders": [str(tmp_path / "shards")],
+        "labels": "audio",
+        "preset": "tiny",
+        "curriculum": asdict(config),
+        "stages": ["stage1"],
+        "seed": 0,
+        "threads": 1,
+        "checkpoints": str(checkpoints) if checkpoints else "",
+        "out": str(tmp_path / f"{name}.pt"),
+    }
+    path = tmp_path / f"{name}.json"
+    path.write_text(json.dumps(spec))
+    return path
+
+
+def train_process(spec: Path) -> subprocess.Popen:
+    command = [str(BIN / "python"), "-m", "keepoff_dagster.segmentation.distributed", str(spec)]
+    return subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def test_killed_and_started_again_the_training_process_ends_with_the_same_weights(tmp_path: Path) -> None:
+    """A real kill (SIGKILL, mid-run) of `python -m keepoff_dagster.segmentation.distributed`, then the same spec again."""
+    labelled_shards(tmp_path / "shards")
+    checkpoints = tmp_path / "checkpoints"
+    killed = train_process(spec_for(tmp_path, "resumed", checkpoints))
+    checkpoint = checkpoints / "0-stage1.rank0.pt"
+    deadline = time.monotonic() + 240
+    while not checkpoint.exists() and killed.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.3)  # a few more checkpoints, so the kill may land mid-write (the writes are atomic)
+    killed.send_signal(signal.SIGKILL)
+    killed.wait(timeout=60)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr.read()[-2000:]
+    state = torch.load(checkpoint, weights_only=True)
+    assert 0 < state["step"] < 300 and not (tmp_path / "resumed.pt").exists()  # killed mid-run, before the end
+    again = train_process(spec_for(tmp_path, "resumed", checkpoints))
+    assert again.wait(timeout=600) == 0, again.stderr.read()[-2000:]
+    whole = train_process(spec_for(tmp_path, "whole", None))
+    assert whole.wait(timeout=600) == 0, whole.stderr.read()[-2000:]
+    resumed, uninterrupted = (torch.load(tmp_path / f"{n}.pt", weights_only=True) for n in ("resumed", "whole"))
+    assert same_weights(weights(resumed), weights(uninterrupted))
+    history = json.loads((tmp_path / "resumed.history.json").read_text())
+    assert history == json.loads((tmp_path / "whole.history.json").read_text())
