@@ -157,9 +157,13 @@ class DatasetFolderIOManager(UPathIOManager):
     def dump_to_path(self, context: OutputContext, obj: pd.DataFrame | Path | None, path: UPath) -> None:
         parts = self.lake.parts_of(path)
         target = self.lake.local_path(*parts)
-        if obj is None:
+        if obj is None:  # no dataset for this partition: none left from before either
             shutil.rmtree(target, ignore_errors=True)
-        elif isinstance(obj, pd.DataFrame):
+            remote = self.lake.path(*parts)
+            if not self.lake.is_local and remote.exists():
+                remote.fs.rm(remote.path, recursive=True)
+            return
+        if isinstance(obj, pd.DataFrame):
             rows = int((context.definition_metadata or {}).get("rows_per_file", 512))
             write_shards(obj, target, rows_per_file=rows)
         elif isinstance(obj, Path):
@@ -168,8 +172,7 @@ class DatasetFolderIOManager(UPathIOManager):
             replace_folder(obj, target)
         else:
             raise TypeError(f"{context.asset_key.to_user_string()}: a dataset output is a DataFrame, a folder Path or None")
-        if obj is not None:
-            self.lake.publish(*parts)
+        self.lake.publish(*parts)
 
     def load_from_path(self, context: InputContext, path: UPath) -> Path:
         local = self.lake.fetch(*self.lake.parts_of(path))
