@@ -162,33 +162,35 @@ def to_run(
     those; and those held back because an up-to-date parent's blocking check failed, or because a parent of an
     earlier phase was never materialised (held back there).
 
-    A checked parent is re-run with its child so that its blocking check gates the child again.
+    A checked parent is re-run with its child so that its blocking check gates the child again, and
+    then so is everything else in the phase that reads it (else a sibling would be stale after the
+    run, and the next pass would recompute again).
     """
     lineage = lineage or Lineage(defs)
     chosen: dict[AssetKey, AssetsDefinition] = {}
-    blocked: list[AssetsDefinition] = []
+    blocked: dict[AssetKey, AssetsDefinition] = {}
     by_key = {k: a for a in members for k in a.keys}
-    for k in lineage.order:
-        if k not in by_key:
-            continue
-        parents_chosen = any(p in chosen for p in lineage.parents[k])
-        if parents_chosen or not up_to_date(defs, instance, k, partition, lineage):
-            chosen[k] = by_key[k]
-    for k in list(chosen):
-        for parent in sorted(lineage.parents[k], key=lambda key: key.to_user_string()):
-            parent_partition = partition if parent in lineage.definition and lineage.partitioned(parent) else None
-            if parent not in by_key and latest_materialisation(instance, parent, parent_partition) is None:
-                chosen.pop(k)  # never materialised: an earlier phase held it back (a failed blocking check), so this too
-                blocked.append(by_key[k])
-                break
-            if parent not in by_key or not lineage.checks.get(parent):
-                continue
-            if parent not in chosen and partition is None and latest_check_failed(lineage, instance, parent):
-                chosen.pop(k)  # its up-to-date parent's blocking check failed: it stays blocked until the parent changes
-                blocked.append(by_key[k])
-                break
-            chosen[parent] = by_key[parent]
-    return RunPlan(list({id(a): a for a in chosen.values()}.values()), blocked)
+    fresh = {k: up_to_date(defs, instance, k, partition, lineage) for k in lineage.order if k in by_key}
+    while True:  # until no checked parent or reader is added: at most as many rounds as the phase has assets
+        before = (set(chosen), set(blocked))
+        for k in lineage.order:
+            if k in by_key and k not in blocked and (any(p in chosen for p in lineage.parents[k]) or not fresh[k]):
+                chosen[k] = by_key[k]
+        for k in [k for k in lineage.order if k in chosen]:
+            for parent in sorted(lineage.parents[k], key=lambda key: key.to_user_string()):
+                parent_partition = partition if parent in lineage.definition and lineage.partitioned(parent) else None
+                if parent not in by_key and latest_materialisation(instance, parent, parent_partition) is None:
+                    blocked[k] = chosen.pop(k)  # never materialised: an earlier phase held it back, so this too
+                    break
+                if parent not in by_key or not lineage.checks.get(parent):
+                    continue
+                if parent not in chosen and partition is None and latest_check_failed(lineage, instance, parent):
+                    blocked[k] = chosen.pop(k)  # its up-to-date parent's blocking check failed: blocked until it changes
+                    break
+                chosen[parent] = by_key[parent]
+        if (set(chosen), set(blocked)) == before:
+            break
+    return RunPlan(list({id(a): a for a in chosen.values()}.values()), list({id(a): a for a in blocked.values()}.values()))
 
 
 def stale_assets(defs: Definitions, instance: DagsterInstance) -> list[AssetsDefinition]:

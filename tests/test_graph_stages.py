@@ -280,6 +280,24 @@ def test_a_second_pass_recomputes_nothing_and_a_code_change_only_what_depends_on
     ]
 
 
+def test_after_a_partial_change_one_pass_leaves_nothing_stale(graph_run) -> None:
+    """A checked parent re-run to gate its child (fused_trajectory for the shards) has its other readers re-run with it
+    (terrain_labelled_trajectory), so the pass after a change is the only one that recomputes."""
+    _, _, instance, defs = graph_run
+    by_name = {a.key.to_user_string(): a for a in defs.assets}
+    run = materialize(
+        [*defs.assets, *defs.asset_checks],
+        selection=[by_name["terrain_labelled_trajectory"]],
+        partition_key="train-00-short",
+        resources=defs.resources,
+        instance=instance,
+    )
+    assert run.success
+    assert materialise_graph(defs, instance, RUN_CONFIG, say=lambda _: None)
+    assert stale_assets(defs, instance) == []
+    assert materialise_graph(defs, instance, RUN_CONFIG, say=lambda _: None) == []
+
+
 def test_the_sensor_adds_new_sequences_as_partitions_and_requests_their_runs(graph_run) -> None:
     lake, *_ = graph_run
     fresh = DagsterInstance.ephemeral()
