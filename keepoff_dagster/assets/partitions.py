@@ -7,6 +7,7 @@ from dagster import DynamicPartitionsDefinition
 
 from keepoff_dagster.formats import Sequence
 from keepoff_dagster.formats.catalogue import SPLITS
+from keepoff_dagster.radar.shards import shard_split
 
 sequence_partitions = DynamicPartitionsDefinition(name="sequence")
 
@@ -26,8 +27,6 @@ def sequences_of(recording_catalogue: pd.DataFrame, split: str) -> list[str]:
 def of_split(labelled_radar_shards: dict[str, Path], split: str) -> dict[str, Path]:
     """The labelled shard folders (a sequence partition each) of a split's sequences, in sequence order (an error if
     there are none): the split is the one the shards record."""
-    from keepoff_dagster.radar.shards import shard_split
-
     chosen = {key: labelled_radar_shards[key] for key in sorted(labelled_radar_shards)}
     chosen = {key: folder for key, folder in chosen.items() if shard_split(folder) == split}
     if not chosen:
