@@ -34,9 +34,10 @@ from keepoff_dagster.audio import experiments
 from keepoff_dagster.audio import features as feat
 from keepoff_dagster.audio.augment import AugmentConfig
 from keepoff_dagster.audio.calibration import expected_calibration_error
-from keepoff_dagster.audio.dataset import classify_samples, clip_set, session_clips, terrain_sessions, traversal_matches
+from keepoff_dagster.audio.dataset import classify_samples, clip_set, session_clips, traversal_matches
 from keepoff_dagster.audio.training import TrainConfig
-from keepoff_dagster.formats import TERRAINS
+from keepoff_dagster.formats import TERRAINS, discover_recordings
+from keepoff_dagster.formats.catalogue import catalogued_sessions
 from keepoff_dagster.presets import simulation
 from keepoff_dagster.sim.dataset import build_tile, sequence_plans, traversal_audio, wheel_terrain_at, write_session
 from keepoff_dagster.sim.navigation import nominal_gps_times
@@ -152,7 +153,8 @@ def main() -> None:
     done = CACHE / "rows.jsonl"  # one line a scored model: an interrupted run resumes where it stopped
     rows = [json.loads(line) for line in done.read_text().splitlines()] if done.exists() else []
     for seed in args.seeds:
-        clips = session_clips(terrain_sessions(CACHE / f"seed{seed}"), CLIP_S, block_s=10.0, seed=0)
+        sessions = catalogued_sessions(discover_recordings(CACHE / f"seed{seed}")[0])
+        clips = session_clips(sessions, CLIP_S, block_s=10.0, seed=0)
         for feature in args.features:
             data = clip_set(clips, feature, feat.FeatureConfig())
             for augmented in (True, False) if feature == "gammatone" else (True,):  # augmentation's effect: on gammatone

@@ -12,6 +12,7 @@ from __future__ import annotations
 import graphlib
 from dataclasses import dataclass
 from functools import cached_property
+from typing import NamedTuple
 
 from dagster import (
     AssetCheckEvaluation,
@@ -60,15 +61,11 @@ class Lineage:
         return self.definition[key].partitions_def is not None
 
 
-@dataclass(frozen=True)
-class Phase:
+class Phase(NamedTuple):
     """One run's worth of the graph: unpartitioned assets, or per-sequence ones (a run a sequence)."""
 
     partitioned: bool
     members: list[AssetsDefinition]
-
-    def __iter__(self):  # (partitioned, members), as a pair unpacks
-        return iter((self.partitioned, self.members))
 
     @property
     def name(self) -> str:

@@ -77,7 +77,9 @@ def test_dataset_folders_on_a_memory_lake_hand_on_local_paths(tmp_path: Path) ->
     resources = {"io_manager": LakeParquetIOManager(lake=lake), "dataset_io_manager": LakeDatasetIOManager(lake=lake)}
     with DagsterInstance.ephemeral() as instance:
         instance.add_dynamic_partitions("drive", ["a"])
-        assert materialize([rows, streamed], partition_key="a", resources=resources, instance=instance).success
+        first = materialize([rows, streamed], partition_key="a", resources=resources, instance=instance)
+        assert first.success
+        assert first.asset_materializations_for_node("rows")[0].metadata["shard_files"].value == 3
         single = materialize([rows, streamed, summed], selection=[summed], resources=resources, instance=instance)
         assert single.output_for_node("summed").to_dict("records") == [{"drive": "a", "total": 100}]
         instance.add_dynamic_partitions("drive", ["b"])

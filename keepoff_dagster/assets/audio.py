@@ -22,12 +22,13 @@ from dagster import (
 )
 from pydantic import Field
 
-from keepoff_dagster.assets.partitions import catalogued_sequence, catalogued_sessions, sequence_partitions
+from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
 from keepoff_dagster.audio import features as feat
 from keepoff_dagster.audio.clips import ClipSet
 from keepoff_dagster.audio.dataset import featurise, session_clips
 from keepoff_dagster.formats import TERRAINS
 from keepoff_dagster.formats.audio import PIPELINE_SAMPLE_RATE
+from keepoff_dagster.formats.catalogue import catalogued_sessions
 from keepoff_dagster.formats.shards import decode_arrays, encode_arrays, read_shards
 from keepoff_dagster.resources import Compute, MlflowTracking
 from keepoff_dagster.resources.mlflow import log_network
@@ -88,6 +89,12 @@ class ClassifierSettings(TrainingSettings):
 def _clip_samples(clips: pd.DataFrame) -> np.ndarray:
     """The clips' waveforms [n, samples], float32 in [-1, 1]."""
     return decode_arrays(clips["pcm16"], "int16", (-1,)).astype(np.float32) / 32767
+
+
+def _by_feature(spectrograms: Path, mel_spectrograms: Path, gammatonegrams: Path) -> dict[str, Path]:
+    """The three feature assets' folders by feature name (FEATURE_ASSETS' keys)."""
+    folders = {"spectrograms": spectrograms, "mel_spectrograms": mel_spectrograms, "gammatonegrams": gammatonegrams}
+    return {feature: folders[name] for feature, name in FEATURE_ASSETS.items()}
 
 
 def _load_features(folder: Path, feature: str, clips: pd.DataFrame) -> ClipSet:
@@ -186,7 +193,7 @@ def audio_feature_comparison(
 
     device = compute.torch_device()
     train_config = config.train_config()
-    folders = {"stft": spectrograms, "mel": mel_spectrograms, "gammatone": gammatonegrams}
+    folders = _by_feature(spectrograms, mel_spectrograms, gammatonegrams)
     datasets = {feature: _load_features(folders[feature], feature, terrain_audio_clips) for feature in feat.FEATURES}
     features = experiments.feature_comparison(datasets, config.seeds, train_config, report=context.log.info, device=device)
     lengths = experiments.clip_length_study(
@@ -238,8 +245,8 @@ def audio_terrain_classifier(
     from keepoff_dagster.audio.training import artifact as classifier_artifact
 
     device = compute.torch_device()
-    folders = {"stft": spectrograms, "mel": mel_spectrograms, "gammatone": gammatonegrams}
-    data = _load_features(folders[config.feature], config.feature, terrain_audio_clips)
+    folder = _by_feature(spectrograms, mel_spectrograms, gammatonegrams)[config.feature]
+    data = _load_features(folder, config.feature, terrain_audio_clips)
     train_config = config.train_config()
     with mlflow.start_run(context) as run:
         mlflow_api.log_params(

@@ -12,12 +12,6 @@ from keepoff_dagster.radar.shards import shard_split
 sequence_partitions = DynamicPartitionsDefinition(name="sequence")
 
 
-def catalogued_sessions(recording_catalogue: pd.DataFrame) -> list[tuple[str, Path]]:
-    """(terrain, WAV) of every terrain session the recording catalogue found."""
-    sessions = recording_catalogue[recording_catalogue["kind"] == "terrain_session"]
-    return [(str(terrain), Path(path)) for terrain, path in zip(sessions["terrain"], sessions["path"], strict=True)]
-
-
 def sequences_of(recording_catalogue: pd.DataFrame, split: str) -> list[str]:
     """The catalogued sequences of a split (train or test), sorted."""
     rows = recording_catalogue[(recording_catalogue["kind"] == "sequence") & (recording_catalogue["split"] == split)]

@@ -137,7 +137,6 @@ def labelled_radar_shards(
     scans = pd.DataFrame(stats)
     metadata = {
         "scans": len(scans),
-        "shard_files": len(writer.files),
         "shard_mb": round(sum(p.stat().st_size for p in writer.files) / 1e6, 1),
         **parquet_metadata(SCHEMA, len(scans)),
         "median_labelled_pixels": float(scans["labelled"].median()),

@@ -287,7 +287,6 @@ def pseudo_labels(
     table, sources = pseudo_label_scans(model, scans, config.pseudo, rng, progress, device)
     metadata = {
         "scans": len(table),
-        "shard_files": -(-len(table) // 256),
         "audio_labelled_pixels": int(table["audio_labelled"].sum()),
         "pseudo_labelled_pixels": int(table["pseudo_labelled"].sum()),
         **parquet_metadata(table, len(table)),

@@ -22,22 +22,15 @@ if TYPE_CHECKING:
 PREDICTION_COLUMNS = ["t_start_us", "t_end_us", "channel", "terrain", *[f"p_{t}" for t in TERRAINS]]
 
 
-def terrain_sessions(raw: str | Path) -> list[tuple[str, Path]]:
-    """(terrain, WAV) of every session under a raw area's terrain_audio/<terrain>/, terrain by terrain, by name."""
-    return [(terrain, wav) for terrain in TERRAINS for wav in sorted((Path(raw) / "terrain_audio" / terrain).glob("*.wav"))]
-
-
 def session_clips(sessions: list[tuple[str, Path]], clip_s: float = 0.5, block_s: float = 10.0, seed: int = 0) -> pd.DataFrame:
     """One row per clip and channel of every (terrain, WAV) session: session, terrain, label, split, samples.
 
     Blocks of `block_s` seconds of each session go whole to one split, and a clip's two channels
-    (the same seconds) always share it. Sessions are taken terrain by terrain (TERRAINS' order), by file name.
+    (the same seconds) always share it. Sessions in the order given (the catalogue's: `catalogued_sessions`).
     """
     rows = []
-    ordered = sorted(sessions, key=lambda session: (TERRAINS.index(session[0]), Path(session[1]).name))
-    for terrain, wav in ordered:
+    for terrain, wav in sessions:
         label = TERRAINS.index(terrain)
-        wav = Path(wav)
         samples, rate = read_wav(wav, min_rate=PIPELINE_SAMPLE_RATE)
         clips = cut_clips(samples, rate, clip_s)
         split = block_split(len(clips), clip_s, block_s=block_s, seed=seed)

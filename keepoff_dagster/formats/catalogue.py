@@ -83,6 +83,12 @@ def discover_recordings(raw_root: str | os.PathLike[str]) -> tuple[pd.DataFrame,
     return frame, pd.DataFrame(skipped, columns=list(SKIPPED_COLUMNS)).astype(SKIPPED_COLUMNS)
 
 
+def catalogued_sessions(catalogue: pd.DataFrame) -> list[tuple[str, Path]]:
+    """(terrain, WAV) of every terrain session of a catalogue, in its order: terrain by terrain, by file name."""
+    sessions = catalogue[catalogue["kind"] == "terrain_session"]
+    return [(str(terrain), Path(path)) for terrain, path in zip(sessions["terrain"], sessions["path"], strict=True)]
+
+
 def _sequence_row(folder: Path, split: str) -> dict[str, object]:
     """A sequence's catalogue row; BadDataError when it is incomplete or unreadable."""
     if not (folder / "sequence.json").is_file():

@@ -173,6 +173,7 @@ class DatasetFolderIOManager(UPathIOManager):
         else:
             raise TypeError(f"{context.asset_key.to_user_string()}: a dataset output is a DataFrame, a folder Path or None")
         self.lake.publish(*parts)
+        context.add_output_metadata({"shard_files": len(list(target.glob("*.parquet")))})
 
     def load_from_path(self, context: InputContext, path: UPath) -> Path:
         local = self.lake.fetch(*self.lake.parts_of(path))

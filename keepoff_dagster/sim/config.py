@@ -164,6 +164,10 @@ class CartesianSpec(_Model):
     short_range_resolution_m: float
     long_range_resolution_m: float
 
+    def resolution(self, range_mode: str) -> float:
+        """Metres a pixel in the range mode (short or long)."""
+        return self.short_range_resolution_m if range_mode == "short" else self.long_range_resolution_m
+
 
 class SimulationConfig(_Model):
     """A whole simulated dataset: terrain sessions and sequences; `preset` names where it came from."""

@@ -133,11 +133,6 @@ def sequence_config(config: SimulationConfig, plan: SequencePlan, frame: LocalFr
     )
 
 
-def cartesian_geometry(config: SimulationConfig, range_mode: str) -> tuple[int, float]:
-    c = config.cartesian
-    return c.width, c.short_range_resolution_m if range_mode == "short" else c.long_range_resolution_m
-
-
 def scan_start_times(config: SimulationConfig, duration_s: float) -> np.ndarray:
     """Start of each written sweep (seconds): one sweep in `scan_stride`, from 1 s in."""
     period = config.radar.scan_stride / config.radar.rotation_hz
@@ -153,7 +148,7 @@ def write_sequence(config: SimulationConfig, plan: SequencePlan, seed: int, out:
 
     rng = np.random.default_rng([seed, 3, plan.index])
     bins, resolution = range_settings(config.radar, plan.spec.range_mode)
-    width, cart_res = cartesian_geometry(config, plan.spec.range_mode)
+    width, cart_res = config.cartesian.width, config.cartesian.resolution(plan.spec.range_mode)
     stamps = []
     for t0 in scan_start_times(config, plan.spec.duration_s):
         stamp = start_us + round(t0 * 1e6)

@@ -42,8 +42,7 @@ def _world_panel(ax: Axes, sequence: Sequence, truth: dict[str, np.ndarray]) -> 
 def _scan_panel(ax: Axes, sequence: Sequence, index: int, cartesian: CartesianSpec) -> None:
     stamp = int(sequence.scan_timestamps[index])
     scan = sequence.read_scan(stamp)
-    width = cartesian.width
-    res = cartesian.short_range_resolution_m if sequence.config.radar.range_mode == "short" else cartesian.long_range_resolution_m
+    width, res = cartesian.width, cartesian.resolution(sequence.config.radar.range_mode)
     cart = scan_to_cartesian(scan, sequence.config.radar.range_resolution_m, width, res)
     mask = sequence.true_mask(stamp)
     extent = (-width / 2 * res, width / 2 * res, -width / 2 * res, width / 2 * res)
