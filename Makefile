@@ -11,7 +11,7 @@ MLFLOW_PORT ?= 5000
 SEED ?= 0
 export UI_PORT MLFLOW_PORT  # the demo's summary and the MLflow links in metadata name these ports
 
-.PHONY: demo test test-ui lint ui mlflow bench install constraints clean-lake
+.PHONY: demo test test-ui lint ui mlflow bench study install constraints clean-lake
 
 # Reinstall only when the dependency set changed since the last install (the stamp).
 $(STAMP): pyproject.toml constraints.txt
@@ -43,6 +43,17 @@ mlflow: $(STAMP)
 	@mkdir -p $(LAKE)/mlflow/artifacts
 	$(BIN)/mlflow server --backend-store-uri sqlite:///$(LAKE)/mlflow/mlflow.db \
 	  --default-artifact-root $(LAKE)/mlflow/artifacts --host 127.0.0.1 --port $(MLFLOW_PORT)
+
+# The route study: the demo preset's curriculum, three training seeds, on the demo's lake (seed SEED) and on a park
+# simulated with STUDY_SEED, which no setting was tuned on; each lake is brought up to date by the demo first.
+STUDY_SEED ?= 1
+STUDY_LAKE ?= $(CURDIR)/data_lake_seed$(STUDY_SEED)
+STUDY_ARGS ?=
+study: demo
+	@mkdir -p $(STUDY_LAKE)/dagster_home && cp deploy/dagster.yaml $(STUDY_LAKE)/dagster_home/dagster.yaml
+	KEEPOFF_DATA_LAKE=$(STUDY_LAKE) DAGSTER_HOME=$(STUDY_LAKE)/dagster_home KEEPOFF_DEMO_SEED=$(STUDY_SEED) \
+	  $(BIN)/python -m keepoff_dagster.demo
+	$(BIN)/python experiments/route_study.py --lake $(LAKE) --lake $(STUDY_LAKE) $(STUDY_ARGS)
 
 bench: $(STAMP)
 	@set -e; for script in bench/*.py; do echo "== $$script"; $(BIN)/python $$script; done

@@ -193,7 +193,15 @@ def _segment(args: argparse.Namespace) -> int:
             continue
         targets = [out / f"{scan.timestamp_us}.png", out / f"{scan.timestamp_us}_overlay.png"]
         _refuse_overwriting(inputs, targets)
-        mask, image = segment(model, int(config["train_width"]), scan, range_resolution, args.cart_width, args.cart_resolution)
+        mask, image = segment(
+            model,
+            int(config["train_width"]),
+            scan,
+            range_resolution,
+            args.cart_width,
+            args.cart_resolution,
+            views=int(config.get("views", 1)),
+        )
         write_mask(targets[0], mask)
         write_bytes_atomic(targets[1], encode_image(overlay(image, mask)[:, :, ::-1], "the overlay"))  # RGB -> BGR
         known = mask != UNKNOWN
@@ -249,7 +257,9 @@ def _route_map(args: argparse.Namespace) -> int:
     )
     cartesian = CartesianConfig(args.cart_width, _per_range_mode(args.cart_resolution, geometry.resolution_m))
     started = time.perf_counter()
-    drive = map_drive(sequence, fused, model, int(config["train_width"]), cartesian, route_config)
+    drive = map_drive(
+        sequence, fused, model, int(config["train_width"]), cartesian, route_config, views=int(config.get("views", 1))
+    )
     yaml_path = save_drive_map(out, drive, origin, route_config.route_threshold)
     route_map = drive.route_map
     print(
@@ -272,12 +282,15 @@ def _evaluate(args: argparse.Namespace) -> int:
     """Pixel accuracy, route IoU, precision and recall of predicted masks against true ones, matched by file name.
 
     Known pixels a prediction leaves unknown (255) count as wrong, and are reported; ratios with
-    no pixels are null; predictions with no true mask are listed, not silently dropped.
+    no pixels are null; predictions with no true mask are listed, not silently dropped. The same
+    figures per band of distance from the radar (the masks' centre) follow, at `--resolution` (null for masks
+    that are not square, which no Cartesian scan gives).
     """
     import json
 
+    from keepoff_dagster.formats.cartesian import pixel_ranges
     from keepoff_dagster.formats.masks import read_mask
-    from keepoff_dagster.segmentation.metrics import confusion, scores
+    from keepoff_dagster.segmentation.metrics import RANGE_BANDS_M, band_name, confusion, scores
 
     predicted_dir, truth_dir = Path(args.pred_dir), Path(args.gt_dir)
     for folder in (predicted_dir, truth_dir):
@@ -290,7 +303,10 @@ def _evaluate(args: argparse.Namespace) -> int:
         raise BadDataError(truth_dir, "no mask PNGs to evaluate against")
     predictions = {p.name for p in predicted_dir.glob("*.png") if not p.stem.endswith("_overlay")}
     unmatched = sorted(predictions - {p.name for p in truths})
+    resolution = args.resolution or presets.STORED.resolution(args.range_mode)
+    bands = RANGE_BANDS_M[args.range_mode]
     total: dict[str, int] = {}
+    by_band: dict[str, dict[str, int]] = {band_name(band): {} for band in bands}
     for truth_path in truths:
         predicted_path = predicted_dir / truth_path.name
         if not predicted_path.is_file():
@@ -305,9 +321,28 @@ def _evaluate(args: argparse.Namespace) -> int:
             )
         for key, value in confusion(predicted, truth).items():
             total[key] = total.get(key, 0) + value
-    measured = {k: (v if math.isfinite(v) else None) for k, v in scores(total).items()}  # JSON has no NaN
+        if truth.shape[0] != truth.shape[1]:  # not a Cartesian scan's mask: no radar at its centre, no bands
+            by_band = {}
+        distance = pixel_ranges(truth.shape[0], resolution)
+        for band in bands if by_band else ():
+            counts = by_band[band_name(band)]
+            for key, value in confusion(predicted, truth, (distance >= band[0]) & (distance < band[1])).items():
+                counts[key] = counts.get(key, 0) + value
+
+    def finite(figures: dict[str, float]) -> dict[str, float | None]:
+        return {k: (v if math.isfinite(v) else None) for k, v in figures.items()}  # JSON has no NaN
+
     unknown = total["unknown_route"] + total["unknown_not_route"]
-    result = {**measured, "masks": len(truths), **total, "unknown_predictions": unknown, "unmatched_predictions": unmatched}
+    result = {
+        **finite(scores(total)),
+        "masks": len(truths),
+        **total,
+        "unknown_predictions": unknown,
+        "unmatched_predictions": unmatched,
+        "range_mode": args.range_mode,
+        "resolution_m": resolution,
+        "bands": [{"band": name, **finite(scores(counts)), **counts} for name, counts in by_band.items()] or None,
+    }
     print(json.dumps(result, indent=2, allow_nan=False))
     if unmatched:
         print(f"keepoff evaluate: {len(unmatched)} predictions have no true mask in {truth_dir} (see the JSON)", file=sys.stderr)
@@ -377,6 +412,12 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate = commands.add_parser("evaluate", help="pixel accuracy, route IoU, precision and recall as JSON")
     evaluate.add_argument("pred_dir")
     evaluate.add_argument("gt_dir")
+    evaluate.add_argument(
+        "--range-mode", choices=("short", "long"), default="short", help="which range bands to report (default short)"
+    )
+    evaluate.add_argument(
+        "--resolution", type=_positive_float, help="metres a mask pixel (default the stored geometry's, for the range mode)"
+    )
     evaluate.set_defaults(handler=_evaluate)
     return parser
 

@@ -30,9 +30,10 @@ from keepoff_dagster.report import Where, read_report, summary_lines
 from keepoff_dagster.resources import default_lake_root
 from keepoff_dagster.staleness import Lineage, RunPlan, phases, to_run
 
-# The demo's one change to the assets' defaults: the feature comparison trains one seed, not three,
-# to keep `make demo` inside its 20 minutes (the README's three-seed figures come from the defaults).
-DEMO_RUN_CONFIG = {"ops": {"audio_feature_comparison": {"config": {"seeds": [0]}}}}
+# The demo's one change to the assets' defaults: the feature comparison trains one seed of 5 epochs, not three of
+# 20, to keep `make demo` inside its 20 minutes with its ten drives (every feature ties at 1.000 there; the
+# README's three-seed figures come from the defaults).
+DEMO_RUN_CONFIG = {"ops": {"audio_feature_comparison": {"config": {"seeds": [0], "epochs": 5}}}}
 SEED_ENV = "KEEPOFF_DEMO_SEED"  # `make demo SEED=1 LAKE=/tmp/other`: the same graph on a park the tuning never saw
 
 

@@ -102,12 +102,18 @@ PRESETS: dict[str, Preset] = {
         simulation={
             "radar": {"scan_stride": 8},  # one sweep in eight: 60 scans a 2-minute drive, consecutive ones 2 s apart
             "audio": {"sessions_per_terrain": 3, "session_s": 60.0},  # 3 minutes a terrain, split in 10 s blocks
-            # the paper's four-way split at a quarter of its length: a drive a range mode to train on, one to test on
+            # three parks a range mode to train on and two to test on, each drive on its own tile: a model fitted to
+            # one park scored less than a threshold on another (issue 24), and one test drive a mode is no test.
+            # 80 s drives (40 scans each): the training's cost is set by its iterations, not by the scans. The test
+            # drives start by their park's never-driven path, so that short-range scans see one (a park's one
+            # never-driven path is otherwise rarely within the short-range radar's 50 m).
             "sequences": [
-                {"split": "train", "range_mode": "short", "duration_s": 120.0},
-                {"split": "train", "range_mode": "long", "duration_s": 120.0},
-                {"split": "test", "range_mode": "short", "duration_s": 120.0},
-                {"split": "test", "range_mode": "long", "duration_s": 120.0},
+                *[{"split": "train", "range_mode": mode, "duration_s": 80.0} for mode in ("short", "long") for _ in range(3)],
+                *[
+                    {"split": "test", "range_mode": mode, "duration_s": 80.0, "start_by_undriven": True}
+                    for mode in ("short", "long")
+                    for _ in range(2)
+                ],
             ],
         },
         geometry=STORED,

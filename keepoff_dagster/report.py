@@ -71,6 +71,16 @@ class Segmentation:
     table: pd.DataFrame
     goals: pd.DataFrame | None
     mlflow_run: str
+    bands: pd.DataFrame | None = None  # a row a method, range mode and band of distance from the radar
+
+
+def band_pivot(bands: pd.DataFrame, column: str) -> pd.DataFrame:
+    """One figure of the band table (route_iou, precision, recall) as a row a method and a column a range band."""
+    table = bands.assign(where=bands["range_mode"] + " " + bands["band"])
+    order = list(dict.fromkeys(table["where"]))
+    return table.pivot(index="method", columns="where", values=column).reindex(
+        index=list(dict.fromkeys(table["method"])), columns=order
+    )
 
 
 @dataclass(frozen=True)
@@ -153,6 +163,7 @@ def read_report(instance: DagsterInstance) -> DemoReport:
             table_frame(evaluation["evaluation"]),
             table_frame(evaluation["goals"]) if "goals" in evaluation else None,
             evaluation["mlflow_run"],
+            table_frame(evaluation["evaluation_by_range"]) if "evaluation_by_range" in evaluation else None,
         )
         if evaluation
         else None,
@@ -217,6 +228,10 @@ def summary_lines(report: DemoReport, where: Where) -> list[str]:
     if (evaluation := report.segmentation) is not None:
         lines.append(f"route segmentation on {evaluation.test_scans} hand-labelled test scans (unseen places):")
         lines.append(evaluation.table.to_markdown(index=False, floatfmt=".3f"))
+        if evaluation.bands is not None:
+            for column, name in (("route_iou", "route IoU"), ("precision", "precision"), ("recall", "recall")):
+                lines.append(f"{name} by distance from the radar (all: the range mode's scans pooled):")
+                lines.append(band_pivot(evaluation.bands, column).to_markdown(floatfmt=".3f"))
         if evaluation.goals is not None:
             lines.append("goals of the registered (stage-2) model:")
             lines.append(evaluation.goals.to_markdown(index=False, floatfmt=".3f"))

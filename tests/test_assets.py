@@ -28,7 +28,8 @@ from keepoff_dagster.definitions import build_definitions
 from keepoff_dagster.formats import write_wav
 from keepoff_dagster.formats.shards import write_shards
 from keepoff_dagster.resources import Compute, DataLake
-from keepoff_dagster.segmentation import curriculum, pseudo, training
+from keepoff_dagster.segmentation import curriculum, pseudo
+from keepoff_dagster.segmentation import evaluation as route_evaluation
 from keepoff_dagster.segmentation.unet import UNet, to_artifact
 
 FAKE_DEVICE = torch.device("cpu", 0)  # a device no asset picks by itself: where it shows up, it was passed through
@@ -53,7 +54,7 @@ def devices_seen(monkeypatch) -> list:
         (experiments, "traversal_test"),
         (pseudo, "pseudo_label_scans"),
         (curriculum, "train_curriculum"),
-        (training, "predict"),
+        (route_evaluation, "route_masks"),
     ]
     for module, name in entries:
         real = getattr(module, name)
@@ -228,4 +229,4 @@ def test_the_evaluation_scores_the_test_split_on_the_configured_device(shard_lak
     result = materialise_alone(lake, instance, ["route_segmentation_evaluation"], gate)
     metadata = result.asset_materializations_for_node("route_segmentation_evaluation")[0].metadata
     assert metadata["test_scans"].value == 3  # seq-test's scans
-    assert devices_seen == [("predict", FAKE_DEVICE)] * len(models)
+    assert devices_seen == [("route_masks", FAKE_DEVICE)] * len(models)

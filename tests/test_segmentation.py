@@ -10,7 +10,8 @@ import torch
 
 from keepoff_dagster.segmentation.augment import AugmentConfig, CropSampler, elastic_field, warp
 from keepoff_dagster.segmentation.data import ScanSet, normalise, reduce_labels, reduce_truth
-from keepoff_dagster.segmentation.evaluation import Goals, goal_table, upsampled_predictions
+from keepoff_dagster.segmentation.evaluation import Goals, goal_table
+from keepoff_dagster.segmentation.inference import route_probability
 from keepoff_dagster.segmentation.metrics import evaluate
 from keepoff_dagster.segmentation.pseudo import PseudoLabelConfig, merge_labels, pseudo_probability, tiled_probability
 from keepoff_dagster.segmentation.training import UNLABELLED, class_weights, masked_loss, pu_loss
@@ -165,9 +166,13 @@ def test_normalise_removes_the_local_background() -> None:
 
 
 def test_predictions_scale_up_before_the_decision_and_the_goals_are_each_checked() -> None:
-    probability = np.zeros((1, 4, 4), np.float32)
-    probability[0, 1:3, 1:3] = 1.0
-    up = upsampled_predictions(probability, 8)
+    class Centre(torch.nn.Module):  # route in the middle quarter at the training width, whatever the scan
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            out = torch.full_like(x, -10.0)
+            out[..., 1:3, 1:3] = 10.0
+            return out
+
+    up = route_probability(Centre(), 4, np.zeros((1, 8, 8), np.uint8)) >= 0.5
     assert up.shape == (1, 8, 8) and up[0, 3:5, 3:5].all() and not up[0, 0, 0]
     table = pd.DataFrame(
         [

@@ -52,7 +52,7 @@ def test_an_interrupted_run_resumes_to_the_same_weights(tmp_path: Path, stages: 
     config = curriculum("tiny")
     images, labels = scans()
     options = {"preset": "tiny", "seed": 3, "groups": ["short"] * len(images)}
-    whole, history = train_curriculum(config, stages, images, labels, **options)
+    whole, history, _ = train_curriculum(config, stages, images, labels, **options)
 
     def interrupt(step: int, row: dict) -> None:
         if step == stop_at:
@@ -61,7 +61,7 @@ def test_an_interrupted_run_resumes_to_the_same_weights(tmp_path: Path, stages: 
     with pytest.raises(StoppedError):
         train_curriculum(config, stages, images, labels, checkpoints=tmp_path, on_log=interrupt, **options)
     assert list(tmp_path.glob("*.pt"))  # the state it stopped in
-    resumed, resumed_history = train_curriculum(config, stages, images, labels, checkpoints=tmp_path, **options)
+    resumed, resumed_history, _ = train_curriculum(config, stages, images, labels, checkpoints=tmp_path, **options)
     assert same_weights(weights(whole), weights(resumed))
     assert resumed_history == history
 
@@ -73,8 +73,8 @@ def test_a_checkpoint_of_other_inputs_is_not_resumed(tmp_path: Path) -> None:
     train_curriculum(config, ("stage1",), images, labels, **options)  # leaves its final checkpoint
     other = labels.copy()
     other[:, 40:44, 8:56] = 0
-    fresh, _ = train_curriculum(config, ("stage1",), images, other, preset="tiny", seed=3)
-    again, _ = train_curriculum(config, ("stage1",), images, other, **options)
+    fresh, *_ = train_curriculum(config, ("stage1",), images, other, preset="tiny", seed=3)
+    again, *_ = train_curriculum(config, ("stage1",), images, other, **options)
     assert same_weights(weights(fresh), weights(again))
 
 

@@ -67,7 +67,7 @@ class EvaluationSettings(Config):
 @asset(
     automation_condition=AutomationCondition.eager(),  # follows retraining_job when the automation sensor is on
     group_name="evaluation",
-    code_version="5",
+    code_version="6",  # 6: range bands, each model's weight average over its views
     kinds={"parquet", "mlflow"},
     check_specs=[
         AssetCheckSpec(
@@ -95,10 +95,9 @@ def route_segmentation_evaluation(
     sequences' hand-labelled scans, at the stored Cartesian geometry; the goals the registration is gated on."""
     import mlflow as mlflow_api
 
-    from keepoff_dagster.segmentation import unet
-    from keepoff_dagster.segmentation.data import load_scans, normalise, reduce_image
-    from keepoff_dagster.segmentation.evaluation import goal_table, score_table, threshold_predictions, upsampled_predictions
-    from keepoff_dagster.segmentation.training import predict
+    from keepoff_dagster.segmentation.data import load_scans
+    from keepoff_dagster.segmentation.evaluation import band_table, goal_table, route_masks, score_table, threshold_predictions
+    from keepoff_dagster.segmentation.metrics import RANGE_BANDS_M, band_key, band_name
 
     preset = compute.preset().curriculum
     device = compute.torch_device()
@@ -108,23 +107,25 @@ def route_segmentation_evaluation(
         raise ValueError("the test sequences have no hand-labelled masks to evaluate against")
     stored = scans.images.shape[-1]
     factor = stored // preset.train_width
-    images = normalise(np.stack([reduce_image(image, factor) for image in scans.images]))
-    predictions = {}
-    for key, artifact in (
-        ("stage1", stage1_route_model),
-        ("stage2", stage2_route_model),
-        ("no_curriculum", no_curriculum_baseline),
-        ("full_supervision", full_supervision_reference),
-    ):
-        model, _ = unet.from_artifact(artifact)
-        predictions[key] = upsampled_predictions(predict(model, images, device=device), stored)
+    predictions = {  # each model as the product predicts: its weight average, over its views, scaled up
+        key: route_masks(artifact, scans.images, device)
+        for key, artifact in (
+            ("stage1", stage1_route_model),
+            ("stage2", stage2_route_model),
+            ("no_curriculum", no_curriculum_baseline),
+            ("full_supervision", full_supervision_reference),
+        )
+    }
     predictions["threshold"], best = threshold_predictions(scans, preset.threshold_box * factor)
     predictions["all_route"] = np.ones_like(scans.hand_labels)
-    table = score_table({METHODS[key]: predicted for key, predicted in predictions.items()}, scans)
+    labelled = {METHODS[key]: predicted for key, predicted in predictions.items()}
+    table = score_table(labelled, scans)
+    bands = band_table(labelled, scans)
     goals = goal_table(table, METHODS["stage2"], METHODS["full_supervision"], METHODS["threshold"], config.goals())
     by_method = table.set_index("method")
     stage2 = by_method.loc[METHODS["stage2"]]
     context.log.info("\n" + table.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    context.log.info("\n" + bands.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     context.log.info("\n" + goals.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     picks = np.linspace(0, len(scans) - 1, config.figure_scans).round().astype(int)
     panels = []
@@ -149,10 +150,17 @@ def route_segmentation_evaluation(
         for column, value in by_method.loc[METHODS[key]].items()
         if column != "scans" and pd.notna(value)
     }
+    keys = {label: key for key, label in METHODS.items()}
+    band_keys = {band_name(band): band_key(band) for mode in RANGE_BANDS_M.values() for band in mode}
+    for row in bands[bands["band"] != "all"].itertuples():  # e.g. stage2_short_15_30m_route_iou
+        prefix = f"{keys[row.method]}_{row.range_mode}_{band_keys[row.band]}"
+        for column in ("route_iou", "precision", "recall", "undriven_route_recall"):
+            if pd.notna(getattr(row, column)):
+                metrics[f"{prefix}_{column}"] = float(getattr(row, column))
     passed = bool(goals["passed"].all())
     with mlflow.start_run(context) as run, tempfile.TemporaryDirectory() as tmp:
         grid = image_grid_png(panels, Path(tmp) / "test_scans.png", columns=4, size=2.8)
-        markdown = table.to_markdown(index=False, floatfmt=".3f") + "\n\n" + goals.to_markdown(index=False, floatfmt=".3f")
+        markdown = "\n\n".join(t.to_markdown(index=False, floatfmt=".3f") for t in (table, bands, goals))
         (Path(tmp) / "evaluation.md").write_text(markdown + "\n")
         mlflow_api.log_params({"test_scans": len(scans), "preset": compute.training_preset, "threshold": best["threshold"]})
         mlflow_api.log_metrics(metrics)
@@ -165,6 +173,7 @@ def route_segmentation_evaluation(
         table,
         metadata={
             "evaluation": table_metadata(table),
+            "evaluation_by_range": table_metadata(bands),
             "goals": table_metadata(goals),
             "test_scans": len(scans),
             "geometry": f"{stored} px stored, models at {preset.train_width} px, predictions scaled up before the decision",

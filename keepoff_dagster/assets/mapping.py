@@ -93,6 +93,7 @@ def route_map(
         device=compute.torch_device(),
         shadow_depth_m=config.shadow_depth_m,
         progress=lambda done, total: _log_progress(context, done, total),
+        views=int(model_config.get("views", 1)),
     )
     folder = lake.local_path(ROUTE_MAPS, context.partition_key)
     yaml_path = save_drive_map(folder, drive, sequence.config.origin, config.route_threshold)

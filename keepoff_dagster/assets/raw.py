@@ -38,7 +38,7 @@ class SimulationSettings(Config):
     workers: int = 2
 
 
-@asset(group_name="raw", code_version="sim-2", kinds={"python"})
+@asset(group_name="raw", code_version="sim-3", kinds={"python"})  # 3: test drives start by a never-driven path
 def simulated_recordings(
     context: AssetExecutionContext, config: SimulationSettings, lake: DataLake, compute: Compute
 ) -> MaterializeResult:

@@ -35,7 +35,7 @@ TRAINED_MODEL = {
     "pool": GPU_POOL,
     "op_tags": TRAINING_RESOURCES,
     "group_name": "training",
-    "code_version": "6",  # 6: logged as an MLflow model too
+    "code_version": "7",  # 6: logged as an MLflow model too; 7: the weight average (EMA) is the model
     "io_manager_key": "model_io_manager",
     "kinds": {"pytorch", "mlflow"},
 }
@@ -117,7 +117,7 @@ def _train(
                 mlflow_api.log_metrics({"loss": row["loss"], "label_iou": row["label_iou"]}, step=row["step"])
         else:
             images = normalise(scans.images)
-            artifact, history = train_curriculum(
+            artifact, history, _ = train_curriculum(
                 config,
                 stages,
                 images,
@@ -359,7 +359,7 @@ def no_curriculum_baseline(
     return _train_from_scratch(context, config, lake, compute, mlflow, labelled_radar_shards, ("baseline",))
 
 
-@asset(**{**TRAINED_MODEL, "code_version": "7"})  # 6: the curriculum's loss; 7: MLflow model
+@asset(**{**TRAINED_MODEL, "code_version": "8"})  # 6: the curriculum's loss; 7: MLflow model; 8: the EMA
 def full_supervision_reference(
     context: AssetExecutionContext,
     config: StageSettings,

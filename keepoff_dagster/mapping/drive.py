@@ -47,12 +47,14 @@ def map_drive(
     batch_size: int = 8,
     shadow_depth_m: float = 30.0,
     progress: Callable[[int, int], None] | None = None,
+    views: int = 1,
 ) -> DriveMap:
     """Fuse every scan of `sequence` into a route map; score it where ground_truth/world/ exists.
 
     Scans are segmented `batch_size` at a time and never all held at once (a long drive has
     thousands). The shadow figures need the hand-labelled masks too (they mark obstacle shadows).
-    `cartesian`: the geometry the model's scans were labelled at (the shards'); `config` defaults to RouteMapConfig.
+    `cartesian`: the geometry the model's scans were labelled at (the shards'); `config` defaults to RouteMapConfig;
+    `views`: the rotations each scan's prediction averages (the model artifact's).
     """
     config = config or RouteMapConfig()
     radar = sequence.config.radar
@@ -69,7 +71,7 @@ def map_drive(
     for start in range(0, len(stamps), batch_size):
         batch = [int(t) for t in stamps[start : start + batch_size]]
         compensated = [compensated_scan(sequence.read_scan(t), sequence, fused, cartesian) for t in batch]
-        probabilities = route_probability(model, train_width, np.stack([image for image, _ in compensated]), device)
+        probabilities = route_probability(model, train_width, np.stack([image for image, _ in compensated]), device, views=views)
         for t, (_, motion), probability in zip(batch, compensated, probabilities, strict=True):
             footprint = route_map.add(PlacedScan(probability, motion.reference, resolution, max_range), config)
             if truth is not None and sequence.true_mask_path(t).exists():

@@ -89,6 +89,14 @@ class DataLake(ConfigurableResource):
                 remote.fs.get(remote.path, str(local))
         return local
 
+    def partition_folders(self, asset: str) -> dict[str, Path]:
+        """A partitioned dataset asset's folders (the dataset IO manager's layout) by partition key, as local paths;
+        {} when none was materialised. For scripts that read the lake outside a run (the route study)."""
+        base = self.fetch("assets", asset)
+        if not base.is_dir():
+            return {}
+        return {folder.name: folder for folder in sorted(base.iterdir()) if folder.is_dir() and not folder.name.startswith(".")}
+
     def publish(self, *parts: str) -> UPath:
         """Send the mirror's file or folder at `parts` to a remote lake, replacing what was there (local lakes: nothing to do)."""
         remote = self.path(*parts)

@@ -3,7 +3,8 @@ and the curriculum that holds them. `keepoff_dagster.presets` fills them in; the
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, is_dataclass, replace
+from typing import Any
 
 
 @dataclass(frozen=True)
@@ -47,6 +48,9 @@ class StageConfig:
     # Above 0: the non-negative positive-unlabelled risk (Kiryo et al. 2017) with this route prior
     # among the unlabelled pixels, in place of the class-balanced masked loss (see `pu_loss`).
     route_prior: float = 0.0
+    # The model ends holding the exponential moving average of its weights over about this share of the stage's
+    # steps (0: the last iterate). The demo's three seeds of stage 2 spread less with it (README, "Route study").
+    ema_share: float = 0.15
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
 
@@ -70,6 +74,7 @@ class CurriculumConfig:
     stage2: StageConfig
     baseline: StageConfig
     threshold_box: int = 5
+    views: int = 4  # a prediction averages this many exact rotations of the scan (1, 2, 4 or 8: see training.predict)
 
 
 def curriculum_from_dict(data: dict) -> CurriculumConfig:
@@ -87,4 +92,21 @@ def curriculum_from_dict(data: dict) -> CurriculumConfig:
         stage2=stage(data["stage2"]),
         baseline=stage(data["baseline"]),
         threshold_box=int(data["threshold_box"]),
+        views=int(data.get("views", 1)),
     )
+
+
+def with_overrides(config: Any, overrides: dict[str, Any]) -> Any:
+    """A settings dataclass with dotted fields replaced, e.g. {"stage1.iterations": 350, "stage2.ema_share": 0};
+    an unknown field is an error naming it (a study's configuration is checked before anything trains)."""
+    for dotted, value in overrides.items():
+        head, _, rest = dotted.partition(".")
+        names = {f.name for f in fields(config)}
+        if head not in names:
+            raise ValueError(f"{type(config).__name__} has no field {head!r} (in {dotted!r}); fields: {', '.join(sorted(names))}")
+        inner = getattr(config, head)
+        if rest and not is_dataclass(inner):
+            raise ValueError(f"{dotted!r}: {head} is a value, not a section")
+        new = with_overrides(inner, {rest: value}) if rest else (tuple(value) if isinstance(inner, tuple) else value)
+        config = replace(config, **{head: new})
+    return config

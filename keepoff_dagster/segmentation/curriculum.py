@@ -14,6 +14,7 @@ import json
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -46,6 +47,14 @@ class Checkpoint:
         write_bytes_atomic(self.path, buffer.getvalue())
 
 
+class Trained(NamedTuple):
+    """A curriculum's result: the model artifact (the weight average), the history, and the last iterate's artifact."""
+
+    artifact: dict
+    history: list[dict[str, float]]
+    last_iterate: dict
+
+
 def fingerprint(config: CurriculumConfig, stages: Sequence[str], images: np.ndarray, labels: np.ndarray, seed: int) -> str:
     """A digest of what a training run depends on: the curriculum, the stages, the seed, the scans and their labels."""
     digest = hashlib.sha1(json.dumps([asdict(config), list(stages), seed], sort_keys=True, default=str).encode())
@@ -70,13 +79,15 @@ def train_curriculum(
     on_log: Callable[[int, dict[str, float]], None] | None = None,
     rank: int = 0,
     world: int = 1,
-) -> tuple[dict, list[dict[str, float]]]:
+) -> Trained:
     """Train the stages named (e.g. ("stage1",) or ("stage1", "stage2")) on normalised images and labels [n, W, W].
 
     From `start` (a model artifact) or a new U-Net seeded by `seed`; each rank of a torchrun world
     draws its own views (seed + rank) and DistributedDataParallel averages the gradients. With
     `checkpoints`, a folder, each stage resumes from its checkpoint there. Returns the model artifact
-    and the logged history, `on_log(step, row)` called as it goes, the steps counted across stages.
+    (each stage ends on its weight average, which the next stage starts from), the logged history,
+    `on_log(step, row)` called as it goes, the steps counted across stages, and the last stage's
+    last iterate as an artifact too (what the average is measured against).
     """
     unknown = [name for name in stages if name not in STAGES]
     if unknown:
@@ -98,7 +109,9 @@ def train_curriculum(
             if on_log:
                 on_log(done + step, {**row, "step": done + step})
 
-        rows = train_stage(net, images, labels, stage, seed + rank, log, device, groups, checkpoint=checkpoint)
+        rows, last = train_stage(net, images, labels, stage, seed + rank, log, device, groups, checkpoint=checkpoint)
         history += [{**row, "step": done + row["step"]} for row in rows]
         done += stage.iterations
-    return to_artifact(model, {"train_width": config.train_width, "preset": preset, "ranks": world}), history
+    geometry = {"train_width": config.train_width, "preset": preset, "ranks": world, "views": config.views}
+    artifact = to_artifact(model, geometry)
+    return Trained(artifact, history, {**artifact, "state_dict": last})

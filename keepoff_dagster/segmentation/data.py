@@ -25,6 +25,7 @@ class ScanSet:
     labels: np.ndarray  # [n, W, W] uint8 weak labels
     hand_labels: np.ndarray | None  # [n, W, W] uint8, or None when any scan lacks them
     undriven: np.ndarray | None  # [n, W, W] uint8 1 on never-driven paths, or None
+    resolutions: np.ndarray | None = None  # [n] metres a pixel at this width (the range bands need it)
 
     def __len__(self) -> int:
         return len(self.timestamps)
@@ -77,12 +78,22 @@ def reduce_image(image: np.ndarray, factor: int) -> np.ndarray:
 def load_scans(folders: list[Path], width: int | None) -> ScanSet:
     """Every scan of the shard folders, reduced to `width` pixels across (an integer factor of the stored width;
     None: the stored width, which must then be the same for every scan)."""
-    columns = ["sequence_id", "timestamp", "range_mode", "cart_width", "scan_png", "label_png", "hand_label_png", "undriven_png"]
+    columns = [
+        "sequence_id",
+        "timestamp",
+        "range_mode",
+        "cart_width",
+        "cart_resolution_m",
+        "scan_png",
+        "label_png",
+        "hand_label_png",
+        "undriven_png",
+    ]
     files = sorted(str(p) for folder in folders for p in Path(folder).glob("*.parquet"))
     table = ds.dataset(files, format="parquet").to_table(columns=columns).to_pandas() if files else None
-    table = table.sort_values(["sequence_id", "timestamp"]).reset_index(drop=True)
     if table is None or table.empty:
         raise ValueError(f"no labelled scans in {', '.join(map(str, folders))}")
+    table = table.sort_values(["sequence_id", "timestamp"]).reset_index(drop=True)
     if width is None:
         widths = sorted(set(table["cart_width"]))
         if len(widths) > 1:
@@ -105,6 +116,7 @@ def load_scans(folders: list[Path], width: int | None) -> ScanSet:
         stack("label_png", reduce_labels),
         stack("hand_label_png", reduce_truth),
         stack("undriven_png", reduce_any),
+        (table["cart_resolution_m"] * factors).to_numpy(np.float64),
     )
 
 

@@ -48,7 +48,7 @@ def train_from_spec(spec: dict, say=print) -> dict:
             if rank == 0:
                 say(f"{'+'.join(stages)}: iteration {step}/{total}, loss {row['loss']:.4f}, IoU {row['label_iou']:.3f}")
 
-        artifact, history = train_curriculum(
+        artifact, history, _ = train_curriculum(
             config,
             stages,
             normalise(scans.images),

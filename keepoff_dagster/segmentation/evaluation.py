@@ -4,14 +4,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 import pandas as pd
+import torch
 
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE
 from keepoff_dagster.segmentation.data import ScanSet
-from keepoff_dagster.segmentation.metrics import evaluate
+from keepoff_dagster.segmentation.inference import route_probability
+from keepoff_dagster.segmentation.metrics import RANGE_BANDS_M, evaluate, evaluate_bands
 from keepoff_dagster.segmentation.threshold import best_threshold_iou, smoothed_ring_normalised
+from keepoff_dagster.segmentation.unet import from_artifact
 
 PAPER = {"pixel_accuracy": 0.988, "route_iou": 0.398}
 
@@ -26,24 +28,52 @@ def threshold_predictions(scans: ScanSet, box: int) -> tuple[np.ndarray, dict[st
 
 
 def score_table(predictions: dict[str, np.ndarray], scans: ScanSet) -> pd.DataFrame:
-    """One row a method: pooled scores over all test scans, and the route IoU per range mode."""
+    """One row a method: pooled scores over all test scans, and per range mode the route IoU and the recall of the
+    never-driven paths its scans see (NaN where none does)."""
     rows = []
     for method, predicted in predictions.items():
         row = {"method": method, **evaluate(predicted, scans.hand_labels, scans.undriven)}
         for mode in sorted(set(scans.range_modes)):
             pick = scans.range_modes == mode
-            row[f"route_iou_{mode}"] = evaluate(predicted[pick], scans.hand_labels[pick])["route_iou"]
+            undriven = None if scans.undriven is None else scans.undriven[pick]
+            found = evaluate(predicted[pick], scans.hand_labels[pick], undriven)
+            row[f"route_iou_{mode}"] = found["route_iou"]
+            if undriven is not None:
+                row[f"undriven_route_recall_{mode}"] = found["undriven_route_recall"]
         rows.append(row)
     rows.append({"method": "the paper (Williams et al. 2020, real data)", **PAPER})
     return pd.DataFrame(rows)
 
 
-def upsampled_predictions(probability: np.ndarray, width: int, threshold: float = 0.5) -> np.ndarray:
-    """Route masks [n, width, width] from probabilities at the training width, scaled up bilinearly before the decision."""
-    if probability.shape[-1] == width:
-        return (probability >= threshold).astype(np.uint8)
-    size = (width, width)
-    return np.stack([cv2.resize(p, size, interpolation=cv2.INTER_LINEAR) >= threshold for p in probability]).astype(np.uint8)
+BAND_COLUMNS = ["method", "range_mode", "band", "route_iou", "precision", "recall", "undriven_route_recall", "route_pixels"]
+
+
+def band_table(predictions: dict[str, np.ndarray], scans: ScanSet) -> pd.DataFrame:
+    """One row a method, range mode and band of distance from the radar (`metrics.RANGE_BANDS_M`, and `all` for the
+    mode's scans pooled): route IoU, precision, recall, never-driven recall, and the band's true route pixels."""
+    if scans.resolutions is None:
+        raise ValueError("the test scans carry no resolution: no range bands")
+    rows = []
+    for mode in sorted(set(scans.range_modes)):
+        pick = scans.range_modes == mode
+        resolutions = set(scans.resolutions[pick].round(6))
+        if len(resolutions) > 1:
+            raise ValueError(f"{mode}-range test scans of several resolutions {sorted(resolutions)}: bands need one")
+        truth, undriven = scans.hand_labels[pick], None if scans.undriven is None else scans.undriven[pick]
+        for method, predicted in predictions.items():
+            pooled = {"band": "all", **evaluate(predicted[pick], truth, undriven), "route_pixels": int((truth == ROUTE).sum())}
+            bands = evaluate_bands(predicted[pick], truth, float(scans.resolutions[pick][0]), RANGE_BANDS_M[mode], undriven)
+            rows += [{"method": method, "range_mode": mode, **row} for row in (*bands, pooled)]
+    return pd.DataFrame(rows).reindex(columns=BAND_COLUMNS)  # never-driven recall NaN where no scan knows them
+
+
+def route_masks(artifact: dict, images: np.ndarray, device: torch.device | str = "cpu", views: int | None = None) -> np.ndarray:
+    """0/1 route masks [n, W, W] of stored uint8 Cartesian scans by a model artifact, as the product decides: at its
+    training width, averaged over its `views` rotations (or these), scaled up before p >= 0.5."""
+    model, config = from_artifact(artifact)
+    chosen = int(config.get("views", 1)) if views is None else views
+    probability = route_probability(model, int(config["train_width"]), images, device, views=chosen)
+    return (probability >= 0.5).astype(np.uint8)
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,25 @@ from __future__ import annotations
 
 import numpy as np
 
+from keepoff_dagster.formats.cartesian import pixel_ranges
 from keepoff_dagster.formats.masks import ROUTE, UNKNOWN
+
+# Bands of distance from the radar (metres) each range mode's route figures are also given in: near the radar,
+# where the wheel tracks are, and beyond them (issue 24). The short-range scan reaches 51 m at its edges.
+RANGE_BANDS_M: dict[str, tuple[tuple[float, float], ...]] = {
+    "short": ((0.0, 15.0), (15.0, 30.0), (30.0, 50.0)),
+    "long": ((0.0, 50.0), (50.0, 100.0), (100.0, 200.0)),
+}
+
+
+def band_name(band: tuple[float, float]) -> str:
+    """`15-30 m`: a band as a table shows it."""
+    return f"{band[0]:g}-{band[1]:g} m"
+
+
+def band_key(band: tuple[float, float]) -> str:
+    """`15_30m`: a band in a metric's name."""
+    return f"{band[0]:g}_{band[1]:g}m"
 
 
 def confusion(predicted: np.ndarray, truth: np.ndarray, region: np.ndarray | None = None) -> dict[str, int]:
@@ -45,18 +63,39 @@ def scores(counts: dict[str, int]) -> dict[str, float]:
     }
 
 
-def evaluate(predicted: np.ndarray, truth: np.ndarray, undriven: np.ndarray | None = None) -> dict[str, float]:
+def evaluate(
+    predicted: np.ndarray, truth: np.ndarray, undriven: np.ndarray | None = None, region: np.ndarray | None = None
+) -> dict[str, float]:
     """Scores of [n, W, W] predictions, pooled over scans; with `undriven`, also never-driven-path IoU, recall, precision.
 
     Those leave out the pixels of driven paths, so every true route pixel left is one the audio
     never labelled, and pool over the scans that see a never-driven path (NaN when none does).
+    With `region` ([W, W] bool), only its pixels are judged (a band of range, say).
     """
-    out = scores(confusion(predicted, truth))  # counts pool over the whole stack at once
+    out = scores(confusion(predicted, truth, region))  # counts pool over the whole stack at once
     if undriven is not None:
         seen = undriven.reshape(len(undriven), -1).any(axis=1)
-        region = ~((truth[seen] == ROUTE) & (undriven[seen] == 0))
-        found = scores(confusion(predicted[seen], truth[seen], region))
+        judged = ~((truth[seen] == ROUTE) & (undriven[seen] == 0))
+        found = scores(confusion(predicted[seen], truth[seen], judged if region is None else judged & region))
         out["undriven_route_iou"], out["undriven_route_recall"] = found["route_iou"], found["recall"]
         out["undriven_route_precision"] = found["precision"]
     out["scans"] = len(predicted)
     return out
+
+
+def evaluate_bands(
+    predicted: np.ndarray,
+    truth: np.ndarray,
+    resolution: float,
+    bands: tuple[tuple[float, float], ...],
+    undriven: np.ndarray | None = None,
+) -> list[dict[str, float]]:
+    """`evaluate` in each band [low, high) of distance from the radar, at the centre of [n, W, W] masks of
+    `resolution` metres a pixel; a row a band, with its true route pixels (`route_pixels`)."""
+    distance = pixel_ranges(predicted.shape[-1], resolution)
+    rows = []
+    for low, high in bands:
+        region = (distance >= low) & (distance < high)
+        row = evaluate(predicted, truth, undriven, region)
+        rows.append({"band": band_name((low, high)), **row, "route_pixels": int(((truth == ROUTE) & region).sum())})
+    return rows

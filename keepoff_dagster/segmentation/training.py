@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812 (the PyTorch convention)
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.segmentation.augment import CropSampler
@@ -79,6 +80,22 @@ def pu_loss(logits: torch.Tensor, labels: torch.Tensor, prior: float, labelled_n
     return loss
 
 
+class Stage(NamedTuple):
+    """What a stage returns: its logged history and the last iterate's weights (the model holds the average)."""
+
+    history: list[dict[str, float]]
+    last_iterate: dict[str, torch.Tensor]
+
+
+def weight_average(model: torch.nn.Module, config: StageConfig) -> AveragedModel | None:
+    """The exponential moving average of the weights and batch-norm statistics over about `ema_share` of the
+    stage's steps (decay 1 - 1/steps), or None when `ema_share` is 0."""
+    if config.ema_share <= 0:
+        return None
+    steps = max(config.ema_share * config.iterations, 1.0)
+    return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(1.0 - 1.0 / steps), use_buffers=True)
+
+
 def train_stage(
     model: UNet,
     images: np.ndarray,
@@ -89,12 +106,14 @@ def train_stage(
     device: torch.device | str = "cpu",
     groups: list[str] | None = None,
     checkpoint: Checkpoint | None = None,
-) -> list[dict[str, float]]:
-    """Train `model` in place on normalised images [n, W, W] and labels [n, W, W]; returns the logged history.
+) -> Stage:
+    """Train `model` in place on normalised images [n, W, W] and labels [n, W, W]; it ends holding the weight average.
 
     Every `log_every` iterations: mean loss, and the route IoU on the labelled pixels of the
     views of that stretch (how well the model fits its own labels). With a `checkpoint`, the
-    state is saved there at each of those points, and a saved state is resumed from.
+    state is saved there at each of those points, and a saved state is resumed from. The
+    exponential moving average of the weights (`weight_average`) is what the model holds at the
+    end: it moves less between seeds than the last iterate, which is returned beside the history.
     """
     torch.manual_seed(seed)
     weights = class_weights(labels, config.max_class_weight)
@@ -109,6 +128,8 @@ def train_stage(
         groups,
     )
     model.to(device)
+    module = getattr(model, "module", model)  # under DistributedDataParallel: the U-Net it wraps
+    average = weight_average(module, config)
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=config.learning_rate, total_steps=config.iterations)
     history, losses, counts = [], [], np.zeros(3)
@@ -120,6 +141,8 @@ def train_stage(
         schedule.load_state_dict(saved["schedule"])
         sampler.generator.set_state(saved["sampler"])
         torch.set_rng_state(saved["torch"])
+        if average is not None:
+            average.load_state_dict(saved["average"])
         history, first = saved["history"], saved["step"] + 1
     model.train()
     for step in range(first, config.iterations + 1):
@@ -134,6 +157,8 @@ def train_stage(
         loss.backward()
         optimiser.step()
         schedule.step()
+        if average is not None:
+            average.update_parameters(module)
         losses.append(loss.item())
         with torch.no_grad():
             known = (y == ROUTE) | (y == NOT_ROUTE)
@@ -155,10 +180,14 @@ def train_stage(
                         "schedule": schedule.state_dict(),
                         "sampler": sampler.generator.get_state(),
                         "torch": torch.get_rng_state(),
+                        **({"average": average.state_dict()} if average is not None else {}),
                     }
                 )
     model.cpu()
-    return history
+    last = {k: v.detach().clone() for k, v in module.state_dict().items()}
+    if average is not None:
+        module.load_state_dict(average.module.cpu().state_dict())
+    return Stage(history, last)
 
 
 def new_model(config: UNetConfig, seed: int) -> UNet:
@@ -166,13 +195,32 @@ def new_model(config: UNetConfig, seed: int) -> UNet:
     return UNet(config)
 
 
+VIEWS = (1, 2, 4, 8)  # test-time views: the scan, then rotations by 90 degrees, then those mirrored
+
+
+def _view(x: torch.Tensor, k: int, inverse: bool = False) -> torch.Tensor:
+    """View k of a batch [b, 1, W, W] (k % 4 quarter turns, mirrored for k >= 4), or its inverse: exact, no resampling."""
+    turns, mirror = k % 4, k >= 4
+    if not inverse:
+        x = torch.flip(x, dims=(-1,)) if mirror else x
+        return torch.rot90(x, turns, dims=(-2, -1))
+    x = torch.rot90(x, -turns, dims=(-2, -1))
+    return torch.flip(x, dims=(-1,)) if mirror else x
+
+
 @torch.no_grad()
-def predict(model: UNet, images: np.ndarray, batch_size: int = 8, device: torch.device | str = "cpu") -> np.ndarray:
-    """Route probabilities [n, W, W] float32 of normalised whole scans, computed on `device`."""
+def predict(
+    model: UNet, images: np.ndarray, batch_size: int = 8, device: torch.device | str = "cpu", views: int = 1
+) -> np.ndarray:
+    """Route probabilities [n, W, W] float32 of normalised whole scans, computed on `device`, averaged over `views`
+    exact rotations and mirrorings of each scan (1: the scan alone; the radar sees a path the same at any heading)."""
+    if views not in VIEWS:
+        raise ValueError(f"views must be one of {VIEWS}, not {views}")
     model.eval().to(device)
     out = []
     for start in range(0, len(images), batch_size):
         x = torch.from_numpy(np.ascontiguousarray(images[start : start + batch_size]))[:, None].to(device)
-        out.append(torch.sigmoid(model(x))[:, 0].cpu().numpy())
+        p = sum(_view(torch.sigmoid(model(_view(x, k))), k, inverse=True) for k in range(views)) / views
+        out.append(p[:, 0].cpu().numpy())
     model.cpu()
     return np.concatenate(out) if out else np.zeros((0, *images.shape[1:]), np.float32)

@@ -155,6 +155,9 @@ class SequenceSpec(_Model):
     split: Literal["train", "test"]
     range_mode: Literal["short", "long"] = "short"
     duration_s: float = Field(120.0, gt=0)
+    start_by_undriven: bool = Field(
+        False, description="start where a driven path passes closest to the never-driven one (a test drive that sees it)"
+    )
 
 
 class CartesianSpec(_Model):

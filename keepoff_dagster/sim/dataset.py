@@ -86,7 +86,9 @@ def build_tile(config: SimulationConfig, plan: SequencePlan, seed: int) -> tuple
     length = plan.spec.duration_s * float(np.mean(config.vehicle.speed_mps)) * ROUTE_MARGIN + 60
 
     def planner(paths, path_id, rng_):
-        return plan_route(paths, path_id, rng_, config.vehicle, length, config.world.size_m)
+        return plan_route(
+            paths, path_id, rng_, config.vehicle, length, config.world.size_m, start_by_undriven=plan.spec.start_by_undriven
+        )
 
     world, route = generate_world(config.world, config.radar, rng, planner)
     return world, drive(route, config.vehicle, plan.spec.duration_s, rng)

@@ -52,12 +52,20 @@ def _crosses(path_id: np.ndarray, start: np.ndarray, end: np.ndarray, forbidden:
 
 
 def plan_route(
-    paths: list[GravelPath], path_id: np.ndarray, rng: np.random.Generator, config: VehicleConfig, length_m: float, size_m: float
+    paths: list[GravelPath],
+    path_id: np.ndarray,
+    rng: np.random.Generator,
+    config: VehicleConfig,
+    length_m: float,
+    size_m: float,
+    start_by_undriven: bool = False,
 ) -> np.ndarray:
     """Centre-line waypoints ([M, 2], 0.5 m apart, smoothed) of a route of about `length_m` metres.
 
     Follows a driven path for a stretch, then crosses the grass to another driven path (never
     over a never-driven one); at a dead end with nowhere to cross to, it turns round on a U-turn.
+    With `start_by_undriven` it starts where a driven path passes closest to a never-driven one,
+    so the first scans see a path no wheel labels.
     """
     driven = [k for k, p in enumerate(paths) if p.driven]
     forbidden = {k + 1 for k, p in enumerate(paths) if not p.driven}
@@ -68,6 +76,9 @@ def plan_route(
     inside = np.flatnonzero(np.all(np.abs(paths[k].points) < half, axis=1))
     i = int(rng.choice(inside)) if len(inside) else len(paths[k].points) // 2
     direction = int(rng.choice([-1, 1]))
+    undriven = [p.points for p in paths if not p.driven]
+    if start_by_undriven and undriven:
+        k, i = _closest_to(paths, driven, np.concatenate(undriven), half)
     offset = 0.0
     while total < length_m:
         path = paths[k]
@@ -103,6 +114,18 @@ def plan_route(
     s = np.arange(0, arc[-1], STEP_M)
     route = np.stack([np.interp(s, arc, route[:, 0]), np.interp(s, arc, route[:, 1])], axis=-1)
     return gaussian_filter1d(route, 4.0, axis=0, mode="nearest")  # round the corners: ~2 m
+
+
+def _closest_to(paths: list[GravelPath], driven: list[int], points: np.ndarray, half: float) -> tuple[int, int]:
+    """(path, point index) of the driven paths' point inside `half` of the centre nearest to any of `points`."""
+    best = (np.inf, driven[0], len(paths[driven[0]].points) // 2)
+    for k in driven:
+        inside = np.flatnonzero(np.all(np.abs(paths[k].points) < half, axis=1))
+        if len(inside):
+            d = np.min(np.linalg.norm(paths[k].points[inside, None] - points[None, ::4], axis=-1), axis=1)
+            m = int(np.argmin(d))
+            best = min(best, (float(d[m]), k, int(inside[m])))
+    return best[1], best[2]
 
 
 def _find_crossing(

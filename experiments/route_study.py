@@ -1,0 +1,126 @@
+"""The route study (`make study`): each configuration trained with three seeds on each lake's labelled shards, scored
+per range band; mean +- standard deviation over seeds into experiments/results/route_study.md and .csv.
+
+Every lake must hold `labelled_radar_shards` (`make demo`, or `make demo SEED=1 LAKE=...` for a park the tuning
+never saw). A configuration is the preset's curriculum with dotted overrides, e.g.
+
+    .venv/bin/python experiments/route_study.py --lake data_lake --lake /tmp/keepoff-seed1 \\
+        --configuration prior-0.15 stage1.route_prior=0.15 stage2.route_prior=0.15
+
+(without --configuration: the preset as it is). Each trained model is scored as the product predicts (its weight
+average, over the curriculum's views), and by its weight average on the scan alone and its last iterate on the scan
+alone, so the table shows what each averaging does to the spread between seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import torch
+
+from keepoff_dagster import presets
+from keepoff_dagster.formats.files import write_text_atomic
+from keepoff_dagster.resources.lake import DataLake
+from keepoff_dagster.segmentation.config import with_overrides
+from keepoff_dagster.segmentation.study import FIGURES, METHODS, load_park, markdown, run_study, summarise
+from keepoff_dagster.sim.dataset import MARKER
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def park_name(lake: Path) -> str:
+    """`demo seed 0` from the lake's simulation marker, else the lake's folder name."""
+    marker = lake / "raw" / MARKER
+    if marker.is_file():
+        made = json.loads(marker.read_text())
+        return f"{made.get('preset')} seed {made.get('seed')}"
+    return lake.name
+
+
+def parse_configurations(given: list[list[str]] | None) -> dict[str, dict]:
+    """{name: {dotted field: value}} from `--configuration NAME KEY=VALUE ...` (values as JSON where they parse)."""
+    out: dict[str, dict] = {}
+    for name, *pairs in given or [["preset"]]:
+        values = {}
+        for pair in pairs:
+            key, sep, raw = pair.partition("=")
+            if not sep:
+                raise SystemExit(f"route_study: {pair!r} in configuration {name!r} is not KEY=VALUE")
+            try:
+                values[key] = json.loads(raw)
+            except json.JSONDecodeError:
+                values[key] = raw
+        out[name] = values
+    return out
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--lake", action="append", required=True, help="a data lake with labelled_radar_shards (repeat)")
+    parser.add_argument("--preset", default="demo", choices=presets.NAMES)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds (default: 0 1 2)")
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    parser.add_argument("--configuration", nargs="+", action="append", metavar="NAME [KEY=VALUE ...]")
+    parser.add_argument("--out", default=str(ROOT / "experiments" / "results" / "route_study"), help="path stem of .md/.csv")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    configurations = parse_configurations(args.configuration)
+    base = presets.curriculum(args.preset)
+    curricula = {name: with_overrides(base, values) for name, values in configurations.items()}  # checked before training
+    parks = []
+    for given in args.lake:
+        lake = DataLake(root=str(Path(given).resolve()))
+        folders = list(lake.partition_folders("labelled_radar_shards").values())
+        if not folders:
+            print(f"route_study: {given}: no labelled_radar_shards (materialise them: make demo)", file=sys.stderr)
+            return 1
+        parks.append(load_park(park_name(Path(lake.root)), folders, base.train_width))
+    started = time.perf_counter()
+    runs = pd.concat(
+        [
+            run_study(
+                parks,
+                config,
+                args.seeds,
+                args.methods,
+                preset=args.preset,
+                configuration=name,
+                say=lambda line: print(f"[{(time.perf_counter() - started) / 60:.1f} min] {line}", flush=True),
+            )
+            for name, config in curricula.items()
+        ],
+        ignore_index=True,
+    )
+    minutes = (time.perf_counter() - started) / 60
+    summary = summarise(runs)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out.with_suffix(".csv"), summary.to_csv(index=False, float_format="%.4f"))
+    write_text_atomic(out.with_name(out.name + "_runs.csv"), runs.to_csv(index=False, float_format="%.4f"))
+    header = [
+        "# Route study",
+        "",
+        f"`{' '.join(['experiments/route_study.py', *sys.argv[1:]])}`: preset {args.preset}, training seeds "
+        f"{' '.join(map(str, args.seeds))}, {minutes:.0f} min on {torch.get_num_threads()} threads.",
+        "",
+        "Configurations: "
+        + "; ".join(f"{n} ({', '.join(f'{k}={v}' for k, v in c.items()) or 'as the preset'})" for n, c in configurations.items())
+        + ".",
+        "Scored on each park's hand-labelled test scans at the stored geometry; `all`: the range mode's scans pooled.",
+        "`scored as`: the weight average (what the product saves) or the last iterate, over how many views of each scan.",
+        "",
+    ]
+    body = "\n".join(markdown(summary, figure) for figure in FIGURES)
+    write_text_atomic(out.with_suffix(".md"), "\n".join(header) + body)
+    print(f"route study: {len(runs)} rows in {minutes:.1f} min; {out.with_suffix('.md')} and {out.with_suffix('.csv')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

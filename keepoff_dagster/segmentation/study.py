@@ -1,0 +1,183 @@
+"""The route study: each configuration trained with several seeds on the labelled shards of one or more parks, and
+scored per range band, so that a lever is judged by a mean and a spread, never by one run.
+
+It calls what the product calls: `curriculum.train_curriculum` for every training, `pseudo.pseudo_label_scans`
+between stage 1 and stage 2 (a generator a training sequence, as the `pseudo_labels` asset seeds them),
+`evaluation.route_masks`, `threshold_predictions` and `band_table` for the scores. Each trained model is scored
+as the product predicts with it (its weight average over its views) and, beside that, by its last iterate and
+on the scan alone, so the study measures what the weight average and the rotation averaging each do.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from keepoff_dagster.radar.shards import png_image, shard_split
+from keepoff_dagster.segmentation.config import CurriculumConfig
+from keepoff_dagster.segmentation.curriculum import Trained, train_curriculum
+from keepoff_dagster.segmentation.data import ScanSet, load_scans, normalise
+from keepoff_dagster.segmentation.evaluation import band_table, route_masks, threshold_predictions
+from keepoff_dagster.segmentation.pseudo import pseudo_label_scans
+from keepoff_dagster.segmentation.unet import from_artifact
+
+METHODS = ("stage1", "stage2", "reference")  # the reference: the same curriculum on the hand labels (an oracle)
+FIGURES = ("route_iou", "precision", "recall", "undriven_route_recall")
+
+
+@dataclass(frozen=True)
+class Park:
+    """One simulated dataset's labelled shards: its training scans at the training width, its test scans as stored."""
+
+    name: str
+    train: ScanSet
+    test: ScanSet
+
+
+def load_park(name: str, folders: Sequence[Path], train_width: int) -> Park:
+    """A park from its sequences' shard folders, split as the shards record it."""
+    splits = {folder: shard_split(folder) for folder in folders}
+    train = [folder for folder, split in splits.items() if split == "train"]
+    test = [folder for folder, split in splits.items() if split == "test"]
+    if not train or not test:
+        raise ValueError(f"{name}: needs training and test shards, found {sorted(set(splits.values()))} in {list(folders)}")
+    test_scans = load_scans(test, None)
+    if test_scans.hand_labels is None:
+        raise ValueError(f"{name}: the test sequences have no hand-labelled masks to score against")
+    return Park(name, load_scans(train, train_width), test_scans)
+
+
+@dataclass(frozen=True)
+class Variant:
+    """How a trained model is scored: its weight average or its last iterate, over how many views of each scan."""
+
+    weights: str  # "average" (what the product saves) or "last iterate"
+    views: int
+
+    @property
+    def label(self) -> str:
+        return f"{self.weights}, {self.views} view{'s' if self.views > 1 else ''}"
+
+
+def variants(config: CurriculumConfig) -> list[Variant]:
+    """The product's way (the average over the curriculum's views) first, then each averaging taken away alone."""
+    chosen = [Variant("average", config.views), Variant("average", 1), Variant("last iterate", 1)]
+    return list(dict.fromkeys(chosen))
+
+
+def pseudo_labelled(model_artifact: dict, scans: ScanSet, config: CurriculumConfig, seed: int, device) -> np.ndarray:
+    """Stage 1's pseudo-labels merged with the audio labels [n, W, W], a generator a training sequence (seed, index)
+    as the `pseudo_labels` asset draws them."""
+    model, _ = from_artifact(model_artifact)
+    merged = np.empty_like(scans.labels)
+    for index, sequence in enumerate(dict.fromkeys(scans.sequence_ids)):
+        pick = np.flatnonzero(scans.sequence_ids == sequence)
+        table, _ = pseudo_label_scans(
+            model, scans.select(pick), config.pseudo, np.random.default_rng([seed, index]), None, device
+        )
+        merged[pick] = np.stack([png_image(value) for value in table["pseudo_label_png"]])
+    return merged
+
+
+def train_methods(
+    park: Park, config: CurriculumConfig, methods: Sequence[str], *, preset: str, seed: int, device
+) -> dict[str, Trained]:
+    """The methods trained on a park with one seed: stage 1 on the audio labels, stage 2 fine-tuned from it on its
+    pseudo-labels, the reference (both stages) on the hand labels."""
+    images, groups = normalise(park.train.images), list(park.train.range_modes)
+    options = {"preset": preset, "seed": seed, "device": device, "groups": groups}
+    trained: dict[str, Trained] = {}
+    if "stage1" in methods or "stage2" in methods:
+        trained["stage1"] = train_curriculum(config, ("stage1",), images, park.train.labels, **options)
+    if "stage2" in methods:
+        merged = pseudo_labelled(trained["stage1"].artifact, park.train, config, seed, device)
+        trained["stage2"] = train_curriculum(config, ("stage2",), images, merged, start=trained["stage1"].artifact, **options)
+    if "reference" in methods:
+        if park.train.hand_labels is None:
+            raise ValueError(f"{park.name}: the training sequences have no hand labels: no reference")
+        trained["reference"] = train_curriculum(config, ("stage1", "stage2"), images, park.train.hand_labels, **options)
+    return {method: trained[method] for method in methods}
+
+
+def run_study(
+    parks: Sequence[Park],
+    config: CurriculumConfig,
+    seeds: Sequence[int],
+    methods: Sequence[str] = METHODS,
+    *,
+    preset: str,
+    configuration: str = "preset",
+    device: torch.device | str = "cpu",
+    say: Callable[[str], None] = print,
+) -> pd.DataFrame:
+    """A row a park, seed, method, scoring variant, range mode and band (`evaluation.band_table`'s figures).
+
+    The best single threshold is scored once a park (it has no seed; it is chosen with the test truth in hand).
+    """
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise ValueError(f"unknown study methods {unknown}; choose from {METHODS}")
+    rows = []
+    for park in parks:
+        factor = park.test.images.shape[-1] // config.train_width
+        threshold, _ = threshold_predictions(park.test, config.threshold_box * factor)
+        frames = [band_table({"threshold": threshold}, park.test).assign(seed=-1, weights="", views=0)]
+        for seed in seeds:
+            say(f"{park.name}, seed {seed}: training {', '.join(methods)}")
+            for method, trained in train_methods(park, config, methods, preset=preset, seed=seed, device=device).items():
+                for variant in variants(config):
+                    artifact = trained.artifact if variant.weights == "average" else trained.last_iterate
+                    masks = route_masks(artifact, park.test.images, device, views=variant.views)
+                    table = band_table({method: masks}, park.test)
+                    frames.append(table.assign(seed=seed, weights=variant.weights, views=variant.views))
+        rows += [frame.assign(park=park.name) for frame in frames]
+    runs = pd.concat(rows, ignore_index=True).assign(configuration=configuration)
+    front = ["configuration", "park", "method", "weights", "views", "seed", "range_mode", "band"]
+    return runs[front + [c for c in runs.columns if c not in front]]
+
+
+def summarise(runs: pd.DataFrame) -> pd.DataFrame:
+    """Mean, standard deviation (over seeds, n - 1) and seed count of each figure, a row a configuration, park,
+    method, variant, range mode and band."""
+    keys = ["configuration", "park", "method", "weights", "views", "range_mode", "band"]
+    grouped = runs.groupby(keys, sort=False, dropna=False)
+    out = grouped[list(FIGURES)].agg(["mean", "std"])
+    out.columns = [f"{figure}_{stat}" for figure, stat in out.columns]
+    out["seeds"] = grouped.size()
+    return out.reset_index()
+
+
+def markdown(summary: pd.DataFrame, figure: str = "route_iou") -> str:
+    """One table a park: a row a configuration, method and variant, a column a range band, cells `mean +- std`."""
+    parts = []
+    for park, rows in summary.groupby("park", sort=False):
+        cells = rows.assign(
+            where=rows["range_mode"] + " " + rows["band"],
+            row=rows["configuration"]
+            + " | "
+            + rows["method"]
+            + " | "
+            + np.where(rows["views"] > 0, rows["weights"] + ", " + rows["views"].astype(str) + " views", "-")
+            + " | "
+            + rows["seeds"].astype(str),
+            cell=[_cell(m, s) for m, s in zip(rows[f"{figure}_mean"], rows[f"{figure}_std"], strict=True)],
+        )
+        table = cells.pivot(index="row", columns="where", values="cell")
+        table = table.reindex(index=list(dict.fromkeys(cells["row"])), columns=list(dict.fromkeys(cells["where"])))
+        header = "| configuration | method | scored as | seeds | " + " | ".join(table.columns) + " |"
+        lines = [f"### {park}: {figure.replace('_', ' ')}, mean +- std over seeds", "", header]
+        lines.append("|" + " --- |" * (4 + len(table.columns)))
+        lines += [f"| {row} | " + " | ".join(table.loc[row].fillna("")) + " |" for row in table.index]
+        parts.append("\n".join(lines))
+    return "\n\n".join(parts) + "\n"
+
+
+def _cell(mean: float, std: float) -> str:
+    if pd.isna(mean):
+        return "n/a"
+    return f"{mean:.3f}" if pd.isna(std) else f"{mean:.3f} +- {std:.3f}"

@@ -1,0 +1,218 @@
+"""The instrument route figures are read with: range bands, the weight average, rotation averaging, the study."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from conftest import labelled_shards
+
+from keepoff_dagster.formats.cartesian import pixel_ranges
+from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
+from keepoff_dagster.presets import curriculum
+from keepoff_dagster.segmentation.config import with_overrides
+from keepoff_dagster.segmentation.curriculum import train_curriculum
+from keepoff_dagster.segmentation.data import ScanSet, load_scans, normalise
+from keepoff_dagster.segmentation.evaluation import band_table
+from keepoff_dagster.segmentation.metrics import RANGE_BANDS_M, evaluate_bands
+from keepoff_dagster.segmentation.study import load_park, markdown, run_study, summarise
+from keepoff_dagster.segmentation.training import predict
+from keepoff_dagster.segmentation.unet import UNet
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def ringed(width: int, resolution: float) -> tuple[np.ndarray, np.ndarray]:
+    """Truth: route within 30 m of the radar, not route beyond, unknown past 50 m. Prediction: route within 15 m and
+    on the left half of the scan. Per band, then: 0-15 m IoU 1; 15-30 m half the route found (IoU 0.5, precision 1,
+    recall 0.5, the grid being mirror-symmetric); 30-50 m no route, half the pixels called route (IoU 0, precision 0)."""
+    distance = pixel_ranges(width, resolution)
+    truth = np.where(distance < 30, ROUTE, NOT_ROUTE).astype(np.uint8)
+    truth[distance >= 50] = UNKNOWN
+    predicted = np.zeros((width, width), np.uint8)
+    predicted[:, : width // 2] = ROUTE
+    predicted[distance < 15] = ROUTE
+    return predicted[None], truth[None]
+
+
+@pytest.mark.parametrize(("width", "resolution"), [(200, 0.5), (104, 1.0)])
+def test_route_figures_per_range_band_on_a_mask_with_known_answers(width: int, resolution: float) -> None:
+    predicted, truth = ringed(width, resolution)
+    rows = {row["band"]: row for row in evaluate_bands(predicted, truth, resolution, RANGE_BANDS_M["short"])}
+    assert list(rows) == ["0-15 m", "15-30 m", "30-50 m"]
+    assert rows["0-15 m"]["route_iou"] == 1.0 and rows["0-15 m"]["recall"] == 1.0
+    assert rows["15-30 m"]["route_iou"] == 0.5
+    assert rows["15-30 m"]["precision"] == 1.0 and rows["15-30 m"]["recall"] == 0.5
+    assert rows["30-50 m"]["route_iou"] == 0.0 and rows["30-50 m"]["precision"] == 0.0
+    assert np.isnan(rows["30-50 m"]["recall"])  # no route there to find
+    assert rows["30-50 m"]["route_pixels"] == 0
+    band = (pixel_ranges(width, resolution) >= 15) & (pixel_ranges(width, resolution) < 30)
+    assert rows["15-30 m"]["route_pixels"] == int(band.sum())
+
+
+def test_the_band_table_reads_each_scans_resolution_and_pools_each_range_mode() -> None:
+    short_p, short_t = ringed(200, 0.5)  # a short-range scan at 0.5 m a pixel: 100 m across
+    long_p, long_t = np.ones((1, 200, 200), np.uint8), np.full((1, 200, 200), ROUTE, np.uint8)  # long: all route, found
+    undriven = np.zeros((2, 200, 200), np.uint8)
+    undriven[0][short_t[0] == ROUTE] = 1  # every short-range route pixel on a never-driven path
+    scans = ScanSet(
+        np.array(["a", "b"]),
+        np.array([0, 1]),
+        np.array(["short", "long"]),
+        np.zeros((2, 200, 200), np.uint8),
+        np.full((2, 200, 200), UNKNOWN, np.uint8),
+        np.concatenate([short_t, long_t]),
+        undriven,
+        np.array([0.5, 2.0]),
+    )
+    table = band_table({"m": np.concatenate([short_p, long_p])}, scans).set_index(["range_mode", "band"])
+    assert table.loc[("short", "15-30 m"), "route_iou"] == 0.5
+    assert table.loc[("short", "15-30 m"), "undriven_route_recall"] == 0.5  # the route found there is never-driven
+    assert list(table.loc["long"].index) == ["0-50 m", "50-100 m", "100-200 m", "all"]  # 200 m across at 2 m a pixel
+    assert table.loc[("long", "100-200 m"), "route_iou"] == 1.0
+    short = table.loc[("short", "all")]
+    assert short["route_pixels"] == int((short_t == ROUTE).sum())
+
+
+def tiny_scans() -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(0)
+    images = normalise(rng.integers(0, 255, (4, 64, 64)).astype(np.uint8))
+    labels = np.full((4, 64, 64), UNKNOWN, np.uint8)
+    labels[:, 30:34, 8:56], labels[:, 10:14, 8:56] = ROUTE, NOT_ROUTE
+    return images, labels
+
+
+def test_the_weight_average_is_the_model_and_leaves_the_training_as_it_was() -> None:
+    config = curriculum("tiny")
+    images, labels = tiny_scans()
+    options = {"preset": "tiny", "seed": 3}
+    averaged = train_curriculum(config, ("stage1", "stage2"), images, labels, **options)
+    plain_stage = {"stage1": replace(config.stage1, ema_share=0.0), "stage2": replace(config.stage2, ema_share=0.0)}
+    plain = train_curriculum(replace(config, **plain_stage), ("stage1",), images, labels, **options)
+    assert averaged.artifact["config"]["views"] == config.views
+    weights, last = averaged.artifact["state_dict"], averaged.last_iterate["state_dict"]
+    assert any(not torch.equal(weights[k], last[k]) for k in weights if weights[k].is_floating_point())
+    # without the average the model is its last iterate, and the average never steers the training
+    assert all(torch.equal(plain.artifact["state_dict"][k], plain.last_iterate["state_dict"][k]) for k in weights)
+    only_stage1 = train_curriculum(config, ("stage1",), images, labels, **options)
+    assert all(torch.equal(only_stage1.last_iterate["state_dict"][k], plain.last_iterate["state_dict"][k]) for k in weights)
+
+
+def test_the_stage1_asset_saves_and_logs_the_weight_average(tmp_path: Path, monkeypatch) -> None:
+    import mlflow
+    from dagster import DagsterInstance, materialize
+
+    from keepoff_dagster.definitions import build_definitions
+    from keepoff_dagster.resources import Compute
+    from keepoff_dagster.segmentation import curriculum as curriculum_module
+    from keepoff_dagster.segmentation.unet import load_artifact
+
+    lake = tmp_path / "lake"
+    shards = lake / "assets" / "labelled_radar_shards"
+    labelled_shards(shards / "seq-train", "seq-train", "train", scans=3)
+    labelled_shards(shards / "seq-test", "seq-test", "test", scans=3)
+    returned, real = [], curriculum_module.train_curriculum
+
+    def spy(*args, **kwargs):
+        returned.append(real(*args, **kwargs))
+        return returned[-1]
+
+    monkeypatch.setattr(curriculum_module, "train_curriculum", spy)
+    defs = build_definitions(str(lake))
+    resources = {**defs.resources, "compute": Compute(threads=2, training_preset="tiny")}
+    with DagsterInstance.ephemeral() as instance:
+        instance.add_dynamic_partitions("sequence", ["seq-test", "seq-train"])
+        chosen = [a for a in defs.assets if a.key.to_user_string() == "stage1_route_model"]
+        result = materialize([*defs.assets], selection=chosen, resources=resources, instance=instance)
+    assert result.success and len(returned) == 1
+    trained = returned[0]
+    saved = load_artifact(lake / "assets" / "stage1_route_model.pt")["state_dict"]
+    assert all(torch.equal(saved[k], trained.artifact["state_dict"][k]) for k in saved)
+    assert any(not torch.equal(saved[k], trained.last_iterate["state_dict"][k]) for k in saved)
+    run_id = result.asset_materializations_for_node("stage1_route_model")[0].metadata["mlflow_run_id"].value
+    logged = mlflow.artifacts.download_artifacts(
+        run_id=run_id, artifact_path="stage1_route_model.pt", tracking_uri=defs.resources["mlflow"].resolved_tracking_uri()
+    )
+    logged_weights = torch.load(logged, weights_only=True)["state_dict"]
+    assert all(torch.equal(saved[k], logged_weights[k]) for k in saved)
+
+
+def test_rotation_averaging_inverts_each_view() -> None:
+    class Left(torch.nn.Module):  # a model that is not rotation-equivariant: route on the input's brighter half
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return 20 * (x - x.mean())
+
+    image = np.zeros((1, 8, 8), np.float32)
+    image[0, :, :4] = 1.0
+    for views in (1, 2, 4, 8):  # each view undone: a pixel-wise model predicts the same from every view
+        assert np.allclose(predict(Left(), image, views=views), predict(Left(), image, views=1), atol=1e-5)
+    with pytest.raises(ValueError, match="views"):
+        predict(UNet(curriculum("tiny").unet), image, views=3)
+
+
+def test_configurations_are_checked_field_by_field() -> None:
+    config = with_overrides(curriculum("tiny"), {"stage1.iterations": 7, "stage1.augment.scale_range": [1, 1], "views": 2})
+    assert config.stage1.iterations == 7 and config.stage1.augment.scale_range == (1, 1) and config.views == 2
+    with pytest.raises(ValueError, match="no field 'iteration'"):
+        with_overrides(config, {"stage1.iteration": 7})
+
+
+@pytest.fixture
+def tiny_lake(tmp_path: Path) -> Path:
+    shards = tmp_path / "lake" / "assets" / "labelled_radar_shards"
+    labelled_shards(shards / "train-00-short", "train-00-short", "train", hand_labels=True, scans=3)
+    labelled_shards(shards / "test-01-short", "test-01-short", "test", hand_labels=True, scans=2)
+    return tmp_path / "lake"
+
+
+def test_the_study_trains_each_method_with_each_seed_and_reports_mean_and_spread(tiny_lake: Path) -> None:
+    config = with_overrides(curriculum("tiny"), {"stage1.iterations": 12, "stage2.iterations": 4})
+    folders = sorted((tiny_lake / "assets" / "labelled_radar_shards").iterdir())
+    park = load_park("tiny park", folders, config.train_width)
+    assert len(park.train) == 3 and len(park.test) == 2 and park.test.images.shape[-1] == 128
+    runs = run_study([park], config, [0, 1], preset="tiny", say=lambda line: None)
+    trained = runs[runs["method"] != "threshold"]
+    assert set(trained["method"]) == {"stage1", "stage2", "reference"} and set(trained["seed"]) == {0, 1}
+    assert set(zip(trained["weights"], trained["views"], strict=True)) == {("average", 4), ("average", 1), ("last iterate", 1)}
+    summary = summarise(runs)
+    pooled = summary[(summary["band"] == "all") & (summary["method"] == "stage2")]
+    assert (pooled["seeds"] == 2).all() and pooled["route_iou_std"].notna().all()
+    by_seed = trained[(trained["method"] == "stage2") & (trained["band"] == "all") & (trained["weights"] == "average")]
+    assert np.isclose(pooled.iloc[0]["route_iou_mean"], by_seed[by_seed["views"] == 4]["route_iou"].mean())
+    assert "+-" in markdown(summary) and "0-15 m" in markdown(summary)
+
+
+def test_the_study_command_writes_its_table_and_csv(tiny_lake: Path, tmp_path: Path) -> None:
+    out = tmp_path / "results" / "study"
+    command = [sys.executable, str(ROOT / "experiments" / "route_study.py"), "--lake", str(tiny_lake), "--preset", "tiny"]
+    command += ["--seeds", "0", "1", "--methods", "stage1", "--out", str(out)]
+    command += ["--configuration", "short", "stage1.iterations=8"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    summary = pd.read_csv(out.with_suffix(".csv"))
+    assert set(summary["method"]) == {"stage1", "threshold"} and set(summary["configuration"]) == {"short"}
+    text = out.with_suffix(".md").read_text()
+    assert "stage1.iterations=8" in text and "route iou, mean +- std over seeds" in text
+    assert load_scans([tiny_lake / "assets" / "labelled_radar_shards" / "test-01-short"], None).resolutions[0] == 0.2
+
+
+def test_keepoff_evaluate_reports_the_bands(tmp_path: Path) -> None:
+    from keepoff_dagster.formats.masks import write_mask
+
+    predicted, truth = ringed(200, 0.5)
+    write_mask(tmp_path / "gt" / "1.png", truth[0])
+    write_mask(tmp_path / "pred" / "1.png", predicted[0])
+    keepoff = Path(sys.executable).parent / "keepoff"
+    command = [str(keepoff), "evaluate", str(tmp_path / "pred"), str(tmp_path / "gt"), "--resolution", "0.5"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    bands = {row["band"]: row for row in json.loads(done.stdout)["bands"]}
+    assert bands["0-15 m"]["route_iou"] == 1.0 and bands["15-30 m"]["route_iou"] == 0.5
+    assert bands["15-30 m"]["recall"] == 0.5 and bands["30-50 m"]["recall"] is None
