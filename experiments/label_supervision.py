@@ -26,14 +26,16 @@ import torch
 
 from keepoff_dagster.formats.masks import UNKNOWN
 from keepoff_dagster.presets import curriculum
+from keepoff_dagster.resources.lake import DataLake
 from keepoff_dagster.segmentation.data import load_scans, normalise
 from keepoff_dagster.segmentation.evaluation import threshold_predictions
 from keepoff_dagster.segmentation.metrics import evaluate
+from keepoff_dagster.segmentation.study import shards_by_split
 from keepoff_dagster.segmentation.threshold import best_threshold_iou
 from keepoff_dagster.segmentation.training import new_model, predict, train_stage
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARDS = Path(os.environ.get("KEEPOFF_DATA_LAKE", ROOT / "data_lake")) / "assets" / "labelled_radar_shards"
+LAKE = DataLake(root=os.environ.get("KEEPOFF_DATA_LAKE", str(ROOT / "data_lake")))
 
 # (labels, unlabelled weight, crop, iterations): about the same compute per crop size
 RUNS = [
@@ -55,8 +57,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(2)
     preset = curriculum("demo")
-    train = load_scans(sorted(p for p in SHARDS.iterdir() if p.name.startswith("train")), preset.train_width)
-    test = load_scans(sorted(p for p in SHARDS.iterdir() if p.name.startswith("test")), preset.train_width)
+    splits = shards_by_split(list(LAKE.partition_folders("labelled_radar_shards").values()))  # the shards' own split
+    train, test = (load_scans(splits[split], preset.train_width) for split in ("train", "test"))
     short = test.select(test.range_modes == "short")
     truth = short.hand_labels
     threshold = threshold_predictions(short, preset.threshold_box)[1]["iou"]

@@ -26,14 +26,17 @@ import torch
 
 from keepoff_dagster.presets import curriculum
 from keepoff_dagster.radar.shards import png_image
+from keepoff_dagster.resources.lake import DataLake
 from keepoff_dagster.segmentation.data import ScanSet, load_scans, normalise
+from keepoff_dagster.segmentation.evaluation import band_table
 from keepoff_dagster.segmentation.metrics import evaluate
 from keepoff_dagster.segmentation.pseudo import pseudo_label_scans
+from keepoff_dagster.segmentation.study import shards_by_split
 from keepoff_dagster.segmentation.threshold import best_threshold_iou
 from keepoff_dagster.segmentation.training import new_model, predict, train_stage
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARDS = Path(os.environ.get("KEEPOFF_DATA_LAKE", ROOT / "data_lake")) / "assets" / "labelled_radar_shards"
+LAKE = DataLake(root=os.environ.get("KEEPOFF_DATA_LAKE", str(ROOT / "data_lake")))
 
 
 def standardised(images: np.ndarray) -> np.ndarray:
@@ -70,6 +73,9 @@ def scores(probability: np.ndarray, test: ScanSet) -> dict[str, float]:
             f"{mode}_recall": round(at_half["recall"], 3),
             f"{mode}_iou_best_threshold": round(best_threshold_iou(list(probability[pick]), list(truth))["iou"], 3),
         }
+    bands = band_table({"run": (probability >= 0.5).astype(np.uint8)}, test)  # and per band of range, at p >= 0.5
+    for row in bands[bands["band"] != "all"].itertuples():
+        out[f"{row.range_mode}_{row.band.replace(' ', '')}_iou"] = round(row.route_iou, 3)
     return out
 
 
@@ -80,8 +86,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(2)
     preset = curriculum("demo")
-    train = load_scans(sorted(p for p in SHARDS.iterdir() if p.name.startswith("train")), preset.train_width)
-    test = load_scans(sorted(p for p in SHARDS.iterdir() if p.name.startswith("test")), preset.train_width)
+    splits = shards_by_split(list(LAKE.partition_folders("labelled_radar_shards").values()))  # the shards' own split
+    train, test = (load_scans(splits[split], preset.train_width) for split in ("train", "test"))
     groups = list(train.range_modes)
     rows = []
     for name, (labels, prepare, overrides, curriculum_too) in RUNS.items():

@@ -28,12 +28,14 @@ from keepoff_dagster.assets.partitions import sequence_partitions
 from keepoff_dagster.definitions import build_definitions
 from keepoff_dagster.report import Where, read_report, summary_lines
 from keepoff_dagster.resources import default_lake_root
-from keepoff_dagster.staleness import Lineage, RunPlan, phases, to_run
+from keepoff_dagster.staleness import Lineage, Phase, RunPlan, phases, to_run
 
-# The demo's one change to the assets' defaults: the feature comparison trains one seed of 5 epochs, not three of
-# 20, to keep `make demo` inside its 20 minutes with its ten drives (every feature ties at 1.000 there; the
-# README's three-seed figures come from the defaults).
-DEMO_RUN_CONFIG = {"ops": {"audio_feature_comparison": {"config": {"seeds": [0], "epochs": 5}}}}
+# The demo's one change to the assets' defaults: the feature comparison, when it runs (it is off the demo's path,
+# below), trains one seed, not three (the README's three-seed figures come from the defaults).
+DEMO_RUN_CONFIG = {"ops": {"audio_feature_comparison": {"config": {"seeds": [0]}}}}
+# Assets the demo leaves to the UI: the feature comparison's five trainings took 2.5 of the demo's 18 minutes with ten
+# drives, and every feature ties at 1.000 (README, "The audio terrain classifier"); nothing reads it.
+OFF_THE_DEMO_PATH = ("audio_feature_comparison",)
 SEED_ENV = "KEEPOFF_DEMO_SEED"  # `make demo SEED=1 LAKE=/tmp/other`: the same graph on a park the tuning never saw
 
 
@@ -100,6 +102,7 @@ def materialise_graph(
     say: Callable[[str], None] = print,
     skip_up_to_date: bool = True,
     log: Path | None = None,
+    leave: tuple[str, ...] = (),
 ) -> list[tuple[str | None, ExecuteInProcessResult]]:
     """Every phase in order, one run a phase (a run a sequence for per-sequence phases); stops at a failed step.
 
@@ -107,11 +110,14 @@ def materialise_graph(
     stops what depends on it and is reported, but later phases still run. Each run is tagged with
     its phase (`PHASE_TAG`); `say` gets a line as each run starts and as it ends (one for a run with
     nothing to do), with the progress; with `log` Dagster's own logs go to that file instead of the terminal.
+    The assets named in `leave` (none of whose readers runs) are not materialised.
     """
     everything = [*(defs.assets or []), *(defs.asset_checks or [])]
     runs: list[tuple[str | None, ExecuteInProcessResult]] = []
     lineage = Lineage(defs)
-    plan, started, done = phases(defs, lineage), time.perf_counter(), 0
+    plan = [Phase(p.partitioned, [a for a in p.members if a.key.to_user_string() not in leave]) for p in phases(defs, lineage)]
+    plan = [p for p in plan if p.members]
+    started, done = time.perf_counter(), 0
     names = [phase.name for phase in plan]
     history: dict[tuple[str, str | None], float | None] = {}  # the previous pass's durations, looked up once each
     durations: list[float] = []  # this pass's runs that did work, after the first (which holds the simulation)
@@ -185,7 +191,7 @@ def main() -> int:
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "a") as sink:
         sink.write(f"\n==== make demo, {time.strftime('%Y-%m-%d %H:%M:%S')} ====\n")
-    runs = materialise_graph(defs, instance, run_config, lambda line: print(line, flush=True), log=log)
+    runs = materialise_graph(defs, instance, run_config, lambda line: print(line, flush=True), log=log, leave=OFF_THE_DEMO_PATH)
     if any(not run.success and all(e.passed for e in run.get_asset_check_evaluations()) for _, run in runs):
         print(f"demo: a step failed; its logs are in {log} and the Dagster UI (make ui)", file=sys.stderr)
         return 1

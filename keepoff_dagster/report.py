@@ -201,7 +201,10 @@ def summary_lines(report: DemoReport, where: Where) -> list[str]:
     lines.append(f"raw recordings:   {report.terrain_sessions} terrain sessions, {report.sequence_count} sequences")
     lines.append(f"audio classifier: {report.classifier_feature} CNN, held-out test accuracy {report.classifier_accuracy:.4f}")
     lines.append(f"  MLflow run:     {report.classifier_run}")
-    lines.append("audio features:   " + ", ".join(f"{k} {v:.4f}" for k, v in report.feature_accuracy.items()))
+    if report.feature_accuracy:
+        lines.append("audio features:   " + ", ".join(f"{k} {v:.4f}" for k, v in report.feature_accuracy.items()))
+    else:
+        lines.append("audio features:   not compared by the demo (materialise audio_feature_comparison in the UI)")
     for sequence in report.sequences:
         lines.append(f"sequence {sequence.sequence_id}:")
         if (audio := sequence.traversal) is not None:

@@ -39,13 +39,20 @@ class Park:
     test: ScanSet
 
 
+def shards_by_split(folders: Sequence[Path]) -> dict[str, list[Path]]:
+    """Sequences' shard folders by the split their shards record (train, test), each in sequence order."""
+    out: dict[str, list[Path]] = {"train": [], "test": []}
+    for folder in sorted(folders):
+        out.setdefault(shard_split(folder), []).append(folder)
+    return out
+
+
 def load_park(name: str, folders: Sequence[Path], train_width: int) -> Park:
     """A park from its sequences' shard folders, split as the shards record it."""
-    splits = {folder: shard_split(folder) for folder in folders}
-    train = [folder for folder, split in splits.items() if split == "train"]
-    test = [folder for folder, split in splits.items() if split == "test"]
+    splits = shards_by_split(folders)
+    train, test = splits["train"], splits["test"]
     if not train or not test:
-        raise ValueError(f"{name}: needs training and test shards, found {sorted(set(splits.values()))} in {list(folders)}")
+        raise ValueError(f"{name}: needs training and test shards, found {len(train)} and {len(test)} in {list(folders)}")
     test_scans = load_scans(test, None)
     if test_scans.hand_labels is None:
         raise ValueError(f"{name}: the test sequences have no hand-labelled masks to score against")
