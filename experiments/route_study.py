@@ -117,7 +117,7 @@ def main() -> int:
         "",
     ]
     body = "\n".join(markdown(summary, figure) for figure in FIGURES)
-    write_text_atomic(out.with_suffix(".md"), "\n".join(header) + body)
+    write_text_atomic(out.with_suffix(".md"), "\n".join(header) + "\n" + body)
     print(f"route study: {len(runs)} rows in {minutes:.1f} min; {out.with_suffix('.md')} and {out.with_suffix('.csv')}")
     return 0
 

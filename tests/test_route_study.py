@@ -184,6 +184,9 @@ def test_the_study_trains_each_method_with_each_seed_and_reports_mean_and_spread
     summary = summarise(runs)
     pooled = summary[(summary["band"] == "all") & (summary["method"] == "stage2")]
     assert (pooled["seeds"] == 2).all() and pooled["route_iou_std"].notna().all()
+    ranking = pooled["best_threshold_route_iou_mean"]  # the oracle operating point: never below p >= 0.5's IoU
+    assert ranking.between(0, 1).all() and (ranking >= pooled["route_iou_mean"] - 1e-9).all()
+    assert summary[summary["band"] != "all"]["best_threshold_route_iou_mean"].isna().all()
     by_seed = trained[(trained["method"] == "stage2") & (trained["band"] == "all") & (trained["weights"] == "average")]
     assert np.isclose(pooled.iloc[0]["route_iou_mean"], by_seed[by_seed["views"] == 4]["route_iou"].mean())
     assert "+-" in markdown(summary) and "0-15 m" in markdown(summary)

@@ -3,7 +3,8 @@ scored per range band, so that a lever is judged by a mean and a spread, never b
 
 It calls what the product calls: `curriculum.train_curriculum` for every training, `pseudo.pseudo_label_scans`
 between stage 1 and stage 2 (a generator a training sequence, as the `pseudo_labels` asset seeds them),
-`evaluation.route_masks`, `threshold_predictions` and `band_table` for the scores. Each trained model is scored
+`inference.route_probability` (as `evaluation.route_masks` decides), `threshold_predictions` and `band_table` for
+the scores. Each trained model is scored
 as the product predicts with it (its weight average over its views) and, beside that, by its last iterate and
 on the scan alone, so the study measures what the weight average and the rotation averaging each do.
 """
@@ -22,12 +23,16 @@ from keepoff_dagster.radar.shards import png_image, shard_split
 from keepoff_dagster.segmentation.config import CurriculumConfig
 from keepoff_dagster.segmentation.curriculum import Trained, train_curriculum
 from keepoff_dagster.segmentation.data import ScanSet, load_scans, normalise
-from keepoff_dagster.segmentation.evaluation import band_table, route_masks, threshold_predictions
+from keepoff_dagster.segmentation.evaluation import band_table, threshold_predictions
+from keepoff_dagster.segmentation.inference import route_probability
 from keepoff_dagster.segmentation.pseudo import pseudo_label_scans
+from keepoff_dagster.segmentation.threshold import best_threshold_iou
 from keepoff_dagster.segmentation.unet import from_artifact
 
 METHODS = ("stage1", "stage2", "reference")  # the reference: the same curriculum on the hand labels (an oracle)
-FIGURES = ("route_iou", "precision", "recall", "undriven_route_recall")
+# best_threshold_route_iou (the range mode's scans pooled only): the IoU at the threshold on the model's probability
+# that the test truth picks, an oracle: how well the model ranks pixels, apart from where p >= 0.5 falls.
+FIGURES = ("route_iou", "precision", "recall", "undriven_route_recall", "best_threshold_route_iou")
 
 
 @dataclass(frozen=True)
@@ -139,8 +144,13 @@ def run_study(
             for method, trained in train_methods(park, config, methods, preset=preset, seed=seed, device=device).items():
                 for variant in variants(config):
                     artifact = trained.artifact if variant.weights == "average" else trained.last_iterate
-                    masks = route_masks(artifact, park.test.images, device, views=variant.views)
-                    table = band_table({method: masks}, park.test)
+                    model, _ = from_artifact(artifact)
+                    probability = route_probability(model, config.train_width, park.test.images, device, views=variant.views)
+                    table = band_table({method: (probability >= 0.5).astype(np.uint8)}, park.test)
+                    table["best_threshold_route_iou"] = [
+                        _best_threshold(probability, park.test, mode) if band == "all" else np.nan
+                        for mode, band in zip(table["range_mode"], table["band"], strict=True)
+                    ]
                     frames.append(table.assign(seed=seed, weights=variant.weights, views=variant.views))
         rows += [frame.assign(park=park.name) for frame in frames]
     runs = pd.concat(rows, ignore_index=True).assign(configuration=configuration)
@@ -148,12 +158,18 @@ def run_study(
     return runs[front + [c for c in runs.columns if c not in front]]
 
 
+def _best_threshold(probability: np.ndarray, test: ScanSet, mode: str) -> float:
+    """The route IoU at the best threshold on the probability over the mode's test scans (chosen with the truth)."""
+    pick = np.flatnonzero(test.range_modes == mode)
+    return best_threshold_iou([probability[k] for k in pick], [test.hand_labels[k] for k in pick])["iou"]
+
+
 def summarise(runs: pd.DataFrame) -> pd.DataFrame:
     """Mean, standard deviation (over seeds, n - 1) and seed count of each figure, a row a configuration, park,
     method, variant, range mode and band."""
     keys = ["configuration", "park", "method", "weights", "views", "range_mode", "band"]
     grouped = runs.groupby(keys, sort=False, dropna=False)
-    out = grouped[list(FIGURES)].agg(["mean", "std"])
+    out = grouped[[f for f in FIGURES if f in runs]].agg(["mean", "std"])
     out.columns = [f"{figure}_{stat}" for figure, stat in out.columns]
     out["seeds"] = grouped.size()
     return out.reset_index()
@@ -169,7 +185,11 @@ def markdown(summary: pd.DataFrame, figure: str = "route_iou") -> str:
             + " | "
             + rows["method"]
             + " | "
-            + np.where(rows["views"] > 0, rows["weights"] + ", " + rows["views"].astype(str) + " views", "-")
+            + np.where(
+                rows["views"] > 0,
+                rows["weights"] + ", " + rows["views"].astype(str) + np.where(rows["views"] > 1, " views", " view"),
+                "-",
+            )
             + " | "
             + rows["seeds"].astype(str),
             cell=[_cell(m, s) for m, s in zip(rows[f"{figure}_mean"], rows[f"{figure}_std"], strict=True)],
