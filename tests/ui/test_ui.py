@@ -7,6 +7,7 @@ Run by `make test-ui` (and CI); skipped with the reason when Debian's chromium i
 
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -86,8 +87,7 @@ def dagster_ui(tiny_lake: tuple[Path, Path]):
     try:
         yield url
     finally:
-        os.killpg(server.pid, 15)
-        server.wait(timeout=60)
+        _stop(server)
 
 
 @pytest.fixture(scope="module")
@@ -112,8 +112,7 @@ def mlflow_ui(tiny_lake: tuple[Path, Path]):
     try:
         yield url
     finally:
-        os.killpg(server.pid, 15)
-        server.wait(timeout=60)
+        _stop(server)
 
 
 @pytest.fixture
@@ -126,6 +125,16 @@ def page():
         browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=["--no-sandbox"])
         yield browser.new_page(viewport={"width": 1600, "height": 1000})
         browser.close()
+
+
+def _stop(server: subprocess.Popen) -> None:
+    """SIGTERM to the server's process group; SIGKILL if it has not gone in a minute (a loaded machine's dagster dev)."""
+    os.killpg(server.pid, signal.SIGTERM)
+    try:
+        server.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        os.killpg(server.pid, signal.SIGKILL)
+        server.wait(timeout=30)
 
 
 def _dagster_page(page, url: str) -> None:
