@@ -288,9 +288,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     """
     import json
 
-    from keepoff_dagster.formats.cartesian import pixel_ranges
     from keepoff_dagster.formats.masks import read_mask
-    from keepoff_dagster.segmentation.metrics import RANGE_BANDS_M, band_name, confusion, scores
+    from keepoff_dagster.segmentation.metrics import RANGE_BANDS_M, band_name, band_regions, confusion, scores
 
     predicted_dir, truth_dir = Path(args.pred_dir), Path(args.gt_dir)
     for folder in (predicted_dir, truth_dir):
@@ -306,7 +305,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     resolution = args.resolution or presets.STORED.resolution(args.range_mode)
     bands = RANGE_BANDS_M[args.range_mode]
     total: dict[str, int] = {}
-    by_band: dict[str, dict[str, int]] = {band_name(band): {} for band in bands}
+    by_band: dict[str, dict[str, int]] | None = {band_name(band): {} for band in bands}
     for truth_path in truths:
         predicted_path = predicted_dir / truth_path.name
         if not predicted_path.is_file():
@@ -322,12 +321,10 @@ def _evaluate(args: argparse.Namespace) -> int:
         for key, value in confusion(predicted, truth).items():
             total[key] = total.get(key, 0) + value
         if truth.shape[0] != truth.shape[1]:  # not a Cartesian scan's mask: no radar at its centre, no bands
-            by_band = {}
-        distance = pixel_ranges(truth.shape[0], resolution)
-        for band in bands if by_band else ():
-            counts = by_band[band_name(band)]
-            for key, value in confusion(predicted, truth, (distance >= band[0]) & (distance < band[1])).items():
-                counts[key] = counts.get(key, 0) + value
+            by_band = None
+        for name, region in band_regions(truth.shape[0], resolution, bands).items() if by_band is not None else ():
+            for key, value in confusion(predicted, truth, region).items():
+                by_band[name][key] = by_band[name].get(key, 0) + value
 
     def finite(figures: dict[str, float]) -> dict[str, float | None]:
         return {k: (v if math.isfinite(v) else None) for k, v in figures.items()}  # JSON has no NaN
@@ -341,7 +338,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         "unmatched_predictions": unmatched,
         "range_mode": args.range_mode,
         "resolution_m": resolution,
-        "bands": [{"band": name, **finite(scores(counts)), **counts} for name, counts in by_band.items()] or None,
+        "bands": None if by_band is None else [{"band": name, **finite(scores(c)), **c} for name, c in by_band.items()],
     }
     print(json.dumps(result, indent=2, allow_nan=False))
     if unmatched:

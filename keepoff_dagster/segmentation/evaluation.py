@@ -67,13 +67,19 @@ def band_table(predictions: dict[str, np.ndarray], scans: ScanSet) -> pd.DataFra
     return pd.DataFrame(rows).reindex(columns=BAND_COLUMNS)  # never-driven recall NaN where no scan knows them
 
 
-def route_masks(artifact: dict, images: np.ndarray, device: torch.device | str = "cpu", views: int | None = None) -> np.ndarray:
-    """0/1 route masks [n, W, W] of stored uint8 Cartesian scans by a model artifact, as the product decides: at its
-    training width, averaged over its `views` rotations (or these), scaled up before p >= 0.5."""
+def model_probability(
+    artifact: dict, images: np.ndarray, device: torch.device | str = "cpu", views: int | None = None
+) -> np.ndarray:
+    """Route probability [n, W, W] of stored uint8 Cartesian scans by a model artifact, as the product computes it: at
+    its training width, averaged over its `views` rotations (or these), scaled up."""
     model, config = from_artifact(artifact)
     chosen = int(config.get("views", 1)) if views is None else views
-    probability = route_probability(model, int(config["train_width"]), images, device, views=chosen)
-    return (probability >= 0.5).astype(np.uint8)
+    return route_probability(model, int(config["train_width"]), images, device, views=chosen)
+
+
+def route_masks(artifact: dict, images: np.ndarray, device: torch.device | str = "cpu", views: int | None = None) -> np.ndarray:
+    """0/1 route masks [n, W, W] of stored uint8 Cartesian scans by a model artifact: `model_probability` >= 0.5."""
+    return (model_probability(artifact, images, device, views) >= 0.5).astype(np.uint8)
 
 
 @dataclass(frozen=True)

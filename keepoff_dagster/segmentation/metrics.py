@@ -83,6 +83,13 @@ def evaluate(
     return out
 
 
+def band_regions(width: int, resolution: float, bands: tuple[tuple[float, float], ...]) -> dict[str, np.ndarray]:
+    """Each band [low, high) of distance from the radar at the centre of [W, W] masks of `resolution` m a pixel, as a
+    bool [W, W] region, by `band_name`."""
+    distance = pixel_ranges(width, resolution)
+    return {band_name(band): (distance >= band[0]) & (distance < band[1]) for band in bands}
+
+
 def evaluate_bands(
     predicted: np.ndarray,
     truth: np.ndarray,
@@ -92,10 +99,8 @@ def evaluate_bands(
 ) -> list[dict[str, float]]:
     """`evaluate` in each band [low, high) of distance from the radar, at the centre of [n, W, W] masks of
     `resolution` metres a pixel; a row a band, with its true route pixels (`route_pixels`)."""
-    distance = pixel_ranges(predicted.shape[-1], resolution)
-    rows = []
-    for low, high in bands:
-        region = (distance >= low) & (distance < high)
-        row = evaluate(predicted, truth, undriven, region)
-        rows.append({"band": band_name((low, high)), **row, "route_pixels": int(((truth == ROUTE) & region).sum())})
-    return rows
+    regions = band_regions(predicted.shape[-1], resolution, bands)
+    return [
+        {"band": name, **evaluate(predicted, truth, undriven, region), "route_pixels": int(((truth == ROUTE) & region).sum())}
+        for name, region in regions.items()
+    ]

@@ -3,7 +3,7 @@ scored per range band, so that a lever is judged by a mean and a spread, never b
 
 It calls what the product calls: `curriculum.train_curriculum` for every training, `pseudo.pseudo_label_scans`
 between stage 1 and stage 2 (a generator a training sequence, as the `pseudo_labels` asset seeds them),
-`inference.route_probability` (as `evaluation.route_masks` decides), `threshold_predictions` and `band_table` for
+`evaluation.model_probability` (what `evaluation.route_masks` decides on), `threshold_predictions` and `band_table` for
 the scores. Each trained model is scored
 as the product predicts with it (its weight average over its views) and, beside that, by its last iterate and
 on the scan alone, so the study measures what the weight average and the rotation averaging each do.
@@ -23,8 +23,7 @@ from keepoff_dagster.radar.shards import png_image, shard_split
 from keepoff_dagster.segmentation.config import CurriculumConfig
 from keepoff_dagster.segmentation.curriculum import Trained, train_curriculum
 from keepoff_dagster.segmentation.data import ScanSet, load_scans, normalise
-from keepoff_dagster.segmentation.evaluation import band_table, threshold_predictions
-from keepoff_dagster.segmentation.inference import route_probability
+from keepoff_dagster.segmentation.evaluation import band_table, model_probability, threshold_predictions
 from keepoff_dagster.segmentation.pseudo import pseudo_label_scans
 from keepoff_dagster.segmentation.threshold import best_threshold_iou
 from keepoff_dagster.segmentation.unet import from_artifact
@@ -70,10 +69,6 @@ class Variant:
 
     weights: str  # "average" (what the product saves) or "last iterate"
     views: int
-
-    @property
-    def label(self) -> str:
-        return f"{self.weights}, {self.views} view{'s' if self.views > 1 else ''}"
 
 
 def variants(config: CurriculumConfig) -> list[Variant]:
@@ -144,8 +139,7 @@ def run_study(
             for method, trained in train_methods(park, config, methods, preset=preset, seed=seed, device=device).items():
                 for variant in variants(config):
                     artifact = trained.artifact if variant.weights == "average" else trained.last_iterate
-                    model, _ = from_artifact(artifact)
-                    probability = route_probability(model, config.train_width, park.test.images, device, views=variant.views)
+                    probability = model_probability(artifact, park.test.images, device, views=variant.views)
                     table = band_table({method: (probability >= 0.5).astype(np.uint8)}, park.test)
                     table["best_threshold_route_iou"] = [
                         _best_threshold(probability, park.test, mode) if band == "all" else np.nan
