@@ -112,7 +112,7 @@ def test_killed_and_started_again_the_training_process_ends_with_the_same_weight
     labelled_shards(tmp_path / "shards")
     checkpoints = tmp_path / "checkpoints"
     killed = train_process(spec_for(tmp_path, "resumed", checkpoints))
-    checkpoint = checkpoints / "0-stage1.rank0.pt"
+    checkpoint = checkpoints / "0-stage1.pt"  # rank 0 alone saves, every rank resumes from it
     deadline = time.monotonic() + 240
     while not checkpoint.exists() and killed.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)

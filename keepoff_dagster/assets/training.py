@@ -171,6 +171,7 @@ def _train_with_torchrun(
     import torch
     from dagster import PipesSubprocessClient
 
+    compute.torch_device()  # CUDA asked for but absent: one clear error here, not one per rank
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "model.pt"
         spec = {

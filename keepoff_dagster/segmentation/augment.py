@@ -73,11 +73,14 @@ def warp(
     return x, y.to(torch.uint8)
 
 
-def elastic_field(count: int, crop: int, config: AugmentConfig, generator: torch.Generator) -> torch.Tensor | None:
-    """Simard displacement fields [count, crop, crop, 2] in pixels: uniform(-1, 1), Gaussian-smoothed, normalised, times alpha."""
+def elastic_field(
+    count: int, crop: int, config: AugmentConfig, generator: torch.Generator, keep: slice = slice(None)
+) -> torch.Tensor | None:
+    """Simard displacement fields [count, crop, crop, 2] in pixels: uniform(-1, 1), Gaussian-smoothed, normalised, times alpha
+    (only the `keep` rows of the `count` drawn are smoothed and returned: a rank's share of a global batch)."""
     if config.elastic_alpha_px <= 0:
         return None
-    noise = torch.rand(count, 2, crop, crop, generator=generator) * 2 - 1
+    noise = (torch.rand(count, 2, crop, crop, generator=generator) * 2 - 1)[keep]
     field = _gaussian_blur(noise, config.elastic_sigma_px)
     field = field / field.abs().amax(dim=(1, 2, 3), keepdim=True).clamp_min(1e-6)
     return (field * config.elastic_alpha_px).permute(0, 2, 3, 1)
@@ -115,9 +118,16 @@ class CropSampler:
                 if len(found):
                     self.pools.append(scans[found[:, 0]] * flat.shape[1] + found[:, 1])
 
-    def sample(self, batch: int, whole: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
-        """A batch of augmented views: crops (default), or whole scans rotated and flipped about their centre."""
+    def sample(self, batch: int, whole: bool = False, rank: int = 0, world: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+        """A batch of augmented views: crops (default), or whole scans rotated and flipped about their centre.
+
+        In a world of `world` ranks, each with the same seed, every rank draws the same global batch of
+        `batch * world` views and warps only its own `batch` of them: together the ranks train on
+        exactly the batch one process would draw with `batch * world`.
+        """
         g, cfg, width = self.generator, self.config, self.width
+        keep = slice(rank * batch, (rank + 1) * batch)
+        batch = batch * world
         index = torch.randint(len(self.images), (batch,), generator=g)
         crop = width if whole else self.crop
         if whole:
@@ -138,5 +148,6 @@ class CropSampler:
             scales = torch.exp(torch.empty(batch).uniform_(math.log(low), math.log(high), generator=g))
         angles = torch.rand(batch, generator=g) * 2 * math.pi if cfg.rotate else torch.zeros(batch)
         flips = torch.where(torch.rand(batch, generator=g) < 0.5, -1.0, 1.0) if cfg.flip else torch.ones(batch)
-        elastic = None if whole else elastic_field(batch, crop, cfg, g)
+        elastic = None if whole else elastic_field(batch, crop, cfg, g, keep)
+        index, centres, angles, flips, scales = (t[keep] for t in (index, centres, angles, flips, scales))
         return warp(self.images[index], self.masks[index], centres, angles, flips, scales, crop, elastic)

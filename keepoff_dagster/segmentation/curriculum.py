@@ -21,6 +21,7 @@ import torch
 
 from keepoff_dagster.formats.files import write_bytes_atomic
 from keepoff_dagster.segmentation.config import CurriculumConfig
+from keepoff_dagster.segmentation.parallel import World, distribute
 from keepoff_dagster.segmentation.training import new_model, train_stage
 from keepoff_dagster.segmentation.unet import from_artifact, to_artifact
 
@@ -82,8 +83,10 @@ def train_curriculum(
 ) -> Trained:
     """Train the stages named (e.g. ("stage1",) or ("stage1", "stage2")) on normalised images and labels [n, W, W].
 
-    From `start` (a model artifact) or a new U-Net seeded by `seed`; each rank of a torchrun world
-    draws its own views (seed + rank) and DistributedDataParallel averages the gradients. With
+    From `start` (a model artifact) or a new U-Net seeded by `seed`; in a torchrun world (`rank` of
+    `world`, on `device`, the rank's own GPU) every rank trains on its share of each global batch of
+    `world` times the stage's batch size, with batch norm and the loss over that global batch, so N
+    ranks take the steps one process would take on the global batch (`parallel`). With
     `checkpoints`, a folder, each stage resumes from its checkpoint there. Returns the model artifact
     (each stage ends on its weight average, which the next stage starts from), the logged history,
     `on_log(step, row)` called as it goes, the steps counted across stages, and the last stage's
@@ -93,25 +96,25 @@ def train_curriculum(
     if unknown:
         raise ValueError(f"unknown training stages {unknown}; choose from {STAGES}")
     model = from_artifact(start)[0] if start else new_model(config.unet, seed)
-    net = model
-    if world > 1:
-        from torch.nn.parallel import DistributedDataParallel
-
-        net = DistributedDataParallel(model)
+    device = torch.device(device)
+    net = distribute(model, World(rank, device.index or 0, world, device))  # placed, then wrapped (a world > 1)
     key = fingerprint(config, stages, images, labels, seed) if checkpoints else ""
     history: list[dict[str, float]] = []
     done = 0
     for number, name in enumerate(stages):
         stage = getattr(config, name)
-        checkpoint = Checkpoint(checkpoints / f"{number}-{name}.rank{rank}.pt", key) if checkpoints else None
+        checkpoint = Checkpoint(checkpoints / f"{number}-{name}.pt", key) if checkpoints else None  # rank 0's
 
         def log(step: int, row: dict[str, float], done: int = done) -> None:
             if on_log:
                 on_log(done + step, {**row, "step": done + step})
 
-        rows, last = train_stage(net, images, labels, stage, seed + rank, log, device, groups, checkpoint=checkpoint)
+        rows, last = train_stage(
+            net, images, labels, stage, seed, log, device, groups, checkpoint=checkpoint, rank=rank, world=world
+        )
         history += [{**row, "step": done + row["step"]} for row in rows]
         done += stage.iterations
+    model.cpu()
     geometry = {"train_width": config.train_width, "preset": preset, "ranks": world, "views": config.views}
     artifact = to_artifact(model, geometry)
     return Trained(artifact, history, {**artifact, "state_dict": last})

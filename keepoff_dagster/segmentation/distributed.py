@@ -5,10 +5,13 @@
 SPEC names the shard folders and which of their labels to train on (audio or hand), the
 curriculum (`dataclasses.asdict` of a CurriculumConfig) and its preset's name, the stages (e.g.
 ["stage1"]), the seed, the device, a checkpoint folder and where rank 0 writes the model
-artifact. Every rank calls the one training entry point (`curriculum.train_curriculum`): each
-draws its own crops (seed + rank) and DDP averages the gradients (gloo on the CPU, NCCL on GPUs),
-so N ranks train on N times the batch. Launched by Dagster (Pipes), rank 0 reports progress and
-metadata; killed and started again with the same SPEC, it resumes from its checkpoints.
+artifact. Every rank calls the one training entry point (`curriculum.train_curriculum`) with its
+rank, local rank and world size from torchrun's environment, on its own GPU (`set_device(LOCAL_RANK)`)
+or the CPU: the ranks share each global batch of N times the stage's batch (gloo on the CPU, NCCL
+on GPUs) and take the steps one process would take on it (`parallel`). Rank 0 alone saves
+checkpoints, the model and the history, and logs; at the end every rank's weights are compared and
+a disagreement is an error. Launched by Dagster (Pipes), rank 0 reports progress and metadata;
+killed and started again with the same SPEC, it resumes from its checkpoints.
 """
 
 from __future__ import annotations
@@ -26,12 +29,14 @@ from keepoff_dagster.formats.files import write_bytes_atomic, write_text_atomic
 from keepoff_dagster.segmentation.config import curriculum_from_dict
 from keepoff_dagster.segmentation.curriculum import train_curriculum
 from keepoff_dagster.segmentation.data import load_scans, normalise
+from keepoff_dagster.segmentation.parallel import world_from_environment
+from keepoff_dagster.segmentation.unet import weights_digest
 
 
 def train_from_spec(spec: dict, say=print) -> dict:
     """Train the spec's stages; every rank returns the history, rank 0 also writes the artifact and the history."""
-    rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
-    device = torch.device(spec.get("device", "cpu"))
+    place = world_from_environment(spec.get("device", "cpu"))
+    rank, world, device = place.rank, place.size, place.device
     if world > 1:
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     try:
@@ -62,12 +67,18 @@ def train_from_spec(spec: dict, say=print) -> dict:
             rank=rank,
             world=world,
         )
+        digests = [weights_digest(artifact["state_dict"])] * world
+        if world > 1:
+            dist.all_gather_object(digests, digests[0])
+        if len(set(digests)) > 1:
+            raise RuntimeError(f"the {world} ranks ended with different weights: {digests}")
         if rank == 0:
             out = Path(spec["out"])
             buffer = io.BytesIO()
             torch.save(artifact, buffer)
             write_bytes_atomic(out, buffer.getvalue())
             write_text_atomic(out.with_suffix(".history.json"), json.dumps(history))
+            write_text_atomic(out.with_suffix(".ranks.json"), json.dumps({"ranks": world, "weights_sha256": digests}))
         return {"history": history, "ranks": world, "rank": rank}
     finally:
         if world > 1:

@@ -13,6 +13,7 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.segmentation.augment import CropSampler
 from keepoff_dagster.segmentation.config import StageConfig, UNetConfig
+from keepoff_dagster.segmentation.parallel import global_mean, global_total, global_weighted_mean, mean_over_ranks
 from keepoff_dagster.segmentation.unet import UNet
 
 if TYPE_CHECKING:
@@ -42,13 +43,13 @@ def masked_loss(
     """
     known = (labels == ROUTE) | (labels == NOT_ROUTE)
     target = (labels == ROUTE).to(logits.dtype)
+    cross_entropy = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
     loss = logits.sum() * 0.0
-    if known.any():
-        pixel_weight = torch.where(target > 0, weights[0], weights[1]) * known
-        loss = F.binary_cross_entropy_with_logits(logits, target, weight=pixel_weight, reduction="sum") / pixel_weight.sum()
+    if global_total(known):
+        loss = global_weighted_mean(cross_entropy, torch.where(target > 0, weights[0], weights[1]) * known)
     unlabelled = labels == UNLABELLED
-    if unlabelled_weight > 0 and unlabelled.any():
-        loss = loss + unlabelled_weight * F.binary_cross_entropy_with_logits(logits[unlabelled], target[unlabelled])
+    if unlabelled_weight > 0 and global_total(unlabelled):
+        loss = loss + unlabelled_weight * global_mean(cross_entropy, unlabelled)
     return loss
 
 
@@ -62,21 +63,23 @@ def pu_loss(logits: torch.Tensor, labels: torch.Tensor, prior: float, labelled_n
     the posterior at the prior, so p >= 0.5 is the decision with the prior built in.
     """
     route, other, unlabelled = labels == ROUTE, labels == NOT_ROUTE, labels == UNLABELLED
+    routes, others, unlabelled_pixels = (global_total(mask) for mask in (route, other, unlabelled))
     positive_as_route = F.softplus(-logits)
     as_not_route = F.softplus(logits)
     loss = logits.sum() * 0.0
-    if route.any():
-        loss = loss + prior * positive_as_route[route].mean()
-    if unlabelled.any():
-        correction = prior * as_not_route[route].mean() if route.any() else 0.0
-        from_unlabelled = as_not_route[unlabelled].mean() - correction
-        share = labelled_negative_share if other.any() else 0.0
-        # Below zero the estimate has over-fitted: step back up its gradient instead (Kiryo's trick).
-        loss = loss + (1 - share) * (from_unlabelled if from_unlabelled >= 0 else -from_unlabelled)
+    if routes:
+        loss = loss + prior * global_mean(positive_as_route, route)
+    if unlabelled_pixels:
+        correction = prior * global_mean(as_not_route, route) if routes else 0.0
+        from_unlabelled = global_mean(as_not_route, unlabelled) - correction
+        share = labelled_negative_share if others else 0.0
+        # Below zero the estimate has over-fitted: step back up its gradient instead (Kiryo's trick), decided on the
+        # global batch's estimate so that every rank takes the same branch.
+        loss = loss + (1 - share) * (from_unlabelled if mean_over_ranks(from_unlabelled) >= 0 else -from_unlabelled)
     else:
-        share = 1.0 if other.any() else 0.0
-    if other.any():
-        loss = loss + share * (1 - prior) * as_not_route[other].mean()
+        share = 1.0 if others else 0.0
+    if others:
+        loss = loss + share * (1 - prior) * global_mean(as_not_route, other)
     return loss
 
 
@@ -106,6 +109,8 @@ def train_stage(
     device: torch.device | str = "cpu",
     groups: list[str] | None = None,
     checkpoint: Checkpoint | None = None,
+    rank: int = 0,
+    world: int = 1,
 ) -> Stage:
     """Train `model` in place on normalised images [n, W, W] and labels [n, W, W]; it ends holding the weight average.
 
@@ -114,6 +119,10 @@ def train_stage(
     state is saved there at each of those points, and a saved state is resumed from. The
     exponential moving average of the weights (`weight_average`) is what the model holds at the
     end: it moves less between seeds than the last iterate, which is returned beside the history.
+
+    In a world of `world` ranks `model` comes placed and wrapped (`parallel.distribute`): every rank
+    draws with the same `seed`, trains on its `rank`'s share of each global batch, and rank 0 alone
+    saves the checkpoint, which every rank resumes from (they hold the same state).
     """
     torch.manual_seed(seed)
     weights = class_weights(labels, config.max_class_weight)
@@ -127,8 +136,9 @@ def train_stage(
         seed,
         groups,
     )
-    model.to(device)
     module = getattr(model, "module", model)  # under DistributedDataParallel: the U-Net it wraps
+    if module is model:
+        model.to(device)  # a wrapped model was placed before DistributedDataParallel wrapped it
     average = weight_average(module, config)
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=config.learning_rate, total_steps=config.iterations)
@@ -146,7 +156,7 @@ def train_stage(
         history, first = saved["history"], saved["step"] + 1
     model.train()
     for step in range(first, config.iterations + 1):
-        x, y = sampler.sample(config.batch_size, whole=config.crop == 0)
+        x, y = sampler.sample(config.batch_size, whole=config.crop == 0, rank=rank, world=world)
         x, y = x.to(device), y.to(device)
         logits = model(x)
         if config.route_prior > 0:
@@ -170,7 +180,7 @@ def train_stage(
             if on_log:
                 on_log(step, row)
             losses, counts = [], np.zeros(3)
-            if checkpoint:
+            if checkpoint and rank == 0:
                 checkpoint.save(
                     {
                         "step": step,
@@ -183,10 +193,9 @@ def train_stage(
                         **({"average": average.state_dict()} if average is not None else {}),
                     }
                 )
-    model.cpu()
-    last = {k: v.detach().clone() for k, v in module.state_dict().items()}
+    last = {k: v.detach().cpu().clone() for k, v in module.state_dict().items()}
     if average is not None:
-        module.load_state_dict(average.module.cpu().state_dict())
+        module.load_state_dict(average.module.state_dict())
     return Stage(history, last)
 
 

@@ -6,6 +6,7 @@ with `weights_only=True`, so a model file never runs code.
 
 from __future__ import annotations
 
+import hashlib
 import itertools
 from dataclasses import asdict
 from pathlib import Path
@@ -58,6 +59,16 @@ def to_artifact(model: UNet, geometry: dict) -> dict:
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "config": {"unet": asdict(model.config), **geometry},
     }
+
+
+def weights_digest(state_dict: dict[str, torch.Tensor]) -> str:
+    """SHA-256 of a state_dict's names, dtypes, shapes and values, in name order: a model's identity, whatever file holds it."""
+    digest = hashlib.sha256()
+    for name in sorted(state_dict):
+        tensor = state_dict[name].detach().cpu().contiguous()
+        digest.update(f"{name}:{tensor.dtype}:{tuple(tensor.shape)}".encode())
+        digest.update(tensor.numpy().tobytes())
+    return digest.hexdigest()
 
 
 def from_artifact(artifact: dict) -> tuple[UNet, dict]:
