@@ -24,11 +24,12 @@ from keepoff_dagster.formats import Sequence
 from keepoff_dagster.mapping.grid import PlacedScan, RouteMap, RouteMapConfig, scan_reach
 from keepoff_dagster.presets import STORED, curriculum
 from keepoff_dagster.radar.scans import compensated_scan
+from keepoff_dagster.resources.lake import DataLake
 from keepoff_dagster.segmentation.inference import route_probability
 from keepoff_dagster.segmentation.unet import UNet, from_artifact, load_artifact
 
 ROOT = Path(__file__).resolve().parents[1]
-LAKE = Path(os.environ.get("KEEPOFF_DATA_LAKE", ROOT / "data_lake"))
+LAKE = DataLake(root=os.environ.get("KEEPOFF_DATA_LAKE", str(ROOT / "data_lake")))
 THREADS, SCANS, REPEATS = 2, 24, 3
 CONFIG = RouteMapConfig()
 
@@ -37,8 +38,8 @@ def drives() -> list[tuple[str, np.ndarray, list[tuple[float, float, float]], fl
     """(range mode, images [n, W, W], poses, cart resolution, max range) of the lake's test drives, else a synthetic one."""
     cartesian = STORED
     out = []
-    for folder in sorted((LAKE / "raw" / "test").glob("*")):
-        fused_path = LAKE / "assets" / "fused_trajectory" / f"{folder.name}.parquet"
+    for folder in sorted(LAKE.local_path("raw", "test").glob("*")):  # the raw layout's test drives
+        fused_path = LAKE.asset_file("fused_trajectory", folder.name)
         if not fused_path.is_file():
             continue
         sequence, fused = Sequence(folder), pd.read_parquet(fused_path)
@@ -57,7 +58,7 @@ def drives() -> list[tuple[str, np.ndarray, list[tuple[float, float, float]], fl
 
 
 def model() -> tuple[UNet, int, str]:
-    path = LAKE / "assets" / "stage2_route_model.pt"
+    path = LAKE.asset_file("stage2_route_model", extension=".pt")
     if path.is_file():
         unet, config = from_artifact(load_artifact(path))
         return unet, int(config["train_width"]), f"stage-2 model {path}"

@@ -22,9 +22,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from keepoff_dagster.resources.lake import DataLake
+
 ROOT = Path(__file__).resolve().parents[1]
-LAKE = Path(os.environ.get("KEEPOFF_DATA_LAKE", ROOT / "data_lake"))
-MODEL = LAKE / "assets" / "stage2_route_model.pt"
+LAKE = DataLake(root=os.environ.get("KEEPOFF_DATA_LAKE", str(ROOT / "data_lake")))
+MODEL = LAKE.asset_file("stage2_route_model", extension=".pt")
 RUNTIMES = ("pytorch", "channels_last", "torchscript_frozen")
 THREADS = 2
 
@@ -83,7 +85,7 @@ def test_iou(model: torch.nn.Module, width: int, runtime: str) -> float:
     from keepoff_dagster.segmentation.data import load_scans, normalise
     from keepoff_dagster.segmentation.metrics import evaluate
 
-    folders = sorted((LAKE / "assets" / "labelled_radar_shards").glob("test-*"))
+    folders = LAKE.shard_folders("test")  # the split the shards record
     scans = load_scans(folders, width)
     predictions = []
     with torch.inference_mode():

@@ -25,6 +25,7 @@ from keepoff_dagster.formats import Sequence
 from keepoff_dagster.mapping.drive import map_drive
 from keepoff_dagster.mapping.grid import RouteMapConfig
 from keepoff_dagster.presets import STORED
+from keepoff_dagster.resources.lake import DataLake
 from keepoff_dagster.segmentation.unet import from_artifact, load_artifact
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,14 +34,14 @@ WEIGHTINGS = {"equal": dataclasses.replace(RouteMapConfig(), range_decay=None), 
 
 
 def main() -> None:
-    lake = Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT / "data_lake"
+    lake = DataLake(root=str(Path(sys.argv[1]).resolve()) if len(sys.argv) > 1 else str(ROOT / "data_lake"))
     torch.set_num_threads(2)
     rows = []
-    for folder in sorted((lake / "raw" / "test").glob("*")):
+    for folder in sorted(lake.local_path("raw", "test").glob("*")):  # the raw layout's test drives
         sequence = Sequence(folder)
-        fused = pd.read_parquet(lake / "assets" / "fused_trajectory" / f"{folder.name}.parquet")
+        fused = pd.read_parquet(lake.asset_file("fused_trajectory", folder.name))
         for name in MODELS:
-            model, config = from_artifact(load_artifact(lake / "assets" / f"{name}.pt"))
+            model, config = from_artifact(load_artifact(lake.asset_file(name, extension=".pt")))
             for weighting, route_config in WEIGHTINGS.items():
                 scores = map_drive(sequence, fused, model, int(config["train_width"]), STORED, config=route_config).scores
                 rows.append({"drive": folder.name, "model": name, "looks weigh": weighting, **scores})

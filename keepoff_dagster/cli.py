@@ -92,10 +92,10 @@ def _classify_audio(args: argparse.Namespace) -> int:
     from keepoff_dagster.audio.model import from_artifact, load_artifact
     from keepoff_dagster.formats import read_wav
     from keepoff_dagster.formats.files import atomic_path
-    from keepoff_dagster.resources.lake import default_lake_root
+    from keepoff_dagster.resources.lake import DataLake
 
     wav, out = Path(args.wav), Path(args.out)
-    model_path = Path(args.model) if args.model else Path(default_lake_root()) / "assets" / "audio_terrain_classifier.pt"
+    model_path = Path(args.model) if args.model else DataLake().asset_file("audio_terrain_classifier", extension=".pt")
     _refuse_overwriting(_file_ids([wav, model_path]), [out])
     if not model_path.exists():
         raise RefusedError(f"{model_path}: no classifier (materialise audio_terrain_classifier or pass --model)")
@@ -115,18 +115,20 @@ def _classify_audio(args: argparse.Namespace) -> int:
     return 0
 
 
-def _registered_model(lake: Path, command: str) -> Path:
+def _registered_model(command: str) -> Path:
     """The model file of the registry's champion in the lake's MLflow store; else, said on stderr, the lake's stage-2 model."""
-    database = lake / "mlflow" / "mlflow.db"
-    if database.is_file():
-        from keepoff_dagster.resources.mlflow import ALIAS, MODEL_NAME, download_champion
+    from keepoff_dagster.resources.lake import DataLake
+    from keepoff_dagster.resources.mlflow import ALIAS, MODEL_NAME, MlflowTracking, download_champion
 
-        champion = download_champion(f"sqlite:///{database}")
+    lake = DataLake()
+    tracking = MlflowTracking(lake=lake)
+    if lake.local_path("mlflow", "mlflow.db").is_file():  # the default store exists: else nothing was ever tracked
+        champion = download_champion(tracking.resolved_tracking_uri())
         if champion is not None:
             print(f"keepoff {command}: model {MODEL_NAME}@{ALIAS} (version {champion[1]})", file=sys.stderr)
             return champion[0]
-    fallback = lake / "assets" / "stage2_route_model.pt"
-    print(f"keepoff {command}: no registered model in {lake}; using the lake's stage-2 model {fallback}", file=sys.stderr)
+    fallback = lake.asset_file("stage2_route_model", extension=".pt")
+    print(f"keepoff {command}: no registered model in {lake.root}; using the lake's stage-2 model {fallback}", file=sys.stderr)
     return fallback
 
 
@@ -163,7 +165,6 @@ def _segment(args: argparse.Namespace) -> int:
     from keepoff_dagster.formats.files import write_bytes_atomic
     from keepoff_dagster.formats.masks import ROUTE, UNKNOWN, write_mask
     from keepoff_dagster.formats.png import encode_image
-    from keepoff_dagster.resources.lake import default_lake_root
     from keepoff_dagster.segmentation.inference import segment
     from keepoff_dagster.segmentation.unet import from_artifact, load_artifact
     from keepoff_dagster.viz import overlay
@@ -177,7 +178,7 @@ def _segment(args: argparse.Namespace) -> int:
     range_resolution = args.range_resolution or sequence_resolution
     if range_resolution is None:
         raise RefusedError(f"{source}: no sequence.json beside the scans; give --range-resolution")
-    model_path = Path(args.model) if args.model else _registered_model(Path(default_lake_root()), "segment")
+    model_path = Path(args.model) if args.model else _registered_model("segment")
     if not model_path.exists():
         raise RefusedError(f"{model_path}: no model (materialise stage2_route_model or pass --model)")
     model, config = from_artifact(load_artifact(model_path))
@@ -234,7 +235,6 @@ def _route_map(args: argparse.Namespace) -> int:
     from keepoff_dagster.formats.files import write_text_atomic
     from keepoff_dagster.mapping.drive import map_drive, save_drive_map
     from keepoff_dagster.mapping.grid import RouteMapConfig
-    from keepoff_dagster.resources.lake import default_lake_root
     from keepoff_dagster.segmentation.unet import from_artifact, load_artifact
     from keepoff_dagster.trajectory.fusion import fuse_recording
     from keepoff_dagster.trajectory.geodesy import LocalFrame
@@ -245,7 +245,7 @@ def _route_map(args: argparse.Namespace) -> int:
     if out.resolve() == source.resolve() or source.resolve() in out.resolve().parents:
         raise RefusedError(f"{out}: inside the sequence {source}; the map goes beside the recording, choose another --out")
     sequence = Sequence(source)
-    model_path = Path(args.model) if args.model else _registered_model(Path(default_lake_root()), "route-map")
+    model_path = Path(args.model) if args.model else _registered_model("route-map")
     if not model_path.exists():
         raise RefusedError(f"{model_path}: no model (materialise stage2_route_model or pass --model)")
     model, config = from_artifact(load_artifact(model_path))

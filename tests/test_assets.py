@@ -20,9 +20,9 @@ from keepoff_dagster.assets.raw import recording_catalogue
 from keepoff_dagster.assets.training import pseudo_labels
 from keepoff_dagster.assets.trajectory import FusionSettings, fused_trajectory
 from keepoff_dagster.audio import experiments
+from keepoff_dagster.audio.config import CnnConfig, TrainConfig
 from keepoff_dagster.audio.features import FeatureConfig
-from keepoff_dagster.audio.model import CnnConfig, TerrainCNN
-from keepoff_dagster.audio.training import TrainConfig
+from keepoff_dagster.audio.model import TerrainCNN
 from keepoff_dagster.audio.training import artifact as classifier_artifact
 from keepoff_dagster.definitions import build_definitions
 from keepoff_dagster.formats import write_wav

@@ -1,6 +1,7 @@
 """Trajectory group: each sequence's GPS and VO fused (EKF + RTS), and its audio predictions placed on the wheels."""
 
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 import pandas as pd
@@ -16,12 +17,16 @@ from keepoff_dagster.trajectory.odometry import integrate_vo, trajectory_errors
 from keepoff_dagster.trajectory.terrain_track import label_track
 from keepoff_dagster.viz import png_markdown, trajectory_png
 
+FUSION = FusionConfig()  # the one source of the fusion's defaults
+
 
 class FusionSettings(Config):
-    gps_sigma_scale: float = Field(1.5, description="the receiver's sigmas are inflated by this")
-    gps_bias_sigma_m: float = Field(1.0, description="the GPS's slowly wandering error (Gauss-Markov), per axis")
-    gps_bias_time_s: float = Field(15.0, description="its correlation time")
-    gate_chi2: float = Field(13.8, description="Mahalanobis gate on GPS innovations (13.8: 99.9 % for 2 dof)")
+    gps_sigma_scale: float = Field(FUSION.gps_sigma_scale, description="the receiver's sigmas are inflated by this")
+    gps_bias_sigma_m: float = Field(
+        FUSION.gps_bias_sigma_m, description="the GPS's slowly wandering error (Gauss-Markov), per axis"
+    )
+    gps_bias_time_s: float = Field(FUSION.gps_bias_time_s, description="its correlation time")
+    gate_chi2: float = Field(FUSION.gate_chi2, description="Mahalanobis gate on GPS innovations (13.8: 99.9 % for 2 dof)")
     ate_ratio_bound: float = Field(
         0.75,
         description="the check: smoothed ATE at most this share of the GPS's alone (where truth exists). VO dead-reckoned"
@@ -30,12 +35,7 @@ class FusionSettings(Config):
     )
 
     def fusion(self) -> FusionConfig:
-        return FusionConfig(
-            gps_sigma_scale=self.gps_sigma_scale,
-            gate_chi2=self.gate_chi2,
-            gps_bias_sigma_m=self.gps_bias_sigma_m,
-            gps_bias_time_s=self.gps_bias_time_s,
-        )
+        return replace(FUSION, **self.model_dump(include={"gps_sigma_scale", "gate_chi2", "gps_bias_sigma_m", "gps_bias_time_s"}))
 
 
 @asset(

@@ -7,30 +7,22 @@ Saved as a state_dict plus its config, and loaded with weights_only=True.
 from __future__ import annotations
 
 import io
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
+from keepoff_dagster.audio.config import CnnConfig
 from keepoff_dagster.formats.artifacts import load_model_file
-from keepoff_dagster.formats.sequence import TERRAINS
-
-
-@dataclass(frozen=True)
-class CnnConfig:
-    width: int = 8
-    blocks: int = 3
-    dropout: float = 0.3
-    classes: int = len(TERRAINS)
 
 
 class TerrainCNN(nn.Module):
     """[batch, 1, bands, frames] log-normalised features -> [batch, classes] logits."""
 
-    def __init__(self, config: CnnConfig = CnnConfig()) -> None:
+    def __init__(self, config: CnnConfig | None = None) -> None:
         super().__init__()
+        config = config or CnnConfig()
         layers: list[nn.Module] = []
         channels = 1
         for block in range(config.blocks):

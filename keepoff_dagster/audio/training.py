@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 
 import numpy as np
 import torch
@@ -13,25 +13,12 @@ from torch import nn
 from keepoff_dagster.audio import features as feat
 from keepoff_dagster.audio.augment import AugmentConfig, augment
 from keepoff_dagster.audio.clips import ClipSet
-from keepoff_dagster.audio.model import CnnConfig, TerrainCNN, to_artifact
+from keepoff_dagster.audio.config import TrainConfig
+from keepoff_dagster.audio.model import TerrainCNN, to_artifact
 from keepoff_dagster.formats.sequence import TERRAINS
 
 log = logging.getLogger(__name__)
 AUGMENT_CHUNK = 256  # clips augmented and featurised at a time
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Optimisation settings; early stopping watches the validation loss."""
-
-    epochs: int = 20
-    patience: int = 5
-    min_improvement: float = 0.02  # a validation loss 2 % below the best so far counts as better
-    batch_size: int = 64
-    learning_rate: float = 2e-3
-    weight_decay: float = 1e-4
-    cnn: CnnConfig = field(default_factory=CnnConfig)
-    augment: AugmentConfig = field(default_factory=AugmentConfig)  # used where the clip set keeps its waveforms
 
 
 def balanced_batches(labels: np.ndarray, batch_size: int, rng: np.random.Generator) -> list[np.ndarray]:

@@ -97,6 +97,18 @@ class DataLake(ConfigurableResource):
             return {}
         return {folder.name: folder for folder in sorted(base.iterdir()) if folder.is_dir() and not folder.name.startswith(".")}
 
+    def asset_file(self, asset: str, partition: str | None = None, extension: str = ".parquet") -> Path:
+        """An asset's file as its IO manager lays it out (`assets/<asset>[/<partition>]<extension>`; ".pt" for
+        models), as a local path (fetched from a remote lake). For the CLI, benchmarks and experiments."""
+        name = f"{partition or asset}{extension}"
+        return self.fetch("assets", asset, name) if partition else self.fetch("assets", name)
+
+    def shard_folders(self, split: str) -> list[Path]:
+        """The labelled radar shard folders of one split (train, test) as the shards record it, in sequence order."""
+        from keepoff_dagster.radar.shards import shard_split
+
+        return [folder for folder in self.partition_folders("labelled_radar_shards").values() if shard_split(folder) == split]
+
     def publish(self, *parts: str) -> UPath:
         """Send the mirror's file or folder at `parts` to a remote lake, replacing what was there (local lakes: nothing to do)."""
         remote = self.path(*parts)
