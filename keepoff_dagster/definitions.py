@@ -16,6 +16,7 @@ from keepoff_dagster.resources import (
     LakeTorchIOManager,
     MlflowTracking,
 )
+from keepoff_dagster.staleness import phases, versioned_by_configuration
 
 audio_job = define_asset_job(
     "audio_job", selection=AssetSelection.groups("audio"), description="Clips, features, classifier, traversal."
@@ -37,24 +38,28 @@ def executor_from_environment() -> ExecutorDefinition:
     raise ValueError(f"KEEPOFF_EXECUTOR={choice!r}: expected multiprocess or k8s")
 
 
-def build_definitions(lake_root: str | None = None, tracking_uri: str = "") -> Definitions:
-    """The Definitions over a data lake (default: `$KEEPOFF_DATA_LAKE` or `./data_lake`); tests pass a temporary one."""
+def build_definitions(lake_root: str | None = None, tracking_uri: str = "", compute: Compute | None = None) -> Definitions:
+    """The Definitions over a data lake (default: `$KEEPOFF_DATA_LAKE` or `./data_lake`) and compute settings
+    (default: `Compute()`, the demo preset); tests pass a temporary lake and the tiny preset."""
     lake = DataLake(root=lake_root) if lake_root else DataLake()
+    resources = {
+        "lake": lake,
+        "io_manager": LakeParquetIOManager(lake=lake),
+        "model_io_manager": LakeTorchIOManager(lake=lake),
+        "dataset_io_manager": LakeDatasetIOManager(lake=lake),
+        "mlflow": MlflowTracking(lake=lake, tracking_uri=tracking_uri),
+        "compute": compute or Compute(),
+    }
+    assets = versioned_by_configuration(ALL_ASSETS, resources)  # the preset, seed and defaults in each code version
+    demo_phases = phases(Definitions(assets=assets, asset_checks=ALL_CHECKS, resources=resources))
     return Definitions(
-        assets=ALL_ASSETS,
+        assets=assets,
         asset_checks=ALL_CHECKS,
-        jobs=[*JOBS, audio_job, everything_job],
+        jobs=[*JOBS, audio_job, everything_job, *(phase.job() for phase in demo_phases)],  # the demo runs the phase jobs
         schedules=SCHEDULES,
         executor=executor_from_environment(),
         sensors=SENSORS,
-        resources={
-            "lake": lake,
-            "io_manager": LakeParquetIOManager(lake=lake),
-            "model_io_manager": LakeTorchIOManager(lake=lake),
-            "dataset_io_manager": LakeDatasetIOManager(lake=lake),
-            "mlflow": MlflowTracking(lake=lake, tracking_uri=tracking_uri),
-            "compute": Compute(),
-        },
+        resources=resources,
     )
 
 

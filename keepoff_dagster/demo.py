@@ -7,6 +7,7 @@ run a sequence partition.
 
 from __future__ import annotations
 
+import logging
 import os
 import sys
 import time
@@ -15,20 +16,22 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from dagster import (
+    AssetKey,
     AssetsDefinition,
+    DagsterEventType,
     DagsterInstance,
-    DagsterRunStatus,
     Definitions,
     ExecuteInProcessResult,
-    RunsFilter,
-    materialize,
+    LoggerDefinition,
+    colored_console_logger,
+    logger,
 )
 
 from keepoff_dagster.assets.partitions import sequence_partitions
 from keepoff_dagster.definitions import build_definitions
 from keepoff_dagster.report import Where, read_report, summary_lines
 from keepoff_dagster.resources import default_lake_root
-from keepoff_dagster.staleness import Lineage, Phase, RunPlan, phases, to_run
+from keepoff_dagster.staleness import Lineage, Phase, RunPlan, latest_materialisation, phases, to_run, up_to_date
 
 # The demo's one change to the assets' defaults: the feature comparison, when it runs (it is off the demo's path,
 # below), trains one seed, not three (the README's three-seed figures come from the defaults).
@@ -74,25 +77,109 @@ def dagster_logs_to(log: Path | None) -> Iterator[None]:
                 os.close(original)
 
 
-def _progress(done: int, total: int, started: float, left_s: float | None) -> str:
-    """`[#####.....] 9/18 runs, 3 min 02 s, up to about 3 min left` (up to: runs found up to date take no time)."""
-    filled = round(10 * done / max(total, 1))
-    left = "" if left_s is None or done == total else f", up to about {_minutes(left_s)} left"
-    return f"[{'#' * filled}{'.' * (10 - filled)}] {done}/{total} runs, {_minutes(time.perf_counter() - started)}{left}"
+class StepClock:
+    """The pass's progress in steps (an asset for a partition): how many are done, which are planned, and how long
+    each took when it last ran (its STEP_SUCCESS), for an estimate of what is left."""
+
+    def __init__(self, instance: DagsterInstance, lineage: Lineage) -> None:
+        self.instance, self.lineage = instance, lineage
+        self.started = time.perf_counter()
+        self.done = 0
+        self.planned: list[tuple[AssetKey, str | None]] = []  # the steps still to come, in order
+        self.measured: list[float] = []  # this pass's step durations
+        self._before: dict[tuple[AssetKey, str | None], float | None] = {}
+
+    def previous_seconds(self, key: AssetKey, partition: str | None) -> float | None:
+        """How long the step that made the asset's latest materialisation (this partition's, else any) took; None if
+        it never ran."""
+        if (key, partition) not in self._before:
+            record = latest_materialisation(self.instance, key, partition) or latest_materialisation(self.instance, key, None)
+            seconds = None
+            if record is not None:
+                step = self.lineage.definition[key].node_def.name
+                for found in self.instance.get_records_for_run(record.run_id, of_type=DagsterEventType.STEP_SUCCESS).records:
+                    entry = found.event_log_entry
+                    if entry.step_key == step and entry.dagster_event is not None:
+                        seconds = entry.dagster_event.event_specific_data.duration_ms / 1000
+            self._before[(key, partition)] = seconds
+        return self._before[(key, partition)]
+
+    def left_s(self) -> float | None:
+        """The planned steps' durations when they last ran; a step never run counts as this pass's mean step."""
+        before = [self.previous_seconds(*step) for step in self.planned]
+        known = [b for b in before if b is not None]
+        if not known and not self.measured:
+            return None
+        mean = sum(self.measured) / len(self.measured) if self.measured else sum(known) / len(known)
+        return sum(known) + mean * (len(before) - len(known))
+
+    def line(self) -> str:
+        """`[#####.....] 9/18 steps, 3 min 02 s, up to about 3 min left` (up to: some planned steps may prove up to date)."""
+        total = self.done + len(self.planned)
+        filled = round(10 * self.done / max(total, 1))
+        left = self.left_s()
+        rest = "" if left is None or not self.planned else f", up to about {_minutes(left)} left"
+        spent = _minutes(time.perf_counter() - self.started)
+        return f"[{'#' * filled}{'.' * (10 - filled)}] {self.done}/{total} steps, {spent}{rest}"
+
+    def step_done(self, key: AssetKey, partition: str | None, seconds: float) -> None:
+        if (key, partition) in self.planned:
+            self.planned.remove((key, partition))
+        self.done += 1
+        self.measured.append(seconds)
 
 
-def _previous_seconds(instance: DagsterInstance, phase: str, key: str | None) -> float | None:
-    """How long the last run of this phase (and partition) took, from the instance's run records; None if none ran."""
-    tags = {PHASE_TAG: phase, **({"dagster/partition": key} if key else {})}
-    finished = [DagsterRunStatus.SUCCESS, DagsterRunStatus.FAILURE]  # a run stopped by a failed check took its time too
-    records = instance.get_run_records(RunsFilter(tags=tags, statuses=finished), limit=1)
-    if not records or records[0].start_time is None or records[0].end_time is None:
-        return None
-    return records[0].end_time - records[0].start_time
+def forecast(
+    defs: Definitions,
+    instance: DagsterInstance,
+    lineage: Lineage,
+    runs: list[tuple[Phase, str | None]],
+    running: list[tuple[AssetKey, str | None]],
+) -> list[tuple[AssetKey, str | None]]:
+    """The steps that the runs to come (a phase and partition each) will likely take: what is not up to date now, and
+    what reads a step that runs before it in this pass (`running`, the run now starting, to begin with)."""
+    will_run = set(running)
+    steps: list[tuple[AssetKey, str | None]] = []
+
+    def reads_a_step(key: AssetKey, partition: str | None) -> bool:
+        for parent in lineage.parents[key] & set(lineage.definition):
+            if not lineage.partitioned(parent):
+                found = (parent, None) in will_run
+            else:  # the same partition's, or (fan-in) any partition's
+                found = (parent, partition) in will_run if partition else any(k == parent for k, _ in will_run)
+            if found:
+                return True
+        return False
+
+    for phase, partition in runs:
+        for key in [k for k in lineage.order if any(k in a.keys for a in phase.members)]:
+            if reads_a_step(key, partition) or not up_to_date(defs, instance, key, partition, lineage):
+                steps.append((key, partition))
+                will_run.add((key, partition))
+    return steps
 
 
 def _minutes(seconds: float) -> str:
     return f"{int(seconds // 60)} min {int(seconds % 60):02d} s" if seconds >= 60 else f"{seconds:.0f} s"
+
+
+def step_logger(on_step: Callable[[str, float], None]) -> LoggerDefinition:
+    """A Dagster logger that hands each step's success (its step key and duration) to `on_step`, as the run goes."""
+
+    class Steps(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            meta = getattr(record, "dagster_meta", None)
+            event = meta.get("dagster_event") if isinstance(meta, dict) else None
+            if event is not None and event.event_type == DagsterEventType.STEP_SUCCESS:
+                on_step(event.step_key, event.event_specific_data.duration_ms / 1000)
+
+    @logger(description="The demo's progress line: a line as each step of a run succeeds.")
+    def steps(_init_context) -> logging.Logger:
+        found = logging.Logger("keepoff.demo.steps", logging.DEBUG)
+        found.addHandler(Steps())
+        return found
+
+    return steps
 
 
 def materialise_graph(
@@ -104,75 +191,81 @@ def materialise_graph(
     log: Path | None = None,
     leave: tuple[str, ...] = (),
 ) -> list[tuple[str | None, ExecuteInProcessResult]]:
-    """Every phase in order, one run a phase (a run a sequence for per-sequence phases); stops at a failed step.
+    """Every phase in order, one run of its job a phase (a run a sequence for per-sequence phases); stops at a failed
+    step.
 
     Assets already up to date are not recomputed (see `up_to_date`). A failed blocking check
-    stops what depends on it and is reported, but later phases still run. Each run is tagged with
-    its phase (`PHASE_TAG`); `say` gets a line as each run starts and as it ends (one for a run with
-    nothing to do), with the progress; with `log` Dagster's own logs go to that file instead of the terminal.
-    The assets named in `leave` (none of whose readers runs) are not materialised.
+    stops what depends on it and is reported, but later phases still run. Each run is a run of the
+    phase's named job (`Phase.job_name`), tagged with its phase (`PHASE_TAG`); `say` gets a line as
+    each run starts, as each of its steps succeeds and as it ends (one for a run with nothing to
+    do), with the progress in steps and an estimate of what is left from the steps' last durations;
+    with `log` Dagster's own logs go to that file instead of the terminal. The assets named in
+    `leave` (none of whose readers runs) are not materialised.
     """
-    everything = [*(defs.assets or []), *(defs.asset_checks or [])]
     runs: list[tuple[str | None, ExecuteInProcessResult]] = []
-    lineage = Lineage(defs)
-    plan = [Phase(p.partitioned, [a for a in p.members if a.key.to_user_string() not in leave]) for p in phases(defs, lineage)]
+    lineage = Lineage(defs, run_config)
+    plan = [
+        Phase(p.number, p.partitioned, [a for a in p.members if a.key.to_user_string() not in leave])
+        for p in phases(defs, lineage)
+    ]
     plan = [p for p in plan if p.members]
-    started, done = time.perf_counter(), 0
-    names = [phase.name for phase in plan]
-    history: dict[tuple[str, str | None], float | None] = {}  # the previous pass's durations, looked up once each
-    durations: list[float] = []  # this pass's runs that did work, after the first (which holds the simulation)
+    clock = StepClock(instance, lineage)
+    where: dict[str, object] = {}  # the running run's phase and partition, for the step lines
+    by_step = {a.node_def.name: key for key, a in lineage.definition.items()}
 
-    def progress(finished: int | None = None) -> str:
-        """The bar over every run (the partitions are known once the catalogue has run) and an estimate of what is
-        left: each run to come as long as it took last time, or, never run, as long as this pass's mean run."""
-        finished = done if finished is None else finished
-        sequences = instance.get_dynamic_partitions(sequence_partitions.name)
-        schedule = [(name, key) for name, (p, _) in zip(names, plan, strict=True) for key in (sequences if p else [None])]
-        for run in schedule[finished:]:
-            if run not in history:
-                history[run] = _previous_seconds(instance, *run)
-        before = [history[run] for run in schedule[finished:]]
-        known = [b for b in before if b is not None]
-        mean = sum(durations) / len(durations) if durations else 0.0
-        left = sum(known) + mean * (len(before) - len(known)) if known or durations else None
-        return _progress(finished, len(schedule), started, left)
+    def on_step(step: str, seconds: float) -> None:
+        if step in by_step:  # an asset's step (a separate check's is not counted)
+            clock.step_done(by_step[step], where["partition"], seconds)
+            say(f"demo {clock.line()}: {where['phase']}{where['label']}: {step} done in {_minutes(seconds)}")
 
-    for name, (partitioned, members) in zip(names, plan, strict=True):
-        keys = instance.get_dynamic_partitions(sequence_partitions.name) if partitioned else [None]
-        for key in keys:
-            done += 1
-            plan_for = to_run(defs, instance, members, key, lineage) if skip_up_to_date else RunPlan(members, [])
+    runner = Definitions(  # the phases' jobs, with the step logger beside Dagster's console logger
+        assets=defs.assets,
+        asset_checks=defs.asset_checks,
+        jobs=[p.job() for p in phases(defs, lineage)],
+        resources=defs.resources,
+        loggers={"console": colored_console_logger, "steps": step_logger(on_step)},
+    )
+    for number, phase in enumerate(plan):
+        keys = instance.get_dynamic_partitions(sequence_partitions.name) if phase.partitioned else [None]
+        for index, key in enumerate(keys):
+            plan_for = to_run(defs, instance, phase.members, key, lineage) if skip_up_to_date else RunPlan(phase.members, [])
             stale, blocked = plan_for.to_run, plan_for.blocked
-            where = f" [{key}]" if key else ""
+            selected = [k for k in lineage.order if any(k in a.keys for a in stale)]
+            to_come = [(phase, k) for k in keys[index + 1 :]] + [
+                (later, k)
+                for later in plan[number + 1 :]
+                for k in (instance.get_dynamic_partitions(sequence_partitions.name) if later.partitioned else [None])
+            ]
+            now = [(k, key) for k in selected]
+            clock.planned = now + forecast(defs, instance, lineage, to_come, now)
+            label = f" [{key}]" if key else ""
             held = f"; {_names(blocked)} blocked by a failed check upstream" if blocked else ""
             if not stale:
-                fresh = "up to date" if len(blocked) < len(members) else "nothing to run"
-                say(f"demo {progress()}: {name}{where}: {fresh}{held}")
+                fresh = "up to date" if len(blocked) < len(phase.members) else "nothing to run"
+                say(f"demo {clock.line()}: {phase.name}{label}: {fresh}{held}")
                 continue
             nodes = {a.node_def.name for a in stale}
             ops = {k: v for k, v in (run_config or {}).get("ops", {}).items() if k in nodes}  # its own ops only
             began = time.perf_counter()
-            say(f"demo {progress(done - 1)}: {name}{where}: materialising {_names(stale)} ...")  # a long run shows what it is
+            where.update(phase=phase.name, label=label, partition=key)
+            say(f"demo {clock.line()}: {phase.name}{label}: materialising {_names(stale)} ...")  # a long run shows what it is
             with dagster_logs_to(log):
-                run = materialize(
-                    everything,
-                    selection=stale,
-                    partition_key=key,
-                    resources=defs.resources,
+                run = runner.resolve_job_def(phase.job_name).execute_in_process(
+                    run_config={"ops": ops, "loggers": {"console": {}, "steps": {}}},
                     instance=instance,
-                    run_config={"ops": ops},
-                    tags={PHASE_TAG: name},
+                    partition_key=key,
+                    asset_selection=selected,
+                    tags={PHASE_TAG: phase.name},
                     raise_on_error=False,
                 )
             runs.append((key, run))
-            if done > 1:
-                durations.append(time.perf_counter() - began)
             failed = [e.check_name for e in run.get_asset_check_evaluations() if not e.passed]
             outcome = "materialised" if run.success else ("stopped by failed checks " + ", ".join(failed) if failed else "FAILED")
-            say(f"demo {progress()}: {name}{where}: {outcome} in {_minutes(time.perf_counter() - began)}{held}")
+            say(f"demo {clock.line()}: {phase.name}{label}: {outcome} in {_minutes(time.perf_counter() - began)}{held}")
             if not run.success and not failed:
                 return runs
-    say(f"demo {progress()}: done")
+    clock.planned = []
+    say(f"demo {clock.line()}: done")
     return runs
 
 
@@ -191,7 +284,10 @@ def main() -> int:
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "a") as sink:
         sink.write(f"\n==== make demo, {time.strftime('%Y-%m-%d %H:%M:%S')} ====\n")
-    runs = materialise_graph(defs, instance, run_config, lambda line: print(line, flush=True), log=log, leave=OFF_THE_DEMO_PATH)
+    terminal = os.fdopen(os.dup(1), "w", buffering=1)  # progress lines reach it while Dagster's logs go to the log file
+    runs = materialise_graph(
+        defs, instance, run_config, lambda line: print(line, file=terminal), log=log, leave=OFF_THE_DEMO_PATH
+    )
     if any(not run.success and all(e.passed for e in run.get_asset_check_evaluations()) for _, run in runs):
         print(f"demo: a step failed; its logs are in {log} and the Dagster UI (make ui)", file=sys.stderr)
         return 1

@@ -1,7 +1,14 @@
 """Which assets a pass over the graph must recompute, from the instance's records, on public Dagster APIs.
 
 An asset (of a partition) is up to date when its latest materialisation carries its current
-code version and came after the latest materialisation of every parent it reads. The graph is
+code version, ran with the configuration the pass would give it, and came after the latest
+materialisation of every parent it reads. Configuration takes part twice, by one rule (what an
+asset computes from is part of its version): the deployment's (each asset's config defaults and
+the settings of the non-storage resources it uses, such as the preset and seed of `compute`) is
+folded into its code version (`versioned_by_configuration`), so the UI's stale markers see it too;
+a run's own config (`make demo SEED=1`, the launchpad) is compared with the config recorded in the
+run that made the latest materialisation. Settings that say how to compute, not what (worker
+processes, threads, device), take no part. The graph is
 cut into phases, runs of unpartitioned or per-sequence assets in dependency order, so a pass
 materialises it run by run (`demo.materialise_graph`). A child of an up-to-date asset whose
 blocking check failed is held back, not recomputed, until that parent changes.
@@ -10,29 +17,95 @@ blocking check failed is held back, not recomputed, until that parent changes.
 from __future__ import annotations
 
 import graphlib
+import hashlib
+import json
+import typing
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
-from typing import NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 from dagster import (
     AssetCheckEvaluation,
     AssetCheckKey,
+    AssetChecksDefinition,
     AssetKey,
     AssetRecordsFilter,
     AssetsDefinition,
+    AssetSelection,
+    Config,
     DagsterInstance,
     Definitions,
     EventLogRecord,
+    define_asset_job,
 )
 
 from keepoff_dagster.assets.partitions import sequence_partitions
+from keepoff_dagster.resources.compute import SETTINGS_READ
+
+if TYPE_CHECKING:  # what define_asset_job returns (no public name)
+    from dagster._core.definitions.unresolved_asset_job_definition import UnresolvedAssetJobDefinition
+
+HOW_NOT_WHAT = frozenset({"workers", "threads", "device"})  # settings that change how fast, not what is computed
+STORAGE = frozenset({"lake", "mlflow", "io_manager", "model_io_manager", "dataset_io_manager"})  # where, not what
+
+
+def settings_class(asset: AssetsDefinition) -> type[Config] | None:
+    """The asset's Config class (the type of its `config` argument), or None when it takes no config."""
+    hints = typing.get_type_hints(asset.op.compute_fn.decorated_fn)
+    found = hints.get("config")
+    return found if isinstance(found, type) and issubclass(found, Config) else None
+
+
+def resolved_config(asset: AssetsDefinition, given: dict[str, Any] | None) -> dict[str, Any]:
+    """The asset's config as a run with `given` (its ops entry's "config") resolves it: every field, defaults filled
+    in, less the how-not-what settings."""
+    cls = settings_class(asset)
+    if cls is None:
+        return {}
+    return {k: v for k, v in cls(**(given or {})).model_dump(mode="json").items() if k not in HOW_NOT_WHAT}
+
+
+def deployment_configuration(asset: AssetsDefinition, resources: dict[str, Any]) -> dict[str, Any]:
+    """What the deployment decides that the asset computes from: its config defaults and the settings of the
+    non-storage resources it uses (only those its `SETTINGS_READ` metadata names, when it names them)."""
+    named = next((spec.metadata.get(SETTINGS_READ) for spec in asset.specs if SETTINGS_READ in spec.metadata), None)
+    used = {}
+    for key in sorted(asset.required_resource_keys - STORAGE):
+        resource = resources.get(key)
+        if hasattr(resource, "model_dump"):
+            settings = resource.model_dump(mode="json").items()
+            used[key] = {k: v for k, v in settings if k not in HOW_NOT_WHAT and (named is None or f"{key}.{k}" in named)}
+    return {"defaults": resolved_config(asset, {}), "resources": used}
+
+
+def digest(value: object) -> str:
+    """A short, stable hash of a JSON-able value."""
+    return hashlib.sha256(json.dumps(value, sort_keys=True, default=str).encode()).hexdigest()[:10]
+
+
+def versioned_by_configuration(
+    assets: Sequence[AssetsDefinition | AssetChecksDefinition], resources: dict[str, Any]
+) -> list[AssetsDefinition | AssetChecksDefinition]:
+    """Each asset with its code version `<declared>+<hash of its deployment configuration>`: a changed default,
+    preset or seed makes the asset stale (in the UI as in `make demo`), as a code change does."""
+    out = []
+    for asset in assets:
+        if isinstance(asset, AssetChecksDefinition) or not isinstance(asset, AssetsDefinition):
+            out.append(asset)
+            continue
+        tag = digest(deployment_configuration(asset, resources))
+        out.append(asset.map_asset_specs(lambda spec, t=tag: spec.replace_attributes(code_version=f"{spec.code_version}+{t}")))
+    return out
 
 
 class Lineage:
     """The graph as its asset specs declare it: each asset's parents, code version, definition and checks."""
 
-    def __init__(self, defs: Definitions) -> None:
+    def __init__(self, defs: Definitions, run_config: dict | None = None) -> None:
         self.defs = defs
+        self.run_config = run_config or {}
+        self._run_configs: dict[str, dict] = {}
         specs = defs.resolve_all_asset_specs()
         self.parents = {s.key: frozenset(dep.asset_key for dep in s.deps) for s in specs}
         self.code_version = {s.key: s.code_version for s in specs}
@@ -60,18 +133,48 @@ class Lineage:
     def partitioned(self, key: AssetKey) -> bool:
         return self.definition[key].partitions_def is not None
 
+    def config_changed(self, instance: DagsterInstance, key: AssetKey, record: EventLogRecord) -> bool:
+        """Whether the run that made `record` gave the asset another config than the pass's run config gives it."""
+        if record.run_id not in self._run_configs:
+            run = instance.get_run_by_id(record.run_id)
+            self._run_configs[record.run_id] = run.run_config if run is not None else {}
+        asset = self.definition[key]
+        op = asset.node_def.name
+
+        def given(run_config: dict) -> dict:
+            return (run_config.get("ops") or {}).get(op, {}).get("config") or {}
+
+        return resolved_config(asset, given(self._run_configs[record.run_id])) != resolved_config(asset, given(self.run_config))
+
 
 class Phase(NamedTuple):
-    """One run's worth of the graph: unpartitioned assets, or per-sequence ones (a run a sequence)."""
+    """One run's worth of the graph: unpartitioned assets, or per-sequence ones (a run a sequence); numbered from 1."""
 
+    number: int
     partitioned: bool
     members: list[AssetsDefinition]
 
     @property
+    def groups(self) -> list[str]:
+        return list(dict.fromkeys(a.group_names_by_key[k] for a in self.members for k in a.keys))
+
+    @property
     def name(self) -> str:
         """Its asset groups in graph order, e.g. `raw + audio` or `audio + trajectory + radar, per sequence`."""
-        groups = list(dict.fromkeys(a.group_names_by_key[k] for a in self.members for k in a.keys))
-        return " + ".join(groups) + (", per sequence" if self.partitioned else "")
+        return " + ".join(self.groups) + (", per sequence" if self.partitioned else "")
+
+    @property
+    def job_name(self) -> str:
+        """Its job's name, which the run list shows: e.g. `phase_1_raw_audio`, `phase_2_trajectory_audio_radar_per_sequence`."""
+        return "_".join(["phase", str(self.number), *self.groups, *(["per_sequence"] if self.partitioned else [])])
+
+    def job(self) -> UnresolvedAssetJobDefinition:
+        """The phase as a named asset job (each run of it materialises the phase's stale assets only)."""
+        return define_asset_job(
+            self.job_name,
+            selection=AssetSelection.assets(*self.members),
+            description=f"The demo's phase {self.number}: {self.name}.",
+        )
 
 
 @dataclass(frozen=True)
@@ -98,7 +201,7 @@ def phases(defs: Definitions, lineage: Lineage | None = None) -> list[Phase]:
     for number in range(max(layer.values()) + 1):
         members = list({id(lineage.definition[k]): lineage.definition[k] for k, n in layer.items() if n == number}.values())
         if members:
-            out.append(Phase(number % 2 == 1, members))
+            out.append(Phase(len(out) + 1, number % 2 == 1, members))
     return out
 
 
@@ -111,17 +214,25 @@ def latest_materialisation(instance: DagsterInstance, key: AssetKey, partition: 
 
 
 def up_to_date(
-    defs: Definitions, instance: DagsterInstance, key: AssetKey, partition: str | None, lineage: Lineage | None = None
+    defs: Definitions,
+    instance: DagsterInstance,
+    key: AssetKey,
+    partition: str | None,
+    lineage: Lineage | None = None,
+    run_config: dict | None = None,
 ) -> bool:
-    """Materialised with the current code version, and after the latest materialisation of every parent it reads.
+    """Materialised with the current code version and with the config the pass's `run_config` gives it (or the
+    lineage's), and after the latest materialisation of every parent it reads.
 
     A parent with the same partitioning counts for the same partition; a per-sequence parent of
     an unpartitioned asset counts for all its partitions (fan-in). Code versions are what make a
     change stale: bump an asset's code_version when its logic changes.
     """
-    lineage = lineage or Lineage(defs)
+    lineage = lineage or Lineage(defs, run_config)
     record = latest_materialisation(instance, key, partition)
     if record is None or record.asset_materialization.tags.get("dagster/code_version") != lineage.code_version[key]:
+        return False
+    if lineage.config_changed(instance, key, record):
         return False
     for parent in lineage.parents[key]:
         if parent not in lineage.definition:
@@ -154,16 +265,19 @@ def to_run(
     members: list[AssetsDefinition],
     partition: str | None,
     lineage: Lineage | None = None,
+    run_config: dict | None = None,
 ) -> RunPlan:
     """The phase's assets that are not up to date, with what depends on them in the phase and the checked parents of
     those; and those held back because an up-to-date parent's blocking check failed, or because a parent of an
     earlier phase was never materialised (held back there).
 
-    A checked parent is re-run with its child so that its blocking check gates the child again, and
-    then so is everything else in the phase that reads it (else a sibling would be stale after the
-    run, and the next pass would recompute again).
+    Per sequence, a checked parent is re-run with its child so that its blocking check gates the
+    child's partition again (check results are not looked up per partition), and then so is
+    everything else in the phase that reads it (else a sibling would be stale after the run, and the
+    next pass would recompute again). Unpartitioned, an up-to-date checked parent is not re-run: its
+    latest check result stands, passed (nothing to redo) or failed (the child is held back).
     """
-    lineage = lineage or Lineage(defs)
+    lineage = lineage or Lineage(defs, run_config)
     chosen: dict[AssetKey, AssetsDefinition] = {}
     blocked: dict[AssetKey, AssetsDefinition] = {}
     by_key = {k: a for a in members for k in a.keys}
@@ -179,20 +293,22 @@ def to_run(
                 if parent not in by_key and latest_materialisation(instance, parent, parent_partition) is None:
                     blocked[k] = chosen.pop(k)  # never materialised: an earlier phase held it back, so this too
                     break
-                if parent not in by_key or not lineage.checks.get(parent):
+                if parent not in by_key or not lineage.checks.get(parent) or parent in chosen:
                     continue
-                if parent not in chosen and partition is None and latest_check_failed(lineage, instance, parent):
-                    blocked[k] = chosen.pop(k)  # its up-to-date parent's blocking check failed: blocked until it changes
-                    break
-                chosen[parent] = by_key[parent]
+                if partition is None:  # an up-to-date parent's latest check result stands: blocked, or nothing to redo
+                    if latest_check_failed(lineage, instance, parent):
+                        blocked[k] = chosen.pop(k)  # its up-to-date parent's blocking check failed: blocked until it changes
+                        break
+                    continue
+                chosen[parent] = by_key[parent]  # per sequence: re-run, so that its check gates this partition again
         if (set(chosen), set(blocked)) == before:
             break
     return RunPlan(list({id(a): a for a in chosen.values()}.values()), list({id(a): a for a in blocked.values()}.values()))
 
 
-def stale_assets(defs: Definitions, instance: DagsterInstance) -> list[AssetsDefinition]:
-    """What a pass over the graph would recompute, for any partition, in phase order."""
-    lineage = Lineage(defs)
+def stale_assets(defs: Definitions, instance: DagsterInstance, run_config: dict | None = None) -> list[AssetsDefinition]:
+    """What a pass over the graph with `run_config` would recompute, for any partition, in phase order."""
+    lineage = Lineage(defs, run_config)
     out: list[AssetsDefinition] = []
     for phase in phases(defs, lineage):
         keys = instance.get_dynamic_partitions(sequence_partitions.name) if phase.partitioned else [None]

@@ -134,3 +134,37 @@ def test_one_preset_sets_the_park_the_geometry_and_the_curriculum(name: str) -> 
 def test_an_unknown_preset_names_the_choices() -> None:
     with pytest.raises(ValueError, match="tiny, demo, paper"):
         presets.get("huge")
+
+
+def test_each_dagster_config_takes_its_defaults_from_its_domain_settings() -> None:
+    """One source of each default: the configs' defaults make the domain dataclasses' defaults, field for field."""
+    from keepoff_dagster.assets.audio import TrainingSettings
+    from keepoff_dagster.assets.evaluation import EvaluationSettings
+    from keepoff_dagster.assets.mapping import RouteMapSettings
+    from keepoff_dagster.assets.trajectory import FusionSettings
+    from keepoff_dagster.audio.config import TrainConfig
+    from keepoff_dagster.mapping.grid import RouteMapConfig
+    from keepoff_dagster.radar.labels import LabelConfig
+    from keepoff_dagster.segmentation.goals import ChampionRule, Goals
+    from keepoff_dagster.trajectory.fusion import FusionConfig
+
+    assert FusionSettings().fusion() == FusionConfig()
+    assert LabellingSettings().labels() == LabelConfig()
+    assert RouteMapSettings().route_map() == RouteMapConfig()
+    assert EvaluationSettings().goals() == Goals() and EvaluationSettings().champion_rule() == ChampionRule()
+    assert TrainingSettings().train_config() == TrainConfig()
+
+
+def test_the_demo_phases_are_named_jobs_and_code_versions_carry_the_configuration() -> None:
+    jobs = {job.name for job in defs.resolve_all_job_defs()}
+    assert {"phase_1_raw_audio", "phase_3_training", "phase_5_training_evaluation", "phase_6_mapping_per_sequence"} <= jobs
+    tiny = build_definitions(compute=Compute(training_preset="tiny"))
+    versions = {a.key.to_user_string(): a.code_versions_by_key[a.key] for a in defs.assets}
+    tiny_versions = {a.key.to_user_string(): a.code_versions_by_key[a.key] for a in tiny.assets}
+    assert versions["stage1_route_model"].split("+")[0] == tiny_versions["stage1_route_model"].split("+")[0] == "7"
+    assert versions["stage1_route_model"] != tiny_versions["stage1_route_model"]  # the preset is in the version
+    assert versions["recording_catalogue"] == tiny_versions["recording_catalogue"]  # it reads no compute setting
+    threads = build_definitions(compute=Compute(threads=1))
+    assert {a.key: a.code_versions_by_key[a.key] for a in threads.assets} == {
+        a.key: a.code_versions_by_key[a.key] for a in defs.assets
+    }

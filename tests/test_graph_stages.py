@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import uuid
@@ -14,29 +15,30 @@ import pyarrow.dataset as ds
 import pytest
 import torch
 from conftest import OPEN_GATE, RUN_CONFIG
-from dagster import AssetKey, DagsterInstance, Definitions, build_sensor_context, materialize
+from dagster import AssetKey, DagsterInstance, build_sensor_context, evaluate_automation_conditions, materialize
 
 from keepoff_dagster.assets import automation
 from keepoff_dagster.assets import evaluation as evaluation_assets
 from keepoff_dagster.assets.evaluation import MODEL_NAME
 from keepoff_dagster.definitions import build_definitions
-from keepoff_dagster.demo import materialise_graph
+from keepoff_dagster.demo import StepClock, materialise_graph
 from keepoff_dagster.formats.masks import read_mask
 from keepoff_dagster.formats.ros_map import read_ros_map
 from keepoff_dagster.resources import Compute, DataLake
 from keepoff_dagster.resources.tables import table_frame
-from keepoff_dagster.staleness import phases, stale_assets, to_run, up_to_date
+from keepoff_dagster.segmentation.goals import ChampionRule
+from keepoff_dagster.staleness import Lineage, phases, stale_assets, to_run, up_to_date
+
+PROGRESS: list[str] = []  # the first pass's progress lines
 
 
 @pytest.fixture(scope="module")
 def graph_run(tmp_path_factory: pytest.TempPathFactory):
     """The whole graph on the tiny preset, phase by phase as `make demo` runs it, into a temporary lake and MLflow store."""
     lake = tmp_path_factory.mktemp("graph") / "lake"
-    defs = build_definitions(str(lake))
-    resources = {**defs.resources, "compute": Compute(threads=2, training_preset="tiny")}
-    defs = Definitions(assets=defs.assets, asset_checks=defs.asset_checks, resources=resources)
+    defs = build_definitions(str(lake), compute=Compute(threads=2, training_preset="tiny"))
     instance = DagsterInstance.ephemeral()
-    runs = materialise_graph(defs, instance, RUN_CONFIG, say=lambda _: None)
+    runs = materialise_graph(defs, instance, RUN_CONFIG, say=PROGRESS.append)
     yield lake, runs, instance, defs
     instance.dispose()
 
@@ -178,6 +180,10 @@ def test_the_curriculum_trains_pseudo_labels_and_models(graph_run) -> None:
     for node in ("stage1_route_model", "stage2_route_model", "no_curriculum_baseline", "full_supervision_reference"):
         artifact = torch.load(lake / "assets" / f"{node}.pt", weights_only=True)
         assert set(artifact) == {"state_dict", "config"} and artifact["config"]["train_width"] == 64
+        assert (
+            artifact["config"]["logged_model"]
+            == run_of(runs, node).asset_materializations_for_node(node)[0].metadata["mlflow_model"].value
+        )
         metadata = run_of(runs, node).asset_materializations_for_node(node)[0].metadata
         assert metadata["training"].value.startswith("![") and metadata["mlflow_run"].value.startswith("http")
         logged = mlflow.pyfunc.load_model(metadata["mlflow_model"].value)  # an MLflow model with its signature
@@ -252,7 +258,7 @@ def test_each_drive_has_a_route_map_in_the_map_server_layout_and_the_cli_draws_t
 
 def test_route_maps_wait_on_a_registered_model(graph_run) -> None:
     _, _, _, defs = graph_run
-    mapping = next(members for _, members in phases(defs) if any(a.key.to_user_string() == "route_map" for a in members))
+    mapping = next(p.members for p in phases(defs) if any(a.key.to_user_string() == "route_map" for a in p.members))
     fresh = DagsterInstance.ephemeral()  # nothing ever registered (as when the evaluation's check failed)
     plan = to_run(defs, fresh, mapping, "test-01-short")
     to_run_, blocked = plan.to_run, plan.blocked
@@ -274,10 +280,39 @@ def test_a_second_pass_recomputes_nothing_and_a_code_change_only_what_depends_on
     assert not up_to_date(defs, instance, training["route_segmentation_evaluation"].key, None)
     assert up_to_date(defs, instance, training["stage1_route_model"].key, None)
     assert up_to_date(defs, instance, training["labelled_radar_shards"].key, "train-00-short")
-    assert [a.key.to_user_string() for a in stale_assets(defs, instance)] == [
+    assert [a.key.to_user_string() for a in stale_assets(defs, instance, RUN_CONFIG)] == [
         "route_segmentation_evaluation",
         "registered_route_model",
     ]
+
+
+def test_the_demo_runs_are_named_by_phase_and_its_progress_moves_step_by_step(graph_run) -> None:
+    _, runs, instance, defs = graph_run
+    assert {run.dagster_run.job_name for _, run in runs} == {
+        "phase_1_raw_audio",
+        "phase_2_trajectory_audio_radar_per_sequence",
+        "phase_3_training",
+        "phase_4_training_per_sequence",
+        "phase_5_training_evaluation",
+        "phase_6_mapping_per_sequence",
+    }
+    training = [line for line in PROGRESS if line.split(": ")[1] == "training"]  # the phase of three trainings
+    steps = [line for line in training if " done in " in line]
+    assert [line.rsplit(": ", 1)[1].split(" done in ")[0] for line in steps] == [
+        "full_supervision_reference",
+        "no_curriculum_baseline",
+        "stage1_route_model",
+    ]
+    counts = [int(line.split("] ")[1].split("/")[0]) for line in steps]
+    assert counts == sorted(counts) and len(set(counts)) == 3  # the line moves within the phase
+    assert PROGRESS[-1].endswith(": done") and "left" in steps[0]  # an estimate once a step has been measured
+    clock = StepClock(instance, Lineage(defs, RUN_CONFIG))  # the estimate: each planned step as long as it last took
+    run = run_of(runs, "stage1_route_model")
+    (took,) = [
+        e.event_specific_data.duration_ms / 1000 for e in run.get_step_success_events() if e.step_key == "stage1_route_model"
+    ]
+    clock.planned = [(AssetKey("stage1_route_model"), None)]
+    assert clock.left_s() == pytest.approx(took)
 
 
 def test_after_a_partial_change_one_pass_leaves_nothing_stale(graph_run) -> None:
@@ -294,8 +329,34 @@ def test_after_a_partial_change_one_pass_leaves_nothing_stale(graph_run) -> None
     )
     assert run.success
     assert materialise_graph(defs, instance, RUN_CONFIG, say=lambda _: None)
-    assert stale_assets(defs, instance) == []
+    assert stale_assets(defs, instance, RUN_CONFIG) == []
     assert materialise_graph(defs, instance, RUN_CONFIG, say=lambda _: None) == []
+
+
+def test_a_config_change_recomputes_that_asset_and_its_descendants_only(graph_run) -> None:
+    """One value of one asset's run config changed; then the deployment's compute seed (in every code version)."""
+    lake, _, instance, defs = graph_run
+    ops = RUN_CONFIG["ops"]
+    evaluation = {**ops["route_segmentation_evaluation"]["config"], "champion_margin": 0.5}
+    changed = {"ops": {**ops, "route_segmentation_evaluation": {"config": evaluation}}}
+    assert materialise_graph(defs, instance, RUN_CONFIG, say=lambda _: None) == []
+    runs = materialise_graph(defs, instance, changed, say=lambda _: None)
+    done = sorted((key or "", e.asset_key.to_user_string()) for key, run in runs for e in run.get_asset_materialization_events())
+    assert done == [
+        ("", "registered_route_model"),
+        ("", "route_segmentation_evaluation"),
+        ("test-01-short", "route_map"),
+        ("train-00-short", "route_map"),
+    ]
+    assert materialise_graph(defs, instance, changed, say=lambda _: None) == []
+    assert [a.key.to_user_string() for a in stale_assets(defs, instance, RUN_CONFIG)][:1] == ["route_segmentation_evaluation"]
+    reseeded = build_definitions(str(lake), compute=Compute(threads=2, training_preset="tiny", seed=1))
+    stale = {a.key.to_user_string() for a in stale_assets(reseeded, instance, changed)}
+    assert {"terrain_audio_clips", "audio_terrain_classifier", "stage1_route_model", "pseudo_labels"} <= stale  # read the seed
+    assert "traversal_terrain" not in stale  # its inputs are stale, it is not yet: the pass recomputes it after them
+    assert not stale & {"simulated_recordings", "recording_catalogue", "fused_trajectory"}  # neither, so kept
+    more_threads = build_definitions(str(lake), compute=Compute(threads=1, training_preset="tiny"))  # how, not what
+    assert stale_assets(more_threads, instance, changed) == []
 
 
 def test_the_sensor_adds_new_sequences_as_partitions_and_requests_their_runs(graph_run) -> None:
@@ -389,7 +450,8 @@ def test_a_failing_iou_check_blocks_the_registration(graph_run) -> None:
     )
     assert latest.data.tags["registration"] == "blocked by stage2_route_iou_above_bound"  # why the registry stays as it was
     assert client.get_model_version_by_alias(MODEL_NAME, "champion").version == before
-    assert stale_assets(defs, instance) == []  # blocked, not stale: a pass will not register it past the failed check
+    with_strict = {"ops": {**RUN_CONFIG["ops"], **strict["ops"]}}
+    assert stale_assets(defs, instance, with_strict) == []  # blocked, not stale: a pass will not register past the check
 
 
 def segment(*args: str, lake: Path | None = None) -> subprocess.CompletedProcess:
@@ -456,10 +518,9 @@ def test_stage1_trains_under_torchrun_launched_through_pipes(graph_run) -> None:
 def test_the_whole_graph_on_a_memory_lake(tmp_path: Path) -> None:
     """A non-local fsspec lake: IO managers write to memory://, file tools work in a local mirror and publish to it."""
     root = f"memory://keepoff-{uuid.uuid4().hex}"
-    base = build_definitions(root, tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}")  # the mirror: a temp folder
-    resources = {**base.resources, "compute": Compute(threads=2, training_preset="tiny")}
-    defs = Definitions(assets=base.assets, asset_checks=base.asset_checks, resources=resources)
-    lake = resources["lake"]
+    tiny = Compute(threads=2, training_preset="tiny")
+    defs = build_definitions(root, tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}", compute=tiny)  # mirror: a temp folder
+    lake = defs.resources["lake"]
     instance = DagsterInstance.ephemeral()
     try:
         runs = materialise_graph(defs, instance, RUN_CONFIG, say=lambda _: None)
@@ -473,3 +534,152 @@ def test_the_whole_graph_on_a_memory_lake(tmp_path: Path) -> None:
         assert lake.path("raw", "train", "train-00-short", "sequence.json").exists()
     finally:
         instance.dispose()
+
+
+def test_the_champion_rule_decides_by_a_margin_over_the_champion() -> None:
+    rule = ChampionRule(margin=0.02)
+    assert rule.decide(0.30, None)[0] == "champion"  # nothing registered yet
+    assert rule.decide(0.32, 0.30)[0] == "champion"
+    decision, why = rule.decide(0.31, 0.30)
+    assert decision == "challenger" and "0.310 < champion's 0.300 + margin 0.020" in why
+    assert rule.decide(float("nan"), 0.30)[0] == "challenger"
+
+
+def materialise_one(graph_run, name: str, run_config: dict | None = None, raise_on_error: bool = True):
+    """One unpartitioned asset of the tiny graph, materialised on its instance with `run_config`."""
+    _, _, instance, defs = graph_run
+    asset = next(a for a in defs.assets if a.key.to_user_string() == name)
+    return materialize(
+        [*defs.assets, *defs.asset_checks],
+        selection=[asset],
+        resources=defs.resources,
+        instance=instance,
+        run_config=run_config,
+        raise_on_error=raise_on_error,
+    )
+
+
+def test_a_worse_retrained_model_is_the_challenger_and_registration_takes_the_model_evaluated(graph_run) -> None:
+    """Stage 2 retrained, evaluated beside the champion, then retrained again: registration registers the evaluated
+    model (by its logged model and weights hash), not the newest, and as @challenger, leaving @champion in place."""
+    _, _, _, defs = graph_run
+    client = mlflow.MlflowClient(defs.resources["mlflow"].resolved_tracking_uri())
+    champion = client.get_model_version_by_alias(MODEL_NAME, "champion")
+
+    def stage2(iterations: int) -> dict:
+        config = {"ops": {"stage2_route_model": {"config": {"iterations": iterations}}}}
+        run = materialise_one(graph_run, "stage2_route_model", config)
+        return run.asset_materializations_for_node("stage2_route_model")[0].metadata
+
+    evaluated = stage2(1)
+    strict = {"ops": {"route_segmentation_evaluation": {"config": {**OPEN_GATE, "champion_margin": 1.0}}}}  # none beats by 1
+    run = materialise_one(graph_run, "route_segmentation_evaluation", strict)
+    scored = run.asset_materializations_for_node("route_segmentation_evaluation")[0].metadata
+    assert scored["scored_model"].value == evaluated["mlflow_model"].value
+    assert scored["scored_weights_sha256"].value == evaluated["weights_sha256"].value
+    assert scored["champion_version"].value == str(champion.version) and scored["decision"].value == "challenger"
+    newer = stage2(2)  # a stage-2 run after the evaluation (a retry, a backfill): unevaluated
+    assert newer["weights_sha256"].value != evaluated["weights_sha256"].value
+    assert materialise_one(graph_run, "registered_route_model").success
+    challenger = client.get_model_version_by_alias(MODEL_NAME, "challenger")
+    assert challenger.source == evaluated["mlflow_model"].value != newer["mlflow_model"].value
+    assert challenger.tags["scored_weights_sha256"] == evaluated["weights_sha256"].value
+    assert "< champion's" in challenger.description and "margin 1.000" in challenger.description
+    assert client.get_model_version_by_alias(MODEL_NAME, "champion").version == champion.version
+
+
+def test_registration_refuses_an_evaluation_whose_check_did_not_pass(graph_run) -> None:
+    strict = {"ops": {"route_segmentation_evaluation": {"config": {**OPEN_GATE, "short_iou_bound": 1.01}}}}
+    assert not materialise_one(graph_run, "route_segmentation_evaluation", strict, raise_on_error=False).success
+    run = materialise_one(graph_run, "registered_route_model", raise_on_error=False)
+    (failure,) = run.get_step_failure_events()
+    assert "failed stage2_route_iou_above_bound: not registered" in failure.step_failure_data.user_failure_data.description
+
+
+def test_scheduled_retraining_from_new_sequence_folders_to_the_champion_rule(graph_run) -> None:
+    """New sequence folders under raw/ -> the sensor adds partitions and runs the sequence job -> the retraining job
+    and the eager stages (automation conditions, evaluated tick by tick) -> the evaluation and the champion rule."""
+    lake, _, instance, defs = graph_run
+    everything = [*defs.assets, *defs.asset_checks]
+    ops = RUN_CONFIG["ops"]
+
+    def execute(job: str, key: str | None = None):
+        job_def = defs.resolve_job_def(job)
+        config = {"ops": {k: v for k, v in ops.items() if k in job_def.graph.node_dict}}
+        run = job_def.execute_in_process(run_config=config, instance=instance, partition_key=key)
+        assert run.success
+        return sorted(e.asset_key.to_user_string() for e in run.get_asset_materialization_events())
+
+    def tick(cursor):
+        """One evaluation of the automation conditions (as the daemon's tick), its requests materialised: per sequence
+        first, then the rest in one run; (cursor, what was materialised)."""
+        result = evaluate_automation_conditions(defs=defs, instance=instance, cursor=cursor)
+        requested = {a.key: result.get_requested_partitions(a.key) for a in defs.assets if result.get_num_requested(a.key)}
+        done = set()
+        for key in sorted({p for parts in requested.values() for p in parts if p is not None}):
+            chosen = [a for a in defs.assets if key in requested.get(a.key, ())]
+            run = materialize(everything, selection=chosen, partition_key=key, resources=defs.resources, instance=instance)
+            done |= {(e.asset_key.to_user_string(), key) for e in run.get_asset_materialization_events()}
+        chosen = [a for a in defs.assets if None in requested.get(a.key, ())]
+        if chosen:
+            nodes = {a.node_def.name for a in chosen}
+            config = {"ops": {k: v for k, v in ops.items() if k in nodes}}
+            run = materialize(everything, selection=chosen, resources=defs.resources, instance=instance, run_config=config)
+            assert run.success
+            done |= {(e.asset_key.to_user_string(), None) for e in run.get_asset_materialization_events()}
+        return result.cursor, done
+
+    def settle(cursor):
+        """Ticks until one requests nothing: (cursor, everything they materialised)."""
+        everything_done = set()
+        for _ in range(6):
+            cursor, done = tick(cursor)
+            if not done:
+                return cursor, everything_done
+            everything_done |= done
+        raise AssertionError(f"the automation conditions did not settle: {everything_done}")
+
+    eager = {("pseudo_labels", key) for key in ("test-01-short", "train-00-short", "train-02-short")} | {
+        ("stage2_route_model", None),
+        ("route_segmentation_evaluation", None),
+        ("registered_route_model", None),
+    }
+    cursor, before = settle(None)  # the daemon's first ticks, before the new folder
+    assert before <= eager
+    new = lake / "raw" / "train" / "train-02-short"  # a drive copied in as a new sequence (its own id)
+    shutil.copytree(lake / "raw" / "train" / "train-00-short", new)
+    config = json.loads((new / "sequence.json").read_text())
+    (new / "sequence.json").write_text(json.dumps({**config, "sequence_id": "train-02-short"}))
+
+    sensed = automation.new_sequence_sensor(build_sensor_context(instance=instance, resources={"lake": DataLake(root=str(lake))}))
+    (added,) = sensed.dynamic_partitions_requests
+    assert list(added.partition_keys) == ["train-02-short"]
+    assert {(r.job_name, r.partition_key) for r in sensed.run_requests} == {
+        ("catalogue_job", None),
+        ("sequence_job", "train-02-short"),
+    }
+    instance.add_dynamic_partitions("sequence", list(added.partition_keys))
+    assert execute("catalogue_job") == ["recording_catalogue"]
+    assert execute("sequence_job", "train-02-short") == [
+        "fused_trajectory",
+        "labelled_radar_shards",
+        "terrain_labelled_trajectory",
+        "traversal_terrain",
+    ]
+
+    cursor, after_new = settle(cursor)  # the new sequence's shards and catalogue: pseudo-labels, stage 2, evaluation
+    assert after_new == eager
+    assert execute("retraining_job") == ["full_supervision_reference", "no_curriculum_baseline", "stage1_route_model"]
+    cursor, after_retraining = settle(cursor)  # the eager stages follow the retrained stage 1
+    assert after_retraining == eager
+    scored = instance.get_latest_materialization_event(AssetKey("route_segmentation_evaluation")).asset_materialization
+    registered = instance.get_latest_materialization_event(AssetKey("registered_route_model")).asset_materialization
+    decision = scored.metadata["decision"].value
+    assert decision in ("champion", "challenger") and registered.metadata["alias"].value == decision
+    client = mlflow.MlflowClient(defs.resources["mlflow"].resolved_tracking_uri())
+    holder = client.get_model_version_by_alias(MODEL_NAME, decision)
+    assert str(holder.version) == registered.metadata["version"].value
+    assert holder.tags["scored_weights_sha256"] == scored.metadata["scored_weights_sha256"].value
+    figures = {k: scored.metadata[k].value for k in ("scored_route_iou_short", "champion_route_iou_short", "champion_margin")}
+    beats = figures["scored_route_iou_short"] >= figures["champion_route_iou_short"] + figures["champion_margin"]
+    assert decision == ("champion" if beats else "challenger"), figures

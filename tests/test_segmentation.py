@@ -10,7 +10,8 @@ import torch
 
 from keepoff_dagster.segmentation.augment import AugmentConfig, CropSampler, elastic_field, warp
 from keepoff_dagster.segmentation.data import ScanSet, normalise, reduce_labels, reduce_truth
-from keepoff_dagster.segmentation.evaluation import Goals, goal_table
+from keepoff_dagster.segmentation.evaluation import goal_table
+from keepoff_dagster.segmentation.goals import Goals
 from keepoff_dagster.segmentation.inference import route_probability
 from keepoff_dagster.segmentation.metrics import evaluate
 from keepoff_dagster.segmentation.pseudo import PseudoLabelConfig, merge_labels, pseudo_probability, tiled_probability

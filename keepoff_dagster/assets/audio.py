@@ -2,10 +2,9 @@
 terrain classifier (MLflow), and per-sequence terrain predictions of the traversal audio."""
 
 import tempfile
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from functools import partial
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -25,18 +24,17 @@ from pydantic import Field
 from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
 from keepoff_dagster.audio import features as feat
 from keepoff_dagster.audio.clips import ClipSet
+from keepoff_dagster.audio.config import TrainConfig
 from keepoff_dagster.audio.dataset import featurise, session_clips
 from keepoff_dagster.formats import TERRAINS
 from keepoff_dagster.formats.audio import PIPELINE_SAMPLE_RATE
 from keepoff_dagster.formats.catalogue import catalogued_sessions
 from keepoff_dagster.formats.shards import decode_arrays, encode_arrays, read_shards
 from keepoff_dagster.resources import Compute, MlflowTracking
+from keepoff_dagster.resources.compute import SETTINGS_READ
 from keepoff_dagster.resources.mlflow import log_network
 from keepoff_dagster.resources.tables import parquet_metadata, table_metadata
 from keepoff_dagster.viz import confusion_png, feature_examples_png, png_markdown, reliability_png
-
-if TYPE_CHECKING:
-    from keepoff_dagster.audio.training import TrainConfig
 
 # The assets that train or run the CNN import torch (via audio.experiments, .model, .training)
 # in their bodies, so loading the code location does not.
@@ -45,33 +43,36 @@ FEATURE_ASSETS = {"stft": "spectrograms", "mel": "mel_spectrograms", "gammatone"
 KEY_COLUMNS = ["session", "terrain", "label", "split", "clip", "channel"]
 
 
+TRAINING = TrainConfig()  # the one source of the classifier training's defaults
+
+
 class ClipSettings(Config):
     clip_s: float = Field(0.5, description="clip length, seconds (the paper: 0.5 s)")
     block_s: float = Field(10.0, description="contiguous seconds of a session that go whole to one split")
 
 
 class TrainingSettings(Config):
-    epochs: int = 20
-    patience: int = 5
-    batch_size: int = 64
-    learning_rate: float = 2e-3
-    width: int = 8
+    epochs: int = Field(TRAINING.epochs, description="at most this many passes over the training clips")
+    patience: int = Field(TRAINING.patience, description="stop after this many epochs without improvement")
+    batch_size: int = Field(TRAINING.batch_size, description="clips a step")
+    learning_rate: float = Field(TRAINING.learning_rate, description="Adam's step size")
+    width: int = Field(TRAINING.cnn.width, description="channels of the CNN's first block")
     augment_probability: float = Field(
-        0.5, ge=0, le=1, description="share of training clips changed (speed-like resampling, background, gain); 0: none"
+        TRAINING.augment.probability,
+        ge=0,
+        le=1,
+        description="share of training clips changed (speed-like resampling, background, gain); 0: none",
     )
 
-    def train_config(self) -> "TrainConfig":
-        from keepoff_dagster.audio.augment import AugmentConfig
-        from keepoff_dagster.audio.model import CnnConfig
-        from keepoff_dagster.audio.training import TrainConfig
-
-        return TrainConfig(
+    def train_config(self) -> TrainConfig:
+        return replace(
+            TRAINING,
             epochs=self.epochs,
             patience=self.patience,
             batch_size=self.batch_size,
             learning_rate=self.learning_rate,
-            cnn=CnnConfig(width=self.width),
-            augment=AugmentConfig(probability=self.augment_probability),
+            cnn=replace(TRAINING.cnn, width=self.width),
+            augment=replace(TRAINING.augment, probability=self.augment_probability),
         )
 
 
@@ -296,7 +297,13 @@ def audio_terrain_classifier(
     )
 
 
-@asset(group_name="audio", code_version="2", kinds={"parquet"}, partitions_def=sequence_partitions)
+@asset(
+    group_name="audio",
+    code_version="2",
+    kinds={"parquet"},
+    partitions_def=sequence_partitions,
+    metadata={SETTINGS_READ: []},  # compute only says where the classifier runs
+)
 def traversal_terrain(
     context: AssetExecutionContext, compute: Compute, recording_catalogue: pd.DataFrame, audio_terrain_classifier: dict
 ) -> Output[pd.DataFrame]:

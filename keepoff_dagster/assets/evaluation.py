@@ -2,17 +2,20 @@
 
 import tempfile
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
 from dagster import (
+    AssetCheckEvaluation,
+    AssetCheckKey,
     AssetCheckResult,
     AssetCheckSpec,
     AssetExecutionContext,
     AssetKey,
+    AssetRecordsFilter,
     AutomationCondition,
     Config,
+    DagsterInstance,
     Failure,
     MaterializeResult,
     MetadataValue,
@@ -23,13 +26,10 @@ from pydantic import Field
 
 from keepoff_dagster.assets.partitions import of_split
 from keepoff_dagster.resources import Compute, MlflowTracking
-from keepoff_dagster.resources.mlflow import ALIAS, MODEL_NAME
+from keepoff_dagster.resources.mlflow import ALIAS, CHALLENGER, MODEL_NAME, download_champion
 from keepoff_dagster.resources.tables import table_metadata
+from keepoff_dagster.segmentation.goals import ChampionRule, Goals
 from keepoff_dagster.viz import image_grid_png, overlay, png_markdown
-
-if TYPE_CHECKING:
-    from keepoff_dagster.segmentation.evaluation import Goals
-
 
 # The methods scored, by key (their MLflow metric prefix, so the compare view shows them side by side), with the
 # label of their row in the table; the paper's row is no run's.
@@ -40,22 +40,39 @@ METHODS = {
     "full_supervision": "full supervision (hand labels: an oracle, never registered)",
     "threshold": "best single threshold (smoothed scan)",
     "all_route": "all route",
+    "champion": "the registered champion (before this evaluation)",
 }
 CHECK = "stage2_route_iou_above_bound"
 
 
+GOALS, RULE = Goals(), ChampionRule()  # the one source of the goals' and the champion rule's defaults
+
+
 class EvaluationSettings(Config):
-    short_iou_bound: float = Field(0.40, description="short-range route IoU the registered model must reach (the paper's 39.8 %)")
-    long_iou_bound: float = Field(0.15, description="long-range route IoU the registered model must reach")
-    short_over_threshold: float = Field(0.15, description="short range: at least the best single threshold plus this")
-    long_over_threshold: float = Field(0.10, description="long range: at least the best single threshold plus this")
-    share_of_reference: float = Field(0.85, description="at each range, at least this share of the full-supervision IoU")
-    undriven_recall_bound: float = Field(0.5, description="recall on the paths the vehicle never drove")
+    short_iou_bound: float = Field(
+        GOALS.iou["short"], description="short-range route IoU the registered model must reach (the paper's 39.8 %)"
+    )
+    long_iou_bound: float = Field(GOALS.iou["long"], description="long-range route IoU the registered model must reach")
+    short_over_threshold: float = Field(
+        GOALS.over_threshold["short"], description="short range: at least the best single threshold plus this"
+    )
+    long_over_threshold: float = Field(
+        GOALS.over_threshold["long"], description="long range: at least the best single threshold plus this"
+    )
+    share_of_reference: float = Field(
+        GOALS.share_of_reference, description="at each range, at least this share of the full-supervision IoU"
+    )
+    undriven_recall_bound: float = Field(GOALS.undriven_recall, description="recall on the paths the vehicle never drove")
+    champion_margin: float = Field(
+        RULE.margin,
+        description="the short-range route IoU a new model must add over the champion, both scored here, to replace it",
+    )
     figure_scans: int = Field(4, description="test scans in the figure grid")
 
-    def goals(self) -> "Goals":
-        from keepoff_dagster.segmentation.evaluation import Goals
+    def champion_rule(self) -> ChampionRule:
+        return ChampionRule(margin=self.champion_margin)
 
+    def goals(self) -> Goals:
         return Goals(
             iou={"short": self.short_iou_bound, "long": self.long_iou_bound},
             over_threshold={"short": self.short_over_threshold, "long": self.long_over_threshold},
@@ -98,6 +115,7 @@ def route_segmentation_evaluation(
     from keepoff_dagster.segmentation.data import load_scans
     from keepoff_dagster.segmentation.evaluation import band_table, goal_table, route_masks, score_table, threshold_predictions
     from keepoff_dagster.segmentation.metrics import RANGE_BANDS_M, band_key, band_name
+    from keepoff_dagster.segmentation.unet import load_artifact
 
     preset = compute.preset().curriculum
     device = compute.torch_device()
@@ -107,15 +125,17 @@ def route_segmentation_evaluation(
         raise ValueError("the test sequences have no hand-labelled masks to evaluate against")
     stored = scans.images.shape[-1]
     factor = stored // preset.train_width
-    predictions = {  # each model as the product predicts: its weight average, over its views, scaled up
-        key: route_masks(artifact, scans.images, device)
-        for key, artifact in (
-            ("stage1", stage1_route_model),
-            ("stage2", stage2_route_model),
-            ("no_curriculum", no_curriculum_baseline),
-            ("full_supervision", full_supervision_reference),
-        )
+    models = {
+        "stage1": stage1_route_model,
+        "stage2": stage2_route_model,
+        "no_curriculum": no_curriculum_baseline,
+        "full_supervision": full_supervision_reference,
     }
+    champion = download_champion(mlflow.resolved_tracking_uri())  # scored here too, for the champion rule
+    if champion is not None:
+        models["champion"] = load_artifact(champion[0])
+    # each model as the product predicts: its weight average, over its views, scaled up
+    predictions = {key: route_masks(artifact, scans.images, device) for key, artifact in models.items()}
     predictions["threshold"], best = threshold_predictions(scans, preset.threshold_box * factor)
     predictions["all_route"] = np.ones_like(scans.hand_labels)
     labelled = {METHODS[key]: predicted for key, predicted in predictions.items()}
@@ -158,6 +178,8 @@ def route_segmentation_evaluation(
             if pd.notna(getattr(row, column)):
                 metrics[f"{prefix}_{column}"] = float(getattr(row, column))
     passed = bool(goals["passed"].all())
+    identity = scored_identity(stage2_route_model, champion, models.get("champion"), by_method, config.champion_rule())
+    context.log.info(f"scored {identity['scored_model']}: {identity['decision']} ({identity['decision_reason']})")
     with mlflow.start_run(context) as run, tempfile.TemporaryDirectory() as tmp:
         grid = image_grid_png(panels, Path(tmp) / "test_scans.png", columns=4, size=2.8)
         markdown = "\n\n".join(t.to_markdown(index=False, floatfmt=".3f") for t in (table, bands, goals))
@@ -165,6 +187,7 @@ def route_segmentation_evaluation(
         mlflow_api.log_params({"test_scans": len(scans), "preset": compute.training_preset, "threshold": best["threshold"]})
         mlflow_api.log_metrics(metrics)
         mlflow_api.set_tag("registration", "allowed: every goal met" if passed else f"blocked by {CHECK}")
+        mlflow_api.set_tags({f"keepoff.{k}": v for k, v in identity.items()})
         mlflow_api.log_artifact(str(grid))
         mlflow_api.log_artifact(str(Path(tmp) / "evaluation.md"))
         image = png_markdown(grid, "test scans: scan, hand labels, weak labels, stage 2", max_width=1100)
@@ -178,8 +201,10 @@ def route_segmentation_evaluation(
             "test_scans": len(scans),
             "geometry": f"{stored} px stored, models at {preset.train_width} px, predictions scaled up before the decision",
             **figures,
+            **identity,
             "figure": MetadataValue.md(image),
             "mlflow_run": MetadataValue.url(link),
+            "mlflow_run_id": run.info.run_id,
         },
     )
     yield AssetCheckResult(
@@ -193,41 +218,114 @@ def route_segmentation_evaluation(
         raise Failure(description=f"blocking check {CHECK} failed, so the model is not registered: {missed}")
 
 
+def scored_identity(
+    stage2: dict, champion: tuple[Path, str] | None, champion_model: dict | None, by_method: pd.DataFrame, rule: "ChampionRule"
+) -> dict[str, str | float]:
+    """What the evaluation scored, by name and weights hash, against the champion it scored beside it, and what the
+    champion rule makes of the two: the registration registers exactly this, or refuses."""
+    from keepoff_dagster.segmentation.unet import weights_digest
+
+    new = float(by_method.loc[METHODS["stage2"], rule.figure])
+    identity: dict[str, str | float] = {
+        "scored_model": str(stage2["config"].get("logged_model", "")),
+        "scored_weights_sha256": weights_digest(stage2["state_dict"]),
+        f"scored_{rule.figure}": new,
+    }
+    held = None
+    if champion is not None and champion_model is not None:
+        held = float(by_method.loc[METHODS["champion"], rule.figure])
+        identity |= {
+            "champion_version": champion[1],
+            "champion_weights_sha256": weights_digest(champion_model["state_dict"]),
+            f"champion_{rule.figure}": held,
+        }
+    if identity.get("champion_weights_sha256") == identity["scored_weights_sha256"]:
+        decision, reason = "unchanged", f"the scored model is the champion, version {identity['champion_version']}"
+    else:
+        decision, reason = rule.decide(new, held)
+    return identity | {"decision": decision, "decision_reason": reason, "champion_margin": rule.margin}
+
+
+def passed_evaluation(instance: DagsterInstance) -> dict[str, object]:
+    """The latest evaluation's metadata values, when its blocking check passed in the same run; else a Failure."""
+    key = AssetKey("route_segmentation_evaluation")
+    records = instance.fetch_materializations(AssetRecordsFilter(asset_key=key), limit=1).records
+    if not records:
+        raise Failure(description="no evaluation to register from: materialise route_segmentation_evaluation")
+    check = instance.get_latest_asset_check_evaluation_record(AssetCheckKey(key, CHECK))
+    evaluation = check.event.dagster_event.event_specific_data if check and check.event and check.event.dagster_event else None
+    if check is None or check.run_id != records[0].run_id or not isinstance(evaluation, AssetCheckEvaluation):
+        raise Failure(description=f"the latest evaluation (run {records[0].run_id}) has no {CHECK} result: not registered")
+    if not evaluation.passed:
+        raise Failure(description=f"the latest evaluation failed {CHECK}: not registered")
+    return {name: value.value for name, value in records[0].asset_materialization.metadata.items()}
+
+
 @asset(
     automation_condition=AutomationCondition.eager(),  # follows retraining_job when the automation sensor is on
     group_name="evaluation",
-    code_version="2",
+    code_version="3",  # 3: the model the evaluation scored, by weights hash, and the champion rule
     kinds={"mlflow"},
-    deps=[route_segmentation_evaluation, "stage2_route_model"],
+    deps=[route_segmentation_evaluation],
 )
 def registered_route_model(context: AssetExecutionContext, mlflow: MlflowTracking) -> MaterializeResult:
-    """The stage-2 model's MLflow model (logged by its training run) registered as `keepoff-route-segmenter@champion`;
-    reached only when the evaluation's blocking check passed."""
+    """The stage-2 model that the evaluation scored (its MLflow model, checked by weights hash) registered as a new
+    version of `keepoff-route-segmenter`: `@champion` if it beat the champion by the margin in that evaluation, else
+    `@challenger`. Refused when the evaluation's check did not pass or the logged weights are not the scored ones."""
     import mlflow as mlflow_api
+    import torch
 
-    stage2 = context.instance.get_latest_materialization_event(AssetKey("stage2_route_model"))
-    if stage2 is None or "mlflow_model" not in stage2.asset_materialization.metadata:
-        raise RuntimeError("stage2_route_model has no logged MLflow model: materialise it again")
-    model_uri = stage2.asset_materialization.metadata["mlflow_model"].value
-    run_id = stage2.asset_materialization.metadata["mlflow_run_id"].value
-    client = mlflow_api.MlflowClient(mlflow.resolved_tracking_uri())
+    from keepoff_dagster.resources.mlflow import CHAMPION_FILE
+    from keepoff_dagster.segmentation.unet import weights_digest
+
+    scored = passed_evaluation(context.instance)
+    model_uri, digest, decision = (str(scored.get(k, "")) for k in ("scored_model", "scored_weights_sha256", "decision"))
+    if not model_uri or not digest:
+        raise Failure(description="the evaluation names no scored model and weights hash: evaluate again")
+    tracking = mlflow.resolved_tracking_uri()
+    client = mlflow_api.MlflowClient(tracking)
+    if decision == "unchanged":
+        context.log.info(f"{model_uri} is already @{ALIAS} (version {scored['champion_version']}): nothing registered")
+        return MaterializeResult(
+            metadata={
+                "name": MODEL_NAME,
+                "version": str(scored["champion_version"]),
+                "alias": ALIAS,
+                "decision": str(scored["decision_reason"]),
+                "uri": f"models:/{MODEL_NAME}@{ALIAS}",
+            }
+        )
+    folder = Path(mlflow_api.artifacts.download_artifacts(model_uri, tracking_uri=tracking))
+    logged = torch.load(next(folder.rglob(CHAMPION_FILE)), weights_only=True, map_location="cpu")
+    if weights_digest(logged["state_dict"]) != digest:
+        raise Failure(description=f"{model_uri} does not hold the weights the evaluation scored ({digest[:12]}): refused")
+    model_id = model_uri.removeprefix("models:/")
+    run_id = client.get_logged_model(model_id).source_run_id
     if not client.search_registered_models(filter_string=f"name = '{MODEL_NAME}'"):
         client.create_registered_model(MODEL_NAME, description="keepoff stage-2 route segmenter (pyfunc: state_dict + config)")
+    alias = ALIAS if decision == "champion" else CHALLENGER
+    comparison = {k: str(v) for k, v in scored.items() if k.startswith(("scored_", "champion_", "decision"))}
     version = client.create_model_version(
-        MODEL_NAME, source=model_uri, run_id=run_id, model_id=model_uri.removeprefix("models:/")
+        MODEL_NAME,
+        source=model_uri,
+        run_id=run_id,
+        model_id=model_id,
+        description=f"@{alias}: {scored['decision_reason']}",
+        tags={**comparison, "evaluation_run": str(scored.get("mlflow_run_id", ""))},
     )
-    client.set_registered_model_alias(MODEL_NAME, ALIAS, version.version)
-    context.log.info(f"registered {MODEL_NAME} version {version.version} ({model_uri}) as @{ALIAS}")
-    run = client.get_run(run_id)
+    client.set_registered_model_alias(MODEL_NAME, alias, version.version)
+    context.log.info(f"registered {MODEL_NAME} version {version.version} ({model_uri}) as @{alias}: {scored['decision_reason']}")
     return MaterializeResult(
         metadata={
             "name": MODEL_NAME,
             "version": str(version.version),
-            "alias": ALIAS,
-            "uri": f"models:/{MODEL_NAME}@{ALIAS}",
+            "alias": alias,
+            "decision": str(scored["decision_reason"]),
+            "uri": f"models:/{MODEL_NAME}@{alias}",
             "logged_model": model_uri,
+            "weights_sha256": digest,
             "run_id": run_id,
-            "mlflow_run": MetadataValue.url(mlflow.run_link(run)),
+            "mlflow_run": MetadataValue.url(mlflow.run_link(client.get_run(run_id))),
             "mlflow_model": MetadataValue.url(f"{mlflow.ui_url}/#/models/{MODEL_NAME}/versions/{version.version}"),
         },
     )

@@ -14,6 +14,7 @@ from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_part
 from keepoff_dagster.mapping.grid import RouteMapConfig
 from keepoff_dagster.radar.shards import shard_geometry
 from keepoff_dagster.resources import Compute, DataLake, MlflowTracking
+from keepoff_dagster.resources.compute import SETTINGS_READ
 from keepoff_dagster.resources.mlflow import ALIAS, MODEL_NAME
 from keepoff_dagster.viz import png_markdown
 
@@ -23,18 +24,31 @@ if TYPE_CHECKING:
 ROUTE_MAPS = "assets/route_map"
 
 
+MAP = RouteMapConfig()  # the one source of the route map's defaults
+
+
 class RouteMapSettings(Config):
-    short_resolution_m: float = Field(0.4, gt=0, description="cell size of short-range maps (scans at 0.2 m a pixel)")
-    long_resolution_m: float = Field(1.0, gt=0, description="cell size of long-range maps (scans at 0.78 m a pixel)")
+    short_resolution_m: float = Field(
+        MAP.resolution("short"), gt=0, description="cell size of short-range maps (scans at 0.2 m a pixel)"
+    )
+    long_resolution_m: float = Field(
+        MAP.resolution("long"), gt=0, description="cell size of long-range maps (scans at 0.78 m a pixel)"
+    )
     extent_m: float | None = Field(
-        None, gt=0, description="side of a square map centred on the origin; unset: what the scans reach"
+        MAP.extent_m, gt=0, description="side of a square map centred on the origin; unset: what the scans reach"
     )
-    clamp: float = Field(8.0, gt=0, description="bound on each cell's |log-odds|, so later looks can still turn it")
-    probability_floor: float = Field(0.02, gt=0, lt=0.5, description="one look moves a cell by at most logit(1 - floor)")
+    clamp: float = Field(MAP.clamp, gt=0, description="bound on each cell's |log-odds|, so later looks can still turn it")
+    probability_floor: float = Field(
+        MAP.probability_floor, gt=0, lt=0.5, description="one look moves a cell by at most logit(1 - floor)"
+    )
     range_decay: float | None = Field(
-        0.2, gt=0, description="a look at range r weighs exp(-r / (range_decay x the scan's reach)); unset: all weigh 1"
+        MAP.range_decay,
+        gt=0,
+        description="a look at range r weighs exp(-r / (range_decay x the scan's reach)); unset: all weigh 1",
     )
-    route_threshold: float = Field(0.5, gt=0, lt=1, description="fused probability at and above which a cell is route (free)")
+    route_threshold: float = Field(
+        MAP.route_threshold, gt=0, lt=1, description="fused probability at and above which a cell is route (free)"
+    )
     shadow_depth_m: float = Field(30.0, gt=0, description="evaluation: how far behind an obstacle a shadow false route counts")
 
     def route_map(self) -> RouteMapConfig:
@@ -59,6 +73,7 @@ def _rounded(scores: dict[str, float]) -> dict[str, float | int]:
     kinds={"numpy", "mlflow"},
     partitions_def=sequence_partitions,
     deps=[registered_route_model],  # the champion, read from the MLflow registry
+    metadata={SETTINGS_READ: []},  # compute only says where the champion runs
 )
 def route_map(
     context: AssetExecutionContext,

@@ -1,6 +1,7 @@
 """Radar group: each sequence's scans motion-compensated, weakly labelled from the wheel tracks, written as shards."""
 
 import tempfile
+from dataclasses import fields
 from pathlib import Path
 
 import cv2
@@ -19,32 +20,30 @@ from keepoff_dagster.radar.labels import QUALITY_COUNTS, LabelConfig, summarise_
 from keepoff_dagster.radar.scans import LabelledScan, label_scan
 from keepoff_dagster.radar.shards import MAX_SHARD_BYTES, SCHEMA, ShardWriter, shard_row
 from keepoff_dagster.resources import Compute, DataLake
+from keepoff_dagster.resources.compute import SETTINGS_READ
 from keepoff_dagster.resources.tables import parquet_metadata, table_metadata
 from keepoff_dagster.viz import image_grid_png, overlay, png_markdown
+
+LABELS = LabelConfig()  # the one source of the labelling's defaults
 
 
 class LabellingSettings(Config):
     cart_width: int = Field(0, ge=0, description="Cartesian width, pixels; 0: the preset's (formats.md section 5)")
     short_range_resolution_m: float = Field(0.0, ge=0, description="metres a pixel at short range; 0: the preset's")
     long_range_resolution_m: float = Field(0.0, ge=0, description="metres a pixel at long range; 0: the preset's")
-    min_confidence: float = Field(0.9, description="audio predictions below this stay unknown (255)")
-    wheel_width_m: float = 0.25
+    min_confidence: float = Field(LABELS.min_confidence, description="audio predictions below this stay unknown (255)")
+    wheel_width_m: float = Field(LABELS.wheel_width_m, description="width painted under each wheel")
     max_misplacement_m: float = Field(
-        1.5,
+        LABELS.max_misplacement_m,
         description="labels stop at the range where heading_sigmas of the scan pose's heading uncertainty moves them this far",
     )
-    heading_sigmas: float = 2.0
+    heading_sigmas: float = Field(LABELS.heading_sigmas, description="how many sigmas of heading error max_misplacement_m allows")
     min_labelled_pixels: int = Field(20, description="the coverage check: a scan with fewer labelled pixels counts as unlabelled")
     min_labelled_share: float = Field(0.9, description="the coverage check: at least this share of scans labelled")
     turning_deg: float = Field(2.0, description="scans turning more than this over their sweep are reported apart")
 
     def labels(self) -> LabelConfig:
-        return LabelConfig(
-            min_confidence=self.min_confidence,
-            wheel_width_m=self.wheel_width_m,
-            max_misplacement_m=self.max_misplacement_m,
-            heading_sigmas=self.heading_sigmas,
-        )
+        return LabelConfig(**self.model_dump(include={f.name for f in fields(LabelConfig)}))
 
     def cartesian(self, preset: CartesianConfig) -> CartesianConfig:
         """The geometry to label at: the preset's, with any of these settings that are set in its place."""
@@ -83,6 +82,7 @@ def _quality_table(scans: pd.DataFrame, turning_deg: float) -> pd.DataFrame:
     kinds={"parquet"},
     partitions_def=sequence_partitions,
     io_manager_key="dataset_io_manager",  # a folder of Parquet shards a sequence, handed on as its path
+    metadata={SETTINGS_READ: ["compute.training_preset"]},  # the geometry; the seed draws nothing here
     check_specs=[
         AssetCheckSpec(
             "labelled_scan_coverage",

@@ -20,6 +20,7 @@ from keepoff_dagster import presets
 from keepoff_dagster.assets.partitions import sequence_partitions
 from keepoff_dagster.formats import discover_recordings
 from keepoff_dagster.resources import Compute, DataLake
+from keepoff_dagster.resources.compute import SETTINGS_READ
 from keepoff_dagster.resources.tables import table_metadata
 from keepoff_dagster.sim import parse_override, simulate
 from keepoff_dagster.sim.preview import write_preview
@@ -38,7 +39,9 @@ class SimulationSettings(Config):
     workers: int = 2
 
 
-@asset(group_name="raw", code_version="sim-3", kinds={"python"})  # 3: test drives start by a never-driven path
+@asset(
+    group_name="raw", code_version="sim-3", kinds={"python"}, metadata={SETTINGS_READ: ["compute.training_preset"]}
+)  # 3: test drives start by a never-driven path
 def simulated_recordings(
     context: AssetExecutionContext, config: SimulationSettings, lake: DataLake, compute: Compute
 ) -> MaterializeResult:

@@ -84,6 +84,7 @@ def _train(
 
     from keepoff_dagster.segmentation.curriculum import train_curriculum
     from keepoff_dagster.segmentation.data import normalise
+    from keepoff_dagster.segmentation.unet import weights_digest
 
     name = context.asset_key.to_user_string()
     config = presets.curriculum(compute.training_preset, **{stages[0]: iterations})  # 0: the preset's
@@ -141,6 +142,8 @@ def _train(
             image = png_markdown(picture, "training curves")
         model_uri = log_network(artifact, normalise(scans.images[:1])[:, None])  # one training scan: the input example
         link = mlflow.run_link(run)
+    # The model's identity travels with it: what an evaluation scores, it can name (registration registers that).
+    artifact = {**artifact, "config": {**artifact["config"], "logged_model": model_uri}}
     metadata = {
         "iterations": total,
         "final_loss": history[-1]["loss"],
@@ -152,6 +155,7 @@ def _train(
         "mlflow_run": MetadataValue.url(link),
         "mlflow_run_id": run.info.run_id,
         "mlflow_model": model_uri,
+        "weights_sha256": weights_digest(artifact["state_dict"]),
     }
     return artifact, metadata
 

@@ -17,6 +17,11 @@ if TYPE_CHECKING:
     from keepoff_dagster.presets import Preset
 
 
+# Asset metadata naming the resource settings an asset's result depends on, e.g. ["compute.training_preset"]; without
+# it, every result setting of every non-storage resource it uses counts (staleness.deployment_configuration).
+SETTINGS_READ = "settings_read"
+
+
 class Compute(ConfigurableResource):
     """Where and how to compute. torch is imported and configured only when an asset asks."""
 

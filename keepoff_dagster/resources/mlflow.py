@@ -29,6 +29,7 @@ EXPERIMENT_NOTE = (
 )
 MODEL_NAME = "keepoff-route-segmenter"
 ALIAS = "champion"
+CHALLENGER = "challenger"  # a registered version that did not beat the champion by the rule's margin
 CHAMPION_FILE = "network.pt"  # the state_dict + config file among a logged model's artifacts (log_network)
 
 

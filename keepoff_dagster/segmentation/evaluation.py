@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 import pandas as pd
 import torch
 
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE
 from keepoff_dagster.segmentation.data import ScanSet
+from keepoff_dagster.segmentation.goals import Goals
 from keepoff_dagster.segmentation.inference import route_probability
 from keepoff_dagster.segmentation.metrics import RANGE_BANDS_M, evaluate, evaluate_bands
 from keepoff_dagster.segmentation.threshold import best_threshold_iou, smoothed_ring_normalised
@@ -80,16 +79,6 @@ def model_probability(
 def route_masks(artifact: dict, images: np.ndarray, device: torch.device | str = "cpu", views: int | None = None) -> np.ndarray:
     """0/1 route masks [n, W, W] of stored uint8 Cartesian scans by a model artifact: `model_probability` >= 0.5."""
     return (model_probability(artifact, images, device, views) >= 0.5).astype(np.uint8)
-
-
-@dataclass(frozen=True)
-class Goals:
-    """What the registered model must reach on the test scans, at each range mode (issue 17's goals)."""
-
-    iou: dict[str, float] = field(default_factory=lambda: {"short": 0.40, "long": 0.15})
-    over_threshold: dict[str, float] = field(default_factory=lambda: {"short": 0.15, "long": 0.10})
-    share_of_reference: float = 0.85
-    undriven_recall: float = 0.5
 
 
 def goal_table(table: pd.DataFrame, method: str, reference: str, threshold: str, goals: Goals) -> pd.DataFrame:
