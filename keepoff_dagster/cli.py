@@ -14,6 +14,7 @@ from pathlib import Path
 
 from keepoff_dagster import presets
 from keepoff_dagster.formats import BadDataError, RadarScan, read_scan
+from keepoff_dagster.formats.files import ForeignFolderError
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -70,7 +71,8 @@ def _simulate(args: argparse.Namespace) -> int:
     previous = signal.signal(signal.SIGTERM, lambda number, frame: sys.exit(128 + number))
     started = time.perf_counter()
     try:
-        results = simulate(config, args.out, seed=args.seed, workers=args.workers, force=args.force)
+        # a link is followed: the folder it points to is the raw area, and the link stays (as for every --out)
+        results = simulate(config, Path(args.out).resolve(), seed=args.seed, workers=args.workers, force=args.force)
     except SimulationOutputError as error:  # raised before anything is written
         raise RefusedError(str(error)) from error
     finally:
@@ -162,7 +164,7 @@ def _segment(args: argparse.Namespace) -> int:
     """
     import numpy as np
 
-    from keepoff_dagster.formats.files import write_bytes_atomic
+    from keepoff_dagster.formats.files import owned_folder, write_bytes_atomic
     from keepoff_dagster.formats.masks import ROUTE, UNKNOWN, write_mask
     from keepoff_dagster.formats.png import encode_image
     from keepoff_dagster.segmentation.inference import segment
@@ -182,31 +184,29 @@ def _segment(args: argparse.Namespace) -> int:
     if not model_path.exists():
         raise RefusedError(f"{model_path}: no model (materialise stage2_route_model or pass --model)")
     model, config = from_artifact(load_artifact(model_path))
-    out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     route_share, bad = [], []
-    inputs = _file_ids(scans)
-    for path in scans:
-        try:
-            scan = read(path)
-        except BadDataError as error:
-            bad.append(error)
-            continue
-        targets = [out / f"{scan.timestamp_us}.png", out / f"{scan.timestamp_us}_overlay.png"]
-        _refuse_overwriting(inputs, targets)
-        mask, image = segment(
-            model,
-            int(config["train_width"]),
-            scan,
-            range_resolution,
-            args.cart_width,
-            args.cart_resolution,
-            views=int(config.get("views", 1)),
-        )
-        write_mask(targets[0], mask)
-        write_bytes_atomic(targets[1], encode_image(overlay(image, mask)[:, :, ::-1], "the overlay"))  # RGB -> BGR
-        known = mask != UNKNOWN
-        route_share.append(float((mask[known] == ROUTE).mean()) if known.any() else 0.0)
+    with owned_folder(out, "segment") as staging:  # new, empty or an earlier segment's: replaced whole at the end
+        for path in scans:
+            try:
+                scan = read(path)
+            except BadDataError as error:
+                bad.append(error)
+                continue
+            mask, image = segment(
+                model,
+                int(config["train_width"]),
+                scan,
+                range_resolution,
+                args.cart_width,
+                args.cart_resolution,
+                views=int(config.get("views", 1)),
+            )
+            write_mask(staging / f"{scan.timestamp_us}.png", mask)
+            overlay_png = encode_image(overlay(image, mask)[:, :, ::-1], "the overlay")  # RGB -> BGR
+            write_bytes_atomic(staging / f"{scan.timestamp_us}_overlay.png", overlay_png)
+            known = mask != UNKNOWN
+            route_share.append(float((mask[known] == ROUTE).mean()) if known.any() else 0.0)
     seconds = time.perf_counter() - started
     share = f"route share {np.mean(route_share):.3f}" if route_share else "none written"
     print(f"{len(route_share)} of {len(scans)} scans segmented in {seconds:.1f} s ({share}) -> {out}")
@@ -232,7 +232,7 @@ def _route_map(args: argparse.Namespace) -> int:
 
     from keepoff_dagster.formats import Sequence
     from keepoff_dagster.formats.cartesian import CartesianConfig
-    from keepoff_dagster.formats.files import write_text_atomic
+    from keepoff_dagster.formats.files import owned_folder, write_text_atomic
     from keepoff_dagster.mapping.drive import map_drive, save_drive_map
     from keepoff_dagster.mapping.grid import RouteMapConfig
     from keepoff_dagster.segmentation.unet import from_artifact, load_artifact
@@ -260,7 +260,12 @@ def _route_map(args: argparse.Namespace) -> int:
     drive = map_drive(
         sequence, fused, model, int(config["train_width"]), cartesian, route_config, views=int(config.get("views", 1))
     )
-    yaml_path = save_drive_map(out, drive, origin, route_config.route_threshold)
+    with owned_folder(out, "route-map") as staging:  # new, empty or an earlier route-map's: replaced whole at the end
+        save_drive_map(staging, drive, origin, route_config.route_threshold)
+        if drive.scores is not None:
+            scores = {k: (v if not isinstance(v, float) or math.isfinite(v) else None) for k, v in drive.scores.items()}
+            write_text_atomic(staging / "evaluation.json", json.dumps(scores, indent=2, allow_nan=False) + "\n")
+    yaml_path = out / "route_map.yaml"
     route_map = drive.route_map
     print(
         f"{drive.sequence_id}: {len(drive.track)} scans fused in {time.perf_counter() - started:.1f} s into "
@@ -268,8 +273,6 @@ def _route_map(args: argparse.Namespace) -> int:
         f"({route_map.observed.mean():.0%} observed) -> {yaml_path}"
     )
     if drive.scores is not None:
-        scores = {k: (v if not isinstance(v, float) or math.isfinite(v) else None) for k, v in drive.scores.items()}
-        write_text_atomic(out / "evaluation.json", json.dumps(scores, indent=2, allow_nan=False) + "\n")
         print(
             f"  against the world truth: route IoU fused {drive.scores['fused_route_iou']:.3f}, single scans "
             f"{drive.scores['single_scan_route_iou']:.3f}; shadow false routes {scores['shadow_false_routes_fused']} fused, "
@@ -431,7 +434,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BadDataError as error:
         print(f"keepoff {args.command}: {error}", file=sys.stderr)
         return 1
-    except RefusedError as error:
+    except (RefusedError, ForeignFolderError) as error:
         print(f"keepoff {args.command}: {error}", file=sys.stderr)
         return 2
     except OSError as error:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import signal
 import struct
 import subprocess
@@ -22,11 +23,14 @@ import pytest
 import soundfile as sf
 import torch
 from conftest import synthetic_scan, write_small_sequence
+from dagster import build_input_context
+from upath import UPath
 
 from keepoff_dagster.audio import model as audio_model
 from keepoff_dagster.audio.features import FeatureConfig
 from keepoff_dagster.cli import main
-from keepoff_dagster.formats import write_mask, write_scan, write_wav
+from keepoff_dagster.formats import BadDataError, write_mask, write_scan, write_wav
+from keepoff_dagster.resources.lake import TorchModelIOManager
 from keepoff_dagster.segmentation.unet import UNet, UNetConfig, to_artifact
 
 KEEPOFF = Path(sys.executable).parent / "keepoff"
@@ -342,3 +346,163 @@ def _group_alive(group: int) -> bool:
     except ProcessLookupError:
         return False
     return True
+
+
+# --- models that load but are not usable (one rule: validated on load, by the CLI and the graph's IO manager alike) --
+
+
+def _route_artifact(**changes) -> dict:
+    torch.manual_seed(0)
+    artifact = to_artifact(UNet(UNetConfig(depth=2, width=4)).eval(), {"train_width": 64})
+    for where, value in changes.items():
+        if where == "weights":
+            artifact["state_dict"] = value(artifact["state_dict"])
+        elif value is None:
+            del artifact["config"][where]
+        else:
+            artifact["config"][where] = value
+    return artifact
+
+
+def _nan(state: dict) -> dict:
+    state = dict(state)
+    state["head.weight"] = torch.full_like(state["head.weight"], float("nan"))
+    return state
+
+
+ROUTE_FAULTS = {
+    "weights that do not fit the config": (
+        {"unet": {"depth": 2, "width": 8}},
+        "state_dict down.0.0.weight is (4, 1, 3, 3), but its config's network needs (8, 1, 3, 3)",
+    ),
+    "no train_width": ({"train_width": None}, "config field train_width is missing"),
+    "train_width 0": ({"train_width": 0}, "config field train_width is 0: expected pixels, a positive multiple of 4"),
+    "odd train_width": ({"train_width": 63}, "config field train_width is 63"),
+    "train_width a string": ({"train_width": "64"}, "config field train_width is '64'"),
+    "a depth of 0": ({"unet": {"depth": 0, "width": 4}}, "config field unet.depth is 0"),
+    "an unknown U-Net field": (
+        {"unet": {"depth": 2, "width": 4, "heads": 3}},
+        "config field unet.heads is 3: not a unet setting (depth, width)",
+    ),
+    "views 3": ({"views": 3}, "config field views is 3: expected one of (1, 2, 4, 8)"),
+    "NaN weights": ({"weights": _nan}, "state_dict head.weight holds 4 non-finite weights (NaN or inf)"),
+}
+
+
+@pytest.mark.parametrize("case", ROUTE_FAULTS)
+def test_a_route_model_that_loads_but_is_not_usable_is_refused_naming_the_field(
+    capsys, case: str, tmp_path: Path, small_sequence: Path
+) -> None:
+    changes, message = ROUTE_FAULTS[case]
+    path = tmp_path / "route.pt"
+    torch.save(_route_artifact(**changes), path)
+    code, _, err = run(capsys, "segment", str(small_sequence), "--out", str(tmp_path / "out"), "--model", str(path))
+    assert code == 1 and one_line(err).startswith(f"keepoff segment: {path}: {message}")
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(BadDataError, match=re.escape(message)):  # the graph's model IO manager: the same rule
+        TorchModelIOManager(base_path=UPath(tmp_path)).load_from_path(build_input_context(), UPath(path))
+
+
+TERRAIN_FAULTS = {
+    "sample rate 0": (("features", "sample_rate"), 0, "config field features.sample_rate is 0"),
+    "a clip of -1 s": (("clip_s",), -1.0, "config field clip_s is -1.0"),
+    "an unknown feature": (("feature",), "mfcc", "config field feature is 'mfcc': expected one of"),
+    "dropout 1": (("cnn", "dropout"), 1.0, "config field cnn.dropout is 1.0"),
+}
+
+
+@pytest.mark.parametrize("case", TERRAIN_FAULTS)
+def test_a_terrain_model_that_loads_but_is_not_usable_is_refused_naming_the_field(
+    capsys, case: str, tmp_path: Path, terrain_model: Path, wav: Path
+) -> None:
+    where, value, message = TERRAIN_FAULTS[case]
+    artifact = torch.load(terrain_model, weights_only=True)
+    section = artifact["config"]
+    for key in where[:-1]:
+        section = section[key]
+    section[where[-1]] = value
+    torch.save(artifact, terrain_model)
+    code, _, err = run(capsys, "classify-audio", str(wav), "--out", str(tmp_path / "p.csv"), "--model", str(terrain_model))
+    assert code == 1 and one_line(err).startswith(f"keepoff classify-audio: {terrain_model}: {message}")
+    assert not (tmp_path / "p.csv").exists()
+
+
+# --- outputs that own their folder (one rule for segment and route-map: new, empty or its own, replaced whole) ------
+
+
+def _map_args(sequence: Path, out: Path, model: Path) -> list[str]:
+    return ["route-map", str(sequence), "--out", str(out), "--model", str(model), "--cart-width", "64"]
+
+
+@pytest.mark.parametrize("command", ["segment", "route-map"])
+def test_an_output_folder_holding_files_the_command_did_not_write_is_refused(
+    capsys, command: str, tmp_path: Path, small_sequence: Path, route_model: Path
+) -> None:
+    masks = small_sequence / "ground_truth" / "masks"  # a user's files where the output would go
+    write_mask(masks / "1700000000000000.png", np.zeros((8, 8), np.uint8))
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / ("1700000000000000.png" if command == "segment" else "route_map.yaml")).write_text("a user's file")
+    for out in (masks, mine):
+        before = digest(out)
+        argv = (
+            ["segment", str(small_sequence), "--out", str(out), "--model", str(route_model)]
+            if command == "segment"
+            else _map_args(small_sequence, out, route_model)
+        )
+        code, _, err = run(capsys, *argv)
+        if command == "route-map" and out == masks:  # inside the sequence: refused by its own rule first
+            assert code == 2 and "inside the sequence" in one_line(err)
+        else:
+            assert code == 2 and f"did not write (such as {sorted(p.name for p in out.iterdir())[0]})" in one_line(err)
+        assert digest(out) == before and not list(out.parent.glob(f".{out.name}.staging-*"))
+
+
+def test_a_rerun_replaces_its_own_output_whole_and_an_interrupted_one_leaves_the_old(
+    capsys, monkeypatch, tmp_path: Path, route_model: Path
+) -> None:
+    out = tmp_path / "masks"
+    three = write_small_sequence(tmp_path / "three", num_scans=3)
+    two = write_small_sequence(tmp_path / "two", "seq-b", num_scans=2)
+    assert run(capsys, "segment", str(three), "--out", str(out), "--model", str(route_model))[0] == 0
+    assert len(list(out.glob("*_overlay.png"))) == 3
+    assert run(capsys, "segment", str(two), "--out", str(out), "--model", str(route_model))[0] == 0
+    assert len(list(out.glob("*_overlay.png"))) == 2  # the new set whole: none of the first run's left
+    before = digest(out)
+    (out / "notes.txt").write_text("mine")  # now the folder holds a file segment did not write
+    assert run(capsys, "segment", str(three), "--out", str(out), "--model", str(route_model))[0] == 2
+    (out / "notes.txt").unlink()
+
+    calls = []
+
+    def fail_on_the_second(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise OSError(28, "No space left on device", str(out / "x.png"))
+        return real(*args, **kwargs)
+
+    from keepoff_dagster.segmentation import inference
+
+    real = inference.segment
+    monkeypatch.setattr(inference, "segment", fail_on_the_second)
+    assert run(capsys, "segment", str(three), "--out", str(out), "--model", str(route_model))[0] == 1
+    assert digest(out) == before and not list(tmp_path.glob(".masks.staging-*"))  # the old set, whole
+
+
+def test_an_out_that_is_a_symlink_is_followed_and_stays_a_link(capsys, tmp_path: Path, small_sequence: Path, route_model) -> None:
+    """simulate --force and segment alike: the folder the link points to is written (replaced whole), the link kept."""
+    real, link = tmp_path / "real", tmp_path / "link"
+    small = ["--set", "audio.session_s=1", "--set", "audio.sessions_per_terrain=1", "--workers", "1"]
+    one = ["--set", 'sequences=[{"split": "test", "duration_s": 6}]']
+    assert run(capsys, "simulate", "--preset", "tiny", "--out", str(real), *one, *small)[0] == 0
+    link.symlink_to(real)
+    code, _, err = run(capsys, "simulate", "--preset", "tiny", "--out", str(link), "--seed", "1", "--force", *one, *small)
+    assert code == 0, err
+    assert link.is_symlink() and link.resolve() == real.resolve()
+    assert json.loads((real / "simulation.json").read_text())["seed"] == 1
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]  # nothing replaced or staged left beside
+    masks, masks_link = tmp_path / "masks", tmp_path / "masks-link"
+    masks.mkdir()
+    masks_link.symlink_to(masks)
+    assert run(capsys, "segment", str(small_sequence), "--out", str(masks_link), "--model", str(route_model))[0] == 0
+    assert masks_link.is_symlink() and len(list(masks.glob("*_overlay.png"))) == 3

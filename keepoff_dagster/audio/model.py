@@ -7,6 +7,7 @@ Saved as a state_dict plus its config, and loaded with weights_only=True.
 from __future__ import annotations
 
 import io
+from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
@@ -14,7 +15,7 @@ import torch
 from torch import nn
 
 from keepoff_dagster.audio.config import CnnConfig
-from keepoff_dagster.formats.artifacts import load_model_file
+from keepoff_dagster.formats.artifacts import check_field, check_known, check_weights, load_model_file
 
 
 class TerrainCNN(nn.Module):
@@ -69,6 +70,35 @@ def save_artifact(path: str | Path, artifact: dict[str, Any]) -> None:
     write_bytes_atomic(path, buffer.getvalue())
 
 
+def validate_artifact(artifact: dict[str, Any], path: str | Path) -> dict[str, Any]:
+    """The terrain classifier, refused with one line naming the file and the field unless its config describes the
+    features it reads (rate, windows, bands) and a CNN its state_dict fits with finite weights."""
+    from keepoff_dagster.audio.features import FEATURES, FeatureConfig
+
+    config = artifact["config"]
+    number = (int, float)
+    check_field(path, "feature", config.get("feature"), str, lambda v: v in FEATURES, f"one of {FEATURES}")
+    check_field(path, "clip_s", config.get("clip_s"), number, lambda v: 0 < v <= 60, "seconds, above 0 and at most 60")
+    features, cnn = config.get("features"), config.get("cnn")
+    for name, section in (("features", features), ("cnn", cnn)):
+        check_field(path, name, section, dict, lambda _: True, f"the classifier's {name} settings")
+    check_known(path, "features", features, {f.name for f in fields(FeatureConfig)})
+    check_known(path, "cnn", cnn, {f.name for f in fields(CnnConfig)})
+    rate = features.get("sample_rate")
+    check_field(path, "features.sample_rate", rate, int, lambda v: 8_000 <= v <= 768_000, "samples a second, 8000 to 768000")
+    for name in ("window_s", "hop_s"):
+        check_field(path, f"features.{name}", features.get(name), number, lambda v: 0 < v <= 1, "seconds, above 0 and at most 1")
+    check_field(path, "features.channels", features.get("channels"), int, lambda v: 1 <= v <= 512, "bands, 1 to 512")
+    check_field(path, "features.f_min", features.get("f_min"), number, lambda v: 0 <= v < rate / 2, "Hz, below half the rate")
+    check_field(path, "cnn.width", cnn.get("width"), int, lambda v: 1 <= v <= 512, "channels, 1 to 512")
+    check_field(path, "cnn.blocks", cnn.get("blocks"), int, lambda v: 1 <= v <= 8, "convolution blocks, 1 to 8")
+    check_field(path, "cnn.dropout", cnn.get("dropout"), number, lambda v: 0 <= v < 1, "a share, at least 0 and below 1")
+    check_field(path, "cnn.classes", cnn.get("classes"), int, lambda v: 2 <= v <= 64, "terrains, 2 to 64")
+    check_weights(path, artifact["state_dict"], TerrainCNN(CnnConfig(**cnn)).state_dict())
+    return artifact
+
+
 def load_artifact(path: str | Path) -> dict[str, Any]:
-    """A saved terrain classifier, read with weights_only=True; BadDataError if it is none."""
-    return load_model_file(path, "cnn", "terrain classifier")
+    """A saved terrain classifier, read with weights_only=True and validated (`validate_artifact`); BadDataError naming
+    the file and what is wrong if it is none or unusable."""
+    return validate_artifact(load_model_file(path, "cnn", "terrain classifier"), path)

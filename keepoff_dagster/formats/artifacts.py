@@ -29,3 +29,39 @@ def load_model_file(path: str | os.PathLike[str], config_key: str, kind: str) ->
     if not isinstance(config, dict) or not isinstance(artifact.get("state_dict"), dict) or config_key not in config:
         raise BadDataError(path, f"a torch file, but not a keepoff {kind} (no state_dict and {config_key!r} config)")
     return artifact
+
+
+def check_field(path: str | os.PathLike[str], name: str, value: Any, kind: type | tuple[type, ...], ok, expected: str) -> None:
+    """BadDataError naming the model file and the config field unless `value` is a `kind` (never a bool) for which `ok`
+    holds; `expected` says what would be right."""
+    if isinstance(value, bool) or not isinstance(value, kind) or not ok(value):
+        shown = "missing" if value is None else f"{value!r}"
+        raise BadDataError(path, f"config field {name} is {shown}: expected {expected}")
+
+
+def check_weights(path: str | os.PathLike[str], state_dict: dict[str, Any], needed: dict[str, Any]) -> None:
+    """BadDataError naming the file and the tensor unless `state_dict` holds exactly the tensors, of the shapes, that the
+    network its config describes needs (`needed`, that network's state_dict), all of them finite."""
+    import torch
+
+    for name, tensor in needed.items():
+        if name not in state_dict:
+            raise BadDataError(path, f"state_dict has no {name}, which the network its config describes needs")
+        found = state_dict[name]
+        if not isinstance(found, torch.Tensor) or tuple(found.shape) != tuple(tensor.shape):
+            shape = tuple(found.shape) if isinstance(found, torch.Tensor) else type(found).__name__
+            raise BadDataError(path, f"state_dict {name} is {shape}, but its config's network needs {tuple(tensor.shape)}")
+        if found.is_floating_point() and not bool(torch.isfinite(found).all()):
+            bad = int((~torch.isfinite(found)).sum())
+            raise BadDataError(path, f"state_dict {name} holds {bad} non-finite weights (NaN or inf)")
+    extra = sorted(set(state_dict) - set(needed))
+    if extra:
+        raise BadDataError(path, f"state_dict holds {extra[0]}, which the network its config describes has not")
+
+
+def check_known(path: str | os.PathLike[str], section: str, values: dict[str, Any], known: set[str]) -> None:
+    """BadDataError naming the file and the first field of a config section that is none of `known`."""
+    for name in sorted(set(values) - known):
+        raise BadDataError(
+            path, f"config field {section}.{name} is {values[name]!r}: not a {section} setting ({', '.join(sorted(known))})"
+        )

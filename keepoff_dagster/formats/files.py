@@ -7,6 +7,7 @@ Folders (Parquet shards, a simulated dataset) are written whole beside their tar
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import tempfile
@@ -83,3 +84,55 @@ def replace_folder(staging: str | os.PathLike[str], target: str | os.PathLike[st
     staging.rename(target)
     shutil.rmtree(old)
     return target
+
+
+OUTPUT_MANIFEST = ".keepoff-output.json"  # in a folder a command wrote: the command and the files it wrote
+
+
+class ForeignFolderError(ValueError):
+    """An output folder that holds files the command did not write: refused before anything is written."""
+
+
+def _owned_files(target: Path, owner: str) -> None:
+    """Refuse `target` unless it is absent, empty, or holds only what a previous run of `owner` wrote (its manifest)."""
+    from keepoff_dagster.formats.errors import BadDataError
+
+    if target.exists() and not target.is_dir():
+        raise BadDataError(target, "a file, not a folder: give --out a new or empty folder")
+    entries = sorted(p.name for p in target.iterdir()) if target.is_dir() else []
+    if not entries:
+        return
+    try:
+        manifest = json.loads((target / OUTPUT_MANIFEST).read_text())
+        written = set(manifest["files"]) if manifest.get("written_by") == owner else set()
+    except (OSError, ValueError, KeyError, TypeError):
+        written = set()
+    foreign = [name for name in entries if name != OUTPUT_MANIFEST and name not in written]
+    if foreign:
+        raise ForeignFolderError(
+            f"{target}: holds files that keepoff {owner} did not write (such as {foreign[0]}); "
+            f"choose a new or empty folder, or one an earlier keepoff {owner} wrote"
+        )
+
+
+@contextmanager
+def owned_folder(target: str | os.PathLike[str], owner: str) -> Iterator[Path]:
+    """Yield a staging folder for the output folder `target` of the command `owner`.
+
+    `target` must be new, empty, or hold only a previous run of `owner` (its manifest), else ForeignFolderError (or,
+    for a file, BadDataError) before anything is written. A symlink is followed: the folder it points to is the output
+    and the link stays. On success the staging folder, with its manifest, replaces `target` whole, so a reader (or an
+    interrupted rerun) finds the old set or the new, never a mix; on failure it is removed and `target` is untouched.
+    """
+    final = Path(target).resolve()
+    _owned_files(final, owner)
+    staging = final.with_name(f".{final.name}.staging-{os.getpid()}")
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
+    try:
+        yield staging
+        files = sorted(p.name for p in staging.iterdir())
+        (staging / OUTPUT_MANIFEST).write_text(json.dumps({"written_by": owner, "files": files}, indent=1) + "\n")
+        replace_folder(staging, final)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)

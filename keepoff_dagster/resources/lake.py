@@ -21,6 +21,7 @@ from dagster import ConfigurableIOManagerFactory, ConfigurableResource, InputCon
 from pydantic import Field
 from upath import UPath
 
+from keepoff_dagster.formats.errors import BadDataError
 from keepoff_dagster.formats.files import replace_folder, write_bytes_atomic
 from keepoff_dagster.formats.shards import write_shards
 from keepoff_dagster.resources.tables import parquet_metadata
@@ -154,9 +155,18 @@ class TorchModelIOManager(UPathIOManager):
         write_bytes_atomic(path, buffer.getvalue())
 
     def load_from_path(self, context: InputContext, path: UPath) -> dict[str, Any]:
+        """The model, validated as the CLI validates a model file (config fields, shapes, finite weights)."""
         import torch
 
-        return torch.load(io.BytesIO(path.read_bytes()), weights_only=True, map_location="cpu")
+        artifact = torch.load(io.BytesIO(path.read_bytes()), weights_only=True, map_location="cpu")
+        config = artifact.get("config", {}) if isinstance(artifact, dict) else {}
+        if "unet" in config:
+            from keepoff_dagster.segmentation.unet import validate_artifact
+        elif "cnn" in config:
+            from keepoff_dagster.audio.model import validate_artifact
+        else:
+            raise BadDataError(path, "not a keepoff model (no state_dict and unet or cnn config)")
+        return validate_artifact(artifact, path)
 
 
 class DatasetFolderIOManager(UPathIOManager):

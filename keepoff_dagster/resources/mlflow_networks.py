@@ -11,13 +11,14 @@ import torch
 from mlflow.pyfunc import PythonModel
 
 
-def network_of(artifact: dict) -> tuple[str, torch.nn.Module]:
-    """("route" or "terrain", the network) of a state_dict + config artifact."""
+def network_of(artifact: dict, path: str = "network.pt") -> tuple[str, torch.nn.Module]:
+    """("route" or "terrain", the network) of a state_dict + config artifact, validated as any model file is."""
     from keepoff_dagster.audio import model as terrain
     from keepoff_dagster.segmentation import unet
 
     kind = "route" if "unet" in artifact["config"] else "terrain"
-    return kind, (unet if kind == "route" else terrain).from_artifact(artifact)[0]
+    module = unet if kind == "route" else terrain
+    return kind, module.from_artifact(module.validate_artifact(artifact, path))[0]
 
 
 @torch.no_grad()
@@ -30,7 +31,8 @@ class StateDictModel(PythonModel):
     """The pyfunc model: its `model` artifact is the network file."""
 
     def load_context(self, context) -> None:
-        self.kind, self.network = network_of(torch.load(context.artifacts["model"], map_location="cpu", weights_only=True))
+        path = context.artifacts["model"]
+        self.kind, self.network = network_of(torch.load(path, map_location="cpu", weights_only=True), path)
 
     def predict(self, context, model_input: np.ndarray, params=None) -> np.ndarray:
         return probabilities(self.kind, self.network, model_input)

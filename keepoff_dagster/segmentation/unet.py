@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import hashlib
 import itertools
-from dataclasses import asdict
+from dataclasses import asdict, fields
 from pathlib import Path
 
 import torch
 from torch import nn
 
-from keepoff_dagster.formats.artifacts import load_model_file
+from keepoff_dagster.formats.artifacts import check_field, check_known, check_weights, load_model_file
 from keepoff_dagster.segmentation.config import UNetConfig
 
 
@@ -77,6 +77,33 @@ def from_artifact(artifact: dict) -> tuple[UNet, dict]:
     return model.eval(), artifact["config"]
 
 
+def validate_artifact(artifact: dict, path: str | Path) -> dict:
+    """The route model, refused with one line naming the file and the field unless its config describes a U-Net and a
+    training width it can take, and its state_dict fits that U-Net with finite weights."""
+    from keepoff_dagster.segmentation.training import VIEWS
+
+    config = artifact["config"]
+    unet = config.get("unet")
+    check_field(path, "unet", unet, dict, lambda _: True, "the U-Net's depth and width")
+    check_known(path, "unet", unet, {f.name for f in fields(UNetConfig)})
+    check_field(path, "unet.depth", unet.get("depth"), int, lambda v: 1 <= v <= 8, "a whole number of 2x poolings, 1 to 8")
+    check_field(path, "unet.width", unet.get("width"), int, lambda v: 1 <= v <= 512, "channels of the first level, 1 to 512")
+    multiple = 2 ** unet["depth"]
+    check_field(
+        path,
+        "train_width",
+        config.get("train_width"),
+        int,
+        lambda v: 0 < v <= 16384 and v % multiple == 0,
+        f"pixels, a positive multiple of {multiple} (2 ** unet.depth) up to 16384",
+    )
+    if "views" in config:
+        check_field(path, "views", config["views"], int, lambda v: v in VIEWS, f"one of {VIEWS}")
+    check_weights(path, artifact["state_dict"], UNet(UNetConfig(**unet)).state_dict())
+    return artifact
+
+
 def load_artifact(path: str | Path) -> dict:
-    """A saved route model, read with weights_only=True (no pickled code runs); BadDataError if it is none."""
-    return load_model_file(path, "unet", "route segmentation model")
+    """A saved route model, read with weights_only=True (no pickled code runs) and validated (`validate_artifact`);
+    BadDataError naming the file and what is wrong if it is none or unusable."""
+    return validate_artifact(load_model_file(path, "unet", "route segmentation model"), path)
