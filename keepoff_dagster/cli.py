@@ -15,6 +15,7 @@ from pathlib import Path
 from keepoff_dagster import presets
 from keepoff_dagster.formats import BadDataError, RadarScan, read_scan
 from keepoff_dagster.formats.files import ForeignFolderError
+from keepoff_dagster.formats.limits import TooLargeError
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -52,6 +53,12 @@ def _number(kind: type, test: Callable[[float], bool], wanted: str) -> Callable[
 
 _positive_int = _number(int, lambda v: v > 0, "a whole number above 0")
 _positive_float = _number(float, lambda v: v > 0, "a number above 0")
+_seed = _number(int, lambda v: 0 <= v < 2**32, "a whole number from 0 to 2**32 - 1 (what NumPy takes as a seed)")
+# A Navtech scan holds 3768 bins a side of the radar: beyond 8192 px across, pixels only interpolate the same bins.
+_cart_width = _number(int, lambda v: 0 < v <= 8192, "a whole number of pixels from 1 to 8192 (twice a scan's bins and more)")
+# Finer than a millimetre resolves nothing a radar bin (4 to 18 cm) can see; 20 km holds any park drive.
+_metres_a_pixel = _number(float, lambda v: 0.001 <= v <= 100, "metres from 0.001 to 100")
+_map_extent = _number(float, lambda v: 0 < v <= 20_000, "metres above 0 and at most 20000 (a park drive, with room)")
 
 
 def _simulate(args: argparse.Namespace) -> int:
@@ -359,7 +366,7 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--preset", choices=presets.NAMES, default="demo")
     simulate.add_argument("--out", required=True, help="raw area to write (a new or empty folder), e.g. data_lake/raw")
     simulate.add_argument("--force", action="store_true", help="replace a previous simulation in --out, whole and atomically")
-    simulate.add_argument("--seed", type=int, default=0)
+    simulate.add_argument("--seed", type=_seed, default=0)
     simulate.add_argument("--preview", action="store_true", help="also write preview.png beside the data")
     simulate.add_argument(
         "--set",
@@ -383,10 +390,10 @@ def build_parser() -> argparse.ArgumentParser:
     segment.add_argument("--out", required=True)
     segment.add_argument("--model", help="model file (default: the registered champion, else the lake's stage-2 model)")
     segment.add_argument(
-        "--cart-width", type=_positive_int, default=presets.STORED.width, help="Cartesian width in pixels (formats.md section 5)"
+        "--cart-width", type=_cart_width, default=presets.STORED.width, help="Cartesian width in pixels (formats.md section 5)"
     )
     segment.add_argument(
-        "--cart-resolution", type=_positive_float, default=presets.STORED.resolution("short"), help="metres a Cartesian pixel"
+        "--cart-resolution", type=_metres_a_pixel, default=presets.STORED.resolution("short"), help="metres a Cartesian pixel"
     )
     segment.add_argument("--range-resolution", type=_positive_float, help="metres a bin (default: from sequence.json)")
     segment.set_defaults(handler=_segment)
@@ -395,17 +402,17 @@ def build_parser() -> argparse.ArgumentParser:
     route_map.add_argument("sequence", metavar="SEQUENCE_DIR")
     route_map.add_argument("--out", required=True, help="folder for route_map.yaml/.pgm, the probability and look counts")
     route_map.add_argument("--model", help="model file (default: the registered champion, else the lake's stage-2 model)")
-    route_map.add_argument("--resolution", type=_positive_float, help="metres a cell (default 0.4 short range, 1.0 long)")
+    route_map.add_argument("--resolution", type=_metres_a_pixel, help="metres a cell (default 0.4 short range, 1.0 long)")
     route_map.add_argument(
-        "--extent", type=_positive_float, help="side in metres of a square map on the origin (default: what the scans reach)"
+        "--extent", type=_map_extent, help="side in metres of a square map on the origin (default: what the scans reach)"
     )
     route_map.add_argument("--clamp", type=_positive_float, default=8.0, help="bound on each cell's |log-odds|")
     route_map.add_argument(
-        "--cart-width", type=_positive_int, default=presets.STORED.width, help="Cartesian width the model's scans had"
+        "--cart-width", type=_cart_width, default=presets.STORED.width, help="Cartesian width the model's scans had"
     )
     short, long = (presets.STORED.resolution(mode) for mode in ("short", "long"))
     route_map.add_argument(
-        "--cart-resolution", type=_positive_float, help=f"metres a Cartesian pixel (default {short} short range, {long} long)"
+        "--cart-resolution", type=_metres_a_pixel, help=f"metres a Cartesian pixel (default {short} short range, {long} long)"
     )
     route_map.set_defaults(handler=_route_map)
 
@@ -434,7 +441,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BadDataError as error:
         print(f"keepoff {args.command}: {error}", file=sys.stderr)
         return 1
-    except (RefusedError, ForeignFolderError) as error:
+    except (RefusedError, ForeignFolderError, TooLargeError) as error:
         print(f"keepoff {args.command}: {error}", file=sys.stderr)
         return 2
     except OSError as error:

@@ -26,12 +26,15 @@ from conftest import synthetic_scan, write_small_sequence
 from dagster import build_input_context
 from upath import UPath
 
+from keepoff_dagster import presets
 from keepoff_dagster.audio import model as audio_model
 from keepoff_dagster.audio.features import FeatureConfig
 from keepoff_dagster.cli import main
-from keepoff_dagster.formats import BadDataError, write_mask, write_scan, write_wav
+from keepoff_dagster.formats import BadDataError, limits, write_mask, write_scan, write_wav
+from keepoff_dagster.formats.cartesian import pixel_coordinates
 from keepoff_dagster.resources.lake import TorchModelIOManager
 from keepoff_dagster.segmentation.unet import UNet, UNetConfig, to_artifact
+from keepoff_dagster.sim import parse_override
 
 KEEPOFF = Path(sys.executable).parent / "keepoff"
 
@@ -506,3 +509,56 @@ def test_an_out_that_is_a_symlink_is_followed_and_stays_a_link(capsys, tmp_path:
     masks_link.symlink_to(masks)
     assert run(capsys, "segment", str(small_sequence), "--out", str(masks_link), "--model", str(route_model))[0] == 0
     assert masks_link.is_symlink() and len(list(masks.glob("*_overlay.png"))) == 3
+
+
+# --- valid numbers, impossible work (one rule: sensible bounds, and a memory estimate, checked before work) ---------
+
+
+@pytest.mark.parametrize(
+    ("argv", "said"),
+    [
+        (["simulate", "--preset", "tiny", "--out", "{tmp}/raw", "--seed", "-1"], "from 0 to 2**32 - 1"),
+        (["segment", "{seq}", "--out", "{tmp}/o", "--cart-width", "100000"], "from 1 to 8192"),
+        (["route-map", "{seq}", "--out", "{tmp}/o", "--resolution", "0.0001"], "metres from 0.001 to 100"),
+        (["route-map", "{seq}", "--out", "{tmp}/o", "--extent", "1e7"], "at most 20000"),
+    ],
+)
+def test_a_flag_beyond_what_is_sensible_is_a_usage_error(capsys, argv, said, tmp_path: Path, small_sequence: Path) -> None:
+    argv = [a.format(tmp=tmp_path, seq=small_sequence) for a in argv]
+    code, _, err = run(capsys, *argv)
+    assert code == 2 and said in err and "Traceback" not in err
+    assert not (tmp_path / "raw").exists() and not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(
+    ("setting", "said"),
+    [
+        ("audio.session_s=0", "audio.session_s"),
+        ('sequences=[{"split": "train", "duration_s": 1e9}]', "less than or equal to 3600"),
+        ("gps.outlier_probability=2", "a probability or share must be within [0, 1]"),
+        ("world.benches=-1", "a count must be 0 or more"),
+        ("vo.rate_hz=0", "a duration, rate or speed must be above 0"),
+    ],
+)
+def test_a_simulator_setting_that_is_impossible_work_is_refused_before_work(capsys, setting, said, tmp_path: Path) -> None:
+    code, _, err = run(capsys, "simulate", "--preset", "tiny", "--out", str(tmp_path / "raw"), "--set", setting)
+    assert code == 2 and said in one_line(err) and not (tmp_path / "raw").exists()
+    with pytest.raises(ValueError, match=re.escape(said)):  # the graph's simulated_recordings reads the same rule
+        presets.simulation("tiny", dict([parse_override(setting)]))
+
+
+def test_a_request_far_beyond_the_machine_names_its_memory_estimate(capsys, monkeypatch, tmp_path, small_sequence, route_model):
+    """Within the flags' bounds yet beyond this machine (here, a machine of 1 GB): refused naming the estimate, for the
+    CLI and for the domain code the graph runs alike."""
+    monkeypatch.setattr(limits, "machine_memory", lambda: 10**9)
+    out = str(tmp_path / "o")
+    code, _, err = run(capsys, "segment", str(small_sequence), "--out", out, "--model", str(route_model), "--cart-width", "8192")
+    assert code == 2 and "a 8192 x 8192 Cartesian scan would need about 4.3 GB of memory, this machine has 1.0 GB" in one_line(
+        err
+    )
+    huge = ["--resolution", "0.001", "--extent", "20000"]
+    code, _, err = run(capsys, *_map_args(small_sequence, tmp_path / "o", route_model), *huge)
+    assert code == 2 and "a 20000000 x 20000000 route map of 0.001 m cells would need about" in one_line(err)
+    assert not (tmp_path / "o").exists()
+    with pytest.raises(limits.TooLargeError, match="Cartesian scan"):
+        pixel_coordinates(8192, 0.2)

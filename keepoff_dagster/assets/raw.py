@@ -34,7 +34,7 @@ class SimulationSettings(Config):
     preset: str = Field(
         "", description=f"one of {', '.join(presets.NAMES)}; empty: the preset of the compute resource (compute.training_preset)"
     )
-    seed: int = 0
+    seed: int = Field(0, ge=0, lt=2**32, description="the park and drives drawn (what NumPy takes as a seed)")
     overrides: list[str] = Field(default_factory=list, description="section.field=value, e.g. radar.gravel_db=-3")
     workers: int = 2
 

@@ -14,6 +14,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from keepoff_dagster.formats.limits import check_memory
 from keepoff_dagster.formats.radar import ENCODER_SIZE, RadarScan
 
 
@@ -29,8 +30,15 @@ class CartesianConfig:
         return float(self.resolution_m[range_mode])
 
 
+BYTES_A_PIXEL = 64  # the float64 coordinates, ranges and azimuths, the float32 bins and the image a conversion holds
+
+
 def pixel_coordinates(cart_width: int, cart_resolution: float) -> tuple[np.ndarray, np.ndarray]:
-    """Metric (x forward, y right) coordinates of every pixel centre: two [W, W] float64 arrays."""
+    """Metric (x forward, y right) coordinates of every pixel centre: two [W, W] float64 arrays (refused first, naming
+    the estimate, when a W x W geometry would not fit this machine's memory)."""
+    check_memory(
+        f"a {cart_width} x {cart_width} Cartesian scan", BYTES_A_PIXEL * float(cart_width) ** 2, "choose a smaller cart width"
+    )
     offsets = (np.arange(cart_width) - cart_width / 2 + 0.5) * cart_resolution
     return -offsets[:, None] + np.zeros((1, cart_width)), offsets[None, :] + np.zeros((cart_width, 1))
 

@@ -17,7 +17,10 @@ import cv2
 import numpy as np
 
 from keepoff_dagster.formats.cartesian import metric_to_pixel
+from keepoff_dagster.formats.limits import check_memory
 from keepoff_dagster.trajectory.frames import vehicle_to_world, world_to_vehicle
+
+BYTES_A_CELL = 32  # a route map cell: its arrays and the working copies of fusing a look
 
 
 @dataclass(frozen=True)
@@ -94,6 +97,11 @@ class RouteMap:
             low, high = poses.min(axis=0) - reach_m, poses.max(axis=0) + reach_m
         low = np.floor(low / resolution) * resolution
         columns, rows = np.ceil((high - low) / resolution).astype(int)
+        check_memory(  # the float32 log-odds and latest, the int32 counts, and a float64 copy or two as it is fused
+            f"a {rows} x {columns} route map of {resolution:g} m cells",
+            BYTES_A_CELL * float(rows) * float(columns),
+            "choose a coarser resolution or a smaller extent",
+        )
         return cls.empty((float(low[0]), float(low[1])), resolution, (int(rows), int(columns)))
 
     @property

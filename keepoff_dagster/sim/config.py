@@ -9,13 +9,33 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 Range = tuple[float, float]
 
 
+# One rule for what a number may be, by what its name says it measures: durations, rates and speeds above 0 (zero or
+# less is no time, no signal, no motion), probabilities and shares within [0, 1], counts (whole numbers) 0 or more.
+POSITIVE_UNITS = ("_s", "_hz", "_mps", "_mps2", "sample_rate")
+SHARES = ("_probability", "_share")
+
+
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    @model_validator(mode="after")
+    def _physical(self) -> _Model:
+        for name, value in self:
+            numbers = [v for v in (value if isinstance(value, tuple) else (value,)) if type(v) in (int, float)]
+            if not numbers:
+                continue
+            if name.endswith(POSITIVE_UNITS) and min(numbers) <= 0:
+                raise ValueError(f"{name} is {value}: a duration, rate or speed must be above 0")
+            if name.endswith(SHARES) and not all(0 <= v <= 1 for v in numbers):
+                raise ValueError(f"{name} is {value}: a probability or share must be within [0, 1]")
+            if all(type(v) is int for v in numbers) and min(numbers) < 0:
+                raise ValueError(f"{name} is {value}: a count must be 0 or more")
+        return self
 
 
 class WorldConfig(_Model):
@@ -71,13 +91,13 @@ class VehicleConfig(_Model):
 class RadarSimConfig(_Model):
     """Navtech CTS350-X-like FMCW radar: geometry, backscatter, speckle, noise, quantisation."""
 
-    num_azimuths: int = 400
+    num_azimuths: int = Field(400, gt=0)
     rotation_hz: float = 4.0
     beam_width_deg: float = 1.8
     azimuth_sidelobe_db: float = -30.0
     range_sidelobe_db: float = -25.0
-    short_range_bins: int = 3600
-    long_range_bins: int = 3600
+    short_range_bins: int = Field(3600, gt=0)
+    long_range_bins: int = Field(3600, gt=0)
     short_range_resolution_m: float = 0.0438
     long_range_resolution_m: float = 0.1752
     height_m: float = 0.8
@@ -110,7 +130,7 @@ class AudioSimConfig(_Model):
 
     sample_rate: int = 44_100
     sessions_per_terrain: int = 3
-    session_s: float = 60.0
+    session_s: float = Field(60.0, gt=0, le=3600, description="seconds a terrain session lasts; an hour at most")
     gain_db: float = 6.0
     motor_level_db: Range = (-6.0, 6.0)
     wind_level_db: Range = (-12.0, 6.0)
@@ -154,7 +174,12 @@ class SequenceSpec(_Model):
 
     split: Literal["train", "test"]
     range_mode: Literal["short", "long"] = "short"
-    duration_s: float = Field(120.0, gt=0)
+    duration_s: float = Field(
+        120.0,
+        gt=0,
+        le=3600,
+        description="seconds; an hour at most (14400 sweeps at 4 Hz, several GB: the paper's drives are minutes)",
+    )
     start_by_undriven: bool = Field(
         False, description="start where a driven path passes closest to the never-driven one (a test drive that sees it)"
     )
