@@ -9,11 +9,14 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Callable, Iterable, Sequence
+import warnings
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 from keepoff_dagster import presets
 from keepoff_dagster.formats import BadDataError, RadarScan, read_scan
+from keepoff_dagster.formats.errors import DataWarning
 from keepoff_dagster.formats.files import ForeignFolderError
 from keepoff_dagster.formats.limits import TooLargeError
 
@@ -429,6 +432,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+@contextmanager
+def _data_warnings_as_lines(command: str) -> Iterator[None]:
+    """A reader's DataWarning (a gap, a truncated file) as one line on stderr, worded as the errors are."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", DataWarning)
+        shown = warnings.showwarning
+
+        def show(message, category, *rest, **kwargs) -> None:
+            if issubclass(category, DataWarning):
+                print(f"keepoff {command}: warning: {message}", file=sys.stderr)
+            else:
+                shown(message, category, *rest, **kwargs)
+
+        warnings.showwarning = show
+        yield
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; what a user can get wrong gives one line on stderr and a non-zero exit, never a traceback.
 
@@ -437,7 +457,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     args = build_parser().parse_args(argv)
     try:
-        return args.handler(args)
+        with _data_warnings_as_lines(args.command):
+            return args.handler(args)
     except BadDataError as error:
         print(f"keepoff {args.command}: {error}", file=sys.stderr)
         return 1

@@ -19,19 +19,22 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 import soundfile as sf
 import torch
 from conftest import synthetic_scan, write_small_sequence
-from dagster import build_input_context
+from dagster import DagsterInstance, build_input_context, materialize
 from upath import UPath
 
 from keepoff_dagster import presets
 from keepoff_dagster.audio import model as audio_model
 from keepoff_dagster.audio.features import FeatureConfig
 from keepoff_dagster.cli import main
-from keepoff_dagster.formats import BadDataError, limits, write_mask, write_scan, write_wav
+from keepoff_dagster.definitions import build_definitions
+from keepoff_dagster.formats import BadDataError, Sequence, limits, read_wav, write_mask, write_scan, write_wav
 from keepoff_dagster.formats.cartesian import pixel_coordinates
+from keepoff_dagster.formats.errors import recorded_warnings
 from keepoff_dagster.resources.lake import TorchModelIOManager
 from keepoff_dagster.segmentation.unet import UNet, UNetConfig, to_artifact
 from keepoff_dagster.sim import parse_override
@@ -562,3 +565,98 @@ def test_a_request_far_beyond_the_machine_names_its_memory_estimate(capsys, monk
     assert not (tmp_path / "o").exists()
     with pytest.raises(limits.TooLargeError, match="Cartesian scan"):
         pixel_coordinates(8192, 0.2)
+
+
+# --- inputs that parse but make no sense (one rule: each reader states its expectations, refuses or warns) ---------
+
+
+def _edit_csv(path: Path, column: str, row: int, value) -> None:
+    frame = pd.read_csv(path)
+    frame.loc[row, column] = value
+    frame.to_csv(path, index=False)
+
+
+def _vo_gap(sequence: Path) -> None:
+    frame = pd.read_csv(sequence / "vo" / "vo.csv")
+    frame.loc[10:, ["source_timestamp", "destination_timestamp"]] += 4_000_000  # 4 s without a pose
+    frame.to_csv(sequence / "vo" / "vo.csv", index=False)
+
+
+REFUSED_INPUTS = {
+    "a GPS fix 111 km from the origin": (
+        lambda seq: _edit_csv(seq / "gps" / "gps.csv", "latitude", 2, 52.7596),
+        lambda seq: Sequence(seq).gps(),
+        "km from sequence.json's origin",
+    ),
+    "a GPS sigma of 0": (
+        lambda seq: _edit_csv(seq / "gps" / "gps.csv", "latitude_sigma", 1, 0.0),
+        lambda seq: Sequence(seq).gps(),
+        "(row 3, column latitude_sigma): value 0.0 is not a standard deviation (above 0 m)",
+    ),
+    "sequence.json without radar.num_bins": (
+        lambda seq: (seq / "sequence.json").write_text((seq / "sequence.json").read_text().replace('"num_bins": 64,', "")),
+        lambda seq: Sequence(seq).config,
+        "radar.num_bins: Field required",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", REFUSED_INPUTS)
+def test_an_input_that_parses_but_makes_no_sense_is_refused_naming_file_row_and_value(
+    capsys, case: str, tmp_path: Path, small_sequence: Path, route_model: Path
+) -> None:
+    spoil, read, said = REFUSED_INPUTS[case]
+    spoil(small_sequence)
+    code, _, err = run(capsys, *_map_args(small_sequence, tmp_path / "map", route_model))
+    assert code == 1 and said in one_line(err) and not (tmp_path / "map").exists()
+    with pytest.raises(BadDataError, match=re.escape(said)):  # what the graph's assets read through: the same words
+        read(small_sequence)
+
+
+def test_a_scan_with_one_azimuth_is_refused_not_segmented(capsys, tmp_path: Path, small_sequence: Path, route_model) -> None:
+    stamp = int(sorted((small_sequence / "radar").glob("*.png"))[0].stem)
+    one = synthetic_scan(stamp, num_azimuths=40)
+    one.encoder_counts[:] = 0  # every azimuth at one bearing: no sweep
+    write_scan(small_sequence / "radar" / f"{stamp}.png", one)
+    code, out, err = run(capsys, "segment", str(small_sequence), "--out", str(tmp_path / "o"), "--model", str(route_model))
+    assert code == 1 and "2 of 3 scans segmented" in out
+    assert f"{stamp}.png (row 39, column 8-9 (encoder)): 40 azimuth(s) leave 360 degrees of the turn unswept" in err
+    loose = tmp_path / "loose"  # a scan of one azimuth, with no sequence.json to say how many it should have
+    write_scan(loose / "1000.png", synthetic_scan(1000, num_azimuths=1))
+    code, out, err = run(
+        capsys, "segment", str(loose), "--out", str(tmp_path / "p"), "--model", str(route_model), "--range-resolution", "0.5"
+    )
+    assert code == 1 and "0 of 1 scans segmented" in out and "1 azimuth(s) leave 360 degrees of the turn unswept" in err
+
+
+def test_a_float_wav_far_outside_full_scale_is_refused_and_a_truncated_one_warned(capsys, tmp_path: Path, terrain_model) -> None:
+    loud = tmp_path / "1700000000000000.wav"
+    sf.write(loud, np.full((44_100, 2), 37.5, np.float32), 44_100, subtype="FLOAT")
+    code, _, err = run(capsys, "classify-audio", str(loud), "--out", str(tmp_path / "p.csv"), "--model", str(terrain_model))
+    assert code == 1 and "sample 0 of channel 0 is 37.5, far outside full scale [-1, 1]" in one_line(err)
+    cut = tmp_path / "1700000000000001.wav"
+    sf.write(cut, 0.1 * np.ones((44_100, 2), np.float32), 44_100, subtype="PCM_16")
+    cut.write_bytes(cut.read_bytes()[: 44 + 4 * 30_000])  # the header still says 44100 frames
+    code, _, err = run(capsys, "classify-audio", str(cut), "--out", str(tmp_path / "q.csv"), "--model", str(terrain_model))
+    assert code == 0 and f"warning: {cut}: its header declares 44100 frames (1.000 s), the file holds 30000" in one_line(err)
+    with recorded_warnings() as warned:  # the graph's readers record the same line in their output's metadata
+        read_wav(cut)
+    assert warned == [one_line(err).split("warning: ", 1)[1]]
+
+
+def test_a_gap_in_the_odometry_is_warned_on_the_command_line_and_in_the_assets_metadata(
+    capsys, tmp_path: Path, raw_area: Path, route_model: Path
+) -> None:
+    sequence = raw_area / "train" / "seq-train"
+    _vo_gap(sequence)
+    code, _, err = run(capsys, *_map_args(sequence, tmp_path / "map", route_model))
+    line = next(line for line in err.splitlines() if "warning:" in line)
+    assert code == 0 and "gap(s) over 1 s in the odometry, the first 4.1 s" in line
+    defs = build_definitions(str(raw_area.parent))
+    with DagsterInstance.ephemeral() as instance:
+        instance.add_dynamic_partitions("sequence", ["seq-test", "seq-train"])
+        by_name = {a.key.to_user_string(): a for a in defs.assets}
+        chosen = [by_name["recording_catalogue"], by_name["fused_trajectory"]]
+        run_ = materialize(chosen, partition_key="seq-train", resources=defs.resources, instance=instance, raise_on_error=False)
+        metadata = run_.asset_materializations_for_node("fused_trajectory")[0].metadata
+    assert metadata["input_warnings"].value == 1 and line.split("warning: ", 1)[1] in metadata["input_warning_lines"].value

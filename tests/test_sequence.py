@@ -45,7 +45,7 @@ def test_config_rejects_non_finite_numbers(small_sequence: Path) -> None:
 
 def test_config_errors_name_the_field(tmp_path: Path) -> None:
     path = tmp_path / "sequence.json"
-    path.write_text(json.dumps({"sequence_id": "x", "radar": {"num_bins": -3}}))
+    path.write_text(json.dumps({"sequence_id": "x", "radar": {"num_azimuths": 40, "num_bins": -3}}))
     with pytest.raises(BadDataError, match=r"sequence\.json: invalid sequence config: radar\.num_bins"):
         read_sequence_config(path)
     path.write_text("{not json")

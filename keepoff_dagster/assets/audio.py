@@ -29,11 +29,12 @@ from keepoff_dagster.audio.dataset import featurise, session_clips
 from keepoff_dagster.formats import TERRAINS
 from keepoff_dagster.formats.audio import PIPELINE_SAMPLE_RATE
 from keepoff_dagster.formats.catalogue import catalogued_sessions
+from keepoff_dagster.formats.errors import recorded_warnings
 from keepoff_dagster.formats.shards import decode_arrays, encode_arrays, read_shards
 from keepoff_dagster.resources import Compute, MlflowTracking
 from keepoff_dagster.resources.compute import SETTINGS_READ
 from keepoff_dagster.resources.mlflow import log_network
-from keepoff_dagster.resources.tables import parquet_metadata, table_metadata
+from keepoff_dagster.resources.tables import parquet_metadata, table_metadata, warnings_metadata
 from keepoff_dagster.viz import confusion_png, feature_examples_png, png_markdown, reliability_png
 
 # The assets that train or run the CNN import torch (via audio.experiments, .model, .training)
@@ -316,9 +317,11 @@ def traversal_terrain(
 
     model, model_config = from_artifact(audio_terrain_classifier)
     sequence = catalogued_sequence(recording_catalogue, context.partition_key)
-    predictions, result = experiments.traversal_test(model, model_config, sequence, compute.torch_device())
+    with recorded_warnings() as warned:  # a truncated WAV, say: recorded in the metadata, not only logged
+        predictions, result = experiments.traversal_test(model, model_config, sequence, compute.torch_device())
     predictions.insert(0, "sequence_id", context.partition_key)
     metadata = {"clips": len(predictions), **{f"share_{t}": float((predictions["terrain"] == t).mean()) for t in TERRAINS}}
+    metadata |= warnings_metadata(context, warned)
     if result:
         with tempfile.TemporaryDirectory() as tmp:
             title = f"{context.partition_key}: traversal predictions against the true terrain"

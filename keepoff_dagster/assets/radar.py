@@ -15,13 +15,14 @@ from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_part
 from keepoff_dagster.formats import RadarScan, scan_to_cartesian
 from keepoff_dagster.formats.cartesian import CartesianConfig
 from keepoff_dagster.formats.catalogue import SPLITS
+from keepoff_dagster.formats.errors import recorded_warnings
 from keepoff_dagster.formats.masks import ROUTE, UNKNOWN
 from keepoff_dagster.radar.labels import QUALITY_COUNTS, LabelConfig, summarise_precision
 from keepoff_dagster.radar.scans import LabelledScan, label_scan
 from keepoff_dagster.radar.shards import MAX_SHARD_BYTES, SCHEMA, ShardWriter, shard_row
 from keepoff_dagster.resources import Compute, DataLake
 from keepoff_dagster.resources.compute import SETTINGS_READ
-from keepoff_dagster.resources.tables import parquet_metadata, table_metadata
+from keepoff_dagster.resources.tables import parquet_metadata, table_metadata, warnings_metadata
 from keepoff_dagster.viz import image_grid_png, overlay, png_markdown
 
 LABELS = LabelConfig()  # the one source of the labelling's defaults
@@ -122,7 +123,7 @@ def labelled_radar_shards(
     most_turning: tuple[RadarScan, LabelledScan] | None = None  # for the before/after picture
     total = len(sequence.scan_timestamps)
     preview_at = set(np.linspace(0, total - 1, 3).round().astype(int).tolist())
-    with ShardWriter(folder) as writer:
+    with ShardWriter(folder) as writer, recorded_warnings() as warned:
         for k, scan in enumerate(sequence.iter_scans()):
             labelled = label_scan(scan, sequence, fused_trajectory, terrain_labelled_trajectory, cartesian, labels)
             row = shard_row(labelled, context.partition_key, split, radar.range_mode, radar.range_resolution_m, resolution)
@@ -136,6 +137,7 @@ def labelled_radar_shards(
                 context.log.info(f"{context.partition_key}: {k + 1}/{total} scans labelled, {len(writer.files)} shard files")
     scans = pd.DataFrame(stats)
     metadata = {
+        **warnings_metadata(context, warned),
         "scans": len(scans),
         "shard_mb": round(sum(p.stat().st_size for p in writer.files) / 1e6, 1),
         **parquet_metadata(SCHEMA, len(scans)),

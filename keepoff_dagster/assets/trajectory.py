@@ -10,7 +10,8 @@ from pydantic import Field
 
 from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
 from keepoff_dagster.formats import TERRAINS
-from keepoff_dagster.resources.tables import table_metadata
+from keepoff_dagster.formats.errors import recorded_warnings
+from keepoff_dagster.resources.tables import table_metadata, warnings_metadata
 from keepoff_dagster.trajectory.fusion import FusionConfig, fuse_recording, gps_in_frame
 from keepoff_dagster.trajectory.geodesy import LocalFrame
 from keepoff_dagster.trajectory.odometry import integrate_vo, trajectory_errors
@@ -57,7 +58,8 @@ def fused_trajectory(context: AssetExecutionContext, config: FusionSettings, rec
     sequence = catalogued_sequence(recording_catalogue, context.partition_key)
     origin = sequence.config.origin
     frame = LocalFrame(origin.latitude, origin.longitude, origin.altitude)
-    gps, vo = sequence.gps(), sequence.vo()
+    with recorded_warnings() as warned:  # a VO gap, say: recorded in the metadata, not only logged
+        gps, vo = sequence.gps(), sequence.vo()
     fused, counts = fuse_recording(gps, vo, frame, config.fusion())
     gps_xy, _, gps_us = gps_in_frame(gps, frame)
     truth = sequence.true_poses() if sequence.truth_path("poses.csv").exists() else None
@@ -66,6 +68,7 @@ def fused_trajectory(context: AssetExecutionContext, config: FusionSettings, rec
     tracks = {"GPS": (gps_xy[:, 0], gps_xy[:, 1]), "VO alone": (dead_reckoned["x"], dead_reckoned["y"])}
     tracks["fused (smoothed)"] = (fused["x"], fused["y"])
     metadata = {"gps_fixes_used": counts["gps_used"], "gps_fixes_rejected": counts["gps_rejected"], "poses": len(fused)}
+    metadata |= warnings_metadata(context, warned)
     errors = {}
     if truth is not None:
         tracks["truth"] = (truth["x"], truth["y"])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import struct
 from dataclasses import dataclass
 from math import gcd
 
@@ -10,11 +11,12 @@ import numpy as np
 import soundfile as sf
 from scipy.signal import resample_poly
 
-from keepoff_dagster.formats.errors import BadDataError
+from keepoff_dagster.formats.errors import BadDataError, warn_data
 from keepoff_dagster.formats.files import atomic_path
 
 PIPELINE_SAMPLE_RATE = 44_100
 """The rate every audio stage works at (the paper's microphones: 44.1 kHz)."""
+FULL_SCALE_LIMIT = 2.0  # float samples beyond twice full scale are not a recording's overshoot but other units
 
 
 def read_wav(
@@ -46,6 +48,21 @@ def read_wav(
     if not finite.all():
         frame, channel = np.argwhere(~finite)[0]
         raise BadDataError(path, f"sample {frame} of channel {channel} is {samples[frame, channel]} (not a finite number)")
+    loud = np.abs(samples) > FULL_SCALE_LIMIT  # only float WAVs can hold these: integer PCM tops out at 1
+    if loud.any():
+        frame, channel = np.argwhere(loud)[0]
+        raise BadDataError(
+            path,
+            f"sample {frame} of channel {channel} is {samples[frame, channel]:g}, far outside full scale [-1, 1] "
+            "(a float WAV written in other units): refused rather than classified",
+        )
+    declared = _declared_frames(path)
+    if declared is not None and declared > samples.shape[0]:
+        warn_data(
+            path,
+            f"its header declares {declared} frames ({declared / rate:.3f} s), the file holds {samples.shape[0]} "
+            f"({samples.shape[0] / rate:.3f} s): truncated, the part it holds is used",
+        )
     if min_rate is not None and rate < min_rate:
         raise BadDataError(
             path,
@@ -57,6 +74,31 @@ def read_wav(
         samples = resample_poly(samples, sample_rate // divisor, rate // divisor, axis=0).astype(np.float32)
         rate = sample_rate
     return samples, int(rate)
+
+
+def _declared_frames(path: str | os.PathLike[str]) -> int | None:
+    """Frames a RIFF WAV's `data` chunk header declares (None for other files): read by hand, since libsndfile quietly
+    reads a truncated file as a shorter one."""
+    try:
+        with open(path, "rb") as file:
+            head = file.read(12)
+            if head[:4] != b"RIFF" or head[8:12] != b"WAVE":
+                return None
+            block = None
+            while chunk := file.read(8):
+                if len(chunk) < 8:
+                    return None
+                name, size = chunk[:4], struct.unpack("<I", chunk[4:])[0]
+                if name == b"fmt ":
+                    fmt = file.read(size + size % 2)
+                    block = struct.unpack("<H", fmt[12:14])[0] if len(fmt) >= 14 else None
+                elif name == b"data":  # 0 or 0xFFFFFFFF: a stream that never wrote its length
+                    return size // block if block and 0 < size < 0xFFFFFFFF else None
+                else:
+                    file.seek(size + size % 2, os.SEEK_CUR)
+    except OSError:
+        return None
+    return None
 
 
 @dataclass(frozen=True)

@@ -95,6 +95,17 @@ def decode_scan(
     if np.any(encoder >= ENCODER_SIZE):
         bad = int(np.argmax(encoder >= ENCODER_SIZE))
         raise BadDataError(path, f"encoder count {encoder[bad]} >= {ENCODER_SIZE}", row=bad, column="8-9 (encoder)")
+    order = np.argsort(encoder, kind="stable")
+    gaps = np.diff(np.append(encoder[order].astype(np.int64), int(encoder[order[0]]) + ENCODER_SIZE))
+    if gaps.max() > ENCODER_SIZE // 8:  # one azimuth, or a sweep cut short: no scan, and a mask of nothing
+        after = int(order[int(np.argmax(gaps))])
+        raise BadDataError(
+            path,
+            f"{rows} azimuth(s) leave {360 * gaps.max() / ENCODER_SIZE:.0f} degrees of the turn unswept after encoder count "
+            f"{encoder[after]}: a scan's azimuths cover the turn, no gap over 45 degrees",
+            row=after,
+            column="8-9 (encoder)",
+        )
     bad_flags = (flags != 0) & (flags != 255)
     if np.any(bad_flags):
         bad = int(np.argmax(bad_flags))

@@ -20,6 +20,9 @@ from keepoff_dagster.formats.masks import read_mask
 from keepoff_dagster.formats.radar import RadarScan, read_radar_timestamps, read_scan
 from keepoff_dagster.formats.tables import read_gps, read_vo
 
+EARTH_RADIUS_M = 6_371_000.0
+MAX_FIX_DISTANCE_M = 50_000.0  # a park drive stays within a few km of its origin; 50 km leaves room for any drive
+
 Terrain = Literal["grass", "gravel", "asphalt"]  # the terrains, in the order of their codes
 TERRAINS: tuple[str, ...] = get_args(Terrain)
 
@@ -42,8 +45,8 @@ class RadarConfig(_Strict):
 
     model: str = "Navtech CTS350-X"
     range_mode: Literal["short", "long"] = "short"
-    num_azimuths: int = Field(400, gt=0)
-    num_bins: int = Field(3600, gt=0)
+    num_azimuths: int = Field(gt=0, description="rows of every scan PNG: no default, a wrong one blames every scan")
+    num_bins: int = Field(gt=0, description="power columns of every scan PNG: no default, a wrong one blames every scan")
     range_resolution_m: float = Field(gt=0, description="metres a range bin: no default, a wrong one scales every map")
     rotation_hz: float = Field(4.0, gt=0)
     beam_width_deg: float = Field(1.8, gt=0)
@@ -159,7 +162,24 @@ class Sequence:
             yield self.read_scan(int(timestamp))
 
     def gps(self) -> pd.DataFrame:
-        return read_gps(self.root / "gps" / "gps.csv")
+        """The GPS fixes, each within `MAX_FIX_DISTANCE_M` of sequence.json's origin (else a wrong origin or file)."""
+        path = self.root / "gps" / "gps.csv"
+        frame = read_gps(path)
+        origin = self.config.origin
+        north = np.radians(frame["latitude"].to_numpy() - origin.latitude) * EARTH_RADIUS_M
+        east = np.radians(frame["longitude"].to_numpy() - origin.longitude) * EARTH_RADIUS_M * np.cos(np.radians(origin.latitude))
+        distance = np.hypot(north, east)
+        if np.any(distance > MAX_FIX_DISTANCE_M):
+            row = int(np.argmax(distance > MAX_FIX_DISTANCE_M))
+            raise BadDataError(
+                path,
+                f"fix at {frame['latitude'][row]:.6f}, {frame['longitude'][row]:.6f} is {distance[row] / 1000:.1f} km from "
+                f"sequence.json's origin ({origin.latitude}, {origin.longitude}); a drive's fixes lie within "
+                f"{MAX_FIX_DISTANCE_M / 1000:g} km of it (a wrong origin, or another drive's file)",
+                row=row + 2,
+                column="latitude",
+            )
+        return frame
 
     def vo(self) -> pd.DataFrame:
         return read_vo(self.root / "vo" / "vo.csv")

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from keepoff_dagster.formats.errors import BadDataError
+from keepoff_dagster.formats.errors import BadDataError, warn_data
 from keepoff_dagster.formats.files import atomic_path
 
 log = logging.getLogger(__name__)
@@ -30,6 +30,7 @@ GPS_COLUMNS = (
 )
 VO_COLUMNS = ("source_timestamp", "destination_timestamp", "x", "y", "z", "roll", "pitch", "yaw")
 MIN_SATELLITES = 4
+VO_GAP_US = 1_000_000  # VO comes at 10 Hz or more: a second without a pose is a gap (tracking lost)
 
 
 def _read_csv(path: str | os.PathLike[str], columns: tuple[str, ...], numeric_columns: tuple[str, ...]) -> pd.DataFrame:
@@ -60,7 +61,9 @@ def _first_bad(path: str | os.PathLike[str], values: pd.Series, bad: np.ndarray,
     """Raise naming the first row (1-based, after the header) where `bad` holds."""
     if np.any(bad):
         row = int(np.argmax(bad))
-        raise BadDataError(path, f"value {values.iloc[row]!r} {problem}", row=row + 2, column=str(values.name))
+        value = values.iloc[row]
+        value = value.item() if isinstance(value, np.generic) else value  # 0.0, not np.float64(0.0)
+        raise BadDataError(path, f"value {value!r} {problem}", row=row + 2, column=str(values.name))
 
 
 def _check_timestamps_integer(path: str | os.PathLike[str], frame: pd.DataFrame, columns: tuple[str, ...]) -> None:
@@ -97,6 +100,8 @@ def read_gps(path: str | os.PathLike[str]) -> pd.DataFrame:
             np.abs(frame[column].to_numpy(dtype=float)) > bound,
             f"is outside [-{bound:g}, {bound:g}] degrees",
         )
+    for column in ("latitude_sigma", "longitude_sigma", "altitude_sigma"):  # the filter weighs each fix by them
+        _first_bad(path, frame[column], frame[column].to_numpy(dtype=float) <= 0, "is not a standard deviation (above 0 m)")
     file_rows = np.arange(len(frame)) + 2  # 1-based, after the header line
     keep = frame.drop(columns="utm_zone").notna().all(axis=1) & (frame["num_satellites"] >= MIN_SATELLITES)
     dropped = int((~keep).sum())
@@ -133,7 +138,19 @@ def read_vo(path: str | os.PathLike[str]) -> pd.DataFrame:
         raise BadDataError(path, "no usable VO rows")
     for column in ("source_timestamp", "destination_timestamp"):
         frame[column] = frame[column].astype(np.int64)
-    _check_increasing(path, frame["source_timestamp"].to_numpy(), "source_timestamp", file_rows[keep.to_numpy()])
+    stamps, rows = frame["source_timestamp"].to_numpy(), file_rows[keep.to_numpy()]
+    _check_increasing(path, stamps, "source_timestamp", rows)
+    gaps = np.flatnonzero(np.diff(stamps) > VO_GAP_US)
+    if len(gaps):  # usable (the fusion bridges it on GPS alone), but worth a word
+        first = int(gaps[0])
+        seconds = (stamps[first + 1] - stamps[first]) / 1e6
+        warn_data(
+            path,
+            f"{len(gaps)} gap(s) over {VO_GAP_US / 1e6:g} s in the odometry, the first {seconds:.1f} s "
+            f"after timestamp {stamps[first]}: the fusion has only GPS there",
+            row=int(rows[first + 1]),
+            column="source_timestamp",
+        )
     frame.attrs["dropped_rows"] = dropped
     return frame
 

@@ -64,3 +64,13 @@ def parquet_metadata(schema: pa.Schema | pd.DataFrame, rows: int) -> dict[str, o
     else:
         columns = TableSchema(columns=[TableColumn(field.name, _arrow_type(field.type)) for field in schema])
     return {"dagster/row_count": int(rows), "dagster/column_schema": columns}
+
+
+def warnings_metadata(context: object, lines: list[str]) -> dict[str, object]:
+    """The input warnings an asset's readers raised (`formats.errors.recorded_warnings`): each logged as a warning, and
+    in the output's metadata as a count and the lines themselves (nothing when there were none)."""
+    for line in lines:
+        context.log.warning(line)
+    if not lines:
+        return {}
+    return {"input_warnings": len(lines), "input_warning_lines": MetadataValue.md("\n".join(f"- {line}" for line in lines))}
