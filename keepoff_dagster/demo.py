@@ -114,11 +114,12 @@ class StepClock:
         return sum(known) + mean * (len(before) - len(known))
 
     def line(self) -> str:
-        """`[#####.....] 9/18 steps, 3 min 02 s, up to about 3 min left` (up to: some planned steps may prove up to date)."""
+        """`[#####.....] 9/18 steps, 3 min 02 s, about 3 min left` (from the steps' last durations; a lake that never ran
+        them has only this pass's mean step to go by, which the trainings outlast)."""
         total = self.done + len(self.planned)
         filled = round(10 * self.done / max(total, 1))
         left = self.left_s()
-        rest = "" if left is None or not self.planned else f", up to about {_minutes(left)} left"
+        rest = "" if left is None or not self.planned else f", about {_minutes(left)} left"
         spent = _minutes(time.perf_counter() - self.started)
         return f"[{'#' * filled}{'.' * (10 - filled)}] {self.done}/{total} steps, {spent}{rest}"
 

@@ -5,6 +5,7 @@ Each test is a row of the README's "Bad input and faults" table.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -32,7 +33,16 @@ from keepoff_dagster.audio import model as audio_model
 from keepoff_dagster.audio.features import FeatureConfig
 from keepoff_dagster.cli import main
 from keepoff_dagster.definitions import build_definitions
-from keepoff_dagster.formats import BadDataError, Sequence, limits, read_wav, write_mask, write_scan, write_wav
+from keepoff_dagster.formats import (
+    BadDataError,
+    Sequence,
+    encode_scan,
+    limits,
+    read_wav,
+    write_mask,
+    write_scan,
+    write_wav,
+)
 from keepoff_dagster.formats.cartesian import pixel_coordinates
 from keepoff_dagster.formats.errors import recorded_warnings
 from keepoff_dagster.resources.lake import TorchModelIOManager
@@ -660,3 +670,38 @@ def test_a_gap_in_the_odometry_is_warned_on_the_command_line_and_in_the_assets_m
         run_ = materialize(chosen, partition_key="seq-train", resources=defs.resources, instance=instance, raise_on_error=False)
         metadata = run_.asset_materializations_for_node("fused_trajectory")[0].metadata
     assert metadata["input_warnings"].value == 1 and line.split("warning: ", 1)[1] in metadata["input_warning_lines"].value
+
+
+# --- one clear line (one rule: a C library's own output is caught and folded into ours, which names the path) -----
+
+
+def _corrupt_png(path: Path) -> None:
+    data = bytearray(encode_scan(synthetic_scan(int(path.stem))))
+    start = data.find(b"IDAT")
+    data[start + 6 : start + 12] = b"\xff" * 6  # the compressed stream broken, signature, header and end intact
+    path.write_bytes(bytes(data))
+
+
+def test_libpng_and_libmpg123_lines_are_folded_into_ours(capfd, tmp_path: Path, small_sequence: Path, route_model, terrain_model):
+    bad = sorted((small_sequence / "radar").glob("*.png"))[0]
+    _corrupt_png(bad)
+    code, _, err = run(capfd, "segment", str(small_sequence), "--out", str(tmp_path / "o"), "--model", str(route_model))
+    assert code == 1 and all(line.startswith("keepoff segment: ") for line in err.strip().splitlines()), err
+    assert f"{bad}: PNG could not be decoded (libpng error:" in err
+    mpeg = tmp_path / "1700000000000000.wav"  # bytes that set off libsndfile's MPEG decoder
+    mpeg.write_bytes(b"\xff\xfb\x90\x64" + bytes(range(256)) * 40)
+    code, _, err = run(capfd, "classify-audio", str(mpeg), "--out", str(tmp_path / "p.csv"), "--model", str(terrain_model))
+    line = one_line(err)  # no "Note: Illegal Audio-MPEG-Header" of its own, no "does not exist" for a file that does
+    assert code == 1 and line.startswith(f"keepoff classify-audio: {mpeg}: not a readable audio file: its bytes are no audio")
+    assert "(the decoder said: Note: Illegal Audio-MPEG-Header" in line and "does not exist" not in line
+
+
+def test_a_full_disk_names_the_file_it_could_not_write(capsys, monkeypatch, tmp_path: Path, wav: Path, terrain_model) -> None:
+    def full(self, path, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")  # as a write() on a full disk: no path
+
+    monkeypatch.setattr(pd.DataFrame, "to_csv", full)
+    out = tmp_path / "p.csv"
+    code, _, err = run(capsys, "classify-audio", str(wav), "--out", str(out), "--model", str(terrain_model))
+    assert code == 1 and one_line(err) == f"keepoff classify-audio: {out}: No space left on device"
+    assert not out.exists() and not list(tmp_path.glob(".p.csv.*"))  # nothing half-written left

@@ -13,6 +13,7 @@ from scipy.signal import resample_poly
 
 from keepoff_dagster.formats.errors import BadDataError, warn_data
 from keepoff_dagster.formats.files import atomic_path
+from keepoff_dagster.formats.native import folded, native_output
 
 PIPELINE_SAMPLE_RATE = 44_100
 """The rate every audio stage works at (the paper's microphones: 44.1 kHz)."""
@@ -34,12 +35,16 @@ def read_wav(
     frequencies they never held, and features computed from them would be confidently wrong.
     NaN or infinite samples (possible in float WAVs) are refused.
     """
-    try:
-        samples, rate = sf.read(path, dtype="float32", always_2d=True)
-    except sf.LibsndfileError as error:
-        raise BadDataError(path, f"not a readable audio file: {error.error_string}") from error
-    except OSError as error:
-        raise BadDataError(path, f"cannot read file: {error}") from error
+    with native_output() as said:  # libmpg123's and libsndfile's own lines, folded into ours
+        try:
+            samples, rate = sf.read(path, dtype="float32", always_2d=True)
+            failed = None
+        except (sf.LibsndfileError, RuntimeError, OSError) as error:
+            failed = error
+    if failed is not None:
+        raise BadDataError(path, _unreadable(path, failed, said)) from failed
+    if said:
+        warn_data(path, f"read, but the decoder said: {folded(said)}")
     if samples.shape[0] == 0:
         raise BadDataError(path, "audio file holds no samples")
     if channels is not None and samples.shape[1] != channels:
@@ -74,6 +79,17 @@ def read_wav(
         samples = resample_poly(samples, sample_rate // divisor, rate // divisor, axis=0).astype(np.float32)
         rate = sample_rate
     return samples, int(rate)
+
+
+def _unreadable(path: str | os.PathLike[str], error: Exception, said: list[str]) -> str:
+    """Why an audio file could not be read, in one clause: libsndfile's reason (its "does not exist" for a file that
+    does exist but is no audio it can decode said as such) and the decoder's own lines."""
+    reason = getattr(error, "error_string", None) or str(error)
+    if os.path.isfile(path) and "does not exist" in reason:
+        reason = "its bytes are no audio format libsndfile decodes"
+    elif not os.path.exists(path):
+        reason = "no such file"
+    return f"not a readable audio file: {reason}" + (f" (the decoder said: {folded(said)})" if said else "")
 
 
 def _declared_frames(path: str | os.PathLike[str]) -> int | None:
@@ -117,10 +133,14 @@ class WavInfo:
 
 def wav_info(path: str | os.PathLike[str]) -> WavInfo:
     """Read an audio file's header (rate, channels, length, sample format)."""
-    try:
-        info = sf.info(str(path))
-    except (sf.LibsndfileError, RuntimeError) as error:
-        raise BadDataError(path, f"not a readable audio file: {error}") from error
+    with native_output() as said:
+        try:
+            info = sf.info(str(path))
+            failed = None
+        except (sf.LibsndfileError, RuntimeError, OSError) as error:
+            failed = error
+    if failed is not None:
+        raise BadDataError(path, _unreadable(path, failed, said)) from failed
     return WavInfo(int(info.samplerate), int(info.channels), int(info.frames), str(info.subtype))
 
 

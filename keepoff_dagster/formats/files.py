@@ -32,6 +32,10 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
         yield tmp
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes files private; outputs get the usual permissions
         os.replace(tmp, target)
+    except OSError as error:  # a full disk says "No space left on device" with no path: the error names the output
+        if error.filename is None:
+            raise OSError(error.errno, error.strerror or str(error), str(target)) from error
+        raise
     finally:
         if tmp.exists():
             tmp.unlink()

@@ -9,7 +9,8 @@ import struct
 import cv2
 import numpy as np
 
-from keepoff_dagster.formats.errors import BadDataError
+from keepoff_dagster.formats.errors import BadDataError, warn_data
+from keepoff_dagster.formats.native import folded, native_output
 
 SIGNATURE = b"\x89PNG\r\n\x1a\n"
 IEND = b"IEND\xaeB`\x82"
@@ -36,10 +37,13 @@ def decode_png(data: bytes, path: str | os.PathLike[str], *, max_width: int, max
         raise BadDataError(path, f"PNG header says {width} x {height} pixels, beyond the {max_width} x {max_height} allowed")
     if not data.rstrip(b"\x00").endswith(IEND):
         raise BadDataError(path, "truncated PNG (no IEND chunk at the end)")
-    try:
-        image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
-    except cv2.error as error:
-        raise BadDataError(path, f"PNG could not be decoded ({error.err})") from error
+    with native_output() as said:  # libpng's own lines, folded into ours
+        try:
+            image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+        except cv2.error as error:
+            image, said = None, [error.err]
     if image is None:
-        raise BadDataError(path, "PNG could not be decoded (corrupt or truncated data)")
+        raise BadDataError(path, f"PNG could not be decoded ({folded(said) or 'corrupt or truncated data'})")
+    if said:
+        warn_data(path, f"decoded, but libpng said: {folded(said)}")
     return image
