@@ -228,17 +228,20 @@ def materialise_graph(
     )
     for number, phase in enumerate(plan):
         keys = instance.get_dynamic_partitions(sequence_partitions.name) if phase.partitioned else [None]
-        for index, key in enumerate(keys):
-            plan_for = to_run(defs, instance, phase.members, key, lineage) if skip_up_to_date else RunPlan(phase.members, [])
-            stale, blocked = plan_for.to_run, plan_for.blocked
+        plans = {  # a partition's run changes no other partition's plan: each computed once, as the phase starts
+            key: to_run(defs, instance, phase.members, key, lineage) if skip_up_to_date else RunPlan(phase.members, [])
+            for key in keys
+        }
+        now = [(k, key) for key in keys for k in lineage.order if any(k in a.keys for a in plans[key].to_run)]
+        later = [
+            (after, k)
+            for after in plan[number + 1 :]
+            for k in (instance.get_dynamic_partitions(sequence_partitions.name) if after.partitioned else [None])
+        ]
+        clock.planned = now + forecast(defs, instance, lineage, later, now)
+        for key in keys:
+            stale, blocked = plans[key].to_run, plans[key].blocked
             selected = [k for k in lineage.order if any(k in a.keys for a in stale)]
-            to_come = [(phase, k) for k in keys[index + 1 :]] + [
-                (later, k)
-                for later in plan[number + 1 :]
-                for k in (instance.get_dynamic_partitions(sequence_partitions.name) if later.partitioned else [None])
-            ]
-            now = [(k, key) for k in selected]
-            clock.planned = now + forecast(defs, instance, lineage, to_come, now)
             label = f" [{key}]" if key else ""
             held = f"; {_names(blocked)} blocked by a failed check upstream" if blocked else ""
             if not stale:

@@ -357,6 +357,14 @@ def test_a_config_change_recomputes_that_asset_and_its_descendants_only(graph_ru
     assert not stale & {"simulated_recordings", "recording_catalogue", "fused_trajectory"}  # neither, so kept
     more_threads = build_definitions(str(lake), compute=Compute(threads=1, training_preset="tiny"))  # how, not what
     assert stale_assets(more_threads, instance, changed) == []
+    # launched alone with its config back (as from the launchpad): a new data version, so the UI marks the
+    # registration, which read the other one, stale (a data version of code and inputs alone would not change)
+    evaluation, registration = AssetKey("route_segmentation_evaluation"), AssetKey("registered_route_model")
+    back = {"ops": {"route_segmentation_evaluation": ops["route_segmentation_evaluation"]}}
+    assert materialise_one(graph_run, "route_segmentation_evaluation", back).success
+    version = instance.get_latest_materialization_event(evaluation).asset_materialization.tags["dagster/data_version"]
+    read = instance.get_latest_materialization_event(registration).asset_materialization.tags
+    assert read["dagster/input_data_version/route_segmentation_evaluation"] != version
 
 
 def test_the_sensor_adds_new_sequences_as_partitions_and_requests_their_runs(graph_run) -> None:
@@ -478,7 +486,7 @@ def test_segment_cli_on_real_oxford_scans_and_on_a_simulated_sequence(graph_run,
     )
     assert done.returncode == 0, done.stderr
     stamps = sorted(p.stem for p in (real_sample / "radar").glob("*.png"))
-    assert sorted(p.name for p in (tmp_path / "real").iterdir()) == sorted(
+    assert sorted(p.name for p in (tmp_path / "real").iterdir() if p.name != ".keepoff-output.json") == sorted(
         [f"{s}.png" for s in stamps] + [f"{s}_overlay.png" for s in stamps]
     )
     mask = read_mask(tmp_path / "real" / f"{stamps[0]}.png", size=512)

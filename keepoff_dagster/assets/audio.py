@@ -22,6 +22,7 @@ from dagster import (
 from pydantic import Field
 
 from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
+from keepoff_dagster.assets.versions import new_version
 from keepoff_dagster.audio import features as feat
 from keepoff_dagster.audio.clips import ClipSet
 from keepoff_dagster.audio.config import TrainConfig
@@ -124,14 +125,17 @@ def terrain_audio_clips(
     frame["clip_s"] = config.clip_s
     counts = frame.groupby(["split", "terrain"]).size().unstack(fill_value=0)
     context.log.info(f"{len(frame)} clip-channels from {frame['session'].nunique()} sessions")
-    return Output(
-        frame,
-        metadata={
-            "clips": len(frame),
-            "sessions": int(frame["session"].nunique()),
-            "clip_s": config.clip_s,
-            "split_by_terrain": table_metadata(counts.reset_index()),
-        },
+    return new_version(
+        context,
+        Output(
+            frame,
+            metadata={
+                "clips": len(frame),
+                "sessions": int(frame["session"].nunique()),
+                "clip_s": config.clip_s,
+                "split_by_terrain": table_metadata(counts.reset_index()),
+            },
+        ),
     )
 
 
@@ -158,16 +162,19 @@ def _feature_asset(feature: str, name: str, title: str):
             picture = feature_examples_png(examples, Path(tmp) / "examples.png", f"{title}: one clip a terrain")
             image = png_markdown(picture, title)
         context.log.info(f"{name}: {len(frame)} clips of {x.shape[1]} x {x.shape[2]}")
-        return Output(
-            frame,
-            metadata={
-                "clips": len(frame),
-                "bands": int(x.shape[1]),
-                "frames": int(x.shape[2]),
-                **parquet_metadata(frame, len(frame)),
-                "encoding": "feature: float16 little-endian bytes of [bands, frames], log-normalised",
-                "examples": MetadataValue.md(image),
-            },
+        return new_version(
+            context,
+            Output(
+                frame,
+                metadata={
+                    "clips": len(frame),
+                    "bands": int(x.shape[1]),
+                    "frames": int(x.shape[2]),
+                    **parquet_metadata(frame, len(frame)),
+                    "encoding": "feature: float16 little-endian bytes of [bands, frames], log-normalised",
+                    "examples": MetadataValue.md(image),
+                },
+            ),
         )
 
     return _features
@@ -216,14 +223,17 @@ def audio_feature_comparison(
         confusions = png_markdown(
             confusion_png(matrices, list(TERRAINS), Path(tmp) / "confusions.png"), "confusion matrices", 1200
         )
-    return Output(
-        table,
-        metadata={
-            "feature_table": MetadataValue.md(experiments.markdown_comparison(features)),
-            "confusion_matrices": MetadataValue.md(confusions),
-            "clip_length_table": table_metadata(clip_lengths[["clip_s", "accuracy_mean", "accuracy_std", "seeds"]], digits=4),
-            **{f"accuracy_{k}": float(v) for k, v in mean_accuracy.items()},
-        },
+    return new_version(
+        context,
+        Output(
+            table,
+            metadata={
+                "feature_table": MetadataValue.md(experiments.markdown_comparison(features)),
+                "confusion_matrices": MetadataValue.md(confusions),
+                "clip_length_table": table_metadata(clip_lengths[["clip_s", "accuracy_mean", "accuracy_std", "seeds"]], digits=4),
+                **{f"accuracy_{k}": float(v) for k, v in mean_accuracy.items()},
+            },
+        ),
     )
 
 
@@ -282,19 +292,22 @@ def audio_terrain_classifier(
             image = png_markdown(picture, "confusion matrix")
         model_uri = log_network(artifact, data.x[:1, None].astype(np.float32))  # one clip: the input example
         link = mlflow.run_link(run)
-    return Output(
-        artifact,
-        metadata={
-            "test_accuracy": result["accuracy"],
-            "test_clips": result["test_clips"],
-            "epochs": len(history),
-            "accuracy_bound": config.accuracy_bound,
-            "mlflow_model": model_uri,
-            "feature": config.feature,
-            "confusion_matrix": MetadataValue.md(image),
-            "mlflow_run": MetadataValue.url(link),
-            **{k: v for k, v in result.items() if k.startswith(("precision_", "recall_"))},
-        },
+    return new_version(
+        context,
+        Output(
+            artifact,
+            metadata={
+                "test_accuracy": result["accuracy"],
+                "test_clips": result["test_clips"],
+                "epochs": len(history),
+                "accuracy_bound": config.accuracy_bound,
+                "mlflow_model": model_uri,
+                "feature": config.feature,
+                "confusion_matrix": MetadataValue.md(image),
+                "mlflow_run": MetadataValue.url(link),
+                **{k: v for k, v in result.items() if k.startswith(("precision_", "recall_"))},
+            },
+        ),
     )
 
 
@@ -341,7 +354,7 @@ def traversal_terrain(
             f"{context.partition_key}: traversal accuracy {result['accuracy']:.4f} at {result['points']} GPS epochs x wheels,"
             f" expected calibration error {result['ece']:.4f}"
         )
-    return Output(predictions, metadata=metadata)
+    return new_version(context, Output(predictions, metadata=metadata))
 
 
 @asset_check(

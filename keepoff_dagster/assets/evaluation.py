@@ -25,6 +25,7 @@ from dagster import (
 from pydantic import Field
 
 from keepoff_dagster.assets.partitions import of_split
+from keepoff_dagster.assets.versions import new_version
 from keepoff_dagster.resources import Compute, MlflowTracking
 from keepoff_dagster.resources.mlflow import ALIAS, CHALLENGER, MODEL_NAME, download_champion
 from keepoff_dagster.resources.tables import table_metadata
@@ -192,20 +193,23 @@ def route_segmentation_evaluation(
         mlflow_api.log_artifact(str(Path(tmp) / "evaluation.md"))
         image = png_markdown(grid, "test scans: scan, hand labels, weak labels, stage 2", max_width=1100)
         link = mlflow.run_link(run)
-    yield Output(
-        table,
-        metadata={
-            "evaluation": table_metadata(table),
-            "evaluation_by_range": table_metadata(bands),
-            "goals": table_metadata(goals),
-            "test_scans": len(scans),
-            "geometry": f"{stored} px stored, models at {preset.train_width} px, predictions scaled up before the decision",
-            **figures,
-            **identity,
-            "figure": MetadataValue.md(image),
-            "mlflow_run": MetadataValue.url(link),
-            "mlflow_run_id": run.info.run_id,
-        },
+    yield new_version(
+        context,
+        Output(
+            table,
+            metadata={
+                "evaluation": table_metadata(table),
+                "evaluation_by_range": table_metadata(bands),
+                "goals": table_metadata(goals),
+                "test_scans": len(scans),
+                "geometry": f"{stored} px stored, models at {preset.train_width} px, predictions scaled up before the decision",
+                **figures,
+                **identity,
+                "figure": MetadataValue.md(image),
+                "mlflow_run": MetadataValue.url(link),
+                "mlflow_run_id": run.info.run_id,
+            },
+        ),
     )
     yield AssetCheckResult(
         check_name=CHECK,
@@ -286,14 +290,17 @@ def registered_route_model(context: AssetExecutionContext, mlflow: MlflowTrackin
     client = mlflow_api.MlflowClient(tracking)
     if decision == "unchanged":
         context.log.info(f"{model_uri} is already @{ALIAS} (version {scored['champion_version']}): nothing registered")
-        return MaterializeResult(
-            metadata={
-                "name": MODEL_NAME,
-                "version": str(scored["champion_version"]),
-                "alias": ALIAS,
-                "decision": str(scored["decision_reason"]),
-                "uri": f"models:/{MODEL_NAME}@{ALIAS}",
-            }
+        return new_version(
+            context,
+            MaterializeResult(
+                metadata={
+                    "name": MODEL_NAME,
+                    "version": str(scored["champion_version"]),
+                    "alias": ALIAS,
+                    "decision": str(scored["decision_reason"]),
+                    "uri": f"models:/{MODEL_NAME}@{ALIAS}",
+                }
+            ),
         )
     folder = Path(mlflow_api.artifacts.download_artifacts(model_uri, tracking_uri=tracking))
     logged = torch.load(next(folder.rglob(CHAMPION_FILE)), weights_only=True, map_location="cpu")
@@ -315,19 +322,22 @@ def registered_route_model(context: AssetExecutionContext, mlflow: MlflowTrackin
     )
     client.set_registered_model_alias(MODEL_NAME, alias, version.version)
     context.log.info(f"registered {MODEL_NAME} version {version.version} ({model_uri}) as @{alias}: {scored['decision_reason']}")
-    return MaterializeResult(
-        metadata={
-            "name": MODEL_NAME,
-            "version": str(version.version),
-            "alias": alias,
-            "decision": str(scored["decision_reason"]),
-            "uri": f"models:/{MODEL_NAME}@{alias}",
-            "logged_model": model_uri,
-            "weights_sha256": digest,
-            "run_id": run_id,
-            "mlflow_run": MetadataValue.url(mlflow.run_link(client.get_run(run_id))),
-            "mlflow_model": MetadataValue.url(f"{mlflow.ui_url}/#/models/{MODEL_NAME}/versions/{version.version}"),
-        },
+    return new_version(
+        context,
+        MaterializeResult(
+            metadata={
+                "name": MODEL_NAME,
+                "version": str(version.version),
+                "alias": alias,
+                "decision": str(scored["decision_reason"]),
+                "uri": f"models:/{MODEL_NAME}@{alias}",
+                "logged_model": model_uri,
+                "weights_sha256": digest,
+                "run_id": run_id,
+                "mlflow_run": MetadataValue.url(mlflow.run_link(client.get_run(run_id))),
+                "mlflow_model": MetadataValue.url(f"{mlflow.ui_url}/#/models/{MODEL_NAME}/versions/{version.version}"),
+            },
+        ),
     )
 
 

@@ -11,6 +11,7 @@ from pydantic import Field
 
 from keepoff_dagster.assets.evaluation import registered_route_model
 from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
+from keepoff_dagster.assets.versions import new_version
 from keepoff_dagster.mapping.grid import RouteMapConfig
 from keepoff_dagster.radar.shards import shard_geometry
 from keepoff_dagster.resources import Compute, DataLake, MlflowTracking
@@ -122,7 +123,7 @@ def route_map(
         mlflow_api.log_artifact(str(folder / "route_map.png"))
         mlflow_api.log_artifact(str(yaml_path))
         metadata["mlflow_run"] = MetadataValue.url(mlflow.run_link(run))
-    return MaterializeResult(metadata=metadata)
+    return new_version(context, MaterializeResult(metadata=metadata))
 
 
 def _log_progress(context: AssetExecutionContext, done: int, total: int) -> None:

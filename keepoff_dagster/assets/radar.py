@@ -12,6 +12,7 @@ from dagster import AssetCheckResult, AssetCheckSpec, AssetExecutionContext, Con
 from pydantic import Field
 
 from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
+from keepoff_dagster.assets.versions import new_version
 from keepoff_dagster.formats import RadarScan, scan_to_cartesian
 from keepoff_dagster.formats.cartesian import CartesianConfig
 from keepoff_dagster.formats.catalogue import SPLITS
@@ -163,7 +164,7 @@ def labelled_radar_shards(
             )
             metadata["motion_compensation"] = MetadataValue.md(png_markdown(before_after, "before and after motion compensation"))
     schema_check = _schema_check(folder, len(scans))  # before the folder moves into place
-    yield Output(folder, metadata=metadata)
+    yield new_version(context, Output(folder, metadata=metadata))
     labelled_share = float((scans["labelled"] >= config.min_labelled_pixels).mean())
     yield AssetCheckResult(
         check_name="labelled_scan_coverage",

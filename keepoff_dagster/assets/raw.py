@@ -18,6 +18,7 @@ from pydantic import Field
 
 from keepoff_dagster import presets
 from keepoff_dagster.assets.partitions import sequence_partitions
+from keepoff_dagster.assets.versions import new_version
 from keepoff_dagster.formats import discover_recordings
 from keepoff_dagster.resources import Compute, DataLake
 from keepoff_dagster.resources.compute import SETTINGS_READ
@@ -49,7 +50,7 @@ def simulated_recordings(
     raw = lake.local_path("raw")
     if not config.enabled:
         context.log.info(f"simulation disabled: {raw} is left as it is")
-        return MaterializeResult(metadata={"raw_area": MetadataValue.path(str(raw)), "simulated": False})
+        return new_version(context, MaterializeResult(metadata={"raw_area": MetadataValue.path(str(raw)), "simulated": False}))
     name = config.preset or compute.training_preset
     if name != compute.training_preset:
         context.log.warning(f"simulating preset {name} while compute.training_preset is {compute.training_preset}")
@@ -59,17 +60,20 @@ def simulated_recordings(
     sequences = pd.DataFrame([r for r in results if "sequence_id" in r])
     preview = write_preview(raw, raw / "preview.png", sim_config.cartesian)
     lake.publish("raw")  # a remote lake gets what was written into its local mirror
-    return MaterializeResult(
-        metadata={
-            "raw_area": MetadataValue.path(str(raw)),
-            "simulated": True,
-            "preset": name,
-            "seed": config.seed,
-            "terrain_sessions": len(results) - len(sequences),
-            "sequences": table_metadata(sequences, digits=2),
-            "scans": int(sequences["scans"].sum()),
-            "preview": MetadataValue.md(png_markdown(preview, "preview of the simulated park")),
-        }
+    return new_version(
+        context,
+        MaterializeResult(
+            metadata={
+                "raw_area": MetadataValue.path(str(raw)),
+                "simulated": True,
+                "preset": name,
+                "seed": config.seed,
+                "terrain_sessions": len(results) - len(sequences),
+                "sequences": table_metadata(sequences, digits=2),
+                "scans": int(sequences["scans"].sum()),
+                "preview": MetadataValue.md(png_markdown(preview, "preview of the simulated park")),
+            }
+        ),
     )
 
 
@@ -107,18 +111,21 @@ def recording_catalogue(context: AssetExecutionContext, lake: DataLake) -> Itera
     if new:
         context.instance.add_dynamic_partitions(sequence_partitions.name, new)
         context.log.info(f"added sequence partitions: {', '.join(new)}")
-    yield Output(
-        catalogue,
-        metadata={
-            "raw_area": MetadataValue.path(str(raw)),
-            "terrain_sessions": len(sessions),
-            "sequences": len(sequences),
-            "scans": int(sequences["num_scans"].sum()) if len(sequences) else 0,
-            "terrain_audio_minutes": round(float(sessions["duration_s"].sum()) / 60, 2),
-            "catalogue": table_metadata(catalogue.drop(columns="path")),
-            "skipped": len(skipped),
-            "skipped_recordings": table_metadata(skipped),
-        },
+    yield new_version(
+        context,
+        Output(
+            catalogue,
+            metadata={
+                "raw_area": MetadataValue.path(str(raw)),
+                "terrain_sessions": len(sessions),
+                "sequences": len(sequences),
+                "scans": int(sequences["num_scans"].sum()) if len(sequences) else 0,
+                "terrain_audio_minutes": round(float(sessions["duration_s"].sum()) / 60, 2),
+                "catalogue": table_metadata(catalogue.drop(columns="path")),
+                "skipped": len(skipped),
+                "skipped_recordings": table_metadata(skipped),
+            },
+        ),
     )
     yield AssetCheckResult(
         check_name=READABLE_CHECK,

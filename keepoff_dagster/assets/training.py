@@ -14,6 +14,7 @@ from pydantic import Field
 
 from keepoff_dagster import presets
 from keepoff_dagster.assets.partitions import of_split, sequence_partitions, sequences_of
+from keepoff_dagster.assets.versions import new_version
 from keepoff_dagster.resources import Compute, DataLake, MlflowTracking
 from keepoff_dagster.resources.mlflow import log_network
 from keepoff_dagster.resources.tables import parquet_metadata, table_metadata
@@ -236,7 +237,7 @@ def _train_from_scratch(
         config.iterations,
         torchrun_labels=(folders, "hand" if hand_labels else "audio"),
     )
-    return Output(artifact, metadata=metadata)
+    return new_version(context, Output(artifact, metadata=metadata))
 
 
 @asset(**TRAINED_MODEL)
@@ -278,7 +279,7 @@ def pseudo_labels(
     key = context.partition_key
     train = sequences_of(recording_catalogue, "train")
     if key not in train:
-        return Output(None, metadata={"skipped": f"{key} is not a training sequence: no pseudo-labels"})
+        return new_version(context, Output(None, metadata={"skipped": f"{key} is not a training sequence: no pseudo-labels"}))
     config = compute.preset().curriculum
     device = compute.torch_device()
     model, _ = unet.from_artifact(stage1_route_model)
@@ -313,7 +314,7 @@ def pseudo_labels(
     with tempfile.TemporaryDirectory() as tmp:
         grid = image_grid_png(previews, Path(tmp) / "pseudo.png", columns=3 if scans.hand_labels is not None else 2)
         metadata["pseudo_labelled_scans"] = MetadataValue.md(png_markdown(grid, "audio labels, pseudo-labels, hand labels"))
-    return Output(table, metadata=metadata)
+    return new_version(context, Output(table, metadata=metadata))
 
 
 @asset(
@@ -348,7 +349,7 @@ def stage2_route_model(
     artifact, metadata = _train(
         context, compute, mlflow, lake, scans, merged, ("stage2",), config.iterations, start=stage1_route_model
     )
-    return Output(artifact, metadata=metadata)
+    return new_version(context, Output(artifact, metadata=metadata))
 
 
 @asset(**TRAINED_MODEL)
@@ -389,7 +390,8 @@ def full_supervision_reference(
         ("stage1", "stage2"),
         hand_labels=True,
     )
-    return Output(result.value, metadata={**result.metadata, "oracle": "trained on hand labels; never registered"})
+    metadata = {**result.metadata, "oracle": "trained on hand labels; never registered"}
+    return new_version(context, Output(result.value, metadata=metadata))
 
 
 TRAINING_ASSETS = [stage1_route_model, pseudo_labels, stage2_route_model, no_curriculum_baseline, full_supervision_reference]

@@ -9,6 +9,7 @@ from dagster import AssetCheckResult, AssetCheckSpec, AssetExecutionContext, Con
 from pydantic import Field
 
 from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
+from keepoff_dagster.assets.versions import new_version
 from keepoff_dagster.formats import TERRAINS
 from keepoff_dagster.formats.errors import recorded_warnings
 from keepoff_dagster.resources.tables import table_metadata, warnings_metadata
@@ -81,7 +82,7 @@ def fused_trajectory(context: AssetExecutionContext, config: FusionSettings, rec
     with tempfile.TemporaryDirectory() as tmp:
         picture = trajectory_png(tracks, Path(tmp) / "trajectory.png", f"{context.partition_key}: GPS, VO, fused, truth")
         metadata["trajectory"] = MetadataValue.md(png_markdown(picture, "trajectories"))
-    yield Output(fused, metadata=metadata)
+    yield new_version(context, Output(fused, metadata=metadata))
     if errors:
         passed = errors["smoothed_over_gps"] <= config.ate_ratio_bound
         note = (
@@ -113,15 +114,18 @@ def terrain_labelled_trajectory(
             tracks, Path(tmp) / "terrain.png", f"{context.partition_key}: terrain under the wheels", dots=tuple(list(tracks)[1:])
         )
         image = png_markdown(picture, "terrain-labelled trajectory")
-    return Output(
-        track,
-        metadata={
-            "clips": len(track),
-            "dropped_outside_trajectory": len(traversal_terrain) - len(track),
-            "mean_confidence": float(track["confidence"].mean()),
-            **{f"share_{t}": float((track["terrain"] == t).mean()) for t in TERRAINS},
-            "terrain_track": MetadataValue.md(image),
-        },
+    return new_version(
+        context,
+        Output(
+            track,
+            metadata={
+                "clips": len(track),
+                "dropped_outside_trajectory": len(traversal_terrain) - len(track),
+                "mean_confidence": float(track["confidence"].mean()),
+                **{f"share_{t}": float((track["terrain"] == t).mean()) for t in TERRAINS},
+                "terrain_track": MetadataValue.md(image),
+            },
+        ),
     )
 
 
