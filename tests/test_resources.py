@@ -19,6 +19,7 @@ from keepoff_dagster.resources import (
     LakeTorchIOManager,
     MlflowTracking,
 )
+from keepoff_dagster.segmentation.unet import UNet, UNetConfig, to_artifact
 
 
 def test_lake_paths_follow_the_environment(monkeypatch, tmp_path: Path) -> None:
@@ -38,13 +39,13 @@ def test_parquet_and_torch_io_managers_on_a_memory_lake() -> None:
         return pd.DataFrame({"a": [1, 2, 3]})
 
     @asset(io_manager_key="model_io_manager")
-    def model(table: pd.DataFrame) -> dict:
-        layer = torch.nn.Linear(2, int(table["a"].sum()))
-        return {"state_dict": layer.state_dict(), "config": {"in": 2, "out": int(table["a"].sum())}}
+    def model(table: pd.DataFrame) -> dict:  # a route model: the model IO manager validates what it loads
+        return to_artifact(UNet(UNetConfig(depth=1, width=int(table["a"].sum()))), {"train_width": 8})
 
     @asset
     def reloaded(model: dict) -> pd.DataFrame:
-        return pd.DataFrame({"out": [model["config"]["out"]], "rows": [model["state_dict"]["weight"].shape[0]]})
+        width = model["config"]["unet"]["width"]
+        return pd.DataFrame({"out": [width], "rows": [model["state_dict"]["down.0.0.weight"].shape[0]]})
 
     resources = {"io_manager": LakeParquetIOManager(lake=lake), "model_io_manager": LakeTorchIOManager(lake=lake)}
     result = materialize([table, model, reloaded], resources=resources)

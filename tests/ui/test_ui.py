@@ -163,6 +163,8 @@ def test_the_runs_page_names_the_demo_phases(dagster_ui: str, page) -> None:
     page.screenshot(path=str(SCREENSHOTS / "ui_runs.png"), full_page=True)
     for phase in ("raw + audio", "training + evaluation", "mapping, per sequence"):
         page.get_by_text(phase).first.wait_for(timeout=60_000)  # each run's keepoff/phase tag
+    for job in ("phase_1_raw_audio", "phase_5_training_evaluation", "phase_6_mapping_per_sequence"):
+        page.get_by_text(job).first.wait_for(timeout=60_000)  # each run a run of its phase's named job
     page.screenshot(path=str(SCREENSHOTS / "ui_runs.png"), full_page=True)
 
 
