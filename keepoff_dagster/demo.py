@@ -79,14 +79,15 @@ def dagster_logs_to(log: Path | None) -> Iterator[None]:
 
 class StepClock:
     """The pass's progress in steps (an asset for a partition): how many are done, which are planned, and how long
-    each took when it last ran (its STEP_SUCCESS), for an estimate of what is left."""
+    each should take: as long as it took when it last ran (its STEP_SUCCESS), else as long as the same asset took
+    for another partition in this pass; a step with neither is said to be untimed, not guessed."""
 
     def __init__(self, instance: DagsterInstance, lineage: Lineage) -> None:
         self.instance, self.lineage = instance, lineage
         self.started = time.perf_counter()
         self.done = 0
         self.planned: list[tuple[AssetKey, str | None]] = []  # the steps still to come, in order
-        self.measured: list[float] = []  # this pass's step durations
+        self.measured: dict[AssetKey, list[float]] = {}  # this pass's step durations, by asset
         self._before: dict[tuple[AssetKey, str | None], float | None] = {}
 
     def previous_seconds(self, key: AssetKey, partition: str | None) -> float | None:
@@ -104,22 +105,27 @@ class StepClock:
             self._before[(key, partition)] = seconds
         return self._before[(key, partition)]
 
-    def left_s(self) -> float | None:
-        """The planned steps' durations when they last ran; a step never run counts as this pass's mean step."""
-        before = [self.previous_seconds(*step) for step in self.planned]
-        known = [b for b in before if b is not None]
-        if not known and not self.measured:
-            return None
-        mean = sum(self.measured) / len(self.measured) if self.measured else sum(known) / len(known)
-        return sum(known) + mean * (len(before) - len(known))
+    def expected_seconds(self, key: AssetKey, partition: str | None) -> float | None:
+        """The step's last duration, else this pass's mean for the asset's other partitions; None if neither."""
+        before = self.previous_seconds(key, partition)
+        if before is not None:
+            return before
+        now = self.measured.get(key)
+        return sum(now) / len(now) if now else None
+
+    def left(self) -> tuple[float, int]:
+        """(seconds the timed planned steps should take, how many planned steps have no timing at all)."""
+        expected = [self.expected_seconds(*step) for step in self.planned]
+        return sum(e for e in expected if e is not None), sum(e is None for e in expected)
 
     def line(self) -> str:
-        """`[#####.....] 9/18 steps, 3 min 02 s, about 3 min left` (from the steps' last durations; a lake that never ran
-        them has only this pass's mean step to go by, which the trainings outlast)."""
+        """`[#####.....] 9/18 steps, 3 min 02 s, about 3 min left` (`and 2 steps never timed` where some are)."""
         total = self.done + len(self.planned)
         filled = round(10 * self.done / max(total, 1))
-        left = self.left_s()
-        rest = "" if left is None or not self.planned else f", about {_minutes(left)} left"
+        seconds, untimed = self.left()
+        timed = len(self.planned) - untimed
+        parts = ([f"about {_minutes(seconds)} left"] if timed else []) + ([f"{untimed} steps never timed"] if untimed else [])
+        rest = ", " + " and ".join(parts) if parts else ""
         spent = _minutes(time.perf_counter() - self.started)
         return f"[{'#' * filled}{'.' * (10 - filled)}] {self.done}/{total} steps, {spent}{rest}"
 
@@ -127,7 +133,7 @@ class StepClock:
         if (key, partition) in self.planned:
             self.planned.remove((key, partition))
         self.done += 1
-        self.measured.append(seconds)
+        self.measured.setdefault(key, []).append(seconds)
 
 
 def forecast(

@@ -305,14 +305,16 @@ def test_the_demo_runs_are_named_by_phase_and_its_progress_moves_step_by_step(gr
     ]
     counts = [int(line.split("] ")[1].split("/")[0]) for line in steps]
     assert counts == sorted(counts) and len(set(counts)) == 3  # the line moves within the phase
-    assert PROGRESS[-1].endswith(": done") and "left" in steps[0]  # an estimate once a step has been measured
+    assert PROGRESS[-1].endswith(": done") and "steps never timed" in steps[0]  # a first pass: untimed, not guessed
+    per_sequence = [line for line in PROGRESS if "radar, per sequence [" in line and " done in " in line]
+    assert len(per_sequence) == 8 and "left" in per_sequence[4]  # the first sequence's four steps time the second's
     clock = StepClock(instance, Lineage(defs, RUN_CONFIG))  # the estimate: each planned step as long as it last took
     run = run_of(runs, "stage1_route_model")
     (took,) = [
         e.event_specific_data.duration_ms / 1000 for e in run.get_step_success_events() if e.step_key == "stage1_route_model"
     ]
     clock.planned = [(AssetKey("stage1_route_model"), None)]
-    assert clock.left_s() == pytest.approx(took)
+    assert clock.left() == (pytest.approx(took), 0)
 
 
 def test_after_a_partial_change_one_pass_leaves_nothing_stale(graph_run) -> None:
