@@ -134,7 +134,7 @@ def _registered_model(command: str) -> Path:
 
     lake = DataLake()
     tracking = MlflowTracking(lake=lake)
-    if lake.local_path("mlflow", "mlflow.db").is_file():  # the default store exists: else nothing was ever tracked
+    if tracking.has_store():
         champion = download_champion(tracking.resolved_tracking_uri())
         if champion is not None:
             print(f"keepoff {command}: model {MODEL_NAME}@{ALIAS} (version {champion[1]})", file=sys.stderr)

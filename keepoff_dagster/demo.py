@@ -29,9 +29,10 @@ from dagster import (
 
 from keepoff_dagster.assets.partitions import sequence_partitions
 from keepoff_dagster.definitions import build_definitions
+from keepoff_dagster.records import latest_materialisation
 from keepoff_dagster.report import Where, read_report, summary_lines
 from keepoff_dagster.resources import default_lake_root
-from keepoff_dagster.staleness import Lineage, Phase, RunPlan, latest_materialisation, phases, to_run, up_to_date
+from keepoff_dagster.staleness import Lineage, Phase, RunPlan, phases, to_run, up_to_date
 
 # The demo's one change to the assets' defaults: the feature comparison, when it runs (it is off the demo's path,
 # below), trains one seed, not three (the README's three-seed figures come from the defaults).
@@ -211,10 +212,8 @@ def materialise_graph(
     """
     runs: list[tuple[str | None, ExecuteInProcessResult]] = []
     lineage = Lineage(defs, run_config)
-    plan = [
-        Phase(p.number, p.partitioned, [a for a in p.members if a.key.to_user_string() not in leave])
-        for p in phases(defs, lineage)
-    ]
+    every_phase = phases(defs, lineage)
+    plan = [Phase(p.number, p.partitioned, [a for a in p.members if a.key.to_user_string() not in leave]) for p in every_phase]
     plan = [p for p in plan if p.members]
     clock = StepClock(instance, lineage)
     where: dict[str, object] = {}  # the running run's phase and partition, for the step lines
@@ -228,22 +227,19 @@ def materialise_graph(
     runner = Definitions(  # the phases' jobs, with the step logger beside Dagster's console logger
         assets=defs.assets,
         asset_checks=defs.asset_checks,
-        jobs=[p.job() for p in phases(defs, lineage)],
+        jobs=[p.job() for p in every_phase],
         resources=defs.resources,
         loggers={"console": colored_console_logger, "steps": step_logger(on_step)},
     )
     for number, phase in enumerate(plan):
-        keys = instance.get_dynamic_partitions(sequence_partitions.name) if phase.partitioned else [None]
+        sequences = instance.get_dynamic_partitions(sequence_partitions.name)  # known once the catalogue has run
+        keys = sequences if phase.partitioned else [None]
         plans = {  # a partition's run changes no other partition's plan: each computed once, as the phase starts
             key: to_run(defs, instance, phase.members, key, lineage) if skip_up_to_date else RunPlan(phase.members, [])
             for key in keys
         }
         now = [(k, key) for key in keys for k in lineage.order if any(k in a.keys for a in plans[key].to_run)]
-        later = [
-            (after, k)
-            for after in plan[number + 1 :]
-            for k in (instance.get_dynamic_partitions(sequence_partitions.name) if after.partitioned else [None])
-        ]
+        later = [(after, k) for after in plan[number + 1 :] for k in (sequences if after.partitioned else [None])]
         clock.planned = now + forecast(defs, instance, lineage, later, now)
         for key in keys:
             stale, blocked = plans[key].to_run, plans[key].blocked

@@ -13,8 +13,8 @@ import pandas as pd
 from dagster import AssetKey, DagsterInstance
 
 from keepoff_dagster.assets.partitions import sequence_partitions
+from keepoff_dagster.records import latest_materialisation
 from keepoff_dagster.resources.tables import table_frame
-from keepoff_dagster.staleness import latest_materialisation
 
 NAN = float("nan")
 

@@ -26,11 +26,9 @@ from functools import cached_property
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 from dagster import (
-    AssetCheckEvaluation,
     AssetCheckKey,
     AssetChecksDefinition,
     AssetKey,
-    AssetRecordsFilter,
     AssetsDefinition,
     AssetSelection,
     Config,
@@ -41,6 +39,7 @@ from dagster import (
 )
 
 from keepoff_dagster.assets.partitions import sequence_partitions
+from keepoff_dagster.records import latest_check_evaluation, latest_materialisation
 from keepoff_dagster.resources.compute import SETTINGS_READ
 
 if TYPE_CHECKING:  # what define_asset_job returns (no public name)
@@ -133,18 +132,22 @@ class Lineage:
     def partitioned(self, key: AssetKey) -> bool:
         return self.definition[key].partitions_def is not None
 
+    def resolved(self, key: AssetKey, run_config: dict) -> dict[str, Any]:
+        """The asset's config as a run with `run_config` resolves it (`resolved_config` of its ops entry)."""
+        asset = self.definition[key]
+        return resolved_config(asset, ((run_config.get("ops") or {}).get(asset.node_def.name, {}).get("config")))
+
+    @cached_property
+    def _wanted(self) -> dict[AssetKey, dict[str, Any]]:
+        """Each asset's config as the pass's run config resolves it: worked out once a pass."""
+        return {key: self.resolved(key, self.run_config) for key in self.definition}
+
     def config_changed(self, instance: DagsterInstance, key: AssetKey, record: EventLogRecord) -> bool:
         """Whether the run that made `record` gave the asset another config than the pass's run config gives it."""
         if record.run_id not in self._run_configs:
             run = instance.get_run_by_id(record.run_id)
             self._run_configs[record.run_id] = run.run_config if run is not None else {}
-        asset = self.definition[key]
-        op = asset.node_def.name
-
-        def given(run_config: dict) -> dict:
-            return (run_config.get("ops") or {}).get(op, {}).get("config") or {}
-
-        return resolved_config(asset, given(self._run_configs[record.run_id])) != resolved_config(asset, given(self.run_config))
+        return self.resolved(key, self._run_configs[record.run_id]) != self._wanted[key]
 
 
 class Phase(NamedTuple):
@@ -205,30 +208,21 @@ def phases(defs: Definitions, lineage: Lineage | None = None) -> list[Phase]:
     return out
 
 
-def latest_materialisation(instance: DagsterInstance, key: AssetKey, partition: str | None) -> EventLogRecord | None:
-    """The latest materialisation record of an asset (of one partition), or None."""
-    records = instance.fetch_materializations(
-        AssetRecordsFilter(asset_key=key, asset_partitions=[partition] if partition else None), limit=1
-    ).records
-    return records[0] if records else None
-
-
 def up_to_date(
     defs: Definitions,
     instance: DagsterInstance,
     key: AssetKey,
     partition: str | None,
     lineage: Lineage | None = None,
-    run_config: dict | None = None,
 ) -> bool:
-    """Materialised with the current code version and with the config the pass's `run_config` gives it (or the
-    lineage's), and after the latest materialisation of every parent it reads.
+    """Materialised with the current code version and with the config the pass's run config (the lineage's) gives
+    it, and after the latest materialisation of every parent it reads.
 
     A parent with the same partitioning counts for the same partition; a per-sequence parent of
     an unpartitioned asset counts for all its partitions (fan-in). Code versions are what make a
     change stale: bump an asset's code_version when its logic changes.
     """
-    lineage = lineage or Lineage(defs, run_config)
+    lineage = lineage or Lineage(defs)
     record = latest_materialisation(instance, key, partition)
     if record is None or record.asset_materialization.tags.get("dagster/code_version") != lineage.code_version[key]:
         return False
@@ -251,10 +245,8 @@ def up_to_date(
 def latest_check_failed(lineage: Lineage, instance: DagsterInstance, key: AssetKey) -> bool:
     """Whether the latest evaluation of any check on the asset failed."""
     for check in lineage.checks.get(key, []):
-        record = instance.get_latest_asset_check_evaluation_record(check)
-        event = record.event.dagster_event if record is not None and record.event is not None else None
-        evaluation = event.event_specific_data if event is not None else None
-        if isinstance(evaluation, AssetCheckEvaluation) and not evaluation.passed:
+        evaluation, _ = latest_check_evaluation(instance, check)
+        if evaluation is not None and not evaluation.passed:
             return True
     return False
 
@@ -265,7 +257,6 @@ def to_run(
     members: list[AssetsDefinition],
     partition: str | None,
     lineage: Lineage | None = None,
-    run_config: dict | None = None,
 ) -> RunPlan:
     """The phase's assets that are not up to date, with what depends on them in the phase and the checked parents of
     those; and those held back because an up-to-date parent's blocking check failed, or because a parent of an
@@ -277,7 +268,7 @@ def to_run(
     next pass would recompute again). Unpartitioned, an up-to-date checked parent is not re-run: its
     latest check result stands, passed (nothing to redo) or failed (the child is held back).
     """
-    lineage = lineage or Lineage(defs, run_config)
+    lineage = lineage or Lineage(defs)
     chosen: dict[AssetKey, AssetsDefinition] = {}
     blocked: dict[AssetKey, AssetsDefinition] = {}
     by_key = {k: a for a in members for k in a.keys}

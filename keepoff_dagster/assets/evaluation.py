@@ -6,13 +6,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 from dagster import (
-    AssetCheckEvaluation,
     AssetCheckKey,
     AssetCheckResult,
     AssetCheckSpec,
     AssetExecutionContext,
     AssetKey,
-    AssetRecordsFilter,
     AutomationCondition,
     Config,
     DagsterInstance,
@@ -26,8 +24,9 @@ from pydantic import Field
 
 from keepoff_dagster.assets.partitions import of_split
 from keepoff_dagster.assets.versions import new_version
+from keepoff_dagster.records import latest_check_evaluation, latest_materialisation
 from keepoff_dagster.resources import Compute, MlflowTracking
-from keepoff_dagster.resources.mlflow import ALIAS, CHALLENGER, MODEL_NAME, download_champion
+from keepoff_dagster.resources.mlflow import ALIAS, CHALLENGER, MODEL_NAME, download_champion, download_network
 from keepoff_dagster.resources.tables import table_metadata
 from keepoff_dagster.segmentation.goals import ChampionRule, Goals
 from keepoff_dagster.viz import image_grid_png, overlay, png_markdown
@@ -253,16 +252,15 @@ def scored_identity(
 def passed_evaluation(instance: DagsterInstance) -> dict[str, object]:
     """The latest evaluation's metadata values, when its blocking check passed in the same run; else a Failure."""
     key = AssetKey("route_segmentation_evaluation")
-    records = instance.fetch_materializations(AssetRecordsFilter(asset_key=key), limit=1).records
-    if not records:
+    record = latest_materialisation(instance, key, None)
+    if record is None:
         raise Failure(description="no evaluation to register from: materialise route_segmentation_evaluation")
-    check = instance.get_latest_asset_check_evaluation_record(AssetCheckKey(key, CHECK))
-    evaluation = check.event.dagster_event.event_specific_data if check and check.event and check.event.dagster_event else None
-    if check is None or check.run_id != records[0].run_id or not isinstance(evaluation, AssetCheckEvaluation):
-        raise Failure(description=f"the latest evaluation (run {records[0].run_id}) has no {CHECK} result: not registered")
+    evaluation, run_id = latest_check_evaluation(instance, AssetCheckKey(key, CHECK))
+    if evaluation is None or run_id != record.run_id:
+        raise Failure(description=f"the latest evaluation (run {record.run_id}) has no {CHECK} result: not registered")
     if not evaluation.passed:
         raise Failure(description=f"the latest evaluation failed {CHECK}: not registered")
-    return {name: value.value for name, value in records[0].asset_materialization.metadata.items()}
+    return {name: value.value for name, value in record.asset_materialization.metadata.items()}
 
 
 @asset(
@@ -277,10 +275,8 @@ def registered_route_model(context: AssetExecutionContext, mlflow: MlflowTrackin
     version of `keepoff-route-segmenter`: `@champion` if it beat the champion by the margin in that evaluation, else
     `@challenger`. Refused when the evaluation's check did not pass or the logged weights are not the scored ones."""
     import mlflow as mlflow_api
-    import torch
 
-    from keepoff_dagster.resources.mlflow import CHAMPION_FILE
-    from keepoff_dagster.segmentation.unet import weights_digest
+    from keepoff_dagster.segmentation.unet import load_artifact, weights_digest
 
     scored = passed_evaluation(context.instance)
     model_uri, digest, decision = (str(scored.get(k, "")) for k in ("scored_model", "scored_weights_sha256", "decision"))
@@ -302,8 +298,7 @@ def registered_route_model(context: AssetExecutionContext, mlflow: MlflowTrackin
                 }
             ),
         )
-    folder = Path(mlflow_api.artifacts.download_artifacts(model_uri, tracking_uri=tracking))
-    logged = torch.load(next(folder.rglob(CHAMPION_FILE)), weights_only=True, map_location="cpu")
+    logged = load_artifact(download_network(model_uri, tracking))  # validated as any model file
     if weights_digest(logged["state_dict"]) != digest:
         raise Failure(description=f"{model_uri} does not hold the weights the evaluation scored ({digest[:12]}): refused")
     model_id = model_uri.removeprefix("models:/")

@@ -61,7 +61,9 @@ def check_weights(path: str | os.PathLike[str], state_dict: dict[str, Any], need
 
 def check_known(path: str | os.PathLike[str], section: str, values: dict[str, Any], known: set[str]) -> None:
     """BadDataError naming the file and the first field of a config section that is none of `known`."""
-    for name in sorted(set(values) - known):
+    unknown = sorted(set(values) - known)
+    if unknown:
+        name = unknown[0]
         raise BadDataError(
             path, f"config field {section}.{name} is {values[name]!r}: not a {section} setting ({', '.join(sorted(known))})"
         )

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import os
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
 from math import gcd
+from typing import TypeVar
 
 import numpy as np
 import soundfile as sf
@@ -15,6 +17,7 @@ from keepoff_dagster.formats.errors import BadDataError, warn_data
 from keepoff_dagster.formats.files import atomic_path
 from keepoff_dagster.formats.native import folded, native_output
 
+T = TypeVar("T")
 PIPELINE_SAMPLE_RATE = 44_100
 """The rate every audio stage works at (the paper's microphones: 44.1 kHz)."""
 FULL_SCALE_LIMIT = 2.0  # float samples beyond twice full scale are not a recording's overshoot but other units
@@ -35,16 +38,7 @@ def read_wav(
     frequencies they never held, and features computed from them would be confidently wrong.
     NaN or infinite samples (possible in float WAVs) are refused.
     """
-    with native_output() as said:  # libmpg123's and libsndfile's own lines, folded into ours
-        try:
-            samples, rate = sf.read(path, dtype="float32", always_2d=True)
-            failed = None
-        except (sf.LibsndfileError, RuntimeError, OSError) as error:
-            failed = error
-    if failed is not None:
-        raise BadDataError(path, _unreadable(path, failed, said)) from failed
-    if said:
-        warn_data(path, f"read, but the decoder said: {folded(said)}")
+    samples, rate = _through_libsndfile(path, lambda: sf.read(path, dtype="float32", always_2d=True))
     if samples.shape[0] == 0:
         raise BadDataError(path, "audio file holds no samples")
     if channels is not None and samples.shape[1] != channels:
@@ -81,15 +75,28 @@ def read_wav(
     return samples, int(rate)
 
 
-def _unreadable(path: str | os.PathLike[str], error: Exception, said: list[str]) -> str:
-    """Why an audio file could not be read, in one clause: libsndfile's reason (its "does not exist" for a file that
-    does exist but is no audio it can decode said as such) and the decoder's own lines."""
-    reason = getattr(error, "error_string", None) or str(error)
-    if os.path.isfile(path) and "does not exist" in reason:
-        reason = "its bytes are no audio format libsndfile decodes"
-    elif not os.path.exists(path):
-        reason = "no such file"
-    return f"not a readable audio file: {reason}" + (f" (the decoder said: {folded(said)})" if said else "")
+def _through_libsndfile(path: str | os.PathLike[str], read: Callable[[], T]) -> T:
+    """`read()` of an audio file, with libsndfile's and its decoders' (libmpg123's) own stderr lines folded into ours:
+    a failure is one BadDataError naming the path (libsndfile's "does not exist" for a file that does exist said as
+    what it means), lines printed on success a warning."""
+    with native_output() as said:
+        try:
+            result, failed = read(), None
+        except (sf.LibsndfileError, RuntimeError, OSError) as error:
+            result, failed = None, error
+    if isinstance(failed, OSError):  # the file system's error, not the decoder's
+        raise BadDataError(path, f"cannot read file: {failed}") from failed
+    if failed is not None:
+        reason = getattr(failed, "error_string", None) or str(failed)
+        if os.path.isfile(path) and "does not exist" in reason:
+            reason = "its bytes are no audio format libsndfile decodes"
+        elif not os.path.exists(path):
+            reason = "no such file"
+        said_too = f" (the decoder said: {folded(said)})" if said else ""
+        raise BadDataError(path, f"not a readable audio file: {reason}{said_too}") from failed
+    if said:
+        warn_data(path, f"read, but the decoder said: {folded(said)}")
+    return result
 
 
 def _declared_frames(path: str | os.PathLike[str]) -> int | None:
@@ -133,14 +140,7 @@ class WavInfo:
 
 def wav_info(path: str | os.PathLike[str]) -> WavInfo:
     """Read an audio file's header (rate, channels, length, sample format)."""
-    with native_output() as said:
-        try:
-            info = sf.info(str(path))
-            failed = None
-        except (sf.LibsndfileError, RuntimeError, OSError) as error:
-            failed = error
-    if failed is not None:
-        raise BadDataError(path, _unreadable(path, failed, said)) from failed
+    info = _through_libsndfile(path, lambda: sf.info(str(path)))
     return WavInfo(int(info.samplerate), int(info.channels), int(info.frames), str(info.subtype))
 
 

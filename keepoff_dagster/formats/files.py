@@ -16,6 +16,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from keepoff_dagster.formats.errors import BadDataError
+
 
 @contextmanager
 def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
@@ -99,8 +101,6 @@ class ForeignFolderError(ValueError):
 
 def _owned_files(target: Path, owner: str) -> None:
     """Refuse `target` unless it is absent, empty, or holds only what a previous run of `owner` wrote (its manifest)."""
-    from keepoff_dagster.formats.errors import BadDataError
-
     if target.exists() and not target.is_dir():
         raise BadDataError(target, "a file, not a folder: give --out a new or empty folder")
     entries = sorted(p.name for p in target.iterdir()) if target.is_dir() else []

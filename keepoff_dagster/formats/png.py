@@ -37,11 +37,12 @@ def decode_png(data: bytes, path: str | os.PathLike[str], *, max_width: int, max
         raise BadDataError(path, f"PNG header says {width} x {height} pixels, beyond the {max_width} x {max_height} allowed")
     if not data.rstrip(b"\x00").endswith(IEND):
         raise BadDataError(path, "truncated PNG (no IEND chunk at the end)")
-    with native_output() as said:  # libpng's own lines, folded into ours
+    with native_output() as said:  # libpng's own lines, folded into ours (after OpenCV's, if it raised)
         try:
             image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
         except cv2.error as error:
-            image, said = None, [error.err]
+            image = None
+            said.append(error.err)
     if image is None:
         raise BadDataError(path, f"PNG could not be decoded ({folded(said) or 'corrupt or truncated data'})")
     if said:

@@ -33,6 +33,14 @@ CHALLENGER = "challenger"  # a registered version that did not beat the champion
 CHAMPION_FILE = "network.pt"  # the state_dict + config file among a logged model's artifacts (log_network)
 
 
+def download_network(model_uri: str, tracking_uri: str) -> Path:
+    """The local network file (state_dict + config) of a logged or registered MLflow model."""
+    import mlflow
+
+    folder = Path(mlflow.artifacts.download_artifacts(model_uri, tracking_uri=tracking_uri))
+    return next(folder.rglob(CHAMPION_FILE), folder / CHAMPION_FILE)
+
+
 def download_champion(tracking_uri: str) -> tuple[Path, str] | None:
     """(local model file, version) of the registry's `MODEL_NAME@ALIAS`, or None when nothing holds the alias."""
     import mlflow
@@ -41,8 +49,7 @@ def download_champion(tracking_uri: str) -> tuple[Path, str] | None:
         version = mlflow.MlflowClient(tracking_uri).get_model_version_by_alias(MODEL_NAME, ALIAS)
     except mlflow.exceptions.MlflowException:
         return None
-    folder = Path(mlflow.artifacts.download_artifacts(version.source, tracking_uri=tracking_uri))
-    return next(folder.rglob(CHAMPION_FILE), folder / CHAMPION_FILE), str(version.version)
+    return download_network(version.source, tracking_uri), str(version.version)
 
 
 class MlflowTracking(ConfigurableResource):
@@ -56,7 +63,14 @@ class MlflowTracking(ConfigurableResource):
     def resolved_tracking_uri(self) -> str:
         if self.tracking_uri:
             return self.tracking_uri
-        return f"sqlite:///{self.lake.local_path('mlflow', 'mlflow.db')}"
+        return f"sqlite:///{self._default_store()}"
+
+    def _default_store(self) -> Path:
+        return self.lake.local_path("mlflow", "mlflow.db")
+
+    def has_store(self) -> bool:
+        """Whether anything can have been tracked: a tracking URI is set, or the lake's default store exists."""
+        return bool(self.tracking_uri) or self._default_store().is_file()
 
     def artifact_location(self) -> str:
         """Artifacts sit beside the store: under the lake, beside a SQLite file, or wherever a tracking server puts them.
