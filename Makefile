@@ -5,13 +5,22 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.keepoff-installed
 LAKE ?= $(or $(KEEPOFF_DATA_LAKE),$(CURDIR)/data_lake)
 export KEEPOFF_DATA_LAKE := $(LAKE)
+ifeq ($(findstring ://,$(LAKE)),)
 export DAGSTER_HOME ?= $(LAKE)/dagster_home
+INSTANCE_YAML := deploy/dagster.yaml
+else  # a lake on an object store: the instance is on PostgreSQL ($$DAGSTER_POSTGRES_URL); only its dagster.yaml is local
+export DAGSTER_HOME ?= $(CURDIR)/.dagster_home
+INSTANCE_YAML := deploy/dagster.postgres.yaml
+endif
+# MLflow's telemetry off, as deploy/dagster.yaml turns Dagster's off
+export MLFLOW_DISABLE_TELEMETRY ?= true
+CLUSTER_DIR ?= /tmp/keepoff-cluster
 UI_PORT ?= 3000
 MLFLOW_PORT ?= 5000
 SEED ?= 0
 export UI_PORT MLFLOW_PORT  # the demo's summary and the MLflow links in metadata name these ports
 
-.PHONY: demo test test-ui lint ui mlflow bench study install constraints clean-lake
+.PHONY: demo test test-ui lint ui mlflow bench study install constraints clean-lake cluster
 
 # Reinstall only when the dependency set changed since the last install (the stamp).
 $(STAMP): pyproject.toml constraints.txt
@@ -60,7 +69,12 @@ bench: $(STAMP)
 
 .PHONY: dagster-home
 dagster-home:
-	@mkdir -p $(DAGSTER_HOME) && cp deploy/dagster.yaml $(DAGSTER_HOME)/dagster.yaml
+	@mkdir -p $(DAGSTER_HOME) && cp $(INSTANCE_YAML) $(DAGSTER_HOME)/dagster.yaml
+
+# The cluster's shared services on loopback (S3 API, PostgreSQL, MLflow server): writes $(CLUSTER_DIR)/env.sh to source,
+# then `make demo` runs the graph there (README "Scale-out"). Ctrl-C stops them.
+cluster: $(STAMP)
+	$(BIN)/python -m keepoff_dagster.local_cluster $(CLUSTER_DIR)
 
 # Refresh the pinned set from the current .venv (after changing pyproject.toml on purpose).
 constraints:

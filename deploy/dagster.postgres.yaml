@@ -14,3 +14,8 @@ run_coordinator:
   class: QueuedRunCoordinator
 telemetry:
   enabled: false
+# Steps run in pods that share no disk, so a step's captured stdout is not kept on one (dagster-aws's
+# S3ComputeLogManager would keep it in the bucket); the structured event log is in Postgres either way.
+compute_logs:
+  module: dagster._core.storage.noop_compute_log_manager
+  class: NoOpComputeLogManager

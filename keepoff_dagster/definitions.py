@@ -38,16 +38,20 @@ def executor_from_environment() -> ExecutorDefinition:
     raise ValueError(f"KEEPOFF_EXECUTOR={choice!r}: expected multiprocess or k8s")
 
 
-def build_definitions(lake_root: str | None = None, tracking_uri: str = "", compute: Compute | None = None) -> Definitions:
-    """The Definitions over a data lake (default: `$KEEPOFF_DATA_LAKE` or `./data_lake`) and compute settings
-    (default: `Compute()`, the demo preset); tests pass a temporary lake and the tiny preset."""
+def build_definitions(
+    lake_root: str | None = None, tracking_uri: str | None = None, compute: Compute | None = None
+) -> Definitions:
+    """The Definitions over a data lake (default: `$KEEPOFF_DATA_LAKE` or `./data_lake`), an MLflow tracking URI
+    (default: `$MLFLOW_TRACKING_URI`, else SQLite under a local lake) and compute settings (default: `Compute()`, the
+    demo preset); tests pass a temporary lake and the tiny preset."""
     lake = DataLake(root=lake_root) if lake_root else DataLake()
+    tracking = MlflowTracking(lake=lake) if tracking_uri is None else MlflowTracking(lake=lake, tracking_uri=tracking_uri)
     resources = {
         "lake": lake,
         "io_manager": LakeParquetIOManager(lake=lake),
         "model_io_manager": LakeTorchIOManager(lake=lake),
         "dataset_io_manager": LakeDatasetIOManager(lake=lake),
-        "mlflow": MlflowTracking(lake=lake, tracking_uri=tracking_uri),
+        "mlflow": tracking,
         "compute": compute or Compute(),
     }
     assets = versioned_by_configuration(ALL_ASSETS, resources)  # the preset, seed and defaults in each code version

@@ -29,6 +29,7 @@ from dagster import (
 
 from keepoff_dagster.assets.partitions import sequence_partitions
 from keepoff_dagster.definitions import build_definitions
+from keepoff_dagster.formats.files import is_remote
 from keepoff_dagster.records import latest_materialisation
 from keepoff_dagster.report import Where, read_report, summary_lines
 from keepoff_dagster.resources import default_lake_root
@@ -281,12 +282,20 @@ def _names(assets: list[AssetsDefinition]) -> str:
 
 def main() -> int:
     lake_root = default_lake_root()
+    if is_remote(lake_root) and not os.environ.get("DAGSTER_HOME"):
+        print(
+            f"demo: the lake {lake_root} is on an object store: set DAGSTER_HOME to a folder with a dagster.yaml "
+            "(deploy/dagster.s3.yaml: the instance on PostgreSQL), README 'Scale-out'",
+            file=sys.stderr,
+        )
+        return 2
     os.environ.setdefault("DAGSTER_HOME", os.path.join(lake_root, "dagster_home"))
     os.makedirs(os.environ["DAGSTER_HOME"], exist_ok=True)
     defs = build_definitions(lake_root)
     instance = DagsterInstance.get()
     run_config = demo_run_config(int(os.environ.get(SEED_ENV, "0")))
-    log = defs.resources["lake"].local_path("logs", "demo.log")  # a remote lake: its local mirror
+    lake = defs.resources["lake"]
+    log = lake.local_path("logs", "demo.log")  # a remote lake: in the cache, sent there at the end
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "a") as sink:
         sink.write(f"\n==== make demo, {time.strftime('%Y-%m-%d %H:%M:%S')} ====\n")
@@ -295,15 +304,20 @@ def main() -> int:
         defs, instance, run_config, lambda line: print(line, file=terminal), log=log, leave=OFF_THE_DEMO_PATH
     )
     if any(not run.success and all(e.passed for e in run.get_asset_check_evaluations()) for _, run in runs):
-        print(f"demo: a step failed; its logs are in {log} and the Dagster UI (make ui)", file=sys.stderr)
+        lake.publish("logs")
+        print(
+            f"demo: a step failed; its logs are in {lake.readable('logs', 'demo.log')} and the Dagster UI (make ui)",
+            file=sys.stderr,
+        )
         return 1
+    lake.publish("logs")
     where = Where(
         lake_root=lake_root,
         dagster_home=os.environ["DAGSTER_HOME"],
         ui_port=os.environ.get("UI_PORT", "3000"),
         assets=len(Lineage(defs).order),
         mlflow_ui=defs.resources["mlflow"].ui_url,
-        log=str(log),
+        log=str(lake.readable("logs", "demo.log")),
     )
     for line in summary_lines(read_report(instance), where):  # read from the instance: the same after a no-op pass
         print(line)

@@ -12,6 +12,7 @@ import pytest
 import torch
 from conftest import OPEN_GATE, labelled_shards, write_small_sequence
 from dagster import AssetCheckResult, DagsterInstance, Output, build_asset_context, materialize
+from upath import UPath
 
 from keepoff_dagster import presets
 from keepoff_dagster.assets import audio as audio_assets
@@ -136,7 +137,7 @@ def test_fused_trajectory_of_a_sequence(catalogue: pd.DataFrame, partition: str)
 def test_the_feature_comparison_trains_on_the_configured_device(clips: pd.DataFrame, catalogue, tmp_path, devices_seen) -> None:
     folders = {}
     for name in ("spectrograms", "mel_spectrograms", "gammatonegrams"):
-        folders[name] = tmp_path / name
+        folders[name] = UPath(tmp_path / name)  # as the dataset IO manager hands folders on
         write_shards(getattr(audio_assets, name)(build_asset_context(), terrain_audio_clips=clips).value, folders[name])
     config = ComparisonSettings(epochs=1, seeds=[0], clip_lengths=[0.5, 1.0], block_s=1.0, batch_size=16)
     output = audio_assets.audio_feature_comparison(
@@ -178,7 +179,7 @@ def test_pseudo_labels_of_training_sequences_only(catalogue, tmp_path: Path, dev
         build_asset_context(partition_key=partition),
         compute=FakeDeviceCompute(threads=2, training_preset="tiny"),
         recording_catalogue=catalogue,
-        labelled_radar_shards=shards,
+        labelled_radar_shards=UPath(shards),
         stage1_route_model=tiny_unet(),
     )
     if labelled:

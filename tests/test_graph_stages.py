@@ -5,7 +5,6 @@ import os
 import shutil
 import subprocess
 import sys
-import uuid
 from pathlib import Path
 
 import cv2
@@ -523,27 +522,6 @@ def test_stage1_trains_under_torchrun_launched_through_pipes(graph_run) -> None:
     ranks = torch.load(lake / "assets" / "stage1_route_model.pt", weights_only=True)
     assert ranks["config"]["ranks"] == 2
     assert {k: v.shape for k, v in ranks["state_dict"].items()} == {k: v.shape for k, v in single["state_dict"].items()}
-
-
-def test_the_whole_graph_on_a_memory_lake(tmp_path: Path) -> None:
-    """A non-local fsspec lake: IO managers write to memory://, file tools work in a local mirror and publish to it."""
-    root = f"memory://keepoff-{uuid.uuid4().hex}"
-    tiny = Compute(threads=2, training_preset="tiny")
-    defs = build_definitions(root, tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}", compute=tiny)  # mirror: a temp folder
-    lake = defs.resources["lake"]
-    instance = DagsterInstance.ephemeral()
-    try:
-        runs = materialise_graph(defs, instance, RUN_CONFIG, say=lambda _: None)
-        assert all(run.success for _, run in runs)
-        assert (
-            lake.path("assets", "stage2_route_model.pt").exists() and lake.path("assets", "recording_catalogue.parquet").exists()
-        )
-        shards = lake.path("assets", "labelled_radar_shards", "train-00-short")
-        assert [p.name for p in shards.iterdir()] == ["part-00000.parquet"]
-        assert ds.dataset(shards.path, filesystem=shards.fs, format="parquet").count_rows() > 0
-        assert lake.path("raw", "train", "train-00-short", "sequence.json").exists()
-    finally:
-        instance.dispose()
 
 
 def test_the_champion_rule_decides_by_a_margin_over_the_champion() -> None:

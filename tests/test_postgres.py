@@ -1,9 +1,6 @@
 """The graph on a Dagster instance backed by a real PostgreSQL server (Debian's postgresql, started on loopback here)."""
 
-import os
 import shutil
-import socket
-import subprocess
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -11,54 +8,21 @@ import pytest
 from dagster import DagsterInstance, build_sensor_context, materialize
 from dagster._core.instance.ref import InstanceRef
 
+from keepoff_dagster import local_cluster
 from keepoff_dagster.assets import automation
 from keepoff_dagster.assets import raw as raw_assets
 from keepoff_dagster.assets import trajectory as trajectory_assets
 from keepoff_dagster.definitions import build_definitions
 
 
-def _binary(name: str) -> str | None:
-    found = shutil.which(name)
-    if found:
-        return found
-    candidates = sorted(Path("/usr/lib/postgresql").glob(f"*/bin/{name}"))
-    return str(candidates[-1]) if candidates else None
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def postgres(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict]:
     """A throwaway PostgreSQL server on a free loopback port (as the postgres user when the tests run as root)."""
-    initdb, pg_ctl = _binary("initdb"), _binary("pg_ctl")
-    if not (initdb and pg_ctl):
-        pytest.skip("PostgreSQL server binaries (initdb, pg_ctl) not found: apt-get install postgresql")
-    root = tmp_path_factory.mktemp("postgres")
-    data, port = root / "data", _free_port()
-    as_user: list[str] = []
-    if os.geteuid() == 0:  # initdb refuses to run as root
-        if not shutil.which("runuser"):
-            pytest.skip("running as root without runuser: cannot start PostgreSQL as an unprivileged user")
-        shutil.chown(root, "postgres")
-        root.chmod(0o755)
-        for parent in root.parents:  # the postgres user must reach its data folder
-            if parent == Path("/tmp") or parent == Path("/"):
-                break
-            parent.chmod(parent.stat().st_mode | 0o005)
-        as_user = ["runuser", "-u", "postgres", "--"]
-    run = lambda *args: subprocess.run([*as_user, *args], check=True, capture_output=True, text=True)  # noqa: E731
-    run(initdb, "-D", str(data), "-U", "dagster", "--auth=trust", "-E", "UTF8")
-    options = f"-p {port} -k {root} -c listen_addresses=127.0.0.1"
-    run(pg_ctl, "-D", str(data), "-o", options, "-l", str(root / "server.log"), "-w", "start")
     try:
-        run(_binary("createdb") or "createdb", "-h", "127.0.0.1", "-p", str(port), "-U", "dagster", "dagster")
-        yield {"port": port}
-    finally:
-        run(pg_ctl, "-D", str(data), "-m", "fast", "-w", "stop")
+        with local_cluster.postgres(tmp_path_factory.mktemp("postgres")) as url:
+            yield {"url": f"{url}/dagster"}
+    except local_cluster.ServiceUnavailableError as error:
+        pytest.skip(str(error))
 
 
 def test_per_sequence_assets_and_a_sensor_tick_on_a_postgres_instance(
@@ -67,7 +31,7 @@ def test_per_sequence_assets_and_a_sensor_tick_on_a_postgres_instance(
     home = tmp_path / "dagster_home"
     home.mkdir()
     shutil.copy(Path(__file__).resolve().parents[1] / "deploy" / "dagster.postgres.yaml", home / "dagster.yaml")  # as documented
-    monkeypatch.setenv("DAGSTER_POSTGRES_URL", f"postgresql+psycopg2://dagster@127.0.0.1:{postgres['port']}/dagster")
+    monkeypatch.setenv("DAGSTER_POSTGRES_URL", postgres["url"])
     instance = DagsterInstance.from_ref(InstanceRef.from_dir(str(home)))
     try:
         assert type(instance.event_log_storage).__name__ == "PostgresEventLogStorage"

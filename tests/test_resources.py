@@ -55,9 +55,10 @@ def test_parquet_and_torch_io_managers_on_a_memory_lake() -> None:
     assert not [p for p in lake.path("assets").iterdir() if p.name.startswith(".")]  # no temporaries left
 
 
-def test_dataset_folders_on_a_memory_lake_hand_on_local_paths(tmp_path: Path) -> None:
-    """DataFrames and streamed folders go into the lake as shard folders; readers get local folders, one per partition
-    or a dict of them where an unpartitioned asset reads every partition (even when there is only one)."""
+def test_dataset_folders_on_a_memory_lake_are_read_where_they_lie(tmp_path: Path) -> None:
+    """DataFrames and streamed folders go into the lake as shard folders, their cache copies removed; readers get the
+    lake's folders (read through fsspec), one per partition or a dict of them where an unpartitioned asset reads every
+    partition (even when there is only one)."""
     lake = DataLake(root=f"memory://lake-{uuid.uuid4().hex}", mirror=str(tmp_path / "mirror"))
     parts = DynamicPartitionsDefinition(name="drive")
 
@@ -66,13 +67,14 @@ def test_dataset_folders_on_a_memory_lake_hand_on_local_paths(tmp_path: Path) ->
         return pd.DataFrame({"drive": [context.partition_key] * 5, "k": range(5)})
 
     @asset(io_manager_key="dataset_io_manager", partitions_def=parts)
-    def streamed(context: AssetExecutionContext, rows: Path) -> Path:
+    def streamed(context: AssetExecutionContext, rows: UPath) -> Path:
+        assert rows.protocol == "memory"
         folder = lake.staging_folder("streamed")
         write_shards(read_shards(rows).assign(k=lambda f: f["k"] * 10), folder)
         return folder
 
     @asset
-    def summed(streamed: dict[str, Path]) -> pd.DataFrame:
+    def summed(streamed: dict[str, UPath]) -> pd.DataFrame:
         return pd.DataFrame({"drive": list(streamed), "total": [int(read_shards(f)["k"].sum()) for f in streamed.values()]})
 
     resources = {"io_manager": LakeParquetIOManager(lake=lake), "dataset_io_manager": LakeDatasetIOManager(lake=lake)}
@@ -88,7 +90,8 @@ def test_dataset_folders_on_a_memory_lake_hand_on_local_paths(tmp_path: Path) ->
         both = materialize([rows, streamed, summed], selection=[summed], resources=resources, instance=instance)
         assert both.output_for_node("summed")["drive"].tolist() == ["a", "b"]
     assert len(list(lake.path("assets", "rows", "a").glob("part-*.parquet"))) == 3  # rows_per_file from the metadata
-    assert lake.path("assets", "streamed", "b").is_dir()  # published to the lake, not only the mirror
+    assert sorted(p.name for p in lake.path("assets", "streamed", "b").iterdir()) == ["_SUCCESS", "part-0.parquet"]
+    assert [p for p in (tmp_path / "mirror").rglob("*") if p.is_file()] == []  # the cache holds nothing
 
 
 def test_mlflow_runs_are_tagged_with_run_asset_and_partition(tmp_path: Path) -> None:

@@ -20,6 +20,7 @@ from dagster import (
     asset_check,
 )
 from pydantic import Field
+from upath import UPath
 
 from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
 from keepoff_dagster.assets.versions import new_version
@@ -94,13 +95,13 @@ def _clip_samples(clips: pd.DataFrame) -> np.ndarray:
     return decode_arrays(clips["pcm16"], "int16", (-1,)).astype(np.float32) / 32767
 
 
-def _by_feature(spectrograms: Path, mel_spectrograms: Path, gammatonegrams: Path) -> dict[str, Path]:
+def _by_feature(spectrograms: UPath, mel_spectrograms: UPath, gammatonegrams: UPath) -> dict[str, UPath]:
     """The three feature assets' folders by feature name (FEATURE_ASSETS' keys)."""
     folders = {"spectrograms": spectrograms, "mel_spectrograms": mel_spectrograms, "gammatonegrams": gammatonegrams}
     return {feature: folders[name] for feature, name in FEATURE_ASSETS.items()}
 
 
-def _load_features(folder: Path, feature: str, clips: pd.DataFrame) -> ClipSet:
+def _load_features(folder: UPath, feature: str, clips: pd.DataFrame) -> ClipSet:
     """A feature asset's clip set from its folder, with the waveforms of the clips it was computed from (augmentation)."""
     frame = read_shards(folder)
     shape = (int(frame["bands"].iloc[0]), int(frame["frames"].iloc[0]))
@@ -192,9 +193,9 @@ def audio_feature_comparison(
     compute: Compute,
     recording_catalogue: pd.DataFrame,
     terrain_audio_clips: pd.DataFrame,
-    spectrograms: Path,
-    mel_spectrograms: Path,
-    gammatonegrams: Path,
+    spectrograms: UPath,
+    mel_spectrograms: UPath,
+    gammatonegrams: UPath,
 ) -> Output[pd.DataFrame]:
     """The paper's table: the CNN's test accuracy on each feature over seeds (trained alike), and the clip-length study
     (the catalogued sessions cut again at other lengths)."""
@@ -244,9 +245,9 @@ def audio_terrain_classifier(
     compute: Compute,
     mlflow: MlflowTracking,
     terrain_audio_clips: pd.DataFrame,
-    spectrograms: Path,
-    mel_spectrograms: Path,
-    gammatonegrams: Path,
+    spectrograms: UPath,
+    mel_spectrograms: UPath,
+    gammatonegrams: UPath,
 ) -> Output[dict]:
     """The terrain CNN on the chosen feature (config.feature: one of the three feature sets; the paper's gammatonegram
     by default), trained with augmented clips: state_dict plus config, with its MLflow run."""

@@ -21,6 +21,7 @@ from dagster import (
     asset,
 )
 from pydantic import Field
+from upath import UPath
 
 from keepoff_dagster.assets.partitions import of_split
 from keepoff_dagster.assets.versions import new_version
@@ -102,7 +103,7 @@ def route_segmentation_evaluation(
     config: EvaluationSettings,
     compute: Compute,
     mlflow: MlflowTracking,
-    labelled_radar_shards: dict[str, Path],
+    labelled_radar_shards: dict[str, UPath],
     stage1_route_model: dict,
     stage2_route_model: dict,
     no_curriculum_baseline: dict,

@@ -8,6 +8,7 @@ import numpy as np
 import pandas as pd
 from dagster import AssetExecutionContext, Config, MaterializeResult, MetadataValue, asset
 from pydantic import Field
+from upath import UPath
 
 from keepoff_dagster.assets.evaluation import registered_route_model
 from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
@@ -84,7 +85,7 @@ def route_map(
     mlflow: MlflowTracking,
     recording_catalogue: pd.DataFrame,
     fused_trajectory: pd.DataFrame,
-    labelled_radar_shards: Path,  # the Cartesian geometry the drive's scans were labelled at
+    labelled_radar_shards: UPath,  # the Cartesian geometry the drive's scans were labelled at
 ) -> MaterializeResult:
     """The drive's route map in the ROS map_server layout (route free, not route occupied, unobserved unknown), in the
     local frame at sequence.json's origin, from the registered champion's per-scan probabilities fused as log-odds.
@@ -113,8 +114,8 @@ def route_map(
     )
     folder = lake.local_path(ROUTE_MAPS, context.partition_key)
     yaml_path = save_drive_map(folder, drive, sequence.config.origin, config.route_threshold)
-    lake.publish(ROUTE_MAPS, context.partition_key)
     metadata = _map_metadata(drive, folder, champion[1])
+    metadata["map"] = MetadataValue.path(str(lake.readable(ROUTE_MAPS, context.partition_key, yaml_path.name)))
     with mlflow.start_run(context) as run:
         import mlflow as mlflow_api
 
@@ -123,6 +124,7 @@ def route_map(
         mlflow_api.log_artifact(str(folder / "route_map.png"))
         mlflow_api.log_artifact(str(yaml_path))
         metadata["mlflow_run"] = MetadataValue.url(mlflow.run_link(run))
+    lake.publish(ROUTE_MAPS, context.partition_key)  # a remote lake: sent there, and the cache cleared
     return new_version(context, MaterializeResult(metadata=metadata))
 
 
@@ -135,7 +137,6 @@ def _map_metadata(drive: "DriveMap", folder: Path, model_version: str) -> dict:
     route_map = drive.route_map
     observed = route_map.observed
     metadata: dict = {
-        "map": MetadataValue.path(str(folder / "route_map.yaml")),
         "model": f"{MODEL_NAME} version {model_version}",
         "cells": f"{route_map.shape[1]} x {route_map.shape[0]} at {route_map.resolution:g} m",
         "observed_share": round(float(observed.mean()), 3),

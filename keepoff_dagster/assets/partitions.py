@@ -1,12 +1,13 @@
 """Partitions: one dynamic partition per recording sequence (added by the catalogue, and by the sensor)."""
 
-from pathlib import Path
 
 import pandas as pd
 from dagster import DynamicPartitionsDefinition
+from upath import UPath
 
 from keepoff_dagster.formats import Sequence
 from keepoff_dagster.formats.catalogue import SPLITS
+from keepoff_dagster.formats.files import source
 from keepoff_dagster.radar.shards import shard_split
 
 sequence_partitions = DynamicPartitionsDefinition(name="sequence")
@@ -18,7 +19,7 @@ def sequences_of(recording_catalogue: pd.DataFrame, split: str) -> list[str]:
     return sorted(rows["recording_id"])
 
 
-def of_split(labelled_radar_shards: dict[str, Path], split: str) -> dict[str, Path]:
+def of_split(labelled_radar_shards: dict[str, UPath], split: str) -> dict[str, UPath]:
     """The labelled shard folders (a sequence partition each) of a split's sequences, in sequence order (an error if
     there are none): the split is the one the shards record."""
     chosen = {key: labelled_radar_shards[key] for key in sorted(labelled_radar_shards)}
@@ -38,7 +39,7 @@ def catalogued_sequence(recording_catalogue: pd.DataFrame, sequence_id: str) -> 
     row = sequences[sequences["recording_id"] == sequence_id]
     if not row.empty:
         return Sequence(row["path"].iloc[0])
-    raw_roots = {Path(p).parent.parent for p in sequences["path"]}
+    raw_roots = {source(p).parent.parent for p in sequences["path"]}
     for candidate in (root / split / sequence_id for root in raw_roots for split in SPLITS):
         if (candidate / "sequence.json").is_file():
             return Sequence(candidate)

@@ -7,7 +7,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pandas as pd
-import pyarrow.dataset as ds
 from dagster import AssetCheckResult, AssetCheckSpec, AssetExecutionContext, Config, MetadataValue, Output, asset
 from pydantic import Field
 
@@ -17,7 +16,9 @@ from keepoff_dagster.formats import RadarScan, scan_to_cartesian
 from keepoff_dagster.formats.cartesian import CartesianConfig
 from keepoff_dagster.formats.catalogue import SPLITS
 from keepoff_dagster.formats.errors import recorded_warnings
+from keepoff_dagster.formats.files import source
 from keepoff_dagster.formats.masks import ROUTE, UNKNOWN
+from keepoff_dagster.formats.shards import shard_dataset
 from keepoff_dagster.radar.labels import QUALITY_COUNTS, LabelConfig, summarise_precision
 from keepoff_dagster.radar.scans import LabelledScan, label_scan
 from keepoff_dagster.radar.shards import MAX_SHARD_BYTES, SCHEMA, ShardWriter, shard_row
@@ -204,9 +205,9 @@ def _compensation_picture(scan: RadarScan, after: LabelledScan, range_resolution
 
 
 def _schema_check(folder: Path, scans: int) -> AssetCheckResult:
-    dataset = ds.dataset(folder, format="parquet")
+    dataset = shard_dataset(folder)
     rows = dataset.count_rows()
-    largest = max(p.stat().st_size for p in folder.glob("*.parquet"))
+    largest = max(p.stat().st_size for p in source(folder).glob("*.parquet"))
     same = dataset.schema.remove_metadata().equals(SCHEMA)
     return AssetCheckResult(
         check_name="shard_schema",

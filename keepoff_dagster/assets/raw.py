@@ -58,20 +58,20 @@ def simulated_recordings(
     context.log.info(f"simulating preset {name} (seed {config.seed}) into {raw}")
     results = simulate(sim_config, raw, seed=config.seed, workers=config.workers, force=True)  # raw/ is this asset's own
     sequences = pd.DataFrame([r for r in results if "sequence_id" in r])
-    preview = write_preview(raw, raw / "preview.png", sim_config.cartesian)
-    lake.publish("raw")  # a remote lake gets what was written into its local mirror
+    preview = png_markdown(write_preview(raw, raw / "preview.png", sim_config.cartesian), "preview of the simulated park")
+    lake.publish("raw")  # a remote lake gets what was written into the cache
     return new_version(
         context,
         MaterializeResult(
             metadata={
-                "raw_area": MetadataValue.path(str(raw)),
+                "raw_area": MetadataValue.path(str(lake.readable("raw"))),
                 "simulated": True,
                 "preset": name,
                 "seed": config.seed,
                 "terrain_sessions": len(results) - len(sequences),
                 "sequences": table_metadata(sequences, digits=2),
                 "scans": int(sequences["scans"].sum()),
-                "preview": MetadataValue.md(png_markdown(preview, "preview of the simulated park")),
+                "preview": MetadataValue.md(preview),
             }
         ),
     )
@@ -99,7 +99,7 @@ def recording_catalogue(context: AssetExecutionContext, lake: DataLake) -> Itera
     A recording that cannot be read is left out and named, and fails only this asset's own
     check, so the good sequences are still registered and processed.
     """
-    raw = lake.fetch("raw")
+    raw = lake.readable("raw")  # read through fsspec where the lake is remote, headers only
     catalogue, skipped = discover_recordings(raw)
     sessions = catalogue[catalogue["kind"] == "terrain_session"]
     sequences = catalogue[catalogue["kind"] == "sequence"]

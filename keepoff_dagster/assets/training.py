@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 from dagster import AssetExecutionContext, AssetIn, AutomationCondition, Config, MetadataValue, Output, asset
 from pydantic import Field
+from upath import UPath
 
 from keepoff_dagster import presets
 from keepoff_dagster.assets.partitions import of_split, sequence_partitions, sequences_of
@@ -213,7 +214,7 @@ def _train_from_scratch(
     lake: DataLake,
     compute: Compute,
     mlflow: MlflowTracking,
-    labelled_radar_shards: dict[str, Path],
+    labelled_radar_shards: dict[str, UPath],
     stages: tuple[str, ...],
     hand_labels: bool = False,
 ) -> Output[dict]:
@@ -247,7 +248,7 @@ def stage1_route_model(
     lake: DataLake,
     compute: Compute,
     mlflow: MlflowTracking,
-    labelled_radar_shards: dict[str, Path],
+    labelled_radar_shards: dict[str, UPath],
 ) -> Output[dict]:
     """Stage 1: the U-Net on small augmented crops of the training scans' sparse audio labels."""
     return _train_from_scratch(context, config, lake, compute, mlflow, labelled_radar_shards, ("stage1",))
@@ -266,7 +267,7 @@ def pseudo_labels(
     context: AssetExecutionContext,
     compute: Compute,
     recording_catalogue: pd.DataFrame,
-    labelled_radar_shards: Path,
+    labelled_radar_shards: UPath,
     stage1_route_model: dict,
 ) -> Output[pd.DataFrame | None]:
     """Stage-1 predictions of a training sequence's scans (tiled, rotation-averaged) merged with its audio labels;
@@ -328,8 +329,8 @@ def stage2_route_model(
     lake: DataLake,
     compute: Compute,
     mlflow: MlflowTracking,
-    labelled_radar_shards: dict[str, Path],
-    pseudo_labels: dict[str, Path],
+    labelled_radar_shards: dict[str, UPath],
+    pseudo_labels: dict[str, UPath],
     stage1_route_model: dict,
 ) -> Output[dict]:
     """Stage 2: the stage-1 model fine-tuned on whole training scans with audio labels plus pseudo-labels."""
@@ -359,7 +360,7 @@ def no_curriculum_baseline(
     lake: DataLake,
     compute: Compute,
     mlflow: MlflowTracking,
-    labelled_radar_shards: dict[str, Path],
+    labelled_radar_shards: dict[str, UPath],
 ) -> Output[dict]:
     """The baseline: the same U-Net trained from scratch on whole scans with the sparse audio labels only."""
     return _train_from_scratch(context, config, lake, compute, mlflow, labelled_radar_shards, ("baseline",))
@@ -372,7 +373,7 @@ def full_supervision_reference(
     lake: DataLake,
     compute: Compute,
     mlflow: MlflowTracking,
-    labelled_radar_shards: dict[str, Path],
+    labelled_radar_shards: dict[str, UPath],
 ) -> Output[dict]:
     """An oracle: the same U-Net, loss and budget (stage 1's crops, then stage 2's whole scans) on the training drives'
     hand labels. Only the evaluation reads it, to say how far weak labels fall short; nothing registered uses it.

@@ -7,6 +7,7 @@ import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 from math import gcd
+from pathlib import Path
 from typing import TypeVar
 
 import numpy as np
@@ -14,7 +15,7 @@ import soundfile as sf
 from scipy.signal import resample_poly
 
 from keepoff_dagster.formats.errors import BadDataError, warn_data
-from keepoff_dagster.formats.files import atomic_path
+from keepoff_dagster.formats.files import atomic_path, open_source, source
 from keepoff_dagster.formats.native import folded, native_output
 
 T = TypeVar("T")
@@ -38,7 +39,7 @@ def read_wav(
     frequencies they never held, and features computed from them would be confidently wrong.
     NaN or infinite samples (possible in float WAVs) are refused.
     """
-    samples, rate = _through_libsndfile(path, lambda: sf.read(path, dtype="float32", always_2d=True))
+    samples, rate = _through_libsndfile(path, lambda file: sf.read(file, dtype="float32", always_2d=True))
     if samples.shape[0] == 0:
         raise BadDataError(path, "audio file holds no samples")
     if channels is not None and samples.shape[1] != channels:
@@ -75,22 +76,28 @@ def read_wav(
     return samples, int(rate)
 
 
-def _through_libsndfile(path: str | os.PathLike[str], read: Callable[[], T]) -> T:
-    """`read()` of an audio file, with libsndfile's and its decoders' (libmpg123's) own stderr lines folded into ours:
-    a failure is one BadDataError naming the path (libsndfile's "does not exist" for a file that does exist said as
-    what it means), lines printed on success a warning."""
+def _through_libsndfile(path: str | os.PathLike[str], read: Callable[[object], T]) -> T:
+    """`read(file)` of an audio file (its local path, or a remote one's streaming file object), with libsndfile's and
+    its decoders' (libmpg123's) own stderr lines folded into ours: a failure is one BadDataError naming the path
+    (libsndfile's "does not exist" for a file that does exist said as what it means), lines printed on success a
+    warning."""
+    file = source(path)
     with native_output() as said:
         try:
-            result, failed = read(), None
+            if isinstance(file, Path):
+                result, failed = read(str(file)), None
+            else:
+                with open_source(file) as handle:
+                    result, failed = read(handle), None
         except (sf.LibsndfileError, RuntimeError, OSError) as error:
             result, failed = None, error
     if isinstance(failed, OSError):  # the file system's error, not the decoder's
         raise BadDataError(path, f"cannot read file: {failed}") from failed
     if failed is not None:
         reason = getattr(failed, "error_string", None) or str(failed)
-        if os.path.isfile(path) and "does not exist" in reason:
+        if file.is_file() and "does not exist" in reason:
             reason = "its bytes are no audio format libsndfile decodes"
-        elif not os.path.exists(path):
+        elif not file.exists():
             reason = "no such file"
         said_too = f" (the decoder said: {folded(said)})" if said else ""
         raise BadDataError(path, f"not a readable audio file: {reason}{said_too}") from failed
@@ -103,7 +110,7 @@ def _declared_frames(path: str | os.PathLike[str]) -> int | None:
     """Frames a RIFF WAV's `data` chunk header declares (None for other files): read by hand, since libsndfile quietly
     reads a truncated file as a shorter one."""
     try:
-        with open(path, "rb") as file:
+        with open_source(path) as file:
             head = file.read(12)
             if head[:4] != b"RIFF" or head[8:12] != b"WAVE":
                 return None
@@ -140,7 +147,7 @@ class WavInfo:
 
 def wav_info(path: str | os.PathLike[str]) -> WavInfo:
     """Read an audio file's header (rate, channels, length, sample format)."""
-    info = _through_libsndfile(path, lambda: sf.info(str(path)))
+    info = _through_libsndfile(path, sf.info)
     return WavInfo(int(info.samplerate), int(info.channels), int(info.frames), str(info.subtype))
 
 

@@ -9,6 +9,7 @@ import pandas as pd
 
 from keepoff_dagster.formats.audio import wav_info
 from keepoff_dagster.formats.errors import BadDataError
+from keepoff_dagster.formats.files import source
 from keepoff_dagster.formats.sequence import TERRAINS, Sequence
 
 SPLITS = ("train", "test")
@@ -40,7 +41,7 @@ def discover_recordings(raw_root: str | os.PathLike[str]) -> tuple[pd.DataFrame,
     with one sequence_id) is left out and listed with its problem in the second frame, so one
     bad folder never hides the good ones.
     """
-    root = Path(raw_root)
+    root = source(raw_root)  # a local folder or a lake on an object store (the paths recorded are its URLs)
     rows: list[dict[str, object]] = []
     skipped: list[dict[str, str]] = []
     for terrain in TERRAINS:
@@ -86,7 +87,7 @@ def discover_recordings(raw_root: str | os.PathLike[str]) -> tuple[pd.DataFrame,
 def catalogued_sessions(catalogue: pd.DataFrame) -> list[tuple[str, Path]]:
     """(terrain, WAV) of every terrain session of a catalogue, in its order: terrain by terrain, by file name."""
     sessions = catalogue[catalogue["kind"] == "terrain_session"]
-    return [(str(terrain), Path(path)) for terrain, path in zip(sessions["terrain"], sessions["path"], strict=True)]
+    return [(str(terrain), source(path)) for terrain, path in zip(sessions["terrain"], sessions["path"], strict=True)]
 
 
 def _sequence_row(folder: Path, split: str) -> dict[str, object]:

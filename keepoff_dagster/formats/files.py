@@ -18,6 +18,35 @@ from typing import Any
 
 from keepoff_dagster.formats.errors import BadDataError
 
+LOCAL_PROTOCOLS = ("", "file", "local")
+
+
+def is_remote(path: object) -> bool:
+    """Whether `path` lies on an fsspec store other than the local disk (s3://, memory://): a UPath or a URL string."""
+    protocol = getattr(path, "protocol", None)
+    if protocol is None:
+        protocol = str(path).split("://", 1)[0] if "://" in str(path) else ""
+    return protocol not in LOCAL_PROTOCOLS
+
+
+def source(path: str | os.PathLike[str] | Any) -> Path | Any:
+    """What a reader opens: a UPath for a file on an fsspec store (a UPath, or a URL such as the catalogue records for a
+    lake on s3://), read through fsspec a file at a time; a local Path otherwise. Both have open, read_bytes, glob."""
+    if not is_remote(path):
+        return Path(getattr(path, "path", path))
+    from upath import UPath
+
+    return path if isinstance(path, UPath) else UPath(str(path))
+
+
+READ_BLOCK = 1 << 20  # a remote file is fetched in blocks of this many bytes as it is read (a header: one block)
+
+
+def open_source(path: str | os.PathLike[str] | Any) -> Any:
+    """A binary file object for reading `path` (see `source`): remote files stream, a block at a time."""
+    file = source(path)
+    return file.open("rb") if isinstance(file, Path) else file.open("rb", block_size=READ_BLOCK)
+
 
 @contextmanager
 def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
@@ -55,8 +84,7 @@ def write_bytes_atomic(path: str | os.PathLike[str] | Any, data: bytes) -> None:
     `path` may be a `UPath` of a remote store (memory://, s3://): there the temporary sibling is
     written whole and then moved, which the store makes as atomic as it can.
     """
-    protocol = getattr(path, "protocol", "")
-    if protocol in ("", "file", "local"):
+    if not is_remote(path):
         with atomic_path(getattr(path, "path", path)) as tmp:
             tmp.write_bytes(data)
         return

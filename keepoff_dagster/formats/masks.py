@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import numpy as np
 
 from keepoff_dagster.formats.errors import BadDataError
-from keepoff_dagster.formats.files import write_bytes_atomic
+from keepoff_dagster.formats.files import source, write_bytes_atomic
 from keepoff_dagster.formats.png import decode_png, encode_image
 
 ROUTE = 1
@@ -22,7 +21,7 @@ MAX_MASK_WIDTH = 16_384
 def read_mask(path: str | os.PathLike[str], *, size: int | None = None) -> np.ndarray:
     """Read a route mask PNG as uint8 [H, W]; raise BadDataError for other values or sizes."""
     try:
-        data = Path(path).read_bytes()
+        data = source(path).read_bytes()
     except OSError as error:
         raise BadDataError(path, f"cannot read mask: {error.strerror}") from error
     image = decode_png(data, path, max_width=MAX_MASK_WIDTH, max_height=MAX_MASK_WIDTH)

@@ -8,12 +8,11 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from keepoff_dagster.formats.errors import BadDataError
-from keepoff_dagster.formats.files import write_bytes_atomic, write_text_atomic
+from keepoff_dagster.formats.files import source, write_bytes_atomic, write_text_atomic
 from keepoff_dagster.formats.png import decode_png, encode_image
 
 ENCODER_SIZE = 5600
@@ -121,7 +120,7 @@ def decode_scan(
 def read_scan(path: str | os.PathLike[str], *, num_azimuths: int | None = None, num_bins: int | None = None) -> RadarScan:
     """Read one Oxford-layout radar PNG from disk (see decode_scan)."""
     try:
-        data = Path(path).read_bytes()
+        data = source(path).read_bytes()
     except OSError as error:
         raise BadDataError(path, f"cannot read file: {error.strerror}") from error
     return decode_scan(data, path, num_azimuths=num_azimuths, num_bins=num_bins)
@@ -152,7 +151,7 @@ def read_radar_timestamps(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.
     Returns (timestamps int64, valid bool). Timestamps must strictly increase.
     """
     try:
-        lines = Path(path).read_text().splitlines()
+        lines = source(path).read_text().splitlines()
     except (OSError, UnicodeDecodeError) as error:
         raise BadDataError(path, f"cannot read as text: {error}") from error
     stamps: list[int] = []

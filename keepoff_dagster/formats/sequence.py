@@ -15,7 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from keepoff_dagster.formats.audio import PIPELINE_SAMPLE_RATE, read_wav
 from keepoff_dagster.formats.errors import BadDataError
-from keepoff_dagster.formats.files import write_text_atomic
+from keepoff_dagster.formats.files import open_source, source, write_text_atomic
 from keepoff_dagster.formats.masks import read_mask
 from keepoff_dagster.formats.radar import RadarScan, read_radar_timestamps, read_scan
 from keepoff_dagster.formats.tables import read_gps, read_vo
@@ -92,7 +92,7 @@ class SequenceConfig(_Strict):
 def read_sequence_config(path: str | os.PathLike[str]) -> SequenceConfig:
     """Read and validate `sequence.json`; BadDataError names the file and the offending fields."""
     try:
-        raw = json.loads(Path(path).read_text())
+        raw = json.loads(source(path).read_text())
     except FileNotFoundError as error:
         raise BadDataError(path, "sequence.json is missing") from error
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
@@ -113,7 +113,7 @@ class Sequence:
     """One drive on disk. Cheap to open: scans, GPS, VO and audio are read only when asked for."""
 
     def __init__(self, root: str | os.PathLike[str], config: SequenceConfig | None = None) -> None:
-        self.root = Path(root)
+        self.root = source(root)  # a local folder, or one on the lake's object store, read a file at a time
         if not self.root.is_dir():
             raise BadDataError(self.root, "sequence folder does not exist")
         self.config = config if config is not None else read_sequence_config(self.root / "sequence.json")
@@ -231,7 +231,8 @@ class Sequence:
 
 def _read_truth_csv(path: Path, columns: tuple[str, ...]) -> pd.DataFrame:
     try:
-        frame = pd.read_csv(path)
+        with open_source(path) as file:
+            frame = pd.read_csv(file)
     except (OSError, pd.errors.EmptyDataError, pd.errors.ParserError) as error:
         raise BadDataError(path, f"cannot read ground truth: {error}") from error
     missing = [c for c in columns if c not in frame.columns]

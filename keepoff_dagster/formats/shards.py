@@ -1,6 +1,7 @@
 """Parquet shards: a folder of zstd Parquet files that pyarrow.dataset reads as one table.
 
-Written into a temporary sibling folder and renamed into place, so readers never see half a set.
+Written into a temporary sibling folder and renamed into place, so readers never see half a set; on an object store,
+which has no rename, a folder is complete once its `_SUCCESS` object, written last, is there (see `DataLake.publish`).
 Arrays are stored as raw little-endian bytes with their dtype and shape in columns beside them.
 """
 
@@ -14,7 +15,10 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.dataset as ds
 
-from keepoff_dagster.formats.files import replace_folder
+from keepoff_dagster.formats.errors import BadDataError
+from keepoff_dagster.formats.files import is_remote, replace_folder, source
+
+COMPLETE = "_SUCCESS"  # the object a folder published to an object store ends with (pyarrow skips names starting "_")
 
 
 def write_shards(frame: pd.DataFrame, folder: str | Path, rows_per_file: int = 512) -> list[Path]:
@@ -35,8 +39,24 @@ def write_shards(frame: pd.DataFrame, folder: str | Path, rows_per_file: int = 5
     return sorted(folder.glob("part-*.parquet"))
 
 
+def shard_dataset(*folders: str | Path) -> ds.Dataset:
+    """One pyarrow dataset over the Parquet files of shard folders: local ones, or a lake's on an object store read
+    through its filesystem a file at a time, never downloaded whole. A remote folder without `_SUCCESS` is refused:
+    its writer did not finish, and its files may be a part of the set."""
+    files = []
+    for folder in map(source, folders):
+        if is_remote(folder):
+            folder.fs.invalidate_cache(folder.path)  # a listing this process cached may predate another's publish
+        if is_remote(folder) and not (folder / COMPLETE).exists():
+            raise BadDataError(folder, f"an unfinished dataset folder (no {COMPLETE}): its writer stopped before the end")
+        files += sorted(folder.glob("*.parquet"), key=lambda p: p.name)
+    if not files or not is_remote(files[0]):
+        return ds.dataset([str(p) for p in files], format="parquet")
+    return ds.dataset([p.path for p in files], format="parquet", filesystem=files[0].fs)
+
+
 def read_shards(folder: str | Path, columns: list[str] | None = None) -> pd.DataFrame:
-    return ds.dataset(Path(folder), format="parquet").to_table(columns=columns).to_pandas()
+    return shard_dataset(folder).to_table(columns=columns).to_pandas()
 
 
 def encode_arrays(arrays: np.ndarray, dtype: str) -> list[bytes]:

@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 
 from keepoff_dagster.formats.errors import BadDataError, warn_data
-from keepoff_dagster.formats.files import atomic_path
+from keepoff_dagster.formats.files import atomic_path, open_source
 
 log = logging.getLogger(__name__)
 
@@ -36,7 +36,8 @@ VO_GAP_US = 1_000_000  # VO comes at 10 Hz or more: a second without a pose is a
 def _read_csv(path: str | os.PathLike[str], columns: tuple[str, ...], numeric_columns: tuple[str, ...]) -> pd.DataFrame:
     """Read a CSV, check that `columns` are there and that `numeric_columns` hold numbers (or NaN)."""
     try:
-        frame = pd.read_csv(path, dtype={"utm_zone": "string"} if "utm_zone" in columns else None)
+        with open_source(path) as file:
+            frame = pd.read_csv(file, dtype={"utm_zone": "string"} if "utm_zone" in columns else None)
     except pd.errors.EmptyDataError as error:
         raise BadDataError(path, "empty file (no header, no rows)") from error
     except (OSError, UnicodeDecodeError, pd.errors.ParserError) as error:

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from keepoff_dagster.formats.errors import BadDataError
+from keepoff_dagster.formats.files import source
 from keepoff_dagster.formats.png import decode_png
 
 TILE_PIXELS = 16_384  # wider than any simulated tile (400 m at 0.1 m is 4000): a bigger header is refused
@@ -62,7 +63,7 @@ class WorldTruth:
 @lru_cache(maxsize=4)
 def read_world_truth(folder: str | Path) -> WorldTruth | None:
     """The world truth in `folder` (cached: a tile is read once per process), or None where there is none."""
-    folder = Path(folder)
+    folder = source(folder)
     meta_path = folder / "world.json"
     if not meta_path.is_file():
         return None

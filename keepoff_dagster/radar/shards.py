@@ -17,13 +17,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pyarrow as pa
-import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
 from keepoff_dagster.formats.cartesian import CartesianConfig
 from keepoff_dagster.formats.files import replace_folder
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE
 from keepoff_dagster.formats.png import encode_image
+from keepoff_dagster.formats.shards import shard_dataset
 from keepoff_dagster.radar.scans import LabelledScan
 
 MAX_SHARD_BYTES = 128 * 1024 * 1024
@@ -144,7 +144,7 @@ class ShardWriter:
 
 def shard_geometry(folder: str | Path) -> CartesianConfig:
     """The Cartesian geometry a sequence's shards were labelled at (its width, and its range mode's resolution)."""
-    table = ds.dataset(folder, format="parquet").head(1, columns=["range_mode", "cart_width", "cart_resolution_m"])
+    table = shard_dataset(folder).head(1, columns=["range_mode", "cart_width", "cart_resolution_m"])
     if table.num_rows == 0:
         raise ValueError(f"no labelled scans in {folder}")
     row = table.to_pylist()[0]
@@ -153,7 +153,7 @@ def shard_geometry(folder: str | Path) -> CartesianConfig:
 
 def shard_split(folder: str | Path) -> str:
     """The split (train or test) of the sequence a shard folder holds."""
-    table = ds.dataset(folder, format="parquet").head(1, columns=["split"])
+    table = shard_dataset(folder).head(1, columns=["split"])
     if table.num_rows == 0:
         raise ValueError(f"no labelled scans in {folder}")
     return str(table.column("split")[0].as_py())

@@ -2,17 +2,26 @@
 
 Three IO managers: DataFrames as one Parquet file (`io_manager`), models as torch files
 (`model_io_manager`), and dataset folders of Parquet shards (`dataset_io_manager`): the feature
-sets, the labelled radar shards and the pseudo-labels, handed downstream as local folder paths.
+sets, the labelled radar shards and the pseudo-labels, handed downstream as folder paths (local, or
+UPaths on the lake's object store, which pyarrow reads through its filesystem).
+
+On an object store (s3://, memory://) what a step writes with file tools (the simulator, the shard
+writers, the route maps) is written into a cache folder of the process (`DataLake.local_path`), sent
+to the lake (`publish`) and removed from the cache at once; what it reads is read through fsspec.
+So a step keeps nothing on local disk, and a killed one leaves no partial folder that readers take
+for complete: a published folder ends with `_SUCCESS`, its writer's last file just before.
 """
 
 from __future__ import annotations
 
+import atexit
 import hashlib
 import io
 import os
 import shutil
 import tempfile
 import uuid
+from functools import cache
 from pathlib import Path, PurePosixPath
 from typing import Any
 
@@ -22,8 +31,8 @@ from pydantic import Field
 from upath import UPath
 
 from keepoff_dagster.formats.errors import BadDataError
-from keepoff_dagster.formats.files import replace_folder, write_bytes_atomic
-from keepoff_dagster.formats.shards import write_shards
+from keepoff_dagster.formats.files import is_remote, replace_folder, write_bytes_atomic
+from keepoff_dagster.formats.shards import COMPLETE, write_shards
 from keepoff_dagster.resources.tables import parquet_metadata
 
 DEFAULT_LAKE = "data_lake"
@@ -36,12 +45,45 @@ def default_lake_root() -> str:
     return root if "://" in root else str(Path(root).resolve())
 
 
+@cache
+def process_cache() -> Path:
+    """This process's cache folder for a remote lake's files, removed when the process ends (one a step under the
+    multiprocess and k8s executors)."""
+    folder = Path(tempfile.mkdtemp(prefix="keepoff-lake-cache-"))
+    atexit.register(shutil.rmtree, folder, ignore_errors=True)
+    return folder
+
+
+def _upload_order(folder: Path) -> list[list[Path]]:
+    """Batches of `folder`'s files to upload one after another: every file but the markers, then the markers, deepest
+    first, a batch a depth. A marker is what a writer wrote last to mark its folder complete (sequence.json after a
+    sequence's scans, audio and truth; route_map.yaml after the map's arrays): a folder's newest file, where it is newer
+    than everything else beneath that folder. So a reader never sees a marker before what it marks."""
+    newest: dict[Path, int] = {}  # each folder's newest modification time, anything beneath it
+    rest: list[Path] = []
+    markers: dict[int, list[Path]] = {}
+    for root, folders, names in os.walk(folder, topdown=False):  # a folder after everything beneath it
+        here = Path(root)
+        times = {here / name: (here / name).stat().st_mtime_ns for name in names}
+        beneath = [newest[here / name] for name in folders if here / name in newest]
+        last = max(times, key=times.__getitem__, default=None)
+        others = [t for path, t in times.items() if path != last] + beneath
+        if last is not None and others and times[last] > max(others):
+            markers.setdefault(len(here.relative_to(folder).parts), []).append(last)
+            del times[last]
+        rest += sorted(times)
+        newest[here] = max([*times.values(), *beneath, *([] if last is None else [last.stat().st_mtime_ns])], default=-1)
+    return [batch for batch in [rest, *(markers[depth] for depth in sorted(markers, reverse=True))] if batch]
+
+
 class DataLake(ConfigurableResource):
     """Root of the data lake: raw recordings, asset files, the MLflow store and DAGSTER_HOME live under it."""
 
     root: str = Field(default_factory=default_lake_root, description="Local path or fsspec URL (s3://, memory://).")
     mirror: str = Field(
-        "", description="Local folder mirroring a non-local lake's files for the tools that need a filesystem (default: temp)"
+        "",
+        description="Local folder for a non-local lake's files while tools that need a filesystem write or read them "
+        "(default: a temporary folder of the process, removed when it ends)",
     )
 
     def path(self, *parts: str) -> UPath:
@@ -49,18 +91,24 @@ class DataLake(ConfigurableResource):
 
     @property
     def is_local(self) -> bool:
-        return UPath(self.root).protocol in ("", "file", "local")
+        return not is_remote(UPath(self.root))
 
     def local_path(self, *parts: str) -> Path:
-        """A local path for `parts`, for tools that need a filesystem (the sensor readers, pyarrow writers, SQLite).
+        """A local path for `parts`, for tools that need a filesystem to write into (the simulator, pyarrow writers).
 
-        In the lake itself when it is local; for a remote lake, in the local mirror: `fetch` fills it
-        from the lake, `publish` sends what was written there to the lake.
+        In the lake itself when it is local; for a remote lake, in the cache (`mirror`, else the
+        process's temporary folder): `publish` sends what was written there to the lake and clears it,
+        `fetch` copies the lake's files there for tools outside a run (the CLI, the experiments).
         """
         if self.is_local:
             return Path(self.path(*parts).path)
-        base = Path(self.mirror) if self.mirror else Path(tempfile.gettempdir()) / "keepoff-lake-mirror"
+        base = Path(self.mirror) if self.mirror else process_cache()
         return base.joinpath(hashlib.sha1(self.root.encode()).hexdigest()[:12], *parts)
+
+    def readable(self, *parts: str) -> UPath:
+        """The lake's file or folder at `parts` for a reader: the UPath that fsspec reads from (for a local lake a
+        local one, which is a `pathlib.Path` too)."""
+        return UPath(self.local_path(*parts)) if self.is_local else self.path(*parts)
 
     def staging_folder(self, name: str) -> Path:
         """A new, empty local folder to write a dataset into before an IO manager moves it into place (a rename: it
@@ -111,16 +159,30 @@ class DataLake(ConfigurableResource):
         return [folder for folder in self.partition_folders("labelled_radar_shards").values() if shard_split(folder) == split]
 
     def publish(self, *parts: str) -> UPath:
-        """Send the mirror's file or folder at `parts` to a remote lake, replacing what was there (local lakes: nothing to do)."""
+        """Send the cache's file or folder at `parts` to a remote lake, replacing what was there, and remove it from the
+        cache (local lakes: nothing to do).
+
+        An object store has no rename, so a folder is replaced in an order a reader can trust: the old
+        `_SUCCESS` goes first, then the old files; the new files go up (each a complete object or none),
+        then each writer's last file (`_upload_order`), then a new `_SUCCESS`. A step killed on the way
+        leaves a folder without `_SUCCESS`, which the dataset readers refuse as unfinished.
+        """
         remote = self.path(*parts)
-        if not self.is_local:
-            local = self.local_path(*parts)
-            if remote.exists():
-                remote.fs.rm(remote.path, recursive=True)
-            if local.is_dir():
-                remote.fs.put(str(local) + "/", remote.path.rstrip("/") + "/", recursive=True)
-            else:
-                remote.fs.put(str(local), remote.path)
+        if self.is_local:
+            return remote
+        local, fs = self.local_path(*parts), remote.fs
+        if fs.exists(f"{remote.path}/{COMPLETE}"):
+            fs.rm(f"{remote.path}/{COMPLETE}")
+        if remote.exists():
+            fs.rm(remote.path, recursive=True)
+        if local.is_dir():
+            for batch in _upload_order(local):
+                fs.put([str(p) for p in batch], [f"{remote.path}/{p.relative_to(local).as_posix()}" for p in batch])
+            fs.pipe(f"{remote.path}/{COMPLETE}", b"")
+            shutil.rmtree(local)
+        else:
+            fs.put(str(local), remote.path)
+            local.unlink()
         return remote
 
 
@@ -175,9 +237,9 @@ class DatasetFolderIOManager(UPathIOManager):
     An asset returns a DataFrame (written here as shards of `rows_per_file` rows, from the asset's
     definition metadata, default 512), or the local folder it wrote its shards into (from
     `DataLake.staging_folder`, e.g. through the streaming ShardWriter), which is moved into place
-    whole; None writes nothing (a partition with no dataset). Downstream assets get the local
-    folder's path (fetched from a remote lake), or a dict of them, a partition each, when an
-    unpartitioned asset reads a partitioned one.
+    whole; None writes nothing (a partition with no dataset). Downstream assets get the folder's
+    path (local, or the UPath on a remote lake, which `formats.shards.shard_dataset` reads through
+    fsspec), or a dict of them, a partition each, when an unpartitioned asset reads a partitioned one.
     """
 
     def __init__(self, lake: DataLake) -> None:
@@ -202,16 +264,16 @@ class DatasetFolderIOManager(UPathIOManager):
             replace_folder(obj, target)
         else:
             raise TypeError(f"{context.asset_key.to_user_string()}: a dataset output is a DataFrame, a folder Path or None")
-        self.lake.publish(*parts)
         context.add_output_metadata({"shard_files": len(list(target.glob("*.parquet")))})
+        self.lake.publish(*parts)
 
-    def load_from_path(self, context: InputContext, path: UPath) -> Path:
-        local = self.lake.fetch(*self.lake.parts_of(path))
-        if not local.is_dir():
+    def load_from_path(self, context: InputContext, path: UPath) -> UPath:
+        folder = self.lake.readable(*self.lake.parts_of(path))
+        if not folder.is_dir():
             raise FileNotFoundError(f"{path}: no dataset folder here; materialise {context.asset_key.to_user_string()} first")
-        return local
+        return folder
 
-    def load_partitions(self, context: InputContext) -> Path | dict[str, Path]:
+    def load_partitions(self, context: InputContext) -> UPath | dict[str, UPath]:
         """One partition's folder for a partitioned reader; a dict, a partition each, for an unpartitioned one (even
         when there is only one partition, where UPathIOManager would hand over the folder alone)."""
         loaded = super().load_partitions(context)

@@ -16,7 +16,7 @@ import numpy as np
 from dagster import AssetExecutionContext, ConfigurableResource
 from pydantic import Field
 
-from keepoff_dagster.resources.lake import DataLake
+from keepoff_dagster.resources.lake import DataLake, process_cache
 
 if TYPE_CHECKING:
     import mlflow
@@ -34,10 +34,14 @@ CHAMPION_FILE = "network.pt"  # the state_dict + config file among a logged mode
 
 
 def download_network(model_uri: str, tracking_uri: str) -> Path:
-    """The local network file (state_dict + config) of a logged or registered MLflow model."""
+    """The local network file (state_dict + config) of a logged or registered MLflow model, downloaded into the
+    process's cache folder (removed when the process ends; MLflow's own default is a temporary folder it leaves)."""
+    import tempfile
+
     import mlflow
 
-    folder = Path(mlflow.artifacts.download_artifacts(model_uri, tracking_uri=tracking_uri))
+    into = tempfile.mkdtemp(prefix="model-", dir=process_cache())
+    folder = Path(mlflow.artifacts.download_artifacts(model_uri, tracking_uri=tracking_uri, dst_path=into))
     return next(folder.rglob(CHAMPION_FILE), folder / CHAMPION_FILE)
 
 
@@ -56,13 +60,22 @@ class MlflowTracking(ConfigurableResource):
     """Where runs and models are tracked, and the experiment they belong to."""
 
     lake: DataLake
-    tracking_uri: str = Field("", description="Empty: sqlite:///<absolute lake>/mlflow/mlflow.db")
+    tracking_uri: str = Field(
+        default_factory=lambda: os.environ.get("MLFLOW_TRACKING_URI", ""),
+        description="A tracking server (http://...) or database; empty ($MLFLOW_TRACKING_URI unset): "
+        "sqlite:///<absolute lake>/mlflow/mlflow.db, for a local lake only",
+    )
     experiment: str = "keepoff"
     ui_url: str = Field(DEFAULT_UI, description="Where `make mlflow` serves the UI; used for links in metadata.")
 
     def resolved_tracking_uri(self) -> str:
         if self.tracking_uri:
             return self.tracking_uri
+        if not self.lake.is_local:  # SQLite wants a local file; a remote lake's steps share nothing local
+            raise ValueError(
+                f"the lake {self.lake.root} is on an object store: MLflow needs a tracking server there "
+                "(mlflow.tracking_uri or $MLFLOW_TRACKING_URI, e.g. http://127.0.0.1:5000; README 'Scale-out')"
+            )
         return f"sqlite:///{self._default_store()}"
 
     def _default_store(self) -> Path:

@@ -7,10 +7,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pyarrow.dataset as ds
 from scipy import ndimage
 
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
+from keepoff_dagster.formats.shards import shard_dataset
 from keepoff_dagster.radar.shards import png_image
 
 
@@ -89,8 +89,8 @@ def load_scans(folders: list[Path], width: int | None) -> ScanSet:
         "hand_label_png",
         "undriven_png",
     ]
-    files = sorted(str(p) for folder in folders for p in Path(folder).glob("*.parquet"))
-    table = ds.dataset(files, format="parquet").to_table(columns=columns).to_pandas() if files else None
+    dataset = shard_dataset(*folders)
+    table = dataset.to_table(columns=columns).to_pandas() if dataset.files else None
     if table is None or table.empty:
         raise ValueError(f"no labelled scans in {', '.join(map(str, folders))}")
     table = table.sort_values(["sequence_id", "timestamp"]).reset_index(drop=True)
