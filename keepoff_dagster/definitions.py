@@ -42,7 +42,7 @@ def build_definitions(
     lake_root: str | None = None, tracking_uri: str | None = None, compute: Compute | None = None
 ) -> Definitions:
     """The Definitions over a data lake (default: `$KEEPOFF_DATA_LAKE` or `./data_lake`), an MLflow tracking URI
-    (default: `$MLFLOW_TRACKING_URI`, else SQLite under a local lake) and compute settings (default: `Compute()`, the
+    (default: `$KEEPOFF_MLFLOW_TRACKING_URI`, else SQLite under a local lake) and compute settings (default: `Compute()`, the
     demo preset); tests pass a temporary lake and the tiny preset."""
     lake = DataLake(root=lake_root) if lake_root else DataLake()
     tracking = MlflowTracking(lake=lake) if tracking_uri is None else MlflowTracking(lake=lake, tracking_uri=tracking_uri)

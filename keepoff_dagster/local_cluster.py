@@ -175,7 +175,7 @@ class Cluster:
             **self.s3_env,
             "KEEPOFF_DATA_LAKE": self.lake,
             "DAGSTER_POSTGRES_URL": self.postgres_url,
-            "MLFLOW_TRACKING_URI": self.tracking_uri,
+            "KEEPOFF_MLFLOW_TRACKING_URI": self.tracking_uri,
         }
 
 

@@ -25,7 +25,7 @@ from keepoff_dagster.resources.lake import DataLake, _upload_order
 from keepoff_dagster.resources.mlflow import MODEL_NAME
 
 ROOT = Path(__file__).resolve().parents[1]
-OUR_SETTINGS = ("KEEPOFF_DATA_LAKE", "DAGSTER_HOME", "MLFLOW_TRACKING_URI", "DAGSTER_POSTGRES_URL")
+OUR_SETTINGS = ("KEEPOFF_DATA_LAKE", "DAGSTER_HOME", "KEEPOFF_MLFLOW_TRACKING_URI", "MLFLOW_TRACKING_URI", "DAGSTER_POSTGRES_URL")
 
 
 @pytest.fixture(scope="module")

@@ -1,5 +1,5 @@
 """The tiny graph materialised phase by phase as `make demo` runs it, in this process, on the lake, Dagster instance and
-MLflow tracking store that the environment names (KEEPOFF_DATA_LAKE, DAGSTER_HOME, MLFLOW_TRACKING_URI); prints what
+MLflow tracking store that the environment names (KEEPOFF_DATA_LAKE, DAGSTER_HOME, KEEPOFF_MLFLOW_TRACKING_URI); prints what
 the evaluation scored as JSON. tests/test_object_store.py runs it on local disk and on the loopback cluster."""
 
 from __future__ import annotations

@@ -61,8 +61,9 @@ class MlflowTracking(ConfigurableResource):
 
     lake: DataLake
     tracking_uri: str = Field(
-        default_factory=lambda: os.environ.get("MLFLOW_TRACKING_URI", ""),
-        description="A tracking server (http://...) or database; empty ($MLFLOW_TRACKING_URI unset): "
+        # not MLflow's MLFLOW_TRACKING_URI, which mlflow.set_tracking_uri sets for the whole process
+        default_factory=lambda: os.environ.get("KEEPOFF_MLFLOW_TRACKING_URI", ""),
+        description="A tracking server (http://...) or database; empty ($KEEPOFF_MLFLOW_TRACKING_URI unset): "
         "sqlite:///<absolute lake>/mlflow/mlflow.db, for a local lake only",
     )
     experiment: str = "keepoff"
@@ -74,7 +75,7 @@ class MlflowTracking(ConfigurableResource):
         if not self.lake.is_local:  # SQLite wants a local file; a remote lake's steps share nothing local
             raise ValueError(
                 f"the lake {self.lake.root} is on an object store: MLflow needs a tracking server there "
-                "(mlflow.tracking_uri or $MLFLOW_TRACKING_URI, e.g. http://127.0.0.1:5000; README 'Scale-out')"
+                "(mlflow.tracking_uri or $KEEPOFF_MLFLOW_TRACKING_URI, e.g. http://127.0.0.1:5000; README 'Scale-out')"
             )
         return f"sqlite:///{self._default_store()}"
 
