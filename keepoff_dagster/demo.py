@@ -316,7 +316,7 @@ def main() -> int:
         dagster_home=os.environ["DAGSTER_HOME"],
         ui_port=os.environ.get("UI_PORT", "3000"),
         assets=len(Lineage(defs).order),
-        mlflow_ui=defs.resources["mlflow"].ui_url,
+        mlflow_ui=defs.resources["mlflow"].ui_address(),
         log=str(lake.readable("logs", "demo.log")),
     )
     for line in summary_lines(read_report(instance), where):  # read from the instance: the same after a no-op pass

@@ -115,13 +115,15 @@ def test_mlflow_runs_are_tagged_with_run_asset_and_partition(tmp_path: Path) -> 
         assert run.data.metrics["score"] == 0.5
         assert run.info.artifact_uri.startswith((tmp_path / "lake" / "mlflow" / "artifacts").as_uri())
         link = result.asset_materializations_for_node("tracked")[0].metadata["mlflow_run"].value
-        assert link.endswith(run.info.run_id) and link.startswith(tracking.ui_url)
+        assert link.endswith(run.info.run_id) and link.startswith("http://127.0.0.1:")  # make mlflow's UI
         assert "dagster.partition" not in run.data.tags  # an unpartitioned asset: no empty partition tag
         assert run.info.run_name == f"tracked vunversioned {result.run_id[:8]}"  # reruns are told apart
         experiment = client.get_experiment(tracking.experiment_id())
         assert experiment.tags["mlflow.note.content"].startswith("keepoff: permissible driving routes")
     ui = MlflowTracking(lake=DataLake(root=str(tmp_path / "lake")), ui_url="http://127.0.0.1:5123")
     assert ui.run_link(run).startswith("http://127.0.0.1:5123/#/experiments/")  # the link follows the configured UI
+    served = MlflowTracking(lake=DataLake(root="s3://bucket/lake"), tracking_uri="http://mlflow.cluster:5000/")
+    assert served.run_link(run).startswith("http://mlflow.cluster:5000/#/experiments/")  # else the tracking server's
 
 
 def test_compute_seeds_are_reproducible() -> None:

@@ -331,7 +331,7 @@ def registered_route_model(context: AssetExecutionContext, mlflow: MlflowTrackin
                 "weights_sha256": digest,
                 "run_id": run_id,
                 "mlflow_run": MetadataValue.url(mlflow.run_link(client.get_run(run_id))),
-                "mlflow_model": MetadataValue.url(f"{mlflow.ui_url}/#/models/{MODEL_NAME}/versions/{version.version}"),
+                "mlflow_model": MetadataValue.url(f"{mlflow.ui_address()}/#/models/{MODEL_NAME}/versions/{version.version}"),
             },
         ),
     )

@@ -67,7 +67,15 @@ class MlflowTracking(ConfigurableResource):
         "sqlite:///<absolute lake>/mlflow/mlflow.db, for a local lake only",
     )
     experiment: str = "keepoff"
-    ui_url: str = Field(DEFAULT_UI, description="Where `make mlflow` serves the UI; used for links in metadata.")
+    ui_url: str = Field(
+        "", description="The MLflow UI for links in metadata; empty: the tracking server, else where `make mlflow` serves"
+    )
+
+    def ui_address(self) -> str:
+        """Where the MLflow UI is: `ui_url`, else a tracking server's own address, else `make mlflow`'s."""
+        if self.ui_url:
+            return self.ui_url
+        return self.tracking_uri.rstrip("/") if self.tracking_uri.startswith(("http://", "https://")) else DEFAULT_UI
 
     def resolved_tracking_uri(self) -> str:
         if self.tracking_uri:
@@ -138,8 +146,8 @@ class MlflowTracking(ConfigurableResource):
             yield run
 
     def run_link(self, run: mlflow.ActiveRun | mlflow.entities.Run) -> str:
-        """URL of a run in the MLflow UI at the configured `ui_url` (for asset metadata)."""
-        return f"{self.ui_url}/#/experiments/{run.info.experiment_id}/runs/{run.info.run_id}"
+        """URL of a run in the MLflow UI (`ui_address`), for asset metadata."""
+        return f"{self.ui_address()}/#/experiments/{run.info.experiment_id}/runs/{run.info.run_id}"
 
 
 def log_network(artifact: dict, example: np.ndarray, name: str = "model") -> str:
