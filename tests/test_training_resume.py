@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import labelled_shards
+from upath import UPath
 
 from keepoff_dagster.presets import curriculum
 from keepoff_dagster.segmentation.config import curriculum_from_dict
@@ -44,11 +45,15 @@ def same_weights(a: dict, b: dict) -> bool:
 
 
 @pytest.mark.parametrize(
-    ("stages", "stop_at"),
-    [(("stage1",), 20), (("stage1", "stage2"), 50)],
-    ids=["within stage 1", "within stage 2 of two"],
+    ("stages", "stop_at", "where"),
+    [(("stage1",), 20, "disk"), (("stage1", "stage2"), 50, "disk"), (("stage1",), 20, "object store")],
+    ids=["within stage 1", "within stage 2 of two", "within stage 1, checkpoints on an object store"],
 )
-def test_an_interrupted_run_resumes_to_the_same_weights(tmp_path: Path, stages: tuple[str, ...], stop_at: int) -> None:
+def test_an_interrupted_run_resumes_to_the_same_weights(
+    tmp_path: Path, stages: tuple[str, ...], stop_at: int, where: str
+) -> None:
+    if where != "disk":  # as a lake on s3:// keeps them (memory:// stands in for the bucket)
+        tmp_path = UPath(f"memory://checkpoints-{tmp_path.name}")
     config = curriculum("tiny")
     images, labels = scans()
     options = {"preset": "tiny", "seed": 3, "groups": ["short"] * len(images)}

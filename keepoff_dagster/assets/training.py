@@ -92,7 +92,7 @@ def _train(
     config = presets.curriculum(compute.training_preset, **{stages[0]: iterations})  # 0: the preset's
     total = sum(getattr(config, stage).iterations for stage in stages)
     first = getattr(config, stages[0])
-    checkpoints = lake.local_path("checkpoints", name)
+    checkpoints = lake.readable("checkpoints", name)  # on the lake itself: a step started again elsewhere resumes
 
     def on_log(step: int, row: dict) -> None:
         mlflow_api.log_metrics({"loss": row["loss"], "label_iou": row["label_iou"]}, step=step)
@@ -133,7 +133,7 @@ def _train(
                 checkpoints=checkpoints,
                 on_log=on_log,
             )
-        shutil.rmtree(checkpoints, ignore_errors=True)  # trained: nothing left to resume
+        lake.remove("checkpoints", name)  # trained: nothing left to resume
         with tempfile.TemporaryDirectory() as tmp:
             import torch
 
@@ -169,7 +169,7 @@ def _train_with_torchrun(
     stages: tuple[str, ...],
     folders: list[Path],
     labels: str,
-    checkpoints: Path,
+    checkpoints: UPath,
 ) -> tuple[dict, list[dict]]:
     """The stages under `torchrun --nproc_per_node N` (segmentation.distributed), launched and logged through Pipes."""
     import sys

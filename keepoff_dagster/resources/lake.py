@@ -121,6 +121,12 @@ class DataLake(ConfigurableResource):
         """The parts of a path under the lake's root, e.g. ("assets", "gammatonegrams")."""
         return PurePosixPath(path.path).relative_to(PurePosixPath(self.path().path)).parts
 
+    def remove(self, *parts: str) -> None:
+        """Remove the lake's file or folder at `parts`, if there is one."""
+        path = self.readable(*parts)
+        if path.exists():
+            path.fs.rm(path.path, recursive=True)
+
     def fetch(self, *parts: str) -> Path:
         """The lake's file or folder at `parts` as a local path (for a remote lake, downloaded over the mirror's copy).
 

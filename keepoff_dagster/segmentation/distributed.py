@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
-from keepoff_dagster.formats.files import write_bytes_atomic, write_text_atomic
+from keepoff_dagster.formats.files import source, write_bytes_atomic, write_text_atomic
 from keepoff_dagster.segmentation.config import curriculum_from_dict
 from keepoff_dagster.segmentation.curriculum import train_curriculum
 from keepoff_dagster.segmentation.data import load_scans, normalise
@@ -62,7 +62,7 @@ def train_from_spec(spec: dict, say=print) -> dict:
             seed=int(spec["seed"]),
             device=device,
             groups=list(scans.range_modes),
-            checkpoints=Path(spec["checkpoints"]) if spec.get("checkpoints") else None,
+            checkpoints=source(spec["checkpoints"]) if spec.get("checkpoints") else None,
             on_log=on_log,
             rank=rank,
             world=world,
