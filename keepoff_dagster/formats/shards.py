@@ -47,8 +47,8 @@ def shard_dataset(*folders: str | Path) -> ds.Dataset:
     for folder in map(source, folders):
         if is_remote(folder):
             folder.fs.invalidate_cache(folder.path)  # a listing this process cached may predate another's publish
-        if is_remote(folder) and not (folder / COMPLETE).exists():
-            raise BadDataError(folder, f"an unfinished dataset folder (no {COMPLETE}): its writer stopped before the end")
+            if not (folder / COMPLETE).exists():
+                raise BadDataError(folder, f"an unfinished dataset folder (no {COMPLETE}): its writer stopped before the end")
         files += sorted(folder.glob("*.parquet"), key=lambda p: p.name)
     if not files or not is_remote(files[0]):
         return ds.dataset([str(p) for p in files], format="parquet")

@@ -66,13 +66,13 @@ def _upload_order(folder: Path) -> list[list[Path]]:
         here = Path(root)
         times = {here / name: (here / name).stat().st_mtime_ns for name in names}
         beneath = [newest[here / name] for name in folders if here / name in newest]
+        newest[here] = max([*times.values(), *beneath], default=-1)
         last = max(times, key=times.__getitem__, default=None)
         others = [t for path, t in times.items() if path != last] + beneath
-        if last is not None and others and times[last] > max(others):
-            markers.setdefault(len(here.relative_to(folder).parts), []).append(last)
-            del times[last]
-        rest += sorted(times)
-        newest[here] = max([*times.values(), *beneath, *([] if last is None else [last.stat().st_mtime_ns])], default=-1)
+        marker = last if last is not None and others and times[last] > max(others) else None
+        if marker is not None:
+            markers.setdefault(len(here.relative_to(folder).parts), []).append(marker)
+        rest += sorted(path for path in times if path != marker)
     return [batch for batch in [rest, *(markers[depth] for depth in sorted(markers, reverse=True))] if batch]
 
 
