@@ -285,7 +285,7 @@ def main() -> int:
     if is_remote(lake_root) and not os.environ.get("DAGSTER_HOME"):
         print(
             f"demo: the lake {lake_root} is on an object store: set DAGSTER_HOME to a folder with a dagster.yaml "
-            "(deploy/dagster.s3.yaml: the instance on PostgreSQL), README 'Scale-out'",
+            "(deploy/dagster.postgres.yaml: the instance on PostgreSQL), README 'Scale-out'",
             file=sys.stderr,
         )
         return 2
@@ -303,14 +303,13 @@ def main() -> int:
     runs = materialise_graph(
         defs, instance, run_config, lambda line: print(line, file=terminal), log=log, leave=OFF_THE_DEMO_PATH
     )
+    lake.publish("logs")  # a remote lake: the pass's log sent there
     if any(not run.success and all(e.passed for e in run.get_asset_check_evaluations()) for _, run in runs):
-        lake.publish("logs")
         print(
             f"demo: a step failed; its logs are in {lake.readable('logs', 'demo.log')} and the Dagster UI (make ui)",
             file=sys.stderr,
         )
         return 1
-    lake.publish("logs")
     where = Where(
         lake_root=lake_root,
         dagster_home=os.environ["DAGSTER_HOME"],

@@ -47,10 +47,11 @@ def simulated_recordings(
     context: AssetExecutionContext, config: SimulationSettings, lake: DataLake, compute: Compute
 ) -> MaterializeResult:
     """Terrain audio sessions and train/test sequences of the simulated park, in the real sensor formats."""
-    raw = lake.local_path("raw")
+    raw_area = MetadataValue.path(str(lake.readable("raw")))  # where readers find it: the lake, not the write cache
     if not config.enabled:
-        context.log.info(f"simulation disabled: {raw} is left as it is")
-        return new_version(context, MaterializeResult(metadata={"raw_area": MetadataValue.path(str(raw)), "simulated": False}))
+        context.log.info(f"simulation disabled: {raw_area.value} is left as it is")
+        return new_version(context, MaterializeResult(metadata={"raw_area": raw_area, "simulated": False}))
+    raw = lake.local_path("raw")
     name = config.preset or compute.training_preset
     if name != compute.training_preset:
         context.log.warning(f"simulating preset {name} while compute.training_preset is {compute.training_preset}")
@@ -64,7 +65,7 @@ def simulated_recordings(
         context,
         MaterializeResult(
             metadata={
-                "raw_area": MetadataValue.path(str(lake.readable("raw"))),
+                "raw_area": raw_area,
                 "simulated": True,
                 "preset": name,
                 "seed": config.seed,
