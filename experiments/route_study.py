@@ -82,6 +82,7 @@ def main() -> int:
             return 1
         parks.append(load_park(park_name(Path(lake.root)), folders, base.train_width))
     started = time.perf_counter()
+    stage1_runs: dict = {}  # configurations that differ after stage 1 share its training
     runs = pd.concat(
         [
             run_study(
@@ -92,6 +93,7 @@ def main() -> int:
                 preset=args.preset,
                 configuration=name,
                 say=lambda line: print(f"[{(time.perf_counter() - started) / 60:.1f} min] {line}", flush=True),
+                stage1_runs=stage1_runs,
             )
             for name, config in curricula.items()
         ],

@@ -22,7 +22,7 @@ from keepoff_dagster.segmentation.curriculum import train_curriculum
 from keepoff_dagster.segmentation.data import ScanSet, load_scans, normalise
 from keepoff_dagster.segmentation.evaluation import band_table
 from keepoff_dagster.segmentation.metrics import RANGE_BANDS_M, evaluate_bands
-from keepoff_dagster.segmentation.study import load_park, markdown, run_study, summarise
+from keepoff_dagster.segmentation.study import load_park, markdown, run_study, summarise, train_methods
 from keepoff_dagster.segmentation.training import predict
 from keepoff_dagster.segmentation.unet import UNet
 
@@ -190,6 +190,19 @@ def test_the_study_trains_each_method_with_each_seed_and_reports_mean_and_spread
     by_seed = trained[(trained["method"] == "stage2") & (trained["band"] == "all") & (trained["weights"] == "average")]
     assert np.isclose(pooled.iloc[0]["route_iou_mean"], by_seed[by_seed["views"] == 4]["route_iou"].mean())
     assert "+-" in markdown(summary) and "0-15 m" in markdown(summary)
+
+
+def test_configurations_that_differ_after_stage1_share_its_training(tiny_lake: Path) -> None:
+    config = with_overrides(curriculum("tiny"), {"stage1.iterations": 2, "stage2.iterations": 1})
+    folders = sorted((tiny_lake / "assets" / "labelled_radar_shards").iterdir())
+    park = load_park("tiny park", folders, config.train_width)
+    shared: dict = {}
+    options = {"methods": ("stage1", "stage2"), "preset": "tiny", "seed": 0, "device": "cpu", "stage1_runs": shared}
+    cuts = train_methods(park, config, **options)
+    rings = train_methods(park, with_overrides(config, {"pseudo.rings": 4}), **options)
+    assert len(shared) == 1 and rings["stage1"] is cuts["stage1"]  # one stage 1 for both
+    train_methods(park, with_overrides(config, {"stage1.learning_rate": 1e-3}), **options)
+    assert len(shared) == 2  # another stage 1: trained afresh
 
 
 def test_the_study_command_writes_its_table_and_csv(tiny_lake: Path, tmp_path: Path) -> None:

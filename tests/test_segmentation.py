@@ -15,7 +15,7 @@ from keepoff_dagster.segmentation.goals import Goals
 from keepoff_dagster.segmentation.inference import route_probability
 from keepoff_dagster.segmentation.metrics import evaluate
 from keepoff_dagster.segmentation.pseudo import PseudoLabelConfig, merge_labels, pseudo_probability, tiled_probability
-from keepoff_dagster.segmentation.training import UNLABELLED, class_weights, masked_loss, pu_loss
+from keepoff_dagster.segmentation.training import UNLABELLED, affinity_loss, class_weights, masked_loss, pu_loss
 from keepoff_dagster.segmentation.unet import UNet, UNetConfig, from_artifact, load_artifact, to_artifact
 
 
@@ -101,6 +101,29 @@ def test_merge_keeps_audio_labels_and_confident_pseudo_labels() -> None:
     assert merge_labels(probability, audio, PseudoLabelConfig()).tolist() == [[1, 255, 0, 0]]
 
 
+def test_ring_cuts_label_each_rings_surest_pixels_as_far_as_the_decision_allows() -> None:
+    # A model sure near the radar (the centre) and unsure far out: one cut of 0.7 labels no far pixel.
+    width = 32
+    rows, cols = np.indices((width, width)) + 0.5
+    radius = np.hypot(rows - width / 2, cols - width / 2)
+    rng = np.random.default_rng(0)
+    probability = np.where(radius < 8, rng.choice([0.02, 0.98], (width, width)), rng.uniform(0.3, 0.6, (width, width)))
+    audio = np.full((width, width), 255, np.uint8)
+    config = PseudoLabelConfig(route_above=0.7, not_route_below=0.1, rings=4, ring_route_share=0.1, ring_not_route_share=0.3)
+    far = (radius >= 8) & (radius < 16)
+    assert not (merge_labels(probability, audio, PseudoLabelConfig(route_above=0.7, not_route_below=0.1))[far] != 255).any()
+    merged = merge_labels(probability, audio, config)
+    for inner, outer in ((8, 12), (12, 16)):
+        ring = (radius >= inner) & (radius < outer)
+        route, other = merged[ring] == 1, merged[ring] == 0
+        assert route.mean() == pytest.approx(0.1, abs=0.03) and other.mean() == pytest.approx(0.3, abs=0.03)
+        assert probability[ring][route].min() >= 0.5 > probability[ring][other].max()
+    near = radius < 8
+    assert (merged[near] == np.where(probability[near] > 0.5, 1, 0)).all()  # the global cuts still hold there
+    # Never past the decision: a ring the model calls all not-route gets no route label.
+    assert not (merge_labels(np.full((width, width), 0.2), audio, config) == 1).any()
+
+
 def test_label_and_truth_reduction() -> None:
     labels = np.array([[1, 255, 0, 255], [255, 255, 255, 1], [255, 255, 0, 0], [255, 255, 0, 255]], np.uint8)
     assert reduce_labels(labels, 2).tolist() == [[1, 255], [255, 0]]  # a block with both labels is unknown
@@ -154,6 +177,24 @@ def test_the_pu_loss_corrects_the_unlabelled_risk_and_stays_non_negative() -> No
     both = torch.tensor([[[[1, 0]]]], dtype=torch.uint8)
     zero = torch.zeros(1, 1, 1, 2)
     assert pu_loss(zero, both, prior=0.2).item() == pytest.approx(0.2 * math.log(2) + 0.8 * math.log(2))
+
+
+def test_the_affinity_loss_costs_a_boundary_between_unlike_scans_less_than_one_inside_a_like_region() -> None:
+    # A dark band (a path) down the middle of a bright scan; speckle-free so that the affinity is the band's edge alone.
+    scan = torch.full((1, 1, 32, 32), 2.0)
+    scan[..., 12:20] = -2.0  # 4 standard deviations of the normalised scan: a clear edge even once smoothed
+    options = {"window": 7, "distance_px": 2.0, "feature_sigma": 0.5}
+    along_the_path = torch.full_like(scan, -20.0)
+    along_the_path[..., 12:20] = 20.0
+    across_the_path = torch.full_like(scan, -20.0)
+    across_the_path[..., :16, :] = 20.0  # a label edge through both regions, at right angles to the path
+    uniform = torch.full_like(scan, 20.0)
+    assert affinity_loss(uniform, scan, **options).item() == pytest.approx(0.0, abs=1e-6)
+    assert affinity_loss(along_the_path, scan, **options) < 0.1 * affinity_loss(across_the_path, scan, **options)
+    # It reaches every pixel, labelled or not: an undecided prediction gets a gradient everywhere.
+    undecided = torch.zeros_like(scan, requires_grad=True)
+    (affinity_loss(undecided + 0.1 * scan, scan, **options)).backward()
+    assert bool((undecided.grad.abs() > 0).all())
 
 
 def test_normalise_removes_the_local_background() -> None:

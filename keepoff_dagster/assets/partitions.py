@@ -1,6 +1,5 @@
 """Partitions: one dynamic partition per recording sequence (added by the catalogue, and by the sensor)."""
 
-
 import pandas as pd
 from dagster import DynamicPartitionsDefinition
 from upath import UPath

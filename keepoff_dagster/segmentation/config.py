@@ -51,6 +51,13 @@ class StageConfig:
     # The model ends holding the exponential moving average of its weights over about this share of the stage's
     # steps (0: the last iterate). The demo's three seeds of stage 2 spread less with it (README, "Route study").
     ema_share: float = 0.15
+    # Above 0: a gated CRF loss (`training.affinity_loss`) of this weight on every pixel beside the labelled loss:
+    # neighbours within `affinity_window` half-resolution pixels whose smoothed scans differ by little next to
+    # `affinity_feature_sigma` (the normalised scan's units) are pushed to the same label.
+    affinity_weight: float = 0.0
+    affinity_window: int = 13
+    affinity_distance_px: float = 4.0
+    affinity_feature_sigma: float = 0.5
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
 
@@ -61,6 +68,13 @@ class PseudoLabelConfig:
     rotations: int = 4
     route_above: float = 0.9
     not_route_below: float = 0.1
+    # Above 0: the scan's disc is cut into this many rings of equal width about the radar, and in each ring its
+    # `ring_route_share` most route-like pixels are route and its `ring_not_route_share` least are not route, as
+    # far as the model's decision (p = 0.5) allows, beside the global cuts above: the model is surest near the
+    # vehicle, where the audio labels are, and one cut leaves the far rings unlabelled.
+    rings: int = 0
+    ring_route_share: float = 0.05
+    ring_not_route_share: float = 0.5
 
 
 @dataclass(frozen=True)

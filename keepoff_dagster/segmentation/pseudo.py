@@ -69,11 +69,32 @@ def pseudo_probability(
     return (total / seen.clamp_min(1))[0, 0].cpu().numpy()
 
 
+def ring_cuts(probability: np.ndarray, config: PseudoLabelConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel (route, not-route) cuts [W, W]: the global cuts, widened in each ring about the radar (the scan's
+    centre) to its `ring_route_share` / `ring_not_route_share` quantiles, never past p = 0.5; beyond the disc, the
+    global cuts."""
+    route_at = np.full(probability.shape, config.route_above, np.float32)
+    not_route_at = np.full(probability.shape, config.not_route_below, np.float32)
+    if config.rings <= 0:
+        return route_at, not_route_at
+    half = probability.shape[-1] / 2
+    rows, cols = np.indices(probability.shape) + 0.5
+    ring = (np.hypot(rows - half, cols - half) / half * config.rings).astype(int)
+    for k in range(config.rings):
+        inside = ring == k
+        values = probability[inside]
+        if values.size:
+            route_at[inside] = max(min(config.route_above, np.quantile(values, 1 - config.ring_route_share)), 0.5)
+            not_route_at[inside] = min(max(config.not_route_below, np.quantile(values, config.ring_not_route_share)), 0.5)
+    return route_at, not_route_at
+
+
 def merge_labels(probability: np.ndarray, audio_labels: np.ndarray, config: PseudoLabelConfig) -> np.ndarray:
     """Confident pseudo-labels where the audio said nothing; the audio's labels everywhere it did."""
     merged = np.full(probability.shape, UNKNOWN, np.uint8)
-    merged[probability >= config.route_above] = ROUTE
-    merged[probability <= config.not_route_below] = NOT_ROUTE
+    route_at, not_route_at = ring_cuts(probability, config)
+    merged[probability >= route_at] = ROUTE
+    merged[(probability <= not_route_at) & (probability < route_at)] = NOT_ROUTE
     merged[audio_labels != UNKNOWN] = audio_labels[audio_labels != UNKNOWN]
     return merged
 

@@ -11,8 +11,9 @@ on the scan alone, so the study measures what the weight average and the rotatio
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -91,16 +92,33 @@ def pseudo_labelled(model_artifact: dict, scans: ScanSet, config: CurriculumConf
     return merged
 
 
+def stage1_key(park: Park, config: CurriculumConfig, seed: int) -> str:
+    """What stage 1 on the audio labels depends on: configurations that differ after it share its training."""
+    return json.dumps([park.name, seed, asdict(config.unet), asdict(config.stage1), config.train_width], default=str)
+
+
 def train_methods(
-    park: Park, config: CurriculumConfig, methods: Sequence[str], *, preset: str, seed: int, device
+    park: Park,
+    config: CurriculumConfig,
+    methods: Sequence[str],
+    *,
+    preset: str,
+    seed: int,
+    device,
+    stage1_runs: dict[str, Trained] | None = None,
 ) -> dict[str, Trained]:
     """The methods trained on a park with one seed: stage 1 on the audio labels, stage 2 fine-tuned from it on its
-    pseudo-labels, the reference (both stages) on the hand labels."""
+    pseudo-labels, the reference (both stages) on the hand labels. `stage1_runs` keeps stage 1 by `stage1_key`
+    across calls, so a configuration that changes only the pseudo-labels or stage 2 reuses it."""
     images, groups = normalise(park.train.images), list(park.train.range_modes)
     options = {"preset": preset, "seed": seed, "device": device, "groups": groups}
     trained: dict[str, Trained] = {}
     if "stage1" in methods or "stage2" in methods:
-        trained["stage1"] = train_curriculum(config, ("stage1",), images, park.train.labels, **options)
+        runs = {} if stage1_runs is None else stage1_runs
+        key = stage1_key(park, config, seed)
+        if key not in runs:
+            runs[key] = train_curriculum(config, ("stage1",), images, park.train.labels, **options)
+        trained["stage1"] = runs[key]
     if "stage2" in methods:
         merged = pseudo_labelled(trained["stage1"].artifact, park.train, config, seed, device)
         trained["stage2"] = train_curriculum(config, ("stage2",), images, merged, start=trained["stage1"].artifact, **options)
@@ -121,10 +139,12 @@ def run_study(
     configuration: str = "preset",
     device: torch.device | str = "cpu",
     say: Callable[[str], None] = print,
+    stage1_runs: dict[str, Trained] | None = None,
 ) -> pd.DataFrame:
     """A row a park, seed, method, scoring variant, range mode and band (`evaluation.band_table`'s figures).
 
     The best single threshold is scored once a park (it has no seed; it is chosen with the test truth in hand).
+    Pass the same `stage1_runs` dict to the calls of one study to train each distinct stage 1 once.
     """
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
@@ -136,7 +156,9 @@ def run_study(
         frames = [band_table({"threshold": threshold}, park.test).assign(seed=-1, weights="", views=0)]
         for seed in seeds:
             say(f"{park.name}, seed {seed}: training {', '.join(methods)}")
-            for method, trained in train_methods(park, config, methods, preset=preset, seed=seed, device=device).items():
+            for method, trained in train_methods(
+                park, config, methods, preset=preset, seed=seed, device=device, stage1_runs=stage1_runs
+            ).items():
                 for variant in variants(config):
                     artifact = trained.artifact if variant.weights == "average" else trained.last_iterate
                     probability = model_probability(artifact, park.test.images, device, views=variant.views)

@@ -83,6 +83,42 @@ def pu_loss(logits: torch.Tensor, labels: torch.Tensor, prior: float, labelled_n
     return loss
 
 
+def _neighbour_offsets(window: int, distance_px: float) -> torch.Tensor:
+    """The Gaussian spatial weight [1, window², 1, 1] of each neighbour in a square window, the centre 0."""
+    offsets = torch.arange(window, dtype=torch.float32) - window // 2
+    squared = (offsets[:, None] ** 2 + offsets[None, :] ** 2).reshape(-1)
+    spatial = torch.exp(-squared / (2 * distance_px**2))
+    spatial[squared == 0] = 0.0
+    return spatial.view(1, -1, 1, 1)
+
+
+def affinity_loss(
+    logits: torch.Tensor, images: torch.Tensor, window: int, distance_px: float, feature_sigma: float
+) -> torch.Tensor:
+    """The gated CRF loss (Obukhov et al. 2019) for route / not route, on every pixel, labelled or not.
+
+    At half resolution (the route probability and the scan 2x2-averaged, the scan then 3x3 box-smoothed so that
+    single-look speckle does not set the affinity), each pixel's disagreement with its neighbours in a `window`
+    square, p_i (1 - p_j) + (1 - p_i) p_j, weighted by a Gaussian of their distance (`distance_px`) times a Gaussian
+    of their smoothed scans' difference (`feature_sigma`), summed over neighbours inside the view and averaged
+    over pixels. Written here because no kept library has it for PyTorch; `F.unfold` gathers the neighbours.
+    """
+    probability = F.avg_pool2d(torch.sigmoid(logits), 2)
+    feature = F.avg_pool2d(F.avg_pool2d(images, 2), 3, stride=1, padding=1, count_include_pad=False)
+    b, _, h, w = probability.shape
+
+    def neighbours(t: torch.Tensor) -> torch.Tensor:
+        return F.unfold(t, window, padding=window // 2).view(b, window * window, h, w)
+
+    inside = neighbours(torch.ones_like(feature))
+    similar = torch.exp(-((neighbours(feature) - feature) ** 2) / (2 * feature_sigma**2))
+    kernel = _neighbour_offsets(window, distance_px).to(logits.device) * similar * inside
+    near = neighbours(probability)
+    disagreement = probability * (1 - near) + (1 - probability) * near
+    per_pixel = (kernel * disagreement).sum(1)
+    return global_mean(per_pixel, torch.ones_like(per_pixel, dtype=torch.bool))
+
+
 class Stage(NamedTuple):
     """What a stage returns: its logged history and the last iterate's weights (the model holds the average)."""
 
@@ -163,6 +199,10 @@ def train_stage(
             loss = pu_loss(logits, y, config.route_prior)
         else:
             loss = masked_loss(logits, y, weights, config.unlabelled_weight)
+        if config.affinity_weight > 0:
+            loss = loss + config.affinity_weight * affinity_loss(
+                logits, x, config.affinity_window, config.affinity_distance_px, config.affinity_feature_sigma
+            )
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         optimiser.step()
