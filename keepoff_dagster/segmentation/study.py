@@ -6,7 +6,9 @@ between stage 1 and stage 2 (a generator a training sequence, as the `pseudo_lab
 `evaluation.model_probability` (what `evaluation.route_masks` decides on), `threshold_predictions` and `band_table` for
 the scores. Each trained model is scored
 as the product predicts with it (its weight average over its views) and, beside that, by its last iterate and
-on the scan alone, so the study measures what the weight average and the rotation averaging each do.
+on the scan alone, so the study measures what the weight average and the rotation averaging each do. The product's
+scoring is repeated at a label-free operating point (`share_cuts`: the cut that calls the parks' path share of the
+training scans route), to tell how well a model ranks pixels apart from where its p = 0.5 falls.
 """
 
 from __future__ import annotations
@@ -30,6 +32,11 @@ from keepoff_dagster.segmentation.threshold import best_threshold_iou
 from keepoff_dagster.segmentation.unet import from_artifact
 
 METHODS = ("stage1", "stage2", "reference")  # the reference: the same curriculum on the hand labels (an oracle)
+# The share of a scan's disc the label-free operating point calls route, per range mode on the training scans: the
+# middle of the 2 % to 10 % of a scan that the specification's parks put on paths (no hand label sets it).
+ROUTE_SHARE = 0.06
+DECISION = "p >= 0.5"
+SHARE_CUT = f"route share {ROUTE_SHARE:.0%}"
 # best_threshold_route_iou (the range mode's scans pooled only): the IoU at the threshold on the model's probability
 # that the test truth picks, an oracle: how well the model ranks pixels, apart from where p >= 0.5 falls.
 FIGURES = ("route_iou", "precision", "recall", "undriven_route_recall", "best_threshold_route_iou")
@@ -153,7 +160,7 @@ def run_study(
     for park in parks:
         factor = park.test.images.shape[-1] // config.train_width
         threshold, _ = threshold_predictions(park.test, config.threshold_box * factor)
-        frames = [band_table({"threshold": threshold}, park.test).assign(seed=-1, weights="", views=0)]
+        frames = [band_table({"threshold": threshold}, park.test).assign(seed=-1, weights="", views=0, cut="")]
         for seed in seeds:
             say(f"{park.name}, seed {seed}: training {', '.join(methods)}")
             for method, trained in train_methods(
@@ -167,11 +174,28 @@ def run_study(
                         _best_threshold(probability, park.test, mode) if band == "all" else np.nan
                         for mode, band in zip(table["range_mode"], table["band"], strict=True)
                     ]
-                    frames.append(table.assign(seed=seed, weights=variant.weights, views=variant.views))
+                    frames.append(table.assign(seed=seed, weights=variant.weights, views=variant.views, cut=DECISION))
+                    if variant == variants(config)[0]:  # the product's scoring, also at the label-free share cut
+                        cuts = share_cuts(model_probability(artifact, park.train.images, device, variant.views), park.train)
+                        at = np.array([cuts[mode] for mode in park.test.range_modes])[:, None, None]
+                        table = band_table({method: (probability >= at).astype(np.uint8)}, park.test)
+                        frames.append(table.assign(seed=seed, weights=variant.weights, views=variant.views, cut=SHARE_CUT))
         rows += [frame.assign(park=park.name) for frame in frames]
     runs = pd.concat(rows, ignore_index=True).assign(configuration=configuration)
-    front = ["configuration", "park", "method", "weights", "views", "seed", "range_mode", "band"]
+    front = ["configuration", "park", "method", "weights", "views", "cut", "seed", "range_mode", "band"]
     return runs[front + [c for c in runs.columns if c not in front]]
+
+
+def share_cuts(probability: np.ndarray, scans: ScanSet, share: float = ROUTE_SHARE) -> dict[str, float]:
+    """Per range mode, the probability above which `share` of the pixels within the radar's disc lie, over the
+    (training) scans given: an operating point from the model's own ranking and the parks' path share, no labels."""
+    width = probability.shape[-1]
+    rows, cols = np.indices((width, width)) + 0.5
+    disc = np.hypot(rows - width / 2, cols - width / 2) < width / 2
+    return {
+        mode: float(np.quantile(probability[scans.range_modes == mode][:, disc], 1 - share))
+        for mode in sorted(set(scans.range_modes))
+    }
 
 
 def _best_threshold(probability: np.ndarray, test: ScanSet, mode: str) -> float:
@@ -183,7 +207,7 @@ def _best_threshold(probability: np.ndarray, test: ScanSet, mode: str) -> float:
 def summarise(runs: pd.DataFrame) -> pd.DataFrame:
     """Mean, standard deviation (over seeds, n - 1) and seed count of each figure, a row a configuration, park,
     method, variant, range mode and band."""
-    keys = ["configuration", "park", "method", "weights", "views", "range_mode", "band"]
+    keys = ["configuration", "park", "method", "weights", "views", "cut", "range_mode", "band"]
     grouped = runs.groupby(keys, sort=False, dropna=False)
     out = grouped[[f for f in FIGURES if f in runs]].agg(["mean", "std"])
     out.columns = [f"{figure}_{stat}" for figure, stat in out.columns]
@@ -203,7 +227,11 @@ def markdown(summary: pd.DataFrame, figure: str = "route_iou") -> str:
             + " | "
             + np.where(
                 rows["views"] > 0,
-                rows["weights"] + ", " + rows["views"].astype(str) + np.where(rows["views"] > 1, " views", " view"),
+                rows["weights"]
+                + ", "
+                + rows["views"].astype(str)
+                + np.where(rows["views"] > 1, " views", " view")
+                + np.where(rows["cut"] == DECISION, "", ", cut at the " + rows["cut"]),
                 "-",
             )
             + " | "
