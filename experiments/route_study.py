@@ -68,6 +68,7 @@ def main() -> int:
     parser.add_argument("--configuration", nargs="+", action="append", metavar="NAME [KEY=VALUE ...]")
     parser.add_argument("--out", default=str(ROOT / "experiments" / "results" / "route_study"), help="path stem of .md/.csv")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--product-only", action="store_true", help="score each model the product's way alone")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     configurations = parse_configurations(args.configuration)
@@ -94,6 +95,7 @@ def main() -> int:
                 configuration=name,
                 say=lambda line: print(f"[{(time.perf_counter() - started) / 60:.1f} min] {line}", flush=True),
                 stage1_runs=stage1_runs,
+                product_only=args.product_only,
             )
             for name, config in curricula.items()
         ],

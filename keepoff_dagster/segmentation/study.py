@@ -147,11 +147,13 @@ def run_study(
     device: torch.device | str = "cpu",
     say: Callable[[str], None] = print,
     stage1_runs: dict[str, Trained] | None = None,
+    product_only: bool = False,
 ) -> pd.DataFrame:
     """A row a park, seed, method, scoring variant, range mode and band (`evaluation.band_table`'s figures).
 
     The best single threshold is scored once a park (it has no seed; it is chosen with the test truth in hand).
-    Pass the same `stage1_runs` dict to the calls of one study to train each distinct stage 1 once.
+    Pass the same `stage1_runs` dict to the calls of one study to train each distinct stage 1 once; `product_only`
+    scores each model the product's way alone (and at the share cut), not also without each averaging.
     """
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
@@ -166,7 +168,7 @@ def run_study(
             for method, trained in train_methods(
                 park, config, methods, preset=preset, seed=seed, device=device, stage1_runs=stage1_runs
             ).items():
-                for variant in variants(config):
+                for variant in variants(config)[:1] if product_only else variants(config):
                     artifact = trained.artifact if variant.weights == "average" else trained.last_iterate
                     probability = model_probability(artifact, park.test.images, device, views=variant.views)
                     table = band_table({method: (probability >= 0.5).astype(np.uint8)}, park.test)

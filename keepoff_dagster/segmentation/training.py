@@ -84,12 +84,13 @@ def pu_loss(logits: torch.Tensor, labels: torch.Tensor, prior: float, labelled_n
 
 
 def _neighbour_offsets(window: int, distance_px: float) -> torch.Tensor:
-    """The Gaussian spatial weight [1, window², 1, 1] of each neighbour in a square window, the centre 0."""
+    """The Gaussian spatial weight [1, window², 1, 1] of each neighbour in a square window, the centre 0, summing to
+    1: the loss is then a pixel's expected disagreement with a neighbour, on the scale of the labelled loss."""
     offsets = torch.arange(window, dtype=torch.float32) - window // 2
     squared = (offsets[:, None] ** 2 + offsets[None, :] ** 2).reshape(-1)
     spatial = torch.exp(-squared / (2 * distance_px**2))
     spatial[squared == 0] = 0.0
-    return spatial.view(1, -1, 1, 1)
+    return (spatial / spatial.sum()).view(1, -1, 1, 1)
 
 
 def affinity_loss(
@@ -99,9 +100,10 @@ def affinity_loss(
 
     At half resolution (the route probability and the scan 2x2-averaged, the scan then 3x3 box-smoothed so that
     single-look speckle does not set the affinity), each pixel's disagreement with its neighbours in a `window`
-    square, p_i (1 - p_j) + (1 - p_i) p_j, weighted by a Gaussian of their distance (`distance_px`) times a Gaussian
-    of their smoothed scans' difference (`feature_sigma`), summed over neighbours inside the view and averaged
-    over pixels. Written here because no kept library has it for PyTorch; `F.unfold` gathers the neighbours.
+    square, p_i (1 - p_j) + (1 - p_i) p_j, weighted by a Gaussian of their distance (`distance_px`, the weights
+    summing to 1) times a Gaussian of their smoothed scans' difference (`feature_sigma`), summed over neighbours
+    inside the view and averaged over pixels. Written here because no kept library has it for PyTorch; `F.unfold`
+    gathers the neighbours.
     """
     probability = F.avg_pool2d(torch.sigmoid(logits), 2)
     feature = F.avg_pool2d(F.avg_pool2d(images, 2), 3, stride=1, padding=1, count_include_pad=False)
