@@ -9,7 +9,9 @@ never saw). A configuration is the preset's curriculum with dotted overrides, e.
 
 (without --configuration: the preset as it is). Each trained model is scored as the product predicts (its weight
 average, over the curriculum's views), and by its weight average on the scan alone and its last iterate on the scan
-alone, so the table shows what each averaging does to the spread between seeds.
+alone, so the table shows what each averaging does to the spread between seeds (`--product-only`: the first alone).
+`--runs A_runs.csv B_runs.csv --out STEM` tables studies run apart (other parks, other configurations) as one,
+without training.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from keepoff_dagster import presets
 from keepoff_dagster.formats.files import write_text_atomic
 from keepoff_dagster.resources.lake import DataLake
 from keepoff_dagster.segmentation.config import with_overrides
-from keepoff_dagster.segmentation.study import FIGURES, METHODS, load_park, markdown, run_study, summarise
+from keepoff_dagster.segmentation.study import FIGURES, METHODS, SHARE_CUT, load_park, markdown, run_study, summarise
 from keepoff_dagster.sim.dataset import MARKER
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -59,9 +61,28 @@ def parse_configurations(given: list[list[str]] | None) -> dict[str, dict]:
     return out
 
 
+def write_results(runs: pd.DataFrame, out: Path, header: list[str]) -> None:
+    """The summary CSV, the runs CSV and the markdown tables of every figure, each written whole."""
+    summary = summarise(runs)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out.with_suffix(".csv"), summary.to_csv(index=False, float_format="%.4f"))
+    write_text_atomic(out.with_name(out.name + "_runs.csv"), runs.to_csv(index=False, float_format="%.4f"))
+    body = "\n".join(markdown(summary, figure) for figure in FIGURES)
+    write_text_atomic(out.with_suffix(".md"), "\n".join(["# Route study", "", *header, ""]) + "\n" + body)
+    print(f"route study: {len(runs)} rows; {out.with_suffix('.md')} and {out.with_suffix('.csv')}")
+
+
+NOTES = [
+    "Scored on each park's hand-labelled test scans at the stored geometry; `all`: the range mode's scans pooled.",
+    "`scored as`: the weight average (what the product saves) or the last iterate, over how many views of each scan;",
+    f"`cut at the {SHARE_CUT}`: at the probability that calls that share of the training scans' disc route (no labels).",
+]
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--lake", action="append", required=True, help="a data lake with labelled_radar_shards (repeat)")
+    parser.add_argument("--lake", action="append", help="a data lake with labelled_radar_shards (repeat)")
+    parser.add_argument("--runs", nargs="+", help="instead of training: tables from studies' saved *_runs.csv, pooled")
     parser.add_argument("--preset", default="demo", choices=presets.NAMES)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds (default: 0 1 2)")
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
@@ -70,6 +91,16 @@ def main() -> int:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--product-only", action="store_true", help="score each model the product's way alone")
     args = parser.parse_args()
+    if args.runs:
+        runs = pd.concat([pd.read_csv(path, keep_default_na=False, na_values=[""]) for path in args.runs], ignore_index=True)
+        runs[["weights", "cut"]] = runs[["weights", "cut"]].fillna("")
+        sources = ", ".join(f"`{Path(path).name}`" for path in args.runs)
+        write_results(
+            runs, Path(args.out), [f"Pooled from the runs of {sources} (each study's command in its own table).", *NOTES]
+        )
+        return 0
+    if not args.lake:
+        parser.error("--lake (one or more) or --runs is required")
     torch.set_num_threads(args.threads)
     configurations = parse_configurations(args.configuration)
     base = presets.curriculum(args.preset)
@@ -102,27 +133,16 @@ def main() -> int:
         ignore_index=True,
     )
     minutes = (time.perf_counter() - started) / 60
-    summary = summarise(runs)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(out.with_suffix(".csv"), summary.to_csv(index=False, float_format="%.4f"))
-    write_text_atomic(out.with_name(out.name + "_runs.csv"), runs.to_csv(index=False, float_format="%.4f"))
     header = [
-        "# Route study",
-        "",
         f"`{' '.join(['experiments/route_study.py', *sys.argv[1:]])}`: preset {args.preset}, training seeds "
         f"{' '.join(map(str, args.seeds))}, {minutes:.0f} min on {torch.get_num_threads()} threads.",
         "",
         "Configurations: "
         + "; ".join(f"{n} ({', '.join(f'{k}={v}' for k, v in c.items()) or 'as the preset'})" for n, c in configurations.items())
         + ".",
-        "Scored on each park's hand-labelled test scans at the stored geometry; `all`: the range mode's scans pooled.",
-        "`scored as`: the weight average (what the product saves) or the last iterate, over how many views of each scan.",
-        "",
+        *NOTES,
     ]
-    body = "\n".join(markdown(summary, figure) for figure in FIGURES)
-    write_text_atomic(out.with_suffix(".md"), "\n".join(header) + "\n" + body)
-    print(f"route study: {len(runs)} rows in {minutes:.1f} min; {out.with_suffix('.md')} and {out.with_suffix('.csv')}")
+    write_results(runs, Path(args.out), header)
     return 0
 
 

@@ -232,6 +232,12 @@ def test_the_study_command_writes_its_table_and_csv(tiny_lake: Path, tmp_path: P
     assert set(summary["method"]) == {"stage1", "threshold"} and set(summary["configuration"]) == {"short"}
     text = out.with_suffix(".md").read_text()
     assert "stage1.iterations=8" in text and "route iou, mean +- std over seeds" in text
+    pooled = tmp_path / "results" / "pooled"  # a study split over runs (parks, configurations), tabled as one
+    runs = str(out.with_name(out.name + "_runs.csv"))
+    done = subprocess.run([*command[:2], "--runs", runs, runs, "--out", str(pooled)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    again = pd.read_csv(pooled.with_suffix(".csv"))
+    assert (again["seeds"] == 2 * summary.set_index(list(summary.columns[:8]))["seeds"].to_numpy()).all()
     assert load_scans([tiny_lake / "assets" / "labelled_radar_shards" / "test-01-short"], None).resolutions[0] == 0.2
 
 
