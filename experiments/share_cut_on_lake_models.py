@@ -1,0 +1,49 @@
+"""The lake's trained route models scored at p >= 0.5 and at the study's label-free share cut (`study.share_cuts`),
+short and long range pooled: a one-seed look, for a model the study does not retrain (the full-supervision reference).
+
+    .venv/bin/python experiments/share_cut_on_lake_models.py data_lake [data_lake_seed1 ...]
+
+About a minute a lake on two cores.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from keepoff_dagster import presets
+from keepoff_dagster.resources.lake import DataLake
+from keepoff_dagster.segmentation.evaluation import band_table, model_probability
+from keepoff_dagster.segmentation.study import DECISION, SHARE_CUT, load_park, share_cuts
+from keepoff_dagster.segmentation.unet import load_artifact
+
+MODELS = ("stage1_route_model", "stage2_route_model", "full_supervision_reference")
+
+
+def main() -> None:
+    torch.set_num_threads(2)
+    rows = []
+    for given in sys.argv[1:] or ["data_lake"]:
+        lake = DataLake(root=str(Path(given).resolve()))
+        folders = list(lake.partition_folders("labelled_radar_shards").values())
+        park = load_park(given, folders, presets.curriculum("demo").train_width)
+        for name in MODELS:
+            artifact = load_artifact(lake.asset_file(name, extension=".pt"))
+            cuts = share_cuts(model_probability(artifact, park.train.images), park.train)
+            probability = model_probability(artifact, park.test.images)
+            at = np.array([cuts[mode] for mode in park.test.range_modes])[:, None, None]
+            for cut, decided in ((DECISION, probability >= 0.5), (SHARE_CUT, probability >= at)):
+                table = band_table({name: decided.astype(np.uint8)}, park.test)
+                for _, row in table[table["band"] == "all"].iterrows():
+                    rows.append(
+                        {"lake": given, "model": name, "cut": cut, **row[["range_mode", "route_iou", "precision", "recall"]]}
+                    )
+    print(pd.DataFrame(rows).to_markdown(index=False, floatfmt=".3f"))
+
+
+if __name__ == "__main__":
+    main()
