@@ -22,7 +22,16 @@ from keepoff_dagster.segmentation.curriculum import train_curriculum
 from keepoff_dagster.segmentation.data import ScanSet, load_scans, normalise
 from keepoff_dagster.segmentation.evaluation import band_table
 from keepoff_dagster.segmentation.metrics import RANGE_BANDS_M, evaluate_bands
-from keepoff_dagster.segmentation.study import SHARE_CUT, load_park, markdown, run_study, share_cuts, summarise, train_methods
+from keepoff_dagster.segmentation.study import (
+    DECISION,
+    SHARE_CUT,
+    load_park,
+    markdown,
+    run_study,
+    share_cuts,
+    summarise,
+    train_methods,
+)
 from keepoff_dagster.segmentation.training import predict
 from keepoff_dagster.segmentation.unet import UNet
 
@@ -186,10 +195,12 @@ def test_the_study_trains_each_method_with_each_seed_and_reports_mean_and_spread
     summary = summarise(runs)
     pooled = summary[(summary["band"] == "all") & (summary["method"] == "stage2")]
     assert (pooled["seeds"] == 2).all() and pooled["route_iou_std"].notna().all()
+    pooled = pooled[pooled["cut"] == DECISION]  # the oracle's ranking is scored beside p >= 0.5 only
     ranking = pooled["best_threshold_route_iou_mean"]  # the oracle operating point: never below p >= 0.5's IoU
     assert ranking.between(0, 1).all() and (ranking >= pooled["route_iou_mean"] - 1e-9).all()
     assert summary[summary["band"] != "all"]["best_threshold_route_iou_mean"].isna().all()
-    by_seed = trained[(trained["method"] == "stage2") & (trained["band"] == "all") & (trained["weights"] == "average")]
+    by_seed = trained[(trained["method"] == "stage2") & (trained["band"] == "all") & (trained["cut"] == DECISION)]
+    by_seed = by_seed[by_seed["weights"] == "average"]
     assert np.isclose(pooled.iloc[0]["route_iou_mean"], by_seed[by_seed["views"] == 4]["route_iou"].mean())
     assert "+-" in markdown(summary) and "0-15 m" in markdown(summary)
 
