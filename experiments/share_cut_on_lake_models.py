@@ -18,7 +18,7 @@ import torch
 from keepoff_dagster import presets
 from keepoff_dagster.resources.lake import DataLake
 from keepoff_dagster.segmentation.evaluation import band_table, model_probability
-from keepoff_dagster.segmentation.study import DECISION, SHARE_CUT, load_park, share_cuts
+from keepoff_dagster.segmentation.study import DECISION, SHARE_CUT, at_share_cut, load_park
 from keepoff_dagster.segmentation.unet import load_artifact
 
 MODELS = ("stage1_route_model", "stage2_route_model", "full_supervision_reference")
@@ -33,11 +33,11 @@ def main() -> None:
         park = load_park(given, folders, presets.curriculum("demo").train_width)
         for name in MODELS:
             artifact = load_artifact(lake.asset_file(name, extension=".pt"))
-            cuts = share_cuts(model_probability(artifact, park.train.images), park.train)
             probability = model_probability(artifact, park.test.images)
-            at = np.array([cuts[mode] for mode in park.test.range_modes])[:, None, None]
-            for cut, decided in ((DECISION, probability >= 0.5), (SHARE_CUT, probability >= at)):
-                table = band_table({name: decided.astype(np.uint8)}, park.test)
+            views = int(artifact["config"].get("views", 1))
+            shared = at_share_cut(artifact, park, probability, "cpu", views)
+            for cut, decided in ((DECISION, (probability >= 0.5).astype(np.uint8)), (SHARE_CUT, shared)):
+                table = band_table({name: decided}, park.test)
                 for _, row in table[table["band"] == "all"].iterrows():
                     rows.append(
                         {"lake": given, "model": name, "cut": cut, **row[["range_mode", "route_iou", "precision", "recall"]]}

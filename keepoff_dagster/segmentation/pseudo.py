@@ -16,6 +16,7 @@ import pandas as pd
 import torch
 import torch.nn.functional as F  # noqa: N812 (the PyTorch convention)
 
+from keepoff_dagster.formats.cartesian import pixel_ranges
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.radar.labels import label_precision, summarise_precision
 from keepoff_dagster.radar.shards import png_bytes
@@ -78,8 +79,7 @@ def ring_cuts(probability: np.ndarray, config: PseudoLabelConfig) -> tuple[np.nd
     if config.rings <= 0:
         return route_at, not_route_at
     half = probability.shape[-1] / 2
-    rows, cols = np.indices(probability.shape) + 0.5
-    ring = (np.hypot(rows - half, cols - half) / half * config.rings).astype(int)
+    ring = (pixel_ranges(probability.shape[-1]) / half * config.rings).astype(int)  # cached per width
     for k in range(config.rings):
         inside = ring == k
         values = probability[inside]

@@ -22,6 +22,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from keepoff_dagster.formats.cartesian import pixel_ranges
 from keepoff_dagster.radar.shards import png_image, shard_split
 from keepoff_dagster.segmentation.config import CurriculumConfig
 from keepoff_dagster.segmentation.curriculum import Trained, train_curriculum
@@ -168,7 +169,8 @@ def run_study(
             for method, trained in train_methods(
                 park, config, methods, preset=preset, seed=seed, device=device, stage1_runs=stage1_runs
             ).items():
-                for variant in variants(config)[:1] if product_only else variants(config):
+                chosen = variants(config)
+                for variant in chosen[:1] if product_only else chosen:
                     artifact = trained.artifact if variant.weights == "average" else trained.last_iterate
                     probability = model_probability(artifact, park.test.images, device, views=variant.views)
                     table = band_table({method: (probability >= 0.5).astype(np.uint8)}, park.test)
@@ -177,10 +179,9 @@ def run_study(
                         for mode, band in zip(table["range_mode"], table["band"], strict=True)
                     ]
                     frames.append(table.assign(seed=seed, weights=variant.weights, views=variant.views, cut=DECISION))
-                    if variant == variants(config)[0]:  # the product's scoring, also at the label-free share cut
-                        cuts = share_cuts(model_probability(artifact, park.train.images, device, variant.views), park.train)
-                        at = np.array([cuts[mode] for mode in park.test.range_modes])[:, None, None]
-                        table = band_table({method: (probability >= at).astype(np.uint8)}, park.test)
+                    if variant == chosen[0]:  # the product's scoring, also at the label-free share cut
+                        decided = at_share_cut(artifact, park, probability, device, variant.views)
+                        table = band_table({method: decided}, park.test)
                         frames.append(table.assign(seed=seed, weights=variant.weights, views=variant.views, cut=SHARE_CUT))
         rows += [frame.assign(park=park.name) for frame in frames]
     runs = pd.concat(rows, ignore_index=True).assign(configuration=configuration)
@@ -192,12 +193,19 @@ def share_cuts(probability: np.ndarray, scans: ScanSet, share: float = ROUTE_SHA
     """Per range mode, the probability above which `share` of the pixels within the radar's disc lie, over the
     (training) scans given: an operating point from the model's own ranking and the parks' path share, no labels."""
     width = probability.shape[-1]
-    rows, cols = np.indices((width, width)) + 0.5
-    disc = np.hypot(rows - width / 2, cols - width / 2) < width / 2
+    disc = pixel_ranges(width) < width / 2
     return {
         mode: float(np.quantile(probability[scans.range_modes == mode][:, disc], 1 - share))
         for mode in sorted(set(scans.range_modes))
     }
+
+
+def at_share_cut(artifact: dict, park: Park, probability: np.ndarray, device, views: int) -> np.ndarray:
+    """0/1 route masks of the park's test scans from their `probability` by the model `artifact`, cut per range mode
+    at its `share_cuts` on the park's training scans (seen over `views`)."""
+    cuts = share_cuts(model_probability(artifact, park.train.images, device, views), park.train)
+    at = np.array([cuts[mode] for mode in park.test.range_modes])[:, None, None]
+    return (probability >= at).astype(np.uint8)
 
 
 def _best_threshold(probability: np.ndarray, test: ScanSet, mode: str) -> float:
