@@ -29,7 +29,7 @@ from keepoff_dagster import presets
 from keepoff_dagster.formats.files import write_text_atomic
 from keepoff_dagster.resources.lake import DataLake
 from keepoff_dagster.segmentation.config import with_overrides
-from keepoff_dagster.segmentation.study import FIGURES, METHODS, SHARE_CUT, load_park, markdown, run_study, summarise
+from keepoff_dagster.segmentation.study import FIGURES, METHODS, load_park, markdown, run_study, summarise
 from keepoff_dagster.sim.dataset import MARKER
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -75,7 +75,7 @@ def write_results(runs: pd.DataFrame, out: Path, header: list[str]) -> None:
 NOTES = [
     "Scored on each park's hand-labelled test scans at the stored geometry; `all`: the range mode's scans pooled.",
     "`scored as`: the weight average (what the product saves) or the last iterate, over how many views of each scan;",
-    f"`cut at the {SHARE_CUT}`: at the probability that calls that share of the training scans' disc route (no labels).",
+    "`cut at the route share N%`: at the model's stored cut, which calls N% of the training scans' disc route (no labels).",
 ]
 
 

@@ -1,5 +1,6 @@
-"""The lake's trained route models scored at p >= 0.5 and at the study's label-free share cut (`study.share_cuts`),
-short and long range pooled: a one-seed look, for a model the study does not retrain (the full-supervision reference).
+"""The lake's trained route models scored at p >= 0.5 and at their stored cut (`decision.share_cuts`, computed here on
+the park's training scans for a model saved before it stored one), short and long range pooled: a one-seed look, for a
+model the study does not retrain (the full-supervision reference).
 
     .venv/bin/python experiments/share_cut_on_lake_models.py data_lake [data_lake_seed1 ...]
 
@@ -17,8 +18,10 @@ import torch
 
 from keepoff_dagster import presets
 from keepoff_dagster.resources.lake import DataLake
+from keepoff_dagster.segmentation.config import CurriculumConfig
+from keepoff_dagster.segmentation.decision import decide, scan_cuts, share_cuts
 from keepoff_dagster.segmentation.evaluation import band_table, model_probability
-from keepoff_dagster.segmentation.study import DECISION, SHARE_CUT, at_share_cut, load_park
+from keepoff_dagster.segmentation.study import DECISION, load_park, share_cut_label
 from keepoff_dagster.segmentation.unet import load_artifact
 
 MODELS = ("stage1_route_model", "stage2_route_model", "full_supervision_reference")
@@ -34,9 +37,13 @@ def main() -> None:
         for name in MODELS:
             artifact = load_artifact(lake.asset_file(name, extension=".pt"))
             probability = model_probability(artifact, park.test.images)
-            views = int(artifact["config"].get("views", 1))
-            shared = at_share_cut(artifact, park, probability, "cpu", views)
-            for cut, decided in ((DECISION, (probability >= 0.5).astype(np.uint8)), (SHARE_CUT, shared)):
+            config = artifact["config"]
+            if "route_cuts" not in config:
+                training = model_probability(artifact, park.train.images)
+                config = {**config, "route_cuts": share_cuts(training, park.train.range_modes, CurriculumConfig.route_share)}
+            stored = decide(probability, scan_cuts(config, park.test.range_modes))
+            label = share_cut_label(presets.curriculum("demo"))
+            for cut, decided in ((DECISION, (probability >= 0.5).astype(np.uint8)), (label, stored)):
                 table = band_table({name: decided}, park.test)
                 for _, row in table[table["band"] == "all"].iterrows():
                     rows.append(

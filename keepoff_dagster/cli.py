@@ -19,6 +19,7 @@ from keepoff_dagster.formats import BadDataError, RadarScan, read_scan
 from keepoff_dagster.formats.errors import DataWarning
 from keepoff_dagster.formats.files import ForeignFolderError
 from keepoff_dagster.formats.limits import TooLargeError
+from keepoff_dagster.formats.sequence import RANGE_MODES
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -144,8 +145,9 @@ def _registered_model(command: str) -> Path:
     return fallback
 
 
-def _scans_to_segment(source: Path) -> tuple[list[Path], Callable[[Path], RadarScan], float | None]:
-    """The scan files of PNG_OR_DIR, a reader that checks each against its sequence.json, and the range resolution there.
+def _scans_to_segment(source: Path) -> tuple[list[Path], Callable[[Path], RadarScan], float | None, str | None]:
+    """The scan files of PNG_OR_DIR, a reader that checks each against its sequence.json, and the range resolution and
+    range mode there.
 
     Inside a sequence (its folder, its radar/ folder or one of its scans) every scan must have
     the azimuths and range bins sequence.json gives, and the sequence's radar.timestamps must
@@ -159,12 +161,12 @@ def _scans_to_segment(source: Path) -> tuple[list[Path], Callable[[Path], RadarS
     if root is None:
         folder = source / "radar" if source.is_dir() and (source / "radar").is_dir() else source
         scans = sorted(folder.glob("*.png")) if folder.is_dir() else [source]
-        return scans, read_scan, None
+        return scans, read_scan, None, None
     sequence = Sequence(root)
     radar = sequence.config.radar
     scans = [sequence.scan_path(t) for t in sequence.scan_timestamps] if source.is_dir() else [source]
     read = functools.partial(read_scan, num_azimuths=radar.num_azimuths, num_bins=radar.num_bins)
-    return scans, read, radar.range_resolution_m
+    return scans, read, radar.range_resolution_m, radar.range_mode
 
 
 def _segment(args: argparse.Namespace) -> int:
@@ -177,12 +179,13 @@ def _segment(args: argparse.Namespace) -> int:
     from keepoff_dagster.formats.files import owned_folder, write_bytes_atomic
     from keepoff_dagster.formats.masks import ROUTE, UNKNOWN, write_mask
     from keepoff_dagster.formats.png import encode_image
+    from keepoff_dagster.segmentation.decision import scan_cuts
     from keepoff_dagster.segmentation.inference import segment
     from keepoff_dagster.segmentation.unet import from_artifact, load_artifact
     from keepoff_dagster.viz import overlay
 
     source, out = Path(args.scans), Path(args.out)
-    scans, read, sequence_resolution = _scans_to_segment(source)
+    scans, read, sequence_resolution, sequence_mode = _scans_to_segment(source)
     if not scans:
         raise BadDataError(source, "no scan PNGs in the folder")
     if out.resolve() in {p.parent.resolve() for p in scans}:
@@ -194,6 +197,7 @@ def _segment(args: argparse.Namespace) -> int:
     if not model_path.exists():
         raise RefusedError(f"{model_path}: no model (materialise stage2_route_model or pass --model)")
     model, config = from_artifact(load_artifact(model_path))
+    cut = float(scan_cuts(config, [args.range_mode or sequence_mode or RANGE_MODES[0]])[0])
     started = time.perf_counter()
     route_share, bad = [], []
     with owned_folder(out, "segment") as staging:  # new, empty or an earlier segment's: replaced whole at the end
@@ -211,6 +215,7 @@ def _segment(args: argparse.Namespace) -> int:
                 args.cart_width,
                 args.cart_resolution,
                 views=int(config.get("views", 1)),
+                cut=cut,
             )
             write_mask(staging / f"{scan.timestamp_us}.png", mask)
             overlay_png = encode_image(overlay(image, mask)[:, :, ::-1], "the overlay")  # RGB -> BGR
@@ -268,7 +273,14 @@ def _route_map(args: argparse.Namespace) -> int:
     cartesian = CartesianConfig(args.cart_width, _per_range_mode(args.cart_resolution, geometry.resolution_m))
     started = time.perf_counter()
     drive = map_drive(
-        sequence, fused, model, int(config["train_width"]), cartesian, route_config, views=int(config.get("views", 1))
+        sequence,
+        fused,
+        model,
+        int(config["train_width"]),
+        cartesian,
+        route_config,
+        views=int(config.get("views", 1)),
+        route_cuts=config.get("route_cuts"),
     )
     with owned_folder(out, "route-map") as staging:  # new, empty or an earlier route-map's: replaced whole at the end
         save_drive_map(staging, drive, origin, route_config.route_threshold)
@@ -399,6 +411,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--cart-resolution", type=_metres_a_pixel, default=presets.STORED.resolution("short"), help="metres a Cartesian pixel"
     )
     segment.add_argument("--range-resolution", type=_positive_float, help="metres a bin (default: from sequence.json)")
+    segment.add_argument(
+        "--range-mode",
+        choices=RANGE_MODES,
+        help="whose stored route cut decides (default: from sequence.json, else short, as --cart-resolution's default)",
+    )
     segment.set_defaults(handler=_segment)
 
     route_map = commands.add_parser("route-map", help="a drive's route map (ROS map_server PGM + YAML) from its scans")

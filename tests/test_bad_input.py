@@ -401,6 +401,13 @@ ROUTE_FAULTS = {
         "config field unet.heads is 3: not a unet setting (depth, width)",
     ),
     "views 3": ({"views": 3}, "config field views is 3: expected one of (1, 2, 4, 8)"),
+    "a cut of 1": ({"route_cuts": {"short": 1.0}}, "config field route_cuts.short is 1.0: expected a probability"),
+    "a NaN cut": ({"route_cuts": {"long": float("nan")}}, "config field route_cuts.long is nan: expected a probability"),
+    "a cut for no range mode": (
+        {"route_cuts": {"medium": 0.3}},
+        "config field route_cuts.medium is 0.3: not a route_cuts setting (long, short)",
+    ),
+    "cuts not a table": ({"route_cuts": 0.3}, "config field route_cuts is 0.3: expected a cut a range mode"),
     "NaN weights": ({"weights": _nan}, "state_dict head.weight holds 4 non-finite weights (NaN or inf)"),
 }
 

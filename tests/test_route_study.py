@@ -24,11 +24,10 @@ from keepoff_dagster.segmentation.evaluation import band_table
 from keepoff_dagster.segmentation.metrics import RANGE_BANDS_M, evaluate_bands
 from keepoff_dagster.segmentation.study import (
     DECISION,
-    SHARE_CUT,
     load_park,
     markdown,
     run_study,
-    share_cuts,
+    share_cut_label,
     summarise,
     train_methods,
 )
@@ -190,7 +189,7 @@ def test_the_study_trains_each_method_with_each_seed_and_reports_mean_and_spread
     trained = runs[runs["method"] != "threshold"]
     assert set(trained["method"]) == {"stage1", "stage2", "reference"} and set(trained["seed"]) == {0, 1}
     assert set(zip(trained["weights"], trained["views"], strict=True)) == {("average", 4), ("average", 1), ("last iterate", 1)}
-    at_share = trained[trained["cut"] == SHARE_CUT]  # the product's scoring again, at the label-free operating point
+    at_share = trained[trained["cut"] == share_cut_label(config)]  # the product's scoring again, at its stored cut
     assert set(zip(at_share["weights"], at_share["views"], strict=True)) == {("average", 4)} and len(at_share) > 0
     summary = summarise(runs)
     pooled = summary[(summary["band"] == "all") & (summary["method"] == "stage2")]
@@ -203,20 +202,6 @@ def test_the_study_trains_each_method_with_each_seed_and_reports_mean_and_spread
     by_seed = by_seed[by_seed["weights"] == "average"]
     assert np.isclose(pooled.iloc[0]["route_iou_mean"], by_seed[by_seed["views"] == 4]["route_iou"].mean())
     assert "+-" in markdown(summary) and "0-15 m" in markdown(summary)
-
-
-def test_the_share_cut_calls_that_share_of_each_modes_disc_route() -> None:
-    width = 40
-    rng = np.random.default_rng(0)
-    probability = np.stack([rng.uniform(0, 1, (width, width)), rng.uniform(0, 0.2, (width, width))])
-    blank = np.zeros((2, width, width), np.uint8)
-    scans = ScanSet(np.array(["a", "b"]), np.array([0, 1]), np.array(["short", "long"]), blank, blank, None, None)
-    cuts = share_cuts(probability, scans, share=0.1)
-    rows, cols = np.indices((width, width)) + 0.5
-    disc = np.hypot(rows - width / 2, cols - width / 2) < width / 2
-    for k, mode in enumerate(("short", "long")):
-        assert (probability[k][disc] > cuts[mode]).mean() == pytest.approx(0.1, abs=0.01)
-    assert cuts["short"] == pytest.approx(0.9, abs=0.03) and cuts["long"] == pytest.approx(0.18, abs=0.01)
 
 
 def test_configurations_that_differ_after_stage1_share_its_training(tiny_lake: Path) -> None:

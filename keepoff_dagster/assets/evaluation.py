@@ -85,7 +85,7 @@ class EvaluationSettings(Config):
 @asset(
     automation_condition=AutomationCondition.eager(),  # follows retraining_job when the automation sensor is on
     group_name="evaluation",
-    code_version="6",  # 6: range bands, each model's weight average over its views
+    code_version="7",  # 6: range bands, each model's weight average over its views; 7: each model's stored cut
     kinds={"parquet", "mlflow"},
     check_specs=[
         AssetCheckSpec(
@@ -114,6 +114,7 @@ def route_segmentation_evaluation(
     import mlflow as mlflow_api
 
     from keepoff_dagster.segmentation.data import load_scans
+    from keepoff_dagster.segmentation.decision import scan_cuts
     from keepoff_dagster.segmentation.evaluation import band_table, goal_table, route_masks, score_table, threshold_predictions
     from keepoff_dagster.segmentation.metrics import RANGE_BANDS_M, band_key, band_name
     from keepoff_dagster.segmentation.unet import load_artifact
@@ -135,8 +136,14 @@ def route_segmentation_evaluation(
     champion = download_champion(mlflow.resolved_tracking_uri())  # scored here too, for the champion rule
     if champion is not None:
         models["champion"] = load_artifact(champion[0])
-    # each model as the product predicts: its weight average, over its views, scaled up
-    predictions = {key: route_masks(artifact, scans.images, device) for key, artifact in models.items()}
+    # each model as the product predicts: its weight average, over its views, scaled up, cut where it stores
+    predictions = {key: route_masks(artifact, scans.images, scans.range_modes, device) for key, artifact in models.items()}
+    modes = sorted(set(scans.range_modes))
+    cuts = {  # where each model decides, per range mode (segmentation.decision; p >= 0.5 where it stores none)
+        f"{key}_route_cut_{mode}": float(cut)
+        for key, artifact in models.items()
+        for mode, cut in zip(modes, scan_cuts(artifact["config"], modes), strict=True)
+    }
     predictions["threshold"], best = threshold_predictions(scans, preset.threshold_box * factor)
     predictions["all_route"] = np.ones_like(scans.hand_labels)
     labelled = {METHODS[key]: predicted for key, predicted in predictions.items()}
@@ -186,7 +193,7 @@ def route_segmentation_evaluation(
         markdown = "\n\n".join(t.to_markdown(index=False, floatfmt=".3f") for t in (table, bands, goals))
         (Path(tmp) / "evaluation.md").write_text(markdown + "\n")
         mlflow_api.log_params({"test_scans": len(scans), "preset": compute.training_preset, "threshold": best["threshold"]})
-        mlflow_api.log_metrics(metrics)
+        mlflow_api.log_metrics(metrics | cuts)
         mlflow_api.set_tag("registration", "allowed: every goal met" if passed else f"blocked by {CHECK}")
         mlflow_api.set_tags({f"keepoff.{k}": v for k, v in identity.items()})
         mlflow_api.log_artifact(str(grid))
@@ -204,6 +211,7 @@ def route_segmentation_evaluation(
                 "test_scans": len(scans),
                 "geometry": f"{stored} px stored, models at {preset.train_width} px, predictions scaled up before the decision",
                 **figures,
+                **cuts,
                 **identity,
                 "figure": MetadataValue.md(image),
                 "mlflow_run": MetadataValue.url(link),

@@ -71,7 +71,7 @@ def _rounded(scores: dict[str, float]) -> dict[str, float | int]:
 
 @asset(
     group_name="mapping",
-    code_version="1",
+    code_version="2",  # 2: each scan recentred on the model's stored cut before it is fused
     kinds={"numpy", "mlflow"},
     partitions_def=sequence_partitions,
     deps=[registered_route_model],  # the champion, read from the MLflow registry
@@ -111,6 +111,7 @@ def route_map(
         shadow_depth_m=config.shadow_depth_m,
         progress=lambda done, total: _log_progress(context, done, total),
         views=int(model_config.get("views", 1)),
+        route_cuts=model_config.get("route_cuts"),
     )
     folder = lake.local_path(ROUTE_MAPS, context.partition_key)
     yaml_path = save_drive_map(folder, drive, sequence.config.origin, config.route_threshold)

@@ -37,7 +37,7 @@ TRAINED_MODEL = {
     "pool": GPU_POOL,
     "op_tags": TRAINING_RESOURCES,
     "group_name": "training",
-    "code_version": "7",  # 6: logged as an MLflow model too; 7: the weight average (EMA) is the model
+    "code_version": "8",  # 6: logged as an MLflow model too; 7: the weight average (EMA) is the model; 8: its cut
     "io_manager_key": "model_io_manager",
     "kinds": {"pytorch", "mlflow"},
 }
@@ -366,7 +366,7 @@ def no_curriculum_baseline(
     return _train_from_scratch(context, config, lake, compute, mlflow, labelled_radar_shards, ("baseline",))
 
 
-@asset(**{**TRAINED_MODEL, "code_version": "8"})  # 6: the curriculum's loss; 7: MLflow model; 8: the EMA
+@asset(**{**TRAINED_MODEL, "code_version": "9"})  # 6: the curriculum's loss; 7: MLflow model; 8: the EMA; 9: its cut
 def full_supervision_reference(
     context: AssetExecutionContext,
     config: StageSettings,

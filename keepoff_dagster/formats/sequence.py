@@ -24,6 +24,8 @@ EARTH_RADIUS_M = 6_371_000.0
 MAX_FIX_DISTANCE_M = 50_000.0  # a park drive stays within a few km of its origin; 50 km leaves room for any drive
 
 Terrain = Literal["grass", "gravel", "asphalt"]  # the terrains, in the order of their codes
+RangeMode = Literal["short", "long"]  # the radar's two configurations (simulation.md): range resolution and reach
+RANGE_MODES: tuple[str, ...] = get_args(RangeMode)
 TERRAINS: tuple[str, ...] = get_args(Terrain)
 
 
@@ -44,7 +46,7 @@ class RadarConfig(_Strict):
     """The scanning radar: what the PNG cannot say about itself."""
 
     model: str = "Navtech CTS350-X"
-    range_mode: Literal["short", "long"] = "short"
+    range_mode: RangeMode = "short"
     num_azimuths: int = Field(gt=0, description="rows of every scan PNG: no default, a wrong one blames every scan")
     num_bins: int = Field(gt=0, description="power columns of every scan PNG: no default, a wrong one blames every scan")
     range_resolution_m: float = Field(gt=0, description="metres a range bin: no default, a wrong one scales every map")

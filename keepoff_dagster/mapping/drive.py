@@ -19,6 +19,7 @@ from keepoff_dagster.mapping.grid import PlacedScan, RouteMap, RouteMapConfig, s
 from keepoff_dagster.mapping.truth import ShadowTally, map_scores, truth_on_map
 from keepoff_dagster.radar.motion import radar_poses
 from keepoff_dagster.radar.scans import compensated_scan, resize_mask
+from keepoff_dagster.segmentation.decision import recentred, scan_cuts
 from keepoff_dagster.segmentation.inference import route_probability
 from keepoff_dagster.segmentation.unet import UNet
 from keepoff_dagster.viz import route_map_png
@@ -48,13 +49,16 @@ def map_drive(
     shadow_depth_m: float = 30.0,
     progress: Callable[[int, int], None] | None = None,
     views: int = 1,
+    route_cuts: dict[str, float] | None = None,
 ) -> DriveMap:
     """Fuse every scan of `sequence` into a route map; score it where ground_truth/world/ exists.
 
     Scans are segmented `batch_size` at a time and never all held at once (a long drive has
     thousands). The shadow figures need the hand-labelled masks too (they mark obstacle shadows).
     `cartesian`: the geometry the model's scans were labelled at (the shards'); `config` defaults to RouteMapConfig;
-    `views`: the rotations each scan's prediction averages (the model artifact's).
+    `views`: the rotations each scan's prediction averages (the model artifact's); `route_cuts`: its stored cut a
+    range mode, on which each scan's probability is recentred in log-odds before it is fused (`decision.recentred`),
+    so that a cell is route when the scans that see it decide route on balance (p >= 0.5 where none is stored).
     """
     config = config or RouteMapConfig()
     radar = sequence.config.radar
@@ -68,10 +72,12 @@ def map_drive(
     world = read_world_truth(sequence.truth_path("world")) if sequence.has_ground_truth else None
     truth = truth_on_map(route_map, world) if world is not None else None
     shadows = ShadowTally(shadow_depth_m, config.route_threshold)
+    cut = float(scan_cuts({"route_cuts": route_cuts}, [radar.range_mode])[0])
     for start in range(0, len(stamps), batch_size):
         batch = [int(t) for t in stamps[start : start + batch_size]]
         compensated = [compensated_scan(sequence.read_scan(t), sequence, fused, cartesian) for t in batch]
         probabilities = route_probability(model, train_width, np.stack([image for image, _ in compensated]), device, views=views)
+        probabilities = recentred(probabilities, cut)
         for t, (_, motion), probability in zip(batch, compensated, probabilities, strict=True):
             footprint = route_map.add(PlacedScan(probability, motion.reference, resolution, max_range), config)
             if truth is not None and sequence.true_mask_path(t).exists():

@@ -89,6 +89,9 @@ class CurriculumConfig:
     baseline: StageConfig
     threshold_box: int = 5
     views: int = 4  # a prediction averages this many exact rotations of the scan (1, 2, 4 or 8: see training.predict)
+    # The share of the training scans' disc each trained model's stored cut calls route, per range mode
+    # (`decision.share_cuts`): the middle of the 2 % to 10 % of a scan the specification's parks put on paths.
+    route_share: float = 0.06
 
 
 def curriculum_from_dict(data: dict) -> CurriculumConfig:
@@ -107,6 +110,7 @@ def curriculum_from_dict(data: dict) -> CurriculumConfig:
         baseline=stage(data["baseline"]),
         threshold_box=int(data["threshold_box"]),
         views=int(data.get("views", 1)),
+        route_share=float(data.get("route_share", CurriculumConfig.route_share)),
     )
 
 

@@ -20,9 +20,11 @@ import numpy as np
 import torch
 
 from keepoff_dagster.formats.files import write_bytes_atomic
+from keepoff_dagster.formats.sequence import RANGE_MODES
 from keepoff_dagster.segmentation.config import CurriculumConfig
+from keepoff_dagster.segmentation.decision import share_cuts
 from keepoff_dagster.segmentation.parallel import World, distribute
-from keepoff_dagster.segmentation.training import new_model, train_stage
+from keepoff_dagster.segmentation.training import new_model, predict, train_stage
 from keepoff_dagster.segmentation.unet import from_artifact, to_artifact
 
 STAGES = ("stage1", "stage2", "baseline")
@@ -49,7 +51,8 @@ class Checkpoint:
 
 
 class Trained(NamedTuple):
-    """A curriculum's result: the model artifact (the weight average), the history, and the last iterate's artifact."""
+    """A curriculum's result: the model artifact (the weight average, with its route cuts), the history, and the
+    last iterate's artifact (no cuts: they are the average's)."""
 
     artifact: dict
     history: list[dict[str, float]]
@@ -90,7 +93,9 @@ def train_curriculum(
     `checkpoints`, a folder, each stage resumes from its checkpoint there. Returns the model artifact
     (each stage ends on its weight average, which the next stage starts from), the logged history,
     `on_log(step, row)` called as it goes, the steps counted across stages, and the last stage's
-    last iterate as an artifact too (what the average is measured against).
+    last iterate as an artifact too (what the average is measured against). The artifact stores its decision
+    (`decision`): per range mode of `groups` (without them, one cut for every mode), the cut that calls
+    `config.route_share` of the training scans' disc route, seen over the curriculum's views.
     """
     unknown = [name for name in stages if name not in STAGES]
     if unknown:
@@ -114,7 +119,12 @@ def train_curriculum(
         )
         history += [{**row, "step": done + row["step"]} for row in rows]
         done += stage.iterations
-    model.cpu()
+    probability = predict(model, images, device=device, views=config.views)  # leaves the model on the CPU
+    modes = groups if groups is not None else [RANGE_MODES[0]] * len(images)
+    cuts = share_cuts(probability, modes, config.route_share)
+    if groups is None:
+        cuts = dict.fromkeys(RANGE_MODES, cuts[RANGE_MODES[0]])
     geometry = {"train_width": config.train_width, "preset": preset, "ranks": world, "views": config.views}
     artifact = to_artifact(model, geometry)
-    return Trained(artifact, history, {**artifact, "state_dict": last})
+    last_iterate = {**artifact, "state_dict": last}
+    return Trained({**artifact, "config": {**artifact["config"], "route_cuts": cuts}}, history, last_iterate)

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import pandas as pd
 import torch
 
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE
 from keepoff_dagster.segmentation.data import ScanSet
+from keepoff_dagster.segmentation.decision import decide, scan_cuts
 from keepoff_dagster.segmentation.goals import Goals
 from keepoff_dagster.segmentation.inference import route_probability
 from keepoff_dagster.segmentation.metrics import RANGE_BANDS_M, evaluate, evaluate_bands
@@ -76,9 +79,12 @@ def model_probability(
     return route_probability(model, int(config["train_width"]), images, device, views=chosen)
 
 
-def route_masks(artifact: dict, images: np.ndarray, device: torch.device | str = "cpu", views: int | None = None) -> np.ndarray:
-    """0/1 route masks [n, W, W] of stored uint8 Cartesian scans by a model artifact: `model_probability` >= 0.5."""
-    return (model_probability(artifact, images, device, views) >= 0.5).astype(np.uint8)
+def route_masks(
+    artifact: dict, images: np.ndarray, range_modes: Sequence[str], device: torch.device | str = "cpu", views: int | None = None
+) -> np.ndarray:
+    """0/1 route masks [n, W, W] of stored uint8 Cartesian scans by a model artifact: `model_probability` at or above
+    the cut the artifact stores for each scan's range mode (`decision.scan_cuts`)."""
+    return decide(model_probability(artifact, images, device, views), scan_cuts(artifact["config"], range_modes))
 
 
 def goal_table(table: pd.DataFrame, method: str, reference: str, threshold: str, goals: Goals) -> pd.DataFrame:

@@ -10,6 +10,7 @@ from keepoff_dagster.formats.cartesian import scan_to_cartesian, within_range
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.formats.radar import RadarScan
 from keepoff_dagster.segmentation.data import normalise
+from keepoff_dagster.segmentation.decision import UNCUT
 from keepoff_dagster.segmentation.training import predict
 from keepoff_dagster.segmentation.unet import UNet
 
@@ -22,6 +23,7 @@ def segment(
     cart_width: int,
     cart_resolution: float,
     views: int = 1,
+    cut: float = UNCUT,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(mask, Cartesian image) of one scan at the requested geometry.
 
@@ -29,11 +31,12 @@ def segment(
     area-averaged down to the model's training width, as the training scans were from their
     stored Cartesian form (sampling the polar scan at the coarser width directly keeps more
     speckle, and a model trained on averaged pixels mistakes it: demo short-range test IoU 0.04
-    instead of 0.27 with the model it was measured on). The probability is scaled back up (bilinear) before the p >= 0.5 decision,
-    as in the evaluation, averaged over `views` rotations of the scan (the model artifact's `views`); beyond range is 255.
+    instead of 0.27 with the model it was measured on). The probability is scaled back up (bilinear) before the decision
+    (p >= `cut`, the model's stored cut for the scan's range mode), as in the evaluation, averaged over `views`
+    rotations of the scan (the model artifact's `views`); beyond range is 255.
     """
     full = np.clip(np.round(scan_to_cartesian(scan, range_resolution, cart_width, cart_resolution)), 0, 255).astype(np.uint8)
-    route = route_probability(model, train_width, full[None], views=views)[0] >= 0.5  # scaled up, then p >= 0.5
+    route = route_probability(model, train_width, full[None], views=views)[0] >= cut  # scaled up, then cut
     mask = np.where(route, ROUTE, NOT_ROUTE).astype(np.uint8)
     max_range = scan.num_bins * range_resolution
     mask[~within_range(cart_width, cart_resolution, max_range)] = UNKNOWN

@@ -4,11 +4,11 @@ scored per range band, so that a lever is judged by a mean and a spread, never b
 It calls what the product calls: `curriculum.train_curriculum` for every training, `pseudo.pseudo_label_scans`
 between stage 1 and stage 2 (a generator a training sequence, as the `pseudo_labels` asset seeds them),
 `evaluation.model_probability` (what `evaluation.route_masks` decides on), `threshold_predictions` and `band_table` for
-the scores. Each trained model is scored
-as the product predicts with it (its weight average over its views) and, beside that, by its last iterate and
-on the scan alone, so the study measures what the weight average and the rotation averaging each do. The product's
-scoring is repeated at a label-free operating point (`share_cuts`: the cut that calls the parks' path share of the
-training scans route), to tell how well a model ranks pixels apart from where its p = 0.5 falls.
+the scores. Each trained model is scored at p >= 0.5 as the product predicts with it (its weight average over its
+views) and, beside that, by its last iterate and on the scan alone, so the study measures what the weight average and
+the rotation averaging each do. The product's scoring is repeated at the model's stored cut (`decision.share_cuts`:
+the cut that calls `route_share` of the training scans route, the product's decision), to tell how well a model
+ranks pixels apart from where its p = 0.5 falls.
 """
 
 from __future__ import annotations
@@ -22,22 +22,18 @@ import numpy as np
 import pandas as pd
 import torch
 
-from keepoff_dagster.formats.cartesian import pixel_ranges
 from keepoff_dagster.radar.shards import png_image, shard_split
 from keepoff_dagster.segmentation.config import CurriculumConfig
 from keepoff_dagster.segmentation.curriculum import Trained, train_curriculum
 from keepoff_dagster.segmentation.data import ScanSet, load_scans, normalise
+from keepoff_dagster.segmentation.decision import decide, scan_cuts
 from keepoff_dagster.segmentation.evaluation import band_table, model_probability, threshold_predictions
 from keepoff_dagster.segmentation.pseudo import pseudo_label_scans
 from keepoff_dagster.segmentation.threshold import best_threshold_iou
 from keepoff_dagster.segmentation.unet import from_artifact
 
 METHODS = ("stage1", "stage2", "reference")  # the reference: the same curriculum on the hand labels (an oracle)
-# The share of a scan's disc the label-free operating point calls route, per range mode on the training scans: the
-# middle of the 2 % to 10 % of a scan that the specification's parks put on paths (no hand label sets it).
-ROUTE_SHARE = 0.06
 DECISION = "p >= 0.5"
-SHARE_CUT = f"route share {ROUTE_SHARE:.0%}"
 # best_threshold_route_iou (the range mode's scans pooled only): the IoU at the threshold on the model's probability
 # that the test truth picks, an oracle: how well the model ranks pixels, apart from where p >= 0.5 falls.
 FIGURES = ("route_iou", "precision", "recall", "undriven_route_recall", "best_threshold_route_iou")
@@ -179,33 +175,20 @@ def run_study(
                         for mode, band in zip(table["range_mode"], table["band"], strict=True)
                     ]
                     frames.append(table.assign(seed=seed, weights=variant.weights, views=variant.views, cut=DECISION))
-                    if variant == chosen[0]:  # the product's scoring, also at the label-free share cut
-                        decided = at_share_cut(artifact, park, probability, device, variant.views)
+                    if variant == chosen[0]:  # the product's scoring, also at the model's stored cut
+                        decided = decide(probability, scan_cuts(artifact["config"], park.test.range_modes))
                         table = band_table({method: decided}, park.test)
-                        frames.append(table.assign(seed=seed, weights=variant.weights, views=variant.views, cut=SHARE_CUT))
+                        cut = share_cut_label(config)
+                        frames.append(table.assign(seed=seed, weights=variant.weights, views=variant.views, cut=cut))
         rows += [frame.assign(park=park.name) for frame in frames]
     runs = pd.concat(rows, ignore_index=True).assign(configuration=configuration)
     front = ["configuration", "park", "method", "weights", "views", "cut", "seed", "range_mode", "band"]
     return runs[front + [c for c in runs.columns if c not in front]]
 
 
-def share_cuts(probability: np.ndarray, scans: ScanSet, share: float = ROUTE_SHARE) -> dict[str, float]:
-    """Per range mode, the probability above which `share` of the pixels within the radar's disc lie, over the
-    (training) scans given: an operating point from the model's own ranking and the parks' path share, no labels."""
-    width = probability.shape[-1]
-    disc = pixel_ranges(width) < width / 2
-    return {
-        mode: float(np.quantile(probability[scans.range_modes == mode][:, disc], 1 - share))
-        for mode in sorted(set(scans.range_modes))
-    }
-
-
-def at_share_cut(artifact: dict, park: Park, probability: np.ndarray, device, views: int) -> np.ndarray:
-    """0/1 route masks of the park's test scans from their `probability` by the model `artifact`, cut per range mode
-    at its `share_cuts` on the park's training scans (seen over `views`)."""
-    cuts = share_cuts(model_probability(artifact, park.train.images, device, views), park.train)
-    at = np.array([cuts[mode] for mode in park.test.range_modes])[:, None, None]
-    return (probability >= at).astype(np.uint8)
+def share_cut_label(config: CurriculumConfig) -> str:
+    """How the study's tables name the stored cut (`decision.share_cuts` at the curriculum's `route_share`)."""
+    return f"route share {config.route_share:.0%}"
 
 
 def _best_threshold(probability: np.ndarray, test: ScanSet, mode: str) -> float:

@@ -15,6 +15,7 @@ import torch
 from torch import nn
 
 from keepoff_dagster.formats.artifacts import check_field, check_known, check_weights, load_model_file
+from keepoff_dagster.formats.sequence import RANGE_MODES
 from keepoff_dagster.segmentation.config import UNetConfig
 
 
@@ -99,6 +100,12 @@ def validate_artifact(artifact: dict, path: str | Path) -> dict:
     )
     if "views" in config:
         check_field(path, "views", config["views"], int, lambda v: v in VIEWS, f"one of {VIEWS}")
+    if "route_cuts" in config:  # the stored decision (segmentation.decision): a probability a range mode
+        cuts = config["route_cuts"]
+        check_field(path, "route_cuts", cuts, dict, lambda _: True, f"a cut a range mode of {RANGE_MODES}")
+        check_known(path, "route_cuts", cuts, set(RANGE_MODES))
+        for mode, cut in cuts.items():
+            check_field(path, f"route_cuts.{mode}", cut, float, lambda v: 0 < v < 1, "a probability between 0 and 1")
     check_weights(path, artifact["state_dict"], UNet(UNetConfig(**unet)).state_dict())
     return artifact
 

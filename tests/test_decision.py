@@ -1,0 +1,102 @@
+"""The route decision: each trained model stores its cut a range mode, and everything that decides reads it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import synthetic_scan
+from hypothesis import given
+from hypothesis import strategies as st
+
+from keepoff_dagster.formats.cartesian import pixel_ranges
+from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
+from keepoff_dagster.mapping.grid import RouteMapConfig
+from keepoff_dagster.presets import curriculum
+from keepoff_dagster.segmentation.config import UNetConfig, with_overrides
+from keepoff_dagster.segmentation.curriculum import train_curriculum
+from keepoff_dagster.segmentation.data import normalise
+from keepoff_dagster.segmentation.decision import UNCUT, decide, recentred, scan_cuts, share_cuts
+from keepoff_dagster.segmentation.evaluation import model_probability, route_masks
+from keepoff_dagster.segmentation.inference import segment
+from keepoff_dagster.segmentation.training import predict
+from keepoff_dagster.segmentation.unet import UNet, from_artifact, load_artifact, to_artifact
+
+DISC = pixel_ranges(40) < 20
+
+
+def test_the_share_cut_calls_that_share_of_each_modes_disc_route() -> None:
+    rng = np.random.default_rng(0)
+    probability = np.stack([rng.uniform(0, 1, (40, 40)), rng.uniform(0, 0.2, (40, 40)), rng.uniform(0, 0.2, (40, 40))])
+    cuts = share_cuts(probability, ["short", "long", "long"], share=0.1)
+    assert (probability[0][DISC] > cuts["short"]).mean() == pytest.approx(0.1, abs=0.01)
+    assert (probability[1:][:, DISC] > cuts["long"]).mean() == pytest.approx(0.1, abs=0.01)
+    assert cuts["short"] == pytest.approx(0.9, abs=0.03) and cuts["long"] == pytest.approx(0.18, abs=0.01)
+    assert share_cuts(np.ones((1, 40, 40)), ["short"], 0.1)["short"] < 1  # always some pixel not route
+
+
+def test_a_trained_model_stores_the_cut_that_calls_its_route_share_of_its_training_scans(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    images = normalise(rng.integers(0, 255, (4, 64, 64)).astype(np.uint8))
+    labels = np.full((4, 64, 64), UNKNOWN, np.uint8)
+    labels[:, 30:34, 8:56], labels[:, 10:14, 8:56] = ROUTE, NOT_ROUTE
+    config = with_overrides(curriculum("tiny"), {"route_share": 0.2})
+    trained = train_curriculum(config, ("stage1",), images, labels, preset="tiny", seed=0, groups=["short"] * 2 + ["long"] * 2)
+    cuts = trained.artifact["config"]["route_cuts"]
+    model, _ = from_artifact(trained.artifact)
+    probability = predict(model, images, views=config.views)
+    for mode, pick in (("short", slice(0, 2)), ("long", slice(2, 4))):
+        assert (probability[pick][:, pixel_ranges(64) < 32] >= cuts[mode]).mean() == pytest.approx(0.2, abs=0.01)
+    assert "route_cuts" not in trained.last_iterate["config"]  # the cut is the average's, not the last iterate's
+    torch.save(trained.artifact, tmp_path / "model.pt")
+    assert load_artifact(tmp_path / "model.pt")["config"]["route_cuts"] == cuts  # validated on load
+    alone = train_curriculum(config, ("stage1",), images, labels, preset="tiny", seed=0)
+    assert set(alone.artifact["config"]["route_cuts"]) == {"short", "long"}  # no range modes given: one cut for both
+
+
+def _artifact(cuts: dict[str, float] | None) -> dict:
+    torch.manual_seed(0)
+    artifact = to_artifact(UNet(UNetConfig(depth=2, width=4)).eval(), {"train_width": 64, "views": 1})
+    return artifact if cuts is None else {**artifact, "config": {**artifact["config"], "route_cuts": cuts}}
+
+
+def test_route_masks_decide_each_scan_at_its_range_modes_stored_cut() -> None:
+    images = np.random.default_rng(2).integers(0, 255, (2, 64, 64)).astype(np.uint8)
+    modes = ["short", "long"]
+    probability = model_probability(_artifact(None), images)
+    low, high = float(probability.min()), float(probability.max())
+    masks = route_masks(_artifact({"short": low + 1e-7, "long": high}), images, modes)
+    assert masks[0].mean() == pytest.approx(1, abs=0.01) and masks[1].mean() < 0.01
+    uncut = route_masks(_artifact(None), images, modes)  # saved before models stored a cut: p >= 0.5
+    assert np.array_equal(uncut, (probability >= UNCUT).astype(np.uint8))
+    assert list(scan_cuts({"route_cuts": {"short": 0.3}}, ["short", "long"])) == pytest.approx([0.3, UNCUT])
+
+
+def test_keepoff_segment_decides_at_the_stored_cut() -> None:
+    scan = synthetic_scan(1000, num_bins=64)
+    model, _ = from_artifact(_artifact(None))
+    masks = [segment(model, 64, scan, 0.5, 64, 0.5, cut=cut)[0] for cut in (1e-6, UNCUT, 1 - 1e-6)]
+    in_range = masks[0] != UNKNOWN
+    assert (masks[0][in_range] == ROUTE).all() and (masks[2][in_range] == NOT_ROUTE).all()
+    route_share = [float((m[in_range] == ROUTE).mean()) for m in masks]
+    assert route_share[0] >= route_share[1] >= route_share[2]
+
+
+@given(st.floats(0.001, 0.999), st.floats(0.001, 0.999), st.integers(1, 5))
+def test_recentring_puts_the_cut_at_one_half_and_keeps_the_order(p: float, cut: float, looks: int) -> None:
+    shifted = recentred(np.array([p, cut], np.float32), cut)
+    assert shifted[1] == pytest.approx(0.5, abs=1e-5)
+    assert (shifted[0] >= 0.5 - 1e-6) == (p >= cut - 1e-6)
+    # fused as the route map fuses (log-odds summed), looks that each decide route make a route cell
+    floor = RouteMapConfig().probability_floor
+    q = np.clip(shifted[0], floor, 1 - floor)
+    fused = looks * np.log(q / (1 - q))
+    assert (fused >= 0) == (q >= 0.5)
+
+
+def test_one_cut_or_one_a_scan_decides_the_same() -> None:
+    probability = np.random.default_rng(1).uniform(0, 1, (3, 8, 8)).astype(np.float32)
+    assert np.array_equal(decide(probability, 0.4), decide(probability, np.full(3, 0.4)))
+    assert decide(probability, np.array([0.0, 1.1, 0.5]))[0].all() and not decide(probability, np.array([0, 1.1, 0.5]))[1].any()
