@@ -1,6 +1,7 @@
 """The route segmenter's parts: U-Net shapes and storage, the masked loss, batched augmentation, pseudo-labels, metrics."""
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -9,13 +10,23 @@ import pytest
 import torch
 
 from keepoff_dagster.segmentation.augment import AugmentConfig, CropSampler, elastic_field, warp
+from keepoff_dagster.segmentation.config import StageConfig
 from keepoff_dagster.segmentation.data import ScanSet, normalise, reduce_labels, reduce_truth
 from keepoff_dagster.segmentation.evaluation import goal_table
 from keepoff_dagster.segmentation.goals import Goals
 from keepoff_dagster.segmentation.inference import route_probability
 from keepoff_dagster.segmentation.metrics import evaluate
 from keepoff_dagster.segmentation.pseudo import PseudoLabelConfig, merge_labels, pseudo_probability, tiled_probability
-from keepoff_dagster.segmentation.training import UNLABELLED, affinity_loss, class_weights, masked_loss, pu_loss
+from keepoff_dagster.segmentation.training import (
+    UNLABELLED,
+    affinity_loss,
+    class_weights,
+    masked_loss,
+    new_model,
+    pu_loss,
+    teacher_labels,
+    train_stage,
+)
 from keepoff_dagster.segmentation.unet import UNet, UNetConfig, from_artifact, load_artifact, to_artifact
 
 
@@ -232,3 +243,40 @@ def test_predictions_scale_up_before_the_decision_and_the_goals_are_each_checked
     ]
     over = goals["goal"] == "route IoU, short range, over the best single threshold"
     assert goals.loc[over, "bound"].item() == pytest.approx(0.39)
+
+
+class _Pointwise(torch.nn.Module):
+    """A teacher whose logit is a function of each pixel alone: the same on every exact view of a scan."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return 20 * x - 10
+
+
+def test_the_mean_teacher_labels_only_unlabelled_pixels_where_it_is_sure() -> None:
+    x = torch.zeros(2, 1, 16, 16)
+    x[:, :, 6:9, :] = 1.0  # a bright band: the teacher is sure it is route, and sure the rest is not
+    x[1, :, 0:2, :] = 0.5  # an unsure strip on the second scan
+    y = torch.full((2, 1, 16, 16), UNLABELLED, dtype=torch.uint8)
+    y[0, 0, 7, 3], y[0, 0, 0, 0], y[:, :, 15, :] = 0, 1, 255  # given labels, against the teacher; outside the scan
+    out = teacher_labels(_Pointwise(), x, y, 4, PseudoLabelConfig(route_above=0.9, not_route_below=0.1))
+    assert out[0, 0, 7, 3] == 0 and out[0, 0, 0, 0] == 1 and (out[:, :, 15, :] == 255).all()  # kept as given
+    assert (out[:, :, 6:9, 4:] == 1).all() and (out[:, :, 10:15, :] == 0).all()
+    assert (out[1, :, 0:2, :] == UNLABELLED).all()  # unsure: left to the loss's unlabelled risk
+
+
+def test_the_mean_teacher_needs_whole_scans_and_the_weight_average() -> None:
+    images = normalise(np.random.default_rng(0).integers(0, 255, (2, 32, 32)).astype(np.uint8))
+    labels = np.full((2, 32, 32), 255, np.uint8)
+    labels[:, 14:18, 4:28], labels[:, 2:6, 4:28] = 1, 0
+    model = UNet(UNetConfig(depth=2, width=4))
+    whole = StageConfig(crop=0, iterations=3, batch_size=2, log_every=1, route_prior=0.1, teacher_views=2)
+    rings = PseudoLabelConfig(rings=2)  # an untrained teacher passes no global cut, but labels each ring's surest
+    for bad in (replace(whole, crop=16), replace(whole, ema_share=0.0), replace(whole, route_prior=0.0)):
+        with pytest.raises(ValueError, match="a mean teacher needs whole scans"):
+            train_stage(model, images, labels, bad, seed=0)
+    first, again, alone = (
+        train_stage(new_model(UNetConfig(depth=2, width=4), 0), images, labels, config, 0, pseudo=rings).last_iterate
+        for config in (whole, whole, replace(whole, teacher_views=0))
+    )
+    assert all(torch.equal(first[k], again[k]) for k in first)  # seeded: the same weights
+    assert not all(torch.equal(first[k], alone[k]) for k in first)  # and the teacher's labels changed them

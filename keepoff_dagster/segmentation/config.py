@@ -58,6 +58,10 @@ class StageConfig:
     affinity_window: int = 13
     affinity_distance_px: float = 4.0
     affinity_feature_sigma: float = 0.5
+    # Above 0 (whole scans only, with the weight average): a mean teacher. Each step the weight average predicts the
+    # batch over this many exact views (`training.predict`'s) and relabels the pixels no label covers where it is
+    # sure, by the curriculum's pseudo-label cuts (`pseudo.ring_cuts`): the pseudo-labels follow the model as it learns.
+    teacher_views: int = 0
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
 

@@ -115,7 +115,18 @@ def train_curriculum(
                 on_log(done + step, {**row, "step": done + step})
 
         rows, last = train_stage(
-            net, images, labels, stage, seed, log, device, groups, checkpoint=checkpoint, rank=rank, world=world
+            net,
+            images,
+            labels,
+            stage,
+            seed,
+            log,
+            device,
+            groups,
+            checkpoint=checkpoint,
+            rank=rank,
+            world=world,
+            pseudo=config.pseudo,
         )
         history += [{**row, "step": done + row["step"]} for row in rows]
         done += stage.iterations

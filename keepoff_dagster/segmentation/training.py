@@ -12,8 +12,9 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.segmentation.augment import CropSampler
-from keepoff_dagster.segmentation.config import StageConfig, UNetConfig
+from keepoff_dagster.segmentation.config import PseudoLabelConfig, StageConfig, UNetConfig
 from keepoff_dagster.segmentation.parallel import global_mean, global_total, global_weighted_mean, mean_over_ranks
+from keepoff_dagster.segmentation.pseudo import ring_cuts
 from keepoff_dagster.segmentation.unet import UNet
 
 if TYPE_CHECKING:
@@ -149,6 +150,7 @@ def train_stage(
     checkpoint: Checkpoint | None = None,
     rank: int = 0,
     world: int = 1,
+    pseudo: PseudoLabelConfig | None = None,
 ) -> Stage:
     """Train `model` in place on normalised images [n, W, W] and labels [n, W, W]; it ends holding the weight average.
 
@@ -160,11 +162,19 @@ def train_stage(
 
     In a world of `world` ranks `model` comes placed and wrapped (`parallel.distribute`): every rank
     draws with the same `seed`, trains on its `rank`'s share of each global batch, and rank 0 alone
-    saves the checkpoint, which every rank resumes from (they hold the same state).
+    saves the checkpoint, which every rank resumes from (they hold the same state). With `teacher_views`, the
+    weight average relabels each batch's unlabelled pixels by the `pseudo` cuts (`teacher_labels`).
     """
+    unlabelled = config.unlabelled_weight > 0 or config.route_prior > 0  # the scan's unlabelled pixels marked apart
+    if config.teacher_views and (config.crop or config.ema_share <= 0 or not unlabelled or config.teacher_views not in VIEWS):
+        raise ValueError(
+            f"teacher_views {config.teacher_views}: a mean teacher needs whole scans (crop 0, not {config.crop}), "
+            f"the weight average (ema_share > 0, not {config.ema_share}), a loss that sees unlabelled pixels "
+            f"(route_prior or unlabelled_weight above 0) and views among {VIEWS}"
+        )
     torch.manual_seed(seed)
     weights = class_weights(labels, config.max_class_weight)
-    if config.unlabelled_weight > 0 or config.route_prior > 0:
+    if unlabelled:
         labels = np.where(labels == UNKNOWN, UNLABELLED, labels).astype(np.uint8)
     sampler = CropSampler(
         torch.from_numpy(images)[:, None],
@@ -196,6 +206,9 @@ def train_stage(
     for step in range(first, config.iterations + 1):
         x, y = sampler.sample(config.batch_size, whole=config.crop == 0, rank=rank, world=world)
         x, y = x.to(device), y.to(device)
+        if config.teacher_views:
+            y = teacher_labels(average.module, x, y, config.teacher_views, pseudo or PseudoLabelConfig())
+            model.train()
         logits = model(x)
         if config.route_prior > 0:
             loss = pu_loss(logits, y, config.route_prior)
@@ -239,6 +252,25 @@ def train_stage(
     if average is not None:
         module.load_state_dict(average.module.state_dict())
     return Stage(history, last)
+
+
+@torch.no_grad()
+def teacher_labels(
+    teacher: torch.nn.Module, x: torch.Tensor, y: torch.Tensor, views: int, pseudo: PseudoLabelConfig
+) -> torch.Tensor:
+    """A batch's labels [b, 1, W, W] with each of its unlabelled pixels (UNLABELLED: inside the scan, no label) made
+    route or not route where the teacher's probability over `views` exact views passes the `pseudo` cuts about the
+    scan's centre (`pseudo.ring_cuts`); the given labels are kept."""
+    teacher.eval()
+    probability = (sum(_view(torch.sigmoid(teacher(_view(x, k))), k, inverse=True) for k in range(views)) / views)[:, 0]
+    out = y.clone()
+    free = y == UNLABELLED
+    for b, p in enumerate(probability.cpu().numpy()):
+        route_at, not_route_at = (torch.from_numpy(cut).to(y.device) for cut in ring_cuts(p, pseudo))
+        q = probability[b]
+        out[b, 0][free[b, 0] & (q >= route_at)] = ROUTE
+        out[b, 0][free[b, 0] & (q <= not_route_at) & (q < route_at)] = NOT_ROUTE
+    return out
 
 
 def new_model(config: UNetConfig, seed: int) -> UNet:
