@@ -18,7 +18,7 @@ from keepoff_dagster.presets import curriculum
 from keepoff_dagster.segmentation.config import UNetConfig, with_overrides
 from keepoff_dagster.segmentation.curriculum import train_curriculum
 from keepoff_dagster.segmentation.data import normalise
-from keepoff_dagster.segmentation.decision import UNCUT, decide, recentred, scan_cuts, share_cuts
+from keepoff_dagster.segmentation.decision import UNCUT, ShareCuts, decide, recentred, scan_cuts, share_cuts
 from keepoff_dagster.segmentation.evaluation import model_probability, route_masks
 from keepoff_dagster.segmentation.inference import segment
 from keepoff_dagster.segmentation.training import predict
@@ -35,6 +35,12 @@ def test_the_share_cut_calls_that_share_of_each_modes_disc_route() -> None:
     assert (probability[1:][:, DISC] > cuts["long"]).mean() == pytest.approx(0.1, abs=0.01)
     assert cuts["short"] == pytest.approx(0.9, abs=0.03) and cuts["long"] == pytest.approx(0.18, abs=0.01)
     assert share_cuts(np.ones((1, 40, 40)), ["short"], 0.1)["short"] < 1  # always some pixel not route
+    exact = np.quantile(probability[1:][:, DISC], 0.9)  # the histogram reads the quantile to within a bin
+    assert cuts["long"] == pytest.approx(exact, abs=2 / ShareCuts.BINS)
+    counter = ShareCuts(0.1)  # counted a batch at a time, as a trained model's training scans are
+    for k, mode in enumerate(["short", "long", "long"]):
+        counter.add(probability[k : k + 1], [mode])
+    assert counter.cuts() == cuts
 
 
 def test_a_trained_model_stores_the_cut_that_calls_its_route_share_of_its_training_scans(tmp_path: Path) -> None:

@@ -22,12 +22,13 @@ import torch
 from keepoff_dagster.formats.files import write_bytes_atomic
 from keepoff_dagster.formats.sequence import RANGE_MODES
 from keepoff_dagster.segmentation.config import CurriculumConfig
-from keepoff_dagster.segmentation.decision import share_cuts
+from keepoff_dagster.segmentation.decision import ShareCuts
 from keepoff_dagster.segmentation.parallel import World, distribute
 from keepoff_dagster.segmentation.training import new_model, predict, train_stage
 from keepoff_dagster.segmentation.unet import from_artifact, to_artifact
 
 STAGES = ("stage1", "stage2", "baseline")
+CUT_BATCH = 64  # training scans predicted at a time for the stored cut (ShareCuts counts them)
 
 
 @dataclass(frozen=True)
@@ -130,9 +131,12 @@ def train_curriculum(
         )
         history += [{**row, "step": done + row["step"]} for row in rows]
         done += stage.iterations
-    probability = predict(model, images, device=device, views=config.views)  # leaves the model on the CPU
-    modes = groups if groups is not None else [RANGE_MODES[0]] * len(images)
-    cuts = share_cuts(probability, modes, config.route_share)
+    modes = list(groups) if groups is not None else [RANGE_MODES[0]] * len(images)
+    counter = ShareCuts(config.route_share)
+    for start in range(0, len(images), CUT_BATCH):  # predict leaves the model on the CPU
+        chunk = slice(start, start + CUT_BATCH)
+        counter.add(predict(model, images[chunk], device=device, views=config.views), modes[chunk])
+    cuts = counter.cuts()
     if groups is None:
         cuts = dict.fromkeys(RANGE_MODES, cuts[RANGE_MODES[0]])
     geometry = {"train_width": config.train_width, "preset": preset, "ranks": world, "views": config.views}

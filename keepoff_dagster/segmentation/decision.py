@@ -19,14 +19,45 @@ UNCUT = 0.5  # the decision of a model that carries no cut for a range mode
 EPS = 1e-6
 
 
-def share_cuts(probability: np.ndarray, range_modes: Sequence[str], share: float) -> dict[str, float]:
+class ShareCuts:
     """Per range mode, the probability above which `share` of the pixels within the radar's disc lie, over the
-    scans [n, W, W] given (the training scans), kept inside (0, 1) so that some pixel is route and some is not."""
-    width = probability.shape[-1]
-    disc = pixel_ranges(width) < width / 2
-    modes = np.asarray(range_modes)
-    cuts = {mode: np.quantile(probability[modes == mode][:, disc], 1 - share) for mode in sorted(set(modes))}
-    return {str(mode): float(np.clip(cut, EPS, 1 - EPS)) for mode, cut in cuts.items()}  # plain: weights_only loads
+    scans added (the training scans), kept inside (0, 1) so that some pixel is route and some is not.
+
+    Counted in a histogram of `BINS` equal bins, read with linear interpolation within the bin: constant memory, so
+    a preset's thousands of training scans are predicted and counted a batch at a time (np.quantile needs them all).
+    """
+
+    BINS = 1 << 16
+
+    def __init__(self, share: float) -> None:
+        self.share = share
+        self.counts: dict[str, np.ndarray] = {}
+
+    def add(self, probability: np.ndarray, range_modes: Sequence[str]) -> None:
+        width = probability.shape[-1]
+        disc = pixel_ranges(width) < width / 2
+        modes = np.asarray(range_modes)
+        for mode in set(modes.tolist()):
+            values = probability[modes == mode][:, disc]
+            counts = np.bincount(np.clip((values * self.BINS).astype(np.int64), 0, self.BINS - 1).ravel(), minlength=self.BINS)
+            self.counts[mode] = self.counts.get(mode, 0) + counts
+
+    def cuts(self) -> dict[str, float]:
+        out = {}
+        for mode, counts in sorted(self.counts.items()):
+            above = np.cumsum(counts[::-1])[::-1]  # above[k]: pixels in bin k or higher
+            wanted = self.share * above[0]
+            k = int(np.flatnonzero(above >= wanted)[-1])  # the bin the cut falls in
+            inside = (above[k] - wanted) / max(counts[k], 1)  # the share of bin k below the cut
+            out[str(mode)] = float(np.clip((k + inside) / self.BINS, EPS, 1 - EPS))  # plain str: weights_only loads
+        return out
+
+
+def share_cuts(probability: np.ndarray, range_modes: Sequence[str], share: float) -> dict[str, float]:
+    """`ShareCuts` over one array of scans [n, W, W]."""
+    counter = ShareCuts(share)
+    counter.add(probability, range_modes)
+    return counter.cuts()
 
 
 def scan_cuts(model_config: dict, range_modes: Sequence[str]) -> np.ndarray:
