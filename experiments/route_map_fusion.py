@@ -2,11 +2,12 @@
 
 For every test drive of a data lake (run `make demo` first; `LAKE=... make demo SEED=1` for
 another park) and every trained route model there, the drive is mapped as `keepoff route-map`
-maps it (the lake's fused trajectory, the labelled geometry) with the looks weighed equally and
-by range (the default), and scored on the world truth: the route IoU of the fused map and of the
-single-scan placement (each cell its latest scan) on the same observed cells, and the shadow
-false routes (true grass within 30 m behind an obstacle that a scan calls route) of each.
-About 3 minutes a lake on two cores.
+maps it (the lake's fused trajectory, the labelled geometry, the model's views and stored cuts,
+fitted on the lake's training scans for a model saved before it stored them) with the looks
+weighed equally and by range (the default), and scored on the world truth: the route IoU of the
+fused map and of the single-scan placement (each cell its latest scan) on the same observed
+cells, and the shadow false routes (true grass within 30 m behind an obstacle that a scan calls
+route) of each. About 10 minutes a lake on two cores.
 
     .venv/bin/python experiments/route_map_fusion.py [LAKE]
 """
@@ -24,8 +25,10 @@ import torch
 from keepoff_dagster.formats import Sequence
 from keepoff_dagster.mapping.drive import map_drive
 from keepoff_dagster.mapping.grid import RouteMapConfig
-from keepoff_dagster.presets import STORED
+from keepoff_dagster.presets import STORED, curriculum
 from keepoff_dagster.resources.lake import DataLake
+from keepoff_dagster.segmentation.evaluation import with_route_cuts
+from keepoff_dagster.segmentation.study import load_park
 from keepoff_dagster.segmentation.unet import from_artifact, load_artifact
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,14 +39,20 @@ WEIGHTINGS = {"equal": dataclasses.replace(RouteMapConfig(), range_decay=None), 
 def main() -> None:
     lake = DataLake(root=str(Path(sys.argv[1]).resolve()) if len(sys.argv) > 1 else str(ROOT / "data_lake"))
     torch.set_num_threads(2)
+    folders = list(lake.partition_folders("labelled_radar_shards").values())
+    train = load_park(Path(lake.root).name, folders, curriculum("demo").train_width).train
+    share = curriculum("demo").route_share
+    artifacts = {name: with_route_cuts(load_artifact(lake.asset_file(name, extension=".pt")), train, share) for name in MODELS}
     rows = []
     for folder in sorted(lake.local_path("raw", "test").glob("*")):  # the raw layout's test drives
         sequence = Sequence(folder)
         fused = pd.read_parquet(lake.asset_file("fused_trajectory", folder.name))
         for name in MODELS:
-            model, config = from_artifact(load_artifact(lake.asset_file(name, extension=".pt")))
+            model, config = from_artifact(artifacts[name])
+            views, cuts = int(config.get("views", 1)), config["route_cuts"]
             for weighting, route_config in WEIGHTINGS.items():
-                scores = map_drive(sequence, fused, model, int(config["train_width"]), STORED, config=route_config).scores
+                width = int(config["train_width"])
+                scores = map_drive(sequence, fused, model, width, STORED, route_config, views=views, route_cuts=cuts).scores
                 rows.append({"drive": folder.name, "model": name, "looks weigh": weighting, **scores})
                 print(f"{folder.name} {name} {weighting}: fused {scores['fused_route_iou']:.3f}", flush=True)
     table = pd.DataFrame(rows)
@@ -53,7 +62,7 @@ def main() -> None:
     print(table[columns].to_markdown(index=False, floatfmt=".3f"))
     out = ROOT / "experiments" / "results"
     out.mkdir(parents=True, exist_ok=True)
-    (out / f"route_map_fusion_{lake.name}.json").write_text(json.dumps(rows, indent=2) + "\n")
+    (out / f"route_map_fusion_{Path(lake.root).name}.json").write_text(json.dumps(rows, indent=2) + "\n")
 
 
 if __name__ == "__main__":

@@ -19,8 +19,8 @@ import torch
 from keepoff_dagster import presets
 from keepoff_dagster.resources.lake import DataLake
 from keepoff_dagster.segmentation.config import CurriculumConfig
-from keepoff_dagster.segmentation.decision import decide, scan_cuts, share_cuts
-from keepoff_dagster.segmentation.evaluation import band_table, model_probability
+from keepoff_dagster.segmentation.decision import decide, scan_cuts
+from keepoff_dagster.segmentation.evaluation import band_table, model_probability, with_route_cuts
 from keepoff_dagster.segmentation.study import DECISION, load_park, share_cut_label
 from keepoff_dagster.segmentation.unet import load_artifact
 
@@ -36,12 +36,9 @@ def main() -> None:
         park = load_park(given, folders, presets.curriculum("demo").train_width)
         for name in MODELS:
             artifact = load_artifact(lake.asset_file(name, extension=".pt"))
+            artifact = with_route_cuts(artifact, park.train, CurriculumConfig.route_share)
             probability = model_probability(artifact, park.test.images)
-            config = artifact["config"]
-            if "route_cuts" not in config:
-                training = model_probability(artifact, park.train.images)
-                config = {**config, "route_cuts": share_cuts(training, park.train.range_modes, CurriculumConfig.route_share)}
-            stored = decide(probability, scan_cuts(config, park.test.range_modes))
+            stored = decide(probability, scan_cuts(artifact["config"], park.test.range_modes))
             label = share_cut_label(presets.curriculum("demo"))
             for cut, decided in ((DECISION, (probability >= 0.5).astype(np.uint8)), (label, stored)):
                 table = band_table({name: decided}, park.test)

@@ -17,9 +17,9 @@ from keepoff_dagster.mapping.grid import RouteMapConfig
 from keepoff_dagster.presets import curriculum
 from keepoff_dagster.segmentation.config import UNetConfig, with_overrides
 from keepoff_dagster.segmentation.curriculum import train_curriculum
-from keepoff_dagster.segmentation.data import normalise
+from keepoff_dagster.segmentation.data import ScanSet, normalise
 from keepoff_dagster.segmentation.decision import UNCUT, ShareCuts, decide, recentred, scan_cuts, share_cuts
-from keepoff_dagster.segmentation.evaluation import model_probability, route_masks
+from keepoff_dagster.segmentation.evaluation import model_probability, route_masks, with_route_cuts
 from keepoff_dagster.segmentation.inference import segment
 from keepoff_dagster.segmentation.training import predict
 from keepoff_dagster.segmentation.unet import UNet, from_artifact, load_artifact, to_artifact
@@ -106,3 +106,13 @@ def test_one_cut_or_one_a_scan_decides_the_same() -> None:
     probability = np.random.default_rng(1).uniform(0, 1, (3, 8, 8)).astype(np.float32)
     assert np.array_equal(decide(probability, 0.4), decide(probability, np.full(3, 0.4)))
     assert decide(probability, np.array([0.0, 1.1, 0.5]))[0].all() and not decide(probability, np.array([0, 1.1, 0.5]))[1].any()
+
+
+def test_a_model_saved_without_cuts_gets_them_fitted_as_training_stores_them() -> None:
+    images = np.random.default_rng(3).integers(0, 255, (3, 64, 64)).astype(np.uint8)
+    train = ScanSet(np.array(["a"] * 3), np.arange(3), np.array(["short", "long", "long"]), images, images, None, None)
+    fitted = with_route_cuts(_artifact(None), train, 0.1)
+    expected = share_cuts(model_probability(_artifact(None), images), train.range_modes, 0.1)
+    assert fitted["config"]["route_cuts"] == expected and set(expected) == {"short", "long"}
+    stored = _artifact({"short": 0.3, "long": 0.4})
+    assert with_route_cuts(stored, train, 0.1) is stored  # a stored cut is the model's own: kept

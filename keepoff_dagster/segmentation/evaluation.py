@@ -10,7 +10,7 @@ import torch
 
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE
 from keepoff_dagster.segmentation.data import ScanSet
-from keepoff_dagster.segmentation.decision import decide, scan_cuts
+from keepoff_dagster.segmentation.decision import ShareCuts, decide, scan_cuts
 from keepoff_dagster.segmentation.goals import Goals
 from keepoff_dagster.segmentation.inference import route_probability
 from keepoff_dagster.segmentation.metrics import RANGE_BANDS_M, evaluate, evaluate_bands
@@ -85,6 +85,16 @@ def route_masks(
     """0/1 route masks [n, W, W] of stored uint8 Cartesian scans by a model artifact: `model_probability` at or above
     the cut the artifact stores for each scan's range mode (`decision.scan_cuts`)."""
     return decide(model_probability(artifact, images, device, views), scan_cuts(artifact["config"], range_modes))
+
+
+def with_route_cuts(artifact: dict, train: ScanSet, share: float, device: torch.device | str = "cpu") -> dict:
+    """The artifact as it is where it stores its cuts; else with them fitted on its training scans `train` (at the
+    training width) as `curriculum.train_curriculum` stores them: a model saved before models stored a cut."""
+    if artifact["config"].get("route_cuts"):
+        return artifact
+    counter = ShareCuts(share)
+    counter.add(model_probability(artifact, train.images, device), train.range_modes)
+    return {**artifact, "config": {**artifact["config"], "route_cuts": counter.cuts()}}
 
 
 def goal_table(table: pd.DataFrame, method: str, reference: str, threshold: str, goals: Goals) -> pd.DataFrame:
