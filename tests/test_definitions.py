@@ -161,7 +161,7 @@ def test_the_demo_phases_are_named_jobs_and_code_versions_carry_the_configuratio
     tiny = build_definitions(compute=Compute(training_preset="tiny"))
     versions = {a.key.to_user_string(): a.code_versions_by_key[a.key] for a in defs.assets}
     tiny_versions = {a.key.to_user_string(): a.code_versions_by_key[a.key] for a in tiny.assets}
-    assert versions["stage1_route_model"].split("+")[0] == tiny_versions["stage1_route_model"].split("+")[0] == "7"
+    assert versions["stage1_route_model"].split("+")[0] == tiny_versions["stage1_route_model"].split("+")[0] == "8"
     assert versions["stage1_route_model"] != tiny_versions["stage1_route_model"]  # the preset is in the version
     assert versions["recording_catalogue"] == tiny_versions["recording_catalogue"]  # it reads no compute setting
     threads = build_definitions(compute=Compute(threads=1))
