@@ -56,6 +56,21 @@ def test_two_scans_from_two_poses_put_the_path_within_a_cell_of_where_it_is() ->
     assert route_map.route()[inside].all()  # every observed cell well inside the path is route
 
 
+def test_the_map_painted_back_into_a_scans_frame_shows_the_path_where_the_scan_sees_it() -> None:
+    poses = [(0.0, 0.0, np.pi / 2), (18.0, 30.0, -3 * np.pi / 4)]
+    route_map = fused(poses)
+    for pose in poses:  # from each pose that built it, and from a new one between them
+        view = route_map.scan_view(pose, WIDTH, PIXEL)
+        truth = scan_of_the_path(pose).probability > 0.5
+        seen = np.isfinite(view)
+        edge = np.abs(vehicle_to_world(*pose, *pixel_coordinates(WIDTH, PIXEL))[0] - PATH_EAST) - PATH_HALF_WIDTH
+        clear = seen & (np.abs(edge) > route_map.resolution)  # a cell from the path's edge: no interpolation doubt
+        assert clear.mean() > 0.5 and ((view >= 0.5) == truth)[clear].all()
+    between = route_map.scan_view((9.0, 15.0, 0.0), WIDTH, PIXEL)
+    assert np.isfinite(between).any() and not np.isfinite(between).all()  # partly seen by the drive, NaN beyond
+    assert np.nanmax(between) > 0.5 > np.nanmin(between)
+
+
 def test_a_near_look_outweighs_a_far_one_and_unobserved_cells_stay_unknown() -> None:
     route_map = RouteMap.empty((0.0, 0.0), 1.0, (200, 200))
     target = route_map.cell_of(np.array([100.5]), np.array([100.5]))

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from keepoff_dagster.formats.cartesian import metric_to_pixel
+from keepoff_dagster.formats.cartesian import metric_to_pixel, pixel_coordinates
 from keepoff_dagster.formats.limits import check_memory
 from keepoff_dagster.trajectory.frames import vehicle_to_world, world_to_vehicle
 
@@ -136,6 +136,16 @@ class RouteMap:
     def latest_route(self, threshold: float = 0.5) -> np.ndarray:
         """bool: observed cells the latest scan to see them called route (the single-scan placement)."""
         return self.observed & (np.nan_to_num(self.latest, nan=0.0) >= threshold)
+
+    def scan_view(self, pose: tuple[float, float, float], width: int, cart_resolution: float) -> np.ndarray:
+        """The fused probability [W, W] float32 seen from a radar pose as a Cartesian scan of `width` pixels of
+        `cart_resolution` m (bilinear between cell centres; NaN where a cell no scan observed is involved, or off the
+        map): the map painted back into a scan's frame, where a path many poses confirmed differs from a moving shadow."""
+        forward, right = pixel_coordinates(width, cart_resolution)
+        east, north = vehicle_to_world(*pose, forward, right)
+        columns = ((east - self.origin[0]) / self.resolution - 0.5).astype(np.float32)
+        rows = (self.shape[0] - (north - self.origin[1]) / self.resolution - 0.5).astype(np.float32)
+        return cv2.remap(self.probability, columns, rows, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
 
     def add(self, scan: PlacedScan, config: RouteMapConfig) -> Footprint:
         """Fuse one scan; returns what it observed (for evaluation)."""
