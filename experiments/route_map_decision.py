@@ -9,30 +9,25 @@ before it stored them. About 4 minutes a lake on two cores.
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 import pandas as pd
 import torch
+from lakes import lake_model, lake_park
 
 from keepoff_dagster.formats import Sequence
 from keepoff_dagster.mapping.drive import map_drive
 from keepoff_dagster.mapping.grid import RouteMapConfig
 from keepoff_dagster.presets import STORED, curriculum
-from keepoff_dagster.resources.lake import DataLake
-from keepoff_dagster.segmentation.evaluation import with_route_cuts
-from keepoff_dagster.segmentation.study import load_park
-from keepoff_dagster.segmentation.unet import from_artifact, load_artifact
+from keepoff_dagster.segmentation.unet import from_artifact
 
 
 def main() -> None:
     torch.set_num_threads(2)
-    lake = DataLake(root=str(Path(sys.argv[1]).resolve()))
     name = sys.argv[2] if len(sys.argv) > 2 else "stage2_route_model"
     base = curriculum("demo")
-    folders = list(lake.partition_folders("labelled_radar_shards").values())
-    train = load_park(Path(lake.root).name, folders, base.train_width).train
-    model, config = from_artifact(with_route_cuts(load_artifact(lake.asset_file(name, extension=".pt")), train, base.route_share))
-    views = int(config.get("views", 1))
+    lake, park = lake_park(sys.argv[1], base.train_width)
+    model, config = from_artifact(lake_model(lake, name, park, base.route_share))
+    views, width = int(config.get("views", 1)), int(config["train_width"])
     decisions = {
         "1 view, p >= 0.5": (1, None),
         f"{views} views, p >= 0.5": (views, None),
@@ -42,7 +37,6 @@ def main() -> None:
     for folder in sorted(lake.local_path("raw", "test").glob("*short")):
         sequence, fused = Sequence(folder), pd.read_parquet(lake.asset_file("fused_trajectory", folder.name))
         for decision, (seen, cuts) in decisions.items():
-            width = int(config["train_width"])
             scores = map_drive(sequence, fused, model, width, STORED, RouteMapConfig(), views=seen, route_cuts=cuts).scores
             rows.append({"drive": folder.name, "decision": decision, **scores})
     table = pd.DataFrame(rows).groupby("decision", sort=False)

@@ -21,15 +21,13 @@ from pathlib import Path
 
 import pandas as pd
 import torch
+from lakes import lake_model, lake_park
 
 from keepoff_dagster.formats import Sequence
 from keepoff_dagster.mapping.drive import map_drive
 from keepoff_dagster.mapping.grid import RouteMapConfig
 from keepoff_dagster.presets import STORED, curriculum
-from keepoff_dagster.resources.lake import DataLake
-from keepoff_dagster.segmentation.evaluation import with_route_cuts
-from keepoff_dagster.segmentation.study import load_park
-from keepoff_dagster.segmentation.unet import from_artifact, load_artifact
+from keepoff_dagster.segmentation.unet import from_artifact
 
 ROOT = Path(__file__).resolve().parents[1]
 MODELS = ("stage2_route_model", "stage1_route_model", "no_curriculum_baseline", "full_supervision_reference")
@@ -37,21 +35,18 @@ WEIGHTINGS = {"equal": dataclasses.replace(RouteMapConfig(), range_decay=None), 
 
 
 def main() -> None:
-    lake = DataLake(root=str(Path(sys.argv[1]).resolve()) if len(sys.argv) > 1 else str(ROOT / "data_lake"))
     torch.set_num_threads(2)
-    folders = list(lake.partition_folders("labelled_radar_shards").values())
-    train = load_park(Path(lake.root).name, folders, curriculum("demo").train_width).train
-    share = curriculum("demo").route_share
-    artifacts = {name: with_route_cuts(load_artifact(lake.asset_file(name, extension=".pt")), train, share) for name in MODELS}
+    base = curriculum("demo")
+    lake, park = lake_park(sys.argv[1] if len(sys.argv) > 1 else ROOT / "data_lake", base.train_width)
+    artifacts = {name: lake_model(lake, name, park, base.route_share) for name in MODELS}
     rows = []
     for folder in sorted(lake.local_path("raw", "test").glob("*")):  # the raw layout's test drives
         sequence = Sequence(folder)
         fused = pd.read_parquet(lake.asset_file("fused_trajectory", folder.name))
         for name in MODELS:
             model, config = from_artifact(artifacts[name])
-            views, cuts = int(config.get("views", 1)), config["route_cuts"]
+            views, cuts, width = int(config.get("views", 1)), config["route_cuts"], int(config["train_width"])
             for weighting, route_config in WEIGHTINGS.items():
-                width = int(config["train_width"])
                 scores = map_drive(sequence, fused, model, width, STORED, route_config, views=views, route_cuts=cuts).scores
                 rows.append({"drive": folder.name, "model": name, "looks weigh": weighting, **scores})
                 print(f"{folder.name} {name} {weighting}: fused {scores['fused_route_iou']:.3f}", flush=True)

@@ -24,24 +24,14 @@ from pathlib import Path
 
 import pandas as pd
 import torch
+from lakes import lake_park
 
 from keepoff_dagster import presets
 from keepoff_dagster.formats.files import write_text_atomic
-from keepoff_dagster.resources.lake import DataLake
 from keepoff_dagster.segmentation.config import with_overrides
-from keepoff_dagster.segmentation.study import FIGURES, METHODS, load_park, markdown, run_study, summarise
-from keepoff_dagster.sim.dataset import MARKER
+from keepoff_dagster.segmentation.study import FIGURES, METHODS, markdown, run_study, summarise
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def park_name(lake: Path) -> str:
-    """`demo seed 0` from the lake's simulation marker, else the lake's folder name."""
-    marker = lake / "raw" / MARKER
-    if marker.is_file():
-        made = json.loads(marker.read_text())
-        return f"{made.get('preset')} seed {made.get('seed')}"
-    return lake.name
 
 
 def parse_configurations(given: list[list[str]] | None) -> dict[str, dict]:
@@ -107,12 +97,11 @@ def main() -> int:
     curricula = {name: with_overrides(base, values) for name, values in configurations.items()}  # checked before training
     parks = []
     for given in args.lake:
-        lake = DataLake(root=str(Path(given).resolve()))
-        folders = list(lake.partition_folders("labelled_radar_shards").values())
-        if not folders:
-            print(f"route_study: {given}: no labelled_radar_shards (materialise them: make demo)", file=sys.stderr)
+        try:
+            parks.append(lake_park(given, base.train_width)[1])
+        except FileNotFoundError as error:
+            print(f"route_study: {error}", file=sys.stderr)
             return 1
-        parks.append(load_park(park_name(Path(lake.root)), folders, base.train_width))
     started = time.perf_counter()
     stage1_runs: dict = {}  # configurations that differ after stage 1 share its training
     runs = pd.concat(

@@ -10,36 +10,31 @@ About a minute a lake on two cores.
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import torch
+from lakes import lake_model, lake_park
 
 from keepoff_dagster import presets
-from keepoff_dagster.resources.lake import DataLake
-from keepoff_dagster.segmentation.config import CurriculumConfig
 from keepoff_dagster.segmentation.decision import decide, scan_cuts
-from keepoff_dagster.segmentation.evaluation import band_table, model_probability, with_route_cuts
-from keepoff_dagster.segmentation.study import DECISION, load_park, share_cut_label
-from keepoff_dagster.segmentation.unet import load_artifact
+from keepoff_dagster.segmentation.evaluation import band_table, model_probability
+from keepoff_dagster.segmentation.study import DECISION, share_cut_label
 
 MODELS = ("stage1_route_model", "stage2_route_model", "full_supervision_reference")
 
 
 def main() -> None:
     torch.set_num_threads(2)
+    base = presets.curriculum("demo")
+    label = share_cut_label(base)
     rows = []
     for given in sys.argv[1:] or ["data_lake"]:
-        lake = DataLake(root=str(Path(given).resolve()))
-        folders = list(lake.partition_folders("labelled_radar_shards").values())
-        park = load_park(given, folders, presets.curriculum("demo").train_width)
+        lake, park = lake_park(given, base.train_width)
         for name in MODELS:
-            artifact = load_artifact(lake.asset_file(name, extension=".pt"))
-            artifact = with_route_cuts(artifact, park.train, CurriculumConfig.route_share)
+            artifact = lake_model(lake, name, park, base.route_share)
             probability = model_probability(artifact, park.test.images)
             stored = decide(probability, scan_cuts(artifact["config"], park.test.range_modes))
-            label = share_cut_label(presets.curriculum("demo"))
             for cut, decided in ((DECISION, (probability >= 0.5).astype(np.uint8)), (label, stored)):
                 table = band_table({name: decided}, park.test)
                 for _, row in table[table["band"] == "all"].iterrows():

@@ -179,7 +179,7 @@ def _segment(args: argparse.Namespace) -> int:
     from keepoff_dagster.formats.files import owned_folder, write_bytes_atomic
     from keepoff_dagster.formats.masks import ROUTE, UNKNOWN, write_mask
     from keepoff_dagster.formats.png import encode_image
-    from keepoff_dagster.segmentation.decision import scan_cuts
+    from keepoff_dagster.segmentation.decision import mode_cut
     from keepoff_dagster.segmentation.inference import segment
     from keepoff_dagster.segmentation.unet import from_artifact, load_artifact
     from keepoff_dagster.viz import overlay
@@ -197,7 +197,7 @@ def _segment(args: argparse.Namespace) -> int:
     if not model_path.exists():
         raise RefusedError(f"{model_path}: no model (materialise stage2_route_model or pass --model)")
     model, config = from_artifact(load_artifact(model_path))
-    cut = float(scan_cuts(config, [args.range_mode or sequence_mode or RANGE_MODES[0]])[0])
+    cut = mode_cut(config.get("route_cuts"), args.range_mode or sequence_mode or RANGE_MODES[0])
     started = time.perf_counter()
     route_share, bad = [], []
     with owned_folder(out, "segment") as staging:  # new, empty or an earlier segment's: replaced whole at the end

@@ -114,7 +114,7 @@ def route_segmentation_evaluation(
     import mlflow as mlflow_api
 
     from keepoff_dagster.segmentation.data import load_scans
-    from keepoff_dagster.segmentation.decision import scan_cuts
+    from keepoff_dagster.segmentation.decision import mode_cut
     from keepoff_dagster.segmentation.evaluation import band_table, goal_table, route_masks, score_table, threshold_predictions
     from keepoff_dagster.segmentation.metrics import RANGE_BANDS_M, band_key, band_name
     from keepoff_dagster.segmentation.unet import load_artifact
@@ -138,11 +138,10 @@ def route_segmentation_evaluation(
         models["champion"] = load_artifact(champion[0])
     # each model as the product predicts: its weight average, over its views, scaled up, cut where it stores
     predictions = {key: route_masks(artifact, scans.images, scans.range_modes, device) for key, artifact in models.items()}
-    modes = sorted(set(scans.range_modes))
     cuts = {  # where each model decides, per range mode (segmentation.decision; p >= 0.5 where it stores none)
-        f"{key}_route_cut_{mode}": float(cut)
+        f"{key}_route_cut_{mode}": mode_cut(artifact["config"].get("route_cuts"), mode)
         for key, artifact in models.items()
-        for mode, cut in zip(modes, scan_cuts(artifact["config"], modes), strict=True)
+        for mode in sorted(set(scans.range_modes))
     }
     predictions["threshold"], best = threshold_predictions(scans, preset.threshold_box * factor)
     predictions["all_route"] = np.ones_like(scans.hand_labels)

@@ -19,7 +19,7 @@ from keepoff_dagster.mapping.grid import PlacedScan, RouteMap, RouteMapConfig, s
 from keepoff_dagster.mapping.truth import ShadowTally, map_scores, truth_on_map
 from keepoff_dagster.radar.motion import radar_poses
 from keepoff_dagster.radar.scans import compensated_scan, resize_mask
-from keepoff_dagster.segmentation.decision import recentred, scan_cuts
+from keepoff_dagster.segmentation.decision import mode_cut, recentred
 from keepoff_dagster.segmentation.inference import route_probability
 from keepoff_dagster.segmentation.unet import UNet
 from keepoff_dagster.viz import route_map_png
@@ -72,7 +72,7 @@ def map_drive(
     world = read_world_truth(sequence.truth_path("world")) if sequence.has_ground_truth else None
     truth = truth_on_map(route_map, world) if world is not None else None
     shadows = ShadowTally(shadow_depth_m, config.route_threshold)
-    cut = float(scan_cuts({"route_cuts": route_cuts}, [radar.range_mode])[0])
+    cut = mode_cut(route_cuts, radar.range_mode)
     for start in range(0, len(stamps), batch_size):
         batch = [int(t) for t in stamps[start : start + batch_size]]
         compensated = [compensated_scan(sequence.read_scan(t), sequence, fused, cartesian) for t in batch]

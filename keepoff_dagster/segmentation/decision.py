@@ -60,10 +60,14 @@ def share_cuts(probability: np.ndarray, range_modes: Sequence[str], share: float
     return counter.cuts()
 
 
+def mode_cut(route_cuts: dict[str, float] | None, range_mode: str) -> float:
+    """A range mode's cut from a model's stored `route_cuts` (`UNCUT` where it stores none)."""
+    return float((route_cuts or {}).get(range_mode, UNCUT))
+
+
 def scan_cuts(model_config: dict, range_modes: Sequence[str]) -> np.ndarray:
-    """The cut of each scan [n] by its range mode, from a model artifact's config (`UNCUT` where it stores none)."""
-    cuts = model_config.get("route_cuts") or {}
-    return np.array([float(cuts.get(mode, UNCUT)) for mode in range_modes], np.float32)
+    """The cut of each scan [n] by its range mode, from a model artifact's config (`mode_cut`)."""
+    return np.array([mode_cut(model_config.get("route_cuts"), mode) for mode in range_modes], np.float32)
 
 
 def decide(probability: np.ndarray, cuts: np.ndarray | float) -> np.ndarray:

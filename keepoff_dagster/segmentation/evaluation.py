@@ -10,7 +10,7 @@ import torch
 
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE
 from keepoff_dagster.segmentation.data import ScanSet
-from keepoff_dagster.segmentation.decision import ShareCuts, decide, scan_cuts
+from keepoff_dagster.segmentation.decision import decide, scan_cuts, share_cuts
 from keepoff_dagster.segmentation.goals import Goals
 from keepoff_dagster.segmentation.inference import route_probability
 from keepoff_dagster.segmentation.metrics import RANGE_BANDS_M, evaluate, evaluate_bands
@@ -92,9 +92,8 @@ def with_route_cuts(artifact: dict, train: ScanSet, share: float, device: torch.
     training width) as `curriculum.train_curriculum` stores them: a model saved before models stored a cut."""
     if artifact["config"].get("route_cuts"):
         return artifact
-    counter = ShareCuts(share)
-    counter.add(model_probability(artifact, train.images, device), train.range_modes)
-    return {**artifact, "config": {**artifact["config"], "route_cuts": counter.cuts()}}
+    cuts = share_cuts(model_probability(artifact, train.images, device), train.range_modes, share)
+    return {**artifact, "config": {**artifact["config"], "route_cuts": cuts}}
 
 
 def goal_table(table: pd.DataFrame, method: str, reference: str, threshold: str, goals: Goals) -> pd.DataFrame:
