@@ -4,6 +4,7 @@ import math
 from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pandas as pd
 import pytest
@@ -16,7 +17,13 @@ from keepoff_dagster.segmentation.evaluation import goal_table
 from keepoff_dagster.segmentation.goals import Goals
 from keepoff_dagster.segmentation.inference import route_probability
 from keepoff_dagster.segmentation.metrics import evaluate
-from keepoff_dagster.segmentation.pseudo import PseudoLabelConfig, merge_labels, pseudo_probability, tiled_probability
+from keepoff_dagster.segmentation.pseudo import (
+    PseudoLabelConfig,
+    merge_labels,
+    pseudo_label_scans,
+    pseudo_probability,
+    tiled_probability,
+)
 from keepoff_dagster.segmentation.training import (
     UNLABELLED,
     affinity_loss,
@@ -133,6 +140,41 @@ def test_ring_cuts_label_each_rings_surest_pixels_as_far_as_the_decision_allows(
     assert (merged[near] == np.where(probability[near] > 0.5, 1, 0)).all()  # the global cuts still hold there
     # Never past the decision: a ring the model calls all not-route gets no route label.
     assert not (merge_labels(np.full((width, width), 0.2), audio, config) == 1).any()
+
+
+class Sharp(torch.nn.Module):
+    """A stand-in segmenter sure of itself: the logit is four times the normalised pixel value."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return 4 * x
+
+
+def test_route_map_pseudo_labels_keep_what_many_poses_confirm_and_drop_what_moves_with_the_radar() -> None:
+    # A drive north along x = 0 past a path 10 to 14 m east of it; every scan also shows a bright wedge 10 to 16 m
+    # ahead on the left, as a shadow does: it moves with the radar, so each place in it looks bright from few poses.
+    width, poses = 64, np.array([[0.0, 4.0 * k, math.pi / 2] for k in range(11)])
+    forward, right = np.meshgrid((width / 2 - 0.5 - np.arange(width)), np.arange(width) - width / 2 + 0.5, indexing="ij")
+    path, wedge = (right >= 10) & (right <= 14), (forward >= 10) & (forward <= 16) & (right >= -14) & (right <= -10)
+    image = np.where(path | wedge, 160, 100).astype(np.uint8)
+    n = len(poses)
+    scans = ScanSet(
+        np.array(["drive"] * n), np.arange(n), np.array(["short"] * n), np.repeat(image[None], n, 0),
+        np.full((n, width, width), 255, np.uint8), None, None, np.ones(n), poses,
+    )  # fmt: skip
+    config = PseudoLabelConfig(tile=16, stride=8, rotations=1, route_above=0.7, not_route_below=0.1)
+
+    def labels(config: PseudoLabelConfig) -> np.ndarray:
+        table, _ = pseudo_label_scans(Sharp(), scans, config, np.random.default_rng(0))
+        return np.stack([cv2.imdecode(np.frombuffer(v, np.uint8), cv2.IMREAD_UNCHANGED) for v in table["pseudo_label_png"]])
+
+    tiles, mapped = labels(config), labels(replace(config, route_map=True))
+    middle = slice(3, 8)  # scans whose view of the drive reaches both ways along the path
+    assert (tiles[middle][:, wedge] == 1).mean() > 0.9  # each scan alone calls the wedge route
+    assert (mapped[middle][:, wedge] == 1).mean() < 0.1  # the drive's other looks outvote it
+    inside = path & (np.abs(forward) < 24)  # short of the scan's edges, where the looks weighed by range are few
+    assert (mapped[middle][:, inside] == 1).mean() > 0.9  # the path every pose saw stays route
+    with pytest.raises(ValueError, match="pose"):
+        pseudo_label_scans(Sharp(), replace(scans, poses=None), replace(config, route_map=True), np.random.default_rng(0))
 
 
 def test_label_and_truth_reduction() -> None:

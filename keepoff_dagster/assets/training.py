@@ -291,7 +291,8 @@ def pseudo_labels(
         if done % 20 == 0 or done == len(scans):
             context.log.info(f"{key}: pseudo-labelled {done}/{len(scans)} scans")
 
-    table, sources = pseudo_label_scans(model, scans, config.pseudo, rng, progress, device)
+    cuts = stage1_route_model["config"].get("route_cuts")  # what the route map recentres on (pseudo.route_map)
+    table, sources = pseudo_label_scans(model, scans, config.pseudo, rng, progress, device, cuts)
     metadata = {
         "scans": len(table),
         "audio_labelled_pixels": int(table["audio_labelled"].sum()),

@@ -79,6 +79,10 @@ class PseudoLabelConfig:
     rings: int = 0
     ring_route_share: float = 0.05
     ring_not_route_share: float = 0.5
+    # True: the cuts above apply to each scan's view of its drive's route map (`pseudo.pseudo_label_scans`): the
+    # scans' probabilities, recentred on the stage-1 model's stored cut, fused in the world frame and painted back,
+    # so that what many poses confirm is labelled and what moves with the radar (a shadow) is not.
+    route_map: bool = False
 
 
 @dataclass(frozen=True)

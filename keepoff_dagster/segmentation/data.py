@@ -16,7 +16,8 @@ from keepoff_dagster.radar.shards import png_image
 
 @dataclass(frozen=True)
 class ScanSet:
-    """Scans of one or more sequences at the training width: uint8 images, weak labels, hand labels, never-driven paths."""
+    """Scans of one or more sequences at the training width: uint8 images, weak labels, hand labels, never-driven paths,
+    and where each scan lies (its pixel size and the radar pose its frame is drawn in)."""
 
     sequence_ids: np.ndarray
     timestamps: np.ndarray
@@ -26,6 +27,7 @@ class ScanSet:
     hand_labels: np.ndarray | None  # [n, W, W] uint8, or None when any scan lacks them
     undriven: np.ndarray | None  # [n, W, W] uint8 1 on never-driven paths, or None
     resolutions: np.ndarray | None = None  # [n] metres a pixel at this width (the range bands need it)
+    poses: np.ndarray | None = None  # [n, 3] the radar's (x east, y north, yaw) at the first azimuth: each scan's frame
 
     def __len__(self) -> int:
         return len(self.timestamps)
@@ -84,6 +86,9 @@ def load_scans(folders: list[Path], width: int | None) -> ScanSet:
         "range_mode",
         "cart_width",
         "cart_resolution_m",
+        "x",
+        "y",
+        "yaw",
         "scan_png",
         "label_png",
         "hand_label_png",
@@ -117,6 +122,7 @@ def load_scans(folders: list[Path], width: int | None) -> ScanSet:
         stack("hand_label_png", reduce_truth),
         stack("undriven_png", reduce_any),
         (table["cart_resolution_m"] * factors).to_numpy(np.float64),
+        table[["x", "y", "yaw"]].to_numpy(np.float64),
     )
 
 

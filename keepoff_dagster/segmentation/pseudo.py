@@ -4,6 +4,11 @@ Each scan is rotated about its centre (0 and a few random angles), cut into over
 the size stage 1 saw, each tile segmented, the tiles folded back (overlaps averaged), rotated
 back, and the rotations averaged where they saw the pixel. Confident pixels become labels;
 the audio's own labels take precedence.
+
+With `PseudoLabelConfig.route_map`, the labels are cut from the drive's route map instead: every scan's
+probability, recentred on the stage-1 model's stored cut, fused over the whole drive in the world frame
+(`mapping.grid.RouteMap`, as `keepoff route-map` fuses) and painted back into each scan's frame. A path seen from
+many poses is confirmed there; a shadow wedge that moves with the radar is outvoted by the looks that saw past it.
 """
 
 from __future__ import annotations
@@ -18,10 +23,12 @@ import torch.nn.functional as F  # noqa: N812 (the PyTorch convention)
 
 from keepoff_dagster.formats.cartesian import pixel_ranges
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
+from keepoff_dagster.mapping.grid import PlacedScan, RouteMap, RouteMapConfig
 from keepoff_dagster.radar.labels import label_precision, summarise_precision
 from keepoff_dagster.radar.shards import png_bytes
 from keepoff_dagster.segmentation.config import PseudoLabelConfig
 from keepoff_dagster.segmentation.data import ScanSet, normalise
+from keepoff_dagster.segmentation.decision import mode_cut, recentred
 from keepoff_dagster.segmentation.unet import UNet
 
 
@@ -83,6 +90,7 @@ def ring_cuts(probability: np.ndarray, config: PseudoLabelConfig) -> tuple[np.nd
     for k in range(config.rings):
         inside = ring == k
         values = probability[inside]
+        values = values[np.isfinite(values)]  # a route map's view is NaN where no scan looked
         if values.size:
             route_at[inside] = max(min(config.route_above, np.quantile(values, 1 - config.ring_route_share)), 0.5)
             not_route_at[inside] = min(max(config.not_route_below, np.quantile(values, config.ring_not_route_share)), 0.5)
@@ -90,7 +98,8 @@ def ring_cuts(probability: np.ndarray, config: PseudoLabelConfig) -> tuple[np.nd
 
 
 def merge_labels(probability: np.ndarray, audio_labels: np.ndarray, config: PseudoLabelConfig) -> np.ndarray:
-    """Confident pseudo-labels where the audio said nothing; the audio's labels everywhere it did."""
+    """Confident pseudo-labels where the audio said nothing (none where the probability is NaN); the audio's labels
+    everywhere it did."""
     merged = np.full(probability.shape, UNKNOWN, np.uint8)
     route_at, not_route_at = ring_cuts(probability, config)
     merged[probability >= route_at] = ROUTE
@@ -102,6 +111,19 @@ def merge_labels(probability: np.ndarray, audio_labels: np.ndarray, config: Pseu
 SOURCES = ("audio", "pseudo (where the audio said nothing)", "merged")
 
 
+def drive_maps(scans: ScanSet, config: RouteMapConfig) -> dict[str, RouteMap]:
+    """An empty route map a sequence of the set, of cells the size of its scans' pixels, reaching every scan's square."""
+    if scans.poses is None or scans.resolutions is None:
+        raise ValueError("pseudo-labels from the route map need each scan's pose and resolution (labelled shards carry them)")
+    maps = {}
+    for sequence in dict.fromkeys(scans.sequence_ids.tolist()):
+        pick = scans.sequence_ids == sequence
+        resolution = float(scans.resolutions[pick][0])
+        reach = scans.images.shape[-1] / 2 * resolution * math.sqrt(2)
+        maps[sequence] = RouteMap.covering(scans.poses[pick, :2], reach, resolution, config.extent_m)
+    return maps
+
+
 def pseudo_label_scans(
     model: UNet,
     scans: ScanSet,
@@ -109,17 +131,36 @@ def pseudo_label_scans(
     rng: np.random.Generator,
     on_progress: Callable[[int], None] | None = None,
     device: torch.device | str = "cpu",
+    route_cuts: dict[str, float] | None = None,
 ) -> tuple[pd.DataFrame, pd.DataFrame | None]:
     """Pseudo-label every scan of a set on `device`: (a shard table a row a scan, the label sources' pixels and
     precision or None).
 
-    The table holds the merged labels and the averaged probability as PNG bytes with the pixel
-    counts of each source; the sources table needs the scans' hand labels.
+    The table holds the merged labels and the probability they were cut from as PNG bytes with the pixel
+    counts of each source; the sources table needs the scans' hand labels. With `config.route_map`, the probability
+    is each scan's view of its drive's route map, the scans recentred on `route_cuts` (the stage-1 model's stored
+    cuts, `decision.mode_cut`) before they are fused.
     """
     images = normalise(scans.images)
+    width = scans.images.shape[-1]
+    if config.route_map:
+        map_config = RouteMapConfig()
+        maps = drive_maps(scans, map_config)
+        for k in range(len(scans)):
+            cut = mode_cut(route_cuts, str(scans.range_modes[k]))
+            probability = recentred(pseudo_probability(model, images[k], config, rng, device), cut)
+            resolution = float(scans.resolutions[k])
+            reach = width / 2 * resolution * math.sqrt(2)  # the whole square: the corners are seen too
+            maps[scans.sequence_ids[k]].add(PlacedScan(probability, tuple(scans.poses[k]), resolution, reach), map_config)
+            if on_progress:
+                on_progress(k + 1)
+        probabilities = (
+            maps[scans.sequence_ids[k]].scan_view(tuple(scans.poses[k]), width, scans.resolutions[k]) for k in range(len(scans))
+        )
+    else:
+        probabilities = (pseudo_probability(model, images[k], config, rng, device) for k in range(len(scans)))
     rows, quality = [], {name: [] for name in SOURCES}
-    for k in range(len(scans)):
-        probability = pseudo_probability(model, images[k], config, rng, device)
+    for k, probability in enumerate(probabilities):
         merged = merge_labels(probability, scans.labels[k], config)
         only_pseudo = np.where(scans.labels[k] == UNKNOWN, merged, UNKNOWN).astype(np.uint8)
         if scans.hand_labels is not None:
@@ -129,14 +170,14 @@ def pseudo_label_scans(
             {
                 "sequence_id": str(scans.sequence_ids[k]),
                 "timestamp": int(scans.timestamps[k]),
-                "train_width": int(scans.images.shape[-1]),
+                "train_width": int(width),
                 "pseudo_label_png": png_bytes(merged),
-                "probability_png": png_bytes(np.round(probability * 255).astype(np.uint8)),
+                "probability_png": png_bytes(np.round(np.nan_to_num(probability, nan=0.5) * 255).astype(np.uint8)),
                 "audio_labelled": int((scans.labels[k] != UNKNOWN).sum()),
                 "pseudo_labelled": int((only_pseudo != UNKNOWN).sum()),
             }
         )
-        if on_progress:
+        if on_progress and not config.route_map:
             on_progress(k + 1)
     if scans.hand_labels is None:
         return pd.DataFrame(rows), None

@@ -85,13 +85,12 @@ def variants(config: CurriculumConfig) -> list[Variant]:
 def pseudo_labelled(model_artifact: dict, scans: ScanSet, config: CurriculumConfig, seed: int, device) -> np.ndarray:
     """Stage 1's pseudo-labels merged with the audio labels [n, W, W], a generator a training sequence (seed, index)
     as the `pseudo_labels` asset draws them."""
-    model, _ = from_artifact(model_artifact)
+    model, model_config = from_artifact(model_artifact)
     merged = np.empty_like(scans.labels)
     for index, sequence in enumerate(dict.fromkeys(scans.sequence_ids)):
         pick = np.flatnonzero(scans.sequence_ids == sequence)
-        table, _ = pseudo_label_scans(
-            model, scans.select(pick), config.pseudo, np.random.default_rng([seed, index]), None, device
-        )
+        rng = np.random.default_rng([seed, index])
+        table, _ = pseudo_label_scans(model, scans.select(pick), config.pseudo, rng, None, device, model_config.get("route_cuts"))
         merged[pick] = np.stack([png_image(value) for value in table["pseudo_label_png"]])
     return merged
 
