@@ -143,10 +143,10 @@ def test_ring_cuts_label_each_rings_surest_pixels_as_far_as_the_decision_allows(
 
 
 class Sharp(torch.nn.Module):
-    """A stand-in segmenter sure of itself: the logit is four times the normalised pixel value."""
+    """A stand-in segmenter sure of itself, and of grass most: the logit is four times the normalised pixel value, less 2."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return 4 * x
+        return 4 * x - 2
 
 
 def test_route_map_pseudo_labels_keep_what_many_poses_confirm_and_drop_what_moves_with_the_radar() -> None:
@@ -167,14 +167,19 @@ def test_route_map_pseudo_labels_keep_what_many_poses_confirm_and_drop_what_move
         table, _ = pseudo_label_scans(Sharp(), scans, config, np.random.default_rng(0))
         return np.stack([cv2.imdecode(np.frombuffer(v, np.uint8), cv2.IMREAD_UNCHANGED) for v in table["pseudo_label_png"]])
 
-    tiles, mapped = labels(config), labels(replace(config, route_map=True))
+    tiles, mapped, agreed = (labels(replace(config, route_map=use)) for use in ("off", "labels", "agree"))
     middle = slice(3, 8)  # scans whose view of the drive reaches both ways along the path
     assert (tiles[middle][:, wedge] == 1).mean() > 0.9  # each scan alone calls the wedge route
     assert (mapped[middle][:, wedge] == 1).mean() < 0.1  # the drive's other looks outvote it
     inside = path & (np.abs(forward) < 24)  # short of the scan's edges, where the looks weighed by range are few
     assert (mapped[middle][:, inside] == 1).mean() > 0.9  # the path every pose saw stays route
+    # Agreement keeps a scan's own labels where the map decides alike, and drops the wedge's route labels.
+    assert (agreed[middle][:, wedge] == 1).mean() < 0.1 and (agreed[middle][:, inside] == 1).mean() > 0.9
+    assert ((agreed == tiles) | (agreed == 255)).all()
     with pytest.raises(ValueError, match="pose"):
-        pseudo_label_scans(Sharp(), replace(scans, poses=None), replace(config, route_map=True), np.random.default_rng(0))
+        pseudo_label_scans(Sharp(), replace(scans, poses=None), replace(config, route_map="agree"), np.random.default_rng(0))
+    with pytest.raises(ValueError, match="route_map 'yes'"):
+        replace(config, route_map="yes")
 
 
 def test_label_and_truth_reduction() -> None:

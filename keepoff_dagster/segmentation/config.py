@@ -65,6 +65,9 @@ class StageConfig:
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
 
+ROUTE_MAP_USES = ("off", "labels", "agree")
+
+
 @dataclass(frozen=True)
 class PseudoLabelConfig:
     tile: int = 32
@@ -79,10 +82,15 @@ class PseudoLabelConfig:
     rings: int = 0
     ring_route_share: float = 0.05
     ring_not_route_share: float = 0.5
-    # True: the cuts above apply to each scan's view of its drive's route map (`pseudo.pseudo_label_scans`): the
-    # scans' probabilities, recentred on the stage-1 model's stored cut, fused in the world frame and painted back,
-    # so that what many poses confirm is labelled and what moves with the radar (a shadow) is not.
-    route_map: bool = False
+    # The drive's route map in the pseudo-labels (`pseudo.pseudo_label_scans`): the scans' probabilities, recentred on
+    # the stage-1 model's stored cut, fused in the world frame and painted back into each scan, so that what many
+    # poses confirm is labelled and what moves with the radar (a shadow) is not. "off"; "labels": the cuts above
+    # apply to that view of the map; "agree": each scan's own labels, kept only where that view decides the same.
+    route_map: str = "off"
+
+    def __post_init__(self) -> None:
+        if self.route_map not in ROUTE_MAP_USES:
+            raise ValueError(f"pseudo.route_map {self.route_map!r}: choose one of {', '.join(ROUTE_MAP_USES)}")
 
 
 @dataclass(frozen=True)

@@ -5,10 +5,11 @@ the size stage 1 saw, each tile segmented, the tiles folded back (overlaps avera
 back, and the rotations averaged where they saw the pixel. Confident pixels become labels;
 the audio's own labels take precedence.
 
-With `PseudoLabelConfig.route_map`, the labels are cut from the drive's route map instead: every scan's
-probability, recentred on the stage-1 model's stored cut, fused over the whole drive in the world frame
-(`mapping.grid.RouteMap`, as `keepoff route-map` fuses) and painted back into each scan's frame. A path seen from
-many poses is confirmed there; a shadow wedge that moves with the radar is outvoted by the looks that saw past it.
+With `PseudoLabelConfig.route_map` on, the drive's route map takes part: every scan's probability, recentred on the
+stage-1 model's stored cut, fused over the whole drive in the world frame (`mapping.grid.RouteMap`, as
+`keepoff route-map` fuses) and painted back into each scan's frame. A path seen from many poses is confirmed there;
+a shadow wedge that moves with the radar is outvoted by the looks that saw past it. The labels are then cut from
+that view ("labels") or each scan's own labels are kept where the view agrees with them ("agree").
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from keepoff_dagster.formats.cartesian import pixel_ranges
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.mapping.grid import PlacedScan, RouteMap, RouteMapConfig
 from keepoff_dagster.radar.labels import label_precision, summarise_precision
-from keepoff_dagster.radar.shards import png_bytes
+from keepoff_dagster.radar.shards import png_bytes, png_image
 from keepoff_dagster.segmentation.config import PseudoLabelConfig
 from keepoff_dagster.segmentation.data import ScanSet, normalise
 from keepoff_dagster.segmentation.decision import mode_cut, recentred
@@ -124,6 +125,15 @@ def drive_maps(scans: ScanSet, config: RouteMapConfig) -> dict[str, RouteMap]:
     return maps
 
 
+def agreed(scan_labels: np.ndarray, map_view: np.ndarray, audio_labels: np.ndarray) -> np.ndarray:
+    """A scan's own merged labels, its pseudo-labels kept only where its view of the drive's route map decides the
+    same (route: the map >= 0.5; not route: below; no map: none); the audio's labels always."""
+    out = scan_labels.copy()
+    disagree = ((scan_labels == ROUTE) & ~(map_view >= 0.5)) | ((scan_labels == NOT_ROUTE) & ~(map_view < 0.5))
+    out[disagree & (audio_labels == UNKNOWN)] = UNKNOWN
+    return out
+
+
 def pseudo_label_scans(
     model: UNet,
     scans: ScanSet,
@@ -137,48 +147,52 @@ def pseudo_label_scans(
     precision or None).
 
     The table holds the merged labels and the probability they were cut from as PNG bytes with the pixel
-    counts of each source; the sources table needs the scans' hand labels. With `config.route_map`, the probability
-    is each scan's view of its drive's route map, the scans recentred on `route_cuts` (the stage-1 model's stored
-    cuts, `decision.mode_cut`) before they are fused.
+    counts of each source; the sources table needs the scans' hand labels. With `config.route_map` on, every scan's
+    probability is also recentred on `route_cuts` (the stage-1 model's stored cuts, `decision.mode_cut`) and fused
+    into its drive's route map, and the labels are cut from each scan's view of the map ("labels") or kept where
+    that view agrees with them ("agree").
     """
     images = normalise(scans.images)
     width = scans.images.shape[-1]
-    if config.route_map:
-        map_config = RouteMapConfig()
-        maps = drive_maps(scans, map_config)
-        for k in range(len(scans)):
-            cut = mode_cut(route_cuts, str(scans.range_modes[k]))
-            probability = recentred(pseudo_probability(model, images[k], config, rng, device), cut)
+    map_config = RouteMapConfig()
+    maps = drive_maps(scans, map_config) if config.route_map != "off" else {}
+    probabilities, labels = [], []
+    for k in range(len(scans)):
+        probability = pseudo_probability(model, images[k], config, rng, device)
+        labels.append(png_bytes(merge_labels(probability, scans.labels[k], config)))
+        probabilities.append(png_bytes(np.round(probability * 255).astype(np.uint8)))
+        if maps:
             resolution = float(scans.resolutions[k])
             reach = width / 2 * resolution * math.sqrt(2)  # the whole square: the corners are seen too
-            maps[scans.sequence_ids[k]].add(PlacedScan(probability, tuple(scans.poses[k]), resolution, reach), map_config)
-            if on_progress:
-                on_progress(k + 1)
-        probabilities = (
-            maps[scans.sequence_ids[k]].scan_view(tuple(scans.poses[k]), width, scans.resolutions[k]) for k in range(len(scans))
-        )
-    else:
-        probabilities = (pseudo_probability(model, images[k], config, rng, device) for k in range(len(scans)))
+            mine = recentred(probability, mode_cut(route_cuts, str(scans.range_modes[k])))
+            maps[scans.sequence_ids[k]].add(PlacedScan(mine, tuple(scans.poses[k]), resolution, reach), map_config)
+        if on_progress:
+            on_progress(k + 1)
     rows, quality = [], {name: [] for name in SOURCES}
-    for k, probability in enumerate(probabilities):
-        merged = merge_labels(probability, scans.labels[k], config)
+    for k in range(len(scans)):
+        merged = png_image(labels[k])
+        if maps:
+            view = maps[scans.sequence_ids[k]].scan_view(tuple(scans.poses[k]), width, float(scans.resolutions[k]))
+            if config.route_map == "labels":
+                merged = merge_labels(view, scans.labels[k], config)
+                probabilities[k] = png_bytes(np.round(np.nan_to_num(view, nan=0.5) * 255).astype(np.uint8))
+            else:
+                merged = agreed(merged, view, scans.labels[k])
         only_pseudo = np.where(scans.labels[k] == UNKNOWN, merged, UNKNOWN).astype(np.uint8)
         if scans.hand_labels is not None:
-            for name, labels in zip(SOURCES, (scans.labels[k], only_pseudo, merged), strict=True):
-                quality[name].append(label_precision(labels, scans.hand_labels[k]))
+            for name, source in zip(SOURCES, (scans.labels[k], only_pseudo, merged), strict=True):
+                quality[name].append(label_precision(source, scans.hand_labels[k]))
         rows.append(
             {
                 "sequence_id": str(scans.sequence_ids[k]),
                 "timestamp": int(scans.timestamps[k]),
                 "train_width": int(width),
                 "pseudo_label_png": png_bytes(merged),
-                "probability_png": png_bytes(np.round(np.nan_to_num(probability, nan=0.5) * 255).astype(np.uint8)),
+                "probability_png": probabilities[k],
                 "audio_labelled": int((scans.labels[k] != UNKNOWN).sum()),
                 "pseudo_labelled": int((only_pseudo != UNKNOWN).sum()),
             }
         )
-        if on_progress and not config.route_map:
-            on_progress(k + 1)
     if scans.hand_labels is None:
         return pd.DataFrame(rows), None
     counts_of = {name: pd.DataFrame(q) for name, q in quality.items()}
