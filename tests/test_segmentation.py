@@ -167,7 +167,7 @@ def test_route_map_pseudo_labels_keep_what_many_poses_confirm_and_drop_what_move
         table, _ = pseudo_label_scans(Sharp(), scans, config, np.random.default_rng(0))
         return np.stack([cv2.imdecode(np.frombuffer(v, np.uint8), cv2.IMREAD_UNCHANGED) for v in table["pseudo_label_png"]])
 
-    tiles, mapped, agreed = (labels(replace(config, route_map=use)) for use in ("off", "labels", "agree"))
+    tiles, mapped, routes, agreed = (labels(replace(config, route_map=use)) for use in ("off", "labels", "route", "agree"))
     middle = slice(3, 8)  # scans whose view of the drive reaches both ways along the path
     assert (tiles[middle][:, wedge] == 1).mean() > 0.9  # each scan alone calls the wedge route
     assert (mapped[middle][:, wedge] == 1).mean() < 0.1  # the drive's other looks outvote it
@@ -176,6 +176,9 @@ def test_route_map_pseudo_labels_keep_what_many_poses_confirm_and_drop_what_move
     # Agreement keeps a scan's own labels where the map decides alike, and drops the wedge's route labels.
     assert (agreed[middle][:, wedge] == 1).mean() < 0.1 and (agreed[middle][:, inside] == 1).mean() > 0.9
     assert ((agreed == tiles) | (agreed == 255)).all()
+    # Route labels from the map, not-route labels from the scan: the wedge is no route, the path is, grass stays grass.
+    assert (routes[middle][:, wedge] == 1).mean() < 0.1 and (routes[middle][:, inside] == 1).mean() > 0.9
+    assert (routes[tiles == 0] != 255).all() and ((routes == 1) <= (mapped == 1)).all()
     with pytest.raises(ValueError, match="pose"):
         pseudo_label_scans(Sharp(), replace(scans, poses=None), replace(config, route_map="agree"), np.random.default_rng(0))
     with pytest.raises(ValueError, match="route_map 'yes'"):

@@ -65,7 +65,7 @@ class StageConfig:
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
 
-ROUTE_MAP_USES = ("off", "labels", "agree")
+ROUTE_MAP_USES = ("off", "labels", "route", "agree")
 
 
 @dataclass(frozen=True)
@@ -85,7 +85,8 @@ class PseudoLabelConfig:
     # The drive's route map in the pseudo-labels (`pseudo.pseudo_label_scans`): the scans' probabilities, recentred on
     # the stage-1 model's stored cut, fused in the world frame and painted back into each scan, so that what many
     # poses confirm is labelled and what moves with the radar (a shadow) is not. "off"; "labels": the cuts above
-    # apply to that view of the map; "agree": each scan's own labels, kept only where that view decides the same.
+    # apply to that view of the map; "route": route labels from the view, not-route labels from the scan's own cuts
+    # (where the view does not say route); "agree": each scan's own labels, kept only where the view decides alike.
     route_map: str = "off"
 
     def __post_init__(self) -> None:

@@ -9,7 +9,8 @@ With `PseudoLabelConfig.route_map` on, the drive's route map takes part: every s
 stage-1 model's stored cut, fused over the whole drive in the world frame (`mapping.grid.RouteMap`, as
 `keepoff route-map` fuses) and painted back into each scan's frame. A path seen from many poses is confirmed there;
 a shadow wedge that moves with the radar is outvoted by the looks that saw past it. The labels are then cut from
-that view ("labels") or each scan's own labels are kept where the view agrees with them ("agree").
+that view ("labels"), the route labels from the view and the not-route ones from the scan ("route"), or each scan's
+own labels are kept where the view agrees with them ("agree").
 """
 
 from __future__ import annotations
@@ -134,6 +135,16 @@ def agreed(scan_labels: np.ndarray, map_view: np.ndarray, audio_labels: np.ndarr
     return out
 
 
+def map_routes(scan_labels: np.ndarray, map_labels: np.ndarray, audio_labels: np.ndarray) -> np.ndarray:
+    """Route where the cuts on the map's view say route (what many poses confirm), not route where the scan's own
+    cuts say so and the map does not say route, else unknown; the audio's labels always."""
+    out = np.full(scan_labels.shape, UNKNOWN, np.uint8)
+    out[scan_labels == NOT_ROUTE] = NOT_ROUTE
+    out[map_labels == ROUTE] = ROUTE
+    out[audio_labels != UNKNOWN] = audio_labels[audio_labels != UNKNOWN]
+    return out
+
+
 def pseudo_label_scans(
     model: UNet,
     scans: ScanSet,
@@ -149,8 +160,8 @@ def pseudo_label_scans(
     The table holds the merged labels and the probability they were cut from as PNG bytes with the pixel
     counts of each source; the sources table needs the scans' hand labels. With `config.route_map` on, every scan's
     probability is also recentred on `route_cuts` (the stage-1 model's stored cuts, `decision.mode_cut`) and fused
-    into its drive's route map, and the labels are cut from each scan's view of the map ("labels") or kept where
-    that view agrees with them ("agree").
+    into its drive's route map, and the labels are cut from each scan's view of the map ("labels"), its route labels
+    from the view and its not-route labels from the scan ("route"), or the scan's kept where the view agrees ("agree").
     """
     images = normalise(scans.images)
     width = scans.images.shape[-1]
@@ -176,6 +187,8 @@ def pseudo_label_scans(
             if config.route_map == "labels":
                 merged = merge_labels(view, scans.labels[k], config)
                 probabilities[k] = png_bytes(np.round(np.nan_to_num(view, nan=0.5) * 255).astype(np.uint8))
+            elif config.route_map == "route":
+                merged = map_routes(merged, merge_labels(view, scans.labels[k], config), scans.labels[k])
             else:
                 merged = agreed(merged, view, scans.labels[k])
         only_pseudo = np.where(scans.labels[k] == UNKNOWN, merged, UNKNOWN).astype(np.uint8)
