@@ -39,7 +39,8 @@ def main() -> None:
             counts: dict[str, list[dict]] = {}
             for sequence in dict.fromkeys(park.train.sequence_ids):
                 scans = park.train.select(park.train.sequence_ids == sequence)
-                table, _ = pseudo_label_scans(model, scans, chosen, np.random.default_rng(0), None, "cpu", cuts)
+                unscored = replace(scans, hand_labels=None)  # scored here, pooled per range mode, not again inside
+                table, _ = pseudo_label_scans(model, unscored, chosen, np.random.default_rng(0), None, "cpu", cuts)
                 for k, value in enumerate(table["pseudo_label_png"]):
                     pseudo = np.where(scans.labels[k] == UNKNOWN, png_image(value), UNKNOWN).astype(np.uint8)
                     counts.setdefault(str(scans.range_modes[k]), []).append(label_precision(pseudo, scans.hand_labels[k]))

@@ -4,12 +4,12 @@ import math
 from dataclasses import replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pandas as pd
 import pytest
 import torch
 
+from keepoff_dagster.radar.shards import png_image
 from keepoff_dagster.segmentation.augment import AugmentConfig, CropSampler, elastic_field, warp
 from keepoff_dagster.segmentation.config import StageConfig
 from keepoff_dagster.segmentation.data import ScanSet, normalise, reduce_labels, reduce_truth
@@ -165,7 +165,7 @@ def test_route_map_pseudo_labels_keep_what_many_poses_confirm_and_drop_what_move
 
     def labels(config: PseudoLabelConfig) -> np.ndarray:
         table, _ = pseudo_label_scans(Sharp(), scans, config, np.random.default_rng(0))
-        return np.stack([cv2.imdecode(np.frombuffer(v, np.uint8), cv2.IMREAD_UNCHANGED) for v in table["pseudo_label_png"]])
+        return np.stack([png_image(value) for value in table["pseudo_label_png"]])
 
     tiles, mapped, routes, agreed = (labels(replace(config, route_map=use)) for use in ("off", "labels", "route", "agree"))
     middle = slice(3, 8)  # scans whose view of the drive reaches both ways along the path

@@ -16,7 +16,7 @@ own labels are kept where the view agrees with them ("agree").
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import numpy as np
 import pandas as pd
@@ -25,7 +25,7 @@ import torch.nn.functional as F  # noqa: N812 (the PyTorch convention)
 
 from keepoff_dagster.formats.cartesian import pixel_ranges
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
-from keepoff_dagster.mapping.grid import PlacedScan, RouteMap, RouteMapConfig
+from keepoff_dagster.mapping.grid import PlacedScan, RouteMap, RouteMapConfig, scan_reach
 from keepoff_dagster.radar.labels import label_precision, summarise_precision
 from keepoff_dagster.radar.shards import png_bytes, png_image
 from keepoff_dagster.segmentation.config import PseudoLabelConfig
@@ -121,7 +121,7 @@ def drive_maps(scans: ScanSet, config: RouteMapConfig) -> dict[str, RouteMap]:
     for sequence in dict.fromkeys(scans.sequence_ids.tolist()):
         pick = scans.sequence_ids == sequence
         resolution = float(scans.resolutions[pick][0])
-        reach = scans.images.shape[-1] / 2 * resolution * math.sqrt(2)
+        reach = scan_reach(scans.images.shape[-1], resolution, math.inf)  # the whole square: the corners are seen too
         maps[sequence] = RouteMap.covering(scans.poses[pick, :2], reach, resolution, config.extent_m)
     return maps
 
@@ -145,6 +145,41 @@ def map_routes(scan_labels: np.ndarray, map_labels: np.ndarray, audio_labels: np
     return out
 
 
+def _probability_png(probability: np.ndarray) -> bytes:
+    """A probability [W, W] as 8-bit PNG bytes (NaN, where a route map saw nothing, as 0.5)."""
+    return png_bytes(np.round(np.nan_to_num(probability, nan=0.5) * 255).astype(np.uint8))
+
+
+def _with_route_map(
+    scans: ScanSet,
+    config: PseudoLabelConfig,
+    route_cuts: dict[str, float] | None,
+    own: Callable[[int], tuple[np.ndarray, np.ndarray]],
+) -> Iterator[tuple[np.ndarray, bytes]]:
+    """(merged labels, probability PNG) a scan as `config.route_map` uses the drive's map: every scan first fused
+    (recentred on its range mode's cut) with its own labels kept as PNG bytes, then each relabelled from its view."""
+    width = scans.images.shape[-1]
+    map_config = RouteMapConfig()
+    maps = drive_maps(scans, map_config)
+    kept = []
+    for k in range(len(scans)):
+        probability, merged = own(k)
+        kept.append((png_bytes(merged), _probability_png(probability)))
+        resolution = float(scans.resolutions[k])
+        mine = recentred(probability, mode_cut(route_cuts, str(scans.range_modes[k])))
+        placed = PlacedScan(mine, tuple(scans.poses[k]), resolution, scan_reach(width, resolution, math.inf))
+        maps[scans.sequence_ids[k]].add(placed, map_config)
+    for k, (labels_png, probability_png) in enumerate(kept):
+        merged, audio = png_image(labels_png), scans.labels[k]
+        view = maps[scans.sequence_ids[k]].scan_view(tuple(scans.poses[k]), width, float(scans.resolutions[k]))
+        if config.route_map == "labels":
+            yield merge_labels(view, audio, config), _probability_png(view)
+        elif config.route_map == "route":
+            yield map_routes(merged, merge_labels(view, audio, config), audio), probability_png
+        else:
+            yield agreed(merged, view, audio), probability_png
+
+
 def pseudo_label_scans(
     model: UNet,
     scans: ScanSet,
@@ -165,32 +200,20 @@ def pseudo_label_scans(
     """
     images = normalise(scans.images)
     width = scans.images.shape[-1]
-    map_config = RouteMapConfig()
-    maps = drive_maps(scans, map_config) if config.route_map != "off" else {}
-    probabilities, labels = [], []
-    for k in range(len(scans)):
+
+    def own(k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The scan's own probability and merged labels (the progress counts these, the costly part)."""
         probability = pseudo_probability(model, images[k], config, rng, device)
-        labels.append(png_bytes(merge_labels(probability, scans.labels[k], config)))
-        probabilities.append(png_bytes(np.round(probability * 255).astype(np.uint8)))
-        if maps:
-            resolution = float(scans.resolutions[k])
-            reach = width / 2 * resolution * math.sqrt(2)  # the whole square: the corners are seen too
-            mine = recentred(probability, mode_cut(route_cuts, str(scans.range_modes[k])))
-            maps[scans.sequence_ids[k]].add(PlacedScan(mine, tuple(scans.poses[k]), resolution, reach), map_config)
         if on_progress:
             on_progress(k + 1)
+        return probability, merge_labels(probability, scans.labels[k], config)
+
+    if config.route_map == "off":  # one scan in memory at a time
+        labelled = ((merged, _probability_png(p)) for p, merged in map(own, range(len(scans))))
+    else:
+        labelled = _with_route_map(scans, config, route_cuts, own)
     rows, quality = [], {name: [] for name in SOURCES}
-    for k in range(len(scans)):
-        merged = png_image(labels[k])
-        if maps:
-            view = maps[scans.sequence_ids[k]].scan_view(tuple(scans.poses[k]), width, float(scans.resolutions[k]))
-            if config.route_map == "labels":
-                merged = merge_labels(view, scans.labels[k], config)
-                probabilities[k] = png_bytes(np.round(np.nan_to_num(view, nan=0.5) * 255).astype(np.uint8))
-            elif config.route_map == "route":
-                merged = map_routes(merged, merge_labels(view, scans.labels[k], config), scans.labels[k])
-            else:
-                merged = agreed(merged, view, scans.labels[k])
+    for k, (merged, probability_png) in enumerate(labelled):
         only_pseudo = np.where(scans.labels[k] == UNKNOWN, merged, UNKNOWN).astype(np.uint8)
         if scans.hand_labels is not None:
             for name, source in zip(SOURCES, (scans.labels[k], only_pseudo, merged), strict=True):
@@ -201,7 +224,7 @@ def pseudo_label_scans(
                 "timestamp": int(scans.timestamps[k]),
                 "train_width": int(width),
                 "pseudo_label_png": png_bytes(merged),
-                "probability_png": probabilities[k],
+                "probability_png": probability_png,
                 "audio_labelled": int((scans.labels[k] != UNKNOWN).sum()),
                 "pseudo_labelled": int((only_pseudo != UNKNOWN).sum()),
             }
