@@ -10,8 +10,9 @@ never saw). A configuration is the preset's curriculum with dotted overrides, e.
 (without --configuration: the preset as it is). Each trained model is scored as the product predicts (its weight
 average, over the curriculum's views), and by its weight average on the scan alone and its last iterate on the scan
 alone, so the table shows what each averaging does to the spread between seeds (`--product-only`: the first alone).
-`--runs A_runs.csv B_runs.csv --out STEM` tables studies run apart (other parks, other configurations) as one,
-without training.
+`--train-also LAKE` adds that lake's training scans to every park's (more parks to learn from; each park is still
+scored on its own test scans). `--runs A_runs.csv B_runs.csv --out STEM` tables studies run apart (other parks, other
+configurations) as one, without training.
 """
 
 from __future__ import annotations
@@ -72,6 +73,9 @@ NOTES = [
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--lake", action="append", help="a data lake with labelled_radar_shards (repeat)")
+    parser.add_argument(
+        "--train-also", action="append", default=[], metavar="LAKE", help="a lake every park also learns from (repeat)"
+    )
     parser.add_argument("--runs", nargs="+", help="instead of training: tables from studies' saved *_runs.csv, pooled")
     parser.add_argument("--preset", default="demo", choices=presets.NAMES)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds (default: 0 1 2)")
@@ -95,13 +99,13 @@ def main() -> int:
     configurations = parse_configurations(args.configuration)
     base = presets.curriculum(args.preset)
     curricula = {name: with_overrides(base, values) for name, values in configurations.items()}  # checked before training
-    parks = []
-    for given in args.lake:
-        try:
-            parks.append(lake_park(given, base.train_width)[1])
-        except FileNotFoundError as error:
-            print(f"route_study: {error}", file=sys.stderr)
-            return 1
+    try:
+        parks = [lake_park(given, base.train_width)[1] for given in args.lake]
+        also = [lake_park(given, base.train_width)[1] for given in args.train_also]
+    except FileNotFoundError as error:
+        print(f"route_study: {error}", file=sys.stderr)
+        return 1
+    parks = [park.learning_also(also) for park in parks]
     started = time.perf_counter()
     stage1_runs: dict = {}  # configurations that differ after stage 1 share its training
     runs = pd.concat(

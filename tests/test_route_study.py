@@ -217,6 +217,22 @@ def test_configurations_that_differ_after_stage1_share_its_training(tiny_lake: P
     assert len(shared) == 2  # another stage 1: trained afresh
 
 
+def test_a_park_learns_also_from_other_parks_training_scans_and_is_scored_on_its_own_test_scans(tiny_lake: Path) -> None:
+    folders = sorted((tiny_lake / "assets" / "labelled_radar_shards").iterdir())
+    park, other = load_park("north", folders, 64), load_park("south", folders, 64)
+    both = park.learning_also([other])
+    assert park.learning_also([]) is park and both.test is park.test and "south" in both.name
+    assert len(both.train) == len(park.train) + len(other.train)
+    assert np.array_equal(both.train.images, np.concatenate([park.train.images, other.train.images]))
+    ids = list(dict.fromkeys(both.train.sequence_ids))  # two parks' train-00 stay two sequences
+    assert len(ids) == 2 * len(set(park.train.sequence_ids)) and ids[0].startswith("north/") and ids[-1].startswith("south/")
+    assert both.train.hand_labels is not None and both.train.poses.shape == (len(both.train), 3)
+    unlabelled = replace(other.train, hand_labels=None)
+    assert ScanSet.joined([park.train, unlabelled], ["a", "b"]).hand_labels is None  # not every scan has them
+    with pytest.raises(ValueError, match="widths"):
+        ScanSet.joined([park.train, load_park("wide", folders, 32).train], ["a", "b"])
+
+
 def test_the_study_command_writes_its_table_and_csv(tiny_lake: Path, tmp_path: Path) -> None:
     out = tmp_path / "results" / "study"
     command = [sys.executable, str(ROOT / "experiments" / "route_study.py"), "--lake", str(tiny_lake), "--preset", "tiny"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -36,6 +37,20 @@ class ScanSet:
         """The scans a boolean or index array picks (every per-scan array sliced alike)."""
         values = {f.name: getattr(self, f.name) for f in fields(self)}
         return ScanSet(**{name: None if v is None else v[which] for name, v in values.items()})
+
+    @staticmethod
+    def joined(sets: Sequence[ScanSet], prefixes: Sequence[str]) -> ScanSet:
+        """The scans of several sets, in order, each set's sequence ids prefixed (two parks both have a train-00);
+        an optional array stays only where every set has it. The widths must match."""
+        if len({s.images.shape[-1] for s in sets}) > 1:
+            raise ValueError(f"scan sets of widths {sorted({s.images.shape[-1] for s in sets})} cannot be joined")
+        named = zip(sets, prefixes, strict=True)
+        ids = np.concatenate([np.char.add(f"{prefix}/", s.sequence_ids.astype(str)) for s, prefix in named])
+        values = {}
+        for f in fields(ScanSet):
+            parts = [getattr(s, f.name) for s in sets]
+            values[f.name] = None if any(v is None for v in parts) else np.concatenate(parts)
+        return ScanSet(**{**values, "sequence_ids": ids})
 
 
 def _blocks(mask: np.ndarray, factor: int) -> np.ndarray:

@@ -47,6 +47,14 @@ class Park:
     train: ScanSet
     test: ScanSet
 
+    def learning_also(self, others: Sequence[Park]) -> Park:
+        """This park's test scans, learnt from its own training scans and the others' (more parks to learn from)."""
+        if not others:
+            return self
+        parks = [self, *others]
+        train = ScanSet.joined([p.train for p in parks], [p.name for p in parks])
+        return Park(f"{self.name}, learnt with {', '.join(p.name for p in others)}", train, self.test)
+
 
 def shards_by_split(folders: Sequence[Path]) -> dict[str, list[Path]]:
     """Sequences' shard folders by the split their shards record (train, test), each in sequence order."""
