@@ -18,7 +18,7 @@ from lakes import lake_model, lake_park
 
 from keepoff_dagster.formats.masks import UNKNOWN
 from keepoff_dagster.presets import curriculum
-from keepoff_dagster.radar.labels import label_precision
+from keepoff_dagster.radar.labels import label_precision, summarise_precision
 from keepoff_dagster.radar.shards import png_image
 from keepoff_dagster.segmentation.config import ROUTE_MAP_USES
 from keepoff_dagster.segmentation.pseudo import pseudo_label_scans
@@ -45,15 +45,16 @@ def main() -> None:
                     pseudo = np.where(scans.labels[k] == UNKNOWN, png_image(value), UNKNOWN).astype(np.uint8)
                     counts.setdefault(str(scans.range_modes[k]), []).append(label_precision(pseudo, scans.hand_labels[k]))
             for mode, found in counts.items():
-                total = pd.DataFrame(found).sum()
+                table = pd.DataFrame(found)
+                pooled, total = summarise_precision(table), table.sum()
                 rows.append(
                     {
                         "range mode": mode,
                         "route map": use,
                         "rings": rings,
-                        "route precision": total["route_correct"] / max(total["route_labelled"], 1),
+                        "route precision": pooled["route_precision"],
                         "route recall": total["route_correct"] / max(total["true_route"], 1),
-                        "not-route precision": total["non_route_correct"] / max(total["non_route_labelled"], 1),
+                        "not-route precision": pooled["non_route_precision"],
                         # the harm of a not-route label: the share of the true route that is called grass
                         "route labelled not route": (total["non_route_labelled"] - total["non_route_correct"])
                         / max(total["true_route"], 1),

@@ -42,15 +42,15 @@ class ScanSet:
     def joined(sets: Sequence[ScanSet], prefixes: Sequence[str]) -> ScanSet:
         """The scans of several sets, in order, each set's sequence ids prefixed (two parks both have a train-00);
         an optional array stays only where every set has it. The widths must match."""
-        if len({s.images.shape[-1] for s in sets}) > 1:
-            raise ValueError(f"scan sets of widths {sorted({s.images.shape[-1] for s in sets})} cannot be joined")
+        widths = {s.images.shape[-1] for s in sets}
+        if len(widths) > 1:
+            raise ValueError(f"scan sets of widths {sorted(widths)} cannot be joined")
         named = zip(sets, prefixes, strict=True)
-        ids = np.concatenate([np.char.add(f"{prefix}/", s.sequence_ids.astype(str)) for s, prefix in named])
-        values = {}
-        for f in fields(ScanSet):
-            parts = [getattr(s, f.name) for s in sets]
-            values[f.name] = None if any(v is None for v in parts) else np.concatenate(parts)
-        return ScanSet(**{**values, "sequence_ids": ids})
+        values = {"sequence_ids": np.concatenate([np.char.add(f"{prefix}/", s.sequence_ids.astype(str)) for s, prefix in named])}
+        for name in (f.name for f in fields(ScanSet) if f.name != "sequence_ids"):
+            parts = [getattr(s, name) for s in sets]
+            values[name] = None if any(v is None for v in parts) else np.concatenate(parts)
+        return ScanSet(**values)
 
 
 def _blocks(mask: np.ndarray, factor: int) -> np.ndarray:

@@ -157,27 +157,29 @@ def _with_route_map(
     own: Callable[[int], tuple[np.ndarray, np.ndarray]],
 ) -> Iterator[tuple[np.ndarray, bytes]]:
     """(merged labels, probability PNG) a scan as `config.route_map` uses the drive's map: every scan first fused
-    (recentred on its range mode's cut) with its own labels kept as PNG bytes, then each relabelled from its view."""
+    (recentred on its range mode's cut) with its own labels kept as PNG bytes where the use reads them, then each
+    relabelled from its view."""
     width = scans.images.shape[-1]
     map_config = RouteMapConfig()
     maps = drive_maps(scans, map_config)
+    reads_own = config.route_map != "labels"  # "labels" cuts the view alone
     kept = []
     for k in range(len(scans)):
         probability, merged = own(k)
-        kept.append((png_bytes(merged), _probability_png(probability)))
+        kept.append((png_bytes(merged), _probability_png(probability)) if reads_own else (b"", b""))
         resolution = float(scans.resolutions[k])
         mine = recentred(probability, mode_cut(route_cuts, str(scans.range_modes[k])))
         placed = PlacedScan(mine, tuple(scans.poses[k]), resolution, scan_reach(width, resolution, math.inf))
         maps[scans.sequence_ids[k]].add(placed, map_config)
     for k, (labels_png, probability_png) in enumerate(kept):
-        merged, audio = png_image(labels_png), scans.labels[k]
+        audio = scans.labels[k]
         view = maps[scans.sequence_ids[k]].scan_view(tuple(scans.poses[k]), width, float(scans.resolutions[k]))
-        if config.route_map == "labels":
+        if not reads_own:
             yield merge_labels(view, audio, config), _probability_png(view)
         elif config.route_map == "route":
-            yield map_routes(merged, merge_labels(view, audio, config), audio), probability_png
+            yield map_routes(png_image(labels_png), merge_labels(view, audio, config), audio), probability_png
         else:
-            yield agreed(merged, view, audio), probability_png
+            yield agreed(png_image(labels_png), view, audio), probability_png
 
 
 def pseudo_label_scans(
