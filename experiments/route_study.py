@@ -11,7 +11,8 @@ never saw). A configuration is the preset's curriculum with dotted overrides, e.
 average, over the curriculum's views), and by its weight average on the scan alone and its last iterate on the scan
 alone, so the table shows what each averaging does to the spread between seeds (`--product-only`: the first alone).
 `--train-also LAKE` adds that lake's training scans to every park's (more parks to learn from; each park is still
-scored on its own test scans). `--runs A_runs.csv B_runs.csv --out STEM` tables studies run apart (other parks, other
+scored on its own test scans); `--drive-share F` keeps each training drive's first F of its scans (more drives
+against more scans). `--runs A_runs.csv B_runs.csv --out STEM` tables studies run apart (other parks, other
 configurations) as one, without training.
 """
 
@@ -21,6 +22,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pandas as pd
@@ -76,6 +78,13 @@ def main() -> int:
     parser.add_argument(
         "--train-also", action="append", default=[], metavar="LAKE", help="a lake every park also learns from (repeat)"
     )
+    parser.add_argument(
+        "--drive-share",
+        type=float,
+        default=1.0,
+        metavar="F",
+        help="learn from each training drive's first F of its scans (every park's): more drives against more scans",
+    )
     parser.add_argument("--runs", nargs="+", help="instead of training: tables from studies' saved *_runs.csv, pooled")
     parser.add_argument("--preset", default="demo", choices=presets.NAMES)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds (default: 0 1 2)")
@@ -105,7 +114,11 @@ def main() -> int:
     except FileNotFoundError as error:
         print(f"route_study: {error}", file=sys.stderr)
         return 1
+    if args.drive_share < 1:
+        parks, also = ([replace(p, train=p.train.leading(args.drive_share)) for p in given] for given in (parks, also))
     parks = [park.learning_also(also) for park in parks]
+    if args.drive_share < 1:
+        parks = [replace(park, name=f"{park.name}, each drive's first {args.drive_share:.0%}") for park in parks]
     started = time.perf_counter()
     stage1_runs: dict = {}  # configurations that differ after stage 1 share its training
     runs = pd.concat(

@@ -233,17 +233,33 @@ def test_a_park_learns_also_from_other_parks_training_scans_and_is_scored_on_its
         ScanSet.joined([park.train, load_park("wide", folders, 32).train], ["a", "b"])
 
 
+def test_a_drive_share_keeps_each_drives_first_scans_in_time_order() -> None:
+    n = 10
+    images = np.arange(n, dtype=np.uint8)[:, None, None] * np.ones((1, 4, 4), np.uint8)
+    ids = np.array(["b"] * 6 + ["a"] * 4)
+    times = np.array([5, 1, 4, 2, 6, 3, 9, 7, 8, 10])  # out of order within each drive
+    scans = ScanSet(ids, times, np.array(["short"] * n), images, images, None, None)
+    half = scans.leading(0.5)
+    assert sorted(half.timestamps[half.sequence_ids == "b"]) == [1, 2, 3]  # a drive's first half, not its first rows
+    assert sorted(half.timestamps[half.sequence_ids == "a"]) == [7, 8]
+    kept = {int(t): int(i) for t, i in zip(half.timestamps, half.images[:, 0, 0], strict=True)}
+    assert kept == {1: 1, 2: 3, 3: 5, 7: 7, 8: 8}  # each scan keeps its image
+    assert len(scans.leading(0.01)) == 2 and scans.leading(1.0).timestamps.tolist() == times.tolist()  # one a drive at least
+    with pytest.raises(ValueError, match="share"):
+        scans.leading(0)
+
+
 def test_the_study_command_writes_its_table_and_csv(tiny_lake: Path, tmp_path: Path) -> None:
     out = tmp_path / "results" / "study"
     command = [sys.executable, str(ROOT / "experiments" / "route_study.py"), "--lake", str(tiny_lake), "--preset", "tiny"]
     command += ["--seeds", "0", "1", "--methods", "stage1", "--out", str(out)]
-    command += ["--configuration", "short", "stage1.iterations=8"]
+    command += ["--configuration", "short", "stage1.iterations=8", "--drive-share", "0.5"]
     done = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     summary = pd.read_csv(out.with_suffix(".csv"))
     assert set(summary["method"]) == {"stage1", "threshold"} and set(summary["configuration"]) == {"short"}
     text = out.with_suffix(".md").read_text()
-    assert "stage1.iterations=8" in text and "route iou, mean +- std over seeds" in text
+    assert "stage1.iterations=8" in text and "--drive-share 0.5" in text and "route iou, mean +- std over seeds" in text
     pooled = tmp_path / "results" / "pooled"  # a study split over runs (parks, configurations), tabled as one
     runs = str(out.with_name(out.name + "_runs.csv"))
     done = subprocess.run([*command[:2], "--runs", runs, runs, "--out", str(pooled)], capture_output=True, text=True)

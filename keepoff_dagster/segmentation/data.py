@@ -38,6 +38,18 @@ class ScanSet:
         values = {f.name: getattr(self, f.name) for f in fields(self)}
         return ScanSet(**{name: None if v is None else v[which] for name, v in values.items()})
 
+    def leading(self, share: float) -> ScanSet:
+        """Each sequence's first `share` of its scans in time order (at least one): a shorter drive over the same
+        ground, so a study can weigh more drives against more scans at the same count."""
+        if not 0 < share <= 1:
+            raise ValueError(f"a share of each drive's scans is in (0, 1], not {share}")
+        keep = np.zeros(len(self), bool)
+        for sequence in np.unique(self.sequence_ids):
+            scans = np.flatnonzero(self.sequence_ids == sequence)
+            ordered = scans[np.argsort(self.timestamps[scans], kind="stable")]
+            keep[ordered[: max(1, round(share * len(scans)))]] = True
+        return self.select(keep)
+
     @staticmethod
     def joined(sets: Sequence[ScanSet], prefixes: Sequence[str]) -> ScanSet:
         """The scans of several sets, in order, each set's sequence ids prefixed (two parks both have a train-00);
