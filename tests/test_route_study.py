@@ -282,3 +282,25 @@ def test_keepoff_evaluate_reports_the_bands(tmp_path: Path) -> None:
     bands = {row["band"]: row for row in json.loads(done.stdout)["bands"]}
     assert bands["0-15 m"]["route_iou"] == 1.0 and bands["15-30 m"]["route_iou"] == 0.5
     assert bands["15-30 m"]["recall"] == 0.5 and bands["30-50 m"]["recall"] is None
+
+
+def test_the_lever_table_counts_a_run_two_studies_saved_once_and_tells_apart_runs_under_one_name(tmp_path: Path) -> None:
+    def runs(iou: float) -> pd.DataFrame:
+        row = {"configuration": "rings", "park": "demo seed 1, learnt with demo seed 2", "weights": "average", "views": 4}
+        rows = [{**row, "method": "stage1", "cut": DECISION, "seed": seed, "route_iou": iou + seed / 10} for seed in (0, 1)]
+        rows.append({**row, "method": "threshold", "weights": "", "views": 0, "cut": "", "seed": -1, "route_iou": 0.3})
+        frame = pd.DataFrame(rows).assign(range_mode="short", band="all", precision=0.5, recall=0.5)
+        return frame.assign(undriven_route_recall=0.1, best_threshold_route_iou=0.4)
+
+    paths = [tmp_path / f"{name}_runs.csv" for name in ("first", "again", "other")]
+    for path, iou in zip(paths, (0.2, 0.2, 0.6), strict=True):  # "again" saved first's runs; "other" has its own
+        runs(iou).to_csv(path, index=False)
+    out = tmp_path / "levers.md"
+    command = [sys.executable, str(ROOT / "experiments" / "lever_bands.py"), *map(str, paths), "--out", str(out)]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    text = out.read_text()
+    assert "### demo seed 1: route iou" in text  # under its own park, what else it learnt from beside the configuration
+    assert "| rings (first), learnt with demo seed 2 | stage1 | average, 4 views | 2 | 0.250 +- 0.071 |" in text
+    assert "| rings (other), learnt with demo seed 2 | stage1 | average, 4 views | 2 | 0.650 +- 0.071 |" in text
+    assert text.count("| threshold |") == 1 and "(again)" not in text
