@@ -104,6 +104,8 @@ def main() -> int:
         return 0
     if not args.lake:
         parser.error("--lake (one or more) or --runs is required")
+    if not 0 < args.drive_share <= 1:
+        parser.error(f"--drive-share {args.drive_share}: a share of each drive's scans, in (0, 1]")
     torch.set_num_threads(args.threads)
     configurations = parse_configurations(args.configuration)
     base = presets.curriculum(args.preset)
@@ -114,11 +116,10 @@ def main() -> int:
     except FileNotFoundError as error:
         print(f"route_study: {error}", file=sys.stderr)
         return 1
-    if args.drive_share < 1:
-        parks, also = ([replace(p, train=p.train.leading(args.drive_share)) for p in given] for given in (parks, also))
     parks = [park.learning_also(also) for park in parks]
-    if args.drive_share < 1:
-        parks = [replace(park, name=f"{park.name}, each drive's first {args.drive_share:.0%}") for park in parks]
+    if args.drive_share < 1:  # every training drive, each park's own and the others', cut short alike
+        share = args.drive_share
+        parks = [replace(p, name=f"{p.name}, each drive's first {share:.0%}", train=p.train.leading(share)) for p in parks]
     started = time.perf_counter()
     stage1_runs: dict = {}  # configurations that differ after stage 1 share its training
     runs = pd.concat(
