@@ -16,17 +16,15 @@ from pathlib import Path
 import pandas as pd
 
 from keepoff_dagster.formats.files import write_text_atomic
-from keepoff_dagster.segmentation.study import DECISION, FIGURES, markdown, summarise
+from keepoff_dagster.segmentation.study import FIGURES, markdown, read_runs, summarise
 
 RUN = ["configuration", "park", "method", "weights", "views", "cut", "seed", "range_mode", "band"]
 
 
 def pooled(studies: dict[str, pd.DataFrame]) -> pd.DataFrame:
-    """Studies' runs as one: a run saved by two studies (a study's runs pooled into a later one) counted once, and a
+    """Studies' runs (`read_runs`) as one: a run saved by two studies (a study's runs pooled into a later one) counted once, and a
     configuration name two studies gave to other runs told apart by its study ("rings (route_study_levers3)")."""
     runs = pd.concat([r.assign(study=name) for name, r in studies.items()], ignore_index=True)
-    runs[["weights", "cut"]] = runs[["weights", "cut"]].fillna("")
-    runs.loc[(runs["cut"] == "") & (runs["method"] != "threshold"), "cut"] = DECISION  # studies before the stored cut
     runs = runs.drop_duplicates([*RUN, *FIGURES[:3]])
     seen = runs[runs["method"] != "threshold"].groupby("configuration")["study"].nunique()
     shared = runs["configuration"].isin(seen[seen > 1].index)
@@ -52,10 +50,7 @@ def main() -> int:
     parser.add_argument("runs", nargs="+", help="studies' *_runs.csv")
     parser.add_argument("--out", required=True, help="the markdown file to write")
     args = parser.parse_args()
-    studies = {
-        Path(path).name.removesuffix("_runs.csv"): pd.read_csv(path, keep_default_na=False, na_values=[""]) for path in args.runs
-    }
-    runs = pooled(studies)
+    runs = pooled({Path(path).name.removesuffix("_runs.csv"): read_runs(path) for path in args.runs})
     sources = ", ".join(f"`{Path(path).name}`" for path in args.runs)
     text = f"# Route-learning levers by band\n\nFrom {sources}, each as the product scores it.\n\n"
     write_text_atomic(Path(args.out), text + markdown(product_by_park(runs)))

@@ -32,7 +32,7 @@ from lakes import lake_park
 from keepoff_dagster import presets
 from keepoff_dagster.formats.files import write_text_atomic
 from keepoff_dagster.segmentation.config import with_overrides
-from keepoff_dagster.segmentation.study import FIGURES, METHODS, markdown, run_study, summarise
+from keepoff_dagster.segmentation.study import FIGURES, METHODS, markdown, read_runs, run_study, summarise
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -95,8 +95,7 @@ def main() -> int:
     parser.add_argument("--product-only", action="store_true", help="score each model the product's way alone")
     args = parser.parse_args()
     if args.runs:
-        runs = pd.concat([pd.read_csv(path, keep_default_na=False, na_values=[""]) for path in args.runs], ignore_index=True)
-        runs[["weights", "cut"]] = runs[["weights", "cut"]].fillna("")
+        runs = pd.concat([read_runs(path) for path in args.runs], ignore_index=True)
         sources = ", ".join(f"`{Path(path).name}`" for path in args.runs)
         write_results(
             runs, Path(args.out), [f"Pooled from the runs of {sources} (each study's command in its own table).", *NOTES]

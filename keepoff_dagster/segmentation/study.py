@@ -215,6 +215,16 @@ def summarise(runs: pd.DataFrame) -> pd.DataFrame:
     return out.reset_index()
 
 
+def read_runs(path: str | Path) -> pd.DataFrame:
+    """A study's saved *_runs.csv as `run_study` returned it: the threshold's empty variant strings kept, and a run
+    saved before the stored cut was scored (no cut, or no cut column) marked as what it was scored at, p >= 0.5."""
+    runs = pd.read_csv(path, keep_default_na=False, na_values=[""])
+    for column in ("weights", "cut"):
+        runs[column] = runs[column].fillna("") if column in runs else ""
+    runs.loc[(runs["cut"] == "") & (runs["method"] != "threshold"), "cut"] = DECISION
+    return runs
+
+
 def markdown(summary: pd.DataFrame, figure: str = "route_iou") -> str:
     """One table a park: a row a configuration, method and variant, a column a range band, cells `mean +- std`."""
     parts = []
