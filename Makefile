@@ -18,14 +18,23 @@ CLUSTER_DIR ?= /tmp/keepoff-cluster
 UI_PORT ?= 3000
 MLFLOW_PORT ?= 5000
 SEED ?= 0
+# Python caches the bytecode of what it imports (uv installs none): with PYTHONDONTWRITEBYTECODE set, as on this
+# machine, every process of the tests and the demo would compile dagster, mlflow and torch again.
+unexport PYTHONDONTWRITEBYTECODE
 export UI_PORT MLFLOW_PORT  # the demo's summary and the MLflow links in metadata name these ports
 
 .PHONY: demo test test-ui lint ui mlflow bench study install constraints clean-lake cluster
 
-# Reinstall only when the dependency set changed since the last install (the stamp).
+# Reinstall only when the dependency set changed since the last install (the stamp). uv installs the pinned set
+# (constraints.txt) in seconds where pip takes minutes; it is bootstrapped into the venv by pip, and finds the torch CPU
+# wheel where pip's configuration does (find-links: this machine's disk), so no CUDA build is pulled.
+UV_VERSION := 0.13.15
+TORCH_WHEELS ?= $(or $(PIP_FIND_LINKS),$(shell $(PYTHON) -m pip config get global.find-links 2>/dev/null))
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install -qq -c constraints.txt -e '.[dev]'
+	@test -x $(BIN)/uv || $(BIN)/python -m pip install -qq uv==$(UV_VERSION)
+	VIRTUAL_ENV=$(CURDIR)/$(VENV) $(BIN)/uv pip install -q --python $(BIN)/python -c constraints.txt \
+	  $(addprefix --find-links ,$(TORCH_WHEELS)) -e '.[dev]'
 	@touch $@
 
 install: $(STAMP)
@@ -33,14 +42,17 @@ install: $(STAMP)
 demo: $(STAMP) dagster-home
 	KEEPOFF_DEMO_SEED=$(SEED) $(BIN)/python -m keepoff_dagster.demo
 
+# Both cores: one xdist worker a core, each module's tests on one worker (they share module fixtures), torch at one
+# thread a worker; the 15 slowest tests printed, to see what broke the suite's budget (README "Tests").
+TEST_WORKERS ?= auto
 test: $(STAMP) lint
-	$(BIN)/python -m pytest -q
+	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=15
 
 # The Dagster UI in headless Chromium (Debian's package, installed here when missing and allowed).
 test-ui: $(STAMP)
 	@command -v chromium >/dev/null || { [ "$$(id -u)" = 0 ] && apt-get install -y -qq chromium >/dev/null; } || \
 	  echo "test-ui: chromium missing and not installable here; the test will skip"
-	$(BIN)/python -m pytest -q -m ui tests/ui
+	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -p no:xdist -m ui tests/ui --durations=5
 
 lint: $(STAMP)
 	$(BIN)/ruff check keepoff_dagster tests bench experiments

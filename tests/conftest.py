@@ -1,12 +1,21 @@
-"""Shared fixtures: the real Oxford sample, a small sequence folder written with our own writers."""
+"""Shared fixtures: the real Oxford sample, a small sequence folder written with our own writers, and the whole tiny
+graph materialised once a test session."""
 
 from __future__ import annotations
 
+import json
+import os
+import shutil
+import subprocess
+from dataclasses import dataclass
 from pathlib import Path
+from unittest import mock
 
 import numpy as np
 import pandas as pd
 import pytest
+from dagster import AssetKey, DagsterEventType, DagsterInstance, Definitions
+from filelock import FileLock
 
 from keepoff_dagster.formats import (
     ENCODER_SIZE,
@@ -50,6 +59,111 @@ RUN_CONFIG = {
     }
 }
 REAL_SAMPLE = Path(__file__).resolve().parents[1] / ".." / "shared" / "real" / "oxford-radar-robotcar-sample"
+ROOT = Path(__file__).resolve().parents[1]
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # one test process a core (xdist): torch at one thread in each
+
+
+@dataclass(frozen=True)
+class TinyGraph:
+    """The whole tiny graph materialised phase by phase as `make demo` runs it: its lake (MLflow's store inside), its
+    Dagster home (a SQLite instance) and the report of `tiny_graph.materialise` with the progress lines it said."""
+
+    lake: Path
+    home: Path
+    report: dict
+
+    @property
+    def as_built(self) -> Path:
+        """The lake as the build left it, less its MLflow store: for tests that write, to copy (`lake` changes)."""
+        return self.lake.with_name("lake_as_built")
+
+    def definitions(self) -> Definitions:
+        from tiny_graph import COMPUTE
+
+        from keepoff_dagster.definitions import build_definitions
+
+        return build_definitions(str(self.lake), compute=COMPUTE)
+
+    def instance(self) -> DagsterInstance:
+        return DagsterInstance.from_config(str(self.home))
+
+
+def _materialise_tiny_graph(folder: Path) -> None:
+    """The tiny graph into `folder` (lake, dagster_home, report.json last, so a report means a whole graph)."""
+    from tiny_graph import materialise
+
+    shutil.rmtree(folder, ignore_errors=True)  # a build that failed part way
+    home = folder / "dagster_home"
+    home.mkdir(parents=True)
+    shutil.copy(ROOT / "deploy" / "dagster.yaml", home / "dagster.yaml")
+    graph = TinyGraph(folder / "lake", home, {})
+    progress: list[str] = []
+    with graph.instance() as instance:
+        report = materialise(graph.definitions(), instance, say=progress.append)
+    assert report["success"], report
+    shutil.copytree(graph.lake, graph.as_built, ignore=lambda where, _: ["mlflow"] if Path(where) == graph.lake else [])
+    (folder / "report.json.partial").write_text(json.dumps({**report, "progress": progress}, default=str))
+    (folder / "report.json.partial").rename(folder / "report.json")
+
+
+@pytest.fixture(scope="session")
+def tiny_graph(tmp_path_factory: pytest.TempPathFactory) -> TinyGraph:
+    """The tiny graph, built once a session: by the first xdist worker that asks, under a file lock, in the temporary
+    folder all workers share; the others wait for it. test_graph_stages.py is its one writer (it re-materialises and
+    registers on it); other modules read its report only."""
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    folder = shared / "tiny_graph"
+    with FileLock(str(shared / "tiny_graph.lock")):
+        if not (folder / "report.json").is_file():
+            _materialise_tiny_graph(folder)
+    return TinyGraph(folder / "lake", folder / "dagster_home", json.loads((folder / "report.json").read_text()))
+
+
+def keepoff(capfd: pytest.CaptureFixture[str], *argv: str, lake: Path | None = None) -> subprocess.CompletedProcess:
+    """`keepoff ARGV` in this process (over the data lake `lake` when given): its exit status and what it wrote to
+    stdout and stderr, read at the file descriptors as a subprocess's would be; argparse's own exits caught."""
+    from keepoff_dagster.cli import main
+
+    capfd.readouterr()  # what came before is not the command's
+    with mock.patch.dict(os.environ, {"KEEPOFF_DATA_LAKE": str(lake)} if lake else {}):
+        try:
+            code = main(list(argv))
+        except SystemExit as stop:
+            code = int(stop.code or 0)
+    out, err = capfd.readouterr()
+    return subprocess.CompletedProcess(["keepoff", *argv], code, out, err)
+
+
+class RecordedRun:
+    """A finished run read back from its instance: what the tests read of Dagster's `ExecuteInProcessResult` (events,
+    materialisations, check evaluations), and outputs loaded through the assets' IO managers."""
+
+    def __init__(self, defs: Definitions, instance: DagsterInstance, run_id: str, partition: str | None) -> None:
+        self.defs, self.instance, self.partition = defs, instance, partition
+        self.dagster_run = instance.get_run_by_id(run_id)
+        self.run_id = run_id
+        self.all_events = [entry.dagster_event for entry in instance.all_logs(run_id) if entry.is_dagster_event]
+
+    @property
+    def success(self) -> bool:
+        return self.dagster_run.is_success
+
+    def get_asset_materialization_events(self) -> list:
+        return [event for event in self.all_events if event.is_step_materialization]
+
+    def asset_materializations_for_node(self, node: str) -> list:
+        events = self.get_asset_materialization_events()
+        return [event.step_materialization_data.materialization for event in events if event.step_key == node]
+
+    def get_asset_check_evaluations(self) -> list:
+        return [e.asset_check_evaluation_data for e in self.all_events if e.event_type == DagsterEventType.ASSET_CHECK_EVALUATION]
+
+    def get_step_success_events(self) -> list:
+        return [event for event in self.all_events if event.is_step_success]
+
+    def output_for_node(self, node: str) -> object:
+        return self.defs.load_asset_value(AssetKey(node), instance=self.instance, partition_key=self.partition)
 
 
 @pytest.fixture(scope="session")
@@ -162,3 +276,15 @@ def raw_area(tmp_path: Path) -> Path:
     for terrain in ("grass", "gravel", "asphalt"):
         write_wav(raw / "terrain_audio" / terrain / "session-0.wav", np.zeros((22_050, 2), dtype=np.float32), 44_100)
     return raw
+
+
+# The modules that take minutes start first, on workers of their own, so the others fill in around them (xdist hands
+# each worker a module at a time, in collection order; `make test` passes --no-loadscope-reorder).
+LONGEST_FIRST = ("test_graph_stages.py", "test_object_store.py", "test_multiprocess_executor.py")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Under xdist, the longest modules first (`LONGEST_FIRST`); alone, pytest's own order."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
+        items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order

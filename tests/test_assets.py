@@ -143,7 +143,7 @@ def test_the_feature_comparison_trains_on_the_configured_device(clips: pd.DataFr
     output = audio_assets.audio_feature_comparison(
         build_asset_context(),
         config=config,
-        compute=FakeDeviceCompute(threads=2),
+        compute=FakeDeviceCompute(threads=1),
         recording_catalogue=catalogue,
         terrain_audio_clips=clips,
         **folders,
@@ -158,7 +158,7 @@ def test_traversal_terrain_classifies_on_the_configured_device(catalogue: pd.Dat
     artifact = classifier_artifact(model, "gammatone", 0.5, FeatureConfig(), TrainConfig())
     output = traversal_terrain(
         build_asset_context(partition_key="seq-train"),
-        compute=FakeDeviceCompute(threads=2),
+        compute=FakeDeviceCompute(threads=1),
         recording_catalogue=catalogue,
         audio_terrain_classifier=artifact,
     )
@@ -177,7 +177,7 @@ def test_pseudo_labels_of_training_sequences_only(catalogue, tmp_path: Path, dev
     shards = labelled_shards(tmp_path / partition, partition, "train" if labelled else "test", scans=3)
     output = pseudo_labels(
         build_asset_context(partition_key=partition),
-        compute=FakeDeviceCompute(threads=2, training_preset="tiny"),
+        compute=FakeDeviceCompute(threads=1, training_preset="tiny"),
         recording_catalogue=catalogue,
         labelled_radar_shards=UPath(shards),
         stage1_route_model=tiny_unet(),
@@ -206,7 +206,7 @@ def shard_lake(tmp_path: Path) -> tuple[Path, DagsterInstance]:
 def materialise_alone(lake: Path, instance: DagsterInstance, names: list[str], run_config: dict | None = None):
     """Materialise the named assets only, reading every parent from the lake through its IO manager."""
     defs = build_definitions(str(lake))
-    resources = {**defs.resources, "compute": FakeDeviceCompute(threads=2, training_preset="tiny")}
+    resources = {**defs.resources, "compute": FakeDeviceCompute(threads=1, training_preset="tiny")}
     chosen = [a for a in defs.assets if a.key.to_user_string() in names]
     return materialize([*defs.assets], selection=chosen, resources=resources, instance=instance, run_config=run_config or {})
 

@@ -334,8 +334,18 @@ def test_segment_writes_masks_named_by_timestamp(capsys, tmp_path: Path, route_m
 # --- faults ----------------------------------------------------------------------------------
 
 
+@pytest.fixture(scope="module")
+def tiny_simulation_digest(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
+    """The digest of an uninterrupted one-worker `keepoff simulate --preset tiny` (seed 0), run once for the module."""
+    out = tmp_path_factory.mktemp("reference") / "raw"
+    assert main(["simulate", "--preset", "tiny", "--out", str(out), "--workers", "1"]) == 0
+    return digest(out)
+
+
 @pytest.mark.parametrize("signal_number", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
-def test_a_killed_simulate_leaves_no_process_and_a_rerun_is_byte_identical(tmp_path: Path, signal_number: int) -> None:
+def test_a_killed_simulate_leaves_no_process_and_a_rerun_is_byte_identical(
+    tmp_path: Path, signal_number: int, tiny_simulation_digest: dict[str, str]
+) -> None:
     out = tmp_path / "raw"
     command = [str(KEEPOFF), "simulate", "--preset", "tiny", "--out", str(out), "--workers", "2"]
     victim = subprocess.Popen(command, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -350,10 +360,9 @@ def test_a_killed_simulate_leaves_no_process_and_a_rerun_is_byte_identical(tmp_p
         assert time.monotonic() < deadline, "processes of the killed simulate survived"
         time.sleep(0.1)
     assert not out.exists()  # nothing half-written where the dataset goes
-    subprocess.run(command, check=True, capture_output=True, timeout=300)
-    subprocess.run([*command[:-4], "--out", str(tmp_path / "reference"), "--workers", "1"], check=True, capture_output=True)
-    assert digest(out) == digest(tmp_path / "reference")
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["raw", "reference"]  # the killed run's staging is gone too
+    assert main(command[1:]) == 0  # the rerun, in this process (its workers spawned as the command's are)
+    assert digest(out) == tiny_simulation_digest
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["raw"]  # the killed run's staging is gone too
 
 
 def _group_alive(group: int) -> bool:

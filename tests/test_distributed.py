@@ -13,13 +13,15 @@ import torch
 from conftest import labelled_shards
 
 from keepoff_dagster.presets import curriculum
+from keepoff_dagster.segmentation.distributed import train_from_spec
 from keepoff_dagster.segmentation.parallel import world_from_environment
 from keepoff_dagster.segmentation.unet import weights_digest
 
 BIN = Path(sys.executable).parent
 
 
-def train(tmp_path: Path, command: list[str], name: str) -> dict:
+def train(tmp_path: Path, command: list[str] | None, name: str) -> dict:
+    """Stage 1 of the tiny curriculum from a spec: under `command` (torchrun), or in this process when None."""
     spec = {
         "folders": [str(tmp_path / "shards")],
         "labels": "audio",
@@ -27,10 +29,13 @@ def train(tmp_path: Path, command: list[str], name: str) -> dict:
         "curriculum": asdict(curriculum("tiny", stage1=6)),
         "stages": ["stage1"],
         "seed": 0,
-        "threads": 2,
+        "threads": 1,  # one a rank, as every test process has
         "out": str(tmp_path / f"{name}.pt"),
     }
     (tmp_path / f"{name}.json").write_text(json.dumps(spec))
+    if command is None:
+        train_from_spec(spec, say=lambda _: None)
+        return torch.load(tmp_path / f"{name}.pt", weights_only=True)
     done = subprocess.run(
         [*command, "-m", "keepoff_dagster.segmentation.distributed", str(tmp_path / f"{name}.json")],
         capture_output=True,
@@ -46,7 +51,7 @@ TORCHRUN = [str(BIN / "torchrun"), "--standalone", "--nproc_per_node=2"]
 
 def test_torchrun_two_ranks_end_with_identical_weights_and_rank_zero_writes_the_model(tmp_path: Path) -> None:
     labelled_shards(tmp_path / "shards")
-    single = train(tmp_path, [str(BIN / "python")], "single")
+    single = train(tmp_path, None, "single")
     ranks = train(tmp_path, TORCHRUN, "ddp")
     assert single["config"]["ranks"] == 1 and ranks["config"]["ranks"] == 2
     assert {k: v.shape for k, v in single["state_dict"].items()} == {k: v.shape for k, v in ranks["state_dict"].items()}

@@ -1,10 +1,8 @@
 """The whole graph in Dagster, in process on the tiny preset: audio, trajectory, radar, training, evaluation, registry."""
 
 import json
-import os
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import cv2
@@ -13,7 +11,7 @@ import numpy as np
 import pyarrow.dataset as ds
 import pytest
 import torch
-from conftest import OPEN_GATE, RUN_CONFIG
+from conftest import OPEN_GATE, RUN_CONFIG, RecordedRun, TinyGraph, keepoff
 from dagster import AssetKey, DagsterInstance, build_sensor_context, evaluate_automation_conditions, materialize
 
 from keepoff_dagster.assets import automation
@@ -28,17 +26,14 @@ from keepoff_dagster.resources.tables import table_frame
 from keepoff_dagster.segmentation.goals import ChampionRule
 from keepoff_dagster.staleness import Lineage, phases, stale_assets, to_run, up_to_date
 
-PROGRESS: list[str] = []  # the first pass's progress lines
-
 
 @pytest.fixture(scope="module")
-def graph_run(tmp_path_factory: pytest.TempPathFactory):
-    """The whole graph on the tiny preset, phase by phase as `make demo` runs it, into a temporary lake and MLflow store."""
-    lake = tmp_path_factory.mktemp("graph") / "lake"
-    defs = build_definitions(str(lake), compute=Compute(threads=2, training_preset="tiny"))
-    instance = DagsterInstance.ephemeral()
-    runs = materialise_graph(defs, instance, RUN_CONFIG, say=PROGRESS.append)
-    yield lake, runs, instance, defs
+def graph_run(tiny_graph: TinyGraph):
+    """The session's tiny graph (phase by phase as `make demo` runs it, into a temporary lake and MLflow store): its lake,
+    its runs read back from its instance, the instance and the definitions. This module is the graph's one writer."""
+    defs, instance = tiny_graph.definitions(), tiny_graph.instance()
+    runs = [(partition, RecordedRun(defs, instance, run_id, partition)) for partition, run_id in tiny_graph.report["run_ids"]]
+    yield tiny_graph.lake, runs, instance, defs
     instance.dispose()
 
 
@@ -116,27 +111,25 @@ def test_traversal_terrain_is_per_sequence_with_accuracy_and_calibration(audio_r
     assert (lake / "assets" / "traversal_terrain" / "test-01-short.parquet").is_file()
 
 
-def classify_audio(wav: Path, out: Path, model: Path) -> subprocess.CompletedProcess:
-    keepoff = Path(sys.executable).parent / "keepoff"
-    command = [str(keepoff), "classify-audio", str(wav), "--out", str(out), "--model", str(model)]
-    return subprocess.run(command, capture_output=True, text=True)
+def classify_audio(capfd: pytest.CaptureFixture[str], wav: Path, out: Path, model: Path) -> subprocess.CompletedProcess:
+    return keepoff(capfd, "classify-audio", str(wav), "--out", str(out), "--model", str(model))
 
 
-def test_classify_audio_cli_writes_the_documented_csv(audio_run, tmp_path: Path) -> None:
+def test_classify_audio_cli_writes_the_documented_csv(audio_run, tmp_path: Path, capfd: pytest.CaptureFixture[str]) -> None:
     lake, *_ = audio_run
     wav = next((lake / "raw" / "test" / "test-01-short" / "audio").glob("*.wav"))
     out = tmp_path / "terrain.csv"
     model = lake / "assets" / "audio_terrain_classifier.pt"
-    done = classify_audio(wav, out, model)
+    done = classify_audio(capfd, wav, out, model)
     assert done.returncode == 0, done.stderr
     header = out.read_text().splitlines()[0]
     assert header == "t_start_us,t_end_us,channel,terrain,p_grass,p_gravel,p_asphalt"
     assert out.read_text().splitlines()[1].startswith(wav.stem)
-    missing = classify_audio(wav, out, tmp_path / "none.pt")
+    missing = classify_audio(capfd, wav, out, tmp_path / "none.pt")
     assert missing.returncode != 0 and "none.pt" in missing.stderr
     bad = tmp_path / "bad.wav"
     bad.write_text("not audio")
-    wrong = classify_audio(bad, out, model)
+    wrong = classify_audio(capfd, bad, out, model)
     assert wrong.returncode == 1 and "bad.wav" in wrong.stderr and len(wrong.stderr.strip().splitlines()) == 1
 
 
@@ -225,7 +218,9 @@ def test_evaluation_table_figure_and_the_registered_champion(graph_run) -> None:
     assert mlflow.pyfunc.load_model(f"models:/{MODEL_NAME}@champion").metadata.signature is not None
 
 
-def test_each_drive_has_a_route_map_in_the_map_server_layout_and_the_cli_draws_the_same(graph_run, tmp_path: Path) -> None:
+def test_each_drive_has_a_route_map_in_the_map_server_layout_and_the_cli_draws_the_same(
+    graph_run, tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
     lake, runs, _, defs = graph_run
     metadata = run_of(runs, "route_map", "test-01-short").asset_materializations_for_node("route_map")[0].metadata
     assert metadata["route_map"].value.startswith("![") and metadata["observed_share"].value > 0
@@ -238,14 +233,8 @@ def test_each_drive_has_a_route_map_in_the_map_server_layout_and_the_cli_draws_t
     assert client.get_run(run_id).data.metrics["map_fused_route_iou"] == metadata["fused_route_iou"].value
     assert client.get_run(run_id).data.tags["dagster.partition"] == "test-01-short"
     assert {"route_map.png", "route_map.yaml"} <= {a.path for a in client.list_artifacts(run_id)}
-    keepoff = str(Path(sys.executable).parent / "keepoff")
     sequence = lake / "raw" / "test" / "test-01-short"
-    done = subprocess.run(
-        [keepoff, "route-map", str(sequence), "--out", str(tmp_path / "map"), "--cart-width", "256"],
-        capture_output=True,
-        text=True,
-        env={**os.environ, "KEEPOFF_DATA_LAKE": str(lake)},
-    )
+    done = keepoff(capfd, "route-map", str(sequence), "--out", str(tmp_path / "map"), "--cart-width", "256", lake=lake)
     assert done.returncode == 0, done.stderr
     assert f"model {MODEL_NAME}@champion" in done.stderr and "route IoU fused" in done.stdout
     for name in ("observations.npy", "route_probability.npy"):  # the same fusion, model and geometry as the asset
@@ -285,8 +274,9 @@ def test_a_second_pass_recomputes_nothing_and_a_code_change_only_what_depends_on
     ]
 
 
-def test_the_demo_runs_are_named_by_phase_and_its_progress_moves_step_by_step(graph_run) -> None:
+def test_the_demo_runs_are_named_by_phase_and_its_progress_moves_step_by_step(graph_run, tiny_graph: TinyGraph) -> None:
     _, runs, instance, defs = graph_run
+    progress = tiny_graph.report["progress"]  # the first pass's progress lines
     assert {run.dagster_run.job_name for _, run in runs} == {
         "phase_1_raw_audio",
         "phase_2_trajectory_audio_radar_per_sequence",
@@ -295,7 +285,7 @@ def test_the_demo_runs_are_named_by_phase_and_its_progress_moves_step_by_step(gr
         "phase_5_training_evaluation",
         "phase_6_mapping_per_sequence",
     }
-    training = [line for line in PROGRESS if line.split(": ")[1] == "training"]  # the phase of three trainings
+    training = [line for line in progress if line.split(": ")[1] == "training"]  # the phase of three trainings
     steps = [line for line in training if " done in " in line]
     assert [line.rsplit(": ", 1)[1].split(" done in ")[0] for line in steps] == [
         "full_supervision_reference",
@@ -304,8 +294,8 @@ def test_the_demo_runs_are_named_by_phase_and_its_progress_moves_step_by_step(gr
     ]
     counts = [int(line.split("] ")[1].split("/")[0]) for line in steps]
     assert counts == sorted(counts) and len(set(counts)) == 3  # the line moves within the phase
-    assert PROGRESS[-1].endswith(": done") and "steps never timed" in steps[0]  # a first pass: untimed, not guessed
-    per_sequence = [line for line in PROGRESS if "radar, per sequence [" in line and " done in " in line]
+    assert progress[-1].endswith(": done") and "steps never timed" in steps[0]  # a first pass: untimed, not guessed
+    per_sequence = [line for line in progress if "radar, per sequence [" in line and " done in " in line]
     assert len(per_sequence) == 8 and "left" in per_sequence[4]  # the first sequence's four steps time the second's
     clock = StepClock(instance, Lineage(defs, RUN_CONFIG))  # the estimate: each planned step as long as it last took
     run = run_of(runs, "stage1_route_model")
@@ -351,12 +341,12 @@ def test_a_config_change_recomputes_that_asset_and_its_descendants_only(graph_ru
     ]
     assert materialise_graph(defs, instance, changed, say=lambda _: None) == []
     assert [a.key.to_user_string() for a in stale_assets(defs, instance, RUN_CONFIG)][:1] == ["route_segmentation_evaluation"]
-    reseeded = build_definitions(str(lake), compute=Compute(threads=2, training_preset="tiny", seed=1))
+    reseeded = build_definitions(str(lake), compute=Compute(threads=1, training_preset="tiny", seed=1))
     stale = {a.key.to_user_string() for a in stale_assets(reseeded, instance, changed)}
     assert {"terrain_audio_clips", "audio_terrain_classifier", "stage1_route_model", "pseudo_labels"} <= stale  # read the seed
     assert "traversal_terrain" not in stale  # its inputs are stale, it is not yet: the pass recomputes it after them
     assert not stale & {"simulated_recordings", "recording_catalogue", "fused_trajectory"}  # neither, so kept
-    more_threads = build_definitions(str(lake), compute=Compute(threads=1, training_preset="tiny"))  # how, not what
+    more_threads = build_definitions(str(lake), compute=Compute(threads=2, training_preset="tiny"))  # how, not what
     assert stale_assets(more_threads, instance, changed) == []
     # launched alone with its config back (as from the launchpad): a new data version, so the UI marks the
     # registration, which read the other one, stale (a data version of code and inputs alone would not change)
@@ -382,54 +372,6 @@ def test_the_sensor_adds_new_sequences_as_partitions_and_requests_their_runs(gra
         build_sensor_context(instance=fresh, resources={"lake": DataLake(root=str(lake))})
     ).skip_reason
     assert automation.weekly_retraining.cron_schedule == "0 3 * * 1"
-
-
-def test_two_sequence_partitions_at_once_under_the_multiprocess_executor(graph_run, tmp_path: Path) -> None:
-    """Two `dagster asset materialize` runs side by side on a persistent instance, each a process a step."""
-    lake, *_ = graph_run
-    home = tmp_path / "dagster_home"
-    home.mkdir()
-    instance = DagsterInstance.from_config(str(home))
-    keys = ["train-00-short", "test-01-short"]
-    instance.add_dynamic_partitions("sequence", keys)
-    env = {**os.environ, "KEEPOFF_DATA_LAKE": str(lake), "DAGSTER_HOME": str(home)}
-    selection = "traversal_terrain,fused_trajectory,terrain_labelled_trajectory,labelled_radar_shards"
-    config = json.dumps(
-        {
-            "ops": {
-                "fused_trajectory": {"config": {"ate_ratio_bound": 1.1}},
-                "labelled_radar_shards": {"config": {"cart_width": 256}},
-            }
-        }
-    )
-    dagster = str(Path(sys.executable).parent / "dagster")
-    runs = [
-        subprocess.Popen(
-            [
-                dagster,
-                "asset",
-                "materialize",
-                "-m",
-                "keepoff_dagster.definitions",
-                "--select",
-                selection,
-                "--partition",
-                key,
-                "--config-json",
-                config,
-            ],
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        for key in keys
-    ]
-    outputs = [run.communicate(timeout=600)[0] for run in runs]
-    assert [run.returncode for run in runs] == [0, 0], outputs[0][-3000:] + outputs[1][-3000:]
-    assert all("multiprocess executor" in out for out in outputs)
-    assert instance.get_materialized_partitions(AssetKey("labelled_radar_shards")) == set(keys)
-    instance.dispose()
 
 
 def test_a_failing_iou_check_blocks_the_registration(graph_run) -> None:
@@ -463,15 +405,15 @@ def test_a_failing_iou_check_blocks_the_registration(graph_run) -> None:
     assert stale_assets(defs, instance, with_strict) == []  # blocked, not stale: a pass will not register past the check
 
 
-def segment(*args: str, lake: Path | None = None) -> subprocess.CompletedProcess:
-    """`keepoff segment ARGS`, over the data lake `lake` when given (where its default model is found)."""
-    env = {**os.environ, "KEEPOFF_DATA_LAKE": str(lake)} if lake else None
-    command = [str(Path(sys.executable).parent / "keepoff"), "segment", *args]
-    return subprocess.run(command, capture_output=True, text=True, env=env)
-
-
-def test_segment_cli_on_real_oxford_scans_and_on_a_simulated_sequence(graph_run, real_sample: Path, tmp_path: Path) -> None:
+def test_segment_cli_on_real_oxford_scans_and_on_a_simulated_sequence(
+    graph_run, real_sample: Path, tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
     lake, *_ = graph_run
+
+    def segment(*args: str, lake: Path | None = None) -> subprocess.CompletedProcess:
+        """`keepoff segment ARGS`, over the data lake `lake` when given (where its default model is found)."""
+        return keepoff(capfd, "segment", *args, lake=lake)
+
     model = str(lake / "assets" / "stage2_route_model.pt")
     # 512 px at 0.5 m: the corners (181 m away) lie beyond the real scans' 163 m, the centre well within.
     done = segment(
@@ -498,16 +440,7 @@ def test_segment_cli_on_real_oxford_scans_and_on_a_simulated_sequence(graph_run,
     simulated = segment(str(sequence), "--out", str(tmp_path / "sim"), "--cart-width", "256", lake=lake)
     assert simulated.returncode == 0, simulated.stderr  # range resolution from sequence.json
     assert f"model {MODEL_NAME}@champion" in simulated.stderr  # the registered model by default
-    evaluated = subprocess.run(
-        [
-            str(Path(sys.executable).parent / "keepoff"),
-            "evaluate",
-            str(tmp_path / "sim"),
-            str(sequence / "ground_truth" / "masks"),
-        ],
-        capture_output=True,
-        text=True,
-    )
+    evaluated = keepoff(capfd, "evaluate", str(tmp_path / "sim"), str(sequence / "ground_truth" / "masks"))
     assert evaluated.returncode == 0, evaluated.stderr
     assert 0.0 <= json.loads(evaluated.stdout)["pixel_accuracy"] <= 1.0
 

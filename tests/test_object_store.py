@@ -38,7 +38,7 @@ def cluster(tmp_path_factory: pytest.TempPathFactory):
 
 
 def _tiny_graph(env: dict[str, str], cwd: Path) -> dict:
-    """tests/tiny_graph.py in a fresh process with `env` over ours (less our own settings), from `cwd`."""
+    """tests/tiny_graph.py in a fresh process with `env` (the cluster's settings) over ours, less our own, from `cwd`."""
     base = {k: v for k, v in os.environ.items() if k not in OUR_SETTINGS}
     done = subprocess.run(
         [sys.executable, str(ROOT / "tests" / "tiny_graph.py")],
@@ -59,15 +59,14 @@ def _home(folder: Path, config: str) -> Path:
 
 
 def test_the_whole_tiny_graph_on_s3_postgres_and_a_tracking_server_scores_as_on_local_disk(
-    cluster: local_cluster.Cluster, tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch
+    cluster: local_cluster.Cluster,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture,
+    monkeypatch: pytest.MonkeyPatch,
+    request: pytest.FixtureRequest,
 ) -> None:
-    """The same graph, config and seeds on local disk and on the loopback cluster give the same evaluation, and the
-    cluster run leaves nothing on local disk but its temporary cache, which is gone when it ends."""
-    (tmp_path / "local").mkdir()
-    local_home = _home(tmp_path / "local" / "home", "dagster.yaml")
-    local = _tiny_graph(
-        {"KEEPOFF_DATA_LAKE": str(tmp_path / "local" / "lake"), "DAGSTER_HOME": str(local_home)}, tmp_path / "local"
-    )
+    """The same graph, config and seeds on local disk (the session's tiny graph) and on the loopback cluster give the
+    same evaluation, and the cluster run leaves nothing on local disk but its temporary cache, gone when it ends."""
     work, home, temporary = (tmp_path / "s3" / name for name in ("work", "home", "tmp"))
     for folder in (work, home, temporary):
         folder.mkdir(parents=True)
@@ -82,6 +81,7 @@ def test_the_whole_tiny_graph_on_s3_postgres_and_a_tracking_server_scores_as_on_
         },
         work,
     )
+    local = request.getfixturevalue("tiny_graph").report  # asked for after the cluster run: built meanwhile on another worker
     assert local["success"] and remote["success"] and remote["runs"] == local["runs"]
     assert remote["figures"] == local["figures"] and remote["table"] == local["table"]
     assert remote["figures"]["stage2_route_iou_short"] > 0

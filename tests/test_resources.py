@@ -7,7 +7,7 @@ import mlflow
 import numpy as np
 import pandas as pd
 import torch
-from dagster import AssetExecutionContext, DagsterInstance, Definitions, DynamicPartitionsDefinition, asset, materialize
+from dagster import AssetExecutionContext, DagsterInstance, DynamicPartitionsDefinition, asset, materialize
 from upath import UPath
 
 from keepoff_dagster.formats.shards import read_shards, write_shards
@@ -131,7 +131,8 @@ def test_compute_seeds_are_reproducible() -> None:
     assert compute.torch_device() == torch.device("cpu") and torch.get_num_threads() == 1
     assert np.array_equal(compute.rng(3).random(4), Compute(seed=7).rng(3).random(4))
     assert not np.array_equal(compute.rng(3).random(4), compute.rng(4).random(4))
-    assert isinstance(DataLake(root="memory://x").path("a"), UPath) and Definitions is not None
+    in_memory = DataLake(root="memory://x").path("a")  # a lake on any fsspec protocol: its paths are UPaths there
+    assert isinstance(in_memory, UPath) and in_memory.protocol == "memory" and in_memory.parts[-2:] == ("x", "a")
 
 
 def test_a_sqlite_tracking_uri_keeps_its_artifacts_beside_the_database(tmp_path: Path) -> None:

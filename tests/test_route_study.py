@@ -134,7 +134,7 @@ def test_the_stage1_asset_saves_and_logs_the_weight_average(tmp_path: Path, monk
 
     monkeypatch.setattr(curriculum_module, "train_curriculum", spy)
     defs = build_definitions(str(lake))
-    resources = {**defs.resources, "compute": Compute(threads=2, training_preset="tiny")}
+    resources = {**defs.resources, "compute": Compute(threads=1, training_preset="tiny")}
     with DagsterInstance.ephemeral() as instance:
         instance.add_dynamic_partitions("sequence", ["seq-test", "seq-train"])
         chosen = [a for a in defs.assets if a.key.to_user_string() == "stage1_route_model"]

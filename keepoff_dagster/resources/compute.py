@@ -22,11 +22,17 @@ if TYPE_CHECKING:
 SETTINGS_READ = "settings_read"
 
 
+def default_threads() -> int:
+    """OMP_NUM_THREADS where it is set (as torch reads it: runs side by side take one core each), else every core."""
+    value = os.environ.get("OMP_NUM_THREADS", "")
+    return int(value) if value.isdigit() and int(value) > 0 else os.cpu_count() or 1
+
+
 class Compute(ConfigurableResource):
     """Where and how to compute. torch is imported and configured only when an asset asks."""
 
     device: Literal["cpu", "cuda"] = "cpu"
-    threads: int = Field(default_factory=lambda: os.cpu_count() or 1, gt=0)
+    threads: int = Field(default_factory=default_threads, gt=0)
     seed: int = 0
     training_preset: str = Field(
         "demo",

@@ -7,12 +7,14 @@ truth in hand (either polarity), gives the best route IoU brightness can reach.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 from scipy import ndimage
 
 from keepoff_dagster.formats.cartesian import pixel_ranges, polar_to_cartesian
-from keepoff_dagster.formats.masks import ROUTE, UNKNOWN
+from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.formats.radar import RadarScan
 
 
@@ -55,3 +57,73 @@ def smoothed_ring_normalised(image: np.ndarray, box: int = 5) -> np.ndarray:
     values = image.astype(np.float32)
     medians = ndimage.median(values, labels=ring, index=np.arange(ring.max() + 1))
     return cv2.blur(values - np.asarray(medians, np.float32)[ring], (box, box))
+
+
+@dataclass(frozen=True)
+class BrightnessCut:
+    """A threshold on the smoothed, ring-normalised scan: route where the value is above it (`polarity` 1) or below
+    it (-1)."""
+
+    threshold: float
+    polarity: float
+
+    def route(self, smoothed: np.ndarray) -> np.ndarray:
+        """0/1 route masks of smoothed scans."""
+        above = smoothed > self.threshold
+        return np.where(above if self.polarity > 0 else ~above, ROUTE, NOT_ROUTE).astype(np.uint8)
+
+
+class LabelFreeCuts:
+    """The brightness cuts a user can set without hand labels, from training scans added a batch at a time (constant
+    memory but for the audio-labelled pixels' values), per range mode:
+
+    - `share`: the cut that calls `share` of the training scans' disc route (the share every model's stored cut
+      calls), on the side where the audio's route pixels are brighter on average;
+    - `audio`: the cut, either polarity, that best separates the audio's route and not-route pixels by balanced
+      accuracy (the mean of the two recalls; IoU on sparse labels would reward calling everything route).
+    """
+
+    EDGES = np.linspace(-256.0, 256.0, (1 << 16) + 1)  # smoothed differences of uint8 powers lie within
+
+    def __init__(self, share: float) -> None:
+        self.share = share
+        self.disc: dict[str, np.ndarray] = {}
+        self.route: dict[str, list[np.ndarray]] = {}
+        self.other: dict[str, list[np.ndarray]] = {}
+
+    def add(self, smoothed: np.ndarray, labels: np.ndarray, range_modes: np.ndarray) -> None:
+        """Smoothed training scans [n, W, W], their audio labels and range modes."""
+        disc = pixel_ranges(smoothed.shape[-1]) < smoothed.shape[-1] / 2
+        for mode in set(np.asarray(range_modes).tolist()):
+            pick = np.asarray(range_modes) == mode
+            counts, _ = np.histogram(smoothed[pick][:, disc], self.EDGES)
+            self.disc[mode] = self.disc.get(mode, 0) + counts
+            self.route.setdefault(mode, []).append(smoothed[pick][labels[pick] == ROUTE])
+            self.other.setdefault(mode, []).append(smoothed[pick][labels[pick] == NOT_ROUTE])
+
+    def cuts(self) -> dict[str, dict[str, BrightnessCut]]:
+        """{"share": {mode: cut}, "audio": {mode: cut}}."""
+        out: dict[str, dict[str, BrightnessCut]] = {"share": {}, "audio": {}}
+        for mode in sorted(self.disc):
+            route, other = np.concatenate(self.route[mode]), np.concatenate(self.other[mode])
+            if not len(route) or not len(other):
+                raise ValueError(f"the {mode}-range training scans' audio labels need route and not-route pixels")
+            out["share"][mode] = self._share_cut(self.disc[mode], route.mean() >= other.mean())
+            out["audio"][mode] = balanced_accuracy_cut(route, other)
+        return out
+
+    def _share_cut(self, counts: np.ndarray, brighter: bool) -> BrightnessCut:
+        cumulative = np.cumsum(counts[::-1] if brighter else counts) / counts.sum()
+        k = int(np.searchsorted(cumulative, self.share))  # the first bin that reaches the share, from the route side
+        edge = self.EDGES[len(counts) - k - 1] if brighter else self.EDGES[k + 1]
+        return BrightnessCut(float(edge), 1.0 if brighter else -1.0)
+
+
+def balanced_accuracy_cut(route: np.ndarray, other: np.ndarray, bins: int = 1024) -> BrightnessCut:
+    """The cut, either polarity, with the best balanced accuracy between route values and not-route values."""
+    edges = np.unique(np.quantile(np.concatenate([route, other]), np.linspace(0, 1, bins + 1)))
+    below_route = np.searchsorted(np.sort(route), edges, side="right") / len(route)  # share at or below each edge
+    below_other = np.searchsorted(np.sort(other), edges, side="right") / len(other)
+    above = ((1 - below_route) + below_other) / 2  # balanced accuracy of "route above the edge"; below: 1 - above
+    k = int(np.argmax(np.abs(above - 0.5)))
+    return BrightnessCut(float(edges[k]), 1.0 if above[k] >= 0.5 else -1.0)

@@ -16,12 +16,8 @@ import urllib.request
 from pathlib import Path
 
 import pytest
-from conftest import RUN_CONFIG
-from dagster import DagsterInstance, Definitions
+from playwright.sync_api import expect, sync_playwright
 
-from keepoff_dagster.definitions import build_definitions
-from keepoff_dagster.demo import materialise_graph
-from keepoff_dagster.resources import Compute
 from keepoff_dagster.resources.mlflow import MODEL_NAME
 
 pytestmark = pytest.mark.ui
@@ -38,22 +34,13 @@ def _free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def tiny_lake(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """(lake, DAGSTER_HOME): the whole tiny graph materialised phase by phase as `make demo` runs it, its gate open."""
+def tiny_lake(request: pytest.FixtureRequest) -> tuple[Path, Path]:
+    """(lake, DAGSTER_HOME): the session's tiny graph, materialised phase by phase as `make demo` runs it, its gate
+    open (conftest's `tiny_graph`); built only when chromium is there to look at it."""
     if CHROMIUM is None:
         pytest.skip("Debian's chromium is not installed (apt-get install chromium; `make test-ui` does it)")
-    root = tmp_path_factory.mktemp("ui")
-    lake, home = root / "lake", root / "dagster_home"
-    home.mkdir()
-    shutil.copy(ROOT / "deploy" / "dagster.yaml", home / "dagster.yaml")
-    instance = DagsterInstance.from_config(str(home))
-    base = build_definitions(str(lake))
-    resources = {**base.resources, "compute": Compute(threads=2, training_preset="tiny")}
-    defs = Definitions(assets=base.assets, asset_checks=base.asset_checks, resources=resources)
-    runs = materialise_graph(defs, instance, RUN_CONFIG, say=lambda _: None)
-    assert runs and all(run.success for _, run in runs)
-    instance.dispose()
-    return lake, home
+    graph = request.getfixturevalue("tiny_graph")
+    return graph.lake, graph.home
 
 
 def _serve(command: list[str], env: dict, ready: str) -> subprocess.Popen:
@@ -118,7 +105,6 @@ def mlflow_ui(tiny_lake: tuple[Path, Path]):
 @pytest.fixture
 def page():
     """A headless Chromium page, 1600 x 1000."""
-    from playwright.sync_api import sync_playwright
 
     SCREENSHOTS.mkdir(exist_ok=True)
     with sync_playwright() as p:
@@ -162,28 +148,33 @@ def test_the_runs_page_names_the_demo_phases(dagster_ui: str, page) -> None:
     _dagster_page(page, f"{dagster_ui}/runs")
     page.screenshot(path=str(SCREENSHOTS / "ui_runs.png"), full_page=True)
     for phase in ("raw + audio", "training + evaluation", "mapping, per sequence"):
-        page.get_by_text(phase).first.wait_for(timeout=60_000)  # each run's keepoff/phase tag
+        expect(page.get_by_text(phase).first).to_be_visible(timeout=60_000)  # each run's keepoff/phase tag
     for job in ("phase_1_raw_audio", "phase_5_training_evaluation", "phase_6_mapping_per_sequence"):
-        page.get_by_text(job).first.wait_for(timeout=60_000)  # each run a run of its phase's named job
+        expect(page.get_by_text(job).first).to_be_visible(timeout=60_000)  # each run a run of its phase's named job
     page.screenshot(path=str(SCREENSHOTS / "ui_runs.png"), full_page=True)
+    assert page.get_by_text("phase_6_mapping_per_sequence").count() >= 2  # a mapping run a test and training drive
 
 
 def test_the_evaluation_table_renders_inline(dagster_ui: str, page) -> None:
     _dagster_page(page, f"{dagster_ui}/assets/route_segmentation_evaluation")
     # rows of the table, in the page as it opens (markdown metadata would hide them behind "Show Markdown")
-    page.get_by_text("best single threshold (smoothed scan)").first.wait_for(timeout=60_000)
+    rows = ("stage 2", "best single threshold (smoothed scan)", "full supervision (hand labels: an oracle, never registered)")
+    for row in rows:
+        expect(page.get_by_text(row, exact=True).first).to_be_visible(timeout=60_000)
     paper = page.get_by_text("the paper (Williams et al. 2020, real data)").first
-    paper.wait_for(timeout=60_000)
+    expect(paper).to_be_visible(timeout=60_000)
     paper.scroll_into_view_if_needed()  # the page scrolls inside its frame: bring the table into the screenshot
+    expect(paper).to_be_in_viewport()
     page.screenshot(path=str(SCREENSHOTS / "ui_evaluation_table.png"))
 
 
 def test_mlflow_shows_the_logged_models_and_the_champion(mlflow_ui: str, page) -> None:
     # MLflow's pages keep polling, so "networkidle" never comes: wait for what must be on them instead
     page.goto(f"{mlflow_ui}/#/models/{MODEL_NAME}", wait_until="domcontentloaded", timeout=120_000)
-    page.get_by_text("champion").first.wait_for(timeout=60_000)  # the registered version's alias
+    expect(page.get_by_text(MODEL_NAME).first).to_be_visible(timeout=60_000)
+    expect(page.get_by_text("champion").first).to_be_visible(timeout=60_000)  # the registered version's alias
     page.screenshot(path=str(SCREENSHOTS / "mlflow_registered_model.png"), full_page=True)
     page.goto(f"{mlflow_ui}/#/experiments/1/models", wait_until="domcontentloaded", timeout=120_000)
     for run in ("stage2_route_model v", "audio_terrain_classifier v"):  # logged models, by their source runs
-        page.get_by_text(run).first.wait_for(timeout=60_000)
+        expect(page.get_by_text(run).first).to_be_visible(timeout=60_000)
     page.screenshot(path=str(SCREENSHOTS / "mlflow_logged_models.png"), full_page=True)
