@@ -12,6 +12,7 @@ from typing import Any
 import pandas as pd
 from dagster import AssetKey, DagsterInstance
 
+from keepoff_dagster.assets.evaluation import GATE_CHECK, RESEARCH_CHECK, bar_lines
 from keepoff_dagster.assets.partitions import sequence_partitions
 from keepoff_dagster.records import latest_materialisation
 from keepoff_dagster.resources.tables import table_frame
@@ -72,6 +73,7 @@ class Segmentation:
     goals: pd.DataFrame | None
     mlflow_run: str
     bands: pd.DataFrame | None = None  # a row a method, range mode and band of distance from the radar
+    gate: pd.DataFrame | None = None  # the registry's bars: a row a baseline and range mode
 
 
 def band_pivot(bands: pd.DataFrame, column: str) -> pd.DataFrame:
@@ -164,6 +166,7 @@ def read_report(instance: DagsterInstance) -> DemoReport:
             table_frame(evaluation["goals"]) if "goals" in evaluation else None,
             evaluation["mlflow_run"],
             table_frame(evaluation["evaluation_by_range"]) if "evaluation_by_range" in evaluation else None,
+            table_frame(evaluation["gate"]) if "gate" in evaluation else None,
         )
         if evaluation
         else None,
@@ -235,18 +238,25 @@ def summary_lines(report: DemoReport, where: Where) -> list[str]:
             for column, name in (("route_iou", "route IoU"), ("precision", "precision"), ("recall", "recall")):
                 lines.append(f"{name} by distance from the radar (all: the range mode's scans pooled):")
                 lines.append(band_pivot(evaluation.bands, column).to_markdown(floatfmt=".3f"))
+        if evaluation.gate is not None:
+            lines.append(f"the registry's gate ({GATE_CHECK}, blocking): stage 2 at its stored decision, by a margin, over")
+            lines.append("what a user has without it:")
+            lines.append(evaluation.gate.to_markdown(index=False, floatfmt=".3f"))
+            missed = evaluation.gate[evaluation.gate["gated"] & ~evaluation.gate["passed"]]
+            verdict = "passed" if missed.empty else "failed: " + "; ".join(bar_lines(missed))
+            lines.append(f"gate:             {verdict}")
         if evaluation.goals is not None:
-            lines.append("goals of the registered (stage-2) model:")
+            lines.append(f"research goals ({RESEARCH_CHECK}, not blocking: the paper's and issue 17's, not the product's bar):")
             lines.append(evaluation.goals.to_markdown(index=False, floatfmt=".3f"))
         lines.append(f"  MLflow run:     {evaluation.mlflow_run}")
     if report.registered is not None:
         lines.append(f"registered model: {report.registered[0]} (version {report.registered[1]})")
     elif evaluation is not None:
-        lines.append("registered model: none; the stage-2 goals check (stage2_route_iou_above_bound) did not pass")
+        lines.append(f"registered model: none; the gate ({GATE_CHECK}) did not pass")
     for found in report.route_maps:
         lines.append(
             f"route map {found.sequence_id}: route IoU fused {found.fused_iou:.3f}, single scans "
-            f"{found.single_scan_iou:.3f}; {found.path}"
+            f"{found.single_scan_iou:.3f} ({found.fused_iou - found.single_scan_iou:+.3f}; the goal +0.10); {found.path}"
         )
     if not report.route_maps_made:
         lines.append("route maps:       none; they wait on a registered model (keepoff route-map maps a drive with any model)")

@@ -39,6 +39,7 @@ MICROPHONES = (
 )
 # The whole graph on the tiny preset, as the graph tests and the UI test materialise it.
 OPEN_GATE = {
+    "gate_margin": -1.0,  # the registry's bar: a 40-iteration model need not beat the baselines
     "short_iou_bound": 0.0,
     "long_iou_bound": 0.0,
     "short_over_threshold": -1.0,

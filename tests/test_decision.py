@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 from conftest import synthetic_scan
@@ -19,8 +20,10 @@ from keepoff_dagster.segmentation.config import UNetConfig, with_overrides
 from keepoff_dagster.segmentation.curriculum import train_curriculum
 from keepoff_dagster.segmentation.data import ScanSet, normalise
 from keepoff_dagster.segmentation.decision import UNCUT, ShareCuts, decide, recentred, scan_cuts, share_cuts
-from keepoff_dagster.segmentation.evaluation import model_probability, route_masks, with_route_cuts
+from keepoff_dagster.segmentation.evaluation import gate_table, model_probability, route_masks, with_route_cuts
+from keepoff_dagster.segmentation.goals import Gate
 from keepoff_dagster.segmentation.inference import segment
+from keepoff_dagster.segmentation.threshold import LabelFreeCuts
 from keepoff_dagster.segmentation.training import predict
 from keepoff_dagster.segmentation.unet import UNet, from_artifact, load_artifact, to_artifact
 
@@ -116,3 +119,47 @@ def test_a_model_saved_without_cuts_gets_them_fitted_as_training_stores_them() -
     assert fitted["config"]["route_cuts"] == expected and set(expected) == {"short", "long"}
     stored = _artifact({"short": 0.3, "long": 0.4})
     assert with_route_cuts(stored, train, 0.1) is stored  # a stored cut is the model's own: kept
+
+
+def test_the_label_free_thresholds_call_the_share_and_separate_the_audio_labels_without_hand_labels() -> None:
+    rng = np.random.default_rng(0)
+    smoothed = rng.normal(0, 1, (6, 64, 64)).astype(np.float32)
+    smoothed[:, 30:34, :] += 4.0  # a bright path
+    labels = np.full(smoothed.shape, UNKNOWN, np.uint8)
+    labels[:, 31:33, 10:50], labels[:, 5:8, 10:50] = ROUTE, NOT_ROUTE  # audio: on the path, and off it
+    counter = LabelFreeCuts(share=0.06)
+    counter.add(smoothed[:3], labels[:3], np.array(["short"] * 3))
+    counter.add(smoothed[3:], labels[3:], np.array(["short"] * 3))  # a batch at a time, as the evaluation adds drives
+    cuts = counter.cuts()
+    disc = pixel_ranges(64) < 32
+    share, audio = cuts["share"]["short"], cuts["audio"]["short"]
+    assert share.polarity == 1 and (share.route(smoothed)[:, disc] == ROUTE).mean() == pytest.approx(0.06, abs=0.002)
+    assert audio.polarity == 1 and 0.5 < audio.threshold < 3.5  # between the two classes' values
+    assert (audio.route(smoothed)[labels == ROUTE] == ROUTE).mean() > 0.95
+    assert (audio.route(smoothed)[labels == NOT_ROUTE] == NOT_ROUTE).mean() > 0.95
+    dark = LabelFreeCuts(share=0.06)
+    dark.add(-smoothed, labels, np.array(["short"] * 6))
+    assert dark.cuts()["share"]["short"].polarity == -1 and dark.cuts()["audio"]["short"].polarity == -1
+    with pytest.raises(ValueError, match="route and not-route"):
+        only_route = LabelFreeCuts(share=0.06)
+        only_route.add(smoothed, np.where(labels == NOT_ROUTE, UNKNOWN, labels), np.array(["short"] * 6))
+        only_route.cuts()
+
+
+def test_the_gate_bars_each_baseline_at_short_range_and_at_long_range_only_above_all_route() -> None:
+    table = pd.DataFrame(
+        [
+            {"method": "stage 2", "route_iou_short": 0.30, "route_iou_long": 0.05},
+            {"method": "threshold", "route_iou_short": 0.27, "route_iou_long": 0.02},
+            {"method": "baseline", "route_iou_short": 0.29, "route_iou_long": 0.10},
+            {"method": "all route", "route_iou_short": 0.06, "route_iou_long": 0.03},
+        ]
+    )
+    gate = gate_table(table, "stage 2", ["threshold", "baseline"], "all route", Gate(margin=0.02))
+    rows = {bar: (gated, passed) for bar, gated, passed in gate[["bar", "gated", "passed"]].itertuples(index=False)}
+    assert rows == {
+        "route IoU, short range, over threshold": (True, True),  # 0.30 >= 0.27 + 0.02
+        "route IoU, short range, over baseline": (True, False),  # 0.30 < 0.29 + 0.02
+        "route IoU, long range, over threshold": (False, True),  # 0.02 <= all route's 0.03: not gated
+        "route IoU, long range, over baseline": (True, False),  # 0.10 > 0.03: gated, and 0.05 < 0.12
+    }

@@ -12,11 +12,18 @@ import pyarrow.dataset as ds
 import pytest
 import torch
 from conftest import OPEN_GATE, RUN_CONFIG, RecordedRun, TinyGraph, keepoff
-from dagster import AssetKey, DagsterInstance, build_sensor_context, evaluate_automation_conditions, materialize
+from dagster import (
+    AssetCheckSeverity,
+    AssetKey,
+    DagsterInstance,
+    build_sensor_context,
+    evaluate_automation_conditions,
+    materialize,
+)
 
 from keepoff_dagster.assets import automation
 from keepoff_dagster.assets import evaluation as evaluation_assets
-from keepoff_dagster.assets.evaluation import MODEL_NAME
+from keepoff_dagster.assets.evaluation import GATE_CHECK, MODEL_NAME, RESEARCH_CHECK
 from keepoff_dagster.definitions import build_definitions
 from keepoff_dagster.demo import StepClock, materialise_graph
 from keepoff_dagster.formats.masks import read_mask
@@ -205,12 +212,17 @@ def test_evaluation_table_figure_and_the_registered_champion(graph_run) -> None:
     for goal in ("route IoU, short range", "over the best single threshold", "share of full supervision"):
         assert goal in goals
     assert metadata["figure"].value.startswith("![") and metadata["test_scans"].value > 0
-    assert {e.check_name: e.passed for e in run.get_asset_check_evaluations()} == {"stage2_route_iou_above_bound": True}
+    assert {e.check_name: e.passed for e in run.get_asset_check_evaluations()} == {GATE_CHECK: True, RESEARCH_CHECK: True}
     client = mlflow.MlflowClient(defs.resources["mlflow"].resolved_tracking_uri())
     evaluation_run = client.get_run(metadata["mlflow_run"].value.rsplit("/", 1)[-1])
     for prefix in ("stage1", "stage2", "no_curriculum", "full_supervision", "threshold", "all_route"):  # side by side
         assert f"{prefix}_route_iou" in evaluation_run.data.metrics
-    assert evaluation_run.data.tags["registration"] == "allowed: every goal met"
+    assert evaluation_run.data.tags["registration"] == "allowed: the gate passed"
+    for prefix in ("share_threshold", "audio_threshold"):  # the label-free thresholds, scored like every method
+        assert f"{prefix}_route_iou" in evaluation_run.data.metrics and f"{prefix}_threshold_short" in metadata
+        assert table["method"].str.startswith(f"label-free threshold: {'the stored' if 'share' in prefix else 'the audio'}").any()
+    bars = table_frame(metadata["gate"].value)  # stage 2 against each label-free threshold and the no-curriculum baseline
+    assert len(bars) == 3 and bars["gated"].all() and np.allclose(bars["bound"], bars["baseline"] - 1.0, atol=2e-3)
     assert run_of(runs, "registered_route_model").success
     champion = client.get_model_version_by_alias(MODEL_NAME, "champion")
     stage2 = run_of(runs, "stage2_route_model").asset_materializations_for_node("stage2_route_model")[0].metadata
@@ -374,11 +386,11 @@ def test_the_sensor_adds_new_sequences_as_partitions_and_requests_their_runs(gra
     assert automation.weekly_retraining.cron_schedule == "0 3 * * 1"
 
 
-def test_a_failing_iou_check_blocks_the_registration(graph_run) -> None:
+def test_a_model_below_a_label_free_threshold_is_not_registered(graph_run) -> None:
     _, _, instance, defs = graph_run
     client = mlflow.MlflowClient(defs.resources["mlflow"].resolved_tracking_uri())
     before = client.get_model_version_by_alias(MODEL_NAME, "champion").version
-    strict = {"ops": {"route_segmentation_evaluation": {"config": {**OPEN_GATE, "short_iou_bound": 1.01}}}}
+    strict = {"ops": {"route_segmentation_evaluation": {"config": {**OPEN_GATE, "gate_margin": 1.0}}}}  # no IoU beats by 1
     run = materialize(
         [*defs.assets, *defs.asset_checks],
         selection=[evaluation_assets.route_segmentation_evaluation, evaluation_assets.registered_route_model],
@@ -388,21 +400,34 @@ def test_a_failing_iou_check_blocks_the_registration(graph_run) -> None:
         raise_on_error=False,
     )
     assert not run.success
-    assert {e.check_name: e.passed for e in run.get_asset_check_evaluations()} == {"stage2_route_iou_above_bound": False}
+    assert {e.check_name: e.passed for e in run.get_asset_check_evaluations()} == {GATE_CHECK: False, RESEARCH_CHECK: True}
     assert not run.asset_materializations_for_node("registered_route_model")
-    (failure,) = run.get_step_failure_events()  # the failure says which check, with its figure and bound
+    (failure,) = run.get_step_failure_events()  # the failure says which check, with each bar missed and by how much
     message = failure.step_failure_data.user_failure_data.description
-    assert "stage2_route_iou_above_bound" in message and "route IoU, short range" in message and "< 1.010" in message
+    assert GATE_CHECK in message and "short range, over label-free threshold: the stored route share" in message
+    assert "over label-free threshold: the audio labels' balanced accuracy" in message and "(by -" in message
+    assert "over no curriculum" in message
     (latest,) = client.search_runs(
         [client.get_experiment_by_name("keepoff").experiment_id],
         "tags.`dagster.asset_key` = 'route_segmentation_evaluation'",
         order_by=["attributes.start_time DESC"],
         max_results=1,
     )
-    assert latest.data.tags["registration"] == "blocked by stage2_route_iou_above_bound"  # why the registry stays as it was
+    assert latest.data.tags["registration"] == f"blocked by {GATE_CHECK}"  # why the registry stays as it was
     assert client.get_model_version_by_alias(MODEL_NAME, "champion").version == before
     with_strict = {"ops": {**RUN_CONFIG["ops"], **strict["ops"]}}
     assert stale_assets(defs, instance, with_strict) == []  # blocked, not stale: a pass will not register past the check
+
+
+def test_the_research_goals_are_reported_and_do_not_block_the_registration(graph_run) -> None:
+    research = {"ops": {"route_segmentation_evaluation": {"config": {**OPEN_GATE, "short_iou_bound": 1.01}}}}
+    run = materialise_one(graph_run, "route_segmentation_evaluation", research)
+    assert run.success  # a failed research goal warns: the asset and the gate stand
+    checks = {e.check_name: e for e in run.get_asset_check_evaluations()}
+    assert checks[GATE_CHECK].passed and not checks[RESEARCH_CHECK].passed
+    assert checks[RESEARCH_CHECK].severity == AssetCheckSeverity.WARN
+    assert "route IoU, short range: " in checks[RESEARCH_CHECK].description and "< 1.010" in checks[RESEARCH_CHECK].description
+    assert materialise_one(graph_run, "registered_route_model").success  # the gate passed in that evaluation
 
 
 def test_segment_cli_on_real_oxford_scans_and_on_a_simulated_sequence(
@@ -483,8 +508,7 @@ def materialise_one(graph_run, name: str, run_config: dict | None = None, raise_
 def test_a_worse_retrained_model_is_the_challenger_and_registration_takes_the_model_evaluated(graph_run) -> None:
     """Stage 2 retrained, evaluated beside the champion, then retrained again: registration registers the evaluated
     model (by its logged model and weights hash), not the newest, and as @challenger, leaving @champion in place."""
-    _, _, _, defs = graph_run
-    client = mlflow.MlflowClient(defs.resources["mlflow"].resolved_tracking_uri())
+    client = mlflow.MlflowClient(graph_run[3].resources["mlflow"].resolved_tracking_uri())
     champion = client.get_model_version_by_alias(MODEL_NAME, "champion")
 
     def stage2(iterations: int) -> dict:
@@ -507,14 +531,23 @@ def test_a_worse_retrained_model_is_the_challenger_and_registration_takes_the_mo
     assert challenger.tags["scored_weights_sha256"] == evaluated["weights_sha256"].value
     assert "< champion's" in challenger.description and "margin 1.000" in challenger.description
     assert client.get_model_version_by_alias(MODEL_NAME, "champion").version == champion.version
+    _, _, instance, defs = graph_run  # the drives are mapped with the champion still, not the challenger
+    route_map = next(a for a in defs.assets if a.key.to_user_string() == "route_map")
+    mapped = materialize(
+        [*defs.assets, *defs.asset_checks], selection=[route_map], partition_key="test-01-short", resources=defs.resources,
+        instance=instance,
+    )
+    assert mapped.asset_materializations_for_node("route_map")[0].metadata["model"].value == (
+        f"{MODEL_NAME} version {champion.version}"
+    )
 
 
 def test_registration_refuses_an_evaluation_whose_check_did_not_pass(graph_run) -> None:
-    strict = {"ops": {"route_segmentation_evaluation": {"config": {**OPEN_GATE, "short_iou_bound": 1.01}}}}
+    strict = {"ops": {"route_segmentation_evaluation": {"config": {**OPEN_GATE, "gate_margin": 1.0}}}}
     assert not materialise_one(graph_run, "route_segmentation_evaluation", strict, raise_on_error=False).success
     run = materialise_one(graph_run, "registered_route_model", raise_on_error=False)
     (failure,) = run.get_step_failure_events()
-    assert "failed stage2_route_iou_above_bound: not registered" in failure.step_failure_data.user_failure_data.description
+    assert f"failed {GATE_CHECK}: not registered" in failure.step_failure_data.user_failure_data.description
 
 
 def test_scheduled_retraining_from_new_sequence_folders_to_the_champion_rule(graph_run) -> None:

@@ -8,6 +8,7 @@ import pandas as pd
 from dagster import (
     AssetCheckKey,
     AssetCheckResult,
+    AssetCheckSeverity,
     AssetCheckSpec,
     AssetExecutionContext,
     AssetKey,
@@ -29,7 +30,7 @@ from keepoff_dagster.records import latest_check_evaluation, latest_materialisat
 from keepoff_dagster.resources import Compute, MlflowTracking
 from keepoff_dagster.resources.mlflow import ALIAS, CHALLENGER, MODEL_NAME, download_champion, download_network
 from keepoff_dagster.resources.tables import table_metadata
-from keepoff_dagster.segmentation.goals import ChampionRule, Goals
+from keepoff_dagster.segmentation.goals import ChampionRule, Gate, Goals
 from keepoff_dagster.viz import image_grid_png, overlay, png_markdown
 
 # The methods scored, by key (their MLflow metric prefix, so the compare view shows them side by side), with the
@@ -40,16 +41,25 @@ METHODS = {
     "no_curriculum": "no curriculum (sparse labels, whole scans)",
     "full_supervision": "full supervision (hand labels: an oracle, never registered)",
     "threshold": "best single threshold (smoothed scan)",
+    "share_threshold": "label-free threshold: the stored route share (smoothed scan)",
+    "audio_threshold": "label-free threshold: the audio labels' balanced accuracy (smoothed scan)",
     "all_route": "all route",
     "champion": "the registered champion (before this evaluation)",
 }
-CHECK = "stage2_route_iou_above_bound"
+GATE_CHECK = "stage2_beats_the_label_free_baselines"  # blocking: the registry's bar
+RESEARCH_CHECK = "stage2_research_goals"  # not blocking: the research goals, reported
+GATED_AGAINST = ("share_threshold", "audio_threshold", "no_curriculum")  # what a user has without stage 2
 
 
-GOALS, RULE = Goals(), ChampionRule()  # the one source of the goals' and the champion rule's defaults
+GATE, GOALS, RULE = Gate(), Goals(), ChampionRule()  # the one source of the gate's, goals' and champion rule's defaults
 
 
 class EvaluationSettings(Config):
+    gate_margin: float = Field(
+        GATE.margin,
+        description="the route IoU stage 2 must add, at short range, over each label-free threshold and the no-curriculum "
+        "baseline to be registered (at long range too where the baseline beats all route)",
+    )
     short_iou_bound: float = Field(
         GOALS.iou["short"], description="short-range route IoU the registered model must reach (the paper's 39.8 %)"
     )
@@ -73,6 +83,9 @@ class EvaluationSettings(Config):
     def champion_rule(self) -> ChampionRule:
         return ChampionRule(margin=self.champion_margin)
 
+    def gate(self) -> Gate:
+        return Gate(margin=self.gate_margin)
+
     def goals(self) -> Goals:
         return Goals(
             iou={"short": self.short_iou_bound, "long": self.long_iou_bound},
@@ -85,17 +98,24 @@ class EvaluationSettings(Config):
 @asset(
     automation_condition=AutomationCondition.eager(),  # follows retraining_job when the automation sensor is on
     group_name="evaluation",
-    code_version="7",  # 6: range bands, each model's weight average over its views; 7: each model's stored cut
+    code_version="8",  # 7: each model's stored cut; 8: the label-free thresholds and the gate on them
     kinds={"parquet", "mlflow"},
     check_specs=[
         AssetCheckSpec(
-            CHECK,
+            GATE_CHECK,
             asset="route_segmentation_evaluation",
             blocking=True,
-            description="The stage-2 model reaches every goal on the hand-labelled test scans, at short and long range: "
-            "the IoU bounds, the margins over the best single threshold, the share of the full-supervision "
-            "reference and the never-driven-path recall.",
-        )
+            description="The registry's bar: stage 2, at the decision it stores, beats each label-free threshold and the "
+            "no-curriculum baseline by the gate's margin of route IoU at short range (and at long range where the "
+            "baseline beats calling everything route), on the hand-labelled test scans of this evaluation.",
+        ),
+        AssetCheckSpec(
+            RESEARCH_CHECK,
+            asset="route_segmentation_evaluation",
+            blocking=False,
+            description="The research goals, reported and not gated: the IoU bounds, the margins over the best single "
+            "threshold (an oracle), the share of the full-supervision reference and the never-driven-path recall.",
+        ),
     ],
 )
 def route_segmentation_evaluation(
@@ -115,7 +135,16 @@ def route_segmentation_evaluation(
 
     from keepoff_dagster.segmentation.data import load_scans
     from keepoff_dagster.segmentation.decision import mode_cut
-    from keepoff_dagster.segmentation.evaluation import band_table, goal_table, route_masks, score_table, threshold_predictions
+    from keepoff_dagster.segmentation.evaluation import (
+        band_table,
+        gate_table,
+        goal_table,
+        label_free_threshold_predictions,
+        route_masks,
+        score_table,
+        smoothed_scans,
+        threshold_predictions,
+    )
     from keepoff_dagster.segmentation.metrics import RANGE_BANDS_M, band_key, band_name
     from keepoff_dagster.segmentation.unet import load_artifact
 
@@ -143,16 +172,23 @@ def route_segmentation_evaluation(
         for key, artifact in models.items()
         for mode in sorted(set(scans.range_modes))
     }
-    predictions["threshold"], best = threshold_predictions(scans, preset.threshold_box * factor)
+    box = preset.threshold_box * factor
+    smoothed = smoothed_scans(scans.images, box)
+    predictions["threshold"], best = threshold_predictions(scans, box, smoothed)
+    training = (load_scans([folder], None) for folder in of_split(labelled_radar_shards, "train").values())  # a drive at a time
+    label_free, label_free_cuts = label_free_threshold_predictions(training, scans, box, preset.route_share, smoothed)
+    predictions["share_threshold"], predictions["audio_threshold"] = label_free["share"], label_free["audio"]
     predictions["all_route"] = np.ones_like(scans.hand_labels)
     labelled = {METHODS[key]: predicted for key, predicted in predictions.items()}
     table = score_table(labelled, scans)
     bands = band_table(labelled, scans)
+    gate = gate_table(table, METHODS["stage2"], [METHODS[k] for k in GATED_AGAINST], METHODS["all_route"], config.gate())
     goals = goal_table(table, METHODS["stage2"], METHODS["full_supervision"], METHODS["threshold"], config.goals())
     by_method = table.set_index("method")
     stage2 = by_method.loc[METHODS["stage2"]]
     context.log.info("\n" + table.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     context.log.info("\n" + bands.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    context.log.info("\n" + gate.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     context.log.info("\n" + goals.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     picks = np.linspace(0, len(scans) - 1, config.figure_scans).round().astype(int)
     panels = []
@@ -184,16 +220,16 @@ def route_segmentation_evaluation(
         for column in ("route_iou", "precision", "recall", "undriven_route_recall"):
             if pd.notna(getattr(row, column)):
                 metrics[f"{prefix}_{column}"] = float(getattr(row, column))
-    passed = bool(goals["passed"].all())
+    passed = bool(gate.loc[gate["gated"], "passed"].all())
     identity = scored_identity(stage2_route_model, champion, models.get("champion"), by_method, config.champion_rule())
     context.log.info(f"scored {identity['scored_model']}: {identity['decision']} ({identity['decision_reason']})")
     with mlflow.start_run(context) as run, tempfile.TemporaryDirectory() as tmp:
         grid = image_grid_png(panels, Path(tmp) / "test_scans.png", columns=4, size=2.8)
-        markdown = "\n\n".join(t.to_markdown(index=False, floatfmt=".3f") for t in (table, bands, goals))
+        markdown = "\n\n".join(t.to_markdown(index=False, floatfmt=".3f") for t in (table, bands, gate, goals))
         (Path(tmp) / "evaluation.md").write_text(markdown + "\n")
         mlflow_api.log_params({"test_scans": len(scans), "preset": compute.training_preset, "threshold": best["threshold"]})
-        mlflow_api.log_metrics(metrics | cuts)
-        mlflow_api.set_tag("registration", "allowed: every goal met" if passed else f"blocked by {CHECK}")
+        mlflow_api.log_metrics(metrics | cuts | label_free_cuts)
+        mlflow_api.set_tag("registration", "allowed: the gate passed" if passed else f"blocked by {GATE_CHECK}")
         mlflow_api.set_tags({f"keepoff.{k}": v for k, v in identity.items()})
         mlflow_api.log_artifact(str(grid))
         mlflow_api.log_artifact(str(Path(tmp) / "evaluation.md"))
@@ -206,11 +242,13 @@ def route_segmentation_evaluation(
             metadata={
                 "evaluation": table_metadata(table),
                 "evaluation_by_range": table_metadata(bands),
+                "gate": table_metadata(gate),
                 "goals": table_metadata(goals),
                 "test_scans": len(scans),
                 "geometry": f"{stored} px stored, models at {preset.train_width} px, predictions scaled up before the decision",
                 **figures,
                 **cuts,
+                **label_free_cuts,
                 **identity,
                 "figure": MetadataValue.md(image),
                 "mlflow_run": MetadataValue.url(link),
@@ -219,14 +257,33 @@ def route_segmentation_evaluation(
         ),
     )
     yield AssetCheckResult(
-        check_name=CHECK,
+        check_name=GATE_CHECK,
         passed=passed,
+        description="; ".join(bar_lines(gate)),
+        metadata={**figures, "gate": table_metadata(gate), "failed": int((gate["gated"] & ~gate["passed"]).sum())},
+    )
+    yield AssetCheckResult(
+        check_name=RESEARCH_CHECK,
+        passed=bool(goals["passed"].all()),
+        severity=AssetCheckSeverity.WARN,
         description="; ".join(f"{g.goal}: {g.figure:.3f} {'>=' if g.passed else '<'} {g.bound:.3f}" for g in goals.itertuples()),
         metadata={**figures, "goals": table_metadata(goals), "failed": int((~goals["passed"]).sum())},
     )
-    if not passed:  # the run's failure names the check and its figures, not only "1 blocking asset check failed"
-        missed = "; ".join(f"{g.goal} {g.figure:.3f} < {g.bound:.3f}" for g in goals.itertuples() if not g.passed)
-        raise Failure(description=f"blocking check {CHECK} failed, so the model is not registered: {missed}")
+    if not passed:  # the run's failure names the check and the bars missed, not only "1 blocking asset check failed"
+        missed = "; ".join(bar_lines(gate[gate["gated"] & ~gate["passed"]]))
+        raise Failure(description=f"blocking check {GATE_CHECK} failed, so the model is not registered: {missed}")
+
+
+def bar_lines(gate: pd.DataFrame) -> list[str]:
+    """A line a bar of the gate: stage 2's figure against the bound, by how much, or why it is not gated."""
+    lines = []
+    for bar in gate.itertuples():
+        if not bar.gated:
+            lines.append(f"{bar.bar}: {bar.figure:.3f}, not gated (the baseline {bar.baseline:.3f} is no better than all route)")
+        else:
+            sign = ">=" if bar.passed else "<"
+            lines.append(f"{bar.bar}: {bar.figure:.3f} {sign} {bar.bound:.3f} (by {bar.figure - bar.bound:+.3f})")
+    return lines
 
 
 def scored_identity(
@@ -263,18 +320,18 @@ def passed_evaluation(instance: DagsterInstance) -> dict[str, object]:
     record = latest_materialisation(instance, key, None)
     if record is None:
         raise Failure(description="no evaluation to register from: materialise route_segmentation_evaluation")
-    evaluation, run_id = latest_check_evaluation(instance, AssetCheckKey(key, CHECK))
+    evaluation, run_id = latest_check_evaluation(instance, AssetCheckKey(key, GATE_CHECK))
     if evaluation is None or run_id != record.run_id:
-        raise Failure(description=f"the latest evaluation (run {record.run_id}) has no {CHECK} result: not registered")
+        raise Failure(description=f"the latest evaluation (run {record.run_id}) has no {GATE_CHECK} result: not registered")
     if not evaluation.passed:
-        raise Failure(description=f"the latest evaluation failed {CHECK}: not registered")
+        raise Failure(description=f"the latest evaluation failed {GATE_CHECK}: not registered")
     return {name: value.value for name, value in record.asset_materialization.metadata.items()}
 
 
 @asset(
     automation_condition=AutomationCondition.eager(),  # follows retraining_job when the automation sensor is on
     group_name="evaluation",
-    code_version="3",  # 3: the model the evaluation scored, by weights hash, and the champion rule
+    code_version="4",  # 3: the model the evaluation scored, by weights hash, and the champion rule; 4: the gate's check
     kinds={"mlflow"},
     deps=[route_segmentation_evaluation],
 )

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 import pandas as pd
@@ -11,22 +11,50 @@ import torch
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE
 from keepoff_dagster.segmentation.data import ScanSet
 from keepoff_dagster.segmentation.decision import decide, scan_cuts, share_cuts
-from keepoff_dagster.segmentation.goals import Goals
+from keepoff_dagster.segmentation.goals import Gate, Goals
 from keepoff_dagster.segmentation.inference import route_probability
 from keepoff_dagster.segmentation.metrics import RANGE_BANDS_M, evaluate, evaluate_bands
-from keepoff_dagster.segmentation.threshold import best_threshold_iou, smoothed_ring_normalised
+from keepoff_dagster.segmentation.threshold import LabelFreeCuts, best_threshold_iou, smoothed_ring_normalised
 from keepoff_dagster.segmentation.unet import from_artifact
 
 PAPER = {"pixel_accuracy": 0.988, "route_iou": 0.398}
 
 
-def threshold_predictions(scans: ScanSet, box: int) -> tuple[np.ndarray, dict[str, float]]:
+def smoothed_scans(images: np.ndarray, box: int) -> np.ndarray:
+    """Each scan smoothed and ring-normalised [n, W, W] (float32): what the brightness baselines cut."""
+    return np.stack([smoothed_ring_normalised(image, box) for image in images])
+
+
+def threshold_predictions(scans: ScanSet, box: int, smoothed: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, float]]:
     """The best single threshold on the smoothed, ring-normalised scans (chosen with the truth in hand: a ceiling)."""
-    smoothed = [smoothed_ring_normalised(image, box) for image in scans.images]
-    best = best_threshold_iou(smoothed, list(scans.hand_labels))
-    above = np.stack(smoothed) > best["threshold"]
+    smoothed = smoothed_scans(scans.images, box) if smoothed is None else smoothed
+    best = best_threshold_iou(list(smoothed), list(scans.hand_labels))
+    above = smoothed > best["threshold"]
     route = above if best["polarity"] > 0 else ~above
     return np.where(route, ROUTE, NOT_ROUTE).astype(np.uint8), best
+
+
+def label_free_threshold_predictions(
+    training: Iterable[ScanSet], test: ScanSet, box: int, share: float, smoothed: np.ndarray | None = None
+) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+    """The label-free thresholds (`threshold.LabelFreeCuts`: the stored route share, the audio labels' balanced
+    accuracy) fitted per range mode on the `training` scans (a set at a time) and applied to the test scans: the
+    route masks by name ("share", "audio") and each cut and polarity by name and range mode."""
+    cuts = LabelFreeCuts(share)
+    for scans in training:
+        cuts.add(smoothed_scans(scans.images, box), scans.labels, scans.range_modes)
+    fitted = cuts.cuts()
+    smoothed = smoothed_scans(test.images, box) if smoothed is None else smoothed
+    masks = {name: np.full(test.images.shape, NOT_ROUTE, np.uint8) for name in fitted}
+    figures = {}
+    for name, by_mode in fitted.items():
+        for mode in sorted(set(test.range_modes)):
+            if mode not in by_mode:
+                raise ValueError(f"no {mode}-range training scans to fit the {name} threshold on")
+            pick = test.range_modes == mode
+            masks[name][pick] = by_mode[mode].route(smoothed[pick])
+            figures |= {f"{name}_threshold_{mode}": by_mode[mode].threshold, f"{name}_polarity_{mode}": by_mode[mode].polarity}
+    return masks, figures
 
 
 def score_table(predictions: dict[str, np.ndarray], scans: ScanSet) -> pd.DataFrame:
@@ -94,6 +122,32 @@ def with_route_cuts(artifact: dict, train: ScanSet, share: float, device: torch.
         return artifact
     cuts = share_cuts(model_probability(artifact, train.images, device), train.range_modes, share)
     return {**artifact, "config": {**artifact["config"], "route_cuts": cuts}}
+
+
+def gate_table(table: pd.DataFrame, method: str, baselines: Sequence[str], all_route: str, gate: Gate) -> pd.DataFrame:
+    """One row a baseline and range mode: the method's route IoU, the baseline's plus the gate's margin (the bound),
+    whether it is gated (at `gate.gated` modes always; elsewhere only where the baseline beats all route) and passed."""
+    by_method = table.set_index("method")
+    rows = []
+    for mode in ("short", "long"):
+        column = f"route_iou_{mode}"
+        if column not in by_method:
+            continue
+        floor = float(by_method.loc[all_route, column])
+        for baseline in baselines:
+            against = float(by_method.loc[baseline, column])
+            rows.append(
+                {
+                    "bar": f"route IoU, {mode} range, over {baseline}",
+                    "figure": float(by_method.loc[method, column]),
+                    "baseline": against,
+                    "bound": against + gate.margin,
+                    "gated": mode in gate.gated or against > floor,
+                }
+            )
+    out = pd.DataFrame(rows, columns=["bar", "figure", "baseline", "bound", "gated"])
+    out["passed"] = out["figure"] >= out["bound"]
+    return out
 
 
 def goal_table(table: pd.DataFrame, method: str, reference: str, threshold: str, goals: Goals) -> pd.DataFrame:

@@ -1,5 +1,5 @@
-"""What a route model must reach to be registered, and when it replaces the champion: apart from torch, so that the
-Dagster configs take their defaults from them."""
+"""What a route model must beat to be registered (the gate), the research goals it is reported against, and when it
+replaces the champion: apart from torch, so that the Dagster configs take their defaults from them."""
 
 from __future__ import annotations
 
@@ -8,8 +8,19 @@ from dataclasses import dataclass, field
 
 
 @dataclass(frozen=True)
+class Gate:
+    """The registry's bar: stage 2, at the decision it stores, beats by `margin` of route IoU each baseline a user has
+    without it (the label-free thresholds and the no-curriculum baseline), on the evaluation's test scans. Gated at
+    the `gated` range modes; elsewhere (long range) only where the baseline itself beats calling everything route."""
+
+    margin: float = 0.02
+    gated: tuple[str, ...] = ("short",)
+
+
+@dataclass(frozen=True)
 class Goals:
-    """What the registered model must reach on the test scans, at each range mode (issue 17's goals)."""
+    """The research goals (issue 17's and the paper's) stage 2 is reported against, at each range mode: not a bar a
+    product ships through, so their check does not block the registration."""
 
     iou: dict[str, float] = field(default_factory=lambda: {"short": 0.40, "long": 0.15})
     over_threshold: dict[str, float] = field(default_factory=lambda: {"short": 0.15, "long": 0.10})

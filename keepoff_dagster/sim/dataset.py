@@ -329,11 +329,13 @@ def _run_jobs(config: SimulationConfig, out: Path, seed: int, workers: int) -> l
         order = sorted(range(len(jobs)), key=lambda k: jobs[k][0] is write_session)  # the long sequences first
         pending = {k: pool.apply_async(jobs[k][0], jobs[k][1]) for k in order}
         results = [pending[k].get() for k in range(len(jobs))]
-        pool.close()
-        return results
-    finally:
-        pool.terminate()  # on an error or a signal too: no worker outlives the run
+    except BaseException:
+        pool.terminate()  # an error or a signal: no worker outlives the run
         pool.join()
+        raise
+    pool.close()  # done: the idle workers leave by themselves (terminating them can deadlock on the task queue's lock)
+    pool.join()
+    return results
 
 
 def _die_with_parent(parent_pid: int) -> None:
