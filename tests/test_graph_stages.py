@@ -219,7 +219,7 @@ def test_evaluation_table_figure_and_the_registered_champion(graph_run) -> None:
         assert f"{prefix}_route_iou" in evaluation_run.data.metrics
     assert evaluation_run.data.tags["registration"] == "allowed: the gate passed"
     for prefix in ("share_threshold", "audio_threshold"):  # the label-free thresholds, scored like every method
-        assert f"{prefix}_route_iou" in evaluation_run.data.metrics and f"{prefix}_threshold_short" in metadata
+        assert f"{prefix}_route_iou" in evaluation_run.data.metrics and f"{prefix}_short" in metadata
         assert table["method"].str.startswith(f"label-free threshold: {'the stored' if 'share' in prefix else 'the audio'}").any()
     bars = table_frame(metadata["gate"].value)  # stage 2 against each label-free threshold and the no-curriculum baseline
     assert len(bars) == 3 and bars["gated"].all() and np.allclose(bars["bound"], bars["baseline"] - 1.0, atol=2e-3)
