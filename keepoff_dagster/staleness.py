@@ -99,7 +99,7 @@ def versioned_by_configuration(
 
 
 class Lineage:
-    """The graph as its asset specs declare it: each asset's parents, code version, definition and checks."""
+    """The graph as its asset specs declare it: each asset's parents, code version, definition and blocking checks."""
 
     def __init__(self, defs: Definitions, run_config: dict | None = None) -> None:
         self.defs = defs
@@ -113,9 +113,10 @@ class Lineage:
             *(s for a in self.definition.values() for s in a.check_specs),
             *(s for c in defs.asset_checks or [] for s in c.check_specs),
         ]
-        self.checks: dict[AssetKey, list[AssetCheckKey]] = {}
+        self.checks: dict[AssetKey, list[AssetCheckKey]] = {}  # the blocking checks: a non-blocking one holds back nothing
         for spec in check_specs:
-            self.checks.setdefault(spec.asset_key, []).append(spec.key)
+            if spec.blocking:
+                self.checks.setdefault(spec.asset_key, []).append(spec.key)
 
     @cached_property
     def order(self) -> list[AssetKey]:
@@ -243,7 +244,7 @@ def up_to_date(
 
 
 def latest_check_failed(lineage: Lineage, instance: DagsterInstance, key: AssetKey) -> bool:
-    """Whether the latest evaluation of any check on the asset failed."""
+    """Whether the latest evaluation of any blocking check on the asset failed."""
     for check in lineage.checks.get(key, []):
         evaluation, _ = latest_check_evaluation(instance, check)
         if evaluation is not None and not evaluation.passed:

@@ -31,7 +31,7 @@ from keepoff_dagster.formats.ros_map import read_ros_map
 from keepoff_dagster.resources import Compute, DataLake
 from keepoff_dagster.resources.tables import table_frame
 from keepoff_dagster.segmentation.goals import ChampionRule
-from keepoff_dagster.staleness import Lineage, phases, stale_assets, to_run, up_to_date
+from keepoff_dagster.staleness import Lineage, latest_check_failed, phases, stale_assets, to_run, up_to_date
 
 
 @pytest.fixture(scope="module")
@@ -427,6 +427,8 @@ def test_the_research_goals_are_reported_and_do_not_block_the_registration(graph
     assert checks[GATE_CHECK].passed and not checks[RESEARCH_CHECK].passed
     assert checks[RESEARCH_CHECK].severity == AssetCheckSeverity.WARN
     assert "route IoU, short range: " in checks[RESEARCH_CHECK].description and "< 1.010" in checks[RESEARCH_CHECK].description
+    _, _, instance, defs = graph_run  # nor does the demo's pass hold the registration back for it
+    assert not latest_check_failed(Lineage(defs, RUN_CONFIG), instance, AssetKey("route_segmentation_evaluation"))
     assert materialise_one(graph_run, "registered_route_model").success  # the gate passed in that evaluation
 
 
