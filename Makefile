@@ -45,8 +45,9 @@ demo: $(STAMP) dagster-home
 # Both cores: one xdist worker a core, each module's tests on one worker (they share module fixtures), torch at one
 # thread a worker; the 15 slowest tests printed, to see what broke the suite's budget (README "Tests").
 TEST_WORKERS ?= auto
+TEST_DURATIONS ?= 15
 test: $(STAMP) lint
-	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=15
+	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=$(TEST_DURATIONS)
 
 # The Dagster UI in headless Chromium (Debian's package, installed here when missing and allowed).
 test-ui: $(STAMP)
