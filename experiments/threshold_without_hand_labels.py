@@ -14,24 +14,16 @@ import argparse
 import sys
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
 from keepoff_dagster import presets
 from keepoff_dagster.formats.files import write_text_atomic
-from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE
 from keepoff_dagster.resources.lake import DataLake
 from keepoff_dagster.segmentation.data import load_scans
-from keepoff_dagster.segmentation.evaluation import band_table, threshold_predictions
-from keepoff_dagster.segmentation.threshold import best_threshold_iou, smoothed_ring_normalised
+from keepoff_dagster.segmentation.evaluation import band_table, smoothed_scans, threshold_predictions
+from keepoff_dagster.segmentation.threshold import BrightnessCut, best_threshold_iou
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def cut(images: np.ndarray, threshold: float, polarity: float, box: int) -> np.ndarray:
-    """Route where the smoothed, ring-normalised scan is on the route side of `threshold`."""
-    above = np.stack([smoothed_ring_normalised(image, box) for image in images]) > threshold
-    return np.where(above if polarity > 0 else ~above, ROUTE, NOT_ROUTE).astype(np.uint8)
 
 
 def park_rows(lake: DataLake, preset: str) -> pd.DataFrame:
@@ -41,11 +33,12 @@ def park_rows(lake: DataLake, preset: str) -> pd.DataFrame:
     test = load_scans(lake.shard_folders("test"), None)
     config = presets.curriculum(preset)
     box = config.threshold_box * (test.images.shape[-1] // config.train_width)
-    oracle, chosen = threshold_predictions(test, box)
-    weak = best_threshold_iou([smoothed_ring_normalised(image, box) for image in train.images], list(train.labels))
+    smoothed = smoothed_scans(test.images, box)
+    oracle, chosen = threshold_predictions(test, box, smoothed)
+    weak = best_threshold_iou(list(smoothed_scans(train.images, box)), list(train.labels))
     predictions = {
         "threshold chosen on the test hand labels": oracle,
-        "threshold chosen on the training audio labels": cut(test.images, weak["threshold"], weak["polarity"], box),
+        "threshold chosen on the training audio labels": BrightnessCut(weak["threshold"], weak["polarity"]).route(smoothed),
     }
     table = band_table(predictions, test)
     table.insert(0, "lake", lake.root)

@@ -12,7 +12,7 @@ from typing import Any
 import pandas as pd
 from dagster import AssetKey, DagsterInstance
 
-from keepoff_dagster.assets.evaluation import GATE_CHECK, RESEARCH_CHECK, bar_lines
+from keepoff_dagster.assets.evaluation import GATE_CHECK, RESEARCH_CHECK, bar_lines, missed_bars
 from keepoff_dagster.assets.partitions import sequence_partitions
 from keepoff_dagster.records import latest_materialisation
 from keepoff_dagster.resources.tables import table_frame
@@ -242,7 +242,7 @@ def summary_lines(report: DemoReport, where: Where) -> list[str]:
             lines.append(f"the registry's gate ({GATE_CHECK}, blocking): stage 2 at its stored decision, by a margin, over")
             lines.append("what a user has without it:")
             lines.append(evaluation.gate.to_markdown(index=False, floatfmt=".3f"))
-            missed = evaluation.gate[evaluation.gate["gated"] & ~evaluation.gate["passed"]]
+            missed = missed_bars(evaluation.gate)
             verdict = "passed" if missed.empty else "failed: " + "; ".join(bar_lines(missed))
             lines.append(f"gate:             {verdict}")
         if evaluation.goals is not None:

@@ -121,18 +121,18 @@ def tiny_graph(tmp_path_factory: pytest.TempPathFactory) -> TinyGraph:
     return TinyGraph(folder / "lake", folder / "dagster_home", json.loads((folder / "report.json").read_text()))
 
 
-def keepoff(capfd: pytest.CaptureFixture[str], *argv: str, lake: Path | None = None) -> subprocess.CompletedProcess:
-    """`keepoff ARGV` in this process (over the data lake `lake` when given): its exit status and what it wrote to
-    stdout and stderr, read at the file descriptors as a subprocess's would be; argparse's own exits caught."""
+def keepoff(capture: pytest.CaptureFixture[str], *argv: str, lake: Path | None = None) -> subprocess.CompletedProcess:
+    """`keepoff ARGV` in this process (over the data lake `lake` when given): its exit status and what the test wrote
+    to stdout and stderr since they were last read (`capfd`: at the file descriptors, as a subprocess's would be);
+    argparse's own exits caught."""
     from keepoff_dagster.cli import main
 
-    capfd.readouterr()  # what came before is not the command's
     with mock.patch.dict(os.environ, {"KEEPOFF_DATA_LAKE": str(lake)} if lake else {}):
         try:
             code = main(list(argv))
         except SystemExit as stop:
             code = int(stop.code or 0)
-    out, err = capfd.readouterr()
+    out, err = capture.readouterr()
     return subprocess.CompletedProcess(["keepoff", *argv], code, out, err)
 
 
@@ -143,7 +143,6 @@ class RecordedRun:
     def __init__(self, defs: Definitions, instance: DagsterInstance, run_id: str, partition: str | None) -> None:
         self.defs, self.instance, self.partition = defs, instance, partition
         self.dagster_run = instance.get_run_by_id(run_id)
-        self.run_id = run_id
         self.all_events = [entry.dagster_event for entry in instance.all_logs(run_id) if entry.is_dagster_event]
 
     @property

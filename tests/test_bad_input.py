@@ -24,7 +24,7 @@ import pandas as pd
 import pytest
 import soundfile as sf
 import torch
-from conftest import synthetic_scan, write_small_sequence
+from conftest import keepoff, synthetic_scan, write_small_sequence
 from dagster import DagsterInstance, build_input_context, materialize
 from upath import UPath
 
@@ -53,13 +53,9 @@ KEEPOFF = Path(sys.executable).parent / "keepoff"
 
 
 def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
-    """`keepoff ARGV` in process: (exit status, stdout, stderr); argparse's own exits are caught too."""
-    try:
-        code = main(list(argv))
-    except SystemExit as stop:
-        code = int(stop.code or 0)
-    out, err = capsys.readouterr()
-    return code, out, err
+    """`keepoff ARGV` in process (`conftest.keepoff`): (exit status, stdout, stderr)."""
+    done = keepoff(capsys, *argv)
+    return done.returncode, done.stdout, done.stderr
 
 
 def one_line(err: str) -> str:

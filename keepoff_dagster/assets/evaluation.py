@@ -176,7 +176,7 @@ def route_segmentation_evaluation(
     smoothed = smoothed_scans(scans.images, box)
     predictions["threshold"], best = threshold_predictions(scans, box, smoothed)
     training = (load_scans([folder], None) for folder in of_split(labelled_radar_shards, "train").values())  # a drive at a time
-    label_free, label_free_cuts = label_free_threshold_predictions(training, scans, box, preset.route_share, smoothed)
+    label_free, label_free_cuts = label_free_threshold_predictions(training, scans, smoothed, box, preset.route_share)
     predictions["share_threshold"], predictions["audio_threshold"] = label_free["share"], label_free["audio"]
     predictions["all_route"] = np.ones_like(scans.hand_labels)
     labelled = {METHODS[key]: predicted for key, predicted in predictions.items()}
@@ -220,7 +220,7 @@ def route_segmentation_evaluation(
         for column in ("route_iou", "precision", "recall", "undriven_route_recall"):
             if pd.notna(getattr(row, column)):
                 metrics[f"{prefix}_{column}"] = float(getattr(row, column))
-    passed = bool(gate.loc[gate["gated"], "passed"].all())
+    passed = missed_bars(gate).empty
     identity = scored_identity(stage2_route_model, champion, models.get("champion"), by_method, config.champion_rule())
     context.log.info(f"scored {identity['scored_model']}: {identity['decision']} ({identity['decision_reason']})")
     with mlflow.start_run(context) as run, tempfile.TemporaryDirectory() as tmp:
@@ -260,7 +260,7 @@ def route_segmentation_evaluation(
         check_name=GATE_CHECK,
         passed=passed,
         description="; ".join(bar_lines(gate)),
-        metadata={**figures, "gate": table_metadata(gate), "failed": int((gate["gated"] & ~gate["passed"]).sum())},
+        metadata={**figures, "gate": table_metadata(gate), "failed": len(missed_bars(gate))},
     )
     yield AssetCheckResult(
         check_name=RESEARCH_CHECK,
@@ -270,8 +270,13 @@ def route_segmentation_evaluation(
         metadata={**figures, "goals": table_metadata(goals), "failed": int((~goals["passed"]).sum())},
     )
     if not passed:  # the run's failure names the check and the bars missed, not only "1 blocking asset check failed"
-        missed = "; ".join(bar_lines(gate[gate["gated"] & ~gate["passed"]]))
+        missed = "; ".join(bar_lines(missed_bars(gate)))
         raise Failure(description=f"blocking check {GATE_CHECK} failed, so the model is not registered: {missed}")
+
+
+def missed_bars(gate: pd.DataFrame) -> pd.DataFrame:
+    """The gate's rows that count and that stage 2 did not clear: the registration waits while there is one."""
+    return gate[gate["gated"] & ~gate["passed"]]
 
 
 def bar_lines(gate: pd.DataFrame) -> list[str]:

@@ -14,7 +14,7 @@ from keepoff_dagster.segmentation.decision import decide, scan_cuts, share_cuts
 from keepoff_dagster.segmentation.goals import Gate, Goals
 from keepoff_dagster.segmentation.inference import route_probability
 from keepoff_dagster.segmentation.metrics import RANGE_BANDS_M, evaluate, evaluate_bands
-from keepoff_dagster.segmentation.threshold import LabelFreeCuts, best_threshold_iou, smoothed_ring_normalised
+from keepoff_dagster.segmentation.threshold import BrightnessCut, LabelFreeCuts, best_threshold_iou, smoothed_ring_normalised
 from keepoff_dagster.segmentation.unet import from_artifact
 
 PAPER = {"pixel_accuracy": 0.988, "route_iou": 0.398}
@@ -29,22 +29,20 @@ def threshold_predictions(scans: ScanSet, box: int, smoothed: np.ndarray | None 
     """The best single threshold on the smoothed, ring-normalised scans (chosen with the truth in hand: a ceiling)."""
     smoothed = smoothed_scans(scans.images, box) if smoothed is None else smoothed
     best = best_threshold_iou(list(smoothed), list(scans.hand_labels))
-    above = smoothed > best["threshold"]
-    route = above if best["polarity"] > 0 else ~above
-    return np.where(route, ROUTE, NOT_ROUTE).astype(np.uint8), best
+    return BrightnessCut(best["threshold"], best["polarity"]).route(smoothed), best
 
 
 def label_free_threshold_predictions(
-    training: Iterable[ScanSet], test: ScanSet, box: int, share: float, smoothed: np.ndarray | None = None
+    training: Iterable[ScanSet], test: ScanSet, smoothed: np.ndarray, box: int, share: float
 ) -> tuple[dict[str, np.ndarray], dict[str, float]]:
     """The label-free thresholds (`threshold.LabelFreeCuts`: the stored route share, the audio labels' balanced
-    accuracy) fitted per range mode on the `training` scans (a set at a time) and applied to the test scans: the
-    route masks by name ("share", "audio") and each cut and polarity by name and range mode."""
+    accuracy) fitted per range mode on the `training` scans (a set at a time, smoothed with `box`) and applied to the
+    test scans (`smoothed`: `smoothed_scans` of them): the route masks by name ("share", "audio") and each cut and
+    polarity by name and range mode."""
     cuts = LabelFreeCuts(share)
     for scans in training:
         cuts.add(smoothed_scans(scans.images, box), scans.labels, scans.range_modes)
     fitted = cuts.cuts()
-    smoothed = smoothed_scans(test.images, box) if smoothed is None else smoothed
     masks = {name: np.full(test.images.shape, NOT_ROUTE, np.uint8) for name in fitted}
     figures = {}
     for name, by_mode in fitted.items():

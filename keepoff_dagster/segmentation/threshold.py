@@ -94,12 +94,12 @@ class LabelFreeCuts:
     def add(self, smoothed: np.ndarray, labels: np.ndarray, range_modes: np.ndarray) -> None:
         """Smoothed training scans [n, W, W], their audio labels and range modes."""
         disc = pixel_ranges(smoothed.shape[-1]) < smoothed.shape[-1] / 2
-        for mode in set(np.asarray(range_modes).tolist()):
-            pick = np.asarray(range_modes) == mode
-            counts, _ = np.histogram(smoothed[pick][:, disc], self.EDGES)
-            self.disc[mode] = self.disc.get(mode, 0) + counts
-            self.route.setdefault(mode, []).append(smoothed[pick][labels[pick] == ROUTE])
-            self.other.setdefault(mode, []).append(smoothed[pick][labels[pick] == NOT_ROUTE])
+        modes = np.asarray(range_modes)
+        for mode in set(modes.tolist()):
+            values, audio = smoothed[modes == mode], labels[modes == mode]
+            self.disc[mode] = self.disc.get(mode, 0) + np.histogram(values[:, disc], self.EDGES)[0]
+            self.route.setdefault(mode, []).append(values[audio == ROUTE])
+            self.other.setdefault(mode, []).append(values[audio == NOT_ROUTE])
 
     def cuts(self) -> dict[str, dict[str, BrightnessCut]]:
         """{"share": {mode: cut}, "audio": {mode: cut}}."""
