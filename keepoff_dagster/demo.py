@@ -266,7 +266,7 @@ def materialise_graph(
                     raise_on_error=False,
                 )
             runs.append((key, run))
-            failed = [e.check_name for e in run.get_asset_check_evaluations() if not e.passed]
+            failed = [e.check_name for e in run.get_asset_check_evaluations() if e.blocking and not e.passed]
             outcome = "materialised" if run.success else ("stopped by failed checks " + ", ".join(failed) if failed else "FAILED")
             say(f"demo {clock.line()}: {phase.name}{label}: {outcome} in {_minutes(time.perf_counter() - began)}{held}")
             if not run.success and not failed:
@@ -304,7 +304,7 @@ def main() -> int:
         defs, instance, run_config, lambda line: print(line, file=terminal), log=log, leave=OFF_THE_DEMO_PATH
     )
     lake.publish("logs")  # a remote lake: the pass's log sent there
-    if any(not run.success and all(e.passed for e in run.get_asset_check_evaluations()) for _, run in runs):
+    if any(not run.success and all(e.passed for e in run.get_asset_check_evaluations() if e.blocking) for _, run in runs):
         print(
             f"demo: a step failed; its logs are in {lake.readable('logs', 'demo.log')} and the Dagster UI (make ui)",
             file=sys.stderr,
