@@ -100,7 +100,9 @@ def postgres(folder: Path, databases: tuple[str, ...] = ("dagster",)) -> Iterato
         as_user = ["runuser", "-u", "postgres", "--"]
 
     def run(*args: str) -> None:
-        subprocess.run([*as_user, *args], check=True, capture_output=True, text=True)
+        done = subprocess.run([*as_user, *args], capture_output=True, text=True)
+        if done.returncode:  # what the PostgreSQL tool said, not only its exit status
+            raise RuntimeError(f"{' '.join(args)} exited {done.returncode}: {(done.stderr or done.stdout).strip()}")
 
     run(initdb, "-D", str(data), "-U", "dagster", "--auth=trust", "-E", "UTF8")
     options = f"-p {port} -k {folder} -c listen_addresses=127.0.0.1"
