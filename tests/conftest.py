@@ -3,6 +3,7 @@ graph materialised once a test session."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -107,18 +108,82 @@ def _materialise_tiny_graph(folder: Path) -> None:
     (folder / "report.json.partial").rename(folder / "report.json")
 
 
+# The tiny graph kept between test sessions in the clone (git-ignored), so that `make test-ui` after `make test` (as
+# .ci/run runs them) and a second `make test` restore it in a second instead of materialising it again for a minute.
+GRAPH_CACHE = ROOT / ".test-cache" / "tiny_graph"
+GRAPH_INPUTS = ("keepoff_dagster", "deploy/dagster.yaml", "tests/conftest.py", "tests/tiny_graph.py", "pyproject.toml")
+GRAPH_INPUTS += ("constraints.txt",)
+
+
+def graph_inputs_digest() -> str:
+    """A hash of everything the tiny graph is built from (`GRAPH_INPUTS`: the package's files, the tests' run config,
+    the instance's settings, the pinned set): a cached graph serves only while none of it changed."""
+    digest = hashlib.sha256()
+    for name in GRAPH_INPUTS:
+        path = ROOT / name
+        files = sorted(p for p in path.rglob("*") if p.is_file() and "__pycache__" not in p.parts) if path.is_dir() else [path]
+        for file in files:
+            digest.update(f"{file.relative_to(ROOT)}\0".encode() + file.read_bytes() + b"\0")
+    return digest.hexdigest()[:16]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def _session_graph(session: str, controller: int, private: Path) -> Path:
+    """The folder of this session's tiny graph, as built (the session's tests then write on it).
+
+    The cache's `graph` folder is restored from its pristine copy once a session (absolute paths in the Dagster
+    and MLflow stores stay valid: it is always the same folder), or built there and copied when nothing of the same
+    inputs was cached. While another live session holds it, this session builds its own in `private`.
+    """
+    graph, pristine, owner = GRAPH_CACHE / "graph", GRAPH_CACHE / f"pristine-{graph_inputs_digest()}", GRAPH_CACHE / "owner.json"
+    held = json.loads(owner.read_text()) if owner.is_file() else {}
+    if held.get("session") == session and (graph / "report.json").is_file():
+        return graph
+    if held.get("session") not in (None, session) and _alive(held["pid"]):
+        if not (private / "report.json").is_file():
+            _materialise_tiny_graph(private)
+        return private
+    owner.write_text(json.dumps({"session": session, "pid": controller}))
+    if (pristine / "report.json").is_file():
+        shutil.rmtree(graph, ignore_errors=True)
+        shutil.copytree(pristine, graph, symlinks=True)
+        return graph
+    for stale in GRAPH_CACHE.glob("pristine-*"):
+        shutil.rmtree(stale)
+    _materialise_tiny_graph(graph)
+    shutil.copytree(graph, pristine.with_name(pristine.name + ".partial"), symlinks=True)
+    pristine.with_name(pristine.name + ".partial").rename(pristine)
+    return graph
+
+
 @pytest.fixture(scope="session")
 def tiny_graph(tmp_path_factory: pytest.TempPathFactory) -> TinyGraph:
-    """The tiny graph, built once a session: by the first xdist worker that asks, under a file lock, in the temporary
-    folder all workers share; the others wait for it. test_graph_stages.py is its one writer (it re-materialises and
-    registers on it); other modules read its report only."""
+    """The tiny graph, built once (or restored from the clone's cache, `_session_graph`): by the first xdist worker
+    that asks, under a file lock; the others wait for it. test_graph_stages.py is its one writer (it re-materialises
+    and registers on it); other modules read its report or copy its lake as built."""
     base = tmp_path_factory.getbasetemp()
-    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
-    folder = shared / "tiny_graph"
-    with FileLock(str(shared / "tiny_graph.lock")):
-        if not (folder / "report.json").is_file():
-            _materialise_tiny_graph(folder)
+    workers = bool(os.environ.get("PYTEST_XDIST_WORKER"))
+    shared = base.parent if workers else base  # the session's temporary folder, which its workers share
+    GRAPH_CACHE.mkdir(parents=True, exist_ok=True)
+    with FileLock(str(GRAPH_CACHE.with_name("tiny_graph.lock"))):
+        folder = _session_graph(str(shared), os.getppid() if workers else os.getpid(), shared / "tiny_graph")
     return TinyGraph(folder / "lake", folder / "dagster_home", json.loads((folder / "report.json").read_text()))
+
+
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    """The controller gives the cached tiny graph back (a session killed before this leaves a dead pid: free too)."""
+    owner = GRAPH_CACHE / "owner.json"
+    if not os.environ.get("PYTEST_XDIST_WORKER") and owner.is_file() and json.loads(owner.read_text())["pid"] == os.getpid():
+        owner.unlink()
 
 
 def keepoff(capture: pytest.CaptureFixture[str], *argv: str, lake: Path | None = None) -> subprocess.CompletedProcess:
