@@ -32,7 +32,8 @@ from keepoff_dagster.definitions import build_definitions
 from keepoff_dagster.formats.files import is_remote
 from keepoff_dagster.records import latest_materialisation
 from keepoff_dagster.report import Where, read_report, summary_lines
-from keepoff_dagster.resources import default_lake_root
+from keepoff_dagster.resources import DataLake, default_lake_root
+from keepoff_dagster.resources.lake import LOGS
 from keepoff_dagster.staleness import Lineage, Phase, RunPlan, phases, to_run, up_to_date
 
 # The demo's one change to the assets' defaults: the feature comparison, when it runs (it is off the demo's path,
@@ -121,13 +122,20 @@ class StepClock:
         return sum(e for e in expected if e is not None), sum(e is None for e in expected)
 
     def line(self) -> str:
-        """`[#####.....] 9/18 steps, 3 min 02 s, about 3 min left` (`and 2 steps never timed` where some are)."""
+        """`[#####.....] 9/18 steps, 3 min 02 s, about 3 min left`: an estimate only of what was timed, and saying so
+        (`about 41 s left for 21 of the 47 steps to go (26 never timed)`, `47 steps to go, never timed`)."""
         total = self.done + len(self.planned)
         filled = round(10 * self.done / max(total, 1))
         seconds, untimed = self.left()
-        timed = len(self.planned) - untimed
-        parts = ([f"about {_minutes(seconds)} left"] if timed else []) + ([f"{untimed} steps never timed"] if untimed else [])
-        rest = ", " + " and ".join(parts) if parts else ""
+        to_go = len(self.planned)
+        if not to_go:
+            rest = ""
+        elif not untimed:
+            rest = f", about {_minutes(seconds)} left"
+        elif untimed < to_go:
+            rest = f", about {_minutes(seconds)} left for {to_go - untimed} of the {to_go} steps to go ({untimed} never timed)"
+        else:
+            rest = f", {to_go} steps to go, never timed"
         spent = _minutes(time.perf_counter() - self.started)
         return f"[{'#' * filled}{'.' * (10 - filled)}] {self.done}/{total} steps, {spent}{rest}"
 
@@ -289,13 +297,13 @@ def main() -> int:
             file=sys.stderr,
         )
         return 2
-    os.environ.setdefault("DAGSTER_HOME", os.path.join(lake_root, "dagster_home"))
+    os.environ.setdefault("DAGSTER_HOME", str(DataLake(root=lake_root).dagster_home()))
     os.makedirs(os.environ["DAGSTER_HOME"], exist_ok=True)
     defs = build_definitions(lake_root)
     instance = DagsterInstance.get()
     run_config = demo_run_config(int(os.environ.get(SEED_ENV, "0")))
     lake = defs.resources["lake"]
-    log = lake.local_path("logs", "demo.log")  # a remote lake: in the cache, sent there at the end
+    log = lake.local_path(LOGS, "demo.log")  # a remote lake: in the cache, sent there at the end
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "a") as sink:
         sink.write(f"\n==== make demo, {time.strftime('%Y-%m-%d %H:%M:%S')} ====\n")
@@ -303,7 +311,7 @@ def main() -> int:
     runs = materialise_graph(
         defs, instance, run_config, lambda line: print(line, file=terminal), log=log, leave=OFF_THE_DEMO_PATH
     )
-    lake.publish("logs")  # a remote lake: the pass's log sent there
+    lake.publish(LOGS)  # a remote lake: the pass's log sent there
     if any(not run.success and all(e.passed for e in run.get_asset_check_evaluations() if e.blocking) for _, run in runs):
         print(
             f"demo: a step failed; its logs are in {lake.readable('logs', 'demo.log')} and the Dagster UI (make ui)",
@@ -316,7 +324,7 @@ def main() -> int:
         ui_port=os.environ.get("UI_PORT", "3000"),
         assets=len(Lineage(defs).order),
         mlflow_ui=defs.resources["mlflow"].ui_address(),
-        log=str(lake.readable("logs", "demo.log")),
+        log=str(lake.readable(LOGS, "demo.log")),
     )
     for line in summary_lines(read_report(instance), where):  # read from the instance: the same after a no-op pass
         print(line)

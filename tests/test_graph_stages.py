@@ -306,7 +306,7 @@ def test_the_demo_runs_are_named_by_phase_and_its_progress_moves_step_by_step(gr
     ]
     counts = [int(line.split("] ")[1].split("/")[0]) for line in steps]
     assert counts == sorted(counts) and len(set(counts)) == 3  # the line moves within the phase
-    assert progress[-1].endswith(": done") and "steps never timed" in steps[0]  # a first pass: untimed, not guessed
+    assert progress[-1].endswith(": done") and "steps to go, never timed" in steps[0]  # a first pass: untimed, not guessed
     per_sequence = [line for line in progress if "radar, per sequence [" in line and " done in " in line]
     assert len(per_sequence) == 8 and "left" in per_sequence[4]  # the first sequence's four steps time the second's
     clock = StepClock(instance, Lineage(defs, RUN_CONFIG))  # the estimate: each planned step as long as it last took
@@ -316,6 +316,9 @@ def test_the_demo_runs_are_named_by_phase_and_its_progress_moves_step_by_step(gr
     ]
     clock.planned = [(AssetKey("stage1_route_model"), None)]
     assert clock.left() == (pytest.approx(took), 0)
+    assert clock.line().endswith(" left") and "never timed" not in clock.line()
+    clock.planned.append((AssetKey("an_asset_never_materialised"), None))  # the estimate says which part it covers
+    assert clock.left() == (pytest.approx(took), 1) and "left for 1 of the 2 steps to go (1 never timed)" in clock.line()
 
 
 def test_after_a_partial_change_one_pass_leaves_nothing_stale(graph_run) -> None:
