@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import functools
 import json
-import os
 import statistics
 import time
 from pathlib import Path
@@ -24,12 +23,12 @@ from keepoff_dagster.formats import Sequence
 from keepoff_dagster.mapping.grid import PlacedScan, RouteMap, RouteMapConfig, scan_reach
 from keepoff_dagster.presets import STORED, curriculum
 from keepoff_dagster.radar.scans import compensated_scan
-from keepoff_dagster.resources.lake import DataLake
+from keepoff_dagster.resources.lake import RAW, DataLake
 from keepoff_dagster.segmentation.inference import route_probability
 from keepoff_dagster.segmentation.unet import UNet, from_artifact, load_artifact
 
 ROOT = Path(__file__).resolve().parents[1]
-LAKE = DataLake(root=os.environ.get("KEEPOFF_DATA_LAKE", str(ROOT / "data_lake")))
+LAKE = DataLake()  # $KEEPOFF_DATA_LAKE, else ./data_lake (make exports it)
 THREADS, SCANS, REPEATS = 2, 24, 3
 CONFIG = RouteMapConfig()
 
@@ -38,7 +37,7 @@ def drives() -> list[tuple[str, np.ndarray, list[tuple[float, float, float]], fl
     """(range mode, images [n, W, W], poses, cart resolution, max range) of the lake's test drives, else a synthetic one."""
     cartesian = STORED
     out = []
-    for folder in sorted(LAKE.local_path("raw", "test").glob("*")):  # the raw layout's test drives
+    for folder in sorted(LAKE.local_path(RAW, "test").glob("*")):  # the raw layout's test drives
         fused_path = LAKE.asset_file("fused_trajectory", folder.name)
         if not fused_path.is_file():
             continue

@@ -11,7 +11,6 @@ else a freshly initialised demo-sized U-Net (speed only).
 from __future__ import annotations
 
 import json
-import os
 import resource
 import statistics
 import subprocess
@@ -25,7 +24,7 @@ import torch
 from keepoff_dagster.resources.lake import DataLake
 
 ROOT = Path(__file__).resolve().parents[1]
-LAKE = DataLake(root=os.environ.get("KEEPOFF_DATA_LAKE", str(ROOT / "data_lake")))
+LAKE = DataLake()  # $KEEPOFF_DATA_LAKE, else ./data_lake (make exports it)
 MODEL = LAKE.asset_file("stage2_route_model", extension=".pt")
 RUNTIMES = ("pytorch", "channels_last", "torchscript_frozen")
 THREADS = 2

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -35,7 +34,7 @@ from keepoff_dagster.segmentation.threshold import best_threshold_iou
 from keepoff_dagster.segmentation.training import new_model, predict, train_stage
 
 ROOT = Path(__file__).resolve().parents[1]
-LAKE = DataLake(root=os.environ.get("KEEPOFF_DATA_LAKE", str(ROOT / "data_lake")))
+LAKE = DataLake()  # $KEEPOFF_DATA_LAKE, else ./data_lake (make exports it)
 
 # (labels, unlabelled weight, crop, iterations): about the same compute per crop size
 RUNS = [

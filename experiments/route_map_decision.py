@@ -18,6 +18,7 @@ from keepoff_dagster.formats import Sequence
 from keepoff_dagster.mapping.drive import map_drive
 from keepoff_dagster.mapping.grid import RouteMapConfig
 from keepoff_dagster.presets import STORED, curriculum
+from keepoff_dagster.resources.lake import RAW
 from keepoff_dagster.segmentation.unet import from_artifact
 
 
@@ -34,7 +35,7 @@ def main() -> None:
         f"{views} views, stored cut": (views, config["route_cuts"]),
     }
     rows = []
-    for folder in sorted(lake.local_path("raw", "test").glob("*short")):
+    for folder in sorted(lake.local_path(RAW, "test").glob("*short")):
         sequence, fused = Sequence(folder), pd.read_parquet(lake.asset_file("fused_trajectory", folder.name))
         for decision, (seen, cuts) in decisions.items():
             scores = map_drive(sequence, fused, model, width, STORED, RouteMapConfig(), views=seen, route_cuts=cuts).scores

@@ -27,6 +27,7 @@ from keepoff_dagster.formats import Sequence
 from keepoff_dagster.mapping.drive import map_drive
 from keepoff_dagster.mapping.grid import RouteMapConfig
 from keepoff_dagster.presets import STORED, curriculum
+from keepoff_dagster.resources.lake import RAW, default_lake_root
 from keepoff_dagster.segmentation.unet import from_artifact
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,10 +38,10 @@ WEIGHTINGS = {"equal": dataclasses.replace(RouteMapConfig(), range_decay=None), 
 def main() -> None:
     torch.set_num_threads(2)
     base = curriculum("demo")
-    lake, park = lake_park(sys.argv[1] if len(sys.argv) > 1 else ROOT / "data_lake", base.train_width)
+    lake, park = lake_park(sys.argv[1] if len(sys.argv) > 1 else default_lake_root(), base.train_width)
     artifacts = {name: lake_model(lake, name, park, base.route_share) for name in MODELS}
     rows = []
-    for folder in sorted(lake.local_path("raw", "test").glob("*")):  # the raw layout's test drives
+    for folder in sorted(lake.local_path(RAW, "test").glob("*")):  # the raw layout's test drives
         sequence = Sequence(folder)
         fused = pd.read_parquet(lake.asset_file("fused_trajectory", folder.name))
         for name in MODELS:

@@ -17,6 +17,7 @@ import torch
 from lakes import lake_model, lake_park
 
 from keepoff_dagster import presets
+from keepoff_dagster.resources.lake import default_lake_root
 from keepoff_dagster.segmentation.decision import decide, scan_cuts
 from keepoff_dagster.segmentation.evaluation import band_table, model_probability
 from keepoff_dagster.segmentation.study import DECISION, share_cut_label
@@ -29,7 +30,7 @@ def main() -> None:
     base = presets.curriculum("demo")
     label = share_cut_label(base)
     rows = []
-    for given in sys.argv[1:] or ["data_lake"]:
+    for given in sys.argv[1:] or [default_lake_root()]:
         lake, park = lake_park(given, base.train_width)
         for name in MODELS:
             artifact = lake_model(lake, name, park, base.route_share)

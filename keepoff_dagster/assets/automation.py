@@ -20,6 +20,7 @@ from keepoff_dagster.assets.training import full_supervision_reference, no_curri
 from keepoff_dagster.assets.trajectory import fused_trajectory, terrain_labelled_trajectory
 from keepoff_dagster.formats.catalogue import SPLITS
 from keepoff_dagster.resources import DataLake
+from keepoff_dagster.resources.lake import RAW
 
 catalogue_job = define_asset_job(
     "catalogue_job", selection=AssetSelection.assets(recording_catalogue), description="Catalogue the raw area."
@@ -51,7 +52,7 @@ weekly_retraining = ScheduleDefinition(
 )
 def new_sequence_sensor(context: SensorEvaluationContext, lake: DataLake) -> SensorResult:
     """New sequence folders under raw/{train,test}/: a partition each, a catalogue refresh, and a sequence_job run each."""
-    raw = lake.path("raw")  # listed through fsspec: local, s3:// and memory:// alike
+    raw = lake.path(RAW)  # listed through fsspec: local, s3:// and memory:// alike
     found = sorted({p.parent.name for split in SPLITS for p in raw.joinpath(split).glob("*/sequence.json")})
     known = set(context.instance.get_dynamic_partitions(sequence_partitions.name))
     new = [key for key in found if key not in known]

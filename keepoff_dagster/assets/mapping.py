@@ -17,13 +17,13 @@ from keepoff_dagster.mapping.grid import RouteMapConfig
 from keepoff_dagster.radar.shards import shard_geometry
 from keepoff_dagster.resources import Compute, DataLake, MlflowTracking
 from keepoff_dagster.resources.compute import SETTINGS_READ
+from keepoff_dagster.resources.lake import ROUTE_MAPS
 from keepoff_dagster.resources.mlflow import ALIAS, MODEL_NAME
 from keepoff_dagster.viz import png_markdown
 
 if TYPE_CHECKING:
     from keepoff_dagster.mapping.drive import DriveMap
 
-ROUTE_MAPS = "assets/route_map"
 
 
 MAP = RouteMapConfig()  # the one source of the route map's defaults
@@ -113,10 +113,10 @@ def route_map(
         views=int(model_config.get("views", 1)),
         route_cuts=model_config.get("route_cuts"),
     )
-    folder = lake.local_path(ROUTE_MAPS, context.partition_key)
+    folder = lake.local_path(*ROUTE_MAPS, context.partition_key)
     yaml_path = save_drive_map(folder, drive, sequence.config.origin, config.route_threshold)
     metadata = _map_metadata(drive, folder, champion[1])
-    metadata["map"] = MetadataValue.path(str(lake.readable(ROUTE_MAPS, context.partition_key, yaml_path.name)))
+    metadata["map"] = MetadataValue.path(str(lake.readable(*ROUTE_MAPS, context.partition_key, yaml_path.name)))
     with mlflow.start_run(context) as run:
         import mlflow as mlflow_api
 
@@ -125,7 +125,7 @@ def route_map(
         mlflow_api.log_artifact(str(folder / "route_map.png"))
         mlflow_api.log_artifact(str(yaml_path))
         metadata["mlflow_run"] = MetadataValue.url(mlflow.run_link(run))
-    lake.publish(ROUTE_MAPS, context.partition_key)  # a remote lake: sent there, and the cache cleared
+    lake.publish(*ROUTE_MAPS, context.partition_key)  # a remote lake: sent there, and the cache cleared
     return new_version(context, MaterializeResult(metadata=metadata))
 
 

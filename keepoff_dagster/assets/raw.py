@@ -22,6 +22,7 @@ from keepoff_dagster.assets.versions import new_version
 from keepoff_dagster.formats import discover_recordings
 from keepoff_dagster.resources import Compute, DataLake
 from keepoff_dagster.resources.compute import SETTINGS_READ
+from keepoff_dagster.resources.lake import RAW
 from keepoff_dagster.resources.tables import table_metadata
 from keepoff_dagster.sim import parse_override, simulate
 from keepoff_dagster.sim.preview import write_preview
@@ -47,11 +48,11 @@ def simulated_recordings(
     context: AssetExecutionContext, config: SimulationSettings, lake: DataLake, compute: Compute
 ) -> MaterializeResult:
     """Terrain audio sessions and train/test sequences of the simulated park, in the real sensor formats."""
-    raw_area = MetadataValue.path(str(lake.readable("raw")))  # where readers find it: the lake, not the write cache
+    raw_area = MetadataValue.path(str(lake.readable(RAW)))  # where readers find it: the lake, not the write cache
     if not config.enabled:
         context.log.info(f"simulation disabled: {raw_area.value} is left as it is")
         return new_version(context, MaterializeResult(metadata={"raw_area": raw_area, "simulated": False}))
-    raw = lake.local_path("raw")
+    raw = lake.local_path(RAW)
     name = config.preset or compute.training_preset
     if name != compute.training_preset:
         context.log.warning(f"simulating preset {name} while compute.training_preset is {compute.training_preset}")
@@ -60,7 +61,7 @@ def simulated_recordings(
     results = simulate(sim_config, raw, seed=config.seed, workers=config.workers, force=True)  # raw/ is this asset's own
     sequences = pd.DataFrame([r for r in results if "sequence_id" in r])
     preview = png_markdown(write_preview(raw, raw / "preview.png", sim_config.cartesian), "preview of the simulated park")
-    lake.publish("raw")  # a remote lake gets what was written into the cache
+    lake.publish(RAW)  # a remote lake gets what was written into the cache
     return new_version(
         context,
         MaterializeResult(
@@ -100,7 +101,7 @@ def recording_catalogue(context: AssetExecutionContext, lake: DataLake) -> Itera
     A recording that cannot be read is left out and named, and fails only this asset's own
     check, so the good sequences are still registered and processed.
     """
-    raw = lake.readable("raw")  # read through fsspec where the lake is remote, headers only
+    raw = lake.readable(RAW)  # read through fsspec where the lake is remote, headers only
     catalogue, skipped = discover_recordings(raw)
     sessions = catalogue[catalogue["kind"] == "terrain_session"]
     sequences = catalogue[catalogue["kind"] == "sequence"]

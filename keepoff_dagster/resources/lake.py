@@ -37,6 +37,15 @@ from keepoff_dagster.resources.tables import parquet_metadata
 
 DEFAULT_LAKE = "data_lake"
 LAKE_ENV = "KEEPOFF_DATA_LAKE"
+# The lake's layout, every place under its root named once (docs/data_lake.md).
+RAW = "raw"  # the recordings: train/ and test/ sequence folders, terrain_audio/ sessions
+ASSETS = "assets"  # what the IO managers write: assets/<asset>[/<partition>]<extension>
+ROUTE_MAPS = (ASSETS, "route_map")  # the map server's layout, a folder a drive
+CHECKPOINTS = "checkpoints"  # resumable training state, a folder a model, removed once it trained
+LOGS = "logs"  # make demo's log
+MLFLOW = "mlflow"  # the local tracking store: mlflow.db and artifacts/
+DAGSTER_HOME = "dagster_home"  # a local lake's Dagster instance (make demo's and make ui's default)
+STAGING = ".staging"  # datasets being written, moved into place whole
 
 
 def default_lake_root() -> str:
@@ -113,9 +122,14 @@ class DataLake(ConfigurableResource):
     def staging_folder(self, name: str) -> Path:
         """A new, empty local folder to write a dataset into before an IO manager moves it into place (a rename: it
         is on the lake's local filesystem)."""
-        folder = self.local_path(".staging", f"{name}-{uuid.uuid4().hex[:12]}")
+        folder = self.local_path(STAGING, f"{name}-{uuid.uuid4().hex[:12]}")
         folder.mkdir(parents=True)
         return folder
+
+    def dagster_home(self) -> Path:
+        """The Dagster instance's folder of a local lake (`DAGSTER_HOME`'s default); a remote lake's instance is on
+        PostgreSQL, its dagster.yaml local (README "Scale-out")."""
+        return self.local_path(DAGSTER_HOME)
 
     def parts_of(self, path: UPath) -> tuple[str, ...]:
         """The parts of a path under the lake's root, e.g. ("assets", "gammatonegrams")."""
@@ -147,7 +161,7 @@ class DataLake(ConfigurableResource):
     def partition_folders(self, asset: str) -> dict[str, Path]:
         """A partitioned dataset asset's folders (the dataset IO manager's layout) by partition key, as local paths;
         {} when none was materialised. For scripts that read the lake outside a run (the route study)."""
-        base = self.fetch("assets", asset)
+        base = self.fetch(ASSETS, asset)
         if not base.is_dir():
             return {}
         return {folder.name: folder for folder in sorted(base.iterdir()) if folder.is_dir() and not folder.name.startswith(".")}
@@ -156,7 +170,7 @@ class DataLake(ConfigurableResource):
         """An asset's file as its IO manager lays it out (`assets/<asset>[/<partition>]<extension>`; ".pt" for
         models), as a local path (fetched from a remote lake). For the CLI, benchmarks and experiments."""
         name = f"{partition or asset}{extension}"
-        return self.fetch("assets", asset, name) if partition else self.fetch("assets", name)
+        return self.fetch(ASSETS, asset, name) if partition else self.fetch(ASSETS, name)
 
     def shard_folders(self, split: str) -> list[Path]:
         """The labelled radar shard folders of one split (train, test) as the shards record it, in sequence order."""
@@ -249,7 +263,7 @@ class DatasetFolderIOManager(UPathIOManager):
     """
 
     def __init__(self, lake: DataLake) -> None:
-        super().__init__(base_path=lake.path("assets"))
+        super().__init__(base_path=lake.path(ASSETS))
         self.lake = lake
 
     def dump_to_path(self, context: OutputContext, obj: pd.DataFrame | Path | None, path: UPath) -> None:
@@ -298,7 +312,7 @@ class LakeParquetIOManager(ConfigurableIOManagerFactory):
     lake: DataLake
 
     def create_io_manager(self, context: Any) -> ParquetIOManager:
-        return ParquetIOManager(base_path=self.lake.path("assets"))
+        return ParquetIOManager(base_path=self.lake.path(ASSETS))
 
 
 class LakeTorchIOManager(ConfigurableIOManagerFactory):
@@ -307,7 +321,7 @@ class LakeTorchIOManager(ConfigurableIOManagerFactory):
     lake: DataLake
 
     def create_io_manager(self, context: Any) -> TorchModelIOManager:
-        return TorchModelIOManager(base_path=self.lake.path("assets"))
+        return TorchModelIOManager(base_path=self.lake.path(ASSETS))
 
 
 class LakeDatasetIOManager(ConfigurableIOManagerFactory):

@@ -16,7 +16,7 @@ import numpy as np
 from dagster import AssetExecutionContext, ConfigurableResource
 from pydantic import Field
 
-from keepoff_dagster.resources.lake import DataLake, process_cache
+from keepoff_dagster.resources.lake import MLFLOW, DataLake, process_cache
 
 if TYPE_CHECKING:
     import mlflow
@@ -88,7 +88,7 @@ class MlflowTracking(ConfigurableResource):
         return f"sqlite:///{self._default_store()}"
 
     def _default_store(self) -> Path:
-        return self.lake.local_path("mlflow", "mlflow.db")
+        return self.lake.local_path(MLFLOW, "mlflow.db")
 
     def has_store(self) -> bool:
         """Whether anything can have been tracked: a tracking URI is set, or the lake's default store exists."""
@@ -100,7 +100,7 @@ class MlflowTracking(ConfigurableResource):
         (MLflow's own default for a database store is ./mlruns under the working directory.)
         """
         if not self.tracking_uri:
-            return self.lake.local_path("mlflow", "artifacts").as_uri()
+            return self.lake.local_path(MLFLOW, "artifacts").as_uri()
         if self.tracking_uri.startswith("sqlite:///"):
             return (Path(self.tracking_uri.removeprefix("sqlite:///")).resolve().parent / "artifacts").as_uri()
         return ""
@@ -110,7 +110,7 @@ class MlflowTracking(ConfigurableResource):
         import mlflow
 
         if not self.tracking_uri:
-            self.lake.local_path("mlflow").mkdir(parents=True, exist_ok=True)
+            self.lake.local_path(MLFLOW).mkdir(parents=True, exist_ok=True)
         mlflow.set_tracking_uri(self.resolved_tracking_uri())
         client = mlflow.MlflowClient()
         found = client.get_experiment_by_name(self.experiment)
