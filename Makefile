@@ -56,7 +56,7 @@ test-ui: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -p no:xdist -m ui tests/ui --durations=5
 
 lint: $(STAMP)
-	$(BIN)/ruff check keepoff_dagster tests bench experiments
+	$(BIN)/ruff check keepoff_dagster tests bench experiments deploy
 
 ui: $(STAMP) dagster-home
 	$(BIN)/dagster dev -w workspace.yaml -h 127.0.0.1 -p $(UI_PORT)
@@ -87,7 +87,7 @@ dagster-home:
 # The cluster's shared services on loopback (S3 API, PostgreSQL, MLflow server): writes $(CLUSTER_DIR)/env.sh to source,
 # then `make demo` runs the graph there (README "Scale-out"). Ctrl-C stops them.
 cluster: $(STAMP)
-	$(BIN)/python -m keepoff_dagster.local_cluster $(CLUSTER_DIR)
+	$(BIN)/python deploy/local_cluster.py $(CLUSTER_DIR)
 
 # Refresh the pinned set from the current .venv (after changing pyproject.toml on purpose).
 constraints:

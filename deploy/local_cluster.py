@@ -1,8 +1,9 @@
 """The three services a cluster's pods share, started on loopback: an S3 API (moto's server), PostgreSQL (Debian's
 server, for the Dagster instance and the MLflow backend) and an MLflow tracking server (its artifacts on the bucket).
 
-For trying the scale-out layout on one machine (`make cluster`, or `python -m keepoff_dagster.local_cluster FOLDER`,
-starts them and writes the environment for `make demo` to FOLDER/env.sh) and for the test that runs the graph there.
+Development tooling beside the deployment files, not part of the package: for trying the scale-out layout on one
+machine (`make cluster`, or `python deploy/local_cluster.py FOLDER`, starts them and writes the environment for
+`make demo` to FOLDER/env.sh) and for the tests that run the graph there (pytest puts deploy/ on the import path).
 """
 
 from __future__ import annotations
@@ -105,7 +106,10 @@ def postgres(folder: Path, databases: tuple[str, ...] = ("dagster",)) -> Iterato
             raise RuntimeError(f"{' '.join(args)} exited {done.returncode}: {(done.stderr or done.stdout).strip()}")
 
     run(initdb, "-D", str(data), "-U", "dagster", "--auth=trust", "-E", "UTF8")
-    options = f"-p {port} -k {folder} -c listen_addresses=127.0.0.1"
+    # a throwaway server: no flush to disk at each commit or checkpoint (a crash loses the cluster, which is thrown away
+    # anyway); Dagster commits every event it records, so this is most of what the instance costs
+    durability = "-c fsync=off -c synchronous_commit=off -c full_page_writes=off"
+    options = f"-p {port} -k {folder} -c listen_addresses=127.0.0.1 {durability}"
     run(pg_ctl, "-D", str(data), "-o", options, "-l", str(folder / "server.log"), "-w", "start")
     try:
         for database in databases:
@@ -196,7 +200,7 @@ def main() -> int:
     """Start the services under FOLDER, print the environment for `make demo` and write it to FOLDER/env.sh;
     Ctrl-C stops them."""
     if len(sys.argv) != 2:
-        print("usage: python -m keepoff_dagster.local_cluster FOLDER", file=sys.stderr)
+        print("usage: python deploy/local_cluster.py FOLDER", file=sys.stderr)
         return 2
     folder = Path(sys.argv[1]).resolve()
     folder.mkdir(parents=True, exist_ok=True)

@@ -23,7 +23,7 @@ import typing
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import Any, NamedTuple
 
 from dagster import (
     AssetCheckKey,
@@ -41,9 +41,6 @@ from dagster import (
 from keepoff_dagster.assets.partitions import sequence_partitions
 from keepoff_dagster.records import latest_check_evaluation, latest_materialisation
 from keepoff_dagster.resources.compute import SETTINGS_READ
-
-if TYPE_CHECKING:  # what define_asset_job returns (no public name)
-    from dagster._core.definitions.unresolved_asset_job_definition import UnresolvedAssetJobDefinition
 
 HOW_NOT_WHAT = frozenset({"workers", "threads", "device"})  # settings that change how fast, not what is computed
 STORAGE = frozenset({"lake", "mlflow", "io_manager", "model_io_manager", "dataset_io_manager"})  # where, not what
@@ -172,7 +169,7 @@ class Phase(NamedTuple):
         """Its job's name, which the run list shows: e.g. `phase_1_raw_audio`, `phase_2_trajectory_audio_radar_per_sequence`."""
         return "_".join(["phase", str(self.number), *self.groups, *(["per_sequence"] if self.partitioned else [])])
 
-    def job(self) -> UnresolvedAssetJobDefinition:
+    def job(self) -> Any:  # define_asset_job's return type has no public name
         """The phase as a named asset job (each run of it materialises the phase's stale assets only)."""
         return define_asset_job(
             self.job_name,

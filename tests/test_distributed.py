@@ -4,7 +4,6 @@ and the ranks end with identical weights."""
 import json
 import subprocess
 import sys
-from dataclasses import asdict
 from pathlib import Path
 
 import ddp_step
@@ -13,7 +12,7 @@ import torch
 from conftest import labelled_shards
 
 from keepoff_dagster.presets import curriculum
-from keepoff_dagster.segmentation.distributed import train_from_spec
+from keepoff_dagster.segmentation.distributed import TrainingSpec, train_from_spec
 from keepoff_dagster.segmentation.parallel import world_from_environment
 from keepoff_dagster.segmentation.unet import weights_digest
 
@@ -22,22 +21,20 @@ BIN = Path(sys.executable).parent
 
 def train(tmp_path: Path, command: list[str] | None, name: str) -> dict:
     """Stage 1 of the tiny curriculum from a spec: under `command` (torchrun), or in this process when None."""
-    spec = {
-        "folders": [str(tmp_path / "shards")],
-        "labels": "audio",
-        "preset": "tiny",
-        "curriculum": asdict(curriculum("tiny", stage1=6)),
-        "stages": ["stage1"],
-        "seed": 0,
-        "threads": 1,  # one a rank, as every test process has
-        "out": str(tmp_path / f"{name}.pt"),
-    }
-    (tmp_path / f"{name}.json").write_text(json.dumps(spec))
+    spec = TrainingSpec(
+        folders=(str(tmp_path / "shards"),),
+        curriculum=curriculum("tiny", stage1=6),
+        preset="tiny",
+        stages=("stage1",),
+        out=str(tmp_path / f"{name}.pt"),
+        threads=1,  # one a rank, as every test process has
+    )
+    spec.write(tmp_path / f"{name}.json")
     if command is None:
         train_from_spec(spec, say=lambda _: None)
         return torch.load(tmp_path / f"{name}.pt", weights_only=True)
     done = subprocess.run(
-        [*command, "-m", "keepoff_dagster.segmentation.distributed", str(tmp_path / f"{name}.json")],
+        [*command, "-m", "keepoff_dagster.training_process", str(tmp_path / f"{name}.json")],
         capture_output=True,
         text=True,
         timeout=300,

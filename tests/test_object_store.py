@@ -1,5 +1,5 @@
 """The graph as a cluster runs it: the lake on an S3 API (moto's server on loopback), the Dagster instance on PostgreSQL
-and MLflow on a tracking server whose artifacts are on the same bucket (`keepoff_dagster.local_cluster`)."""
+and MLflow on a tracking server whose artifacts are on the same bucket (`deploy/local_cluster.py`)."""
 
 from __future__ import annotations
 
@@ -12,13 +12,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import local_cluster
 import mlflow
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 from upath import UPath
 
-from keepoff_dagster import local_cluster
 from keepoff_dagster.formats.errors import BadDataError
 from keepoff_dagster.formats.shards import COMPLETE, read_shards, write_shards
 from keepoff_dagster.resources.lake import DataLake, _upload_order

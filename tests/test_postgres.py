@@ -4,11 +4,10 @@ import shutil
 from collections.abc import Iterator
 from pathlib import Path
 
+import local_cluster
 import pytest
 from dagster import DagsterInstance, build_sensor_context, materialize
-from dagster._core.instance.ref import InstanceRef
 
-from keepoff_dagster import local_cluster
 from keepoff_dagster.assets import automation
 from keepoff_dagster.assets import raw as raw_assets
 from keepoff_dagster.assets import trajectory as trajectory_assets
@@ -32,7 +31,7 @@ def test_per_sequence_assets_and_a_sensor_tick_on_a_postgres_instance(
     home.mkdir()
     shutil.copy(Path(__file__).resolve().parents[1] / "deploy" / "dagster.postgres.yaml", home / "dagster.yaml")  # as documented
     monkeypatch.setenv("DAGSTER_POSTGRES_URL", postgres["url"])
-    instance = DagsterInstance.from_ref(InstanceRef.from_dir(str(home)))
+    instance = DagsterInstance.from_config(str(home))
     try:
         assert type(instance.event_log_storage).__name__ == "PostgresEventLogStorage"
         defs = build_definitions(str(tmp_path / "lake"))

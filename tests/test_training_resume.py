@@ -19,6 +19,7 @@ from upath import UPath
 from keepoff_dagster.presets import curriculum
 from keepoff_dagster.segmentation.config import curriculum_from_dict
 from keepoff_dagster.segmentation.curriculum import train_curriculum
+from keepoff_dagster.segmentation.distributed import TrainingSpec
 
 BIN = Path(sys.executable).parent
 
@@ -91,29 +92,25 @@ def test_the_curriculum_travels_as_json() -> None:
 
 def spec_for(tmp_path: Path, name: str, checkpoints: Path | None) -> Path:
     config = replace(curriculum("tiny"), stage1=replace(curriculum("tiny").stage1, iterations=300, log_every=5))
-    spec = {
-        "folders": [str(tmp_path / "shards")],
-        "labels": "audio",
-        "preset": "tiny",
-        "curriculum": asdict(config),
-        "stages": ["stage1"],
-        "seed": 0,
-        "threads": 1,
-        "checkpoints": str(checkpoints) if checkpoints else "",
-        "out": str(tmp_path / f"{name}.pt"),
-    }
-    path = tmp_path / f"{name}.json"
-    path.write_text(json.dumps(spec))
-    return path
+    spec = TrainingSpec(
+        folders=(str(tmp_path / "shards"),),
+        curriculum=config,
+        preset="tiny",
+        stages=("stage1",),
+        out=str(tmp_path / f"{name}.pt"),
+        threads=1,
+        checkpoints=str(checkpoints) if checkpoints else "",
+    )
+    return spec.write(tmp_path / f"{name}.json")
 
 
 def train_process(spec: Path) -> subprocess.Popen:
-    command = [str(BIN / "python"), "-m", "keepoff_dagster.segmentation.distributed", str(spec)]
+    command = [str(BIN / "python"), "-m", "keepoff_dagster.training_process", str(spec)]
     return subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
 
 def test_killed_and_started_again_the_training_process_ends_with_the_same_weights(tmp_path: Path) -> None:
-    """A real kill (SIGKILL, mid-run) of `python -m keepoff_dagster.segmentation.distributed`, then the same spec again."""
+    """A real kill (SIGKILL, mid-run) of `python -m keepoff_dagster.training_process`, then the same spec again."""
     labelled_shards(tmp_path / "shards")
     checkpoints = tmp_path / "checkpoints"
     killed = train_process(spec_for(tmp_path, "resumed", checkpoints))

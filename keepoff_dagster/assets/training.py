@@ -3,7 +3,6 @@
 import json
 import shutil
 import tempfile
-from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -17,6 +16,7 @@ from keepoff_dagster import presets
 from keepoff_dagster.assets.partitions import of_split, sequence_partitions, sequences_of
 from keepoff_dagster.assets.versions import new_version
 from keepoff_dagster.resources import Compute, DataLake, MlflowTracking
+from keepoff_dagster.resources.lake import CHECKPOINTS
 from keepoff_dagster.resources.mlflow import log_network
 from keepoff_dagster.resources.tables import parquet_metadata, table_metadata
 from keepoff_dagster.viz import image_grid_png, overlay, png_markdown, pyplot, save_figure
@@ -25,6 +25,7 @@ if TYPE_CHECKING:
     from keepoff_dagster.segmentation.config import CurriculumConfig
     from keepoff_dagster.segmentation.data import ScanSet
 
+PROCESS = "keepoff_dagster.training_process"  # the module torchrun starts a rank of
 GPU_POOL = "gpu_training"  # a concurrency pool: its limit (dagster.yaml) is how many trainings share the GPUs
 # Where the k8s job executor runs a step a pod: what a training pod asks for (ignored by other executors).
 TRAINING_RESOURCES = {
@@ -92,7 +93,7 @@ def _train(
     config = presets.curriculum(compute.training_preset, **{stages[0]: iterations})  # 0: the preset's
     total = sum(getattr(config, stage).iterations for stage in stages)
     first = getattr(config, stages[0])
-    checkpoints = lake.readable("checkpoints", name)  # on the lake itself: a step started again elsewhere resumes
+    checkpoints = lake.readable(CHECKPOINTS, name)  # on the lake itself: a step started again elsewhere resumes
 
     def on_log(step: int, row: dict) -> None:
         mlflow_api.log_metrics({"loss": row["loss"], "label_iou": row["label_iou"]}, step=step)
@@ -133,7 +134,7 @@ def _train(
                 checkpoints=checkpoints,
                 on_log=on_log,
             )
-        lake.remove("checkpoints", name)  # trained: nothing left to resume
+        lake.remove(CHECKPOINTS, name)  # trained: nothing left to resume
         with tempfile.TemporaryDirectory() as tmp:
             import torch
 
@@ -171,37 +172,31 @@ def _train_with_torchrun(
     labels: str,
     checkpoints: UPath,
 ) -> tuple[dict, list[dict]]:
-    """The stages under `torchrun --nproc_per_node N` (segmentation.distributed), launched and logged through Pipes."""
+    """The stages under `torchrun --nproc_per_node N` (`training_process`), launched and logged through Pipes."""
     import sys
 
     import torch
     from dagster import PipesSubprocessClient
 
+    from keepoff_dagster.segmentation.distributed import TrainingSpec
+
     compute.torch_device()  # CUDA asked for but absent: one clear error here, not one per rank
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "model.pt"
-        spec = {
-            "folders": [str(f) for f in folders],
-            "labels": labels,
-            "preset": compute.training_preset,
-            "curriculum": asdict(config),
-            "stages": list(stages),
-            "seed": compute.seed,
-            "device": compute.device,
-            "threads": compute.threads,
-            "checkpoints": str(checkpoints),
-            "out": str(out),
-        }
-        (Path(tmp) / "spec.json").write_text(json.dumps(spec))
+        spec = TrainingSpec(
+            folders=tuple(str(f) for f in folders),
+            labels=labels,
+            preset=compute.training_preset,
+            curriculum=config,
+            stages=stages,
+            seed=compute.seed,
+            device=compute.device,
+            threads=compute.threads,
+            checkpoints=str(checkpoints),
+            out=str(out),
+        ).write(Path(tmp) / "spec.json")
         torchrun = shutil.which("torchrun", path=str(Path(sys.executable).parent)) or "torchrun"
-        command = [
-            torchrun,
-            "--standalone",
-            f"--nproc_per_node={compute.training_processes}",
-            "-m",
-            "keepoff_dagster.segmentation.distributed",
-            str(Path(tmp) / "spec.json"),
-        ]
+        command = [torchrun, "--standalone", f"--nproc_per_node={compute.training_processes}", "-m", PROCESS, str(spec)]
         PipesSubprocessClient().run(command=command, context=context).get_results()
         artifact = torch.load(out, weights_only=True)
         history = json.loads(out.with_suffix(".history.json").read_text())

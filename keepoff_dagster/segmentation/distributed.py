@@ -1,17 +1,17 @@
-"""The curriculum's stages as their own process, single or under `torchrun` (DistributedDataParallel), for Dagster Pipes.
+"""The curriculum's stages as their own process, single or under `torchrun` (DistributedDataParallel).
 
-    torchrun --nproc_per_node N -m keepoff_dagster.segmentation.distributed SPEC.json
+    torchrun --nproc_per_node N -m keepoff_dagster.training_process SPEC.json
 
-SPEC names the shard folders and which of their labels to train on (audio or hand), the
-curriculum (`dataclasses.asdict` of a CurriculumConfig) and its preset's name, the stages (e.g.
-["stage1"]), the seed, the device, a checkpoint folder and where rank 0 writes the model
-artifact. Every rank calls the one training entry point (`curriculum.train_curriculum`) with its
-rank, local rank and world size from torchrun's environment, on its own GPU (`set_device(LOCAL_RANK)`)
-or the CPU: the ranks share each global batch of N times the stage's batch (gloo on the CPU, NCCL
-on GPUs) and take the steps one process would take on it (`parallel`). Rank 0 alone saves
-checkpoints, the model and the history, and logs; at the end every rank's weights are compared and
-a disagreement is an error. Launched by Dagster (Pipes), rank 0 reports progress and metadata;
-killed and started again with the same SPEC, it resumes from its checkpoints.
+SPEC (`TrainingSpec`, written as JSON) names the shard folders and which of their labels to train
+on (audio or hand), the curriculum and its preset's name, the stages (e.g. ("stage1",)), the seed,
+the device, a checkpoint folder and where rank 0 writes the model artifact. Every rank calls the
+one training entry point (`curriculum.train_curriculum`) with its rank, local rank and world size
+from torchrun's environment, on its own GPU (`set_device(LOCAL_RANK)`) or the CPU: the ranks share
+each global batch of N times the stage's batch (gloo on the CPU, NCCL on GPUs) and take the steps
+one process would take on it (`parallel`). Rank 0 alone saves checkpoints, the model and the
+history; at the end every rank's weights are compared and a disagreement is an error. Killed and
+started again with the same SPEC, it resumes from its checkpoints. The process's entry, which
+reports to Dagster through Pipes when Dagster launched it, is `keepoff_dagster.training_process`.
 """
 
 from __future__ import annotations
@@ -19,34 +19,60 @@ from __future__ import annotations
 import io
 import json
 import os
-import sys
+from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Literal
 
 import torch
 import torch.distributed as dist
 
 from keepoff_dagster.formats.files import source, write_bytes_atomic, write_text_atomic
-from keepoff_dagster.segmentation.config import curriculum_from_dict
+from keepoff_dagster.segmentation.config import CurriculumConfig, curriculum_from_dict
 from keepoff_dagster.segmentation.curriculum import train_curriculum
 from keepoff_dagster.segmentation.data import load_scans, normalise
 from keepoff_dagster.segmentation.parallel import world_from_environment
 from keepoff_dagster.segmentation.unet import weights_digest
 
 
-def train_from_spec(spec: dict, say=print) -> dict:
+@dataclass(frozen=True)
+class TrainingSpec:
+    """What a training process trains: handed from the asset that launches it to every rank, as a JSON file."""
+
+    folders: tuple[str, ...]  # the labelled radar shard folders
+    curriculum: CurriculumConfig
+    preset: str  # the curriculum's preset name (recorded in the artifact)
+    stages: tuple[str, ...]  # e.g. ("stage1",)
+    out: str  # where rank 0 writes the model artifact (and beside it .history.json, .ranks.json)
+    labels: Literal["audio", "hand"] = "audio"
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = os.cpu_count() or 1  # split between the ranks
+    checkpoints: str = ""  # a folder to resume from and checkpoint into ("" for none)
+
+    def write(self, path: Path) -> Path:
+        path.write_text(json.dumps(asdict(self)))
+        return path
+
+    @classmethod
+    def read(cls, path: Path) -> TrainingSpec:
+        fields = json.loads(Path(path).read_text())
+        fields["curriculum"] = curriculum_from_dict(fields["curriculum"])
+        return cls(**{**fields, "folders": tuple(fields["folders"]), "stages": tuple(fields["stages"])})
+
+
+def train_from_spec(spec: TrainingSpec, say=print) -> dict:
     """Train the spec's stages; every rank returns the history, rank 0 also writes the artifact and the history."""
-    place = world_from_environment(spec.get("device", "cpu"))
+    place = world_from_environment(spec.device)
     rank, world, device = place.rank, place.size, place.device
     if world > 1:
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     try:
-        stages = tuple(spec["stages"])
-        config = curriculum_from_dict(spec["curriculum"])
-        scans = load_scans([Path(f) for f in spec["folders"]], config.train_width)
-        labels = scans.hand_labels if spec.get("labels", "audio") == "hand" else scans.labels
+        config, stages = spec.curriculum, spec.stages
+        scans = load_scans([Path(f) for f in spec.folders], config.train_width)
+        labels = scans.hand_labels if spec.labels == "hand" else scans.labels
         if labels is None:
-            raise ValueError(f"{spec['folders']}: no hand-labelled masks to train on")
-        torch.set_num_threads(max(1, int(spec.get("threads", os.cpu_count() or 1)) // world))
+            raise ValueError(f"{list(spec.folders)}: no hand-labelled masks to train on")
+        torch.set_num_threads(max(1, spec.threads // world))
         total = sum(getattr(config, stage).iterations for stage in stages)
 
         def on_log(step: int, row: dict) -> None:
@@ -58,11 +84,11 @@ def train_from_spec(spec: dict, say=print) -> dict:
             stages,
             normalise(scans.images),
             labels,
-            preset=spec["preset"],
-            seed=int(spec["seed"]),
+            preset=spec.preset,
+            seed=spec.seed,
             device=device,
             groups=list(scans.range_modes),
-            checkpoints=source(spec["checkpoints"]) if spec.get("checkpoints") else None,
+            checkpoints=source(spec.checkpoints) if spec.checkpoints else None,
             on_log=on_log,
             rank=rank,
             world=world,
@@ -73,7 +99,7 @@ def train_from_spec(spec: dict, say=print) -> dict:
         if len(set(digests)) > 1:
             raise RuntimeError(f"the {world} ranks ended with different weights: {digests}")
         if rank == 0:
-            out = Path(spec["out"])
+            out = Path(spec.out)
             buffer = io.BytesIO()
             torch.save(artifact, buffer)
             write_bytes_atomic(out, buffer.getvalue())
@@ -83,27 +109,3 @@ def train_from_spec(spec: dict, say=print) -> dict:
     finally:
         if world > 1:
             dist.destroy_process_group()
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = sys.argv[1:] if argv is None else argv
-    spec = json.loads(Path(args[0]).read_text())
-    from dagster_pipes import DAGSTER_PIPES_CONTEXT_ENV_VAR, open_dagster_pipes
-
-    if DAGSTER_PIPES_CONTEXT_ENV_VAR in os.environ and int(os.environ.get("RANK", "0")) == 0:  # launched by Dagster
-        with open_dagster_pipes() as pipes:
-            last = train_from_spec(spec, pipes.log.info)["history"][-1]
-            pipes.report_asset_materialization(
-                metadata={
-                    "ranks": int(os.environ.get("WORLD_SIZE", "1")),
-                    "final_loss": last["loss"],
-                    "final_label_iou": last["label_iou"],
-                }
-            )
-    else:
-        train_from_spec(spec, lambda line: print(line, flush=True))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
