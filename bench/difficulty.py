@@ -1,4 +1,4 @@
-"""How hard the simulated park is (simulation.md): three figures on a demo dataset, with their bounds.
+"""How hard the simulated park is (docs/simulated_park.md): three figures on a demo dataset, with their bounds.
 
 1. Best single-threshold route IoU on range-normalised, 5x5 box-smoothed Cartesian test scans (<= 0.25).
 2. Logistic regression on per-clip RMS level and spectral centroid, held-out blocks (<= 0.90 accuracy).

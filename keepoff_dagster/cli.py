@@ -1,4 +1,4 @@
-"""The `keepoff` console script (formats.md section 6)."""
+"""The `keepoff` console script (docs/formats.md section 6)."""
 
 from __future__ import annotations
 
@@ -100,7 +100,7 @@ def _simulate(args: argparse.Namespace) -> int:
 
 
 def _classify_audio(args: argparse.Namespace) -> int:
-    """Terrain of every clip of a WAV, per channel, as CSV (formats.md section 6)."""
+    """Terrain of every clip of a WAV, per channel, as CSV (docs/formats.md section 6)."""
     from keepoff_dagster.audio.dataset import classify_samples
     from keepoff_dagster.audio.model import from_artifact, load_artifact
     from keepoff_dagster.formats import read_wav
@@ -170,7 +170,7 @@ def _scans_to_segment(source: Path) -> tuple[list[Path], Callable[[Path], RadarS
 
 
 def _segment(args: argparse.Namespace) -> int:
-    """A route mask and an overlay PNG a scan, named by the scan's timestamp (formats.md sections 5 and 6).
+    """A route mask and an overlay PNG a scan, named by the scan's timestamp (docs/formats.md sections 5 and 6).
 
     A bad scan among good ones is named at the end (exit 1); the good ones are still segmented.
     """
@@ -405,7 +405,7 @@ def build_parser() -> argparse.ArgumentParser:
     segment.add_argument("--out", required=True)
     segment.add_argument("--model", help="model file (default: the registered champion, else the lake's stage-2 model)")
     segment.add_argument(
-        "--cart-width", type=_cart_width, default=presets.STORED.width, help="Cartesian width in pixels (formats.md section 5)"
+        "--cart-width", type=_cart_width, default=presets.STORED.width, help="Cartesian width in pixels (docs/formats.md, 5)"
     )
     segment.add_argument(
         "--cart-resolution", type=_metres_a_pixel, default=presets.STORED.resolution("short"), help="metres a Cartesian pixel"

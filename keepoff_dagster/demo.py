@@ -37,10 +37,10 @@ from keepoff_dagster.resources.lake import LOGS
 from keepoff_dagster.staleness import Lineage, Phase, RunPlan, phases, to_run, up_to_date
 
 # The demo's one change to the assets' defaults: the feature comparison, when it runs (it is off the demo's path,
-# below), trains one seed, not three (the README's three-seed figures come from the defaults).
+# below), trains one seed, not three (docs/audio.md's three-seed figures come from the defaults).
 DEMO_RUN_CONFIG = {"ops": {"audio_feature_comparison": {"config": {"seeds": [0]}}}}
 # Assets the demo leaves to the UI: the feature comparison's five trainings took 2.5 of the demo's 18 minutes with ten
-# drives, and every feature ties at 1.000 (README, "The audio terrain classifier"); nothing reads it.
+# drives, and every feature ties at 1.000 (docs/audio.md); nothing reads it.
 OFF_THE_DEMO_PATH = ("audio_feature_comparison",)
 SEED_ENV = "KEEPOFF_DEMO_SEED"  # `make demo SEED=1 LAKE=/tmp/other`: the same graph on a park the tuning never saw
 
@@ -293,7 +293,7 @@ def main() -> int:
     if is_remote(lake_root) and not os.environ.get("DAGSTER_HOME"):
         print(
             f"demo: the lake {lake_root} is on an object store: set DAGSTER_HOME to a folder with a dagster.yaml "
-            "(deploy/dagster.postgres.yaml: the instance on PostgreSQL), README 'Scale-out'",
+            "(deploy/dagster.postgres.yaml: the instance on PostgreSQL), docs/scale_out.md",
             file=sys.stderr,
         )
         return 2

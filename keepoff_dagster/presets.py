@@ -34,13 +34,13 @@ class Preset:
     curriculum: CurriculumConfig
 
 
-# formats.md section 5, the Oxford Radar RobotCar convention: 512 pixels of 0.2 m (short range, 102 m across, inside
+# docs/formats.md section 5, the Oxford Radar RobotCar convention: 512 pixels of 0.2 m (short range, 102 m across, inside
 # the short-range radar's 158 m reach) or 0.78 m (long range, 400 m across, the long-range radar's reach).
 STORED = CartesianConfig(512, {"short": 0.2, "long": 0.78})
 
 # The route share the positive-unlabelled loss assumes among unlabelled pixels: the specification's
 # parks put 2 % to 10 % of a short-range scan on paths, and crops centred on labelled pixels see
-# more route than the scan as a whole. Measured on the demo's stage 1 (README): 0.05 finds too
+# more route than the scan as a whole. Measured on the demo's stage 1 (docs/research_log.md): 0.05 finds too
 # little route (IoU 0.139 vs 0.258); 0.15 scored 0.220 and 0.276 in two runs, within the spread
 # between runs, so the middle of the specification's range stays.
 ROUTE_PRIOR = 0.10
@@ -122,9 +122,9 @@ PRESETS: dict[str, Preset] = {
             train_width=256,
             unet=UNetConfig(depth=3, width=8),  # depth 4, width 16 (4x the compute a pixel) ranked pixels no better
             # 64-pixel crops (25 m at short range: a path's bend in view) beat 32 and 96 at the same compute;
-            # 700 iterations: 1400 scored no better (README, "Route segmentation")
+            # 700 iterations: 1400 scored no better (docs/route_segmentation.md)
             stage1=StageConfig(crop=64, iterations=700, batch_size=32, log_every=70, route_prior=ROUTE_PRIOR),
-            # two rotations (0 and one random angle): the CPU's budget; p >= 0.7 / <= 0.1 beat p >= 0.5 (README)
+            # two rotations (0 and one random angle): the CPU's budget; p >= 0.7 / <= 0.1 beat p >= 0.5 (docs/research_log.md)
             pseudo=PseudoLabelConfig(tile=64, stride=32, rotations=2, route_above=0.7, not_route_below=0.1),
             stage2=_whole(150, 4, 1e-3),  # a fine-tune: a fifth of stage 1's steps, a third of its learning rate
             baseline=_whole(300, 4, 3e-3),  # whole scans from scratch: about stage 1's pixels seen (79 M against 92 M)

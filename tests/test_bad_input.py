@@ -1,6 +1,6 @@
 """Bad input and faults at the command line: nothing lost, nothing silently wrong, one line and never a traceback.
 
-Each test is a row of the README's "Bad input and faults" table.
+Each test is a row of the "Bad input and faults" table in docs/command_line.md.
 """
 
 from __future__ import annotations

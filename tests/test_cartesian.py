@@ -1,4 +1,4 @@
-"""Polar to Cartesian in the Oxford SDK convention (formats.md section 5)."""
+"""Polar to Cartesian in the Oxford SDK convention (docs/formats.md section 5)."""
 
 from __future__ import annotations
 

@@ -166,7 +166,7 @@ def test_labelled_radar_shards_read_with_pyarrow_alone(radar_run) -> None:
     assert scan.shape == labels.shape == (256, 256) and scan.dtype == np.uint8
     assert set(np.unique(labels)) <= {0, 1, 255} and row["hand_label_png"] is not None and row["undriven_png"] is not None
     # The tiny preset's classifier (8 s of audio a terrain) hears one class on the drive: label precision is
-    # measured on the demo preset (README); here only that it is reported.
+    # measured on the demo preset (docs/trajectories_and_labels.md); here only that it is reported.
     assert all(0.0 <= metadata[k].value <= 1.0 or np.isnan(metadata[k].value) for k in ("route_precision", "non_route_precision"))
     assert "motion-compensated" in set(table_frame(metadata["label_quality"].value)["image"])
     assert metadata["motion_compensation"].value.startswith("![")

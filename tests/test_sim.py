@@ -1,4 +1,4 @@
-"""The simulated park's physics and files (simulation.md), on the tiny preset and on hand-built worlds."""
+"""The simulated park's physics and files (docs/simulated_park.md), on the tiny preset and on hand-built worlds."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Readers and writers of the sensor formats (formats.md), and the polar/Cartesian conversion.
+"""Readers and writers of the sensor formats (docs/formats.md), and the polar/Cartesian conversion.
 
 Real recordings and simulated ones go through these same functions.
 """

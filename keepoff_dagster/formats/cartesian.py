@@ -1,4 +1,4 @@
-"""Polar scans to Cartesian images in the Oxford SDK convention (formats.md section 5).
+"""Polar scans to Cartesian images in the Oxford SDK convention (docs/formats.md section 5).
 
 The radar sits at the image centre, row 0 is the forward (+x) edge and columns grow to the
 right (+y); azimuth 0 points up and grows clockwise seen from above. For width W and

@@ -1,4 +1,4 @@
-"""A recording sequence on disk (formats.md section 1): typed `sequence.json` and a lazy folder view."""
+"""A recording sequence on disk (docs/formats.md section 1): typed `sequence.json` and a lazy folder view."""
 
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ EARTH_RADIUS_M = 6_371_000.0
 MAX_FIX_DISTANCE_M = 50_000.0  # a park drive stays within a few km of its origin; 50 km leaves room for any drive
 
 Terrain = Literal["grass", "gravel", "asphalt"]  # the terrains, in the order of their codes
-RangeMode = Literal["short", "long"]  # the radar's two configurations (simulation.md): range resolution and reach
+RangeMode = Literal["short", "long"]  # the radar's two configurations (docs/simulated_park.md): range resolution and reach
 RANGE_MODES: tuple[str, ...] = get_args(RangeMode)
 TERRAINS: tuple[str, ...] = get_args(Terrain)
 
@@ -227,7 +227,7 @@ class Sequence:
         return frame
 
     def true_mask(self, timestamp_us: int) -> np.ndarray:
-        """The "hand-labelled" route mask of one scan (formats.md section 5)."""
+        """The "hand-labelled" route mask of one scan (docs/formats.md section 5)."""
         return read_mask(self.true_mask_path(timestamp_us))
 
 

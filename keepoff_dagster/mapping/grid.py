@@ -33,7 +33,7 @@ class RouteMapConfig:
     probability_floor: float = 0.02  # one look moves a cell by at most logit(0.98) = 3.9
     # A look at range r weighs exp(-r / (range_decay * the scan's radius)): nearby pixels are the sharpest (the beam
     # widens with range) and its route IoU falls from 0.33 within 10 m to 0.16 beyond (demo seed 0, short range).
-    # None: every look weighs 1. Chosen on the demo's seed-0 test drives, held on seed 1 (README "Route map").
+    # None: every look weighs 1. Chosen on the demo's seed-0 test drives, held on seed 1 (docs/route_maps.md).
     range_decay: float | None = 0.2
     route_threshold: float = 0.5  # the fused probability at and above which a cell is route (as a scan decides)
 

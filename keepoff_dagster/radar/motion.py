@@ -1,4 +1,4 @@
-"""Motion compensation of a scanning-radar sweep in the Cartesian frame (formats.md section 5).
+"""Motion compensation of a scanning-radar sweep in the Cartesian frame (docs/formats.md section 5).
 
 A Navtech sweep takes 250 ms; each azimuth is measured from where the radar was at its own
 timestamp. The compensated image is drawn in the frame of the first azimuth's pose (the frame

@@ -1,6 +1,6 @@
 """Labelled radar shards: one Parquet row a scan, images as PNG bytes, zstd, at most about 128 MB a file.
 
-Schema (README "Labelled radar shards"): sequence_id, split (train or test), timestamp (us, first azimuth), range_mode,
+Schema (docs/formats.md section 8): sequence_id, split (train or test), timestamp (us, first azimuth), range_mode,
 x, y, yaw (the radar's pose at the first azimuth: metres east and north of the sequence origin,
 radians counter-clockwise from east), pose_sigma_m, range_resolution_m, cart_resolution_m,
 cart_width, scan_png (8-bit Cartesian power), label_png (weak labels: 1 route, 0 not, 255

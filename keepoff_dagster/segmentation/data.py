@@ -161,7 +161,7 @@ def normalise(images: np.ndarray) -> np.ndarray:
 
     The background is a Gaussian blur of `BACKGROUND_SIGMA` of the width: grass brightness
     wanders by about 1.5 dB over tens of metres, as much as a path's contrast, so a path is
-    darker than the ground around it, not darker than a fixed level. Measured on the demo (README):
+    darker than the ground around it, not darker than a fixed level. Measured on the demo (docs/route_segmentation.md):
     the best single threshold 0.242 -> 0.296 at short range, stage 1 on hand labels 0.290 -> 0.402,
     on the weak labels 0.258 -> 0.258 (within the spread between runs). The PNG is log power; the whole square
     counts (the radar reaches its corners, and the labels mark anything beyond its reach 255).

@@ -1,4 +1,4 @@
-"""The simulated park: the paper's setting written in the real sensor formats (simulation.md)."""
+"""The simulated park: the paper's setting written in the real sensor formats (docs/simulated_park.md)."""
 
 from keepoff_dagster.sim.config import SimulationConfig, configure, parse_override
 from keepoff_dagster.sim.dataset import SimulationOutputError, simulate, simulation_info

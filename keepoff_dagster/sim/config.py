@@ -1,8 +1,8 @@
 """Simulator configuration: every number is a field a user can override; the presets (keepoff_dagster.presets)
 say which differ from these defaults.
 
-The values were calibrated against the difficulty bounds of simulation.md with
-`make bench` (bench/difficulty.py); the README's "Simulated park" section lists them.
+The values were calibrated against the difficulty bounds of docs/simulated_park.md with
+`make bench` (bench/difficulty.py); docs/simulated_park.md lists them.
 """
 
 from __future__ import annotations

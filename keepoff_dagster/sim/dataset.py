@@ -142,7 +142,7 @@ def scan_start_times(config: SimulationConfig, duration_s: float) -> np.ndarray:
 
 
 def write_sequence(config: SimulationConfig, plan: SequencePlan, seed: int, out: Path) -> dict[str, object]:
-    """Simulate one drive and write its folder (formats.md section 1)."""
+    """Simulate one drive and write its folder (docs/formats.md section 1)."""
     world, trajectory = build_tile(config, plan, seed)
     frame = tile_frame(config, plan)
     start_us = config.start_time_us + plan.index * 3_600_000_000
