@@ -56,7 +56,7 @@ test-ui: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -p no:xdist -m ui tests/ui --durations=5
 
 lint: $(STAMP)
-	$(BIN)/ruff check keepoff_dagster tests bench experiments deploy
+	$(BIN)/ruff check keepoff_dagster tests bench research deploy
 
 ui: $(STAMP) dagster-home
 	$(BIN)/dagster dev -w workspace.yaml -h 127.0.0.1 -p $(UI_PORT)
@@ -75,10 +75,10 @@ study: demo
 	@mkdir -p $(STUDY_LAKE)/dagster_home && cp deploy/dagster.yaml $(STUDY_LAKE)/dagster_home/dagster.yaml
 	KEEPOFF_DATA_LAKE=$(STUDY_LAKE) DAGSTER_HOME=$(STUDY_LAKE)/dagster_home KEEPOFF_DEMO_SEED=$(STUDY_SEED) \
 	  $(BIN)/python -m keepoff_dagster.demo
-	$(BIN)/python experiments/route_study.py --lake $(LAKE) --lake $(STUDY_LAKE) $(STUDY_ARGS)
+	$(BIN)/python research/route_study.py --lake $(LAKE) --lake $(STUDY_LAKE) $(STUDY_ARGS)
 
 bench: $(STAMP)
-	@set -e; for script in bench/*.py; do echo "== $$script"; $(BIN)/python $$script; done
+	@set -e; for script in $(filter-out bench/timing.py,$(wildcard bench/*.py)); do echo "== $$script"; $(BIN)/python $$script; done
 
 .PHONY: dagster-home
 dagster-home:

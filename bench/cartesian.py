@@ -6,11 +6,10 @@ real Oxford scans when ../shared/real is present, else on a synthetic scan of th
 
 from __future__ import annotations
 
-import statistics
-import time
 from pathlib import Path
 
 import numpy as np
+from timing import rate
 
 from keepoff_dagster.formats import read_scan, scan_to_cartesian
 from keepoff_dagster.formats.cartesian import _polar_grid, _uniform_rows
@@ -30,15 +29,8 @@ def load_scan() -> tuple[RadarScan, str]:
 
 
 def scans_per_second(convert, repeats: int = 7, per_repeat: int = 10) -> float:
-    for _ in range(3):
-        convert()
-    rates = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        for _ in range(per_repeat):
-            convert()
-        rates.append(per_repeat / (time.perf_counter() - start))
-    return statistics.median(rates)
+    """Conversions a second: `per_repeat` of them a timed pass, after three warm-up passes."""
+    return rate(lambda: [convert() for _ in range(per_repeat)], per_repeat, repeats, warmup=3)
 
 
 def main() -> None:

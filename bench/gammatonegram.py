@@ -8,24 +8,18 @@ interleaved round by round (this machine is shared and noisy); reports clips a s
 from __future__ import annotations
 
 import statistics
-import time
 from collections.abc import Callable
 
 import numpy as np
 from gammatone.fftweight import fft_gtgram
 from gammatone.gtgram import gtgram
+from timing import rate
 
 from keepoff_dagster.audio.features import FeatureConfig, gammatonegram_exact, gammatonegram_fast
 
 CONFIG = FeatureConfig()
 BATCH = 128
 ROUNDS = 7
-
-
-def rate(fn: Callable[[np.ndarray], object], clips: np.ndarray) -> float:
-    start = time.perf_counter()
-    fn(clips)
-    return len(clips) / (time.perf_counter() - start)
 
 
 def package(method: Callable) -> Callable[[np.ndarray], None]:
@@ -41,8 +35,8 @@ def compare(name: str, ours: Callable, theirs: Callable, clips: np.ndarray, thei
     theirs(their_clips[:2])
     mine, other = [], []
     for _ in range(ROUNDS):
-        mine.append(rate(ours, clips))
-        other.append(rate(theirs, their_clips))
+        mine.append(rate(lambda: ours(clips), len(clips), repeats=1, warmup=0))
+        other.append(rate(lambda: theirs(their_clips), len(their_clips), repeats=1, warmup=0))
     ratio = statistics.median(m / o for m, o in zip(mine, other, strict=True))
     ours_rate, their_rate = statistics.median(mine), statistics.median(other)
     print(f"  {name}: ours {ours_rate:8.1f} clips/s, package {their_rate:7.1f} clips/s, ratio {ratio:5.1f}x")

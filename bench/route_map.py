@@ -11,16 +11,16 @@ from __future__ import annotations
 
 import functools
 import json
-import statistics
-import time
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import torch
+from timing import rate
 
 from keepoff_dagster.formats import Sequence
-from keepoff_dagster.mapping.grid import PlacedScan, RouteMap, RouteMapConfig, scan_reach
+from keepoff_dagster.mapping.drive import drive_grid, fuse_scans
+from keepoff_dagster.mapping.grid import RouteMap, RouteMapConfig
 from keepoff_dagster.presets import STORED, curriculum
 from keepoff_dagster.radar.scans import compensated_scan
 from keepoff_dagster.resources.lake import RAW, DataLake
@@ -65,23 +65,11 @@ def model() -> tuple[UNet, int, str]:
     return UNet(curriculum("demo").unet).eval(), curriculum("demo").train_width, "untrained demo-size U-Net"
 
 
-def rate(work, count: int) -> float:
-    """Median items a second over REPEATS timed passes (after one warm-up pass)."""
-    work()
-    times = []
-    for _ in range(REPEATS):
-        start = time.perf_counter()
-        work()
-        times.append(time.perf_counter() - start)
-    return count / statistics.median(times)
-
-
 def fuse_drive(probabilities: np.ndarray, poses: list, resolution: float, max_range: float, mode: str) -> RouteMap:
-    """What map_drive does with a drive's probabilities: size the grid, add every scan."""
-    reach = scan_reach(probabilities.shape[-1], resolution, max_range)
-    route_map = RouteMap.covering(np.array([p[:2] for p in poses]), reach, CONFIG.resolution(mode))
-    for probability, pose in zip(probabilities, poses, strict=True):
-        route_map.add(PlacedScan(probability, pose, resolution, max_range), CONFIG)
+    """What map_drive does with a drive's probabilities, through the same calls: size the grid, add every scan."""
+    track = np.array([p[:2] for p in poses])
+    route_map = drive_grid(track, probabilities.shape[-1], resolution, max_range, mode, CONFIG)
+    fuse_scans(route_map, probabilities, poses, resolution, max_range, CONFIG)
     return route_map
 
 
@@ -91,8 +79,8 @@ def main() -> None:
     results = []
     for mode, images, poses, resolution, max_range in drives():
         probabilities = route_probability(unet, train_width, images)
-        segmented = rate(functools.partial(route_probability, unet, train_width, images), len(images))
-        fused = rate(functools.partial(fuse_drive, probabilities, poses, resolution, max_range, mode), len(images))
+        segmented = rate(functools.partial(route_probability, unet, train_width, images), len(images), REPEATS)
+        fused = rate(functools.partial(fuse_drive, probabilities, poses, resolution, max_range, mode), len(images), REPEATS)
         results.append({"range_mode": mode, "scans": len(images), "segmented_per_s": segmented, "fused_per_s": fused})
     print(f"route map: {THREADS} threads, {name}, {CONFIG.resolution_m} m cells")
     print(f"{'range':<6} {'scans':>5} {'segmented/s':>11} {'fused/s':>8} {'fusion x faster':>15}")

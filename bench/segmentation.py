@@ -12,14 +12,13 @@ from __future__ import annotations
 
 import json
 import resource
-import statistics
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from timing import rate
 
 from keepoff_dagster.resources.lake import DataLake
 
@@ -61,18 +60,11 @@ def run_one(runtime: str, width: int) -> dict:
     if runtime == "channels_last":
         x = x.contiguous(memory_format=torch.channels_last)
     with torch.inference_mode():
-        for _ in range(5):
-            fast(x)
-        rates = []
-        for _ in range(7):
-            start = time.perf_counter()
-            for _ in range(10):
-                fast(x)
-            rates.append(10 / (time.perf_counter() - start))
+        scans_per_s = rate(lambda: [fast(x) for _ in range(10)], 10, repeats=7, warmup=1)
     result = {
         "runtime": runtime,
         "width": width,
-        "scans_per_s": statistics.median(rates),
+        "scans_per_s": scans_per_s,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
     if trained and width == int(config["train_width"]):

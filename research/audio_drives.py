@@ -11,10 +11,10 @@ models are also scored with a speed prior: a forward-backward pass over each whe
 whose chance of a terrain change grows with the metres driven in a clip (the true speed here,
 an upper bound on what the fused trajectory's speed could give).
 
-    .venv/bin/python experiments/audio_drives.py [--seeds 0 1 2] [--features stft mel gammatone]
+    .venv/bin/python research/audio_drives.py [--seeds 0 1 2] [--features stft mel gammatone]
 
-Simulations are cached under experiments/results/audio_drives/; the table is written to
-experiments/results/audio_drives.md and .json. About 40 minutes for three seeds on two cores; an interrupted run resumes.
+Simulations are cached under research/results/audio_drives/; the table is written to
+research/results/audio_drives.md and .json. About 40 minutes for three seeds on two cores; an interrupted run resumes.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from keepoff_dagster.audio import experiments
+from keepoff_dagster.audio import comparison
 from keepoff_dagster.audio import features as feat
 from keepoff_dagster.audio.augment import AugmentConfig
 from keepoff_dagster.audio.calibration import expected_calibration_error
@@ -43,7 +43,7 @@ from keepoff_dagster.sim.dataset import build_tile, sequence_plans, traversal_au
 from keepoff_dagster.sim.navigation import nominal_gps_times
 
 ROOT = Path(__file__).resolve().parents[1]
-CACHE = ROOT / "experiments" / "results" / "audio_drives"
+CACHE = ROOT / "research" / "results" / "audio_drives"
 CLIP_S = 0.5
 SWITCH_M = 5.0  # the speed prior: a wheel changes terrain about once in this many metres
 WHEELS = ("terrain_left", "terrain_right")  # the ground-truth columns, channel 0 then 1
@@ -162,7 +162,7 @@ def main() -> None:
                     continue
                 started = time.time()
                 config = TrainConfig(augment=AugmentConfig(probability=0.5 if augmented else 0.0))
-                model, result, _, _ = experiments.evaluate_on(data, config, seed=0)
+                model, result, _, _ = comparison.evaluate_on(data, config, seed=0)
                 for prior in (False, True) if feature == "gammatone" else (False,):
                     row = {"seed": seed, "feature": feature, "augmented": augmented, "speed_prior": prior}
                     row |= {"clip_accuracy": result["accuracy"], **score_drives(model, feature, seed, prior)}

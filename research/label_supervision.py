@@ -9,7 +9,7 @@ short-range test scans, the route IoU at p >= 0.5 and at the best threshold on t
 probability (chosen with the truth in hand: how well it ranks pixels), beside the best single
 threshold on the smoothed scan. Single seed; a run takes about 10 minutes on two cores.
 
-    .venv/bin/python experiments/label_supervision.py [--quick]
+    .venv/bin/python research/label_supervision.py [--quick]
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from study import shards_by_split
 
 from keepoff_dagster.formats.masks import UNKNOWN
 from keepoff_dagster.presets import curriculum
@@ -29,7 +30,6 @@ from keepoff_dagster.resources.lake import DataLake
 from keepoff_dagster.segmentation.data import load_scans, normalise
 from keepoff_dagster.segmentation.evaluation import threshold_predictions
 from keepoff_dagster.segmentation.metrics import evaluate
-from keepoff_dagster.segmentation.study import shards_by_split
 from keepoff_dagster.segmentation.threshold import best_threshold_iou
 from keepoff_dagster.segmentation.training import new_model, predict, train_stage
 

@@ -6,9 +6,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from study import Park, load_park
+
 from keepoff_dagster.resources.lake import DataLake
 from keepoff_dagster.segmentation.evaluation import with_route_cuts
-from keepoff_dagster.segmentation.study import Park, load_park
 from keepoff_dagster.segmentation.unet import load_artifact
 from keepoff_dagster.sim.dataset import MARKER
 

@@ -2,7 +2,7 @@
 method as the product scores it (its weight average over its views, at p >= 0.5 and at its stored cut) beside the
 threshold and the full-supervision reference, by range band, mean +- std over seeds:
 
-    .venv/bin/python experiments/lever_bands.py experiments/results/route_study*_runs.csv --out STEM.md
+    .venv/bin/python research/lever_bands.py research/results/route_study*_runs.csv --out STEM.md
 
 A park learnt with other parks' drives is tabled under its own park, what else it learnt from beside its configuration.
 """
@@ -14,9 +14,9 @@ import sys
 from pathlib import Path
 
 import pandas as pd
+from study import FIGURES, markdown, read_runs, summarise
 
 from keepoff_dagster.formats.files import write_text_atomic
-from keepoff_dagster.segmentation.study import FIGURES, markdown, read_runs, summarise
 
 RUN = ["configuration", "park", "method", "weights", "views", "cut", "seed", "range_mode", "band"]
 

@@ -9,7 +9,7 @@ cross-entropy, weighted unlabelled negatives, nnPU with a route prior), the inpu
 scan, or less its local background), crop size and iterations, and the stage-2 fine-tuning on
 pseudo-labels. Single seed (0); about 25 minutes on two cores (`--quick`: a smoke test).
 
-    .venv/bin/python experiments/route_learning.py [--quick] [--only NAME ...]
+    .venv/bin/python research/route_learning.py [--quick] [--only NAME ...]
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from study import shards_by_split
 
 from keepoff_dagster.presets import curriculum
 from keepoff_dagster.radar.shards import png_image
@@ -30,7 +31,6 @@ from keepoff_dagster.segmentation.data import ScanSet, load_scans, normalise
 from keepoff_dagster.segmentation.evaluation import band_table
 from keepoff_dagster.segmentation.metrics import evaluate
 from keepoff_dagster.segmentation.pseudo import pseudo_label_scans
-from keepoff_dagster.segmentation.study import shards_by_split
 from keepoff_dagster.segmentation.threshold import best_threshold_iou
 from keepoff_dagster.segmentation.training import new_model, predict, train_stage
 

@@ -3,7 +3,7 @@ p >= 0.5, with its views at p >= 0.5, and with its views at its stored cut (`dec
 `keepoff route-map` maps (looks weighed by range). Cuts are fitted on the lake's training scans for a model saved
 before it stored them. About 4 minutes a lake on two cores.
 
-    .venv/bin/python experiments/route_map_decision.py LAKE [MODEL_ASSET]   # default stage2_route_model
+    .venv/bin/python research/route_map_decision.py LAKE [MODEL_ASSET]   # default stage2_route_model
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ fused map and of the single-scan placement (each cell its latest scan) on the sa
 cells, and the shadow false routes (true grass within 30 m behind an obstacle that a scan calls
 route) of each. About 10 minutes a lake on two cores.
 
-    .venv/bin/python experiments/route_map_fusion.py [LAKE]
+    .venv/bin/python research/route_map_fusion.py [LAKE]
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ def main() -> None:
     table["shadow_ratio"] = table["shadow_false_routes_fused"] / table["shadow_false_routes_single"]
     columns = ["drive", "model", "looks weigh", "single_scan_route_iou", "fused_route_iou", "gain", "shadow_ratio"]
     print(table[columns].to_markdown(index=False, floatfmt=".3f"))
-    out = ROOT / "experiments" / "results"
+    out = ROOT / "research" / "results"
     out.mkdir(parents=True, exist_ok=True)
     (out / f"route_map_fusion_{Path(lake.root).name}.json").write_text(json.dumps(rows, indent=2) + "\n")
 

@@ -1,10 +1,10 @@
 """The route study (`make study`): each configuration trained with three seeds on each lake's labelled shards, scored
-per range band; mean +- standard deviation over seeds into experiments/results/route_study.md and .csv.
+per range band; mean +- standard deviation over seeds into research/results/route_study.md and .csv.
 
 Every lake must hold `labelled_radar_shards` (`make demo`, or `make demo SEED=1 LAKE=...` for a park the tuning
 never saw). A configuration is the preset's curriculum with dotted overrides, e.g.
 
-    .venv/bin/python experiments/route_study.py --lake data_lake --lake /tmp/keepoff-seed1 \\
+    .venv/bin/python research/route_study.py --lake data_lake --lake /tmp/keepoff-seed1 \\
         --configuration prior-0.15 stage1.route_prior=0.15 stage2.route_prior=0.15
 
 (without --configuration: the preset as it is). Each trained model is scored as the product predicts (its weight
@@ -28,11 +28,11 @@ from pathlib import Path
 import pandas as pd
 import torch
 from lakes import lake_park
+from study import FIGURES, METHODS, markdown, read_runs, run_study, summarise
 
 from keepoff_dagster import presets
 from keepoff_dagster.formats.files import write_text_atomic
 from keepoff_dagster.segmentation.config import with_overrides
-from keepoff_dagster.segmentation.study import FIGURES, METHODS, markdown, read_runs, run_study, summarise
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -90,7 +90,7 @@ def main() -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds (default: 0 1 2)")
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     parser.add_argument("--configuration", nargs="+", action="append", metavar="NAME [KEY=VALUE ...]")
-    parser.add_argument("--out", default=str(ROOT / "experiments" / "results" / "route_study"), help="path stem of .md/.csv")
+    parser.add_argument("--out", default=str(ROOT / "research" / "results" / "route_study"), help="path stem of .md/.csv")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--product-only", action="store_true", help="score each model the product's way alone")
     args = parser.parse_args()
@@ -140,7 +140,7 @@ def main() -> int:
     )
     minutes = (time.perf_counter() - started) / 60
     header = [
-        f"`{' '.join(['experiments/route_study.py', *sys.argv[1:]])}`: preset {args.preset}, training seeds "
+        f"`{' '.join(['research/route_study.py', *sys.argv[1:]])}`: preset {args.preset}, training seeds "
         f"{' '.join(map(str, args.seeds))}, {minutes:.0f} min on {torch.get_num_threads()} threads.",
         "",
         "Configurations: "

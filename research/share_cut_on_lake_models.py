@@ -2,7 +2,7 @@
 the park's training scans for a model saved before it stored one), short and long range pooled: a one-seed look, for a
 model the study does not retrain (the full-supervision reference).
 
-    .venv/bin/python experiments/share_cut_on_lake_models.py data_lake [data_lake_seed1 ...]
+    .venv/bin/python research/share_cut_on_lake_models.py data_lake [data_lake_seed1 ...]
 
 About a minute a lake on two cores.
 """
@@ -15,12 +15,12 @@ import numpy as np
 import pandas as pd
 import torch
 from lakes import lake_model, lake_park
+from study import DECISION, share_cut_label
 
 from keepoff_dagster import presets
 from keepoff_dagster.resources.lake import default_lake_root
 from keepoff_dagster.segmentation.decision import decide, scan_cuts
 from keepoff_dagster.segmentation.evaluation import band_table, model_probability
-from keepoff_dagster.segmentation.study import DECISION, share_cut_label
 
 MODELS = ("stage1_route_model", "stage2_route_model", "full_supervision_reference")
 

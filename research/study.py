@@ -1,5 +1,6 @@
 """The route study: each configuration trained with several seeds on the labelled shards of one or more parks, and
-scored per range band, so that a lever is judged by a mean and a spread, never by one run.
+scored per range band, so that a lever is judged by a mean and a spread, never by one run. Research, beside the
+package: it imports the product, never the reverse.
 
 It calls what the product calls: `curriculum.train_curriculum` for every training, `pseudo.pseudo_label_scans`
 between stage 1 and stage 2 (a generator a training sequence, as the `pseudo_labels` asset seeds them),
@@ -93,12 +94,12 @@ def variants(config: CurriculumConfig) -> list[Variant]:
 def pseudo_labelled(model_artifact: dict, scans: ScanSet, config: CurriculumConfig, seed: int, device) -> np.ndarray:
     """Stage 1's pseudo-labels merged with the audio labels [n, W, W], a generator a training sequence (seed, index)
     as the `pseudo_labels` asset draws them."""
-    model, model_config = from_artifact(model_artifact)
+    model, _ = from_artifact(model_artifact)
     merged = np.empty_like(scans.labels)
     for index, sequence in enumerate(dict.fromkeys(scans.sequence_ids)):
         pick = np.flatnonzero(scans.sequence_ids == sequence)
         rng = np.random.default_rng([seed, index])
-        table, _ = pseudo_label_scans(model, scans.select(pick), config.pseudo, rng, None, device, model_config.get("route_cuts"))
+        table, _ = pseudo_label_scans(model, scans.select(pick), config.pseudo, rng, None, device)
         merged[pick] = np.stack([png_image(value) for value in table["pseudo_label_png"]])
     return merged
 

@@ -5,7 +5,7 @@ brightness, `segmentation/evaluation.threshold_predictions`). Here the same smoo
 at the threshold that best fits the training scans' audio labels instead (the only labels the weak model has), and
 both are scored on the test scans per range band, as the evaluation scores every method.
 
-    .venv/bin/python experiments/threshold_without_hand_labels.py --lake data_lake [--lake data_lake_seed1]
+    .venv/bin/python research/threshold_without_hand_labels.py --lake data_lake [--lake data_lake_seed1]
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--lake", action="append", required=True, help="a data lake with labelled_radar_shards (repeat)")
     parser.add_argument("--preset", default="demo", choices=presets.NAMES)
-    parser.add_argument("--out", default=str(ROOT / "experiments" / "results" / "threshold_without_hand_labels"))
+    parser.add_argument("--out", default=str(ROOT / "research" / "results" / "threshold_without_hand_labels"))
     args = parser.parse_args()
     table = pd.concat([park_rows(DataLake(root=str(Path(root).resolve())), args.preset) for root in args.lake])
     write_text_atomic(Path(args.out).with_suffix(".csv"), table.to_csv(index=False))

@@ -20,7 +20,7 @@ from keepoff_dagster.assets.audio import ClipSettings, ComparisonSettings, terra
 from keepoff_dagster.assets.raw import recording_catalogue
 from keepoff_dagster.assets.training import pseudo_labels
 from keepoff_dagster.assets.trajectory import FusionSettings, fused_trajectory
-from keepoff_dagster.audio import experiments
+from keepoff_dagster.audio import comparison
 from keepoff_dagster.audio.config import CnnConfig, TrainConfig
 from keepoff_dagster.audio.features import FeatureConfig
 from keepoff_dagster.audio.model import TerrainCNN
@@ -49,10 +49,10 @@ def devices_seen(monkeypatch) -> list:
     """Every device handed to the domain's torch entry points while the test runs (spied, then called through)."""
     seen: list = []
     entries = [
-        (experiments, "feature_comparison"),
-        (experiments, "clip_length_study"),
-        (experiments, "evaluate_on"),
-        (experiments, "traversal_test"),
+        (comparison, "feature_comparison"),
+        (comparison, "clip_length_study"),
+        (comparison, "evaluate_on"),
+        (comparison, "traversal_test"),
         (pseudo, "pseudo_label_scans"),
         (curriculum, "train_curriculum"),
         (route_evaluation, "route_masks"),

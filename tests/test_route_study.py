@@ -13,6 +13,15 @@ import pandas as pd
 import pytest
 import torch
 from conftest import labelled_shards
+from study import (
+    DECISION,
+    load_park,
+    markdown,
+    run_study,
+    share_cut_label,
+    summarise,
+    train_methods,
+)
 
 from keepoff_dagster.formats.cartesian import pixel_ranges
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
@@ -22,15 +31,6 @@ from keepoff_dagster.segmentation.curriculum import train_curriculum
 from keepoff_dagster.segmentation.data import ScanSet, load_scans, normalise
 from keepoff_dagster.segmentation.evaluation import band_table
 from keepoff_dagster.segmentation.metrics import RANGE_BANDS_M, evaluate_bands
-from keepoff_dagster.segmentation.study import (
-    DECISION,
-    load_park,
-    markdown,
-    run_study,
-    share_cut_label,
-    summarise,
-    train_methods,
-)
 from keepoff_dagster.segmentation.training import predict
 from keepoff_dagster.segmentation.unet import UNet
 
@@ -251,7 +251,7 @@ def test_a_drive_share_keeps_each_drives_first_scans_in_time_order() -> None:
 
 def test_the_study_command_writes_its_table_and_csv(tiny_lake: Path, tmp_path: Path) -> None:
     out = tmp_path / "results" / "study"
-    command = [sys.executable, str(ROOT / "experiments" / "route_study.py"), "--lake", str(tiny_lake), "--preset", "tiny"]
+    command = [sys.executable, str(ROOT / "research" / "route_study.py"), "--lake", str(tiny_lake), "--preset", "tiny"]
     command += ["--seeds", "0", "1", "--methods", "stage1", "--out", str(out)]
     command += ["--configuration", "short", "stage1.iterations=8", "--drive-share", "0.5"]
     done = subprocess.run(command, capture_output=True, text=True, timeout=300)
@@ -296,7 +296,7 @@ def test_the_lever_table_counts_a_run_two_studies_saved_once_and_tells_apart_run
     for path, iou in zip(paths, (0.2, 0.2, 0.6), strict=True):  # "again" saved first's runs; "other" has its own
         runs(iou).to_csv(path, index=False)
     out = tmp_path / "levers.md"
-    command = [sys.executable, str(ROOT / "experiments" / "lever_bands.py"), *map(str, paths), "--out", str(out)]
+    command = [sys.executable, str(ROOT / "research" / "lever_bands.py"), *map(str, paths), "--out", str(out)]
     done = subprocess.run(command, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     text = out.read_text()

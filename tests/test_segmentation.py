@@ -1,7 +1,6 @@
 """The route segmenter's parts: U-Net shapes and storage, the masked loss, batched augmentation, pseudo-labels, metrics."""
 
 import math
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -9,9 +8,7 @@ import pandas as pd
 import pytest
 import torch
 
-from keepoff_dagster.radar.shards import png_image
 from keepoff_dagster.segmentation.augment import AugmentConfig, CropSampler, elastic_field, warp
-from keepoff_dagster.segmentation.config import StageConfig
 from keepoff_dagster.segmentation.data import ScanSet, normalise, reduce_labels, reduce_truth
 from keepoff_dagster.segmentation.evaluation import goal_table
 from keepoff_dagster.segmentation.goals import Goals
@@ -20,19 +17,14 @@ from keepoff_dagster.segmentation.metrics import evaluate
 from keepoff_dagster.segmentation.pseudo import (
     PseudoLabelConfig,
     merge_labels,
-    pseudo_label_scans,
     pseudo_probability,
     tiled_probability,
 )
 from keepoff_dagster.segmentation.training import (
     UNLABELLED,
-    affinity_loss,
     class_weights,
     masked_loss,
-    new_model,
     pu_loss,
-    teacher_labels,
-    train_stage,
 )
 from keepoff_dagster.segmentation.unet import UNet, UNetConfig, from_artifact, load_artifact, to_artifact
 
@@ -142,49 +134,6 @@ def test_ring_cuts_label_each_rings_surest_pixels_as_far_as_the_decision_allows(
     assert not (merge_labels(np.full((width, width), 0.2), audio, config) == 1).any()
 
 
-class Sharp(torch.nn.Module):
-    """A stand-in segmenter sure of itself, and of grass most: the logit is four times the normalised pixel value, less 2."""
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return 4 * x - 2
-
-
-def test_route_map_pseudo_labels_keep_what_many_poses_confirm_and_drop_what_moves_with_the_radar() -> None:
-    # A drive north along x = 0 past a path 10 to 14 m east of it; every scan also shows a bright wedge 10 to 16 m
-    # ahead on the left, as a shadow does: it moves with the radar, so each place in it looks bright from few poses.
-    width, poses = 64, np.array([[0.0, 4.0 * k, math.pi / 2] for k in range(11)])
-    forward, right = np.meshgrid((width / 2 - 0.5 - np.arange(width)), np.arange(width) - width / 2 + 0.5, indexing="ij")
-    path, wedge = (right >= 10) & (right <= 14), (forward >= 10) & (forward <= 16) & (right >= -14) & (right <= -10)
-    image = np.where(path | wedge, 160, 100).astype(np.uint8)
-    n = len(poses)
-    scans = ScanSet(
-        np.array(["drive"] * n), np.arange(n), np.array(["short"] * n), np.repeat(image[None], n, 0),
-        np.full((n, width, width), 255, np.uint8), None, None, np.ones(n), poses,
-    )  # fmt: skip
-    config = PseudoLabelConfig(tile=16, stride=8, rotations=1, route_above=0.7, not_route_below=0.1)
-
-    def labels(config: PseudoLabelConfig) -> np.ndarray:
-        table, _ = pseudo_label_scans(Sharp(), scans, config, np.random.default_rng(0))
-        return np.stack([png_image(value) for value in table["pseudo_label_png"]])
-
-    tiles, mapped, routes, agreed = (labels(replace(config, route_map=use)) for use in ("off", "labels", "route", "agree"))
-    middle = slice(3, 8)  # scans whose view of the drive reaches both ways along the path
-    assert (tiles[middle][:, wedge] == 1).mean() > 0.9  # each scan alone calls the wedge route
-    assert (mapped[middle][:, wedge] == 1).mean() < 0.1  # the drive's other looks outvote it
-    inside = path & (np.abs(forward) < 24)  # short of the scan's edges, where the looks weighed by range are few
-    assert (mapped[middle][:, inside] == 1).mean() > 0.9  # the path every pose saw stays route
-    # Agreement keeps a scan's own labels where the map decides alike, and drops the wedge's route labels.
-    assert (agreed[middle][:, wedge] == 1).mean() < 0.1 and (agreed[middle][:, inside] == 1).mean() > 0.9
-    assert ((agreed == tiles) | (agreed == 255)).all()
-    # Route labels from the map, not-route labels from the scan: the wedge is no route, the path is, grass stays grass.
-    assert (routes[middle][:, wedge] == 1).mean() < 0.1 and (routes[middle][:, inside] == 1).mean() > 0.9
-    assert (routes[tiles == 0] != 255).all() and ((routes == 1) <= (mapped == 1)).all()
-    with pytest.raises(ValueError, match="pose"):
-        pseudo_label_scans(Sharp(), replace(scans, poses=None), replace(config, route_map="agree"), np.random.default_rng(0))
-    with pytest.raises(ValueError, match="route_map 'yes'"):
-        replace(config, route_map="yes")
-
-
 def test_label_and_truth_reduction() -> None:
     labels = np.array([[1, 255, 0, 255], [255, 255, 255, 1], [255, 255, 0, 0], [255, 255, 0, 255]], np.uint8)
     assert reduce_labels(labels, 2).tolist() == [[1, 255], [255, 0]]  # a block with both labels is unknown
@@ -240,24 +189,6 @@ def test_the_pu_loss_corrects_the_unlabelled_risk_and_stays_non_negative() -> No
     assert pu_loss(zero, both, prior=0.2).item() == pytest.approx(0.2 * math.log(2) + 0.8 * math.log(2))
 
 
-def test_the_affinity_loss_costs_a_boundary_between_unlike_scans_less_than_one_inside_a_like_region() -> None:
-    # A dark band (a path) down the middle of a bright scan; speckle-free so that the affinity is the band's edge alone.
-    scan = torch.full((1, 1, 32, 32), 2.0)
-    scan[..., 12:20] = -2.0  # 4 standard deviations of the normalised scan: a clear edge even once smoothed
-    options = {"window": 7, "distance_px": 2.0, "feature_sigma": 0.5}
-    along_the_path = torch.full_like(scan, -20.0)
-    along_the_path[..., 12:20] = 20.0
-    across_the_path = torch.full_like(scan, -20.0)
-    across_the_path[..., :16, :] = 20.0  # a label edge through both regions, at right angles to the path
-    uniform = torch.full_like(scan, 20.0)
-    assert affinity_loss(uniform, scan, **options).item() == pytest.approx(0.0, abs=1e-6)
-    assert affinity_loss(along_the_path, scan, **options) < 0.1 * affinity_loss(across_the_path, scan, **options)
-    # It reaches every pixel, labelled or not: an undecided prediction gets a gradient everywhere.
-    undecided = torch.zeros_like(scan, requires_grad=True)
-    (affinity_loss(undecided + 0.1 * scan, scan, **options)).backward()
-    assert bool((undecided.grad.abs() > 0).all())
-
-
 def test_normalise_removes_the_local_background() -> None:
     ramp = np.tile(np.linspace(0, 100, 64, dtype=np.float32), (64, 1))  # a slow trend, as grass brightness wanders
     path = ramp.copy()
@@ -293,40 +224,3 @@ def test_predictions_scale_up_before_the_decision_and_the_goals_are_each_checked
     ]
     over = goals["goal"] == "route IoU, short range, over the best single threshold"
     assert goals.loc[over, "bound"].item() == pytest.approx(0.39)
-
-
-class _Pointwise(torch.nn.Module):
-    """A teacher whose logit is a function of each pixel alone: the same on every exact view of a scan."""
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return 20 * x - 10
-
-
-def test_the_mean_teacher_labels_only_unlabelled_pixels_where_it_is_sure() -> None:
-    x = torch.zeros(2, 1, 16, 16)
-    x[:, :, 6:9, :] = 1.0  # a bright band: the teacher is sure it is route, and sure the rest is not
-    x[1, :, 0:2, :] = 0.5  # an unsure strip on the second scan
-    y = torch.full((2, 1, 16, 16), UNLABELLED, dtype=torch.uint8)
-    y[0, 0, 7, 3], y[0, 0, 0, 0], y[:, :, 15, :] = 0, 1, 255  # given labels, against the teacher; outside the scan
-    out = teacher_labels(_Pointwise(), x, y, 4, PseudoLabelConfig(route_above=0.9, not_route_below=0.1))
-    assert out[0, 0, 7, 3] == 0 and out[0, 0, 0, 0] == 1 and (out[:, :, 15, :] == 255).all()  # kept as given
-    assert (out[:, :, 6:9, 4:] == 1).all() and (out[:, :, 10:15, :] == 0).all()
-    assert (out[1, :, 0:2, :] == UNLABELLED).all()  # unsure: left to the loss's unlabelled risk
-
-
-def test_the_mean_teacher_needs_whole_scans_and_the_weight_average() -> None:
-    images = normalise(np.random.default_rng(0).integers(0, 255, (2, 32, 32)).astype(np.uint8))
-    labels = np.full((2, 32, 32), 255, np.uint8)
-    labels[:, 14:18, 4:28], labels[:, 2:6, 4:28] = 1, 0
-    model = UNet(UNetConfig(depth=2, width=4))
-    whole = StageConfig(crop=0, iterations=3, batch_size=2, log_every=1, route_prior=0.1, teacher_views=2)
-    rings = PseudoLabelConfig(rings=2)  # an untrained teacher passes no global cut, but labels each ring's surest
-    for bad in (replace(whole, crop=16), replace(whole, ema_share=0.0), replace(whole, route_prior=0.0)):
-        with pytest.raises(ValueError, match="a mean teacher needs whole scans"):
-            train_stage(model, images, labels, bad, seed=0)
-    first, again, alone = (
-        train_stage(new_model(UNetConfig(depth=2, width=4), 0), images, labels, config, 0, pseudo=rings).last_iterate
-        for config in (whole, whole, replace(whole, teacher_views=0))
-    )
-    assert all(torch.equal(first[k], again[k]) for k in first)  # seeded: the same weights
-    assert not all(torch.equal(first[k], alone[k]) for k in first)  # and the teacher's labels changed them

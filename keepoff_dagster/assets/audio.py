@@ -35,11 +35,10 @@ from keepoff_dagster.formats.errors import recorded_warnings
 from keepoff_dagster.formats.shards import decode_arrays, encode_arrays, read_shards
 from keepoff_dagster.resources import Compute, MlflowTracking
 from keepoff_dagster.resources.compute import SETTINGS_READ
-from keepoff_dagster.resources.mlflow import log_network
 from keepoff_dagster.resources.tables import parquet_metadata, table_metadata, warnings_metadata
 from keepoff_dagster.viz import confusion_png, feature_examples_png, png_markdown, reliability_png
 
-# The assets that train or run the CNN import torch (via audio.experiments, .model, .training)
+# The assets that train or run the CNN import torch (via audio.comparison, .model, .training)
 # in their bodies, so loading the code location does not.
 
 FEATURE_ASSETS = {"stft": "spectrograms", "mel": "mel_spectrograms", "gammatone": "gammatonegrams"}
@@ -199,14 +198,14 @@ def audio_feature_comparison(
 ) -> Output[pd.DataFrame]:
     """The paper's table: the CNN's test accuracy on each feature over seeds (trained alike), and the clip-length study
     (the catalogued sessions cut again at other lengths)."""
-    from keepoff_dagster.audio import experiments
+    from keepoff_dagster.audio import comparison
 
     device = compute.torch_device()
     train_config = config.train_config()
     folders = _by_feature(spectrograms, mel_spectrograms, gammatonegrams)
     datasets = {feature: _load_features(folders[feature], feature, terrain_audio_clips) for feature in feat.FEATURES}
-    features = experiments.feature_comparison(datasets, config.seeds, train_config, report=context.log.info, device=device)
-    lengths = experiments.clip_length_study(
+    features = comparison.feature_comparison(datasets, config.seeds, train_config, report=context.log.info, device=device)
+    lengths = comparison.clip_length_study(
         catalogued_sessions(recording_catalogue),
         config.clip_lengths,
         config.seeds,
@@ -217,9 +216,9 @@ def audio_feature_comparison(
         device=device,
     )
     table = pd.concat([features, lengths], ignore_index=True)
-    clip_lengths = experiments.summary_table(table[table["feature"] == "gammatone"], "clip_s")
+    clip_lengths = comparison.summary_table(table[table["feature"] == "gammatone"], "clip_s")
     mean_accuracy = features.groupby("feature")["accuracy"].mean()
-    matrices = {f"{f}, {len(config.seeds)} seeds summed": m for f, m in experiments.summed_confusions(features).items()}
+    matrices = {f"{f}, {len(config.seeds)} seeds summed": m for f, m in comparison.summed_confusions(features).items()}
     with tempfile.TemporaryDirectory() as tmp:
         confusions = png_markdown(
             confusion_png(matrices, list(TERRAINS), Path(tmp) / "confusions.png"), "confusion matrices", 1200
@@ -229,7 +228,7 @@ def audio_feature_comparison(
         Output(
             table,
             metadata={
-                "feature_table": MetadataValue.md(experiments.markdown_comparison(features)),
+                "feature_table": MetadataValue.md(comparison.markdown_comparison(features)),
                 "confusion_matrices": MetadataValue.md(confusions),
                 "clip_length_table": table_metadata(clip_lengths[["clip_s", "accuracy_mean", "accuracy_std", "seeds"]], digits=4),
                 **{f"accuracy_{k}": float(v) for k, v in mean_accuracy.items()},
@@ -250,66 +249,67 @@ def audio_terrain_classifier(
     gammatonegrams: UPath,
 ) -> Output[dict]:
     """The terrain CNN on the chosen feature (config.feature: one of the three feature sets; the paper's gammatonegram
-    by default), trained with augmented clips: state_dict plus config, with its MLflow run."""
-    import mlflow as mlflow_api
-
-    from keepoff_dagster.audio import experiments
-    from keepoff_dagster.audio.model import save_artifact
+    by default), trained with augmented clips at the length they were cut at: state_dict plus config, with its MLflow
+    run."""
+    from keepoff_dagster.audio import comparison
     from keepoff_dagster.audio.training import artifact as classifier_artifact
 
-    device = compute.torch_device()
     folder = _by_feature(spectrograms, mel_spectrograms, gammatonegrams)[config.feature]
     data = _load_features(folder, config.feature, terrain_audio_clips)
+    clip_s = float(terrain_audio_clips["clip_s"].iloc[0])  # what terrain_audio_clips cut (its ClipSettings.clip_s)
     train_config = config.train_config()
-    with mlflow.start_run(context) as run:
-        mlflow_api.log_params(
-            {
-                "feature": config.feature,
-                "clip_s": 0.5,
-                "seed": compute.seed,
-                "epochs": train_config.epochs,
-                "patience": train_config.patience,
-                "batch_size": train_config.batch_size,
-                "learning_rate": train_config.learning_rate,
-                "width": train_config.cnn.width,
-                **{f"augment_{k}": v for k, v in asdict(train_config.augment).items()},
-            }
-        )
+    with mlflow.run(context) as run:
+        run.log(params=_classifier_params(config.feature, clip_s, compute.seed, train_config))
 
         def on_epoch(epoch: int, row: dict[str, float]) -> None:
-            mlflow_api.log_metrics({k: v for k, v in row.items() if k != "epoch"}, step=epoch)
+            run.log(metrics={k: v for k, v in row.items() if k != "epoch"}, step=epoch)
             context.log.info(f"epoch {epoch}: train loss {row['train_loss']:.4f}, validation accuracy {row['val_accuracy']:.4f}")
 
-        model, result, matrix, history = experiments.evaluate_on(data, train_config, compute.seed, on_epoch, device)
-        mlflow_api.log_metrics({f"test_{k}": v for k, v in result.items() if k not in ("test_clips", "epochs")})
-        artifact = classifier_artifact(model, config.feature, 0.5, feat.FeatureConfig(), train_config)
+        device = compute.torch_device()
+        model, result, matrix, history = comparison.evaluate_on(data, train_config, compute.seed, on_epoch, device)
+        run.log(metrics={f"test_{k}": v for k, v in result.items() if k not in ("test_clips", "epochs")})
+        artifact = classifier_artifact(model, config.feature, clip_s, feat.FeatureConfig(), train_config)
         with tempfile.TemporaryDirectory() as tmp:
-            picture = confusion_png(
-                {f"{config.feature}: held-out test clips": matrix}, list(TERRAINS), Path(tmp) / "confusion_matrix.png"
-            )
-            save_artifact(Path(tmp) / "audio_terrain_classifier.pt", artifact)
-            mlflow_api.log_artifact(str(picture))
-            mlflow_api.log_artifact(str(Path(tmp) / "audio_terrain_classifier.pt"))
-            image = png_markdown(picture, "confusion matrix")
-        model_uri = log_network(artifact, data.x[:1, None].astype(np.float32))  # one clip: the input example
-        link = mlflow.run_link(run)
-    return new_version(
-        context,
-        Output(
-            artifact,
-            metadata={
-                "test_accuracy": result["accuracy"],
-                "test_clips": result["test_clips"],
-                "epochs": len(history),
-                "accuracy_bound": config.accuracy_bound,
-                "mlflow_model": model_uri,
-                "feature": config.feature,
-                "confusion_matrix": MetadataValue.md(image),
-                "mlflow_run": MetadataValue.url(link),
-                **{k: v for k, v in result.items() if k.startswith(("precision_", "recall_"))},
-            },
-        ),
-    )
+            files = _classifier_files(artifact, config.feature, matrix, Path(tmp))
+            run.log(files=files)
+            image = png_markdown(files[0], "confusion matrix")
+        run.log_model(artifact, data.x[:1, None].astype(np.float32))  # one clip: the input example
+    metadata = {
+        "test_accuracy": result["accuracy"],
+        "test_clips": result["test_clips"],
+        "epochs": len(history),
+        "accuracy_bound": config.accuracy_bound,
+        "feature": config.feature,
+        "clip_s": clip_s,
+        "confusion_matrix": MetadataValue.md(image),
+        **run.metadata(),
+        **{k: v for k, v in result.items() if k.startswith(("precision_", "recall_"))},
+    }
+    return new_version(context, Output(artifact, metadata=metadata))
+
+
+def _classifier_params(feature: str, clip_s: float, seed: int, train_config: "TrainConfig") -> dict:
+    """What the MLflow run records of the classifier's training: feature, clip length, seed, optimiser, augmentation."""
+    return {
+        "feature": feature,
+        "clip_s": clip_s,
+        "seed": seed,
+        "epochs": train_config.epochs,
+        "patience": train_config.patience,
+        "batch_size": train_config.batch_size,
+        "learning_rate": train_config.learning_rate,
+        "width": train_config.cnn.width,
+        **{f"augment_{k}": v for k, v in asdict(train_config.augment).items()},
+    }
+
+
+def _classifier_files(artifact: dict, feature: str, matrix: np.ndarray, folder: Path) -> list[Path]:
+    """The run's files in `folder`: the held-out confusion matrix (PNG) and the classifier's model file."""
+    from keepoff_dagster.audio.model import save_artifact
+
+    picture = confusion_png({f"{feature}: held-out test clips": matrix}, list(TERRAINS), folder / "confusion_matrix.png")
+    save_artifact(folder / "audio_terrain_classifier.pt", artifact)
+    return [picture, folder / "audio_terrain_classifier.pt"]
 
 
 @asset(
@@ -326,13 +326,13 @@ def traversal_terrain(
 
     Where the sequence has ground truth: the accuracy, and how far the confidence can be trusted (ECE, reliability).
     """
-    from keepoff_dagster.audio import experiments
+    from keepoff_dagster.audio import comparison
     from keepoff_dagster.audio.model import from_artifact
 
     model, model_config = from_artifact(audio_terrain_classifier)
     sequence = catalogued_sequence(recording_catalogue, context.partition_key)
     with recorded_warnings() as warned:  # a truncated WAV, say: recorded in the metadata, not only logged
-        predictions, result = experiments.traversal_test(model, model_config, sequence, compute.torch_device())
+        predictions, result = comparison.traversal_test(model, model_config, sequence, compute.torch_device())
     predictions.insert(0, "sequence_id", context.partition_key)
     metadata = {"clips": len(predictions), **{f"share_{t}": float((predictions["terrain"] == t).mean()) for t in TERRAINS}}
     metadata |= warnings_metadata(context, warned)

@@ -1,7 +1,9 @@
 """Evaluation group: the segmenters on the unseen test places, and the stage-2 model registered when it passes."""
 
 import tempfile
+from collections.abc import Iterable, Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -28,7 +30,7 @@ from keepoff_dagster.assets.partitions import of_split
 from keepoff_dagster.assets.versions import new_version
 from keepoff_dagster.records import latest_check_evaluation, latest_materialisation
 from keepoff_dagster.resources import Compute, MlflowTracking
-from keepoff_dagster.resources.mlflow import ALIAS, CHALLENGER, MODEL_NAME, download_champion, download_network
+from keepoff_dagster.resources.mlflow import ALIAS, CHALLENGER, MODEL_NAME
 from keepoff_dagster.resources.tables import table_metadata
 from keepoff_dagster.segmentation.goals import ChampionRule, Gate, Goals
 from keepoff_dagster.viz import image_grid_png, overlay, png_markdown
@@ -46,6 +48,12 @@ METHODS = {
     "all_route": "all route",
     "champion": "the registered champion (before this evaluation)",
 }
+if TYPE_CHECKING:
+    import torch
+
+    from keepoff_dagster.segmentation.config import CurriculumConfig
+    from keepoff_dagster.segmentation.data import ScanSet
+
 GATE_CHECK = "stage2_beats_the_label_free_baselines"  # blocking: the registry's bar
 RESEARCH_CHECK = "stage2_research_goals"  # not blocking: the research goals, reported
 GATED_AGAINST = ("share_threshold", "audio_threshold", "no_curriculum")  # what a user has without stage 2
@@ -131,83 +139,111 @@ def route_segmentation_evaluation(
 ):
     """Pixel accuracy, route IoU (per range mode), precision, recall and never-driven-path scores on the test
     sequences' hand-labelled scans, at the stored Cartesian geometry; the goals the registration is gated on."""
-    import mlflow as mlflow_api
-
     from keepoff_dagster.segmentation.data import load_scans
-    from keepoff_dagster.segmentation.decision import mode_cut
-    from keepoff_dagster.segmentation.evaluation import (
-        band_table,
-        gate_table,
-        goal_table,
-        label_free_threshold_predictions,
-        route_masks,
-        score_table,
-        smoothed_scans,
-        threshold_predictions,
-    )
-    from keepoff_dagster.segmentation.metrics import RANGE_BANDS_M, band_key, band_name
     from keepoff_dagster.segmentation.unet import load_artifact
 
     preset = compute.preset().curriculum
-    device = compute.torch_device()
-    test = of_split(labelled_radar_shards, "test")
-    scans = load_scans(list(test.values()), None)  # the stored geometry: what is scored
+    scans = load_scans(list(of_split(labelled_radar_shards, "test").values()), None)  # the stored geometry: what is scored
     if scans.hand_labels is None:
         raise ValueError("the test sequences have no hand-labelled masks to evaluate against")
-    stored = scans.images.shape[-1]
-    factor = stored // preset.train_width
     models = {
         "stage1": stage1_route_model,
         "stage2": stage2_route_model,
         "no_curriculum": no_curriculum_baseline,
         "full_supervision": full_supervision_reference,
     }
-    champion = download_champion(mlflow.resolved_tracking_uri())  # scored here too, for the champion rule
+    champion = mlflow.champion()  # scored here too, for the champion rule
     if champion is not None:
         models["champion"] = load_artifact(champion[0])
-    # each model as the product predicts: its weight average, over its views, scaled up, cut where it stores
+    training = of_split(labelled_radar_shards, "train").values()
+    predictions, cuts, threshold = _predictions(models, scans, training, preset, compute.torch_device())
+    table, bands, gate, goals = tables = _tables(predictions, scans, config)
+    for shown in tables:
+        context.log.info("\n" + shown.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    by_method = table.set_index("method")
+    figures, passed = _stage2_figures(by_method.loc[METHODS["stage2"]]), missed_bars(gate).empty
+    identity = scored_identity(stage2_route_model, champion, models.get("champion"), by_method, config.champion_rule())
+    context.log.info(f"scored {identity['scored_model']}: {identity['decision']} ({identity['decision_reason']})")
+    with mlflow.run(context) as run, tempfile.TemporaryDirectory() as tmp:
+        run.log(
+            params={"test_scans": len(scans), "preset": compute.training_preset, "threshold": threshold},
+            metrics=_metrics(predictions, by_method, bands) | cuts,
+            tags={"registration": "allowed: the gate passed" if passed else f"blocked by {GATE_CHECK}"}
+            | {f"keepoff.{k}": v for k, v in identity.items()},
+            files=_evaluation_files(tables, _figure_panels(scans, predictions["stage2"], config.figure_scans), Path(tmp)),
+        )
+        image = png_markdown(Path(tmp) / "test_scans.png", "test scans: scan, hand labels, weak labels, stage 2", max_width=1100)
+    geometry = f"{scans.images.shape[-1]} px stored, models at {preset.train_width} px, predictions scaled up before the decision"
+    shown = dict(zip(("evaluation", "evaluation_by_range", "gate", "goals"), map(table_metadata, tables), strict=True))
+    metadata = {**shown, "test_scans": len(scans), "geometry": geometry, **figures, **cuts, **identity}
+    yield new_version(context, Output(table, metadata={**metadata, "figure": MetadataValue.md(image), **run.metadata()}))
+    yield from _check_results(gate, goals, figures)
+
+
+def _tables(
+    predictions: dict[str, np.ndarray], scans: "ScanSet", config: EvaluationSettings
+) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+    """(scores a method, scores a method and range band, the gate, the research goals)."""
+    from keepoff_dagster.segmentation.evaluation import band_table, gate_table, goal_table, score_table
+
+    labelled = {METHODS[key]: predicted for key, predicted in predictions.items()}
+    table, bands = score_table(labelled, scans), band_table(labelled, scans)
+    gate = gate_table(table, METHODS["stage2"], [METHODS[k] for k in GATED_AGAINST], METHODS["all_route"], config.gate())
+    goals = goal_table(table, METHODS["stage2"], METHODS["full_supervision"], METHODS["threshold"], config.goals())
+    return table, bands, gate, goals
+
+
+def _evaluation_files(tables: tuple[pd.DataFrame, ...], panels: list, folder: Path) -> list[Path]:
+    """The run's files in `folder`: the figure grid (test_scans.png) and every table as markdown (evaluation.md)."""
+    grid = image_grid_png(panels, folder / "test_scans.png", columns=4, size=2.8)
+    markdown = "\n\n".join(t.to_markdown(index=False, floatfmt=".3f") for t in tables)
+    (folder / "evaluation.md").write_text(markdown + "\n")
+    return [grid, folder / "evaluation.md"]
+
+
+def _predictions(
+    models: dict[str, dict], scans: "ScanSet", training: Iterable[UPath], preset: "CurriculumConfig", device: "torch.device"
+) -> tuple[dict[str, np.ndarray], dict[str, float], float]:
+    """Every method's decisions on the test scans [n, W, W] (each model as the product predicts: its weight average,
+    over its views, scaled up, cut where it stores; the thresholds on the box-smoothed scans; all route), each model's
+    and each label-free threshold's cut per range mode, and the oracle threshold's value."""
+    from keepoff_dagster.segmentation.data import load_scans
+    from keepoff_dagster.segmentation.decision import mode_cut
+    from keepoff_dagster.segmentation.evaluation import (
+        label_free_threshold_predictions,
+        route_masks,
+        smoothed_scans,
+        threshold_predictions,
+    )
+
     predictions = {key: route_masks(artifact, scans.images, scans.range_modes, device) for key, artifact in models.items()}
     cuts = {  # where each model decides, per range mode (segmentation.decision; p >= 0.5 where it stores none)
         f"{key}_route_cut_{mode}": mode_cut(artifact["config"].get("route_cuts"), mode)
         for key, artifact in models.items()
         for mode in sorted(set(scans.range_modes))
     }
-    box = preset.threshold_box * factor
+    box = preset.threshold_box * (scans.images.shape[-1] // preset.train_width)
     smoothed = smoothed_scans(scans.images, box)
     predictions["threshold"], best = threshold_predictions(scans, box, smoothed)
-    training = (load_scans([folder], None) for folder in of_split(labelled_radar_shards, "train").values())  # a drive at a time
-    label_free, label_free_cuts = label_free_threshold_predictions(training, scans, smoothed, box, preset.route_share)
+    drives = (load_scans([folder], None) for folder in training)  # a training drive at a time
+    label_free, label_free_cuts = label_free_threshold_predictions(drives, scans, smoothed, box, preset.route_share)
     predictions["share_threshold"], predictions["audio_threshold"] = label_free["share"], label_free["audio"]
     predictions["all_route"] = np.ones_like(scans.hand_labels)
-    labelled = {METHODS[key]: predicted for key, predicted in predictions.items()}
-    table = score_table(labelled, scans)
-    bands = band_table(labelled, scans)
-    gate = gate_table(table, METHODS["stage2"], [METHODS[k] for k in GATED_AGAINST], METHODS["all_route"], config.gate())
-    goals = goal_table(table, METHODS["stage2"], METHODS["full_supervision"], METHODS["threshold"], config.goals())
-    by_method = table.set_index("method")
-    stage2 = by_method.loc[METHODS["stage2"]]
-    context.log.info("\n" + table.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
-    context.log.info("\n" + bands.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
-    context.log.info("\n" + gate.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
-    context.log.info("\n" + goals.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
-    picks = np.linspace(0, len(scans) - 1, config.figure_scans).round().astype(int)
-    panels = []
-    for k in picks:
-        panels += [
-            (
-                f"{scans.sequence_ids[k]} {scans.timestamps[k]}",
-                overlay(scans.images[k], np.full(scans.images[k].shape, 255, np.uint8)),
-            ),
-            ("hand labels", overlay(scans.images[k], scans.hand_labels[k])),
-            ("weak (audio) labels", overlay(scans.images[k], scans.labels[k])),
-            (METHODS["stage2"], overlay(scans.images[k], predictions["stage2"][k])),
-        ]
-    figures = {  # the stage-2 figures a run compares by: asset and check metadata, to 3 places
-        f"stage2_{k}": round(float(stage2[k]), 3)
-        for k in ("pixel_accuracy", "route_iou", "route_iou_short", "route_iou_long", "precision", "recall", "undriven_route_iou")
-        if k in stage2 and pd.notna(stage2[k])
-    }
-    metrics = {  # every method's scores, prefixed by method, at full precision
+    return predictions, cuts | label_free_cuts, best["threshold"]
+
+
+def _stage2_figures(stage2: pd.Series) -> dict[str, float]:
+    """The stage-2 figures a run compares by (asset and check metadata), to 3 places."""
+    names = ("pixel_accuracy", "route_iou", "route_iou_short", "route_iou_long", "precision", "recall", "undriven_route_iou")
+    return {f"stage2_{k}": round(float(stage2[k]), 3) for k in names if k in stage2 and pd.notna(stage2[k])}
+
+
+def _metrics(predictions: dict, by_method: pd.DataFrame, bands: pd.DataFrame) -> dict[str, float]:
+    """Every method's scores at full precision, prefixed by method (e.g. stage2_route_iou), and by range band (e.g.
+    stage2_short_15_30m_route_iou): MLflow's compare view shows them side by side."""
+    from keepoff_dagster.segmentation.metrics import RANGE_BANDS_M, band_key, band_name
+
+    metrics = {
         f"{key}_{column}": float(value)
         for key in predictions
         for column, value in by_method.loc[METHODS[key]].items()
@@ -215,47 +251,31 @@ def route_segmentation_evaluation(
     }
     keys = {label: key for key, label in METHODS.items()}
     band_keys = {band_name(band): band_key(band) for mode in RANGE_BANDS_M.values() for band in mode}
-    for row in bands[bands["band"] != "all"].itertuples():  # e.g. stage2_short_15_30m_route_iou
+    for row in bands[bands["band"] != "all"].itertuples():
         prefix = f"{keys[row.method]}_{row.range_mode}_{band_keys[row.band]}"
         for column in ("route_iou", "precision", "recall", "undriven_route_recall"):
             if pd.notna(getattr(row, column)):
                 metrics[f"{prefix}_{column}"] = float(getattr(row, column))
+    return metrics
+
+
+def _figure_panels(scans: "ScanSet", stage2: np.ndarray, count: int) -> list[tuple[str, np.ndarray]]:
+    """`count` test scans spread over the set, four panels each: the scan, its hand labels, its weak labels, stage 2."""
+    panels = []
+    for k in np.linspace(0, len(scans) - 1, count).round().astype(int):
+        image = scans.images[k]
+        panels += [
+            (f"{scans.sequence_ids[k]} {scans.timestamps[k]}", overlay(image, np.full(image.shape, 255, np.uint8))),
+            ("hand labels", overlay(image, scans.hand_labels[k])),
+            ("weak (audio) labels", overlay(image, scans.labels[k])),
+            (METHODS["stage2"], overlay(image, stage2[k])),
+        ]
+    return panels
+
+
+def _check_results(gate: pd.DataFrame, goals: pd.DataFrame, figures: dict) -> Iterator[AssetCheckResult]:
+    """The gate (blocking) and the research goals (a warning); a failed gate fails the run, naming the bars missed."""
     passed = missed_bars(gate).empty
-    identity = scored_identity(stage2_route_model, champion, models.get("champion"), by_method, config.champion_rule())
-    context.log.info(f"scored {identity['scored_model']}: {identity['decision']} ({identity['decision_reason']})")
-    with mlflow.start_run(context) as run, tempfile.TemporaryDirectory() as tmp:
-        grid = image_grid_png(panels, Path(tmp) / "test_scans.png", columns=4, size=2.8)
-        markdown = "\n\n".join(t.to_markdown(index=False, floatfmt=".3f") for t in (table, bands, gate, goals))
-        (Path(tmp) / "evaluation.md").write_text(markdown + "\n")
-        mlflow_api.log_params({"test_scans": len(scans), "preset": compute.training_preset, "threshold": best["threshold"]})
-        mlflow_api.log_metrics(metrics | cuts | label_free_cuts)
-        mlflow_api.set_tag("registration", "allowed: the gate passed" if passed else f"blocked by {GATE_CHECK}")
-        mlflow_api.set_tags({f"keepoff.{k}": v for k, v in identity.items()})
-        mlflow_api.log_artifact(str(grid))
-        mlflow_api.log_artifact(str(Path(tmp) / "evaluation.md"))
-        image = png_markdown(grid, "test scans: scan, hand labels, weak labels, stage 2", max_width=1100)
-        link = mlflow.run_link(run)
-    yield new_version(
-        context,
-        Output(
-            table,
-            metadata={
-                "evaluation": table_metadata(table),
-                "evaluation_by_range": table_metadata(bands),
-                "gate": table_metadata(gate),
-                "goals": table_metadata(goals),
-                "test_scans": len(scans),
-                "geometry": f"{stored} px stored, models at {preset.train_width} px, predictions scaled up before the decision",
-                **figures,
-                **cuts,
-                **label_free_cuts,
-                **identity,
-                "figure": MetadataValue.md(image),
-                "mlflow_run": MetadataValue.url(link),
-                "mlflow_run_id": run.info.run_id,
-            },
-        ),
-    )
     yield AssetCheckResult(
         check_name=GATE_CHECK,
         passed=passed,
@@ -344,66 +364,29 @@ def registered_route_model(context: AssetExecutionContext, mlflow: MlflowTrackin
     """The stage-2 model that the evaluation scored (its MLflow model, checked by weights hash) registered as a new
     version of `keepoff-route-segmenter`: `@champion` if it beat the champion by the margin in that evaluation, else
     `@challenger`. Refused when the evaluation's check did not pass or the logged weights are not the scored ones."""
-    import mlflow as mlflow_api
-
     from keepoff_dagster.segmentation.unet import load_artifact, weights_digest
 
     scored = passed_evaluation(context.instance)
     model_uri, digest, decision = (str(scored.get(k, "")) for k in ("scored_model", "scored_weights_sha256", "decision"))
     if not model_uri or not digest:
         raise Failure(description="the evaluation names no scored model and weights hash: evaluate again")
-    tracking = mlflow.resolved_tracking_uri()
-    client = mlflow_api.MlflowClient(tracking)
+    reason = str(scored["decision_reason"])
     if decision == "unchanged":
         context.log.info(f"{model_uri} is already @{ALIAS} (version {scored['champion_version']}): nothing registered")
-        return new_version(
-            context,
-            MaterializeResult(
-                metadata={
-                    "name": MODEL_NAME,
-                    "version": str(scored["champion_version"]),
-                    "alias": ALIAS,
-                    "decision": str(scored["decision_reason"]),
-                    "uri": f"models:/{MODEL_NAME}@{ALIAS}",
-                }
-            ),
-        )
-    logged = load_artifact(download_network(model_uri, tracking))  # validated as any model file
+        version = str(scored["champion_version"])
+        metadata = {"name": MODEL_NAME, "version": version, "alias": ALIAS, "decision": reason}
+        metadata["uri"] = f"models:/{MODEL_NAME}@{ALIAS}"
+        return new_version(context, MaterializeResult(metadata=metadata))
+    logged = load_artifact(mlflow.network(model_uri))  # validated as any model file
     if weights_digest(logged["state_dict"]) != digest:
         raise Failure(description=f"{model_uri} does not hold the weights the evaluation scored ({digest[:12]}): refused")
-    model_id = model_uri.removeprefix("models:/")
-    run_id = client.get_logged_model(model_id).source_run_id
-    if not client.search_registered_models(filter_string=f"name = '{MODEL_NAME}'"):
-        client.create_registered_model(MODEL_NAME, description="keepoff stage-2 route segmenter (pyfunc: state_dict + config)")
     alias = ALIAS if decision == "champion" else CHALLENGER
     comparison = {k: str(v) for k, v in scored.items() if k.startswith(("scored_", "champion_", "decision"))}
-    version = client.create_model_version(
-        MODEL_NAME,
-        source=model_uri,
-        run_id=run_id,
-        model_id=model_id,
-        description=f"@{alias}: {scored['decision_reason']}",
-        tags={**comparison, "evaluation_run": str(scored.get("mlflow_run_id", ""))},
-    )
-    client.set_registered_model_alias(MODEL_NAME, alias, version.version)
-    context.log.info(f"registered {MODEL_NAME} version {version.version} ({model_uri}) as @{alias}: {scored['decision_reason']}")
-    return new_version(
-        context,
-        MaterializeResult(
-            metadata={
-                "name": MODEL_NAME,
-                "version": str(version.version),
-                "alias": alias,
-                "decision": str(scored["decision_reason"]),
-                "uri": f"models:/{MODEL_NAME}@{alias}",
-                "logged_model": model_uri,
-                "weights_sha256": digest,
-                "run_id": run_id,
-                "mlflow_run": MetadataValue.url(mlflow.run_link(client.get_run(run_id))),
-                "mlflow_model": MetadataValue.url(f"{mlflow.ui_address()}/#/models/{MODEL_NAME}/versions/{version.version}"),
-            },
-        ),
-    )
+    tags = {**comparison, "evaluation_run": str(scored.get("mlflow_run_id", ""))}
+    registered = mlflow.register(model_uri, alias, f"@{alias}: {reason}", tags)
+    context.log.info(f"registered {MODEL_NAME} version {registered['version']} ({model_uri}) as @{alias}: {reason}")
+    metadata = {**registered, "decision": reason, "weights_sha256": digest}
+    return new_version(context, MaterializeResult(metadata=metadata))
 
 
 EVALUATION_ASSETS = [route_segmentation_evaluation, registered_route_model]

@@ -1,7 +1,7 @@
 """Radar group: each sequence's scans motion-compensated, weakly labelled from the wheel tracks, written as shards."""
 
 import tempfile
-from dataclasses import fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import cv2
@@ -12,7 +12,7 @@ from pydantic import Field
 
 from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
 from keepoff_dagster.assets.versions import new_version
-from keepoff_dagster.formats import RadarScan, scan_to_cartesian
+from keepoff_dagster.formats import RadarConfig, RadarScan, Sequence, scan_to_cartesian
 from keepoff_dagster.formats.cartesian import CartesianConfig
 from keepoff_dagster.formats.catalogue import SPLITS
 from keepoff_dagster.formats.errors import recorded_warnings
@@ -31,7 +31,7 @@ LABELS = LabelConfig()  # the one source of the labelling's defaults
 
 
 class LabellingSettings(Config):
-    cart_width: int = Field(0, ge=0, description="Cartesian width, pixels; 0: the preset's (formats.md section 5)")
+    cart_width: int = Field(0, ge=0, description="Cartesian width, pixels; 0: the preset's (docs/formats.md section 5)")
     short_range_resolution_m: float = Field(0.0, ge=0, description="metres a pixel at short range; 0: the preset's")
     long_range_resolution_m: float = Field(0.0, ge=0, description="metres a pixel at long range; 0: the preset's")
     min_confidence: float = Field(LABELS.min_confidence, description="audio predictions below this stay unknown (255)")
@@ -113,57 +113,24 @@ def labelled_radar_shards(
     """Every scan in Cartesian, motion-compensated with the fused poses, with the wheel tracks painted in; Parquet shards
     (streamed through the shard writer into a staging folder, which the dataset IO manager moves into place)."""
     sequence = catalogued_sequence(recording_catalogue, context.partition_key)
-    split = sequence.root.parent.name  # raw/<split>/<sequence_id> (formats.md section 1)
+    split = sequence.root.parent.name  # raw/<split>/<sequence_id> (docs/formats.md section 1)
     if split not in SPLITS:
         raise ValueError(f"{sequence.root}: not under raw/train or raw/test, so of no split")
-    radar = sequence.config.radar
     cartesian = config.cartesian(compute.preset().geometry)
-    labels = config.labels()
-    resolution = cartesian.resolution(radar.range_mode)
     folder = lake.staging_folder(f"labelled_radar_shards-{context.partition_key}")
-    stats, previews = [], []
-    most_turning: tuple[RadarScan, LabelledScan] | None = None  # for the before/after picture
-    total = len(sequence.scan_timestamps)
-    preview_at = set(np.linspace(0, total - 1, 3).round().astype(int).tolist())
-    with ShardWriter(folder) as writer, recorded_warnings() as warned:
-        for k, scan in enumerate(sequence.iter_scans()):
-            labelled = label_scan(scan, sequence, fused_trajectory, terrain_labelled_trajectory, cartesian, labels)
-            row = shard_row(labelled, context.partition_key, split, radar.range_mode, radar.range_resolution_m, resolution)
-            writer.add(row)
-            stats.append(_scan_stats(labelled))
-            if k in preview_at:
-                previews.append(labelled)
-            if most_turning is None or abs(labelled.sweep_turn_deg) > abs(most_turning[1].sweep_turn_deg):
-                most_turning = (scan, labelled)
-            if (k + 1) % 20 == 0 or k + 1 == total:
-                context.log.info(f"{context.partition_key}: {k + 1}/{total} scans labelled, {len(writer.files)} shard files")
-    scans = pd.DataFrame(stats)
+    tracks = terrain_labelled_trajectory
+    with recorded_warnings() as warned:
+        labelled = _label_scans(context, sequence, split, fused_trajectory, tracks, cartesian, config, folder)
+    scans = labelled.stats
     metadata = {
         **warnings_metadata(context, warned),
         "scans": len(scans),
-        "shard_mb": round(sum(p.stat().st_size for p in writer.files) / 1e6, 1),
+        "shard_mb": round(sum(p.stat().st_size for p in labelled.files) / 1e6, 1),
         **parquet_metadata(SCHEMA, len(scans)),
         "median_labelled_pixels": float(scans["labelled"].median()),
         "route_pixels_per_scan": float(scans["route"].mean()),
+        **_label_pictures(labelled, sequence.config.radar, cartesian, config.turning_deg),
     }
-    with tempfile.TemporaryDirectory() as tmp:
-        panels = []
-        for s in previews:
-            panels.append((f"{s.timestamp_us}: weak labels", overlay(s.image, s.labels)))
-            if s.hand_labels is not None:
-                panels.append(("hand labels", overlay(s.image, s.hand_labels)))
-        grid = image_grid_png(panels, Path(tmp) / "labels.png", columns=2 if previews[0].hand_labels is not None else 3)
-        metadata["labelled_scans"] = MetadataValue.md(png_markdown(grid, "scans with weak labels"))
-        if previews[0].hand_labels is not None:
-            quality = _quality_table(scans, config.turning_deg)
-            metadata["label_quality"] = table_metadata(quality)
-            for key, value in quality.iloc[0].items():
-                if key not in ("scans", "image"):
-                    metadata[key] = round(float(value), 4)
-            before_after = _compensation_picture(
-                *most_turning, radar.range_resolution_m, resolution, Path(tmp) / "compensation.png"
-            )
-            metadata["motion_compensation"] = MetadataValue.md(png_markdown(before_after, "before and after motion compensation"))
     schema_check = _schema_check(folder, len(scans))  # before the folder moves into place
     yield new_version(context, Output(folder, metadata=metadata))
     labelled_share = float((scans["labelled"] >= config.min_labelled_pixels).mean())
@@ -177,6 +144,73 @@ def labelled_radar_shards(
         },
     )
     yield schema_check
+
+
+@dataclass
+class LabelledSequence:
+    """What labelling a sequence's scans left besides its shards: each scan's statistics, three scans to show, the scan
+    that turned most in its sweep (before and after motion compensation), and the shard files written."""
+
+    stats: pd.DataFrame
+    previews: list[LabelledScan]
+    most_turning: tuple[RadarScan, LabelledScan]
+    files: list[Path]
+
+
+def _label_scans(
+    context: AssetExecutionContext,
+    sequence: Sequence,
+    split: str,
+    fused: pd.DataFrame,
+    wheel_tracks: pd.DataFrame,
+    cartesian: CartesianConfig,
+    config: LabellingSettings,
+    folder: Path,
+) -> LabelledSequence:
+    """Every scan of the sequence labelled (`label_scan`) and streamed into shards in `folder`, one scan in memory."""
+    radar, key = sequence.config.radar, context.partition_key
+    resolution, labels = cartesian.resolution(radar.range_mode), config.labels()
+    stats, previews = [], []
+    most_turning: tuple[RadarScan, LabelledScan] | None = None
+    total = len(sequence.scan_timestamps)
+    preview_at = set(np.linspace(0, total - 1, 3).round().astype(int).tolist())
+    with ShardWriter(folder) as writer:
+        for k, scan in enumerate(sequence.iter_scans()):
+            labelled = label_scan(scan, sequence, fused, wheel_tracks, cartesian, labels)
+            writer.add(shard_row(labelled, key, split, radar.range_mode, radar.range_resolution_m, resolution))
+            stats.append(_scan_stats(labelled))
+            if k in preview_at:
+                previews.append(labelled)
+            if most_turning is None or abs(labelled.sweep_turn_deg) > abs(most_turning[1].sweep_turn_deg):
+                most_turning = (scan, labelled)
+            if (k + 1) % 20 == 0 or k + 1 == total:
+                context.log.info(f"{key}: {k + 1}/{total} scans labelled, {len(writer.files)} shard files")
+    return LabelledSequence(pd.DataFrame(stats), previews, most_turning, list(writer.files))
+
+
+def _label_pictures(labelled: LabelledSequence, radar: RadarConfig, cartesian: CartesianConfig, turning_deg: float) -> dict:
+    """The metadata people look at: scans with their weak (and hand) labels, and, where hand labels exist, the labels'
+    quality table and the most-turning scan before and after motion compensation."""
+    previews, resolution = labelled.previews, cartesian.resolution(radar.range_mode)
+    metadata = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        panels = []
+        for s in previews:
+            panels.append((f"{s.timestamp_us}: weak labels", overlay(s.image, s.labels)))
+            if s.hand_labels is not None:
+                panels.append(("hand labels", overlay(s.image, s.hand_labels)))
+        grid = image_grid_png(panels, Path(tmp) / "labels.png", columns=2 if previews[0].hand_labels is not None else 3)
+        metadata["labelled_scans"] = MetadataValue.md(png_markdown(grid, "scans with weak labels"))
+        if previews[0].hand_labels is not None:
+            quality = _quality_table(labelled.stats, turning_deg)
+            metadata["label_quality"] = table_metadata(quality)
+            for key, value in quality.iloc[0].items():
+                if key not in ("scans", "image"):
+                    metadata[key] = round(float(value), 4)
+            picture = Path(tmp) / "compensation.png"
+            before_after = _compensation_picture(*labelled.most_turning, radar.range_resolution_m, resolution, picture)
+            metadata["motion_compensation"] = MetadataValue.md(png_markdown(before_after, "before and after motion compensation"))
+    return metadata
 
 
 def _scan_stats(s: LabelledScan) -> dict:

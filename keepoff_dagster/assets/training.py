@@ -3,6 +3,7 @@
 import json
 import shutil
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -17,7 +18,6 @@ from keepoff_dagster.assets.partitions import of_split, sequence_partitions, seq
 from keepoff_dagster.assets.versions import new_version
 from keepoff_dagster.resources import Compute, DataLake, MlflowTracking
 from keepoff_dagster.resources.lake import CHECKPOINTS
-from keepoff_dagster.resources.mlflow import log_network
 from keepoff_dagster.resources.tables import parquet_metadata, table_metadata
 from keepoff_dagster.viz import image_grid_png, overlay, png_markdown, pyplot, save_figure
 
@@ -80,73 +80,35 @@ def _train(
 
     One entry point (`segmentation.curriculum.train_curriculum`), in process or, with
     `compute.training_processes` above 1 and `torchrun_labels` (the shard folders and which of
-    their labels), under torchrun through Dagster Pipes. Checkpoints live under the lake's
-    `checkpoints/<asset>` while it trains, so a run started again after an interruption resumes.
+    their labels), under torchrun through Dagster Pipes (`_trained`).
     """
-    import mlflow as mlflow_api
-
-    from keepoff_dagster.segmentation.curriculum import train_curriculum
     from keepoff_dagster.segmentation.data import normalise
     from keepoff_dagster.segmentation.unet import weights_digest
 
     name = context.asset_key.to_user_string()
     config = presets.curriculum(compute.training_preset, **{stages[0]: iterations})  # 0: the preset's
     total = sum(getattr(config, stage).iterations for stage in stages)
-    first = getattr(config, stages[0])
-    checkpoints = lake.readable(CHECKPOINTS, name)  # on the lake itself: a step started again elsewhere resumes
+    with mlflow.run(context) as run:
+        run.log(params=_training_params(compute.training_preset, config, stages, len(scans), start))
 
-    def on_log(step: int, row: dict) -> None:
-        mlflow_api.log_metrics({"loss": row["loss"], "label_iou": row["label_iou"]}, step=step)
-        context.log.info(f"{name}: iteration {step}/{total}, loss {row['loss']:.4f}, label IoU {row['label_iou']:.3f}")
+        def curve(step: int, row: dict) -> None:
+            run.log(metrics={"loss": row["loss"], "label_iou": row["label_iou"]}, step=step)
 
-    with mlflow.start_run(context) as run:
-        mlflow_api.log_params(
-            {
-                "preset": compute.training_preset,
-                "train_width": config.train_width,
-                "crop": first.crop,
-                "iterations": total,
-                "batch_size": first.batch_size,
-                "learning_rate": first.learning_rate,
-                "route_prior": first.route_prior,
-                "unet_depth": config.unet.depth,
-                "unet_width": config.unet.width,
-                "scans": len(scans),
-                "fine_tuned_from_stage1": bool(start),
-            }
-        )
+        def on_log(step: int, row: dict) -> None:
+            curve(step, row)
+            context.log.info(f"{name}: iteration {step}/{total}, loss {row['loss']:.4f}, label IoU {row['label_iou']:.3f}")
+
+        artifact, history = _trained(context, compute, lake, config, stages, scans, labels, start, torchrun_labels, on_log)
         if compute.training_processes > 1 and torchrun_labels is not None and start is None:
-            artifact, history = _train_with_torchrun(context, compute, config, stages, *torchrun_labels, checkpoints)
-            for row in history:
-                mlflow_api.log_metrics({"loss": row["loss"], "label_iou": row["label_iou"]}, step=row["step"])
-        else:
-            images = normalise(scans.images)
-            artifact, history, _ = train_curriculum(
-                config,
-                stages,
-                images,
-                labels,
-                preset=compute.training_preset,
-                seed=compute.seed,
-                device=compute.torch_device(),
-                groups=list(scans.range_modes),
-                start=start,
-                checkpoints=checkpoints,
-                on_log=on_log,
-            )
-        lake.remove(CHECKPOINTS, name)  # trained: nothing left to resume
+            for row in history:  # the ranks' curve, logged once they are done
+                curve(row["step"], row)
         with tempfile.TemporaryDirectory() as tmp:
-            import torch
-
-            torch.save(artifact, Path(tmp) / f"{name}.pt")
-            mlflow_api.log_artifact(str(Path(tmp) / f"{name}.pt"))
-            picture = history_png({name: history}, Path(tmp) / "training.png")
-            mlflow_api.log_artifact(str(picture))
+            model_file, picture = _training_files(name, artifact, history, Path(tmp))
+            run.log(files=[model_file, picture])
             image = png_markdown(picture, "training curves")
-        model_uri = log_network(artifact, normalise(scans.images[:1])[:, None])  # one training scan: the input example
-        link = mlflow.run_link(run)
+        run.log_model(artifact, normalise(scans.images[:1])[:, None])  # one training scan: the input example
     # The model's identity travels with it: what an evaluation scores, it can name (registration registers that).
-    artifact = {**artifact, "config": {**artifact["config"], "logged_model": model_uri}}
+    artifact = {**artifact, "config": {**artifact["config"], "logged_model": run.model_uri}}
     metadata = {
         "iterations": total,
         "final_loss": history[-1]["loss"],
@@ -155,12 +117,75 @@ def _train(
         "route_labels": int((labels == 1).sum()),
         "not_route_labels": int((labels == 0).sum()),
         "training": MetadataValue.md(image),
-        "mlflow_run": MetadataValue.url(link),
-        "mlflow_run_id": run.info.run_id,
-        "mlflow_model": model_uri,
+        **run.metadata(),
         "weights_sha256": weights_digest(artifact["state_dict"]),
     }
     return artifact, metadata
+
+
+def _training_params(preset: str, config: "CurriculumConfig", stages: tuple[str, ...], scans: int, start: dict | None) -> dict:
+    """What the MLflow run records of a training: the preset, the geometry, the first stage's optimiser, the U-Net."""
+    first = getattr(config, stages[0])
+    return {
+        "preset": preset,
+        "train_width": config.train_width,
+        "crop": first.crop,
+        "iterations": sum(getattr(config, stage).iterations for stage in stages),
+        "batch_size": first.batch_size,
+        "learning_rate": first.learning_rate,
+        "route_prior": first.route_prior,
+        "unet_depth": config.unet.depth,
+        "unet_width": config.unet.width,
+        "scans": scans,
+        "fine_tuned_from_stage1": bool(start),
+    }
+
+
+def _trained(
+    context: AssetExecutionContext,
+    compute: Compute,
+    lake: DataLake,
+    config: "CurriculumConfig",
+    stages: tuple[str, ...],
+    scans: "ScanSet",
+    labels: np.ndarray,
+    start: dict | None,
+    torchrun_labels: tuple[list[Path], str] | None,
+    on_log: Callable[[int, dict], None],
+) -> tuple[dict, list[dict]]:
+    """(artifact, history) of the stages, in process or under torchrun. Checkpoints live under the lake's
+    `checkpoints/<asset>` while it trains, so a run started again after an interruption resumes; removed once done."""
+    from keepoff_dagster.segmentation.curriculum import train_curriculum
+    from keepoff_dagster.segmentation.data import normalise
+
+    name = context.asset_key.to_user_string()
+    checkpoints = lake.readable(CHECKPOINTS, name)  # on the lake itself: a step started again elsewhere resumes
+    if compute.training_processes > 1 and torchrun_labels is not None and start is None:
+        artifact, history = _train_with_torchrun(context, compute, config, stages, *torchrun_labels, checkpoints)
+    else:
+        artifact, history, _ = train_curriculum(
+            config,
+            stages,
+            normalise(scans.images),
+            labels,
+            preset=compute.training_preset,
+            seed=compute.seed,
+            device=compute.torch_device(),
+            groups=list(scans.range_modes),
+            start=start,
+            checkpoints=checkpoints,
+            on_log=on_log,
+        )
+    lake.remove(CHECKPOINTS, name)  # trained: nothing left to resume
+    return artifact, history
+
+
+def _training_files(name: str, artifact: dict, history: list[dict], folder: Path) -> tuple[Path, Path]:
+    """The run's files in `folder`: the model file (state_dict + config) and its training curves."""
+    import torch
+
+    torch.save(artifact, folder / f"{name}.pt")
+    return folder / f"{name}.pt", history_png({name: history}, folder / "training.png")
 
 
 def _train_with_torchrun(
@@ -286,8 +311,7 @@ def pseudo_labels(
         if done % 20 == 0 or done == len(scans):
             context.log.info(f"{key}: pseudo-labelled {done}/{len(scans)} scans")
 
-    cuts = stage1_route_model["config"].get("route_cuts")  # what the route map recentres on (pseudo.route_map)
-    table, sources = pseudo_label_scans(model, scans, config.pseudo, rng, progress, device, cuts)
+    table, sources = pseudo_label_scans(model, scans, config.pseudo, rng, progress, device)
     metadata = {
         "scans": len(table),
         "audio_labelled_pixels": int(table["audio_labelled"].sum()),

@@ -1,4 +1,4 @@
-"""The paper's audio experiments: the three features over seeds, clip length, and the traversal test."""
+"""The paper's audio comparison: the three features over seeds, clip length, and the traversal test of a drive."""
 
 from __future__ import annotations
 
@@ -134,7 +134,7 @@ def markdown_comparison(features: pd.DataFrame) -> str:
     lines.append("")
     lines.append(
         "Paper: 98.5 % (STFT), 98.8 % (mel) and 99.4 % (gammatonegram) on clips; the gammatonegram CNN 98.4 % on a drive."
-        " The drives tell the features apart where the clips do not: `experiments/audio_drives.py`."
+        " The drives tell the features apart where the clips do not: `research/audio_drives.py`."
     )
     return "\n".join(lines)
 

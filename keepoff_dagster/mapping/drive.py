@@ -36,6 +36,30 @@ class DriveMap:
     scores: dict[str, float] | None
 
 
+def drive_grid(
+    track: np.ndarray, width: int, resolution: float, max_range: float, range_mode: str, config: RouteMapConfig
+) -> RouteMap:
+    """An empty route map over a drive: every radar position of `track` [n, 2] with a W-wide scan's reach about it,
+    in cells of the range mode's size (`config`)."""
+    reach = scan_reach(width, resolution, max_range)
+    return RouteMap.covering(track, reach, config.resolution(range_mode), config.extent_m)
+
+
+def fuse_scans(
+    route_map: RouteMap,
+    probabilities: np.ndarray,
+    poses: list[tuple[float, float, float]],
+    resolution: float,
+    max_range: float,
+    config: RouteMapConfig,
+) -> list:
+    """Each scan's route probability [n, W, W] added to `route_map` at its radar pose; each scan's footprint."""
+    return [
+        route_map.add(PlacedScan(probability, pose, resolution, max_range), config)
+        for probability, pose in zip(probabilities, poses, strict=True)
+    ]
+
+
 def map_drive(
     sequence: Sequence,
     fused: pd.DataFrame,
@@ -67,8 +91,7 @@ def map_drive(
     poses = radar_poses(fused, stamps, radar.mount)
     track = poses[["x", "y"]].to_numpy()
     max_range = radar.num_bins * radar.range_resolution_m
-    reach = scan_reach(cartesian.width, resolution, max_range)
-    route_map = RouteMap.covering(track, reach, config.resolution(radar.range_mode), config.extent_m)
+    route_map = drive_grid(track, cartesian.width, resolution, max_range, radar.range_mode, config)
     world = read_world_truth(sequence.truth_path("world")) if sequence.has_ground_truth else None
     truth = truth_on_map(route_map, world) if world is not None else None
     shadows = ShadowTally(shadow_depth_m, config.route_threshold)
@@ -77,9 +100,9 @@ def map_drive(
         batch = [int(t) for t in stamps[start : start + batch_size]]
         compensated = [compensated_scan(sequence.read_scan(t), sequence, fused, cartesian) for t in batch]
         probabilities = route_probability(model, train_width, np.stack([image for image, _ in compensated]), device, views=views)
-        probabilities = recentred(probabilities, cut)
-        for t, (_, motion), probability in zip(batch, compensated, probabilities, strict=True):
-            footprint = route_map.add(PlacedScan(probability, motion.reference, resolution, max_range), config)
+        poses = [motion.reference for _, motion in compensated]
+        footprints = fuse_scans(route_map, recentred(probabilities, cut), poses, resolution, max_range, config)
+        for t, footprint in zip(batch, footprints, strict=True):
             if truth is not None and sequence.true_mask_path(t).exists():
                 hand = resize_mask(sequence.true_mask(t), cartesian.width)
                 shadows.add(footprint, hand, truth["grass"].reshape(-1)[footprint.cells], resolution, max_range)

@@ -107,7 +107,7 @@ class DataLake(ConfigurableResource):
 
         In the lake itself when it is local; for a remote lake, in the cache (`mirror`, else the
         process's temporary folder): `publish` sends what was written there to the lake and clears it,
-        `fetch` copies the lake's files there for tools outside a run (the CLI, the experiments).
+        `fetch` copies the lake's files there for tools outside a run (the CLI, the research scripts).
         """
         if self.is_local:
             return Path(self.path(*parts).path)
@@ -128,7 +128,7 @@ class DataLake(ConfigurableResource):
 
     def dagster_home(self) -> Path:
         """The Dagster instance's folder of a local lake (`DAGSTER_HOME`'s default); a remote lake's instance is on
-        PostgreSQL, its dagster.yaml local (README "Scale-out")."""
+        PostgreSQL, its dagster.yaml local (docs/scale_out.md)."""
         return self.local_path(DAGSTER_HOME)
 
     def parts_of(self, path: UPath) -> tuple[str, ...]:
@@ -168,7 +168,7 @@ class DataLake(ConfigurableResource):
 
     def asset_file(self, asset: str, partition: str | None = None, extension: str = ".parquet") -> Path:
         """An asset's file as its IO manager lays it out (`assets/<asset>[/<partition>]<extension>`; ".pt" for
-        models), as a local path (fetched from a remote lake). For the CLI, benchmarks and experiments."""
+        models), as a local path (fetched from a remote lake). For the CLI, benchmarks and research scripts."""
         name = f"{partition or asset}{extension}"
         return self.fetch(ASSETS, asset, name) if partition else self.fetch(ASSETS, name)
 

@@ -1,19 +1,23 @@
-"""A small MLflow resource (dagster-mlflow is legacy and pins pandas < 3).
+"""The MLflow resource: the one template of an asset's run, and the model registry (dagster-mlflow is legacy and pins
+pandas < 3).
 
 Tracks into SQLite under the data lake by default, with artifacts beside it; every run is
 tagged with the Dagster run id, asset key and partition, so a model leads back to its run.
+An asset logs through `MlflowTracking.run` (its params, metrics, files and model) and shows
+`TrackedRun.metadata()`; registration and the champion lookup are the resource's too.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from dagster import AssetExecutionContext, ConfigurableResource
+from dagster import AssetExecutionContext, ConfigurableResource, MetadataValue
 from pydantic import Field
 
 from keepoff_dagster.resources.lake import MLFLOW, DataLake, process_cache
@@ -30,6 +34,7 @@ EXPERIMENT_NOTE = (
 MODEL_NAME = "keepoff-route-segmenter"
 ALIAS = "champion"
 CHALLENGER = "challenger"  # a registered version that did not beat the champion by the rule's margin
+REGISTERED_MODEL_NOTE = "keepoff stage-2 route segmenter (pyfunc: state_dict + config)"
 CHAMPION_FILE = "network.pt"  # the state_dict + config file among a logged model's artifacts (log_network)
 
 
@@ -83,7 +88,7 @@ class MlflowTracking(ConfigurableResource):
         if not self.lake.is_local:  # SQLite wants a local file; a remote lake's steps share nothing local
             raise ValueError(
                 f"the lake {self.lake.root} is on an object store: MLflow needs a tracking server there "
-                "(mlflow.tracking_uri or $KEEPOFF_MLFLOW_TRACKING_URI, e.g. http://127.0.0.1:5000; README 'Scale-out')"
+                "(mlflow.tracking_uri or $KEEPOFF_MLFLOW_TRACKING_URI, e.g. http://127.0.0.1:5000; docs/scale_out.md)"
             )
         return f"sqlite:///{self._default_store()}"
 
@@ -145,9 +150,87 @@ class MlflowTracking(ConfigurableResource):
         with mlflow.start_run(experiment_id=experiment_id, run_name=name, tags=tags) as run:
             yield run
 
+    @contextmanager
+    def run(self, context: AssetExecutionContext) -> Iterator[TrackedRun]:
+        """The asset's MLflow run (`start_run`), as the template every asset logs through."""
+        with self.start_run(context) as run:
+            yield TrackedRun(self, run)
+
     def run_link(self, run: mlflow.ActiveRun | mlflow.entities.Run) -> str:
         """URL of a run in the MLflow UI (`ui_address`), for asset metadata."""
         return f"{self.ui_address()}/#/experiments/{run.info.experiment_id}/runs/{run.info.run_id}"
+
+    def champion(self) -> tuple[Path, str] | None:
+        """(local model file, version) of the registry's champion (`MODEL_NAME@ALIAS`), or None when none is."""
+        return download_champion(self.resolved_tracking_uri())
+
+    def network(self, model_uri: str) -> Path:
+        """The local network file of a logged or registered model."""
+        return download_network(model_uri, self.resolved_tracking_uri())
+
+    def register(self, model_uri: str, alias: str, description: str, tags: dict[str, str]) -> dict[str, Any]:
+        """A new version of `MODEL_NAME` from a logged model, holding `alias` (the registered model made on first use);
+        the metadata the registering asset shows: version, alias, URIs, the model's run and links to both."""
+        import mlflow
+
+        client = mlflow.MlflowClient(self.resolved_tracking_uri())
+        model_id = model_uri.removeprefix("models:/")
+        run_id = client.get_logged_model(model_id).source_run_id
+        if not client.search_registered_models(filter_string=f"name = '{MODEL_NAME}'"):
+            client.create_registered_model(MODEL_NAME, description=REGISTERED_MODEL_NOTE)
+        version = client.create_model_version(
+            MODEL_NAME, source=model_uri, run_id=run_id, model_id=model_id, description=description, tags=tags
+        )
+        client.set_registered_model_alias(MODEL_NAME, alias, version.version)
+        return {
+            "name": MODEL_NAME,
+            "version": str(version.version),
+            "alias": alias,
+            "uri": f"models:/{MODEL_NAME}@{alias}",
+            "logged_model": model_uri,
+            "run_id": run_id,
+            "mlflow_run": MetadataValue.url(self.run_link(client.get_run(run_id))),
+            "mlflow_model": MetadataValue.url(f"{self.ui_address()}/#/models/{MODEL_NAME}/versions/{version.version}"),
+        }
+
+
+@dataclass
+class TrackedRun:
+    """The MLflow run of one materialisation: what the asset logs into it, and the links its metadata then shows."""
+
+    tracking: MlflowTracking
+    active: mlflow.ActiveRun
+    model_uri: str = ""
+
+    def log(
+        self,
+        params: dict[str, Any] | None = None,
+        metrics: dict[str, float] | None = None,
+        tags: dict[str, str] | None = None,
+        files: Iterable[Path] = (),
+        step: int | None = None,
+    ) -> None:
+        """Params, metrics (at `step`), tags and files (artifacts) into the run."""
+        import mlflow
+
+        if params:
+            mlflow.log_params(params)
+        if metrics:
+            mlflow.log_metrics(metrics, step=step)
+        if tags:
+            mlflow.set_tags(tags)
+        for file in files:
+            mlflow.log_artifact(str(file))
+
+    def log_model(self, artifact: dict, example: np.ndarray) -> str:
+        """The network (state_dict + config) as the run's MLflow model (`log_network`); its URI."""
+        self.model_uri = log_network(artifact, example)
+        return self.model_uri
+
+    def metadata(self) -> dict[str, Any]:
+        """What an asset shows of its run: the link, the run id and, where one was logged, the model's URI."""
+        shown = {"mlflow_run": MetadataValue.url(self.tracking.run_link(self.active)), "mlflow_run_id": self.active.info.run_id}
+        return shown | ({"mlflow_model": self.model_uri} if self.model_uri else {})
 
 
 def log_network(artifact: dict, example: np.ndarray, name: str = "model") -> str:

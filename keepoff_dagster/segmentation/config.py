@@ -43,29 +43,15 @@ class StageConfig:
     max_class_weight: float = 30.0
     # 0: the masked loss (255 counts for nothing). Above 0: unlabelled pixels of the scan count as
     # not-route evidence with this weight (positive-unlabelled learning: routes cover a few
-    # per cent of a scan). Off in every preset; experiments/label_supervision.py measures it.
+    # per cent of a scan). Off in every preset; research/label_supervision.py measures it.
     unlabelled_weight: float = 0.0
     # Above 0: the non-negative positive-unlabelled risk (Kiryo et al. 2017) with this route prior
     # among the unlabelled pixels, in place of the class-balanced masked loss (see `pu_loss`).
     route_prior: float = 0.0
     # The model ends holding the exponential moving average of its weights over about this share of the stage's
-    # steps (0: the last iterate). The demo's three seeds of stage 2 spread less with it (README, "Route study").
+    # steps (0: the last iterate). The demo's three seeds of stage 2 spread less with it (docs/research_log.md).
     ema_share: float = 0.15
-    # Above 0: a gated CRF loss (`training.affinity_loss`) of this weight on every pixel beside the labelled loss:
-    # neighbours within `affinity_window` half-resolution pixels whose smoothed scans differ by little next to
-    # `affinity_feature_sigma` (the normalised scan's units) are pushed to the same label.
-    affinity_weight: float = 0.0
-    affinity_window: int = 13
-    affinity_distance_px: float = 4.0
-    affinity_feature_sigma: float = 0.5
-    # Above 0 (whole scans only, with the weight average): a mean teacher. Each step the weight average predicts the
-    # batch over this many exact views (`training.predict`'s) and relabels the pixels no label covers where it is
-    # sure, by the curriculum's pseudo-label cuts (`pseudo.ring_cuts`): the pseudo-labels follow the model as it learns.
-    teacher_views: int = 0
     augment: AugmentConfig = field(default_factory=AugmentConfig)
-
-
-ROUTE_MAP_USES = ("off", "labels", "route", "agree")
 
 
 @dataclass(frozen=True)
@@ -82,16 +68,6 @@ class PseudoLabelConfig:
     rings: int = 0
     ring_route_share: float = 0.05
     ring_not_route_share: float = 0.5
-    # The drive's route map in the pseudo-labels (`pseudo.pseudo_label_scans`): the scans' probabilities, recentred on
-    # the stage-1 model's stored cut, fused in the world frame and painted back into each scan, so that what many
-    # poses confirm is labelled and what moves with the radar (a shadow) is not. "off"; "labels": the cuts above
-    # apply to that view of the map; "route": route labels from the view, not-route labels from the scan's own cuts
-    # (where the view does not say route); "agree": each scan's own labels, kept only where the view decides alike.
-    route_map: str = "off"
-
-    def __post_init__(self) -> None:
-        if self.route_map not in ROUTE_MAP_USES:
-            raise ValueError(f"pseudo.route_map {self.route_map!r}: choose one of {', '.join(ROUTE_MAP_USES)}")
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """The one way a route U-Net is trained: a curriculum's stages in order, resumable from checkpoints.
 
-In process (the assets, the experiments) and under torchrun (`segmentation.distributed`, one call a
+In process (the assets, the research scripts) and under torchrun (`segmentation.distributed`, one call a
 rank) alike. A stage saves the model, the optimiser, the learning-rate schedule, its crop sampler's
 random state and its step at its log points, so an interrupted run (the paper preset's 20 000
 iterations on a GPU) resumes where it stopped and ends with the weights an uninterrupted run has.
@@ -127,7 +127,6 @@ def train_curriculum(
             checkpoint=checkpoint,
             rank=rank,
             world=world,
-            pseudo=config.pseudo,
         )
         history += [{**row, "step": done + row["step"]} for row in rows]
         done += stage.iterations

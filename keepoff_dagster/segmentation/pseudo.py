@@ -3,20 +3,14 @@
 Each scan is rotated about its centre (0 and a few random angles), cut into overlapping tiles
 the size stage 1 saw, each tile segmented, the tiles folded back (overlaps averaged), rotated
 back, and the rotations averaged where they saw the pixel. Confident pixels become labels;
-the audio's own labels take precedence.
-
-With `PseudoLabelConfig.route_map` on, the drive's route map takes part: every scan's probability, recentred on the
-stage-1 model's stored cut, fused over the whole drive in the world frame (`mapping.grid.RouteMap`, as
-`keepoff route-map` fuses) and painted back into each scan's frame. A path seen from many poses is confirmed there;
-a shadow wedge that moves with the radar is outvoted by the looks that saw past it. The labels are then cut from
-that view ("labels"), the route labels from the view and the not-route ones from the scan ("route"), or each scan's
-own labels are kept where the view agrees with them ("agree").
+the audio's own labels take precedence. (Pseudo-labels from the drive's route map were measured and dropped:
+docs/research_log.md, round three.)
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import numpy as np
 import pandas as pd
@@ -25,12 +19,10 @@ import torch.nn.functional as F  # noqa: N812 (the PyTorch convention)
 
 from keepoff_dagster.formats.cartesian import pixel_ranges
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
-from keepoff_dagster.mapping.grid import PlacedScan, RouteMap, RouteMapConfig, scan_reach
 from keepoff_dagster.radar.labels import label_precision, summarise_precision
-from keepoff_dagster.radar.shards import png_bytes, png_image
+from keepoff_dagster.radar.shards import png_bytes
 from keepoff_dagster.segmentation.config import PseudoLabelConfig
 from keepoff_dagster.segmentation.data import ScanSet, normalise
-from keepoff_dagster.segmentation.decision import mode_cut, recentred
 from keepoff_dagster.segmentation.unet import UNet
 
 
@@ -113,73 +105,9 @@ def merge_labels(probability: np.ndarray, audio_labels: np.ndarray, config: Pseu
 SOURCES = ("audio", "pseudo (where the audio said nothing)", "merged")
 
 
-def drive_maps(scans: ScanSet, config: RouteMapConfig) -> dict[str, RouteMap]:
-    """An empty route map a sequence of the set, of cells the size of its scans' pixels, reaching every scan's square."""
-    if scans.poses is None or scans.resolutions is None:
-        raise ValueError("pseudo-labels from the route map need each scan's pose and resolution (labelled shards carry them)")
-    maps = {}
-    for sequence in dict.fromkeys(scans.sequence_ids.tolist()):
-        pick = scans.sequence_ids == sequence
-        resolution = float(scans.resolutions[pick][0])
-        reach = scan_reach(scans.images.shape[-1], resolution, math.inf)  # the whole square: the corners are seen too
-        maps[sequence] = RouteMap.covering(scans.poses[pick, :2], reach, resolution, config.extent_m)
-    return maps
-
-
-def agreed(scan_labels: np.ndarray, map_view: np.ndarray, audio_labels: np.ndarray) -> np.ndarray:
-    """A scan's own merged labels, its pseudo-labels kept only where its view of the drive's route map decides the
-    same (route: the map >= 0.5; not route: below; no map: none); the audio's labels always."""
-    out = scan_labels.copy()
-    disagree = ((scan_labels == ROUTE) & ~(map_view >= 0.5)) | ((scan_labels == NOT_ROUTE) & ~(map_view < 0.5))
-    out[disagree & (audio_labels == UNKNOWN)] = UNKNOWN
-    return out
-
-
-def map_routes(scan_labels: np.ndarray, map_labels: np.ndarray, audio_labels: np.ndarray) -> np.ndarray:
-    """Route where the cuts on the map's view say route (what many poses confirm), not route where the scan's own
-    cuts say so and the map does not say route, else unknown; the audio's labels always."""
-    out = np.full(scan_labels.shape, UNKNOWN, np.uint8)
-    out[scan_labels == NOT_ROUTE] = NOT_ROUTE
-    out[map_labels == ROUTE] = ROUTE
-    out[audio_labels != UNKNOWN] = audio_labels[audio_labels != UNKNOWN]
-    return out
-
-
 def _probability_png(probability: np.ndarray) -> bytes:
-    """A probability [W, W] as 8-bit PNG bytes (NaN, where a route map saw nothing, as 0.5)."""
+    """A probability [W, W] as 8-bit PNG bytes."""
     return png_bytes(np.round(np.nan_to_num(probability, nan=0.5) * 255).astype(np.uint8))
-
-
-def _with_route_map(
-    scans: ScanSet,
-    config: PseudoLabelConfig,
-    route_cuts: dict[str, float] | None,
-    own: Callable[[int], tuple[np.ndarray, np.ndarray]],
-) -> Iterator[tuple[np.ndarray, bytes]]:
-    """(merged labels, probability PNG) a scan as `config.route_map` uses the drive's map: every scan first fused
-    (recentred on its range mode's cut) with its own labels kept as PNG bytes where the use reads them, then each
-    relabelled from its view."""
-    width = scans.images.shape[-1]
-    map_config = RouteMapConfig()
-    maps = drive_maps(scans, map_config)
-    reads_own = config.route_map != "labels"  # "labels" cuts the view alone
-    kept = []
-    for k in range(len(scans)):
-        probability, merged = own(k)
-        kept.append((png_bytes(merged), _probability_png(probability)) if reads_own else (b"", b""))
-        resolution = float(scans.resolutions[k])
-        mine = recentred(probability, mode_cut(route_cuts, str(scans.range_modes[k])))
-        placed = PlacedScan(mine, tuple(scans.poses[k]), resolution, scan_reach(width, resolution, math.inf))
-        maps[scans.sequence_ids[k]].add(placed, map_config)
-    for k, (labels_png, probability_png) in enumerate(kept):
-        audio = scans.labels[k]
-        view = maps[scans.sequence_ids[k]].scan_view(tuple(scans.poses[k]), width, float(scans.resolutions[k]))
-        if not reads_own:
-            yield merge_labels(view, audio, config), _probability_png(view)
-        elif config.route_map == "route":
-            yield map_routes(png_image(labels_png), merge_labels(view, audio, config), audio), probability_png
-        else:
-            yield agreed(png_image(labels_png), view, audio), probability_png
 
 
 def pseudo_label_scans(
@@ -189,16 +117,12 @@ def pseudo_label_scans(
     rng: np.random.Generator,
     on_progress: Callable[[int], None] | None = None,
     device: torch.device | str = "cpu",
-    route_cuts: dict[str, float] | None = None,
 ) -> tuple[pd.DataFrame, pd.DataFrame | None]:
     """Pseudo-label every scan of a set on `device`: (a shard table a row a scan, the label sources' pixels and
     precision or None).
 
     The table holds the merged labels and the probability they were cut from as PNG bytes with the pixel
-    counts of each source; the sources table needs the scans' hand labels. With `config.route_map` on, every scan's
-    probability is also recentred on `route_cuts` (the stage-1 model's stored cuts, `decision.mode_cut`) and fused
-    into its drive's route map, and the labels are cut from each scan's view of the map ("labels"), its route labels
-    from the view and its not-route labels from the scan ("route"), or the scan's kept where the view agrees ("agree").
+    counts of each source; the sources table needs the scans' hand labels. One scan is in memory at a time.
     """
     images = normalise(scans.images)
     width = scans.images.shape[-1]
@@ -210,10 +134,7 @@ def pseudo_label_scans(
             on_progress(k + 1)
         return probability, merge_labels(probability, scans.labels[k], config)
 
-    if config.route_map == "off":  # one scan in memory at a time
-        labelled = ((merged, _probability_png(p)) for p, merged in map(own, range(len(scans))))
-    else:
-        labelled = _with_route_map(scans, config, route_cuts, own)
+    labelled = ((merged, _probability_png(p)) for p, merged in map(own, range(len(scans))))
     rows, quality = [], {name: [] for name in SOURCES}
     for k, (merged, probability_png) in enumerate(labelled):
         only_pseudo = np.where(scans.labels[k] == UNKNOWN, merged, UNKNOWN).astype(np.uint8)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
@@ -12,9 +13,8 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.segmentation.augment import CropSampler
-from keepoff_dagster.segmentation.config import PseudoLabelConfig, StageConfig, UNetConfig
+from keepoff_dagster.segmentation.config import StageConfig, UNetConfig
 from keepoff_dagster.segmentation.parallel import global_mean, global_total, global_weighted_mean, mean_over_ranks
-from keepoff_dagster.segmentation.pseudo import ring_cuts
 from keepoff_dagster.segmentation.unet import UNet
 
 if TYPE_CHECKING:
@@ -84,44 +84,6 @@ def pu_loss(logits: torch.Tensor, labels: torch.Tensor, prior: float, labelled_n
     return loss
 
 
-def _neighbour_offsets(window: int, distance_px: float) -> torch.Tensor:
-    """The Gaussian spatial weight [1, window², 1, 1] of each neighbour in a square window, the centre 0, summing to
-    1: the loss is then a pixel's expected disagreement with a neighbour, on the scale of the labelled loss."""
-    offsets = torch.arange(window, dtype=torch.float32) - window // 2
-    squared = (offsets[:, None] ** 2 + offsets[None, :] ** 2).reshape(-1)
-    spatial = torch.exp(-squared / (2 * distance_px**2))
-    spatial[squared == 0] = 0.0
-    return (spatial / spatial.sum()).view(1, -1, 1, 1)
-
-
-def affinity_loss(
-    logits: torch.Tensor, images: torch.Tensor, window: int, distance_px: float, feature_sigma: float
-) -> torch.Tensor:
-    """The gated CRF loss (Obukhov et al. 2019) for route / not route, on every pixel, labelled or not.
-
-    At half resolution (the route probability and the scan 2x2-averaged, the scan then 3x3 box-smoothed so that
-    single-look speckle does not set the affinity), each pixel's disagreement with its neighbours in a `window`
-    square, p_i (1 - p_j) + (1 - p_i) p_j, weighted by a Gaussian of their distance (`distance_px`, the weights
-    summing to 1) times a Gaussian of their smoothed scans' difference (`feature_sigma`), summed over neighbours
-    inside the view and averaged over pixels. Written here because no kept library has it for PyTorch; `F.unfold`
-    gathers the neighbours.
-    """
-    probability = F.avg_pool2d(torch.sigmoid(logits), 2)
-    feature = F.avg_pool2d(F.avg_pool2d(images, 2), 3, stride=1, padding=1, count_include_pad=False)
-    b, _, h, w = probability.shape
-
-    def neighbours(t: torch.Tensor) -> torch.Tensor:
-        return F.unfold(t, window, padding=window // 2).view(b, window * window, h, w)
-
-    inside = neighbours(torch.ones_like(feature))
-    similar = torch.exp(-((neighbours(feature) - feature) ** 2) / (2 * feature_sigma**2))
-    kernel = _neighbour_offsets(window, distance_px).to(logits.device) * similar * inside
-    near = neighbours(probability)
-    disagreement = probability * (1 - near) + (1 - probability) * near
-    per_pixel = (kernel * disagreement).sum(1)
-    return global_mean(per_pixel, torch.ones_like(per_pixel, dtype=torch.bool))
-
-
 class Stage(NamedTuple):
     """What a stage returns: its logged history and the last iterate's weights (the model holds the average)."""
 
@@ -150,7 +112,6 @@ def train_stage(
     checkpoint: Checkpoint | None = None,
     rank: int = 0,
     world: int = 1,
-    pseudo: PseudoLabelConfig | None = None,
 ) -> Stage:
     """Train `model` in place on normalised images [n, W, W] and labels [n, W, W]; it ends holding the weight average.
 
@@ -162,73 +123,32 @@ def train_stage(
 
     In a world of `world` ranks `model` comes placed and wrapped (`parallel.distribute`): every rank
     draws with the same `seed`, trains on its `rank`'s share of each global batch, and rank 0 alone
-    saves the checkpoint, which every rank resumes from (they hold the same state). With `teacher_views`, the
-    weight average relabels each batch's unlabelled pixels by the `pseudo` cuts (`teacher_labels`).
+    saves the checkpoint, which every rank resumes from (they hold the same state).
     """
     unlabelled = config.unlabelled_weight > 0 or config.route_prior > 0  # the scan's unlabelled pixels marked apart
-    if config.teacher_views and (config.crop or config.ema_share <= 0 or not unlabelled or config.teacher_views not in VIEWS):
-        raise ValueError(
-            f"teacher_views {config.teacher_views}: a mean teacher needs whole scans (crop 0, not {config.crop}), "
-            f"the weight average (ema_share > 0, not {config.ema_share}), a loss that sees unlabelled pixels "
-            f"(route_prior or unlabelled_weight above 0) and views among {VIEWS}"
-        )
     torch.manual_seed(seed)
     weights = class_weights(labels, config.max_class_weight)
     if unlabelled:
         labels = np.where(labels == UNKNOWN, UNLABELLED, labels).astype(np.uint8)
-    sampler = CropSampler(
-        torch.from_numpy(images)[:, None],
-        torch.from_numpy(labels)[:, None],
-        config.crop or images.shape[-1],
-        config.augment,
-        seed,
-        groups,
-    )
+    pair = (torch.from_numpy(images)[:, None], torch.from_numpy(labels)[:, None])
+    sampler = CropSampler(*pair, config.crop or images.shape[-1], config.augment, seed, groups)
     module = getattr(model, "module", model)  # under DistributedDataParallel: the U-Net it wraps
     if module is model:
         model.to(device)  # a wrapped model was placed before DistributedDataParallel wrapped it
-    average = weight_average(module, config)
-    optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
-    schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=config.learning_rate, total_steps=config.iterations)
-    history, losses, counts = [], [], np.zeros(3)
-    first = 1
-    saved = checkpoint.load() if checkpoint else None
-    if saved is not None:
-        model.load_state_dict(saved["model"])
-        optimiser.load_state_dict(saved["optimiser"])
-        schedule.load_state_dict(saved["schedule"])
-        sampler.generator.set_state(saved["sampler"])
-        torch.set_rng_state(saved["torch"])
-        if average is not None:
-            average.load_state_dict(saved["average"])
-        history, first = saved["history"], saved["step"] + 1
+    state = TrainingState.start(model, module, sampler, config)
+    history, first = state.restore(checkpoint.load() if checkpoint else None)
+    losses, counts = [], np.zeros(3)
     model.train()
     for step in range(first, config.iterations + 1):
         x, y = sampler.sample(config.batch_size, whole=config.crop == 0, rank=rank, world=world)
         x, y = x.to(device), y.to(device)
-        if config.teacher_views:
-            y = teacher_labels(average.module, x, y, config.teacher_views, pseudo or PseudoLabelConfig())
-            model.train()
         logits = model(x)
-        if config.route_prior > 0:
-            loss = pu_loss(logits, y, config.route_prior)
-        else:
-            loss = masked_loss(logits, y, weights, config.unlabelled_weight)
-        if config.affinity_weight > 0:
-            loss = loss + config.affinity_weight * affinity_loss(
-                logits, x, config.affinity_window, config.affinity_distance_px, config.affinity_feature_sigma
-            )
-        optimiser.zero_grad(set_to_none=True)
+        loss = stage_loss(logits, y, weights, config)
+        state.optimiser.zero_grad(set_to_none=True)
         loss.backward()
-        optimiser.step()
-        schedule.step()
-        if average is not None:
-            average.update_parameters(module)
+        state.step()
         losses.append(loss.item())
-        with torch.no_grad():
-            known = (y == ROUTE) | (y == NOT_ROUTE)
-            p, t = (logits > 0) & known, (y == ROUTE) & known
-            counts += [float((p & t).sum()), float((p & ~t).sum()), float((~p & t).sum())]
+        counts += label_fit_counts(logits, y)
         if step % config.log_every == 0 or step == config.iterations:
             row = {"step": step, "loss": float(np.mean(losses)), "label_iou": float(counts[0] / max(counts.sum(), 1.0))}
             history.append(row)
@@ -236,41 +156,79 @@ def train_stage(
                 on_log(step, row)
             losses, counts = [], np.zeros(3)
             if checkpoint and rank == 0:
-                checkpoint.save(
-                    {
-                        "step": step,
-                        "history": history,
-                        "model": model.state_dict(),
-                        "optimiser": optimiser.state_dict(),
-                        "schedule": schedule.state_dict(),
-                        "sampler": sampler.generator.get_state(),
-                        "torch": torch.get_rng_state(),
-                        **({"average": average.state_dict()} if average is not None else {}),
-                    }
-                )
+                checkpoint.save(state.saved(step, history))
     last = {k: v.detach().cpu().clone() for k, v in module.state_dict().items()}
-    if average is not None:
-        module.load_state_dict(average.module.state_dict())
+    if state.average is not None:
+        module.load_state_dict(state.average.module.state_dict())
     return Stage(history, last)
 
 
+def stage_loss(logits: torch.Tensor, y: torch.Tensor, weights: tuple[float, float], config: StageConfig) -> torch.Tensor:
+    """The stage's loss: non-negative PU risk with a route prior (`route_prior` above 0), else the masked one."""
+    if config.route_prior > 0:
+        return pu_loss(logits, y, config.route_prior)
+    return masked_loss(logits, y, weights, config.unlabelled_weight)
+
+
 @torch.no_grad()
-def teacher_labels(
-    teacher: torch.nn.Module, x: torch.Tensor, y: torch.Tensor, views: int, pseudo: PseudoLabelConfig
-) -> torch.Tensor:
-    """A batch's labels [b, 1, W, W] with each of its unlabelled pixels (UNLABELLED: inside the scan, no label) made
-    route or not route where the teacher's probability over `views` exact views passes the `pseudo` cuts about the
-    scan's centre (`pseudo.ring_cuts`); the given labels are kept."""
-    teacher.eval()
-    probability = (sum(_view(torch.sigmoid(teacher(_view(x, k))), k, inverse=True) for k in range(views)) / views)[:, 0]
-    out = y.clone()
-    free = y == UNLABELLED
-    for b, p in enumerate(probability.cpu().numpy()):
-        route_at, not_route_at = (torch.from_numpy(cut).to(y.device) for cut in ring_cuts(p, pseudo))
-        q = probability[b]
-        out[b, 0][free[b, 0] & (q >= route_at)] = ROUTE
-        out[b, 0][free[b, 0] & (q <= not_route_at) & (q < route_at)] = NOT_ROUTE
-    return out
+def label_fit_counts(logits: torch.Tensor, y: torch.Tensor) -> np.ndarray:
+    """(true positives, false positives, false negatives) of the decision p > 0.5 on a batch's labelled pixels."""
+    known = (y == ROUTE) | (y == NOT_ROUTE)
+    p, t = (logits > 0) & known, (y == ROUTE) & known
+    return np.array([float((p & t).sum()), float((p & ~t).sum()), float((~p & t).sum())])
+
+
+@dataclass
+class TrainingState:
+    """What a stage steps and what its checkpoint holds: the model, AdamW with its one-cycle schedule, the weight
+    average (`weight_average`, of the unwrapped module), the sampler's generator and torch's RNG."""
+
+    model: torch.nn.Module
+    module: torch.nn.Module
+    sampler: CropSampler
+    optimiser: torch.optim.Optimizer
+    schedule: torch.optim.lr_scheduler.LRScheduler
+    average: AveragedModel | None
+
+    @classmethod
+    def start(cls, model: torch.nn.Module, module: torch.nn.Module, sampler: CropSampler, config: StageConfig) -> TrainingState:
+        average = weight_average(module, config)
+        optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
+        schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=config.learning_rate, total_steps=config.iterations)
+        return cls(model, module, sampler, optimiser, schedule, average)
+
+    def step(self) -> None:
+        """The optimiser's and the schedule's step, then the weight average's."""
+        self.optimiser.step()
+        self.schedule.step()
+        if self.average is not None:
+            self.average.update_parameters(self.module)
+
+    def saved(self, step: int, history: list[dict]) -> dict:
+        """A checkpoint after `step`."""
+        return {
+            "step": step,
+            "history": history,
+            "model": self.model.state_dict(),
+            "optimiser": self.optimiser.state_dict(),
+            "schedule": self.schedule.state_dict(),
+            "sampler": self.sampler.generator.get_state(),
+            "torch": torch.get_rng_state(),
+            **({"average": self.average.state_dict()} if self.average is not None else {}),
+        }
+
+    def restore(self, saved: dict | None) -> tuple[list[dict], int]:
+        """Back to a checkpoint (`saved`), if any: (the history so far, the first step still to take)."""
+        if saved is None:
+            return [], 1
+        self.model.load_state_dict(saved["model"])
+        self.optimiser.load_state_dict(saved["optimiser"])
+        self.schedule.load_state_dict(saved["schedule"])
+        self.sampler.generator.set_state(saved["sampler"])
+        torch.set_rng_state(saved["torch"])
+        if self.average is not None:
+            self.average.load_state_dict(saved["average"])
+        return saved["history"], saved["step"] + 1
 
 
 def new_model(config: UNetConfig, seed: int) -> UNet:
