@@ -30,6 +30,9 @@ class AugmentConfig:
     labelled_centre_share: float = 0.8  # crops centred on a labelled pixel: half on a route label, half on a not-route one
 
 
+VIEWS = (1, 2, 4, 8)  # test-time views: the scan, then rotations by 90 degrees, then those mirrored
+
+
 @dataclass(frozen=True)
 class StageConfig:
     """One training stage: crops of `crop` pixels (0: whole scans), iterations, batch, optimiser."""

@@ -9,46 +9,24 @@ iterations on a GPU) resumes where it stopped and ends with the weights an unint
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 import torch
 
-from keepoff_dagster.formats.files import write_bytes_atomic
 from keepoff_dagster.formats.sequence import RANGE_MODES
 from keepoff_dagster.segmentation.config import CurriculumConfig
 from keepoff_dagster.segmentation.decision import ShareCuts
 from keepoff_dagster.segmentation.parallel import World, distribute
-from keepoff_dagster.segmentation.training import new_model, predict, train_stage
+from keepoff_dagster.segmentation.training import Checkpoint, new_model, predict, train_stage
 from keepoff_dagster.segmentation.unet import from_artifact, to_artifact
 
 STAGES = ("stage1", "stage2", "baseline")
 CUT_BATCH = 64  # training scans predicted at a time for the stored cut (ShareCuts counts them)
-
-
-@dataclass(frozen=True)
-class Checkpoint:
-    """Where a stage keeps its state, and the fingerprint of what it trains on (another fingerprint: start afresh)."""
-
-    path: Path
-    fingerprint: str
-
-    def load(self) -> dict | None:
-        """The saved state, or None when there is none or it belongs to other inputs."""
-        if not self.path.is_file():
-            return None
-        state = torch.load(io.BytesIO(self.path.read_bytes()), weights_only=True, map_location="cpu")
-        return state if state.get("fingerprint") == self.fingerprint else None
-
-    def save(self, state: dict) -> None:
-        buffer = io.BytesIO()
-        torch.save({**state, "fingerprint": self.fingerprint}, buffer)
-        write_bytes_atomic(self.path, buffer.getvalue())
 
 
 class Trained(NamedTuple):

@@ -2,23 +2,23 @@
 
 from __future__ import annotations
 
+import io
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, NamedTuple
+from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812 (the PyTorch convention)
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
+from keepoff_dagster.formats.files import write_bytes_atomic
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.segmentation.augment import CropSampler
-from keepoff_dagster.segmentation.config import StageConfig, UNetConfig
+from keepoff_dagster.segmentation.config import VIEWS, StageConfig, UNetConfig
 from keepoff_dagster.segmentation.parallel import global_mean, global_total, global_weighted_mean, mean_over_ranks
 from keepoff_dagster.segmentation.unet import UNet
-
-if TYPE_CHECKING:
-    from keepoff_dagster.segmentation.curriculum import Checkpoint
 
 UNLABELLED = 2  # inside the training views only: a pixel of the scan that no source labelled
 
@@ -82,6 +82,26 @@ def pu_loss(logits: torch.Tensor, labels: torch.Tensor, prior: float, labelled_n
     if others:
         loss = loss + share * (1 - prior) * global_mean(as_not_route, other)
     return loss
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """Where a stage keeps its state, and the fingerprint of what it trains on (another fingerprint: start afresh)."""
+
+    path: Path
+    fingerprint: str
+
+    def load(self) -> dict | None:
+        """The saved state, or None when there is none or it belongs to other inputs."""
+        if not self.path.is_file():
+            return None
+        state = torch.load(io.BytesIO(self.path.read_bytes()), weights_only=True, map_location="cpu")
+        return state if state.get("fingerprint") == self.fingerprint else None
+
+    def save(self, state: dict) -> None:
+        buffer = io.BytesIO()
+        torch.save({**state, "fingerprint": self.fingerprint}, buffer)
+        write_bytes_atomic(self.path, buffer.getvalue())
 
 
 class Stage(NamedTuple):
@@ -236,7 +256,6 @@ def new_model(config: UNetConfig, seed: int) -> UNet:
     return UNet(config)
 
 
-VIEWS = (1, 2, 4, 8)  # test-time views: the scan, then rotations by 90 degrees, then those mirrored
 
 
 def _view(x: torch.Tensor, k: int, inverse: bool = False) -> torch.Tensor:

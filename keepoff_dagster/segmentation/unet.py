@@ -16,7 +16,7 @@ from torch import nn
 
 from keepoff_dagster.formats.artifacts import check_field, check_known, check_weights, load_model_file
 from keepoff_dagster.formats.sequence import RANGE_MODES
-from keepoff_dagster.segmentation.config import UNetConfig
+from keepoff_dagster.segmentation.config import VIEWS, UNetConfig
 
 
 def _block(c_in: int, c_out: int) -> nn.Sequential:
@@ -81,7 +81,6 @@ def from_artifact(artifact: dict) -> tuple[UNet, dict]:
 def validate_artifact(artifact: dict, path: str | Path) -> dict:
     """The route model, refused with one line naming the file and the field unless its config describes a U-Net and a
     training width it can take, and its state_dict fits that U-Net with finite weights."""
-    from keepoff_dagster.segmentation.training import VIEWS
 
     config = artifact["config"]
     unet = config.get("unet")
