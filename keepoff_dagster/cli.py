@@ -20,6 +20,7 @@ from keepoff_dagster.formats.errors import DataWarning
 from keepoff_dagster.formats.files import ForeignFolderError
 from keepoff_dagster.formats.limits import TooLargeError
 from keepoff_dagster.formats.sequence import RANGE_MODES
+from keepoff_dagster.mapping.grid import RouteMapConfig
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -249,7 +250,6 @@ def _route_map(args: argparse.Namespace) -> int:
     from keepoff_dagster.formats.cartesian import CartesianConfig
     from keepoff_dagster.formats.files import owned_folder, write_text_atomic
     from keepoff_dagster.mapping.drive import map_drive, save_drive_map
-    from keepoff_dagster.mapping.grid import RouteMapConfig
     from keepoff_dagster.segmentation.unet import from_artifact, load_artifact
     from keepoff_dagster.trajectory.fusion import fuse_recording
     from keepoff_dagster.trajectory.geodesy import LocalFrame
@@ -422,11 +422,15 @@ def build_parser() -> argparse.ArgumentParser:
     route_map.add_argument("sequence", metavar="SEQUENCE_DIR")
     route_map.add_argument("--out", required=True, help="folder for route_map.yaml/.pgm, the probability and look counts")
     route_map.add_argument("--model", help="model file (default: the registered champion, else the lake's stage-2 model)")
-    route_map.add_argument("--resolution", type=_metres_a_pixel, help="metres a cell (default 0.4 short range, 1.0 long)")
+    cells = RouteMapConfig()  # the route map's defaults, written once there
+    short_cell, long_cell = (cells.resolution(mode) for mode in ("short", "long"))
+    route_map.add_argument(
+        "--resolution", type=_metres_a_pixel, help=f"metres a cell (default {short_cell} short range, {long_cell} long)"
+    )
     route_map.add_argument(
         "--extent", type=_map_extent, help="side in metres of a square map on the origin (default: what the scans reach)"
     )
-    route_map.add_argument("--clamp", type=_positive_float, default=8.0, help="bound on each cell's |log-odds|")
+    route_map.add_argument("--clamp", type=_positive_float, default=cells.clamp, help="bound on each cell's |log-odds|")
     route_map.add_argument(
         "--cart-width", type=_cart_width, default=presets.STORED.width, help="Cartesian width the model's scans had"
     )

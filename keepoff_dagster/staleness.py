@@ -7,8 +7,8 @@ asset computes from is part of its version): the deployment's (each asset's conf
 the settings of the non-storage resources it uses, such as the preset and seed of `compute`) is
 folded into its code version (`versioned_by_configuration`), so the UI's stale markers see it too;
 a run's own config (`make demo SEED=1`, the launchpad) is compared with the config recorded in the
-run that made the latest materialisation. Settings that say how to compute, not what (worker
-processes, threads, device), take no part. The graph is
+run that made the latest materialisation. Settings marked as saying how to compute, not what
+(`resources.compute.HOW_NOT_WHAT`: worker processes, threads, device), take no part. The graph is
 cut into phases, runs of unpartitioned or per-sequence assets in dependency order, so a pass
 materialises it run by run (`demo.materialise_graph`). A child of an up-to-date asset whose
 blocking check failed is held back, not recomputed, until that parent changes.
@@ -40,9 +40,8 @@ from dagster import (
 
 from keepoff_dagster.assets.partitions import sequence_partitions
 from keepoff_dagster.records import latest_check_evaluation, latest_materialisation
-from keepoff_dagster.resources.compute import SETTINGS_READ
+from keepoff_dagster.resources.compute import SETTINGS_READ, how_not_what
 
-HOW_NOT_WHAT = frozenset({"workers", "threads", "device"})  # settings that change how fast, not what is computed
 STORAGE = frozenset({"lake", "mlflow", "io_manager", "model_io_manager", "dataset_io_manager"})  # where, not what
 
 
@@ -59,7 +58,8 @@ def resolved_config(asset: AssetsDefinition, given: dict[str, Any] | None) -> di
     cls = settings_class(asset)
     if cls is None:
         return {}
-    return {k: v for k, v in cls(**(given or {})).model_dump(mode="json").items() if k not in HOW_NOT_WHAT}
+    what = {k for k, field in cls.model_fields.items() if not how_not_what(field)}
+    return {k: v for k, v in cls(**(given or {})).model_dump(mode="json").items() if k in what}
 
 
 def deployment_configuration(asset: AssetsDefinition, resources: dict[str, Any]) -> dict[str, Any]:
@@ -70,8 +70,9 @@ def deployment_configuration(asset: AssetsDefinition, resources: dict[str, Any])
     for key in sorted(asset.required_resource_keys - STORAGE):
         resource = resources.get(key)
         if hasattr(resource, "model_dump"):
+            what = {k for k, field in type(resource).model_fields.items() if not how_not_what(field)}
             settings = resource.model_dump(mode="json").items()
-            used[key] = {k: v for k, v in settings if k not in HOW_NOT_WHAT and (named is None or f"{key}.{k}" in named)}
+            used[key] = {k: v for k, v in settings if k in what and (named is None or f"{key}.{k}" in named)}
     return {"defaults": resolved_config(asset, {}), "resources": used}
 
 

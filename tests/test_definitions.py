@@ -7,8 +7,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pydantic
 import pytest
-from dagster import DagsterInstance, materialize
+from dagster import AssetKey, DagsterInstance, materialize
 
 from keepoff_dagster import presets
 from keepoff_dagster.assets import recording_catalogue, simulated_recordings
@@ -136,23 +137,33 @@ def test_an_unknown_preset_names_the_choices() -> None:
         presets.get("huge")
 
 
-def test_each_dagster_config_takes_its_defaults_from_its_domain_settings() -> None:
-    """One source of each default: the configs' defaults make the domain dataclasses' defaults, field for field."""
-    from keepoff_dagster.assets.audio import TrainingSettings
+def test_each_dagster_config_is_built_from_its_domain_settings_and_a_run_value_reaches_its_place() -> None:
+    """One source of each default: a config's fields take theirs from the domain dataclass (`assets.settings`), and a
+    run's value lands at its place there; the CLI's route-map defaults are the same dataclass's."""
+    from keepoff_dagster.assets.audio import ClassifierSettings, TrainingSettings
     from keepoff_dagster.assets.evaluation import EvaluationSettings
     from keepoff_dagster.assets.mapping import RouteMapSettings
+    from keepoff_dagster.assets.settings import domain_of
     from keepoff_dagster.assets.trajectory import FusionSettings
     from keepoff_dagster.audio.config import TrainConfig
+    from keepoff_dagster.cli import build_parser
     from keepoff_dagster.mapping.grid import RouteMapConfig
     from keepoff_dagster.radar.labels import LabelConfig
-    from keepoff_dagster.segmentation.goals import ChampionRule, Goals
+    from keepoff_dagster.segmentation.goals import Bars, Goals
     from keepoff_dagster.trajectory.fusion import FusionConfig
 
-    assert FusionSettings().fusion() == FusionConfig()
-    assert LabellingSettings().labels() == LabelConfig()
-    assert RouteMapSettings().route_map() == RouteMapConfig()
-    assert EvaluationSettings().goals() == Goals() and EvaluationSettings().champion_rule() == ChampionRule()
-    assert TrainingSettings().train_config() == TrainConfig()
+    defaults = {FusionSettings: FusionConfig(), LabellingSettings: LabelConfig(), RouteMapSettings: RouteMapConfig()}
+    defaults |= {EvaluationSettings: Bars(), TrainingSettings: TrainConfig(), ClassifierSettings: TrainConfig()}
+    for settings, domain in defaults.items():
+        assert domain_of(settings()) == domain, settings.__name__
+    assert FusionSettings.model_fields["gate_chi2"].default == FusionConfig().gate_chi2
+    assert domain_of(TrainingSettings(width=5, augment_probability=0.0)).cnn.width == 5
+    assert domain_of(EvaluationSettings(short_iou_bound=0.3)).goals.iou == {**Goals().iou, "short": 0.3}
+    assert domain_of(RouteMapSettings(long_resolution_m=2.0)).resolution_m == {**RouteMapConfig().resolution_m, "long": 2.0}
+    with pytest.raises(pydantic.ValidationError):
+        RouteMapSettings(probability_floor=0.7)  # the bounds travel with the place
+    parsed = build_parser().parse_args(["route-map", "drive", "--out", "maps"])
+    assert parsed.clamp == RouteMapConfig().clamp
 
 
 def test_the_demo_phases_are_named_jobs_and_code_versions_carry_the_configuration() -> None:
@@ -168,3 +179,20 @@ def test_the_demo_phases_are_named_jobs_and_code_versions_carry_the_configuratio
     assert {a.key: a.code_versions_by_key[a.key] for a in threads.assets} == {
         a.key: a.code_versions_by_key[a.key] for a in defs.assets
     }
+    ranks = build_definitions(compute=Compute(training_processes=2))  # global batches twice the size: another model
+    stage1 = AssetKey("stage1_route_model")
+    assert versions["stage1_route_model"] != ranks.get_assets_def(stage1).code_versions_by_key[stage1]
+
+
+def test_how_not_what_is_marked_on_the_settings_that_change_only_the_speed() -> None:
+    """The staleness rule reads the mark on the field (`resources.compute.HOW_NOT_WHAT`), not a list of names."""
+    from keepoff_dagster.assets.raw import SimulationSettings
+    from keepoff_dagster.resources.compute import how_not_what
+    from keepoff_dagster.staleness import resolved_config
+
+    marked = {f"Compute.{k}" for k, f in Compute.model_fields.items() if how_not_what(f)}
+    marked |= {f"SimulationSettings.{k}" for k, f in SimulationSettings.model_fields.items() if how_not_what(f)}
+    assert marked == {"Compute.device", "Compute.threads", "SimulationSettings.workers"}
+    simulated = defs.get_assets_def("simulated_recordings")
+    assert resolved_config(simulated, {"workers": 1}) == resolved_config(simulated, {"workers": 2})
+    assert resolved_config(simulated, {"seed": 1}) != resolved_config(simulated, {"seed": 0})

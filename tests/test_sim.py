@@ -223,6 +223,7 @@ def test_the_tiny_dataset_reads_through_the_real_readers(tiny_raw: Path) -> None
 
 def test_the_tiny_drives_pass_the_tests_ate_bound(tiny_raw: Path) -> None:
     """Seed 0's 24 s drive once started 123 degrees off (two noisy fixes set the heading) and failed the check."""
+    from keepoff_dagster.assets.settings import domain_of
     from keepoff_dagster.assets.trajectory import FusionSettings
     from keepoff_dagster.trajectory.fusion import fuse_recording, gps_in_frame
     from keepoff_dagster.trajectory.odometry import trajectory_errors
@@ -231,7 +232,7 @@ def test_the_tiny_drives_pass_the_tests_ate_bound(tiny_raw: Path) -> None:
         sequence = Sequence(folder.parent)
         origin = sequence.config.origin
         frame = LocalFrame(origin.latitude, origin.longitude, origin.altitude)
-        fused, _ = fuse_recording(sequence.gps(), sequence.vo(), frame, FusionSettings().fusion())
+        fused, _ = fuse_recording(sequence.gps(), sequence.vo(), frame, domain_of(FusionSettings()))
         gps_xy, _, gps_us = gps_in_frame(sequence.gps(), frame)
         truth = sequence.true_poses()
         errors = trajectory_errors(gps_xy, gps_us, sequence.vo(), fused, truth)

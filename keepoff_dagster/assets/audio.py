@@ -2,7 +2,7 @@
 terrain classifier (MLflow), and per-sequence terrain predictions of the traversal audio."""
 
 import tempfile
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from functools import partial
 from pathlib import Path
 
@@ -23,6 +23,7 @@ from pydantic import Field
 from upath import UPath
 
 from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
+from keepoff_dagster.assets.settings import domain_of, settings
 from keepoff_dagster.assets.versions import new_version
 from keepoff_dagster.audio import features as feat
 from keepoff_dagster.audio.clips import ClipSet
@@ -53,29 +54,22 @@ class ClipSettings(Config):
     block_s: float = Field(10.0, description="contiguous seconds of a session that go whole to one split")
 
 
-class TrainingSettings(Config):
-    epochs: int = Field(TRAINING.epochs, description="at most this many passes over the training clips")
-    patience: int = Field(TRAINING.patience, description="stop after this many epochs without improvement")
-    batch_size: int = Field(TRAINING.batch_size, description="clips a step")
-    learning_rate: float = Field(TRAINING.learning_rate, description="Adam's step size")
-    width: int = Field(TRAINING.cnn.width, description="channels of the CNN's first block")
-    augment_probability: float = Field(
-        TRAINING.augment.probability,
-        ge=0,
-        le=1,
-        description="share of training clips changed (speed-like resampling, background, gain); 0: none",
-    )
-
-    def train_config(self) -> TrainConfig:
-        return replace(
-            TRAINING,
-            epochs=self.epochs,
-            patience=self.patience,
-            batch_size=self.batch_size,
-            learning_rate=self.learning_rate,
-            cnn=replace(TRAINING.cnn, width=self.width),
-            augment=replace(TRAINING.augment, probability=self.augment_probability),
-        )
+TrainingSettings = settings(
+    "TrainingSettings",
+    TRAINING,
+    {
+        "epochs": ("epochs", "at most this many passes over the training clips"),
+        "patience": ("patience", "stop after this many epochs without improvement"),
+        "batch_size": ("batch_size", "clips a step"),
+        "learning_rate": ("learning_rate", "Adam's step size"),
+        "width": ("cnn.width", "channels of the CNN's first block"),
+        "augment_probability": (
+            "augment.probability",
+            "share of training clips changed (speed-like resampling, background, gain); 0: none",
+            {"ge": 0, "le": 1},
+        ),
+    },
+)
 
 
 class ComparisonSettings(TrainingSettings):
@@ -201,7 +195,7 @@ def audio_feature_comparison(
     from keepoff_dagster.audio import comparison
 
     device = compute.torch_device()
-    train_config = config.train_config()
+    train_config = domain_of(config)
     folders = _by_feature(spectrograms, mel_spectrograms, gammatonegrams)
     datasets = {feature: _load_features(folders[feature], feature, terrain_audio_clips) for feature in feat.FEATURES}
     features = comparison.feature_comparison(datasets, config.seeds, train_config, report=context.log.info, device=device)
@@ -257,7 +251,7 @@ def audio_terrain_classifier(
     folder = _by_feature(spectrograms, mel_spectrograms, gammatonegrams)[config.feature]
     data = _load_features(folder, config.feature, terrain_audio_clips)
     clip_s = float(terrain_audio_clips["clip_s"].iloc[0])  # what terrain_audio_clips cut (its ClipSettings.clip_s)
-    train_config = config.train_config()
+    train_config = domain_of(config)
     with mlflow.run(context) as run:
         run.log(params=_classifier_params(config.feature, clip_s, compute.seed, train_config))
 

@@ -15,7 +15,6 @@ from dagster import (
     AssetExecutionContext,
     AssetKey,
     AutomationCondition,
-    Config,
     DagsterInstance,
     Failure,
     MaterializeResult,
@@ -27,12 +26,13 @@ from pydantic import Field
 from upath import UPath
 
 from keepoff_dagster.assets.partitions import of_split
+from keepoff_dagster.assets.settings import domain_of, settings
 from keepoff_dagster.assets.versions import new_version
 from keepoff_dagster.records import latest_check_evaluation, latest_materialisation
 from keepoff_dagster.resources import Compute, MlflowTracking
 from keepoff_dagster.resources.mlflow import ALIAS, CHALLENGER, MODEL_NAME
 from keepoff_dagster.resources.tables import table_metadata
-from keepoff_dagster.segmentation.goals import ChampionRule, Gate, Goals
+from keepoff_dagster.segmentation.goals import Bars, ChampionRule
 from keepoff_dagster.viz import image_grid_png, overlay, png_markdown
 
 # The methods scored, by key (their MLflow metric prefix, so the compare view shows them side by side), with the
@@ -59,48 +59,28 @@ RESEARCH_CHECK = "stage2_research_goals"  # not blocking: the research goals, re
 GATED_AGAINST = ("share_threshold", "audio_threshold", "no_curriculum")  # what a user has without stage 2
 
 
-GATE, GOALS, RULE = Gate(), Goals(), ChampionRule()  # the one source of the gate's, goals' and champion rule's defaults
-
-
-class EvaluationSettings(Config):
-    gate_margin: float = Field(
-        GATE.margin,
-        description="the route IoU stage 2 must add, at short range, over each label-free threshold and the no-curriculum "
-        "baseline to be registered (at long range too where the baseline beats all route)",
-    )
-    short_iou_bound: float = Field(
-        GOALS.iou["short"], description="short-range route IoU the registered model must reach (the paper's 39.8 %)"
-    )
-    long_iou_bound: float = Field(GOALS.iou["long"], description="long-range route IoU the registered model must reach")
-    short_over_threshold: float = Field(
-        GOALS.over_threshold["short"], description="short range: at least the best single threshold plus this"
-    )
-    long_over_threshold: float = Field(
-        GOALS.over_threshold["long"], description="long range: at least the best single threshold plus this"
-    )
-    share_of_reference: float = Field(
-        GOALS.share_of_reference, description="at each range, at least this share of the full-supervision IoU"
-    )
-    undriven_recall_bound: float = Field(GOALS.undriven_recall, description="recall on the paths the vehicle never drove")
-    champion_margin: float = Field(
-        RULE.margin,
-        description="the short-range route IoU a new model must add over the champion, both scored here, to replace it",
-    )
-    figure_scans: int = Field(4, description="test scans in the figure grid")
-
-    def champion_rule(self) -> ChampionRule:
-        return ChampionRule(margin=self.champion_margin)
-
-    def gate(self) -> Gate:
-        return Gate(margin=self.gate_margin)
-
-    def goals(self) -> Goals:
-        return Goals(
-            iou={"short": self.short_iou_bound, "long": self.long_iou_bound},
-            over_threshold={"short": self.short_over_threshold, "long": self.long_over_threshold},
-            share_of_reference=self.share_of_reference,
-            undriven_recall=self.undriven_recall_bound,
-        )
+EvaluationSettings = settings(
+    "EvaluationSettings",
+    Bars(),
+    {
+        "gate_margin": (
+            "gate.margin",
+            "the route IoU stage 2 must add, at short range, over each label-free threshold and the no-curriculum "
+            "baseline to be registered (at long range too where the baseline beats all route)",
+        ),
+        "short_iou_bound": ("goals.iou.short", "short-range route IoU the registered model must reach (the paper's 39.8 %)"),
+        "long_iou_bound": ("goals.iou.long", "long-range route IoU the registered model must reach"),
+        "short_over_threshold": ("goals.over_threshold.short", "short range: at least the best single threshold plus this"),
+        "long_over_threshold": ("goals.over_threshold.long", "long range: at least the best single threshold plus this"),
+        "share_of_reference": ("goals.share_of_reference", "at each range, at least this share of the full-supervision IoU"),
+        "undriven_recall_bound": ("goals.undriven_recall", "recall on the paths the vehicle never drove"),
+        "champion_margin": (
+            "rule.margin",
+            "the short-range route IoU a new model must add over the champion, both scored here, to replace it",
+        ),
+    },
+    figure_scans=(int, Field(4, description="test scans in the figure grid")),
+)
 
 
 @asset(
@@ -162,7 +142,7 @@ def route_segmentation_evaluation(
         context.log.info("\n" + shown.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     by_method = table.set_index("method")
     figures, passed = _stage2_figures(by_method.loc[METHODS["stage2"]]), missed_bars(gate).empty
-    identity = scored_identity(stage2_route_model, champion, models.get("champion"), by_method, config.champion_rule())
+    identity = scored_identity(stage2_route_model, champion, models.get("champion"), by_method, domain_of(config).rule)
     context.log.info(f"scored {identity['scored_model']}: {identity['decision']} ({identity['decision_reason']})")
     with mlflow.run(context) as run, tempfile.TemporaryDirectory() as tmp:
         run.log(
@@ -188,8 +168,8 @@ def _tables(
 
     labelled = {METHODS[key]: predicted for key, predicted in predictions.items()}
     table, bands = score_table(labelled, scans), band_table(labelled, scans)
-    gate = gate_table(table, METHODS["stage2"], [METHODS[k] for k in GATED_AGAINST], METHODS["all_route"], config.gate())
-    goals = goal_table(table, METHODS["stage2"], METHODS["full_supervision"], METHODS["threshold"], config.goals())
+    gate = gate_table(table, METHODS["stage2"], [METHODS[k] for k in GATED_AGAINST], METHODS["all_route"], domain_of(config).gate)
+    goals = goal_table(table, METHODS["stage2"], METHODS["full_supervision"], METHODS["threshold"], domain_of(config).goals)
     return table, bands, gate, goals
 
 

@@ -6,12 +6,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
-from dagster import AssetExecutionContext, Config, MaterializeResult, MetadataValue, asset
+from dagster import AssetExecutionContext, MaterializeResult, MetadataValue, asset
 from pydantic import Field
 from upath import UPath
 
 from keepoff_dagster.assets.evaluation import registered_route_model
 from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
+from keepoff_dagster.assets.settings import domain_of, settings
 from keepoff_dagster.assets.versions import new_version
 from keepoff_dagster.mapping.grid import RouteMapConfig
 from keepoff_dagster.radar.shards import shard_geometry
@@ -29,39 +30,24 @@ if TYPE_CHECKING:
 MAP = RouteMapConfig()  # the one source of the route map's defaults
 
 
-class RouteMapSettings(Config):
-    short_resolution_m: float = Field(
-        MAP.resolution("short"), gt=0, description="cell size of short-range maps (scans at 0.2 m a pixel)"
-    )
-    long_resolution_m: float = Field(
-        MAP.resolution("long"), gt=0, description="cell size of long-range maps (scans at 0.78 m a pixel)"
-    )
-    extent_m: float | None = Field(
-        MAP.extent_m, gt=0, description="side of a square map centred on the origin; unset: what the scans reach"
-    )
-    clamp: float = Field(MAP.clamp, gt=0, description="bound on each cell's |log-odds|, so later looks can still turn it")
-    probability_floor: float = Field(
-        MAP.probability_floor, gt=0, lt=0.5, description="one look moves a cell by at most logit(1 - floor)"
-    )
-    range_decay: float | None = Field(
-        MAP.range_decay,
-        gt=0,
-        description="a look at range r weighs exp(-r / (range_decay x the scan's reach)); unset: all weigh 1",
-    )
-    route_threshold: float = Field(
-        MAP.route_threshold, gt=0, lt=1, description="fused probability at and above which a cell is route (free)"
-    )
-    shadow_depth_m: float = Field(30.0, gt=0, description="evaluation: how far behind an obstacle a shadow false route counts")
-
-    def route_map(self) -> RouteMapConfig:
-        return RouteMapConfig(
-            resolution_m={"short": self.short_resolution_m, "long": self.long_resolution_m},
-            extent_m=self.extent_m,
-            clamp=self.clamp,
-            probability_floor=self.probability_floor,
-            range_decay=self.range_decay,
-            route_threshold=self.route_threshold,
-        )
+RouteMapSettings = settings(
+    "RouteMapSettings",
+    MAP,
+    {
+        "short_resolution_m": ("resolution_m.short", "cell size of short-range maps (scans at 0.2 m a pixel)", {"gt": 0}),
+        "long_resolution_m": ("resolution_m.long", "cell size of long-range maps (scans at 0.78 m a pixel)", {"gt": 0}),
+        "extent_m": ("extent_m", "side of a square map centred on the origin; unset: what the scans reach", {"gt": 0}),
+        "clamp": ("clamp", "bound on each cell's |log-odds|, so later looks can still turn it", {"gt": 0}),
+        "probability_floor": ("probability_floor", "one look moves a cell by at most logit(1 - floor)", {"gt": 0, "lt": 0.5}),
+        "range_decay": (
+            "range_decay",
+            "a look at range r weighs exp(-r / (range_decay x the scan's reach)); unset: all weigh 1",
+            {"gt": 0},
+        ),
+        "route_threshold": ("route_threshold", "fused probability at and above which a cell is route (free)", {"gt": 0, "lt": 1}),
+    },
+    shadow_depth_m=(float, Field(30.0, gt=0, description="evaluation: how far behind an obstacle a shadow false route counts")),
+)
 
 
 def _rounded(scores: dict[str, float]) -> dict[str, float | int]:
@@ -99,7 +85,7 @@ def route_map(
         raise RuntimeError(f"no {MODEL_NAME}@{ALIAS} in the registry: materialise registered_route_model (its check must pass)")
     model, model_config = from_artifact(load_artifact(champion[0]))
     sequence = catalogued_sequence(recording_catalogue, context.partition_key)
-    route_config = config.route_map()
+    route_config = domain_of(config)
     drive = map_drive(
         sequence,
         fused_trajectory,

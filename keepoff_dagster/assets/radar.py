@@ -1,7 +1,7 @@
 """Radar group: each sequence's scans motion-compensated, weakly labelled from the wheel tracks, written as shards."""
 
 import tempfile
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -11,6 +11,7 @@ from dagster import AssetCheckResult, AssetCheckSpec, AssetExecutionContext, Con
 from pydantic import Field
 
 from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
+from keepoff_dagster.assets.settings import domain_of, settings
 from keepoff_dagster.assets.versions import new_version
 from keepoff_dagster.formats import RadarConfig, RadarScan, Sequence, scan_to_cartesian
 from keepoff_dagster.formats.cartesian import CartesianConfig
@@ -30,23 +31,12 @@ from keepoff_dagster.viz import image_grid_png, overlay, png_markdown
 LABELS = LabelConfig()  # the one source of the labelling's defaults
 
 
-class LabellingSettings(Config):
+class GeometrySettings(Config):
+    """The Cartesian geometry to label at, each 0 for the preset's."""
+
     cart_width: int = Field(0, ge=0, description="Cartesian width, pixels; 0: the preset's (docs/formats.md section 5)")
     short_range_resolution_m: float = Field(0.0, ge=0, description="metres a pixel at short range; 0: the preset's")
     long_range_resolution_m: float = Field(0.0, ge=0, description="metres a pixel at long range; 0: the preset's")
-    min_confidence: float = Field(LABELS.min_confidence, description="audio predictions below this stay unknown (255)")
-    wheel_width_m: float = Field(LABELS.wheel_width_m, description="width painted under each wheel")
-    max_misplacement_m: float = Field(
-        LABELS.max_misplacement_m,
-        description="labels stop at the range where heading_sigmas of the scan pose's heading uncertainty moves them this far",
-    )
-    heading_sigmas: float = Field(LABELS.heading_sigmas, description="how many sigmas of heading error max_misplacement_m allows")
-    min_labelled_pixels: int = Field(20, description="the coverage check: a scan with fewer labelled pixels counts as unlabelled")
-    min_labelled_share: float = Field(0.9, description="the coverage check: at least this share of scans labelled")
-    turning_deg: float = Field(2.0, description="scans turning more than this over their sweep are reported apart")
-
-    def labels(self) -> LabelConfig:
-        return LabelConfig(**self.model_dump(include={f.name for f in fields(LabelConfig)}))
 
     def cartesian(self, preset: CartesianConfig) -> CartesianConfig:
         """The geometry to label at: the preset's, with any of these settings that are set in its place."""
@@ -54,6 +44,25 @@ class LabellingSettings(Config):
         return CartesianConfig(
             self.cart_width or preset.width, {mode: value or preset.resolution(mode) for mode, value in resolution.items()}
         )
+
+
+LabellingSettings = settings(
+    "LabellingSettings",
+    LABELS,
+    {
+        "min_confidence": ("min_confidence", "audio predictions below this stay unknown (255)"),
+        "wheel_width_m": ("wheel_width_m", "width painted under each wheel"),
+        "max_misplacement_m": (
+            "max_misplacement_m",
+            "labels stop at the range where heading_sigmas of the scan pose's heading uncertainty moves them this far",
+        ),
+        "heading_sigmas": ("heading_sigmas", "how many sigmas of heading error max_misplacement_m allows"),
+    },
+    base=GeometrySettings,
+    min_labelled_pixels=(int, Field(20, description="the coverage check: a scan with fewer labelled pixels is unlabelled")),
+    min_labelled_share=(float, Field(0.9, description="the coverage check: at least this share of scans labelled")),
+    turning_deg=(float, Field(2.0, description="scans turning more than this over their sweep are reported apart")),
+)
 
 
 def _truth_edges(truth: np.ndarray) -> np.ndarray:
@@ -169,7 +178,7 @@ def _label_scans(
 ) -> LabelledSequence:
     """Every scan of the sequence labelled (`label_scan`) and streamed into shards in `folder`, one scan in memory."""
     radar, key = sequence.config.radar, context.partition_key
-    resolution, labels = cartesian.resolution(radar.range_mode), config.labels()
+    resolution, labels = cartesian.resolution(radar.range_mode), domain_of(config)
     stats, previews = [], []
     most_turning: tuple[RadarScan, LabelledScan] | None = None
     total = len(sequence.scan_timestamps)

@@ -21,7 +21,7 @@ from keepoff_dagster.assets.partitions import sequence_partitions
 from keepoff_dagster.assets.versions import new_version
 from keepoff_dagster.formats import discover_recordings
 from keepoff_dagster.resources import Compute, DataLake
-from keepoff_dagster.resources.compute import SETTINGS_READ
+from keepoff_dagster.resources.compute import HOW_NOT_WHAT, SETTINGS_READ
 from keepoff_dagster.resources.lake import RAW
 from keepoff_dagster.resources.tables import table_metadata
 from keepoff_dagster.sim import parse_override, simulate
@@ -38,7 +38,9 @@ class SimulationSettings(Config):
     )
     seed: int = Field(0, ge=0, lt=2**32, description="the park and drives drawn (what NumPy takes as a seed)")
     overrides: list[str] = Field(default_factory=list, description="section.field=value, e.g. radar.gravel_db=-3")
-    workers: int = 2
+    workers: int = Field(
+        2, description="parallel simulation processes (the files are the same whatever the count)", json_schema_extra=HOW_NOT_WHAT
+    )
 
 
 @asset(

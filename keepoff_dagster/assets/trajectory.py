@@ -1,14 +1,14 @@
 """Trajectory group: each sequence's GPS and VO fused (EKF + RTS), and its audio predictions placed on the wheels."""
 
 import tempfile
-from dataclasses import replace
 from pathlib import Path
 
 import pandas as pd
-from dagster import AssetCheckResult, AssetCheckSpec, AssetExecutionContext, Config, MetadataValue, Output, asset
+from dagster import AssetCheckResult, AssetCheckSpec, AssetExecutionContext, MetadataValue, Output, asset
 from pydantic import Field
 
 from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
+from keepoff_dagster.assets.settings import domain_of, settings
 from keepoff_dagster.assets.versions import new_version
 from keepoff_dagster.formats import TERRAINS
 from keepoff_dagster.formats.errors import recorded_warnings
@@ -22,22 +22,25 @@ from keepoff_dagster.viz import png_markdown, trajectory_png
 FUSION = FusionConfig()  # the one source of the fusion's defaults
 
 
-class FusionSettings(Config):
-    gps_sigma_scale: float = Field(FUSION.gps_sigma_scale, description="the receiver's sigmas are inflated by this")
-    gps_bias_sigma_m: float = Field(
-        FUSION.gps_bias_sigma_m, description="the GPS's slowly wandering error (Gauss-Markov), per axis"
-    )
-    gps_bias_time_s: float = Field(FUSION.gps_bias_time_s, description="its correlation time")
-    gate_chi2: float = Field(FUSION.gate_chi2, description="Mahalanobis gate on GPS innovations (13.8: 99.9 % for 2 dof)")
-    ate_ratio_bound: float = Field(
-        0.75,
-        description="the check: smoothed ATE at most this share of the GPS's alone (where truth exists). VO dead-reckoned"
-        " from the fused or the true start is reported beside it, but is no bar: from the fused start it borrows the"
-        " fusion, from the true start it knows what no real system does",
-    )
-
-    def fusion(self) -> FusionConfig:
-        return replace(FUSION, **self.model_dump(include={"gps_sigma_scale", "gate_chi2", "gps_bias_sigma_m", "gps_bias_time_s"}))
+FusionSettings = settings(
+    "FusionSettings",
+    FUSION,
+    {
+        "gps_sigma_scale": ("gps_sigma_scale", "the receiver's sigmas are inflated by this"),
+        "gps_bias_sigma_m": ("gps_bias_sigma_m", "the GPS's slowly wandering error (Gauss-Markov), per axis"),
+        "gps_bias_time_s": ("gps_bias_time_s", "its correlation time"),
+        "gate_chi2": ("gate_chi2", "Mahalanobis gate on GPS innovations (13.8: 99.9 % for 2 dof)"),
+    },
+    ate_ratio_bound=(
+        float,
+        Field(
+            0.75,
+            description="the check: smoothed ATE at most this share of the GPS's alone (where truth exists). VO "
+            "dead-reckoned from the fused or the true start is reported beside it, but is no bar: from the fused start "
+            "it borrows the fusion, from the true start it knows what no real system does",
+        ),
+    ),
+)
 
 
 @asset(
@@ -61,7 +64,7 @@ def fused_trajectory(context: AssetExecutionContext, config: FusionSettings, rec
     frame = LocalFrame(origin.latitude, origin.longitude, origin.altitude)
     with recorded_warnings() as warned:  # a VO gap, say: recorded in the metadata, not only logged
         gps, vo = sequence.gps(), sequence.vo()
-    fused, counts = fuse_recording(gps, vo, frame, config.fusion())
+    fused, counts = fuse_recording(gps, vo, frame, domain_of(config))
     gps_xy, _, gps_us = gps_in_frame(gps, frame)
     truth = sequence.true_poses() if sequence.truth_path("poses.csv").exists() else None
     start = fused.iloc[0]

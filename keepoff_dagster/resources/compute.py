@@ -20,6 +20,15 @@ if TYPE_CHECKING:
 # Asset metadata naming the resource settings an asset's result depends on, e.g. ["compute.training_preset"]; without
 # it, every result setting of every non-storage resource it uses counts (staleness.deployment_configuration).
 SETTINGS_READ = "settings_read"
+# A setting's mark (its field's json_schema_extra) that it changes how fast a result is computed, not what the result
+# is: the staleness rule leaves it out of what an asset's version is computed from (`how_not_what`).
+HOW_NOT_WHAT = {"how_not_what": True}
+
+
+def how_not_what(field: object) -> bool:
+    """Whether a pydantic field is marked `HOW_NOT_WHAT`."""
+    extra = getattr(field, "json_schema_extra", None)
+    return isinstance(extra, dict) and bool(extra.get("how_not_what"))
 
 
 def default_threads() -> int:
@@ -31,15 +40,15 @@ def default_threads() -> int:
 class Compute(ConfigurableResource):
     """Where and how to compute. torch is imported and configured only when an asset asks."""
 
-    device: Literal["cpu", "cuda"] = "cpu"
-    threads: int = Field(default_factory=default_threads, gt=0)
+    device: Literal["cpu", "cuda"] = Field("cpu", json_schema_extra=HOW_NOT_WHAT)
+    threads: int = Field(default_factory=default_threads, gt=0, json_schema_extra=HOW_NOT_WHAT)
     seed: int = 0
     training_preset: str = Field(
         "demo",
         description="the preset (keepoff_dagster.presets): tiny | demo | paper (GPU). It sets the route curriculum, and the "
         "simulated park and Cartesian geometry unless simulated_recordings or labelled_radar_shards name their own",
     )
-    training_processes: int = Field(
+    training_processes: int = Field(  # what, not only how: N ranks take global batches of N times the stage's
         1, gt=0, description="above 1: stage 1 and the baseline train under torchrun with this many ranks (Dagster Pipes)"
     )
 

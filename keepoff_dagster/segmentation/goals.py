@@ -46,3 +46,12 @@ class ChampionRule:
         if new >= bound:
             return "champion", f"{self.figure} {new:.3f} >= champion's {champion:.3f} + margin {self.margin:.3f}"
         return "challenger", f"{self.figure} {new:.3f} < champion's {champion:.3f} + margin {self.margin:.3f}"
+
+
+@dataclass(frozen=True)
+class Bars:
+    """Everything an evaluation judges a model by: the registry's gate, the research goals, the champion rule."""
+
+    gate: Gate = field(default_factory=Gate)
+    goals: Goals = field(default_factory=Goals)
+    rule: ChampionRule = field(default_factory=ChampionRule)
