@@ -5,6 +5,7 @@ research and no development tooling."""
 from __future__ import annotations
 
 import ast
+import functools
 import graphlib
 from pathlib import Path
 
@@ -17,6 +18,7 @@ DOMAIN = ("formats", "trajectory", "sim", "audio", "radar", "segmentation", "map
 ORCHESTRATION = ("assets", "resources", "definitions", "demo", "cli", "staleness", "report", "records", "training_process")
 
 
+@functools.cache
 def _modules() -> dict[str, Path]:
     return {
         ".".join(f.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__"): f
@@ -36,6 +38,7 @@ def _imports(path: Path) -> list[str]:
     return names
 
 
+@functools.cache
 def _graph() -> dict[str, set[str]]:
     """Each module of the package and the modules of the package it imports (`from pkg import module`: the module)."""
     modules = _modules()

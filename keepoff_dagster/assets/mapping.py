@@ -77,10 +77,9 @@ def route_map(
     local frame at sequence.json's origin, from the registered champion's per-scan probabilities fused as log-odds.
     Waits on registered_route_model: while the evaluation's blocking check fails, there is no champion and no map."""
     from keepoff_dagster.mapping.drive import map_drive, save_drive_map  # torch: imported when a map is made
-    from keepoff_dagster.resources.mlflow import download_champion
     from keepoff_dagster.segmentation.unet import from_artifact, load_artifact
 
-    champion = download_champion(mlflow.resolved_tracking_uri())
+    champion = mlflow.champion()
     if champion is None:
         raise RuntimeError(f"no {MODEL_NAME}@{ALIAS} in the registry: materialise registered_route_model (its check must pass)")
     model, model_config = from_artifact(load_artifact(champion[0]))
@@ -103,14 +102,13 @@ def route_map(
     yaml_path = save_drive_map(folder, drive, sequence.config.origin, config.route_threshold)
     metadata = _map_metadata(drive, folder, champion[1])
     metadata["map"] = MetadataValue.path(str(lake.readable(*ROUTE_MAPS, context.partition_key, yaml_path.name)))
-    with mlflow.start_run(context) as run:
-        import mlflow as mlflow_api
-
-        mlflow_api.log_params({"model_version": champion[1], **asdict(route_config)})
-        mlflow_api.log_metrics({f"map_{k}": v for k, v in _rounded(drive.scores or {}).items()})
-        mlflow_api.log_artifact(str(folder / "route_map.png"))
-        mlflow_api.log_artifact(str(yaml_path))
-        metadata["mlflow_run"] = MetadataValue.url(mlflow.run_link(run))
+    with mlflow.run(context) as run:
+        run.log(
+            params={"model_version": champion[1], **asdict(route_config)},
+            metrics={f"map_{k}": v for k, v in _rounded(drive.scores or {}).items()},
+            files=[folder / "route_map.png", yaml_path],
+        )
+    metadata["mlflow_run"] = run.metadata()["mlflow_run"]
     lake.publish(*ROUTE_MAPS, context.partition_key)  # a remote lake: sent there, and the cache cleared
     return new_version(context, MaterializeResult(metadata=metadata))
 

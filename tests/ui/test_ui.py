@@ -43,63 +43,65 @@ def tiny_lake(request: pytest.FixtureRequest) -> tuple[Path, Path]:
     return graph.lake, graph.home
 
 
-def _serve(command: list[str], env: dict, ready: str) -> subprocess.Popen:
-    """Start a UI server in its own process group and wait (3 minutes at most) until `ready` answers."""
-    server = subprocess.Popen(
+def _start(command: list[str], env: dict) -> subprocess.Popen:
+    """A UI server in its own process group."""
+    return subprocess.Popen(
         command, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, start_new_session=True
     )
+
+
+def _wait(server: subprocess.Popen, ready: str) -> None:
+    """Until `ready` answers (3 minutes at most), else the server stopped and an error."""
     deadline = time.time() + 180
     while True:
         try:
             with urllib.request.urlopen(ready, timeout=5):
-                return server
+                return
         except OSError:
             if time.time() > deadline or server.poll() is not None:
                 os.killpg(server.pid, 15)
-                raise RuntimeError(f"{command[0]} did not start") from None
+                raise RuntimeError(f"{server.args[0]} did not start") from None
             time.sleep(1)
 
 
 @pytest.fixture(scope="module")
-def dagster_ui(tiny_lake: tuple[Path, Path]):
-    """`dagster dev` serving the tiny lake's instance on a free loopback port."""
+def ui_servers(tiny_lake: tuple[Path, Path]):
+    """`dagster dev` serving the tiny lake's instance and the MLflow UI over its store (as `make ui` and `make mlflow`
+    serve them), each on a free loopback port, started together so that one's start-up overlaps the other's:
+    {"dagster": url, "mlflow": url}."""
     lake, home = tiny_lake
-    env = {**os.environ, "KEEPOFF_DATA_LAKE": str(lake), "DAGSTER_HOME": str(home)}
-    port = _free_port()
-    dagster = str(Path(sys.executable).parent / "dagster")
-    url = f"http://127.0.0.1:{port}"
-    server = _serve(
-        [dagster, "dev", "-w", str(ROOT / "workspace.yaml"), "-h", "127.0.0.1", "-p", str(port)], env, f"{url}/server_info"
-    )
+    ports = {"dagster": _free_port(), "mlflow": _free_port()}
+    urls = {name: f"http://127.0.0.1:{port}" for name, port in ports.items()}
+    bin_ = Path(sys.executable).parent
+    dagster = [str(bin_ / "dagster"), "dev", "-w", str(ROOT / "workspace.yaml"), "-h", "127.0.0.1"]
+    dagster += ["-p", str(ports["dagster"])]
+    mlflow = [str(bin_ / "mlflow"), "server", "--backend-store-uri", f"sqlite:///{lake / 'mlflow' / 'mlflow.db'}"]
+    mlflow += ["--default-artifact-root", str(lake / "mlflow" / "artifacts"), "--host", "127.0.0.1"]
+    mlflow += ["--port", str(ports["mlflow"])]
+    servers = {
+        "dagster": _start(dagster, {**os.environ, "KEEPOFF_DATA_LAKE": str(lake), "DAGSTER_HOME": str(home)}),
+        "mlflow": _start(mlflow, dict(os.environ)),
+    }
     try:
-        yield url
+        yield {"servers": servers, "urls": urls}
     finally:
-        _stop(server)
+        for server in servers.values():
+            if server.poll() is None:
+                _stop(server)
 
 
 @pytest.fixture(scope="module")
-def mlflow_ui(tiny_lake: tuple[Path, Path]):
-    """The MLflow UI over the tiny lake's store on a free loopback port, as `make mlflow` serves it."""
-    lake, _ = tiny_lake
-    port = _free_port()
-    command = [
-        str(Path(sys.executable).parent / "mlflow"),
-        "server",
-        "--backend-store-uri",
-        f"sqlite:///{lake / 'mlflow' / 'mlflow.db'}",
-        "--default-artifact-root",
-        str(lake / "mlflow" / "artifacts"),
-        "--host",
-        "127.0.0.1",
-        "--port",
-        str(port),
-    ]
-    url = f"http://127.0.0.1:{port}"
-    server = _serve(command, dict(os.environ), f"{url}/health")
-    try:
-        yield url
-    finally:
-        _stop(server)
+def dagster_ui(ui_servers: dict) -> str:
+    """`dagster dev` on the tiny lake, once it answers."""
+    _wait(ui_servers["servers"]["dagster"], f"{ui_servers['urls']['dagster']}/server_info")
+    return ui_servers["urls"]["dagster"]
+
+
+@pytest.fixture(scope="module")
+def mlflow_ui(ui_servers: dict) -> str:
+    """The MLflow UI over the tiny lake's store, once it answers."""
+    _wait(ui_servers["servers"]["mlflow"], f"{ui_servers['urls']['mlflow']}/health")
+    return ui_servers["urls"]["mlflow"]
 
 
 @pytest.fixture
