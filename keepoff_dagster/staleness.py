@@ -19,7 +19,6 @@ from __future__ import annotations
 import graphlib
 import hashlib
 import json
-import typing
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -31,7 +30,6 @@ from dagster import (
     AssetKey,
     AssetsDefinition,
     AssetSelection,
-    Config,
     DagsterInstance,
     Definitions,
     EventLogRecord,
@@ -39,17 +37,11 @@ from dagster import (
 )
 
 from keepoff_dagster.assets.partitions import sequence_partitions
+from keepoff_dagster.assets.versions import settings_class
 from keepoff_dagster.records import latest_check_evaluation, latest_materialisation
 from keepoff_dagster.resources.compute import SETTINGS_READ, how_not_what
 
 STORAGE = frozenset({"lake", "mlflow", "io_manager", "model_io_manager", "dataset_io_manager"})  # where, not what
-
-
-def settings_class(asset: AssetsDefinition) -> type[Config] | None:
-    """The asset's Config class (the type of its `config` argument), or None when it takes no config."""
-    hints = typing.get_type_hints(asset.op.compute_fn.decorated_fn)
-    found = hints.get("config")
-    return found if isinstance(found, type) and issubclass(found, Config) else None
 
 
 def resolved_config(asset: AssetsDefinition, given: dict[str, Any] | None) -> dict[str, Any]:

@@ -30,6 +30,24 @@ def test_definitions_resolve_every_job() -> None:
     assert all(graph.get(key).code_version for key in graph.get_all_asset_keys())
 
 
+def test_every_asset_is_declared_with_the_versioning_decorator() -> None:
+    """The data version is applied once, by `versioned_asset`: an asset declared with plain `@asset` would keep
+    Dagster's default version, blind to a run's config; the staleness rule refuses it by name."""
+    from dagster import asset
+
+    from keepoff_dagster.assets.versions import settings_class
+
+    for assets_def in defs.assets:
+        settings_class(assets_def)  # raises for an asset the decorator did not make
+
+    @asset
+    def plain() -> int:
+        return 1
+
+    with pytest.raises(TypeError, match="plain is not declared with"):
+        settings_class(plain)
+
+
 def test_recording_catalogue_materialises_in_process(raw_area: Path) -> None:
     lake = raw_area.parent
     local_defs = build_definitions(str(lake))

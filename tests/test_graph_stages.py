@@ -28,6 +28,7 @@ from keepoff_dagster.definitions import build_definitions
 from keepoff_dagster.demo import StepClock, materialise_graph
 from keepoff_dagster.formats.masks import read_mask
 from keepoff_dagster.formats.ros_map import read_ros_map
+from keepoff_dagster.records import latest_materialisation
 from keepoff_dagster.resources import Compute, DataLake
 from keepoff_dagster.resources.tables import table_frame
 from keepoff_dagster.segmentation.goals import ChampionRule
@@ -63,6 +64,21 @@ def audio_run(graph_run):
 def radar_run(graph_run):
     lake, runs, _, _ = graph_run
     yield lake, run_of(runs, "labelled_radar_shards", "train-00-short")
+
+
+def test_every_materialisation_carries_its_runs_data_version(graph_run) -> None:
+    """The rule `versioned_asset` applies once: each asset's latest materialisation, every partition, is versioned by the
+    run and partition that made it, so the UI's stale markers follow a change of a run's config as `make demo` does."""
+    _, _, instance, defs = graph_run
+    partitions = instance.get_dynamic_partitions("sequence")
+    for assets_def in defs.assets:
+        for key in assets_def.keys:
+            for partition in partitions if assets_def.partitions_def is not None else [None]:
+                record = latest_materialisation(instance, key, partition)
+                if record is None:  # held back behind a failed check, as the graph's other tests say
+                    continue
+                tags = record.asset_materialization.tags
+                assert tags["dagster/data_version"] == f"{record.run_id}:{partition or ''}", (key, partition)
 
 
 def test_the_audio_graph_materialises_with_passing_checks(audio_run) -> None:

@@ -16,7 +16,6 @@ from dagster import (
     Config,
     MetadataValue,
     Output,
-    asset,
     asset_check,
 )
 from pydantic import Field
@@ -24,7 +23,7 @@ from upath import UPath
 
 from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
 from keepoff_dagster.assets.settings import domain_of, settings
-from keepoff_dagster.assets.versions import new_version
+from keepoff_dagster.assets.versions import versioned_asset
 from keepoff_dagster.audio import features as feat
 from keepoff_dagster.audio.clips import ClipSet
 from keepoff_dagster.audio.config import TrainConfig
@@ -107,7 +106,7 @@ def _load_features(folder: UPath, feature: str, clips: pd.DataFrame) -> ClipSet:
     return data
 
 
-@asset(group_name="audio", code_version="1", kinds={"parquet"})
+@versioned_asset(group_name="audio", code_version="1", kinds={"parquet"})
 def terrain_audio_clips(
     context: AssetExecutionContext, config: ClipSettings, compute: Compute, recording_catalogue: pd.DataFrame
 ) -> Output[pd.DataFrame]:
@@ -119,24 +118,21 @@ def terrain_audio_clips(
     frame["clip_s"] = config.clip_s
     counts = frame.groupby(["split", "terrain"]).size().unstack(fill_value=0)
     context.log.info(f"{len(frame)} clip-channels from {frame['session'].nunique()} sessions")
-    return new_version(
-        context,
-        Output(
-            frame,
-            metadata={
-                "clips": len(frame),
-                "sessions": int(frame["session"].nunique()),
-                "clip_s": config.clip_s,
-                "split_by_terrain": table_metadata(counts.reset_index()),
-            },
-        ),
+    return Output(
+        frame,
+        metadata={
+            "clips": len(frame),
+            "sessions": int(frame["session"].nunique()),
+            "clip_s": config.clip_s,
+            "split_by_terrain": table_metadata(counts.reset_index()),
+        },
     )
 
 
 def _feature_asset(feature: str, name: str, title: str):
     description = f"{title} of every clip (10 ms window, 5 ms hop, up to fs/2; dB, per-clip standardised), as Parquet shards."
 
-    @asset(
+    @versioned_asset(
         name=name,
         group_name="audio",
         code_version="1",
@@ -156,19 +152,16 @@ def _feature_asset(feature: str, name: str, title: str):
             picture = feature_examples_png(examples, Path(tmp) / "examples.png", f"{title}: one clip a terrain")
             image = png_markdown(picture, title)
         context.log.info(f"{name}: {len(frame)} clips of {x.shape[1]} x {x.shape[2]}")
-        return new_version(
-            context,
-            Output(
-                frame,
-                metadata={
-                    "clips": len(frame),
-                    "bands": int(x.shape[1]),
-                    "frames": int(x.shape[2]),
-                    **parquet_metadata(frame, len(frame)),
-                    "encoding": "feature: float16 little-endian bytes of [bands, frames], log-normalised",
-                    "examples": MetadataValue.md(image),
-                },
-            ),
+        return Output(
+            frame,
+            metadata={
+                "clips": len(frame),
+                "bands": int(x.shape[1]),
+                "frames": int(x.shape[2]),
+                **parquet_metadata(frame, len(frame)),
+                "encoding": "feature: float16 little-endian bytes of [bands, frames], log-normalised",
+                "examples": MetadataValue.md(image),
+            },
         )
 
     return _features
@@ -179,7 +172,7 @@ mel_spectrograms = _feature_asset("mel", "mel_spectrograms", "mel spectrograms")
 gammatonegrams = _feature_asset("gammatone", "gammatonegrams", "gammatonegrams")
 
 
-@asset(group_name="audio", code_version="2", kinds={"parquet"})
+@versioned_asset(group_name="audio", code_version="2", kinds={"parquet"})
 def audio_feature_comparison(
     context: AssetExecutionContext,
     config: ComparisonSettings,
@@ -217,21 +210,18 @@ def audio_feature_comparison(
         confusions = png_markdown(
             confusion_png(matrices, list(TERRAINS), Path(tmp) / "confusions.png"), "confusion matrices", 1200
         )
-    return new_version(
-        context,
-        Output(
-            table,
-            metadata={
-                "feature_table": MetadataValue.md(comparison.markdown_comparison(features)),
-                "confusion_matrices": MetadataValue.md(confusions),
-                "clip_length_table": table_metadata(clip_lengths[["clip_s", "accuracy_mean", "accuracy_std", "seeds"]], digits=4),
-                **{f"accuracy_{k}": float(v) for k, v in mean_accuracy.items()},
-            },
-        ),
+    return Output(
+        table,
+        metadata={
+            "feature_table": MetadataValue.md(comparison.markdown_comparison(features)),
+            "confusion_matrices": MetadataValue.md(confusions),
+            "clip_length_table": table_metadata(clip_lengths[["clip_s", "accuracy_mean", "accuracy_std", "seeds"]], digits=4),
+            **{f"accuracy_{k}": float(v) for k, v in mean_accuracy.items()},
+        },
     )
 
 
-@asset(group_name="audio", code_version="3", kinds={"pytorch", "mlflow"}, io_manager_key="model_io_manager")
+@versioned_asset(group_name="audio", code_version="3", kinds={"pytorch", "mlflow"}, io_manager_key="model_io_manager")
 def audio_terrain_classifier(
     context: AssetExecutionContext,
     config: ClassifierSettings,
@@ -279,7 +269,7 @@ def audio_terrain_classifier(
         **run.metadata(),
         **{k: v for k, v in result.items() if k.startswith(("precision_", "recall_"))},
     }
-    return new_version(context, Output(artifact, metadata=metadata))
+    return Output(artifact, metadata=metadata)
 
 
 def _classifier_params(feature: str, clip_s: float, seed: int, train_config: "TrainConfig") -> dict:
@@ -306,7 +296,7 @@ def _classifier_files(artifact: dict, feature: str, matrix: np.ndarray, folder: 
     return [picture, folder / "audio_terrain_classifier.pt"]
 
 
-@asset(
+@versioned_asset(
     group_name="audio",
     code_version="2",
     kinds={"parquet"},
@@ -349,7 +339,7 @@ def traversal_terrain(
             f"{context.partition_key}: traversal accuracy {result['accuracy']:.4f} at {result['points']} GPS epochs x wheels,"
             f" expected calibration error {result['ece']:.4f}"
         )
-    return new_version(context, Output(predictions, metadata=metadata))
+    return Output(predictions, metadata=metadata)
 
 
 @asset_check(

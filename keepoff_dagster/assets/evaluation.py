@@ -20,14 +20,13 @@ from dagster import (
     MaterializeResult,
     MetadataValue,
     Output,
-    asset,
 )
 from pydantic import Field
 from upath import UPath
 
 from keepoff_dagster.assets.partitions import of_split
 from keepoff_dagster.assets.settings import domain_of, settings
-from keepoff_dagster.assets.versions import new_version
+from keepoff_dagster.assets.versions import versioned_asset
 from keepoff_dagster.records import latest_check_evaluation, latest_materialisation
 from keepoff_dagster.resources import Compute, MlflowTracking
 from keepoff_dagster.resources.mlflow import ALIAS, CHALLENGER, MODEL_NAME
@@ -83,7 +82,7 @@ EvaluationSettings = settings(
 )
 
 
-@asset(
+@versioned_asset(
     automation_condition=AutomationCondition.eager(),  # follows retraining_job when the automation sensor is on
     group_name="evaluation",
     code_version="8",  # 7: each model's stored cut; 8: the label-free thresholds and the gate on them
@@ -156,7 +155,7 @@ def route_segmentation_evaluation(
     geometry = f"{scans.images.shape[-1]} px stored, models at {preset.train_width} px, predictions scaled up before the decision"
     shown = dict(zip(("evaluation", "evaluation_by_range", "gate", "goals"), map(table_metadata, tables), strict=True))
     metadata = {**shown, "test_scans": len(scans), "geometry": geometry, **figures, **cuts, **identity}
-    yield new_version(context, Output(table, metadata={**metadata, "figure": MetadataValue.md(image), **run.metadata()}))
+    yield Output(table, metadata={**metadata, "figure": MetadataValue.md(image), **run.metadata()})
     yield from _check_results(gate, goals, figures)
 
 
@@ -333,7 +332,7 @@ def passed_evaluation(instance: DagsterInstance) -> dict[str, object]:
     return {name: value.value for name, value in record.asset_materialization.metadata.items()}
 
 
-@asset(
+@versioned_asset(
     automation_condition=AutomationCondition.eager(),  # follows retraining_job when the automation sensor is on
     group_name="evaluation",
     code_version="4",  # 3: the model the evaluation scored, by weights hash, and the champion rule; 4: the gate's check
@@ -356,7 +355,7 @@ def registered_route_model(context: AssetExecutionContext, mlflow: MlflowTrackin
         version = str(scored["champion_version"])
         metadata = {"name": MODEL_NAME, "version": version, "alias": ALIAS, "decision": reason}
         metadata["uri"] = f"models:/{MODEL_NAME}@{ALIAS}"
-        return new_version(context, MaterializeResult(metadata=metadata))
+        return MaterializeResult(metadata=metadata)
     logged = load_artifact(mlflow.network(model_uri))  # validated as any model file
     if weights_digest(logged["state_dict"]) != digest:
         raise Failure(description=f"{model_uri} does not hold the weights the evaluation scored ({digest[:12]}): refused")
@@ -366,7 +365,7 @@ def registered_route_model(context: AssetExecutionContext, mlflow: MlflowTrackin
     registered = mlflow.register(model_uri, alias, f"@{alias}: {reason}", tags)
     context.log.info(f"registered {MODEL_NAME} version {registered['version']} ({model_uri}) as @{alias}: {reason}")
     metadata = {**registered, "decision": reason, "weights_sha256": digest}
-    return new_version(context, MaterializeResult(metadata=metadata))
+    return MaterializeResult(metadata=metadata)
 
 
 EVALUATION_ASSETS = [route_segmentation_evaluation, registered_route_model]

@@ -6,14 +6,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
-from dagster import AssetExecutionContext, MaterializeResult, MetadataValue, asset
+from dagster import AssetExecutionContext, MaterializeResult, MetadataValue
 from pydantic import Field
 from upath import UPath
 
 from keepoff_dagster.assets.evaluation import registered_route_model
 from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
 from keepoff_dagster.assets.settings import domain_of, settings
-from keepoff_dagster.assets.versions import new_version
+from keepoff_dagster.assets.versions import versioned_asset
 from keepoff_dagster.mapping.grid import RouteMapConfig
 from keepoff_dagster.radar.shards import shard_geometry
 from keepoff_dagster.resources import Compute, DataLake, MlflowTracking
@@ -24,7 +24,6 @@ from keepoff_dagster.viz import png_markdown
 
 if TYPE_CHECKING:
     from keepoff_dagster.mapping.drive import DriveMap
-
 
 
 MAP = RouteMapConfig()  # the one source of the route map's defaults
@@ -55,7 +54,7 @@ def _rounded(scores: dict[str, float]) -> dict[str, float | int]:
     return {k: (round(v, 3) if isinstance(v, float) else int(v)) for k, v in scores.items() if not pd.isna(v)}
 
 
-@asset(
+@versioned_asset(
     group_name="mapping",
     code_version="2",  # 2: each scan recentred on the model's stored cut before it is fused
     kinds={"numpy", "mlflow"},
@@ -110,7 +109,7 @@ def route_map(
         )
     metadata["mlflow_run"] = run.metadata()["mlflow_run"]
     lake.publish(*ROUTE_MAPS, context.partition_key)  # a remote lake: sent there, and the cache cleared
-    return new_version(context, MaterializeResult(metadata=metadata))
+    return MaterializeResult(metadata=metadata)
 
 
 def _log_progress(context: AssetExecutionContext, done: int, total: int) -> None:

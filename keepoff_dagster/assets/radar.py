@@ -7,12 +7,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pandas as pd
-from dagster import AssetCheckResult, AssetCheckSpec, AssetExecutionContext, Config, MetadataValue, Output, asset
+from dagster import AssetCheckResult, AssetCheckSpec, AssetExecutionContext, Config, MetadataValue, Output
 from pydantic import Field
 
 from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
 from keepoff_dagster.assets.settings import domain_of, settings
-from keepoff_dagster.assets.versions import new_version
+from keepoff_dagster.assets.versions import versioned_asset
 from keepoff_dagster.formats import RadarConfig, RadarScan, Sequence, scan_to_cartesian
 from keepoff_dagster.formats.cartesian import CartesianConfig
 from keepoff_dagster.formats.catalogue import SPLITS
@@ -88,7 +88,7 @@ def _quality_table(scans: pd.DataFrame, turning_deg: float) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-@asset(
+@versioned_asset(
     group_name="radar",
     code_version="3",  # 3: the split column
     kinds={"parquet"},
@@ -141,7 +141,7 @@ def labelled_radar_shards(
         **_label_pictures(labelled, sequence.config.radar, cartesian, config.turning_deg),
     }
     schema_check = _schema_check(folder, len(scans))  # before the folder moves into place
-    yield new_version(context, Output(folder, metadata=metadata))
+    yield Output(folder, metadata=metadata)
     labelled_share = float((scans["labelled"] >= config.min_labelled_pixels).mean())
     yield AssetCheckResult(
         check_name="labelled_scan_coverage",

@@ -12,13 +12,12 @@ from dagster import (
     MaterializeResult,
     MetadataValue,
     Output,
-    asset,
 )
 from pydantic import Field
 
 from keepoff_dagster import presets
 from keepoff_dagster.assets.partitions import sequence_partitions
-from keepoff_dagster.assets.versions import new_version
+from keepoff_dagster.assets.versions import versioned_asset
 from keepoff_dagster.formats import discover_recordings
 from keepoff_dagster.resources import Compute, DataLake
 from keepoff_dagster.resources.compute import HOW_NOT_WHAT, SETTINGS_READ
@@ -43,7 +42,7 @@ class SimulationSettings(Config):
     )
 
 
-@asset(
+@versioned_asset(
     group_name="raw", code_version="sim-3", kinds={"python"}, metadata={SETTINGS_READ: ["compute.training_preset"]}
 )  # 3: test drives start by a never-driven path
 def simulated_recordings(
@@ -53,7 +52,7 @@ def simulated_recordings(
     raw_area = MetadataValue.path(str(lake.readable(RAW)))  # where readers find it: the lake, not the write cache
     if not config.enabled:
         context.log.info(f"simulation disabled: {raw_area.value} is left as it is")
-        return new_version(context, MaterializeResult(metadata={"raw_area": raw_area, "simulated": False}))
+        return MaterializeResult(metadata={"raw_area": raw_area, "simulated": False})
     raw = lake.local_path(RAW)
     name = config.preset or compute.training_preset
     if name != compute.training_preset:
@@ -64,27 +63,24 @@ def simulated_recordings(
     sequences = pd.DataFrame([r for r in results if "sequence_id" in r])
     preview = png_markdown(write_preview(raw, raw / "preview.png", sim_config.cartesian), "preview of the simulated park")
     lake.publish(RAW)  # a remote lake gets what was written into the cache
-    return new_version(
-        context,
-        MaterializeResult(
-            metadata={
-                "raw_area": raw_area,
-                "simulated": True,
-                "preset": name,
-                "seed": config.seed,
-                "terrain_sessions": len(results) - len(sequences),
-                "sequences": table_metadata(sequences, digits=2),
-                "scans": int(sequences["scans"].sum()),
-                "preview": MetadataValue.md(preview),
-            }
-        ),
+    return MaterializeResult(
+        metadata={
+            "raw_area": raw_area,
+            "simulated": True,
+            "preset": name,
+            "seed": config.seed,
+            "terrain_sessions": len(results) - len(sequences),
+            "sequences": table_metadata(sequences, digits=2),
+            "scans": int(sequences["scans"].sum()),
+            "preview": MetadataValue.md(preview),
+        }
     )
 
 
 READABLE_CHECK = "every_recording_is_readable"
 
 
-@asset(
+@versioned_asset(
     group_name="raw",
     code_version="2",
     kinds={"parquet"},
@@ -115,21 +111,18 @@ def recording_catalogue(context: AssetExecutionContext, lake: DataLake) -> Itera
     if new:
         context.instance.add_dynamic_partitions(sequence_partitions.name, new)
         context.log.info(f"added sequence partitions: {', '.join(new)}")
-    yield new_version(
-        context,
-        Output(
-            catalogue,
-            metadata={
-                "raw_area": MetadataValue.path(str(raw)),
-                "terrain_sessions": len(sessions),
-                "sequences": len(sequences),
-                "scans": int(sequences["num_scans"].sum()) if len(sequences) else 0,
-                "terrain_audio_minutes": round(float(sessions["duration_s"].sum()) / 60, 2),
-                "catalogue": table_metadata(catalogue.drop(columns="path")),
-                "skipped": len(skipped),
-                "skipped_recordings": table_metadata(skipped),
-            },
-        ),
+    yield Output(
+        catalogue,
+        metadata={
+            "raw_area": MetadataValue.path(str(raw)),
+            "terrain_sessions": len(sessions),
+            "sequences": len(sequences),
+            "scans": int(sequences["num_scans"].sum()) if len(sequences) else 0,
+            "terrain_audio_minutes": round(float(sessions["duration_s"].sum()) / 60, 2),
+            "catalogue": table_metadata(catalogue.drop(columns="path")),
+            "skipped": len(skipped),
+            "skipped_recordings": table_metadata(skipped),
+        },
     )
     yield AssetCheckResult(
         check_name=READABLE_CHECK,

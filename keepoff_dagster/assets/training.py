@@ -9,13 +9,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
-from dagster import AssetExecutionContext, AssetIn, AutomationCondition, Config, MetadataValue, Output, asset
+from dagster import AssetExecutionContext, AssetIn, AutomationCondition, Config, MetadataValue, Output
 from pydantic import Field
 from upath import UPath
 
 from keepoff_dagster import presets
 from keepoff_dagster.assets.partitions import of_split, sequence_partitions, sequences_of
-from keepoff_dagster.assets.versions import new_version
+from keepoff_dagster.assets.versions import versioned_asset
 from keepoff_dagster.resources import Compute, DataLake, MlflowTracking
 from keepoff_dagster.resources.lake import CHECKPOINTS
 from keepoff_dagster.resources.tables import parquet_metadata, table_metadata
@@ -258,10 +258,10 @@ def _train_from_scratch(
         config.iterations,
         torchrun_labels=(folders, "hand" if hand_labels else "audio"),
     )
-    return new_version(context, Output(artifact, metadata=metadata))
+    return Output(artifact, metadata=metadata)
 
 
-@asset(**TRAINED_MODEL)
+@versioned_asset(**TRAINED_MODEL)
 def stage1_route_model(
     context: AssetExecutionContext,
     config: StageSettings,
@@ -274,7 +274,7 @@ def stage1_route_model(
     return _train_from_scratch(context, config, lake, compute, mlflow, labelled_radar_shards, ("stage1",))
 
 
-@asset(
+@versioned_asset(
     automation_condition=AutomationCondition.eager(),  # follows retraining_job when the automation sensor is on
     group_name="training",
     code_version="3",
@@ -300,7 +300,7 @@ def pseudo_labels(
     key = context.partition_key
     train = sequences_of(recording_catalogue, "train")
     if key not in train:
-        return new_version(context, Output(None, metadata={"skipped": f"{key} is not a training sequence: no pseudo-labels"}))
+        return Output(None, metadata={"skipped": f"{key} is not a training sequence: no pseudo-labels"})
     config = compute.preset().curriculum
     device = compute.torch_device()
     model, _ = unet.from_artifact(stage1_route_model)
@@ -335,10 +335,10 @@ def pseudo_labels(
     with tempfile.TemporaryDirectory() as tmp:
         grid = image_grid_png(previews, Path(tmp) / "pseudo.png", columns=3 if scans.hand_labels is not None else 2)
         metadata["pseudo_labelled_scans"] = MetadataValue.md(png_markdown(grid, "audio labels, pseudo-labels, hand labels"))
-    return new_version(context, Output(table, metadata=metadata))
+    return Output(table, metadata=metadata)
 
 
-@asset(
+@versioned_asset(
     **TRAINED_MODEL,
     automation_condition=AutomationCondition.eager(),  # follows retraining_job when the automation sensor is on
     ins={"pseudo_labels": AssetIn(metadata={"allow_missing_partitions": True})},  # test sequences have none
@@ -370,10 +370,10 @@ def stage2_route_model(
     artifact, metadata = _train(
         context, compute, mlflow, lake, scans, merged, ("stage2",), config.iterations, start=stage1_route_model
     )
-    return new_version(context, Output(artifact, metadata=metadata))
+    return Output(artifact, metadata=metadata)
 
 
-@asset(**TRAINED_MODEL)
+@versioned_asset(**TRAINED_MODEL)
 def no_curriculum_baseline(
     context: AssetExecutionContext,
     config: StageSettings,
@@ -386,7 +386,7 @@ def no_curriculum_baseline(
     return _train_from_scratch(context, config, lake, compute, mlflow, labelled_radar_shards, ("baseline",))
 
 
-@asset(**{**TRAINED_MODEL, "code_version": "9"})  # 6: the curriculum's loss; 7: MLflow model; 8: the EMA; 9: its cut
+@versioned_asset(**{**TRAINED_MODEL, "code_version": "9"})  # 6: the curriculum's loss; 7: MLflow model; 8: the EMA; 9: its cut
 def full_supervision_reference(
     context: AssetExecutionContext,
     config: StageSettings,
@@ -412,7 +412,7 @@ def full_supervision_reference(
         hand_labels=True,
     )
     metadata = {**result.metadata, "oracle": "trained on hand labels; never registered"}
-    return new_version(context, Output(result.value, metadata=metadata))
+    return Output(result.value, metadata=metadata)
 
 
 TRAINING_ASSETS = [stage1_route_model, pseudo_labels, stage2_route_model, no_curriculum_baseline, full_supervision_reference]

@@ -4,12 +4,12 @@ import tempfile
 from pathlib import Path
 
 import pandas as pd
-from dagster import AssetCheckResult, AssetCheckSpec, AssetExecutionContext, MetadataValue, Output, asset
+from dagster import AssetCheckResult, AssetCheckSpec, AssetExecutionContext, MetadataValue, Output
 from pydantic import Field
 
 from keepoff_dagster.assets.partitions import catalogued_sequence, sequence_partitions
 from keepoff_dagster.assets.settings import domain_of, settings
-from keepoff_dagster.assets.versions import new_version
+from keepoff_dagster.assets.versions import versioned_asset
 from keepoff_dagster.formats import TERRAINS
 from keepoff_dagster.formats.errors import recorded_warnings
 from keepoff_dagster.resources.tables import table_metadata, warnings_metadata
@@ -43,7 +43,7 @@ FusionSettings = settings(
 )
 
 
-@asset(
+@versioned_asset(
     group_name="trajectory",
     code_version="3",
     kinds={"parquet"},
@@ -85,7 +85,7 @@ def fused_trajectory(context: AssetExecutionContext, config: FusionSettings, rec
     with tempfile.TemporaryDirectory() as tmp:
         picture = trajectory_png(tracks, Path(tmp) / "trajectory.png", f"{context.partition_key}: GPS, VO, fused, truth")
         metadata["trajectory"] = MetadataValue.md(png_markdown(picture, "trajectories"))
-    yield new_version(context, Output(fused, metadata=metadata))
+    yield Output(fused, metadata=metadata)
     if errors:
         passed = errors["smoothed_over_gps"] <= config.ate_ratio_bound
         note = (
@@ -97,7 +97,7 @@ def fused_trajectory(context: AssetExecutionContext, config: FusionSettings, rec
     yield AssetCheckResult(check_name="fused_ate_beats_gps", passed=passed, metadata={"result": note})
 
 
-@asset(group_name="trajectory", code_version="1", kinds={"parquet"}, partitions_def=sequence_partitions)
+@versioned_asset(group_name="trajectory", code_version="1", kinds={"parquet"}, partitions_def=sequence_partitions)
 def terrain_labelled_trajectory(
     context: AssetExecutionContext,
     recording_catalogue: pd.DataFrame,
@@ -117,18 +117,15 @@ def terrain_labelled_trajectory(
             tracks, Path(tmp) / "terrain.png", f"{context.partition_key}: terrain under the wheels", dots=tuple(list(tracks)[1:])
         )
         image = png_markdown(picture, "terrain-labelled trajectory")
-    return new_version(
-        context,
-        Output(
-            track,
-            metadata={
-                "clips": len(track),
-                "dropped_outside_trajectory": len(traversal_terrain) - len(track),
-                "mean_confidence": float(track["confidence"].mean()),
-                **{f"share_{t}": float((track["terrain"] == t).mean()) for t in TERRAINS},
-                "terrain_track": MetadataValue.md(image),
-            },
-        ),
+    return Output(
+        track,
+        metadata={
+            "clips": len(track),
+            "dropped_outside_trajectory": len(traversal_terrain) - len(track),
+            "mean_confidence": float(track["confidence"].mean()),
+            **{f"share_{t}": float((track["terrain"] == t).mean()) for t in TERRAINS},
+            "terrain_track": MetadataValue.md(image),
+        },
     )
 
 

@@ -256,8 +256,6 @@ def new_model(config: UNetConfig, seed: int) -> UNet:
     return UNet(config)
 
 
-
-
 def _view(x: torch.Tensor, k: int, inverse: bool = False) -> torch.Tensor:
     """View k of a batch [b, 1, W, W] (k % 4 quarter turns, mirrored for k >= 4), or its inverse: exact, no resampling."""
     turns, mirror = k % 4, k >= 4
