@@ -8,6 +8,7 @@ import math
 import os
 import signal
 import sys
+import threading
 import time
 import warnings
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -17,12 +18,15 @@ from pathlib import Path
 from keepoff_dagster import presets
 from keepoff_dagster.formats import BadDataError, RadarScan, read_scan
 from keepoff_dagster.formats.errors import DataWarning
-from keepoff_dagster.formats.files import ForeignFolderError
+from keepoff_dagster.formats.files import FolderBusyError, ForeignFolderError
 from keepoff_dagster.formats.limits import TooLargeError
 from keepoff_dagster.formats.sequence import RANGE_MODES
 from keepoff_dagster.mapping.grid import RouteMapConfig
 
 Handler = Callable[[argparse.Namespace], int]
+
+
+INTERNAL_ERROR = "internal error"  # the one line of a fault that no rule above caught: a bug to report, not bad input
 
 
 class RefusedError(Exception):
@@ -42,7 +46,8 @@ def _refuse_overwriting(inputs: set[tuple[int, int]], outputs: Iterable[Path]) -
 
 
 def _number(kind: type, test: Callable[[float], bool], wanted: str) -> Callable[[str], float]:
-    """An argparse type: `kind` parsed from the text and `test`ed, else argparse's one-line usage error."""
+    """An argparse type: `kind` parsed from the text and `test`ed, else argparse's one-line usage error. Every numeric
+    flag takes one: its bounds, and `wanted` says them and why (a test holds every flag to it)."""
 
     def parse(text: str) -> float:
         try:
@@ -53,11 +58,17 @@ def _number(kind: type, test: Callable[[float], bool], wanted: str) -> Callable[
             raise argparse.ArgumentTypeError(f"{text!r}: must be {wanted}")
         return value
 
+    parse.wanted = wanted  # type: ignore[attr-defined]
     return parse
 
 
-_positive_int = _number(int, lambda v: v > 0, "a whole number above 0")
-_positive_float = _number(float, lambda v: v > 0, "a number above 0")
+_workers = _number(int, lambda v: 0 < v <= 1024, "a whole number from 1 to 1024 (processes; capped by the cores and jobs)")
+# Labels come at 2 Hz: a clip much over a minute spans many terrains, and its features stop fitting memory.
+_clip_s = _number(float, lambda v: 0 < v <= 60, "seconds above 0 and at most 60")
+# A Navtech bin is 4 to 18 cm: a millimetre to 10 m holds every radar with room.
+_metres_a_bin = _number(float, lambda v: 0.001 <= v <= 10, "metres from 0.001 to 10 (a Navtech bin is 0.04 to 0.18)")
+# |log-odds| 50 is a probability of 1 - 2e-22; beyond it a cell's evidence only overflows a float.
+_log_odds_bound = _number(float, lambda v: 0 < v <= 50, "above 0 and at most 50 (log-odds 50: p = 1 - 2e-22)")
 _seed = _number(int, lambda v: 0 <= v < 2**32, "a whole number from 0 to 2**32 - 1 (what NumPy takes as a seed)")
 # A Navtech scan holds 3768 bins a side of the radar: beyond 8192 px across, pixels only interpolate the same bins.
 _cart_width = _number(int, lambda v: 0 < v <= 8192, "a whole number of pixels from 1 to 8192 (twice a scan's bins and more)")
@@ -70,7 +81,7 @@ def _simulate(args: argparse.Namespace) -> int:
     """Write a simulated dataset (and its preview) in the real sensor formats."""
     from pydantic import ValidationError
 
-    from keepoff_dagster.sim import SimulationOutputError, parse_override, simulate
+    from keepoff_dagster.sim import SimulationOutputError, parse_override, simulate, worker_processes
     from keepoff_dagster.sim.preview import write_preview
 
     try:
@@ -79,16 +90,15 @@ def _simulate(args: argparse.Namespace) -> int:
         first = str(error).splitlines()
         print(f"keepoff simulate: bad configuration: {' '.join(first[:3])}", file=sys.stderr)
         return 2
-    # SIGTERM unwinds like Ctrl-C: the worker pool is terminated and the staging folder removed
-    previous = signal.signal(signal.SIGTERM, lambda number, frame: sys.exit(128 + number))
+    workers, capped = worker_processes(config, args.workers)
+    if capped:
+        print(f"keepoff simulate: {workers} worker processes ({capped})", file=sys.stderr)
     started = time.perf_counter()
     try:
         # a link is followed: the folder it points to is the raw area, and the link stays (as for every --out)
-        results = simulate(config, Path(args.out).resolve(), seed=args.seed, workers=args.workers, force=args.force)
+        results = simulate(config, Path(args.out).resolve(), seed=args.seed, workers=workers, force=args.force)
     except SimulationOutputError as error:  # raised before anything is written
         raise RefusedError(str(error)) from error
-    finally:
-        signal.signal(signal.SIGTERM, previous)
     sequences = [r for r in results if "sequence_id" in r]
     print(f"simulated preset {args.preset} (seed {args.seed}) into {args.out} in {time.perf_counter() - started:.0f} s:")
     print(f"  terrain audio: {len(results) - len(sequences)} sessions")
@@ -103,7 +113,7 @@ def _simulate(args: argparse.Namespace) -> int:
 def _classify_audio(args: argparse.Namespace) -> int:
     """Terrain of every clip of a WAV, per channel, as CSV (docs/formats.md section 6)."""
     from keepoff_dagster.audio.dataset import classify_samples
-    from keepoff_dagster.audio.model import from_artifact, load_artifact
+    from keepoff_dagster.audio.model import from_artifact, load_artifact, shortest_clip_s
     from keepoff_dagster.formats import read_wav
     from keepoff_dagster.formats.files import atomic_path
     from keepoff_dagster.resources.lake import DataLake
@@ -114,18 +124,30 @@ def _classify_audio(args: argparse.Namespace) -> int:
     if not model_path.exists():
         raise RefusedError(f"{model_path}: no classifier (materialise audio_terrain_classifier or pass --model)")
     model, config = from_artifact(load_artifact(model_path))
-    config = {**config, "clip_s": args.clip}
+    learnt, clip = float(config["clip_s"]), args.clip or float(config["clip_s"])
+    if clip < shortest_clip_s(config):
+        raise RefusedError(
+            f"--clip {clip:g}: shorter than the {shortest_clip_s(config):.3f} s the classifier {model_path} can take "
+            f"(its {config['cnn']['blocks']} pooling blocks each halve the feature frames)"
+        )
+    if clip != learnt:
+        say = f"keepoff classify-audio: warning: {model_path} learnt from {learnt:g} s clips; {clip:g} s is untried"
+        print(say, file=sys.stderr)
+    config = {**config, "clip_s": clip}
     rate = int(config["features"]["sample_rate"])
     samples, rate = read_wav(wav, sample_rate=rate, min_rate=rate)
-    if samples.shape[0] < round(args.clip * rate):
-        raise BadDataError(wav, f"{samples.shape[0] / rate:.3f} s of audio, shorter than one {args.clip} s clip")
-    start_us = int(wav.stem) if wav.stem.isdigit() else 0
+    if samples.shape[0] < round(clip * rate):
+        raise BadDataError(wav, f"{samples.shape[0] / rate:.3f} s of audio, shorter than one {clip:g} s clip")
+    start_us = int(wav.stem) if wav.stem.isdigit() else 0  # the times: the file name's, as the recorder names its WAVs
+    if not wav.stem.isdigit():
+        say = f"keepoff classify-audio: {wav.name} is not named by its start time (microseconds): times count from 0"
+        print(say, file=sys.stderr)
     predictions = classify_samples(model, config, samples, rate, start_us)
     with atomic_path(out) as tmp:
         predictions.to_csv(tmp, index=False, float_format="%.5f")
     counts = predictions["terrain"].value_counts().to_dict()
     clips, channels = predictions["t_start_us"].nunique(), predictions["channel"].nunique()
-    print(f"{wav}: {clips} clips of {args.clip} s on {channels} channels ({counts}) -> {out}")
+    print(f"{wav}: {clips} clips of {clip:g} s on {channels} channels ({counts}) -> {out}")
     return 0
 
 
@@ -170,6 +192,19 @@ def _scans_to_segment(source: Path) -> tuple[list[Path], Callable[[Path], RadarS
     return scans, read, radar.range_resolution_m, radar.range_mode
 
 
+def _check_output_name(path: Path, timestamp_us: int, written: dict[int, Path]) -> None:
+    """A scan's outputs are named by its embedded timestamp (the first azimuth's, which Oxford's file names are):
+    BadDataError for a file named by another timestamp, or holding the timestamp of a scan already segmented (its
+    masks would replace that scan's); else `path` is recorded in `written`."""
+    if path.stem.isdigit() and int(path.stem) != timestamp_us:
+        raise BadDataError(path, f"named {path.stem}, but the scan's embedded timestamp is {timestamp_us}")
+    if timestamp_us in written:
+        raise BadDataError(
+            path, f"holds timestamp {timestamp_us}, as {written[timestamp_us].name} does; its mask would replace that scan's"
+        )
+    written[timestamp_us] = path
+
+
 def _segment(args: argparse.Namespace) -> int:
     """A route mask and an overlay PNG a scan, named by the scan's timestamp (docs/formats.md sections 5 and 6).
 
@@ -191,6 +226,11 @@ def _segment(args: argparse.Namespace) -> int:
         raise BadDataError(source, "no scan PNGs in the folder")
     if out.resolve() in {p.parent.resolve() for p in scans}:
         raise RefusedError(f"{out}: the input scans' folder; masks would land among (and replace) them, choose another --out")
+    if args.range_resolution and sequence_resolution and not math.isclose(args.range_resolution, sequence_resolution):
+        raise RefusedError(
+            f"--range-resolution {args.range_resolution:g}: the sequence's sequence.json says {sequence_resolution:g} m a "
+            "bin; every scan would be drawn at the wrong range (leave the flag out)"
+        )
     range_resolution = args.range_resolution or sequence_resolution
     if range_resolution is None:
         raise RefusedError(f"{source}: no sequence.json beside the scans; give --range-resolution")
@@ -200,14 +240,17 @@ def _segment(args: argparse.Namespace) -> int:
     model, config = from_artifact(load_artifact(model_path))
     cut = mode_cut(config.get("route_cuts"), args.range_mode or sequence_mode or RANGE_MODES[0])
     started = time.perf_counter()
-    route_share, bad = [], []
+    route_share, bad, written, renamed = [], [], {}, []
     with owned_folder(out, "segment") as staging:  # new, empty or an earlier segment's: replaced whole at the end
         for path in scans:
             try:
                 scan = read(path)
+                _check_output_name(path, scan.timestamp_us, written)
             except BadDataError as error:
                 bad.append(error)
                 continue
+            if path.stem != str(scan.timestamp_us):
+                renamed.append(f"{path.name} -> {scan.timestamp_us}.png")
             mask, image = segment(
                 model,
                 int(config["train_width"]),
@@ -226,10 +269,16 @@ def _segment(args: argparse.Namespace) -> int:
     seconds = time.perf_counter() - started
     share = f"route share {np.mean(route_share):.3f}" if route_share else "none written"
     print(f"{len(route_share)} of {len(scans)} scans segmented in {seconds:.1f} s ({share}) -> {out}")
+    if renamed:
+        print(
+            f"keepoff segment: {len(renamed)} scans are not named by their timestamp; a mask is named by the scan's "
+            f"embedded timestamp ({', '.join(renamed[:3])}{', ...' if len(renamed) > 3 else ''})",
+            file=sys.stderr,
+        )
     for error in bad:
         print(f"keepoff segment: {error}", file=sys.stderr)
-    if bad:
-        print(f"keepoff segment: {len(bad)} of {len(scans)} scans could not be read (named above)", file=sys.stderr)
+    if bad and len(scans) > 1:
+        print(f"keepoff segment: {len(bad)} of {len(scans)} scans could not be read, or were refused (above)", file=sys.stderr)
     return 1 if bad else 0
 
 
@@ -320,6 +369,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     for folder in (predicted_dir, truth_dir):
         if not folder.is_dir():
             raise BadDataError(folder, "not a folder of mask PNGs")
+    if predicted_dir.resolve() == truth_dir.resolve():  # directly, through a symlink or `..`: every score would be 1
+        raise RefusedError(f"{predicted_dir} and {truth_dir}: one folder as both prediction and truth; nothing is measured")
     if any(truth_dir.glob("*_overlay.png")):
         raise RefusedError(f"{truth_dir}: holds keepoff segment overlays (predictions); the order is PRED_DIR GT_DIR")
     truths = sorted(truth_dir.glob("*.png"))
@@ -368,6 +419,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     print(json.dumps(result, indent=2, allow_nan=False))
     if unmatched:
         print(f"keepoff evaluate: {len(unmatched)} predictions have no true mask in {truth_dir} (see the JSON)", file=sys.stderr)
+    if not sum(total.values()):  # every count is of known true pixels
+        say = f"keepoff evaluate: warning: {truth_dir}: no known pixel in its {len(truths)} true masks; nothing to score"
+        print(f"{say} (every score is null)", file=sys.stderr)
     return 0
 
 
@@ -390,13 +444,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SECTION.FIELD=VALUE",
         help="override a preset field, e.g. radar.gravel_db=-3 (repeatable)",
     )
-    simulate.add_argument("--workers", type=_positive_int, default=min(2, os.cpu_count() or 1), help="parallel processes")
+    simulate.add_argument("--workers", type=_workers, default=min(2, os.cpu_count() or 1), help="parallel processes")
     simulate.set_defaults(handler=_simulate)
 
     classify = commands.add_parser("classify-audio", help="terrain of each clip of a wheel-microphone WAV, per channel")
     classify.add_argument("wav")
     classify.add_argument("--out", required=True, help="CSV: t_start_us,t_end_us,channel,terrain,p_grass,p_gravel,p_asphalt")
-    classify.add_argument("--clip", type=_positive_float, default=0.5, help="clip length in seconds")
+    classify.add_argument("--clip", type=_clip_s, help="clip length in seconds (default: the classifier's own)")
     classify.add_argument("--model", help="classifier file (default: the data lake's latest)")
     classify.set_defaults(handler=_classify_audio)
 
@@ -410,7 +464,7 @@ def build_parser() -> argparse.ArgumentParser:
     segment.add_argument(
         "--cart-resolution", type=_metres_a_pixel, default=presets.STORED.resolution("short"), help="metres a Cartesian pixel"
     )
-    segment.add_argument("--range-resolution", type=_positive_float, help="metres a bin (default: from sequence.json)")
+    segment.add_argument("--range-resolution", type=_metres_a_bin, help="metres a bin (default: from sequence.json)")
     segment.add_argument(
         "--range-mode",
         choices=RANGE_MODES,
@@ -430,7 +484,7 @@ def build_parser() -> argparse.ArgumentParser:
     route_map.add_argument(
         "--extent", type=_map_extent, help="side in metres of a square map on the origin (default: what the scans reach)"
     )
-    route_map.add_argument("--clamp", type=_positive_float, default=cells.clamp, help="bound on each cell's |log-odds|")
+    route_map.add_argument("--clamp", type=_log_odds_bound, default=cells.clamp, help="bound on each cell's |log-odds|")
     route_map.add_argument(
         "--cart-width", type=_cart_width, default=presets.STORED.width, help="Cartesian width the model's scans had"
     )
@@ -447,48 +501,69 @@ def build_parser() -> argparse.ArgumentParser:
         "--range-mode", choices=("short", "long"), default="short", help="which range bands to report (default short)"
     )
     evaluate.add_argument(
-        "--resolution", type=_positive_float, help="metres a mask pixel (default the stored geometry's, for the range mode)"
+        "--resolution", type=_metres_a_pixel, help="metres a mask pixel (default the stored geometry's, for the range mode)"
     )
     evaluate.set_defaults(handler=_evaluate)
     return parser
 
 
 @contextmanager
-def _data_warnings_as_lines(command: str) -> Iterator[None]:
-    """A reader's DataWarning (a gap, a truncated file) as one line on stderr, worded as the errors are."""
+def _warnings_as_lines(command: str) -> Iterator[None]:
+    """Every warning as one line on stderr, worded as the errors are: a reader's DataWarning (a gap, a truncated file)
+    as it is, a library's (NumPy's overflow, say) with its kind, never with the library's source line."""
     with warnings.catch_warnings():
         warnings.simplefilter("always", DataWarning)
-        shown = warnings.showwarning
 
         def show(message, category, *rest, **kwargs) -> None:
-            if issubclass(category, DataWarning):
-                print(f"keepoff {command}: warning: {message}", file=sys.stderr)
-            else:
-                shown(message, category, *rest, **kwargs)
+            kind = "" if issubclass(category, DataWarning) else f"{category.__name__}: "
+            print(f"keepoff {command}: warning: {kind}{' '.join(str(message).split())}", file=sys.stderr)
 
         warnings.showwarning = show
         yield
+
+
+@contextmanager
+def _sigterm_unwinds() -> Iterator[None]:
+    """SIGTERM unwinds like Ctrl-C (exit 143): a simulation's workers stop, every staging folder and lock is removed."""
+    if threading.current_thread() is not threading.main_thread():  # only the main thread may set a handler
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, lambda number, frame: sys.exit(128 + number))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; what a user can get wrong gives one line on stderr and a non-zero exit, never a traceback.
 
     Bad data exits 1, a refused request 2 (as argparse's usage errors), an operating-system error
-    (an unwritable --out, a full disk) 1, naming the path.
+    (an unwritable --out, a full disk) 1, naming the path. Anything else is a fault of keepoff's: one line too,
+    asking for a report (KEEPOFF_TRACEBACK=1 shows the traceback).
     """
     args = build_parser().parse_args(argv)
     try:
-        with _data_warnings_as_lines(args.command):
+        with _sigterm_unwinds(), _warnings_as_lines(args.command):
             return args.handler(args)
     except BadDataError as error:
         print(f"keepoff {args.command}: {error}", file=sys.stderr)
         return 1
-    except (RefusedError, ForeignFolderError, TooLargeError) as error:
+    except (RefusedError, ForeignFolderError, FolderBusyError, TooLargeError) as error:
         print(f"keepoff {args.command}: {error}", file=sys.stderr)
         return 2
     except OSError as error:
         where = " -> ".join(str(f) for f in (error.filename, error.filename2) if f is not None)
         print(f"keepoff {args.command}: {where or 'error'}: {error.strerror or error}", file=sys.stderr)
+        return 1
+    except Exception as error:
+        if os.environ.get("KEEPOFF_TRACEBACK"):
+            raise
+        print(
+            f"keepoff {args.command}: {INTERNAL_ERROR} ({type(error).__name__}: {error}); "
+            "please report it, with KEEPOFF_TRACEBACK=1 for the traceback",
+            file=sys.stderr,
+        )
         return 1
 
 

@@ -8,7 +8,7 @@ import json
 import os
 import shutil
 import subprocess
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from unittest import mock
 
@@ -353,3 +353,41 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     if os.environ.get("PYTEST_XDIST_WORKER"):
         rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
         items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order
+
+
+@pytest.fixture
+def route_model(tmp_path: Path) -> Path:
+    """An untrained small route U-Net's model file (the CLI's --model)."""
+    import torch
+
+    from keepoff_dagster.segmentation.unet import UNet, UNetConfig, to_artifact
+
+    path = tmp_path / "route.pt"
+    torch.manual_seed(0)
+    torch.save(to_artifact(UNet(UNetConfig(depth=2, width=4)).eval(), {"train_width": 64}), path)
+    return path
+
+
+@pytest.fixture
+def terrain_model(tmp_path: Path) -> Path:
+    """An untrained small terrain CNN's model file, learnt (as it says) from 0.5 s mel clips."""
+    import torch
+
+    from keepoff_dagster.audio import model as audio_model
+    from keepoff_dagster.audio.features import FeatureConfig
+
+    path = tmp_path / "terrain.pt"
+    torch.manual_seed(0)
+    cnn = audio_model.CnnConfig(width=2, blocks=1)
+    config = {"feature": "mel", "clip_s": 0.5, "features": asdict(FeatureConfig()), "cnn": asdict(cnn), "terrains": []}
+    audio_model.save_artifact(path, audio_model.to_artifact(audio_model.TerrainCNN(cnn).eval(), config))
+    return path
+
+
+@pytest.fixture
+def wav(tmp_path: Path) -> Path:
+    """One second of two-channel noise, named by its start time as the recorder names its WAVs."""
+    path = tmp_path / "1700000000000000.wav"
+    rng = np.random.default_rng(0)
+    write_wav(path, 0.1 * rng.standard_normal((44_100, 2)).astype(np.float32), 44_100)
+    return path

@@ -16,7 +16,6 @@ import subprocess
 import sys
 import time
 import zlib
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -29,8 +28,6 @@ from dagster import DagsterInstance, build_input_context, materialize
 from upath import UPath
 
 from keepoff_dagster import presets
-from keepoff_dagster.audio import model as audio_model
-from keepoff_dagster.audio.features import FeatureConfig
 from keepoff_dagster.cli import main
 from keepoff_dagster.definitions import build_definitions
 from keepoff_dagster.formats import (
@@ -69,32 +66,6 @@ def digest(folder: Path) -> dict[str, str]:
     return {
         str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()
     }
-
-
-@pytest.fixture
-def route_model(tmp_path: Path) -> Path:
-    path = tmp_path / "route.pt"
-    torch.manual_seed(0)
-    torch.save(to_artifact(UNet(UNetConfig(depth=2, width=4)).eval(), {"train_width": 64}), path)
-    return path
-
-
-@pytest.fixture
-def terrain_model(tmp_path: Path) -> Path:
-    path = tmp_path / "terrain.pt"
-    torch.manual_seed(0)
-    cnn = audio_model.CnnConfig(width=2, blocks=1)
-    config = {"feature": "mel", "clip_s": 0.5, "features": asdict(FeatureConfig()), "cnn": asdict(cnn), "terrains": []}
-    audio_model.save_artifact(path, audio_model.to_artifact(audio_model.TerrainCNN(cnn).eval(), config))
-    return path
-
-
-@pytest.fixture
-def wav(tmp_path: Path) -> Path:
-    path = tmp_path / "1700000000000000.wav"
-    rng = np.random.default_rng(0)
-    write_wav(path, 0.1 * rng.standard_normal((44_100, 2)).astype(np.float32), 44_100)
-    return path
 
 
 # --- data loss -------------------------------------------------------------------------------

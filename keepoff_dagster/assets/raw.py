@@ -23,7 +23,7 @@ from keepoff_dagster.resources import Compute, DataLake
 from keepoff_dagster.resources.compute import HOW_NOT_WHAT, SETTINGS_READ
 from keepoff_dagster.resources.lake import RAW
 from keepoff_dagster.resources.tables import table_metadata
-from keepoff_dagster.sim import parse_override, simulate
+from keepoff_dagster.sim import parse_override, simulate, worker_processes
 from keepoff_dagster.sim.preview import write_preview
 from keepoff_dagster.viz import png_markdown
 
@@ -59,7 +59,10 @@ def simulated_recordings(
         context.log.warning(f"simulating preset {name} while compute.training_preset is {compute.training_preset}")
     sim_config = presets.simulation(name, dict(parse_override(item) for item in config.overrides))
     context.log.info(f"simulating preset {name} (seed {config.seed}) into {raw}")
-    results = simulate(sim_config, raw, seed=config.seed, workers=config.workers, force=True)  # raw/ is this asset's own
+    workers, capped = worker_processes(sim_config, config.workers)
+    if capped:
+        context.log.info(f"{workers} worker processes ({capped})")
+    results = simulate(sim_config, raw, seed=config.seed, workers=workers, force=True)  # raw/ is this asset's own
     sequences = pd.DataFrame([r for r in results if "sequence_id" in r])
     preview = png_markdown(write_preview(raw, raw / "preview.png", sim_config.cartesian), "preview of the simulated park")
     lake.publish(RAW)  # a remote lake gets what was written into the cache

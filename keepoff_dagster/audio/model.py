@@ -15,6 +15,7 @@ import torch
 from torch import nn
 
 from keepoff_dagster.audio.config import CnnConfig
+from keepoff_dagster.audio.features import FeatureConfig
 from keepoff_dagster.formats.artifacts import check_field, check_known, check_weights, load_model_file
 
 
@@ -48,6 +49,14 @@ class TerrainCNN(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.head(self.pool(self.features(x)))
+
+
+def shortest_clip_s(config: dict[str, Any]) -> float:
+    """The shortest clip (seconds) a classifier of `config` can take: each of its max-pooling blocks halves the frames,
+    so it needs 2**blocks frames of its features' framing."""
+    frames = 2 ** int(config["cnn"].get("blocks", CnnConfig().blocks))
+    features = FeatureConfig(**config["features"])
+    return (features.nwin + (frames - 1) * features.nhop) / features.sample_rate
 
 
 def to_artifact(model: TerrainCNN, config: dict[str, Any]) -> dict[str, Any]:

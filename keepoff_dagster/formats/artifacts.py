@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import pickle
 from typing import Any
 
 from keepoff_dagster.formats.errors import BadDataError
@@ -23,7 +22,9 @@ def load_model_file(path: str | os.PathLike[str], config_key: str, kind: str) ->
         raise BadDataError(path, "no such model file") from error
     except IsADirectoryError as error:
         raise BadDataError(path, "a folder, not a model file") from error
-    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, UnicodeDecodeError) as error:
+    except OSError:  # unreadable (permissions, a full disk's read error): the CLI names the path and the reason
+        raise
+    except Exception as error:  # the weights-only unpickler raises whatever the bytes lead it to (IndexError, KeyError, ...)
         raise BadDataError(path, f"not a torch model file ({type(error).__name__})") from error
     config = artifact.get("config") if isinstance(artifact, dict) else None
     if not isinstance(config, dict) or not isinstance(artifact.get("state_dict"), dict) or config_key not in config:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import os
 import struct
 from collections.abc import Callable
@@ -155,4 +156,7 @@ def write_wav(path: str | os.PathLike[str], samples: np.ndarray, sample_rate: in
     """Write float samples [samples, channels] in [-1, 1] as a WAV (16-bit PCM by default), atomically."""
     data = np.clip(np.asarray(samples, dtype=np.float32), -1.0, 1.0)
     with atomic_path(path) as tmp:
-        sf.write(tmp, data, sample_rate, subtype=subtype, format="WAV")
+        try:
+            sf.write(tmp, data, sample_rate, subtype=subtype, format="WAV")
+        except sf.LibsndfileError as error:  # a full disk, as libsndfile words it: an OSError naming the WAV, as any write
+            raise OSError(errno.EIO, f"could not write the WAV ({error.error_string})", str(path)) from error

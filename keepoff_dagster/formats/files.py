@@ -7,6 +7,7 @@ Folders (Parquet shards, a simulated dataset) are written whole beside their tar
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shutil
@@ -104,20 +105,105 @@ def replace_folder(staging: str | os.PathLike[str], target: str | os.PathLike[st
     so a reader finds the old folder or the new one, never a mix (a rename where they share a filesystem)."""
     staging, target = Path(staging), Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
+    remove_dead_runs_leftovers(target)  # a swap killed half-way left its `.incoming-`/`.replaced-` folders
     if staging.parent != target.parent:  # first beside the target, so that the swap is a rename
-        beside = target.with_name(f".{target.name}.incoming-{os.getpid()}")
+        beside = _beside(target, "incoming")
         shutil.rmtree(beside, ignore_errors=True)
         shutil.move(staging, beside)
         staging = beside
     if not target.exists():
         staging.rename(target)
         return target
-    old = target.with_name(f".{target.name}.replaced-{os.getpid()}")
+    old = _beside(target, "replaced")
     shutil.rmtree(old, ignore_errors=True)
     target.rename(old)
     staging.rename(target)
     shutil.rmtree(old)
     return target
+
+
+RUN_LEFTOVERS = ("staging", "incoming", "replaced")  # what a run writes beside a folder: `.<name>.<kind>-<pid>`
+
+
+def _beside(target: Path, kind: str, pid: int | None = None) -> Path:
+    """This run's (or `pid`'s) `kind` folder beside `target`; a killed run leaves it there for the next to remove."""
+    return target.with_name(f".{target.name}.{kind}-{os.getpid() if pid is None else pid}")
+
+
+def process_alive(pid: int) -> bool:
+    """Whether a process `pid` exists (one of another user's counts)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_dead_runs_leftovers(target: Path) -> list[Path]:
+    """Remove what runs into `target` that are gone (SIGKILL, a power cut) left beside it; the removed paths."""
+    removed = []
+    for kind in RUN_LEFTOVERS:
+        for folder in target.parent.glob(f".{target.name}.{kind}-*"):
+            pid = folder.name.rsplit("-", 1)[-1]
+            if pid.isdigit() and int(pid) != os.getpid() and not process_alive(int(pid)):
+                shutil.rmtree(folder, ignore_errors=True)
+                removed.append(folder)
+    return removed
+
+
+class FolderBusyError(ValueError):
+    """Another live process holds the writer lock of an output folder: refused, nothing written."""
+
+
+@contextmanager
+def writer_lock(target: str | os.PathLike[str], command: str) -> Iterator[None]:
+    """Hold the advisory writer lock of the folder `target` (`.<name>.lock` beside it), else FolderBusyError naming
+    the holder. The lock is the kernel's (flock): it is released when its process ends, however it ends, so a killed
+    writer's lock file is stale, and taken over, by itself. The file is removed on release."""
+    target = Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    path = target.with_name(f".{target.name}.lock")
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 4096).decode("utf-8", "replace").strip() or "another process"
+            os.close(fd)
+            raise FolderBusyError(f"{target}: {holder} is writing it; wait for it to finish, or stop it") from None
+        try:
+            same = os.fstat(fd).st_ino == os.stat(path).st_ino
+        except FileNotFoundError:  # the holder before us removed the file as we opened it: take the new one
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, f"keepoff {command} (pid {os.getpid()})".encode())
+        yield
+    finally:
+        path.unlink(missing_ok=True)  # while still held: a writer waiting on this file sees it gone and opens afresh
+        os.close(fd)
+
+
+@contextmanager
+def writing_folder(target: str | os.PathLike[str], command: str) -> Iterator[Path]:
+    """The one way a command writes a folder: the writer lock of `target` held throughout, dead runs' leftovers beside
+    it removed, and a staging folder of this run yielded (empty), removed on any exit, a SIGTERM's included (the CLI
+    turns SIGTERM into SystemExit). The caller checks `target` (under the lock) and swaps the staging folder in."""
+    final = Path(target)
+    with writer_lock(final, command):
+        remove_dead_runs_leftovers(final)
+        staging = _beside(final, "staging")
+        shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir(parents=True)
+        try:
+            yield staging
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
 
 
 OUTPUT_MANIFEST = ".keepoff-output.json"  # in a folder a command wrote: the command and the files it wrote
@@ -152,19 +238,15 @@ def owned_folder(target: str | os.PathLike[str], owner: str) -> Iterator[Path]:
     """Yield a staging folder for the output folder `target` of the command `owner`.
 
     `target` must be new, empty, or hold only a previous run of `owner` (its manifest), else ForeignFolderError (or,
-    for a file, BadDataError) before anything is written. A symlink is followed: the folder it points to is the output
-    and the link stays. On success the staging folder, with its manifest, replaces `target` whole, so a reader (or an
-    interrupted rerun) finds the old set or the new, never a mix; on failure it is removed and `target` is untouched.
+    for a file, BadDataError) before anything is written, under `writing_folder`'s lock. A symlink is followed: the
+    folder it points to is the output and the link stays. On success the staging folder, with its manifest, replaces
+    `target` whole, so a reader (or an interrupted rerun) finds the old set or the new, never a mix; on failure it is
+    removed and `target` is untouched.
     """
     final = Path(target).resolve()
-    _owned_files(final, owner)
-    staging = final.with_name(f".{final.name}.staging-{os.getpid()}")
-    shutil.rmtree(staging, ignore_errors=True)
-    staging.mkdir(parents=True)
-    try:
+    with writing_folder(final, owner) as staging:
+        _owned_files(final, owner)
         yield staging
         files = sorted(p.name for p in staging.iterdir())
         (staging / OUTPUT_MANIFEST).write_text(json.dumps({"written_by": owner, "files": files}, indent=1) + "\n")
         replace_folder(staging, final)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)

@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import shutil
 import threading
 import time
 from dataclasses import dataclass
@@ -39,7 +38,7 @@ from keepoff_dagster.formats import (
     write_vo,
     write_wav,
 )
-from keepoff_dagster.formats.files import atomic_path, replace_folder, write_text_atomic
+from keepoff_dagster.formats.files import atomic_path, replace_folder, write_text_atomic, writing_folder
 from keepoff_dagster.formats.png import encode_image
 from keepoff_dagster.formats.sequence import TERRAINS
 from keepoff_dagster.sim import audio as sim_audio
@@ -303,25 +302,36 @@ def simulate(
     A previous simulation in `out` is replaced whole when `force` is set; anything else there is refused.
     """
     out = Path(out).absolute()
-    check_output(out, force)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    _remove_stale_staging(out)
-    staging = out.with_name(f".{out.name}.staging-{os.getpid()}")
-    shutil.rmtree(staging, ignore_errors=True)
-    try:
+    check_output(out, force)  # before the lock too: a refused request leaves nothing beside `out`
+    with writing_folder(out, "simulate") as staging:
+        check_output(out, force)  # again under the lock: a writer that finished meanwhile is seen
         results = _run_jobs(config, staging, seed, workers)
         marker = {"source": SOURCE, "version": __version__, "preset": config.preset, "seed": seed}
         write_text_atomic(staging / MARKER, json.dumps(marker, indent=2, sort_keys=True) + "\n")
         replace_folder(staging, out)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
     return results
 
 
+def machine_cores() -> int:
+    """The cores this process may run on (its affinity, as a container or `taskset` limits it)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def worker_processes(config: SimulationConfig, asked: int) -> tuple[int, str | None]:
+    """The worker processes a simulation of `config` starts for `asked`: at most the cores and the jobs (a session or a
+    sequence each), since more only wait and each costs a Python; and, when it is fewer than asked, why."""
+    jobs = len(TERRAINS) * config.audio.sessions_per_terrain + len(config.sequences)
+    cores = machine_cores()
+    workers = max(1, min(asked, cores, jobs))
+    return workers, None if workers == asked else f"{asked} asked: at most the {cores} cores and the {jobs} jobs"
+
+
 def _run_jobs(config: SimulationConfig, out: Path, seed: int, workers: int) -> list[dict[str, object]]:
-    """Every session and sequence, in process or in a pool of spawned workers that die with this process."""
+    """Every session and sequence, in process or in a pool of spawned workers (`worker_processes`) that die with this
+    process."""
     jobs = [(write_session, (config, t, k, seed, out)) for t in TERRAINS for k in range(config.audio.sessions_per_terrain)]
     jobs += [(write_sequence, (config, plan, seed, out)) for plan in sequence_plans(config)]
+    workers, _ = worker_processes(config, workers)
     if workers <= 1:
         return [fn(*args) for fn, args in jobs]
     pool = get_context("spawn").Pool(workers, initializer=_die_with_parent, initargs=(os.getpid(),))
@@ -347,21 +357,3 @@ def _die_with_parent(parent_pid: int) -> None:
         os._exit(1)
 
     threading.Thread(target=watch, daemon=True, name="die-with-parent").start()
-
-
-def _remove_stale_staging(out: Path) -> None:
-    """Staging folders of earlier runs into `out` whose process is gone (killed before it could clean up)."""
-    for folder in out.parent.glob(f".{out.name}.staging-*"):
-        pid = folder.name.rsplit("-", 1)[-1]
-        if pid.isdigit() and not _alive(int(pid)):
-            shutil.rmtree(folder, ignore_errors=True)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
