@@ -43,7 +43,7 @@ demo: $(STAMP) dagster-home
 	KEEPOFF_DEMO_SEED=$(SEED) $(BIN)/python -m keepoff_dagster.demo
 
 # Both cores: one xdist worker a core, each module's tests on one worker (they share module fixtures), torch at one
-# thread a worker; the 15 slowest tests printed, to see what broke the suite's budget (README "Tests").
+# thread a worker; the 15 slowest tests printed, to see what broke the suite's budget (docs/testing.md).
 TEST_WORKERS ?= auto
 TEST_DURATIONS ?= 15
 test: $(STAMP) lint

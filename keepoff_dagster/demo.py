@@ -90,6 +90,7 @@ class StepClock:
         self.started = time.perf_counter()
         self.done = 0
         self.planned: list[tuple[AssetKey, str | None]] = []  # the steps still to come, in order
+        self.not_run = 0  # forecast steps that a later plan found not needed (held back by a failed check)
         self.measured: dict[AssetKey, list[float]] = {}  # this pass's step durations, by asset
         self._before: dict[tuple[AssetKey, str | None], float | None] = {}
 
@@ -124,8 +125,8 @@ class StepClock:
     def line(self) -> str:
         """`[#####.....] 9/18 steps, 3 min 02 s, about 3 min left`: an estimate only of what was timed, and saying so
         (`about 41 s left for 21 of the 47 steps to go (26 never timed)`, `47 steps to go, never timed`)."""
-        total = self.done + len(self.planned)
-        filled = round(10 * self.done / max(total, 1))
+        total = self.done + self.not_run + len(self.planned)
+        filled = round(10 * (self.done + self.not_run) / max(total, 1))
         seconds, untimed = self.left()
         to_go = len(self.planned)
         if not to_go:
@@ -137,7 +138,13 @@ class StepClock:
         else:
             rest = f", {to_go} steps to go, never timed"
         spent = _minutes(time.perf_counter() - self.started)
-        return f"[{'#' * filled}{'.' * (10 - filled)}] {self.done}/{total} steps, {spent}{rest}"
+        skipped = f" ({self.not_run} forecast not needed)" if self.not_run else ""
+        return f"[{'#' * filled}{'.' * (10 - filled)}] {self.done + self.not_run}/{total} steps{skipped}, {spent}{rest}"
+
+    def replan(self, steps: list[tuple[AssetKey, str | None]]) -> None:
+        """The steps now still to come; those of the old plan missing from it are counted as not run."""
+        self.not_run += sum(step not in steps for step in self.planned)
+        self.planned = steps
 
     def step_done(self, key: AssetKey, partition: str | None, seconds: float) -> None:
         if (key, partition) in self.planned:
@@ -249,7 +256,7 @@ def materialise_graph(
         }
         now = [(k, key) for key in keys for k in lineage.order if any(k in a.keys for a in plans[key].to_run)]
         later = [(after, k) for after in plan[number + 1 :] for k in (sequences if after.partitioned else [None])]
-        clock.planned = now + forecast(defs, instance, lineage, later, now)
+        clock.replan(now + forecast(defs, instance, lineage, later, now))
         for key in keys:
             stale, blocked = plans[key].to_run, plans[key].blocked
             selected = [k for k in lineage.order if any(k in a.keys for a in stale)]
@@ -279,7 +286,7 @@ def materialise_graph(
             say(f"demo {clock.line()}: {phase.name}{label}: {outcome} in {_minutes(time.perf_counter() - began)}{held}")
             if not run.success and not failed:
                 return runs
-    clock.planned = []
+    clock.replan([])
     say(f"demo {clock.line()}: done")
     return runs
 

@@ -33,6 +33,7 @@ from keepoff_dagster.formats import (
     write_vo,
     write_wav,
 )
+from keepoff_dagster.formats.files import process_alive
 
 MICROPHONES = (
     Microphone(name="front_left", channel=0, mount=Extrinsics(x=0.26, y=-0.28)),
@@ -127,16 +128,6 @@ def graph_inputs_digest() -> str:
     return digest.hexdigest()[:16]
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's process
-        return True
-    return True
-
-
 def _session_graph(session: str, controller: int, private: Path) -> Path:
     """The folder of this session's tiny graph, as built (the session's tests then write on it).
 
@@ -148,7 +139,7 @@ def _session_graph(session: str, controller: int, private: Path) -> Path:
     held = json.loads(owner.read_text()) if owner.is_file() else {}
     if held.get("session") == session and (graph / "report.json").is_file():
         return graph
-    if held.get("session") not in (None, session) and _alive(held["pid"]):
+    if held.get("session") not in (None, session) and process_alive(held["pid"]):
         if not (private / "report.json").is_file():
             _materialise_tiny_graph(private)
         return private

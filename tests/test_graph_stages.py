@@ -335,6 +335,8 @@ def test_the_demo_runs_are_named_by_phase_and_its_progress_moves_step_by_step(gr
     assert clock.line().endswith(" left") and "never timed" not in clock.line()
     clock.planned.append((AssetKey("an_asset_never_materialised"), None))  # the estimate says which part it covers
     assert clock.left() == (pytest.approx(took), 1) and "left for 1 of the 2 steps to go (1 never timed)" in clock.line()
+    clock.replan([])  # a later plan needs neither (held back by a failed check): counted as such, not dropped from the total
+    assert clock.not_run == 2 and "] 2/2 steps (2 forecast not needed), " in clock.line()
 
 
 def test_after_a_partial_change_one_pass_leaves_nothing_stale(graph_run) -> None:
