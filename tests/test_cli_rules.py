@@ -202,7 +202,7 @@ def test_any_bytes_as_a_file_argument_give_one_line_and_exit_1_or_2(
     given_paths["SEQUENCE"] = write_small_sequence(tmp_path / "sequence")
     out = [] if template[0] == "evaluate" else ["--out", str(tmp_path / "out")]
 
-    @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture], database=None)
+    @settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture], database=None)
     @given(data=st.binary(max_size=600), name=NAMES)
     def check(data: bytes, name: str) -> None:
         path = tmp_path / where.format(name=name)

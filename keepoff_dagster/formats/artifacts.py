@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import warnings
 from typing import Any
 
 from keepoff_dagster.formats.errors import BadDataError
@@ -17,7 +18,9 @@ def load_model_file(path: str | os.PathLike[str], config_key: str, kind: str) ->
     import torch  # here, so the readers of the sensor formats stay free of torch
 
     try:
-        artifact = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch's notes on odd bytes (an old pickle protocol): what is wrong is said below
+            warnings.simplefilter("ignore", UserWarning)
+            artifact = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError as error:
         raise BadDataError(path, "no such model file") from error
     except IsADirectoryError as error:
