@@ -30,6 +30,7 @@ from keepoff_dagster.formats.masks import read_mask
 from keepoff_dagster.formats.ros_map import read_ros_map
 from keepoff_dagster.records import latest_materialisation
 from keepoff_dagster.resources import Compute, DataLake
+from keepoff_dagster.resources.mlflow import download_champion
 from keepoff_dagster.resources.tables import table_frame
 from keepoff_dagster.segmentation.goals import ChampionRule
 from keepoff_dagster.staleness import Lineage, latest_check_failed, phases, stale_assets, to_run, up_to_date
@@ -41,7 +42,10 @@ def graph_run(tiny_graph: TinyGraph):
     its runs read back from its instance, the instance and the definitions. This module is the graph's one writer."""
     defs, instance = tiny_graph.definitions(), tiny_graph.instance()
     runs = [(partition, RecordedRun(defs, instance, run_id, partition)) for partition, run_id in tiny_graph.report["run_ids"]]
+    before = mlflow.get_tracking_uri()  # the tests load `models:/` URIs as a user would: with the lake's store set
+    mlflow.set_tracking_uri(defs.resources["mlflow"].resolved_tracking_uri())
     yield tiny_graph.lake, runs, instance, defs
+    mlflow.set_tracking_uri(before)
     instance.dispose()
 
 
@@ -244,6 +248,19 @@ def test_evaluation_table_figure_and_the_registered_champion(graph_run) -> None:
     stage2 = run_of(runs, "stage2_route_model").asset_materializations_for_node("stage2_route_model")[0].metadata
     assert champion.source == stage2["mlflow_model"].value  # registered from the model stage 2's training logged
     assert mlflow.pyfunc.load_model(f"models:/{MODEL_NAME}@champion").metadata.signature is not None
+
+
+def test_the_champion_is_fetched_from_the_store_named_whatever_the_processs_mlflow_uri(graph_run, tmp_path: Path) -> None:
+    """A fresh `keepoff segment` never sets MLflow's global tracking URI: the champion comes from the lake's store all
+    the same (MLflow's own `models:/` resolver asks the global one, which would make ./mlflow.db and find nothing)."""
+    _, _, _, defs = graph_run
+    before = mlflow.get_tracking_uri()
+    mlflow.set_tracking_uri(f"sqlite:///{tmp_path / 'another.db'}")
+    try:
+        found = download_champion(defs.resources["mlflow"].resolved_tracking_uri())
+    finally:
+        mlflow.set_tracking_uri(before)
+    assert found is not None and found[0].is_file() and torch.load(found[0], weights_only=True)["config"]["train_width"] == 64
 
 
 def test_each_drive_has_a_route_map_in_the_map_server_layout_and_the_cli_draws_the_same(

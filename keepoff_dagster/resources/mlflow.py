@@ -38,6 +38,25 @@ REGISTERED_MODEL_NOTE = "keepoff stage-2 route segmenter (pyfunc: state_dict + c
 CHAMPION_FILE = "network.pt"  # the state_dict + config file among a logged model's artifacts (log_network)
 
 
+def _artifact_location(model_uri: str, tracking_uri: str) -> str:
+    """Where the files of a `models:/` URI (a logged model's id, `name/version` or `name@alias`) are, asked of
+    `tracking_uri`: MLflow's own resolver asks the process's global tracking and registry URIs whatever it is given,
+    which a fresh `keepoff segment` has never set (it would create ./mlflow.db and find nothing). Other URIs as given."""
+    import mlflow
+
+    if not model_uri.startswith("models:/"):
+        return model_uri
+    client = mlflow.MlflowClient(tracking_uri, registry_uri=tracking_uri)
+    reference = model_uri.removeprefix("models:/").strip("/")
+    if "@" in reference:
+        name, alias = reference.split("@", 1)
+        return client.get_model_version_download_uri(name, client.get_model_version_by_alias(name, alias).version)
+    if "/" in reference:
+        name, version = reference.split("/", 1)
+        return client.get_model_version_download_uri(name, version)
+    return client.get_logged_model(reference).artifact_location
+
+
 def download_network(model_uri: str, tracking_uri: str) -> Path:
     """The local network file (state_dict + config) of a logged or registered MLflow model, downloaded into the
     process's cache folder (removed when the process ends; MLflow's own default is a temporary folder it leaves)."""
@@ -46,7 +65,8 @@ def download_network(model_uri: str, tracking_uri: str) -> Path:
     import mlflow
 
     into = tempfile.mkdtemp(prefix="model-", dir=process_cache())
-    folder = Path(mlflow.artifacts.download_artifacts(model_uri, tracking_uri=tracking_uri, dst_path=into))
+    location = _artifact_location(model_uri, tracking_uri)
+    folder = Path(mlflow.artifacts.download_artifacts(artifact_uri=location, tracking_uri=tracking_uri, dst_path=into))
     return next(folder.rglob(CHAMPION_FILE), folder / CHAMPION_FILE)
 
 
