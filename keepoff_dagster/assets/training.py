@@ -83,7 +83,6 @@ def _train(
     their labels), under torchrun through Dagster Pipes (`_trained`).
     """
     from keepoff_dagster.segmentation.data import normalise
-    from keepoff_dagster.segmentation.unet import weights_digest
 
     name = context.asset_key.to_user_string()
     config = presets.curriculum(compute.training_preset, **{stages[0]: iterations})  # 0: the preset's
@@ -109,18 +108,26 @@ def _train(
         run.log_model(artifact, normalise(scans.images[:1])[:, None])  # one training scan: the input example
     # The model's identity travels with it: what an evaluation scores, it can name (registration registers that).
     artifact = {**artifact, "config": {**artifact["config"], "logged_model": run.model_uri}}
-    metadata = {
+    return artifact, _training_metadata(total, history, len(scans), labels, image, run.metadata(), artifact)
+
+
+def _training_metadata(
+    total: int, history: list[dict], scans: int, labels: np.ndarray, image: str, tracked: dict, artifact: dict
+) -> dict:
+    """What the UI shows of a training: its length, its final fit, the labels it saw, its curves, runs and weights."""
+    from keepoff_dagster.segmentation.unet import weights_digest
+
+    return {
         "iterations": total,
         "final_loss": history[-1]["loss"],
         "final_label_iou": history[-1]["label_iou"],
-        "scans": len(scans),
+        "scans": scans,
         "route_labels": int((labels == 1).sum()),
         "not_route_labels": int((labels == 0).sum()),
         "training": MetadataValue.md(image),
-        **run.metadata(),
+        **tracked,
         "weights_sha256": weights_digest(artifact["state_dict"]),
     }
-    return artifact, metadata
 
 
 def _training_params(preset: str, config: "CurriculumConfig", stages: tuple[str, ...], scans: int, start: dict | None) -> dict:

@@ -120,6 +120,19 @@ def weight_average(model: torch.nn.Module, config: StageConfig) -> AveragedModel
     return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(1.0 - 1.0 / steps), use_buffers=True)
 
 
+def _stage_data(
+    images: np.ndarray, labels: np.ndarray, config: StageConfig, seed: int, groups: list[str] | None
+) -> tuple[CropSampler, tuple[float, float]]:
+    """The stage's crop sampler (seeded by `seed`, torch's generator too) and its class weights; the scans' unlabelled
+    pixels are marked apart from the unknown where the loss uses them."""
+    torch.manual_seed(seed)
+    weights = class_weights(labels, config.max_class_weight)
+    if config.unlabelled_weight > 0 or config.route_prior > 0:
+        labels = np.where(labels == UNKNOWN, UNLABELLED, labels).astype(np.uint8)
+    pair = (torch.from_numpy(images)[:, None], torch.from_numpy(labels)[:, None])
+    return CropSampler(*pair, config.crop or images.shape[-1], config.augment, seed, groups), weights
+
+
 def train_stage(
     model: UNet,
     images: np.ndarray,
@@ -145,13 +158,7 @@ def train_stage(
     draws with the same `seed`, trains on its `rank`'s share of each global batch, and rank 0 alone
     saves the checkpoint, which every rank resumes from (they hold the same state).
     """
-    unlabelled = config.unlabelled_weight > 0 or config.route_prior > 0  # the scan's unlabelled pixels marked apart
-    torch.manual_seed(seed)
-    weights = class_weights(labels, config.max_class_weight)
-    if unlabelled:
-        labels = np.where(labels == UNKNOWN, UNLABELLED, labels).astype(np.uint8)
-    pair = (torch.from_numpy(images)[:, None], torch.from_numpy(labels)[:, None])
-    sampler = CropSampler(*pair, config.crop or images.shape[-1], config.augment, seed, groups)
+    sampler, weights = _stage_data(images, labels, config, seed, groups)
     module = getattr(model, "module", model)  # under DistributedDataParallel: the U-Net it wraps
     if module is model:
         model.to(device)  # a wrapped model was placed before DistributedDataParallel wrapped it
