@@ -14,6 +14,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import urllib.request
 from collections.abc import Iterator
@@ -82,41 +83,49 @@ class ServiceUnavailableError(RuntimeError):
 
 @contextmanager
 def postgres(folder: Path, databases: tuple[str, ...] = ("dagster",)) -> Iterator[str]:
-    """A throwaway PostgreSQL server in `folder` on a free loopback port, trusting local connections, with the user
-    `dagster` and `databases`; yields the server's base URL (append the database). As root it runs as `postgres`."""
+    """A throwaway PostgreSQL server on a free loopback port, trusting local connections, with the user `dagster` and
+    `databases`; yields the server's base URL (append the database). Its data and log are in `folder`; as root it runs
+    as `postgres`, its data in a folder of its own under /tmp (removed at the end) and its log copied into `folder`."""
     initdb, pg_ctl = _postgres_binary("initdb"), _postgres_binary("pg_ctl")
     if not (initdb and pg_ctl):
         raise ServiceUnavailableError("PostgreSQL server binaries (initdb, pg_ctl) not found: apt-get install postgresql")
-    data, port = folder / "data", free_port()
-    as_user: list[str] = []
+    server, as_user = folder, []
     if os.geteuid() == 0:  # initdb refuses to run as root
         if not shutil.which("runuser"):
             raise ServiceUnavailableError("running as root without runuser: cannot start PostgreSQL as an unprivileged user")
-        shutil.chown(folder, "postgres")
-        folder.chmod(0o755)
-        for parent in folder.parents:  # the postgres user must reach its data folder
-            if parent in (Path("/tmp"), Path("/")):
-                break
-            parent.chmod(parent.stat().st_mode | 0o005)
+        # A folder of the server's own under /tmp, not inside `folder`: the postgres user must reach it for the server's
+        # whole life, and a caller's private folder may close again (pytest makes its temporary root 0700 whenever
+        # another pytest session starts, which once locked a running server out of its data: pg_ctl stop failed)
+        server = Path(tempfile.mkdtemp(prefix="keepoff-postgres-"))
+        shutil.chown(server, "postgres")
+        server.chmod(0o755)
         as_user = ["runuser", "-u", "postgres", "--"]
+    data, port = server / "data", free_port()
 
     def run(*args: str) -> None:
         done = subprocess.run([*as_user, *args], capture_output=True, text=True)
         if done.returncode:  # what the PostgreSQL tool said, not only its exit status
             raise RuntimeError(f"{' '.join(args)} exited {done.returncode}: {(done.stderr or done.stdout).strip()}")
 
-    run(initdb, "-D", str(data), "-U", "dagster", "--auth=trust", "-E", "UTF8")
     # a throwaway server: no flush to disk at each commit or checkpoint (a crash loses the cluster, which is thrown away
     # anyway); Dagster commits every event it records, so this is most of what the instance costs
     durability = "-c fsync=off -c synchronous_commit=off -c full_page_writes=off"
-    options = f"-p {port} -k {folder} -c listen_addresses=127.0.0.1 {durability}"
-    run(pg_ctl, "-D", str(data), "-o", options, "-l", str(folder / "server.log"), "-w", "start")
+    options = f"-p {port} -k {server} -c listen_addresses=127.0.0.1 {durability}"
     try:
-        for database in databases:
-            run(_postgres_binary("createdb") or "createdb", "-h", "127.0.0.1", "-p", str(port), "-U", "dagster", database)
-        yield f"postgresql+psycopg2://dagster@127.0.0.1:{port}"  # SQLAlchemy 2.1 maps plain postgresql:// to psycopg 3
+        run(initdb, "-D", str(data), "-U", "dagster", "--auth=trust", "-E", "UTF8")
+        run(pg_ctl, "-D", str(data), "-o", options, "-l", str(server / "server.log"), "-w", "start")
+        try:
+            for database in databases:
+                run(_postgres_binary("createdb") or "createdb", "-h", "127.0.0.1", "-p", str(port), "-U", "dagster", database)
+            yield f"postgresql+psycopg2://dagster@127.0.0.1:{port}"  # SQLAlchemy 2.1 maps plain postgresql:// to psycopg 3
+        finally:
+            run(pg_ctl, "-D", str(data), "-m", "fast", "-w", "stop")
     finally:
-        run(pg_ctl, "-D", str(data), "-m", "fast", "-w", "stop")
+        if server != folder:  # the server's log kept where the caller looks, its folder removed
+            if (server / "server.log").is_file():
+                folder.mkdir(parents=True, exist_ok=True)
+                shutil.copy(server / "server.log", folder / "server.log")
+            shutil.rmtree(server, ignore_errors=True)
 
 
 @contextmanager

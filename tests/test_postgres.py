@@ -68,3 +68,22 @@ def test_per_sequence_assets_and_a_sensor_tick_on_a_postgres_instance(
         assert set(instance.get_dynamic_partitions("sequence")) == set(keys)
     finally:
         instance.dispose()
+
+
+def test_a_running_server_outlives_its_callers_folders_closing(tmp_path: Path) -> None:
+    """pytest makes its temporary root 0700 whenever another pytest session starts (two suites side by side): a server
+    started in a folder under it must still stop cleanly, its log kept in the folder it was given."""
+    folder = tmp_path / "pg"
+    closed = [p for p in folder.parents if p not in (Path("/tmp"), Path("/")) and str(p).startswith("/tmp")]
+    modes = {p: p.stat().st_mode for p in closed}
+    try:
+        with local_cluster.postgres(folder) as url:
+            for path in closed:  # as a second session's getbasetemp does to pytest-of-<user>
+                path.chmod(0o700)
+            assert url.startswith("postgresql+psycopg2://dagster@127.0.0.1:")
+    except local_cluster.ServiceUnavailableError as error:
+        pytest.skip(str(error))
+    finally:
+        for path, mode in modes.items():
+            path.chmod(mode)
+    assert "database system is shut down" in (folder / "server.log").read_text()
