@@ -8,6 +8,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
+from conftest import keepoff
 
 from keepoff_dagster.formats.masks import write_mask
 
@@ -15,22 +17,23 @@ KEEPOFF = Path(sys.executable).parent / "keepoff"
 
 
 def test_help_lists_the_commands_of_formats_section_6() -> None:
+    """The installed console script itself (a process: the entry point pyproject.toml declares)."""
     done = subprocess.run([str(KEEPOFF), "--help"], capture_output=True, text=True, check=True)
     for command in ("simulate", "classify-audio", "segment", "evaluate"):
         assert command in done.stdout
 
 
-def test_evaluate_scores_masks_matched_by_name_as_json(tmp_path: Path) -> None:
+def test_evaluate_scores_masks_matched_by_name_as_json(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     truth, predicted = tmp_path / "gt", tmp_path / "pred"
     truth_mask = np.array([[1, 1, 0, 0], [255, 255, 0, 1]], np.uint8)
     predicted_mask = np.array([[1, 0, 0, 1], [1, 0, 0, 1]], np.uint8)
     write_mask(truth / "100.png", truth_mask)
     write_mask(predicted / "100.png", predicted_mask)
-    done = subprocess.run([str(KEEPOFF), "evaluate", str(predicted), str(truth)], capture_output=True, text=True)
+    done = keepoff(capsys, "evaluate", str(predicted), str(truth))
     assert done.returncode == 0, done.stderr
     result = json.loads(done.stdout)
     assert (result["tp"], result["fp"], result["fn"], result["tn"]) == (2, 1, 1, 2)
     assert result["route_iou"] == 0.5 and result["pixel_accuracy"] == 4 / 6 and result["masks"] == 1
     (predicted / "100.png").unlink()
-    missing = subprocess.run([str(KEEPOFF), "evaluate", str(predicted), str(truth)], capture_output=True, text=True)
+    missing = keepoff(capsys, "evaluate", str(predicted), str(truth))
     assert missing.returncode != 0 and "100.png" in missing.stderr and len(missing.stderr.strip().splitlines()) == 1

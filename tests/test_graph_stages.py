@@ -574,7 +574,10 @@ def test_a_worse_retrained_model_is_the_challenger_and_registration_takes_the_mo
     _, _, instance, defs = graph_run  # the drives are mapped with the champion still, not the challenger
     route_map = next(a for a in defs.assets if a.key.to_user_string() == "route_map")
     mapped = materialize(
-        [*defs.assets, *defs.asset_checks], selection=[route_map], partition_key="test-01-short", resources=defs.resources,
+        [*defs.assets, *defs.asset_checks],
+        selection=[route_map],
+        partition_key="test-01-short",
+        resources=defs.resources,
         instance=instance,
     )
     assert mapped.asset_materializations_for_node("route_map")[0].metadata["model"].value == (

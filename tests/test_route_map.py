@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 import yaml
+from conftest import keepoff
 
 from keepoff_dagster.formats import GeodeticOrigin
 from keepoff_dagster.formats.cartesian import pixel_coordinates
@@ -129,14 +128,10 @@ def test_shadow_behind_an_obstacle_counts_only_its_first_metres() -> None:
     [("inside", 2, "inside the sequence"), ("not-a-sequence", 1, "no sequence.json")],
 )
 def test_route_map_cli_refuses_an_output_inside_the_recording_and_a_folder_that_is_none(
-    small_sequence: Path, tmp_path: Path, where: str, code: int, message: str
+    capsys: pytest.CaptureFixture[str], small_sequence: Path, tmp_path: Path, where: str, code: int, message: str
 ) -> None:
     source = small_sequence if where == "inside" else tmp_path
     out = small_sequence / "map" if where == "inside" else tmp_path / "out"
-    done = subprocess.run(
-        [str(Path(sys.executable).parent / "keepoff"), "route-map", str(source), "--out", str(out)],
-        capture_output=True,
-        text=True,
-    )
+    done = keepoff(capsys, "route-map", str(source), "--out", str(out))
     assert done.returncode == code and message in done.stderr and len(done.stderr.strip().splitlines()) == 1
     assert not out.exists()

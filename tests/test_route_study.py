@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -12,7 +11,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from conftest import labelled_shards
+from conftest import keepoff, labelled_shards
 from study import (
     DECISION,
     load_park,
@@ -249,42 +248,45 @@ def test_a_drive_share_keeps_each_drives_first_scans_in_time_order() -> None:
         scans.leading(0)
 
 
-def test_the_study_command_writes_its_table_and_csv(tiny_lake: Path, tmp_path: Path) -> None:
+def test_the_study_command_writes_its_table_and_csv(monkeypatch, tiny_lake: Path, tmp_path: Path) -> None:
+    import route_study  # the research script's own entry, in this process (the test is about what it writes)
+
+    def study(*argv: str) -> int:
+        monkeypatch.setattr(sys, "argv", ["route_study.py", *argv])
+        return route_study.main()
+
     out = tmp_path / "results" / "study"
-    command = [sys.executable, str(ROOT / "research" / "route_study.py"), "--lake", str(tiny_lake), "--preset", "tiny"]
-    command += ["--seeds", "0", "1", "--methods", "stage1", "--out", str(out)]
-    command += ["--configuration", "short", "stage1.iterations=8", "--drive-share", "0.5"]
-    done = subprocess.run(command, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr
+    command = ["--lake", str(tiny_lake), "--preset", "tiny", "--seeds", "0", "1", "--methods", "stage1", "--out", str(out)]
+    command += ["--configuration", "short", "stage1.iterations=8", "--drive-share", "0.5", "--threads", "1"]
+    assert study(*command) == 0
     summary = pd.read_csv(out.with_suffix(".csv"))
     assert set(summary["method"]) == {"stage1", "threshold"} and set(summary["configuration"]) == {"short"}
     text = out.with_suffix(".md").read_text()
     assert "stage1.iterations=8" in text and "--drive-share 0.5" in text and "route iou, mean +- std over seeds" in text
     pooled = tmp_path / "results" / "pooled"  # a study split over runs (parks, configurations), tabled as one
     runs = str(out.with_name(out.name + "_runs.csv"))
-    done = subprocess.run([*command[:2], "--runs", runs, runs, "--out", str(pooled)], capture_output=True, text=True)
-    assert done.returncode == 0, done.stderr
+    assert study("--runs", runs, runs, "--out", str(pooled)) == 0
     again = pd.read_csv(pooled.with_suffix(".csv"))
     assert (again["seeds"] == 2 * summary.set_index(list(summary.columns[:8]))["seeds"].to_numpy()).all()
     assert load_scans([tiny_lake / "assets" / "labelled_radar_shards" / "test-01-short"], None).resolutions[0] == 0.2
 
 
-def test_keepoff_evaluate_reports_the_bands(tmp_path: Path) -> None:
+def test_keepoff_evaluate_reports_the_bands(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     from keepoff_dagster.formats.masks import write_mask
 
     predicted, truth = ringed(200, 0.5)
     write_mask(tmp_path / "gt" / "1.png", truth[0])
     write_mask(tmp_path / "pred" / "1.png", predicted[0])
-    keepoff = Path(sys.executable).parent / "keepoff"
-    command = [str(keepoff), "evaluate", str(tmp_path / "pred"), str(tmp_path / "gt"), "--resolution", "0.5"]
-    done = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    done = keepoff(capsys, "evaluate", str(tmp_path / "pred"), str(tmp_path / "gt"), "--resolution", "0.5")
     assert done.returncode == 0, done.stderr
     bands = {row["band"]: row for row in json.loads(done.stdout)["bands"]}
     assert bands["0-15 m"]["route_iou"] == 1.0 and bands["15-30 m"]["route_iou"] == 0.5
     assert bands["15-30 m"]["recall"] == 0.5 and bands["30-50 m"]["recall"] is None
 
 
-def test_the_lever_table_counts_a_run_two_studies_saved_once_and_tells_apart_runs_under_one_name(tmp_path: Path) -> None:
+def test_the_lever_table_counts_a_run_two_studies_saved_once_and_tells_apart_runs_under_one_name(
+    monkeypatch, tmp_path: Path
+) -> None:
     def runs(iou: float) -> pd.DataFrame:
         row = {"configuration": "rings", "park": "demo seed 1, learnt with demo seed 2", "weights": "average", "views": 4}
         rows = [{**row, "method": "stage1", "cut": DECISION, "seed": seed, "route_iou": iou + seed / 10} for seed in (0, 1)]
@@ -296,9 +298,10 @@ def test_the_lever_table_counts_a_run_two_studies_saved_once_and_tells_apart_run
     for path, iou in zip(paths, (0.2, 0.2, 0.6), strict=True):  # "again" saved first's runs; "other" has its own
         runs(iou).to_csv(path, index=False)
     out = tmp_path / "levers.md"
-    command = [sys.executable, str(ROOT / "research" / "lever_bands.py"), *map(str, paths), "--out", str(out)]
-    done = subprocess.run(command, capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr
+    import lever_bands  # the research script's own entry, in this process
+
+    monkeypatch.setattr(sys, "argv", ["lever_bands.py", *map(str, paths), "--out", str(out)])
+    assert lever_bands.main() == 0
     text = out.read_text()
     assert "### demo seed 1: route iou" in text  # under its own park, what else it learnt from beside the configuration
     assert "| rings (first), learnt with demo seed 2 | stage1 | average, 4 views | 2 | 0.250 +- 0.071 |" in text
