@@ -39,22 +39,14 @@ CHAMPION_FILE = "network.pt"  # the state_dict + config file among a logged mode
 
 
 def _artifact_location(model_uri: str, tracking_uri: str) -> str:
-    """Where the files of a `models:/` URI (a logged model's id, `name/version` or `name@alias`) are, asked of
-    `tracking_uri`: MLflow's own resolver asks the process's global tracking and registry URIs whatever it is given,
-    which a fresh `keepoff segment` has never set (it would create ./mlflow.db and find nothing). Other URIs as given."""
+    """Where a logged model's files are (`models:/<model id>`, as the project logs and registers its models), asked of
+    `tracking_uri`: MLflow's own `models:/` resolver asks the process's global tracking URI whatever it is given, which
+    a fresh `keepoff segment` has never set (it would make ./mlflow.db and find nothing). Other URIs as given."""
     import mlflow
 
     if not model_uri.startswith("models:/"):
         return model_uri
-    client = mlflow.MlflowClient(tracking_uri, registry_uri=tracking_uri)
-    reference = model_uri.removeprefix("models:/").strip("/")
-    if "@" in reference:
-        name, alias = reference.split("@", 1)
-        return client.get_model_version_download_uri(name, client.get_model_version_by_alias(name, alias).version)
-    if "/" in reference:
-        name, version = reference.split("/", 1)
-        return client.get_model_version_download_uri(name, version)
-    return client.get_logged_model(reference).artifact_location
+    return mlflow.MlflowClient(tracking_uri).get_logged_model(model_uri.removeprefix("models:/")).artifact_location
 
 
 def download_network(model_uri: str, tracking_uri: str) -> Path:
