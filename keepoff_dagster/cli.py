@@ -125,9 +125,10 @@ def _classify_audio(args: argparse.Namespace) -> int:
         raise RefusedError(f"{model_path}: no classifier (materialise audio_terrain_classifier or pass --model)")
     model, config = from_artifact(load_artifact(model_path))
     learnt, clip = float(config["clip_s"]), args.clip or float(config["clip_s"])
-    if clip < shortest_clip_s(config):
+    shortest = shortest_clip_s(config)
+    if clip < shortest:
         raise RefusedError(
-            f"--clip {clip:g}: shorter than the {shortest_clip_s(config):.3f} s the classifier {model_path} can take "
+            f"--clip {clip:g}: shorter than the {shortest:.3f} s the classifier {model_path} can take "
             f"(its {config['cnn']['blocks']} pooling blocks each halve the feature frames)"
         )
     if clip != learnt:

@@ -302,9 +302,8 @@ def simulate(
     A previous simulation in `out` is replaced whole when `force` is set; anything else there is refused.
     """
     out = Path(out).absolute()
-    check_output(out, force)  # before the lock too: a refused request leaves nothing beside `out`
     with writing_folder(out, "simulate") as staging:
-        check_output(out, force)  # again under the lock: a writer that finished meanwhile is seen
+        check_output(out, force)  # under the lock: a writer that finished meanwhile is seen; a refusal leaves nothing
         results = _run_jobs(config, staging, seed, workers)
         marker = {"source": SOURCE, "version": __version__, "preset": config.preset, "seed": seed}
         write_text_atomic(staging / MARKER, json.dumps(marker, indent=2, sort_keys=True) + "\n")
