@@ -22,12 +22,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from study import shards_by_split
+from lakes import lake_splits
 
 from keepoff_dagster.formats.masks import UNKNOWN
 from keepoff_dagster.presets import curriculum
 from keepoff_dagster.resources.lake import DataLake
-from keepoff_dagster.segmentation.data import load_scans, normalise
+from keepoff_dagster.segmentation.data import normalise
 from keepoff_dagster.segmentation.evaluation import threshold_predictions
 from keepoff_dagster.segmentation.metrics import evaluate
 from keepoff_dagster.segmentation.threshold import best_threshold_iou
@@ -56,8 +56,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(2)
     preset = curriculum("demo")
-    splits = shards_by_split(list(LAKE.partition_folders("labelled_radar_shards").values()))  # the shards' own split
-    train, test = (load_scans(splits[split], preset.train_width) for split in ("train", "test"))
+    train, test = lake_splits(LAKE, preset.train_width)
     short = test.select(test.range_modes == "short")
     truth = short.hand_labels
     threshold = threshold_predictions(short, preset.threshold_box)[1]["iou"]

@@ -6,9 +6,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from study import Park, load_park
+from study import Park, load_park, shards_by_split
 
 from keepoff_dagster.resources.lake import DataLake
+from keepoff_dagster.segmentation.data import ScanSet, load_scans
 from keepoff_dagster.segmentation.evaluation import with_route_cuts
 from keepoff_dagster.segmentation.unet import load_artifact
 from keepoff_dagster.sim.dataset import MARKER
@@ -36,3 +37,10 @@ def lake_model(lake: DataLake, name: str, park: Park, share: float) -> dict:
     """The lake's model asset `name`, validated, with its stored cuts (fitted on the park's training scans for a model
     saved before it stored them: `evaluation.with_route_cuts`)."""
     return with_route_cuts(load_artifact(lake.asset_file(name, extension=".pt")), park.train, share)
+
+
+def lake_splits(lake: DataLake, width: int) -> tuple[ScanSet, ScanSet]:
+    """The lake's training and test scans, split as their shards record, both at `width` (the probes score at the
+    training width; `lake_park` keeps the test scans as stored)."""
+    splits = shards_by_split(list(lake.partition_folders("labelled_radar_shards").values()))
+    return load_scans(splits["train"], width), load_scans(splits["test"], width)
