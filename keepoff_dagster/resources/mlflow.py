@@ -50,7 +50,7 @@ def _artifact_location(model_uri: str, tracking_uri: str) -> str:
 
 
 def download_network(model_uri: str, tracking_uri: str) -> Path:
-    """The local network file (state_dict + config) of a logged or registered MLflow model, downloaded into the
+    """The local network file (state_dict + config) of a logged MLflow model (`_artifact_location`), downloaded into the
     process's cache folder (removed when the process ends; MLflow's own default is a temporary folder it leaves)."""
     import tempfile
 
@@ -177,7 +177,7 @@ class MlflowTracking(ConfigurableResource):
         return download_champion(self.resolved_tracking_uri())
 
     def network(self, model_uri: str) -> Path:
-        """The local network file of a logged or registered model."""
+        """The local network file of a logged model (`models:/<model id>`, which a registered version's source is)."""
         return download_network(model_uri, self.resolved_tracking_uri())
 
     def register(self, model_uri: str, alias: str, description: str, tags: dict[str, str]) -> dict[str, Any]:
