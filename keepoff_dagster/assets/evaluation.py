@@ -136,12 +136,13 @@ def route_segmentation_evaluation(
         models["champion"] = load_artifact(champion[0])
     training = of_split(labelled_radar_shards, "train").values()
     predictions, cuts, threshold = _predictions(models, scans, training, preset, compute.torch_device())
-    table, bands, gate, goals = tables = _tables(predictions, scans, config)
+    bars: Bars = domain_of(config)  # the gate, goals and champion rule this run asks for, built once
+    table, bands, gate, goals = tables = _tables(predictions, scans, bars)
     for shown in tables:
         context.log.info("\n" + shown.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     by_method = table.set_index("method")
     figures, passed = _stage2_figures(by_method.loc[METHODS["stage2"]]), missed_bars(gate).empty
-    identity = scored_identity(stage2_route_model, champion, models.get("champion"), by_method, domain_of(config).rule)
+    identity = scored_identity(stage2_route_model, champion, models.get("champion"), by_method, bars.rule)
     context.log.info(f"scored {identity['scored_model']}: {identity['decision']} ({identity['decision_reason']})")
     with mlflow.run(context) as run, tempfile.TemporaryDirectory() as tmp:
         run.log(
@@ -160,15 +161,15 @@ def route_segmentation_evaluation(
 
 
 def _tables(
-    predictions: dict[str, np.ndarray], scans: "ScanSet", config: EvaluationSettings
+    predictions: dict[str, np.ndarray], scans: "ScanSet", bars: Bars
 ) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame, pd.DataFrame]:
     """(scores a method, scores a method and range band, the gate, the research goals)."""
     from keepoff_dagster.segmentation.evaluation import band_table, gate_table, goal_table, score_table
 
     labelled = {METHODS[key]: predicted for key, predicted in predictions.items()}
     table, bands = score_table(labelled, scans), band_table(labelled, scans)
-    gate = gate_table(table, METHODS["stage2"], [METHODS[k] for k in GATED_AGAINST], METHODS["all_route"], domain_of(config).gate)
-    goals = goal_table(table, METHODS["stage2"], METHODS["full_supervision"], METHODS["threshold"], domain_of(config).goals)
+    gate = gate_table(table, METHODS["stage2"], [METHODS[k] for k in GATED_AGAINST], METHODS["all_route"], bars.gate)
+    goals = goal_table(table, METHODS["stage2"], METHODS["full_supervision"], METHODS["threshold"], bars.goals)
     return table, bands, gate, goals
 
 
