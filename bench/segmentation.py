@@ -1,11 +1,13 @@
-"""Route segmenter inference on this CPU: scans a second at batch 1, peak memory, and IoU, per runtime, in one run.
+"""Route segmenter inference on this CPU, every runtime side by side in one run: scans a second at batch 1 and 8, peak
+memory, and the decisions' agreement with plain PyTorch.
 
-Runtimes: plain PyTorch (eval, inference_mode), channels-last memory format, and a frozen
-TorchScript trace (torch.jit.freeze + optimize_for_inference, which folds batch norm into the
-convolutions). Each runtime runs in its own subprocess so that its peak resident memory
-(ru_maxrss, which includes Python and torch themselves) is its own. The model is the data
-lake's stage-2 model when there is one (then the IoU on its test scans is measured too),
-else a freshly initialised demo-sized U-Net (speed only).
+Runtimes: plain PyTorch (eval, inference_mode), channels-last memory format, a frozen TorchScript trace
+(torch.jit.freeze + optimize_for_inference, which folds batch norm into the convolutions), ONNX Runtime (the model
+exported by torch.onnx) and OpenVINO (openvino.convert_model of the module); the last two are the `bench` extra
+(`make bench` installs it). Each runtime and width runs in its own subprocess, so that its peak resident memory
+(ru_maxrss, Python and the runtime included) is its own and no runtime's thread pool slows another's. The model is
+the data lake's stage-2 model when there is one (the agreement then is on its test scans at its training width, and
+their route IoU is shown), else a freshly initialised demo-sized U-Net on random scans (speed and agreement only).
 """
 
 from __future__ import annotations
@@ -14,6 +16,9 @@ import json
 import resource
 import subprocess
 import sys
+import time
+import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -25,8 +30,10 @@ from keepoff_dagster.resources.lake import DataLake
 ROOT = Path(__file__).resolve().parents[1]
 LAKE = DataLake()  # $KEEPOFF_DATA_LAKE, else ./data_lake (make exports it)
 MODEL = LAKE.asset_file("stage2_route_model", extension=".pt")
-RUNTIMES = ("pytorch", "channels_last", "torchscript_frozen")
+RUNTIMES = ("pytorch", "channels_last", "torchscript_frozen", "onnxruntime", "openvino")
 THREADS = 2
+BATCHES = (1, 8)
+AGREEMENT_SCANS = 16  # random scans, when no trained model's test scans are there to agree on
 
 
 def load_model() -> tuple[torch.nn.Module, dict, bool]:
@@ -40,77 +47,117 @@ def load_model() -> tuple[torch.nn.Module, dict, bool]:
     return UNet(curriculum("demo").unet).eval(), {"train_width": 256}, False
 
 
-def prepare(model: torch.nn.Module, runtime: str, width: int) -> torch.nn.Module:
+def prepare(model: torch.nn.Module, runtime: str, width: int) -> tuple[Callable[[np.ndarray], np.ndarray], float]:
+    """The runtime's forward pass, float32 scans [n, 1, W, W] to route logits, and the seconds it took to make."""
+    started = time.perf_counter()
     example = torch.zeros(1, 1, width, width)
+    if runtime == "onnxruntime":
+        import onnxruntime
+
+        path = Path(f"/tmp/keepoff-bench-unet-{width}.onnx")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            batch = torch.export.Dim("batch", min=1, max=64)
+            torch.onnx.export(model, (example,), path, input_names=["scan"], dynamic_shapes={"x": {0: batch}}, verbose=False)
+        options = onnxruntime.SessionOptions()
+        options.intra_op_num_threads, options.inter_op_num_threads = THREADS, 1
+        session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        return (lambda x: session.run(None, {"scan": x})[0]), time.perf_counter() - started
+    if runtime == "openvino":
+        import openvino
+
+        converted = openvino.convert_model(model, example_input=example, input=[(-1, 1, width, width)])
+        compiled = openvino.Core().compile_model(
+            converted, "CPU", {"INFERENCE_NUM_THREADS": THREADS, "INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY"}
+        )
+        return (lambda x: compiled(x)[0]), time.perf_counter() - started
     if runtime == "channels_last":
-        return model.to(memory_format=torch.channels_last)
+        fast = model.to(memory_format=torch.channels_last)
+        return (lambda x: fast(torch.from_numpy(x).contiguous(memory_format=torch.channels_last)).numpy()), 0.0
     if runtime == "torchscript_frozen":
         with torch.inference_mode():
             traced = torch.jit.trace(model, example)
-        return torch.jit.optimize_for_inference(torch.jit.freeze(traced.eval()))
-    return model
+        frozen = torch.jit.optimize_for_inference(torch.jit.freeze(traced.eval()))
+        return (lambda x: frozen(torch.from_numpy(x)).numpy()), time.perf_counter() - started
+    return (lambda x: model(torch.from_numpy(x)).numpy()), 0.0
+
+
+def agreement_scans(config: dict, trained: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """Normalised scans [n, 1, W, W] at the training width to compare the runtimes' decisions on, and their hand labels."""
+    from keepoff_dagster.segmentation.data import load_scans, normalise
+
+    width = int(config["train_width"])
+    if trained:
+        scans = load_scans(LAKE.shard_folders("test"), width)  # the split the shards record
+        return normalise(scans.images)[:, None], scans.hand_labels
+    rng = np.random.default_rng(0)
+    return normalise(rng.integers(0, 256, (AGREEMENT_SCANS, width, width)).astype(np.uint8))[:, None], None
 
 
 def run_one(runtime: str, width: int) -> dict:
-    """In a subprocess: speed at `width`, and the test IoU at the model's training width."""
+    """In a subprocess: scans a second at `width` for each batch size, peak memory, and (at the training width) the
+    logits of the agreement scans, written beside the bench's results for the parent to compare."""
     torch.set_num_threads(THREADS)
     model, config, trained = load_model()
-    fast = prepare(model, runtime, width)
-    x = torch.randn(1, 1, width, width)
-    if runtime == "channels_last":
-        x = x.contiguous(memory_format=torch.channels_last)
     with torch.inference_mode():
-        scans_per_s = rate(lambda: [fast(x) for _ in range(10)], 10, repeats=7, warmup=1)
-    result = {
-        "runtime": runtime,
-        "width": width,
-        "scans_per_s": scans_per_s,
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-    }
-    if trained and width == int(config["train_width"]):
-        result["test_route_iou"] = test_iou(prepare(model, runtime, width), int(config["train_width"]), runtime)
+        forward, prepare_s = prepare(model, runtime, width)
+        result: dict = {"runtime": runtime, "width": width, "prepare_s": prepare_s}
+        rng = np.random.default_rng(1)
+        for batch in BATCHES:
+            x = rng.standard_normal((batch, 1, width, width)).astype(np.float32)
+            result[f"batch_{batch}"] = rate(lambda x=x: [forward(x) for _ in range(4)], 4 * batch, repeats=5, warmup=1)
+        if width == int(config["train_width"]):
+            scans, hand = agreement_scans(config, trained)
+            logits = np.concatenate([forward(np.ascontiguousarray(scans[k : k + 1])) for k in range(len(scans))])[:, 0]
+            np.save(_logits_file(runtime), logits)
+            result["agreement_scans"] = len(scans)
+            if hand is not None:
+                from keepoff_dagster.segmentation.metrics import evaluate
+
+                result["test_route_iou"] = evaluate((logits > 0).astype(np.uint8), hand)["route_iou"]
+    result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return result
 
 
-def test_iou(model: torch.nn.Module, width: int, runtime: str) -> float:
-    from keepoff_dagster.segmentation.data import load_scans, normalise
-    from keepoff_dagster.segmentation.metrics import evaluate
-
-    folders = LAKE.shard_folders("test")  # the split the shards record
-    scans = load_scans(folders, width)
-    predictions = []
-    with torch.inference_mode():
-        for image in normalise(scans.images):
-            x = torch.from_numpy(image)[None, None]
-            if runtime == "channels_last":
-                x = x.contiguous(memory_format=torch.channels_last)
-            predictions.append((model(x)[0, 0] > 0).numpy().astype(np.uint8))
-    return evaluate(np.stack(predictions), scans.hand_labels)["route_iou"]
+def _logits_file(runtime: str) -> Path:
+    return ROOT / "bench" / "results" / f"segmentation-logits-{runtime}.npy"
 
 
 def main() -> None:
     if len(sys.argv) == 3:
         print(json.dumps(run_one(sys.argv[1], int(sys.argv[2]))))
         return
+    (ROOT / "bench" / "results").mkdir(parents=True, exist_ok=True)
     results = []
     for width in (256, 512):
         for runtime in RUNTIMES:
-            done = subprocess.run([sys.executable, __file__, runtime, str(width)], capture_output=True, text=True, check=True)
+            done = subprocess.run([sys.executable, __file__, runtime, str(width)], capture_output=True, text=True)
+            if done.returncode != 0:
+                print(f"{runtime} at {width}: failed: {done.stderr.strip().splitlines()[-1:]}")
+                continue
             results.append(json.loads(done.stdout.strip().splitlines()[-1]))
-    baseline = {r["width"]: r["scans_per_s"] for r in results if r["runtime"] == "pytorch"}
-    trained = MODEL.is_file()
-    model_name = f"stage-2 model {MODEL}" if trained else "untrained demo-size U-Net"
-    print(f"route U-Net inference, batch 1, {THREADS} threads ({model_name})")
-    print(f"{'runtime':<20} {'width':>5} {'scans/s':>8} {'x pytorch':>9} {'peak RSS MB':>11} {'test IoU':>8}")
+    base = {(r["width"], b): r[f"batch_{b}"] for r in results if r["runtime"] == "pytorch" for b in BATCHES}
+    reference = np.load(_logits_file("pytorch"))
+    model_name = f"stage-2 model {MODEL}" if MODEL.is_file() else "untrained demo-size U-Net, random scans"
+    print(f"route U-Net inference, {THREADS} threads ({model_name}); agreement: share of pixels decided as PyTorch does")
+    print(
+        f"{'runtime':<19} {'width':>5} {'b1 /s':>7} {'x pt':>5} {'b8 /s':>7} {'x pt':>5} {'make s':>6} "
+        f"{'peak MB':>7} {'agree':>8} {'max |dlogit|':>12} {'IoU':>6}"
+    )
     for r in results:
+        agree, gap = "", ""
+        if "agreement_scans" in r:
+            logits = np.load(_logits_file(r["runtime"]))
+            r["agreement"] = float(np.mean((logits > 0) == (reference > 0)))
+            r["max_logit_difference"] = float(np.max(np.abs(logits - reference)))
+            agree, gap = f"{r['agreement']:.5f}", f"{r['max_logit_difference']:.1e}"
         iou = f"{r['test_route_iou']:.4f}" if "test_route_iou" in r else "-"
         print(
-            f"{r['runtime']:<20} {r['width']:>5} {r['scans_per_s']:>8.1f} {r['scans_per_s'] / baseline[r['width']]:>9.2f} "
-            f"{r['peak_rss_mb']:>11.0f} {iou:>8}"
+            f"{r['runtime']:<19} {r['width']:>5} {r['batch_1']:>7.1f} {r['batch_1'] / base[r['width'], 1]:>5.2f} "
+            f"{r['batch_8']:>7.1f} {r['batch_8'] / base[r['width'], 8]:>5.2f} {r['prepare_s']:>6.1f} "
+            f"{r['peak_rss_mb']:>7.0f} {agree:>8} {gap:>12} {iou:>6}"
         )
-    out = ROOT / "bench" / "results"
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "segmentation.json").write_text(json.dumps(results, indent=2) + "\n")
+    (ROOT / "bench" / "results" / "segmentation.json").write_text(json.dumps(results, indent=2) + "\n")
 
 
 if __name__ == "__main__":
