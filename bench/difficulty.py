@@ -25,7 +25,7 @@ from keepoff_dagster.audio.clips import block_split, cut_clips
 from keepoff_dagster.formats import TERRAINS, Sequence, read_wav
 from keepoff_dagster.presets import simulation
 from keepoff_dagster.segmentation.threshold import best_threshold_iou, smoothed_normalised_cartesian
-from keepoff_dagster.sim import simulate, simulation_info
+from keepoff_dagster.sim.dataset import simulate, simulation_info
 from keepoff_dagster.trajectory.geodesy import LocalFrame
 from keepoff_dagster.trajectory.odometry import absolute_trajectory_error, integrate_vo
 

@@ -81,7 +81,8 @@ def _simulate(args: argparse.Namespace) -> int:
     """Write a simulated dataset (and its preview) in the real sensor formats."""
     from pydantic import ValidationError
 
-    from keepoff_dagster.sim import SimulationOutputError, parse_override, simulate, worker_processes
+    from keepoff_dagster.sim.config import parse_override
+    from keepoff_dagster.sim.dataset import SimulationOutputError, simulate, worker_processes
     from keepoff_dagster.sim.preview import write_preview
 
     try:

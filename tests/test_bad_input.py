@@ -44,7 +44,7 @@ from keepoff_dagster.formats.cartesian import pixel_coordinates
 from keepoff_dagster.formats.errors import recorded_warnings
 from keepoff_dagster.resources.lake import TorchModelIOManager
 from keepoff_dagster.segmentation.unet import UNet, UNetConfig, to_artifact
-from keepoff_dagster.sim import parse_override
+from keepoff_dagster.sim.config import parse_override
 
 KEEPOFF = Path(sys.executable).parent / "keepoff"
 

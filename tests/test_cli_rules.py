@@ -25,7 +25,7 @@ from keepoff_dagster import presets
 from keepoff_dagster.cli import INTERNAL_ERROR, build_parser
 from keepoff_dagster.formats import write_mask, write_scan
 from keepoff_dagster.formats.files import FolderBusyError, writer_lock
-from keepoff_dagster.sim import worker_processes
+from keepoff_dagster.sim.dataset import worker_processes
 
 
 def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:

@@ -88,3 +88,18 @@ def test_nothing_imports_a_private_dagster_module_or_the_research() -> None:
     for name, path in _modules().items():
         outside = [m for m in _imports(path) if m.split(".")[0] in ("study", "lakes", "local_cluster", "research")]
         assert not outside, f"{name} imports {outside}: the package imports no research and no dev tooling"
+
+
+# What only some steps need: every process that loads the graph (each step of the multiprocess executor, the UI's code
+# server, `dagster asset materialize`) would pay for it at start; the steps that need it import it where they use it.
+STEP_ONLY = ("torch", "mlflow", "matplotlib", "scipy.signal", "scipy.stats", "scipy.interpolate", "filterpy", "sklearn")
+
+
+def test_loading_the_graph_imports_nothing_only_some_steps_need() -> None:
+    """The one rule of what loads with the graph (a fresh process: nothing imported before it)."""
+    import subprocess
+    import sys
+
+    probe = f"import sys, keepoff_dagster.definitions; print(sorted(m for m in {STEP_ONLY!r} if m in sys.modules))"
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "[]", f"loading the graph imports {done.stdout.strip()}: import them in the step's body"

@@ -13,9 +13,9 @@ from scipy.stats import kurtosis
 
 from keepoff_dagster.formats import Sequence, discover_recordings, pixel_coordinates, scan_to_cartesian
 from keepoff_dagster.presets import simulation
-from keepoff_dagster.sim import simulate
 from keepoff_dagster.sim.audio import TREAD_PITCH_M, asphalt, grass, gravel
 from keepoff_dagster.sim.config import GpsConfig, RadarSimConfig, VoConfig
+from keepoff_dagster.sim.dataset import simulate
 from keepoff_dagster.sim.navigation import simulate_gps, simulate_vo
 from keepoff_dagster.sim.radar import render_scan
 from keepoff_dagster.sim.route import Trajectory

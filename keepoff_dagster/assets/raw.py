@@ -23,8 +23,7 @@ from keepoff_dagster.resources import Compute, DataLake
 from keepoff_dagster.resources.compute import HOW_NOT_WHAT, SETTINGS_READ
 from keepoff_dagster.resources.lake import RAW
 from keepoff_dagster.resources.tables import table_metadata
-from keepoff_dagster.sim import parse_override, simulate, worker_processes
-from keepoff_dagster.sim.preview import write_preview
+from keepoff_dagster.sim.config import parse_override
 from keepoff_dagster.viz import png_markdown
 
 
@@ -49,6 +48,9 @@ def simulated_recordings(
     context: AssetExecutionContext, config: SimulationSettings, lake: DataLake, compute: Compute
 ) -> MaterializeResult:
     """Terrain audio sessions and train/test sequences of the simulated park, in the real sensor formats."""
+    from keepoff_dagster.sim.dataset import simulate, worker_processes  # scipy.signal and more: loaded where the park is made
+    from keepoff_dagster.sim.preview import write_preview
+
     raw_area = MetadataValue.path(str(lake.readable(RAW)))  # where readers find it: the lake, not the write cache
     if not config.enabled:
         context.log.info(f"simulation disabled: {raw_area.value} is left as it is")

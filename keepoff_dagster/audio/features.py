@@ -22,7 +22,6 @@ from typing import Literal
 import numpy as np
 import scipy.fft
 from numpy.lib.stride_tricks import sliding_window_view
-from scipy.signal import lfilter
 
 EAR_Q = 9.26449
 MIN_BW = 24.7
@@ -199,6 +198,8 @@ def gammatonegram_fast(clips: np.ndarray, config: FeatureConfig) -> np.ndarray:
 
 def gammatonegram_exact(clips: np.ndarray, config: FeatureConfig) -> np.ndarray:
     """The four-cascade filterbank, then each frame's RMS: [batch, channels, frames] (as gtgram.m)."""
+    from scipy.signal import lfilter  # here: scipy.signal costs every process that loads the graph 1.5 s
+
     clips = np.asarray(clips, dtype=np.float64)
     c = erb_filter_coefficients(config.sample_rate, erb_space(config.f_min, config.sample_rate / 2, config.channels))
     out = np.empty((clips.shape[0], config.channels, config.frames(clips.shape[-1])))

@@ -13,7 +13,6 @@ from typing import TypeVar
 
 import numpy as np
 import soundfile as sf
-from scipy.signal import resample_poly
 
 from keepoff_dagster.formats.errors import BadDataError, warn_data
 from keepoff_dagster.formats.files import atomic_path, open_source, source
@@ -71,6 +70,8 @@ def read_wav(
             "so the upper gammatone channels would be empty",
         )
     if sample_rate is not None and rate != sample_rate:
+        from scipy.signal import resample_poly  # here: scipy.signal costs every process that loads the graph 1.5 s
+
         divisor = gcd(int(rate), int(sample_rate))
         samples = resample_poly(samples, sample_rate // divisor, rate // divisor, axis=0).astype(np.float32)
         rate = sample_rate

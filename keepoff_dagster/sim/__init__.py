@@ -1,14 +1,4 @@
-"""The simulated park: the paper's setting written in the real sensor formats (docs/simulated_park.md)."""
+"""The simulated park: the paper's setting written in the real sensor formats (docs/simulated_park.md).
 
-from keepoff_dagster.sim.config import SimulationConfig, configure, parse_override
-from keepoff_dagster.sim.dataset import SimulationOutputError, simulate, simulation_info, worker_processes
-
-__all__ = [
-    "SimulationConfig",
-    "SimulationOutputError",
-    "configure",
-    "parse_override",
-    "simulate",
-    "simulation_info",
-    "worker_processes",
-]
+`sim.config` holds the settings (light: the graph's presets load it), `sim.dataset` the simulation itself (scipy,
+OpenCV: loaded by the steps that simulate, not by every process that loads the graph)."""

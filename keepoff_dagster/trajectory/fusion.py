@@ -15,7 +15,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
-from filterpy.kalman import ExtendedKalmanFilter
 
 from keepoff_dagster.trajectory.geodesy import LocalFrame
 from keepoff_dagster.trajectory.odometry import integrate_vo
@@ -113,6 +112,8 @@ def fuse(
     grid = grid[(grid >= start) & (grid <= end)]
     steps = _relative_steps(vo_path, grid)
     fix_at = {int(t): k for k, t in enumerate(gps_us)}
+
+    from filterpy.kalman import ExtendedKalmanFilter  # here: filterpy loads scipy.stats, 1 s for every process loading the graph
 
     states = GPS_NORTH + 1
     ekf = ExtendedKalmanFilter(dim_x=states, dim_z=2)
