@@ -281,6 +281,7 @@ def materialise_graph(
                     raise_on_error=False,
                 )
             runs.append((key, run))
+            lineage.forget()  # the run wrote records: the next plan asks for them again
             failed = [e.check_name for e in run.get_asset_check_evaluations() if e.blocking and not e.passed]
             outcome = "materialised" if run.success else ("stopped by failed checks " + ", ".join(failed) if failed else "FAILED")
             say(f"demo {clock.line()}: {phase.name}{label}: {outcome} in {_minutes(time.perf_counter() - began)}{held}")

@@ -95,6 +95,8 @@ class Lineage:
         self.defs = defs
         self.run_config = run_config or {}
         self._run_configs: dict[str, dict] = {}
+        self._latest: dict[tuple[AssetKey, str | None], EventLogRecord | None] = {}
+        self._sequences: list[str] | None = None
         specs = defs.resolve_all_asset_specs()
         self.parents = {s.key: frozenset(dep.asset_key for dep in s.deps) for s in specs}
         self.code_version = {s.key: s.code_version for s in specs}
@@ -132,6 +134,24 @@ class Lineage:
     def _wanted(self) -> dict[AssetKey, dict[str, Any]]:
         """Each asset's config as the pass's run config resolves it: worked out once a pass."""
         return {key: self.resolved(key, self.run_config) for key in self.definition}
+
+    def latest(self, instance: DagsterInstance, key: AssetKey, partition: str | None) -> EventLogRecord | None:
+        """The asset's latest materialisation (of the partition), asked of the instance once until `forget`: planning a
+        pass asks for the same records many times (every asset's parents, every phase's forecast), between runs."""
+        if (key, partition) not in self._latest:
+            self._latest[key, partition] = latest_materialisation(instance, key, partition)
+        return self._latest[key, partition]
+
+    def sequences(self, instance: DagsterInstance) -> list[str]:
+        """The sequence partitions, asked once until `forget`."""
+        if self._sequences is None:
+            self._sequences = instance.get_dynamic_partitions(sequence_partitions.name)
+        return self._sequences
+
+    def forget(self) -> None:
+        """After a run: what it materialised (and the partitions a catalogue added) is asked of the instance again."""
+        self._latest.clear()
+        self._sequences = None
 
     def config_changed(self, instance: DagsterInstance, key: AssetKey, record: EventLogRecord) -> bool:
         """Whether the run that made `record` gave the asset another config than the pass's run config gives it."""
@@ -214,7 +234,7 @@ def up_to_date(
     change stale: bump an asset's code_version when its logic changes.
     """
     lineage = lineage or Lineage(defs)
-    record = latest_materialisation(instance, key, partition)
+    record = lineage.latest(instance, key, partition)
     if record is None or record.asset_materialization.tags.get("dagster/code_version") != lineage.code_version[key]:
         return False
     if lineage.config_changed(instance, key, record):
@@ -222,12 +242,9 @@ def up_to_date(
     for parent in lineage.parents[key]:
         if parent not in lineage.definition:
             continue
-        if lineage.partitioned(parent):
-            keys = [partition] if partition else instance.get_dynamic_partitions(sequence_partitions.name)
-        else:
-            keys = [None]
+        keys = ([partition] if partition else lineage.sequences(instance)) if lineage.partitioned(parent) else [None]
         for parent_key in keys:
-            latest = latest_materialisation(instance, parent, parent_key)
+            latest = lineage.latest(instance, parent, parent_key)
             if latest is not None and latest.storage_id > record.storage_id:
                 return False
     return True
@@ -272,7 +289,7 @@ def to_run(
         for k in [k for k in lineage.order if k in chosen]:
             for parent in sorted(lineage.parents[k], key=lambda key: key.to_user_string()):
                 parent_partition = partition if parent in lineage.definition and lineage.partitioned(parent) else None
-                if parent not in by_key and latest_materialisation(instance, parent, parent_partition) is None:
+                if parent not in by_key and lineage.latest(instance, parent, parent_partition) is None:
                     blocked[k] = chosen.pop(k)  # never materialised: an earlier phase held it back, so this too
                     break
                 if parent not in by_key or not lineage.checks.get(parent) or parent in chosen:
@@ -293,7 +310,7 @@ def stale_assets(defs: Definitions, instance: DagsterInstance, run_config: dict 
     lineage = Lineage(defs, run_config)
     out: list[AssetsDefinition] = []
     for phase in phases(defs, lineage):
-        keys = instance.get_dynamic_partitions(sequence_partitions.name) if phase.partitioned else [None]
+        keys = lineage.sequences(instance) if phase.partitioned else [None]
         for key in keys:
             out += [a for a in to_run(defs, instance, phase.members, key, lineage).to_run if a not in out]
     return out
