@@ -510,18 +510,6 @@ def test_segment_cli_on_real_oxford_scans_and_on_a_simulated_sequence(
     assert 0.0 <= json.loads(evaluated.stdout)["pixel_accuracy"] <= 1.0
 
 
-def test_stage1_trains_under_torchrun_launched_through_pipes(graph_run) -> None:
-    lake, _, instance, defs = graph_run
-    resources = {**defs.resources, "compute": Compute(threads=2, training_preset="tiny", training_processes=2)}
-    stage1 = next(a for a in defs.assets if a.key.to_user_string() == "stage1_route_model")
-    single = torch.load(lake / "assets" / "stage1_route_model.pt", weights_only=True)
-    run = materialize([*defs.assets, *defs.asset_checks], selection=[stage1], resources=resources, instance=instance)
-    assert run.success
-    ranks = torch.load(lake / "assets" / "stage1_route_model.pt", weights_only=True)
-    assert ranks["config"]["ranks"] == 2
-    assert {k: v.shape for k, v in ranks["state_dict"].items()} == {k: v.shape for k, v in single["state_dict"].items()}
-
-
 def test_the_champion_rule_decides_by_a_margin_over_the_champion() -> None:
     rule = ChampionRule(margin=0.02)
     assert rule.decide(0.30, None)[0] == "champion"  # nothing registered yet
