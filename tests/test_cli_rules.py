@@ -289,7 +289,12 @@ def test_workers_are_capped_by_the_cores_and_the_jobs_and_the_cap_is_said(capsys
     assert worker_processes(tiny, 16) == (min(2, jobs), f"16 asked: at most the 2 cores and the {jobs} jobs")
     assert worker_processes(tiny, 1) == (1, None)
     started = []
-    monkeypatch.setattr("keepoff_dagster.sim.simulate", lambda config, out, seed, workers, force: started.append(workers) or [])
+
+    def simulate(config, out, seed, workers, force):  # what the command asks for, nothing simulated
+        started.append(workers)
+        return []
+
+    monkeypatch.setattr("keepoff_dagster.sim.dataset.simulate", simulate)
     code, _, err = run(capsys, "simulate", "--preset", "tiny", "--out", str(tmp_path / "raw"), "--workers", "16")
     assert code == 0 and started == [min(2, jobs)]
     assert (
