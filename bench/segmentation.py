@@ -16,6 +16,7 @@ import json
 import resource
 import subprocess
 import sys
+import tempfile
 import time
 import warnings
 from collections.abc import Callable
@@ -54,14 +55,14 @@ def prepare(model: torch.nn.Module, runtime: str, width: int) -> tuple[Callable[
     if runtime == "onnxruntime":
         import onnxruntime
 
-        path = Path(f"/tmp/keepoff-bench-unet-{width}.onnx")
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), tempfile.TemporaryDirectory() as folder:
             warnings.simplefilter("ignore")
             batch = torch.export.Dim("batch", min=1, max=64)
+            path = Path(folder) / "unet.onnx"
             torch.onnx.export(model, (example,), path, input_names=["scan"], dynamic_shapes={"x": {0: batch}}, verbose=False)
-        options = onnxruntime.SessionOptions()
-        options.intra_op_num_threads, options.inter_op_num_threads = THREADS, 1
-        session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+            options = onnxruntime.SessionOptions()
+            options.intra_op_num_threads, options.inter_op_num_threads = THREADS, 1
+            session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         return (lambda x: session.run(None, {"scan": x})[0]), time.perf_counter() - started
     if runtime == "openvino":
         import openvino
