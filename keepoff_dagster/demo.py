@@ -27,7 +27,6 @@ from dagster import (
     logger,
 )
 
-from keepoff_dagster.assets.partitions import sequence_partitions
 from keepoff_dagster.definitions import build_definitions
 from keepoff_dagster.formats.files import is_remote
 from keepoff_dagster.records import latest_materialisation
@@ -248,7 +247,7 @@ def materialise_graph(
         loggers={"console": colored_console_logger, "steps": step_logger(on_step)},
     )
     for number, phase in enumerate(plan):
-        sequences = instance.get_dynamic_partitions(sequence_partitions.name)  # known once the catalogue has run
+        sequences = lineage.sequences(instance)  # known once the catalogue has run (each run makes the lineage forget)
         keys = sequences if phase.partitioned else [None]
         plans = {  # a partition's run changes no other partition's plan: each computed once, as the phase starts
             key: to_run(defs, instance, phase.members, key, lineage) if skip_up_to_date else RunPlan(phase.members, [])
