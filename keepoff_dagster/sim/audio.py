@@ -36,23 +36,33 @@ def _band(signal: np.ndarray, rate: int, low: float | None, high: float | None, 
     return sosfilt(sos, signal)
 
 
-def _impulses(rng: np.random.Generator, rate_per_s: np.ndarray, sample_rate: int, tail: float) -> np.ndarray:
-    """A sparse train of Pareto-amplitude impulses at a time-varying rate (one Bernoulli draw a sample)."""
-    fire = rng.random(len(rate_per_s)) < rate_per_s / sample_rate
-    train = np.zeros(len(rate_per_s))
-    train[fire] = (rng.pareto(tail, fire.sum()) + 1) * rng.choice([-1.0, 1.0], fire.sum())
-    return train
+def _impulses(rng: np.random.Generator, rate_per_s: np.ndarray, sample_rate: int, tail: float) -> tuple[np.ndarray, np.ndarray]:
+    """A sparse train of Pareto-amplitude impulses at a time-varying rate (one Bernoulli draw a sample): the samples
+    that fire and their amplitudes."""
+    fire = np.flatnonzero(rng.random(len(rate_per_s)) < rate_per_s / sample_rate)
+    return fire, (rng.pareto(tail, len(fire)) + 1) * rng.choice([-1.0, 1.0], len(fire))
+
+
+def _ring(fire: np.ndarray, amplitude: np.ndarray, kernel: np.ndarray, n: int) -> np.ndarray:
+    """Each impulse of a train of `n` samples ringing with `kernel` (np.convolve's "same", centred alike).
+
+    Written out because the train is almost all zeros: np.convolve pays `n` x the kernel, this the impulses x the kernel.
+    """
+    out = np.zeros(n + len(kernel))
+    for k, weight in enumerate(kernel):
+        out[fire + k] += amplitude * weight
+    start = (len(kernel) - 1) // 2
+    return out[start : start + n]
 
 
 def gravel(speed: np.ndarray, rate: int, rng: np.random.Generator) -> np.ndarray:
     # Each stone strikes differently: impulses are shared out among several bursts of their own length and decay.
-    # The bursts are 1.5 to 4 ms long: a direct convolution beats an FFT of the whole session (the same bytes, 7x faster).
     crunch = np.zeros(len(speed))
     for _ in range(GRAVEL_BURSTS):
         length = int(rng.uniform(0.0015, 0.004) * rate)
         burst = rng.standard_normal(length) * np.exp(-np.arange(length) / (rng.uniform(0.0002, 0.0007) * rate))
-        train = _impulses(rng, 1400 / GRAVEL_BURSTS * speed, rate, 2.2) * speed**0.7
-        crunch += np.convolve(train, burst / np.sqrt(np.sum(burst**2)) * 2.5, mode="same")
+        fire, amplitude = _impulses(rng, 1400 / GRAVEL_BURSTS * speed, rate, 2.2)
+        crunch += _ring(fire, amplitude * speed[fire] ** 0.7, burst / np.sqrt(np.sum(burst**2)) * 2.5, len(speed))
     bed = rng.standard_normal(len(speed)) * 0.15 * speed
     return _band(crunch * 0.35 + bed, rate, 900, 7000)
 
@@ -61,8 +71,7 @@ def grass(speed: np.ndarray, rate: int, rng: np.random.Generator) -> np.ndarray:
     rotation = np.cumsum(speed / (2 * np.pi * WHEEL_RADIUS_M)) / rate
     swish = _band(rng.standard_normal(len(speed)), rate, 200, 4000, order=2) * (0.65 + 0.35 * np.sin(2 * np.pi * rotation * 3))
     swish *= 0.55 * speed**0.8
-    snap = np.ones(int(0.0008 * rate))
-    snaps = np.convolve(_impulses(rng, 3.0 * speed, rate, 3.0), snap, mode="same") * 0.5
+    snaps = _ring(*_impulses(rng, 3.0 * speed, rate, 3.0), np.ones(int(0.0008 * rate)), len(speed)) * 0.5
     return swish + _band(snaps, rate, 500, None, order=2)
 
 
