@@ -14,10 +14,12 @@ from scipy.ndimage import convolve1d
 from keepoff_dagster.formats.radar import ENCODER_SIZE, RadarScan
 from keepoff_dagster.sim.config import RadarSimConfig
 from keepoff_dagster.sim.route import Trajectory
-from keepoff_dagster.sim.world import BENCH, GRASS, GRAVEL, HEDGE, LAMP, TREE, World
+from keepoff_dagster.sim.world import ASPHALT, BENCH, GRASS, GRAVEL, HEDGE, LAMP, TREE, World
 
 OPAQUE = 1e-5  # what a fully blocked cell lets through (-50 dB): trunks and benches are opaque
 FULL_BLOCK = np.log(OPAQUE)
+VEGETATION_WEIGHT = np.zeros(3, np.float32)  # how much of the vegetation variation each terrain's backscatter takes
+VEGETATION_WEIGHT[[GRASS, GRAVEL, ASPHALT]] = 1.0, 0.5, 0.0
 
 
 def _db(x: float) -> float:
@@ -39,33 +41,37 @@ def circle_targets(world: World, config: RadarSimConfig) -> tuple[np.ndarray, np
     return world.circles[:, :3], strength
 
 
-def _scene_along_rays(
+def _cells(ox: np.ndarray, oy: np.ndarray, phi: np.ndarray, ranges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World (east, north) float32 [A, B] of the range cells along rays from (ox, oy) [A] at world angles phi [A]
+    (CCW from east)."""
+    east = (ox[:, None] + ranges[None, :] * np.cos(phi)[:, None]).astype(np.float32)
+    north = (oy[:, None] + ranges[None, :] * np.sin(phi)[:, None]).astype(np.float32)
+    return east, north
+
+
+def _obstacles(
     world: World,
     config: RadarSimConfig,
+    blockers: np.ndarray,
     ox: np.ndarray,
     oy: np.ndarray,
     phi: np.ndarray,
     ranges: np.ndarray,
     walkers: np.ndarray,
     dtheta: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Sample the world along rays: terrain, obstacle returns (linear), transmission, and the cell centres.
+) -> tuple[np.ndarray, np.ndarray]:
+    """Obstacle returns (linear) and the log of what each cell lets through, [A, B] each, along rays.
 
-    ox, oy, phi: [A] ray origins and world angles (CCW from east); ranges [B]; walkers [A, P, 2]
-    positions at each ray's time. Returns terrain [A, B] uint8, targets [A, B], transmission [A, B],
-    and the world coordinates (east, north) of the cells.
+    blockers [A, B]: the blocker raster at the cells; ox, oy, phi [A]: ray origins and world angles; ranges [B];
+    walkers [A, P, 2]: positions at each ray's time; round obstacles are drawn at their true size in the cells they cross.
     """
     res = float(ranges[1] - ranges[0])
-    ux, uy = np.cos(phi), np.sin(phi)
-    east = (ox[:, None] + ranges[None, :] * ux[:, None]).astype(np.float32)
-    north = (oy[:, None] + ranges[None, :] * uy[:, None]).astype(np.float32)
-    terrain = world.sample(world.terrain, east, north, outside=GRASS)
-    blockers = world.sample(world.blockers, east, north)
-    targets = np.where(blockers == HEDGE, _db(config.hedge_db), 0.0) + np.where(blockers == BENCH, _db(config.bench_db), 0.0)
-    log_t = np.where(blockers == HEDGE, np.log(config.hedge_transmission_per_m) * res, 0.0) + np.where(
-        blockers == BENCH, FULL_BLOCK, 0.0
-    )
+    echo, log_through = np.zeros(256), np.zeros(256)  # a value a blocker code (HEDGE, BENCH), 0 elsewhere
+    echo[HEDGE], echo[BENCH] = _db(config.hedge_db), _db(config.bench_db)
+    log_through[HEDGE], log_through[BENCH] = np.log(config.hedge_transmission_per_m) * res, FULL_BLOCK
+    targets, log_t = np.take(echo, blockers), np.take(log_through, blockers)  # np.take: twice indexing's speed
 
+    ux, uy = np.cos(phi), np.sin(phi)
     static, strength = circle_targets(world, config)
     near = np.hypot(static[:, 0] - ox.mean(), static[:, 1] - oy.mean()) < ranges[-1] + 5
     centres_x = np.concatenate([np.broadcast_to(static[near, 0], (len(ox), near.sum())), walkers[..., 0]], axis=1)
@@ -87,8 +93,15 @@ def _scene_along_rays(
     behind = hit & (back < len(ranges))
     rows, cols = np.nonzero(behind)
     np.add.at(log_t, (rows, back[behind]), np.log1p(-(1 - OPAQUE) * cover[behind]))
-    transmission = np.exp(np.cumsum(log_t, axis=1) - log_t)  # exclusive: a cell is not shadowed by itself
-    return terrain, targets, transmission, (east, north)
+    return targets, log_t
+
+
+def _transmission(log_t: np.ndarray) -> np.ndarray:
+    """What reaches each cell along its ray: exclusive, a cell is not shadowed by itself. Most cells see nothing in
+    the way (exponent 0, transmission 1), so exp runs on the others only."""
+    exponent = np.cumsum(log_t, axis=1)
+    exponent -= log_t
+    return np.exp(exponent, out=np.ones_like(exponent), where=exponent != 0)
 
 
 def _kernels(config: RadarSimConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -102,6 +115,14 @@ def _kernels(config: RadarSimConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray
     k = np.arange(-6, 7)
     psf = np.sinc(k / 2.0) ** 2 * np.hanning(15)[1:-1] + _db(config.range_sidelobe_db) * (np.abs(k) > 1)
     return main / main.sum(), with_sidelobes / with_sidelobes.sum(), psf / psf.sum()
+
+
+def _beam_blur(echoes: np.ndarray, beam: np.ndarray) -> np.ndarray:
+    """The beam's blur across azimuths of obstacle returns [A, B], on the range bins that hold any (most hold none)."""
+    bins = np.flatnonzero(echoes.any(axis=0))
+    blurred = np.zeros_like(echoes)
+    blurred[:, bins] = convolve1d(echoes[:, bins], beam, axis=0, mode="wrap")
+    return blurred
 
 
 def render_scan(
@@ -124,18 +145,20 @@ def render_scan(
     ox, oy, yaw = trajectory.at(t_az)
     walkers = np.stack([w.position(t_az) for w in world.walkers], axis=1) if world.walkers else np.zeros((a, 0, 2))
     ranges = (np.arange(num_bins) + 0.5) * res
-    terrain, targets, transmission, (east, north) = _scene_along_rays(
-        world, config, ox, oy, yaw - theta, ranges, walkers, 2 * np.pi / a
-    )
+    phi = yaw - theta
+    east, north = _cells(ox, oy, phi, ranges)
+    terrain, blockers = world.sample_ground(east, north)
+    targets, log_t = _obstacles(world, config, blockers, ox, oy, phi, ranges, walkers, 2 * np.pi / a)
     texture, vegetation = world.sample_texture(east, north)
-    sigma_db = np.array([config.grass_db, config.gravel_db, config.asphalt_db], np.float32)[terrain]
-    sigma_db = sigma_db + np.where(terrain == GRASS, vegetation, np.where(terrain == GRAVEL, 0.5 * vegetation, 0.0))
+    sigma_db = np.take(np.array([config.grass_db, config.gravel_db, config.asphalt_db], np.float32), terrain)
+    sigma_db += np.take(VEGETATION_WEIGHT, terrain) * vegetation  # grass varies with vegetation, gravel half as much, asphalt not
     grazing = config.height_m / np.hypot(config.height_m, ranges)
     grazing_ref = config.height_m / np.hypot(config.height_m, config.reference_range_m)
     falloff = (config.reference_range_m / ranges) ** config.range_exponent
-    ground = (
-        10 ** (sigma_db / 10) * texture * ((grazing / grazing_ref) ** config.grazing_exponent * falloff)[None, :] * transmission
-    )
+    ground = 10 ** (sigma_db / 10)
+    ground *= texture
+    ground = ground * ((grazing / grazing_ref) ** config.grazing_exponent * falloff)[None, :]
+    ground *= _transmission(log_t)
     echoes = targets * falloff[None, :]
     ghost_bins = round(config.ghost_offset_m / res)
     ghosts = np.zeros_like(echoes)
@@ -144,7 +167,7 @@ def render_scan(
     ghosts[:, 0 : 2 * half : 2] += echoes[:, :half] * _db(config.ghost_db - 6)  # double bounce at twice the range
     beam, beam_with_sidelobes, psf = _kernels(config)
     ground = convolve1d(convolve1d(ground, beam, axis=0, mode="wrap"), psf, axis=1, mode="nearest")
-    echoes = convolve1d(convolve1d(echoes + ghosts, beam_with_sidelobes, axis=0, mode="wrap"), psf, axis=1, mode="nearest")
+    echoes = convolve1d(_beam_blur(echoes + ghosts, beam_with_sidelobes), psf, axis=1, mode="nearest")
     noise = _db((config.noise_floor_level - config.level_at_reference) * config.db_per_level)
     power = ground * rng.exponential(1.0, ground.shape) + echoes * rng.gamma(8.0, 1 / 8.0, echoes.shape)
     power += noise * rng.exponential(1.0, ground.shape)
@@ -176,6 +199,7 @@ def shadow_and_obstacles(
         if world.walkers
         else np.zeros((num_azimuths, 0, 2))
     )
-    ox, oy = np.full(num_azimuths, x), np.full(num_azimuths, y)
-    _, _, transmission, _ = _scene_along_rays(world, config, ox, oy, yaw - theta, ranges, walkers, 2 * np.pi / num_azimuths)
-    return transmission < 0.5, theta
+    ox, oy, phi = np.full(num_azimuths, x), np.full(num_azimuths, y), yaw - theta
+    blockers = world.sample(world.blockers, *_cells(ox, oy, phi, ranges))
+    _, log_t = _obstacles(world, config, blockers, ox, oy, phi, ranges, walkers, 2 * np.pi / num_azimuths)
+    return _transmission(log_t) < 0.5, theta

@@ -65,7 +65,7 @@ class World:
     walkers: list[Walker]
     texture: np.ndarray  # float32 gamma texture (mean 1) at TEXTURE_RESOLUTION_M
     vegetation_db: np.ndarray  # float32 slow grass backscatter variation at VEGETATION_RESOLUTION_M
-    footprint: np.ndarray = field(init=False)  # bool: any obstacle (hedge, bench, trunk, post)
+    footprint: np.ndarray = field(init=False)  # uint8 1 on any obstacle (hedge, bench, trunk, post)
 
     def __post_init__(self) -> None:
         footprint = self.blockers > 0
@@ -75,7 +75,7 @@ class World:
             cv2.circle(
                 canvas, (int(col[0] * 16), int(row[0] * 16)), max(1, int(radius / self.resolution_m * 16)), 1, -1, cv2.LINE_8, 4
             )
-        self.footprint = canvas.astype(bool)
+        self.footprint = canvas
 
     @property
     def cells(self) -> int:
@@ -101,11 +101,30 @@ class World:
         interpolation = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
         return self._remap(source, x, y, resolution or self.resolution_m, interpolation, cv2.BORDER_CONSTANT, outside)
 
+    def sample_ground(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(terrain, grass beyond the tile; blockers, none beyond it) at local points: the same cells, found once."""
+        col, row = self._maps(x, y, self.resolution_m)
+        terrain = cv2.remap(self.terrain, col, row, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=GRASS)
+        blockers = cv2.remap(self.blockers, col, row, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        return terrain.reshape(np.shape(x)), blockers.reshape(np.shape(x))
+
     def sample_texture(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(gamma texture, linear mean 1; vegetation variation, dB) at local points; both repeat beyond the tile."""
         texture = self._remap(self.texture, x, y, TEXTURE_RESOLUTION_M, cv2.INTER_LINEAR, cv2.BORDER_WRAP)
         vegetation = self._remap(self.vegetation_db, x, y, VEGETATION_RESOLUTION_M, cv2.INTER_LINEAR, cv2.BORDER_WRAP)
         return texture, vegetation
+
+    def _maps(self, x: np.ndarray, y: np.ndarray, resolution: float) -> tuple[np.ndarray, np.ndarray]:
+        """cv2.remap's float32 (column, row) maps of local points of any shape (OpenCV wants 2-D maps)."""
+        x = np.asarray(x)
+        flat = (-1, 1) if x.ndim != 2 else x.shape
+        maps = []
+        for v in (x, np.asarray(y)):  # to_pixel's arithmetic in the points' own precision, in one buffer
+            pixel = np.add(v, self.size_m / 2)
+            pixel /= resolution
+            pixel -= 0.5
+            maps.append(pixel.astype(np.float32, copy=False).reshape(flat))
+        return maps[0], maps[1]
 
     def _remap(
         self,
@@ -117,20 +136,9 @@ class World:
         border: int,
         value: float = 0.0,
     ) -> np.ndarray:
-        """cv2.remap of points of any shape (OpenCV wants 2-D maps)."""
-        x = np.asarray(x)
-        row, col = self.to_pixel(x, np.asarray(y), resolution)
-        shape = x.shape
-        flat = (-1, 1) if x.ndim != 2 else shape
-        out = cv2.remap(
-            source,
-            col.astype(np.float32).reshape(flat),
-            row.astype(np.float32).reshape(flat),
-            interpolation,
-            borderMode=border,
-            borderValue=value,
-        )
-        return out.reshape(shape)
+        """cv2.remap of points of any shape."""
+        col, row = self._maps(x, y, resolution)
+        return cv2.remap(source, col, row, interpolation, borderMode=border, borderValue=value).reshape(np.shape(x))
 
 
 def raster_at(raster: np.ndarray, points: np.ndarray, size_m: float, cell_m: float) -> np.ndarray:
