@@ -8,8 +8,8 @@ point-spread; then exponential speckle, receiver noise, and uint8 quantisation i
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
-from scipy.ndimage import convolve1d
 
 from keepoff_dagster.formats.radar import ENCODER_SIZE, RadarScan
 from keepoff_dagster.sim.config import RadarSimConfig
@@ -117,12 +117,70 @@ def _kernels(config: RadarSimConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return main / main.sum(), with_sidelobes / with_sidelobes.sum(), psf / psf.sum()
 
 
-def _beam_blur(echoes: np.ndarray, beam: np.ndarray) -> np.ndarray:
-    """The beam's blur across azimuths of obstacle returns [A, B], on the range bins that hold any (most hold none)."""
-    bins = np.flatnonzero(echoes.any(axis=0))
-    blurred = np.zeros_like(echoes)
-    blurred[:, bins] = convolve1d(echoes[:, bins], beam, axis=0, mode="wrap")
-    return blurred
+def _blur(power: np.ndarray, beam: np.ndarray, psf: np.ndarray) -> np.ndarray:
+    """Power [A, B] blurred by the beam across azimuths (all the way round) and the point-spread along range (the
+    edge bins repeated): one separable OpenCV filter, twice scipy's two passes' speed. OpenCV has no wrap border for
+    filters, so the azimuths are wrapped by hand."""
+    reach = len(beam) // 2
+    wrapped = np.concatenate([power[-reach:], power, power[:reach]])
+    return cv2.sepFilter2D(wrapped, cv2.CV_64F, psf, beam, borderType=cv2.BORDER_REPLICATE)[reach:-reach]
+
+
+def _ground_power(
+    world: World,
+    config: RadarSimConfig,
+    terrain: np.ndarray,
+    log_t: np.ndarray,
+    east: np.ndarray,
+    north: np.ndarray,
+    ranges: np.ndarray,
+    falloff: np.ndarray,
+) -> np.ndarray:
+    """Mean backscatter [A, B] of the ground: the terrain's (grass varying with vegetation, gravel half as much,
+    asphalt not) times the texture, by grazing angle and range, times what reaches the cell."""
+    texture, vegetation = world.sample_texture(east, north)
+    sigma_db = np.take(np.array([config.grass_db, config.gravel_db, config.asphalt_db], np.float32), terrain)
+    sigma_db += np.take(VEGETATION_WEIGHT, terrain) * vegetation
+    grazing = config.height_m / np.hypot(config.height_m, ranges)
+    grazing_ref = config.height_m / np.hypot(config.height_m, config.reference_range_m)
+    sigma_db /= 10
+    linear = np.power(np.float32(10), sigma_db, out=sigma_db)
+    linear *= texture
+    ground = linear * ((grazing / grazing_ref) ** config.grazing_exponent * falloff)[None, :]
+    ground *= _transmission(log_t)
+    return ground
+
+
+def _with_ghosts(echoes: np.ndarray, config: RadarSimConfig, res: float) -> np.ndarray:
+    """Obstacle returns [A, B] and their multipath ghosts: one `ghost_offset_m` further, and a double bounce at twice
+    the range."""
+    num_bins = echoes.shape[1]
+    ghost_bins = round(config.ghost_offset_m / res)
+    ghosts = np.zeros_like(echoes)
+    ghosts[:, ghost_bins:] = echoes[:, : num_bins - ghost_bins] * _db(config.ghost_db)
+    half = num_bins // 2
+    ghosts[:, 0 : 2 * half : 2] += echoes[:, :half] * _db(config.ghost_db - 6)
+    ghosts += echoes
+    return ghosts
+
+
+def _received_levels(ground: np.ndarray, echoes: np.ndarray, config: RadarSimConfig, rng: np.random.Generator) -> np.ndarray:
+    """The uint8 levels [A, B] received: speckle on the ground (exponential) and on the echoes (gamma), then receiver
+    noise, drawn in that order, in dB. In place: these are the scan's largest arrays. (standard_exponential draws
+    what exponential(1.0) draws, in numpy's faster fill loop.)"""
+    power = rng.standard_exponential(ground.shape)
+    power *= ground
+    speckled = rng.gamma(8.0, 1 / 8.0, echoes.shape)
+    speckled *= echoes
+    power += speckled
+    receiver = rng.standard_exponential(ground.shape)
+    receiver *= _db((config.noise_floor_level - config.level_at_reference) * config.db_per_level)
+    power += receiver
+    levels = np.log10(power, out=power)
+    levels *= 10
+    levels /= config.db_per_level
+    levels += config.level_at_reference
+    return np.clip(np.round(levels, out=levels), 0, 255, out=levels).astype(np.uint8)
 
 
 def render_scan(
@@ -149,34 +207,16 @@ def render_scan(
     east, north = _cells(ox, oy, phi, ranges)
     terrain, blockers = world.sample_ground(east, north)
     targets, log_t = _obstacles(world, config, blockers, ox, oy, phi, ranges, walkers, 2 * np.pi / a)
-    texture, vegetation = world.sample_texture(east, north)
-    sigma_db = np.take(np.array([config.grass_db, config.gravel_db, config.asphalt_db], np.float32), terrain)
-    sigma_db += np.take(VEGETATION_WEIGHT, terrain) * vegetation  # grass varies with vegetation, gravel half as much, asphalt not
-    grazing = config.height_m / np.hypot(config.height_m, ranges)
-    grazing_ref = config.height_m / np.hypot(config.height_m, config.reference_range_m)
     falloff = (config.reference_range_m / ranges) ** config.range_exponent
-    ground = 10 ** (sigma_db / 10)
-    ground *= texture
-    ground = ground * ((grazing / grazing_ref) ** config.grazing_exponent * falloff)[None, :]
-    ground *= _transmission(log_t)
-    echoes = targets * falloff[None, :]
-    ghost_bins = round(config.ghost_offset_m / res)
-    ghosts = np.zeros_like(echoes)
-    ghosts[:, ghost_bins:] += echoes[:, : num_bins - ghost_bins] * _db(config.ghost_db)
-    half = num_bins // 2
-    ghosts[:, 0 : 2 * half : 2] += echoes[:, :half] * _db(config.ghost_db - 6)  # double bounce at twice the range
     beam, beam_with_sidelobes, psf = _kernels(config)
-    ground = convolve1d(convolve1d(ground, beam, axis=0, mode="wrap"), psf, axis=1, mode="nearest")
-    echoes = convolve1d(_beam_blur(echoes + ghosts, beam_with_sidelobes), psf, axis=1, mode="nearest")
-    noise = _db((config.noise_floor_level - config.level_at_reference) * config.db_per_level)
-    power = ground * rng.exponential(1.0, ground.shape) + echoes * rng.gamma(8.0, 1 / 8.0, echoes.shape)
-    power += noise * rng.exponential(1.0, ground.shape)
-    levels = config.level_at_reference + 10 * np.log10(power) / config.db_per_level
+    ground = _blur(_ground_power(world, config, terrain, log_t, east, north, ranges, falloff), beam, psf)
+    echoes = _blur(_with_ghosts(targets * falloff[None, :], config, res), beam_with_sidelobes, psf)
+    levels = _received_levels(ground, echoes, config, rng)
     return RadarScan(
         timestamps_us=t0_us + np.round(dt * 1e6).astype(np.int64),
         encoder_counts=counts.astype(np.uint16),
         valid=np.ones(a, dtype=bool),
-        power=np.clip(np.round(levels), 0, 255).astype(np.uint8),
+        power=levels,
     )
 
 
