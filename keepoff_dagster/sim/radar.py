@@ -18,6 +18,7 @@ from keepoff_dagster.sim.world import ASPHALT, BENCH, GRASS, GRAVEL, HEDGE, LAMP
 
 OPAQUE = 1e-5  # what a fully blocked cell lets through (-50 dB): trunks and benches are opaque
 FULL_BLOCK = np.log(OPAQUE)
+HALF_POWER = np.log(0.5)  # a cell in radar shadow gets less than half the power: compared in logs, no exp needed
 VEGETATION_WEIGHT = np.zeros(3, np.float32)  # how much of the vegetation variation each terrain's backscatter takes
 VEGETATION_WEIGHT[[GRASS, GRAVEL, ASPHALT]] = 1.0, 0.5, 0.0
 
@@ -96,11 +97,18 @@ def _obstacles(
     return targets, log_t
 
 
-def _transmission(log_t: np.ndarray) -> np.ndarray:
-    """What reaches each cell along its ray: exclusive, a cell is not shadowed by itself. Most cells see nothing in
-    the way (exponent 0, transmission 1), so exp runs on the others only."""
+def _log_transmission(log_t: np.ndarray) -> np.ndarray:
+    """The log of what reaches each cell along its ray, from what each cell lets through: exclusive, a cell is not
+    shadowed by itself."""
     exponent = np.cumsum(log_t, axis=1)
     exponent -= log_t
+    return exponent
+
+
+def _transmission(log_t: np.ndarray) -> np.ndarray:
+    """What reaches each cell along its ray. Most cells see nothing in the way (exponent 0, transmission 1), so exp
+    runs on the others only."""
+    exponent = _log_transmission(log_t)
     return np.exp(exponent, out=np.ones_like(exponent), where=exponent != 0)
 
 
@@ -242,4 +250,4 @@ def shadow_and_obstacles(
     ox, oy, phi = np.full(num_azimuths, x), np.full(num_azimuths, y), yaw - theta
     blockers = world.sample(world.blockers, *_cells(ox, oy, phi, ranges))
     _, log_t = _obstacles(world, config, blockers, ox, oy, phi, ranges, walkers, 2 * np.pi / num_azimuths)
-    return _transmission(log_t) < 0.5, theta
+    return _log_transmission(log_t) < HALF_POWER, theta
