@@ -117,14 +117,9 @@ class World:
     def _maps(self, x: np.ndarray, y: np.ndarray, resolution: float) -> tuple[np.ndarray, np.ndarray]:
         """cv2.remap's float32 (column, row) maps of local points of any shape (OpenCV wants 2-D maps)."""
         x = np.asarray(x)
+        row, col = self.to_pixel(x, np.asarray(y), resolution)
         flat = (-1, 1) if x.ndim != 2 else x.shape
-        maps = []
-        for v in (x, np.asarray(y)):  # to_pixel's arithmetic in the points' own precision, in one buffer
-            pixel = np.add(v, self.size_m / 2)
-            pixel /= resolution
-            pixel -= 0.5
-            maps.append(pixel.astype(np.float32, copy=False).reshape(flat))
-        return maps[0], maps[1]
+        return col.astype(np.float32, copy=False).reshape(flat), row.astype(np.float32, copy=False).reshape(flat)
 
     def _remap(
         self,
