@@ -1,5 +1,6 @@
 """Each hand-written fast path of the simulator computes what the plain NumPy or SciPy expression it replaced computes:
-exactly where the order of operations is the same, to the last bits of a float64 where a sum is taken in another order.
+exactly where the order of operations is the same, to the last bits of a float64 where a sum is taken in another order
+or a function computed another way.
 
 (bench/simulator.py shows the whole dataset's bytes unchanged; these pin each path down on inputs made to hit its edges.)
 """
@@ -12,7 +13,7 @@ from hypothesis import strategies as st
 from scipy.ndimage import convolve1d
 
 from keepoff_dagster.formats.cartesian import pixel_coordinates
-from keepoff_dagster.sim.audio import _impulses, _ring
+from keepoff_dagster.sim.audio import _amplitude, _impulses, _ring
 from keepoff_dagster.sim.config import RadarSimConfig
 from keepoff_dagster.sim.radar import _blur, _kernels, _received_levels, _transmission
 from keepoff_dagster.sim.truth import WALKER_RADIUS_M, _pixels_near
@@ -48,6 +49,11 @@ def test_the_impulse_train_draws_what_the_dense_train_drew() -> None:
     np.testing.assert_array_equal(np.flatnonzero(train), index)
     np.testing.assert_array_equal(train[index], amplitude)
     assert dense_rng.random() == sparse_rng.random()  # and leaves the stream where it left it
+
+
+def test_an_amplitude_from_decibels_is_the_power_of_ten_to_a_few_units_in_the_last_place() -> None:
+    level_db = np.linspace(-80, 30, 200_001)
+    np.testing.assert_allclose(_amplitude(level_db), 10 ** (level_db / 20), rtol=4e-15, atol=0)
 
 
 @settings(max_examples=20, deadline=None)

@@ -104,6 +104,12 @@ def session_speed(
     return np.interp(np.arange(int(duration_s * rate)) / rate, coarse_t, coarse)
 
 
+def _amplitude(level_db: np.ndarray) -> np.ndarray:
+    """The linear amplitude of levels in dB, 10 ** (dB / 20), as an exp: the same to a few units in the last place of a
+    float64 (far below a 16-bit sample's step), at a third of pow's cost."""
+    return np.exp(level_db * (np.log(10) / 20))
+
+
 def _schedule(rng: np.random.Generator, n: int, rate: int, low: float, high: float, change_s: float) -> np.ndarray:
     """A value a sample, drawn afresh in [low, high] every `change_s` seconds and ramped over about a second."""
     draws = rng.uniform(low, high, int(n / rate / change_s) + 2)
@@ -119,8 +125,8 @@ def _drift_db(
     coarse = coarse / max(coarse.std(), 1e-9) * wander_db
     wander = np.interp(np.arange(n) / rate, np.arange(len(coarse)), coarse)
     if change_s is None:
-        return 10 ** ((wander + rng.uniform(*level_db)) / 20)
-    return 10 ** ((wander + _schedule(rng, n, rate, *level_db, change_s)) / 20)
+        return _amplitude(wander + rng.uniform(*level_db))
+    return _amplitude(wander + _schedule(rng, n, rate, *level_db, change_s))
 
 
 def shared_sounds(
@@ -193,10 +199,10 @@ def mix(
     """Contact sounds [n, 2] (one a wheel) plus shared sounds, with a gain (drawn once, or every `change_s` s): float32 [n, 2]."""
     motor, noise = shared_sounds(speed, rate, config, rng, change_s)
     if change_s is None:
-        gain = (10 ** ((rng.uniform(-config.gain_db, config.gain_db) + rng.normal(0, 0.5, 2)) / 20))[None, :]
+        gain = _amplitude(rng.uniform(-config.gain_db, config.gain_db) + rng.normal(0, 0.5, 2))[None, :]
     else:
         common = _schedule(rng, len(speed), rate, -config.gain_db, config.gain_db, change_s)
-        gain = 10 ** ((common[:, None] + rng.normal(0, 0.5, 2)[None, :]) / 20)
+        gain = _amplitude(common[:, None] + rng.normal(0, 0.5, 2)[None, :])
     signal = (contact + motor[:, None] + noise + distractors(len(speed), rate, config, rng)) * gain
     return (signal * OUTPUT_SCALE).astype(np.float32)
 
