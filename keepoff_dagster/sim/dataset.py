@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pandas as pd
 
@@ -333,7 +334,7 @@ def _run_jobs(config: SimulationConfig, out: Path, seed: int, workers: int) -> l
     workers, _ = worker_processes(config, workers)
     if workers <= 1:
         return [fn(*args) for fn, args in jobs]
-    pool = get_context("spawn").Pool(workers, initializer=_die_with_parent, initargs=(os.getpid(),))
+    pool = get_context("spawn").Pool(workers, initializer=_start_worker, initargs=(os.getpid(),))
     try:
         order = sorted(range(len(jobs)), key=lambda k: jobs[k][0] is write_session)  # the long sequences first
         pending = {k: pool.apply_async(jobs[k][0], jobs[k][1]) for k in order}
@@ -347,8 +348,10 @@ def _run_jobs(config: SimulationConfig, out: Path, seed: int, workers: int) -> l
     return results
 
 
-def _die_with_parent(parent_pid: int) -> None:
-    """Pool initializer: exit when the parent is gone (killed with SIGKILL, it cannot stop its workers itself)."""
+def _start_worker(parent_pid: int) -> None:
+    """Pool initializer: OpenCV on one thread (the pool has a worker a core: its own threads would only contend), and
+    exit when the parent is gone (killed with SIGKILL, it cannot stop its workers itself)."""
+    cv2.setNumThreads(1)
 
     def watch() -> None:
         while os.getppid() == parent_pid:
