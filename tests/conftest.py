@@ -90,15 +90,16 @@ class TinyGraph:
     def instance(self) -> DagsterInstance:
         return DagsterInstance.from_config(str(self.home))
 
-    def copy_as_built(self, folder: Path) -> tuple[Path, DagsterInstance]:
-        """The lake as built copied into `folder` (a tracking store of its own), and a new instance there that knows the
-        graph's sequence partitions: for a test that materialises without touching the session's graph."""
+    def copy_as_built(self, folder: Path) -> tuple[Path, Path, DagsterInstance]:
+        """The lake as built copied into `folder` (a tracking store of its own), and a new instance there (its home, and
+        the instance) that knows the graph's sequence partitions: for a test that materialises without touching the
+        session's graph."""
         lake, home = folder / "lake", folder / "dagster_home"
         shutil.copytree(self.as_built, lake)
         home.mkdir(parents=True)
         instance = DagsterInstance.from_config(str(home))
         instance.add_dynamic_partitions("sequence", sorted({key for key, _ in self.report["run_ids"] if key}))
-        return lake, instance
+        return lake, home, instance
 
 
 def _materialise_tiny_graph(folder: Path) -> None:

@@ -13,8 +13,7 @@ from dagster import AssetKey
 def test_two_sequence_partitions_at_once_under_the_multiprocess_executor(tiny_graph: TinyGraph, tmp_path: Path) -> None:
     """Two `dagster asset materialize` runs side by side on a persistent instance, each a process a step, over a copy of
     the session's tiny lake as built (its raw recordings and audio classifier; a tracking store of its own)."""
-    lake, instance = tiny_graph.copy_as_built(tmp_path)
-    home = tmp_path / "dagster_home"
+    lake, home, instance = tiny_graph.copy_as_built(tmp_path)
     keys = ["train-00-short", "test-01-short"]
     env = {**os.environ, "KEEPOFF_DATA_LAKE": str(lake), "DAGSTER_HOME": str(home)}
     selection = "traversal_terrain,fused_trajectory,terrain_labelled_trajectory,labelled_radar_shards"

@@ -61,8 +61,8 @@ def test_an_amplitude_from_decibels_is_the_power_of_ten_to_a_few_units_in_the_la
 def test_the_separable_blur_is_scipys_two_passes(azimuths: int, bins: int, seed: int) -> None:
     rng = np.random.default_rng(seed)
     power = rng.gamma(0.5, 1.0, (azimuths, bins)) * 10 ** rng.uniform(-9, 0, (azimuths, bins))
-    for beam in _kernels(RadarSimConfig())[:2]:
-        psf = _kernels(RadarSimConfig())[2]
+    *beams, psf = _kernels(RadarSimConfig())  # the main lobe, and the main lobe with its sidelobes
+    for beam in beams:
         expected = convolve1d(convolve1d(power, beam, axis=0, mode="wrap"), psf, axis=1, mode="nearest")
         np.testing.assert_allclose(_blur(power, beam, psf), expected, rtol=1e-13, atol=0)
 

@@ -12,7 +12,7 @@ from keepoff_dagster.resources import Compute
 
 
 def test_stage1_trains_under_torchrun_launched_through_pipes(tiny_graph: TinyGraph, tmp_path: Path) -> None:
-    lake, instance = tiny_graph.copy_as_built(tmp_path)
+    lake, _, instance = tiny_graph.copy_as_built(tmp_path)
     defs = build_definitions(str(lake), compute=Compute(threads=2, training_preset="tiny", training_processes=2))
     stage1 = next(a for a in defs.assets if a.key.to_user_string() == "stage1_route_model")
     single = torch.load(lake / "assets" / "stage1_route_model.pt", weights_only=True)  # as the graph trained it, one process
