@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from keepoff_dagster.formats.files import atomic_path
+from keepoff_dagster.formats.files import atomic_path, write_bytes_atomic
 from keepoff_dagster.formats.png import encode_image
 
 if TYPE_CHECKING:
@@ -122,15 +122,61 @@ def trajectory_png(
 
 
 def image_grid_png(panels: list[tuple[str, np.ndarray]], path: str | Path, columns: int = 3, size: float = 3.2) -> Path:
-    """Titled images (grey or RGB) in a grid, as a PNG."""
+    """Titled images (grey, scaled to their own range, or RGB) in a grid of `size` x 80-pixel cells, as a PNG.
+
+    Composed with OpenCV, not matplotlib: a mosaic of images needs no axes or layout engine, and drawing one in
+    matplotlib took seconds for each asset that shows its scans.
+    """
+    cell = round(size * GRID_DPI)
+    titles = [_wrapped(title, cell - 2 * GRID_PAD) for title, _ in panels]
+    strip = max(len(lines) for lines in titles) * GRID_LINE + GRID_PAD
     rows = -(-len(panels) // columns)
-    fig, axes = pyplot().subplots(rows, columns, figsize=(size * columns, size * rows), squeeze=False)
-    for ax in axes.flat:
-        ax.axis("off")
-    for ax, (title, image) in zip(axes.flat, panels, strict=False):
-        ax.imshow(image, cmap="gray" if image.ndim == 2 else None, interpolation="nearest")
-        ax.set_title(title, fontsize=8)
-    return save_figure(fig, path, dpi=80)
+    grid = np.full((rows * (strip + cell + GRID_PAD) + GRID_PAD, columns * (cell + GRID_PAD) + GRID_PAD, 3), 255, np.uint8)
+    for k, ((_, image), lines) in enumerate(zip(panels, titles, strict=True)):
+        top, left = GRID_PAD + (k // columns) * (strip + cell + GRID_PAD), GRID_PAD + (k % columns) * (cell + GRID_PAD)
+        for n, line in enumerate(lines):
+            (width, _), _ = cv2.getTextSize(line, GRID_FONT, GRID_SCALE, 1)
+            baseline = top + (n + 1) * GRID_LINE - 4
+            cv2.putText(grid, line, (left + (cell - width) // 2, baseline), GRID_FONT, GRID_SCALE, (0, 0, 0), 1, cv2.LINE_AA)
+        shown = _fitted(_as_rgb(image), cell)
+        y, x = top + strip + (cell - shown.shape[0]) // 2, left + (cell - shown.shape[1]) // 2
+        grid[y : y + shown.shape[0], x : x + shown.shape[1]] = shown
+    write_bytes_atomic(path, encode_image(cv2.cvtColor(grid, cv2.COLOR_RGB2BGR), f"{path}: the image grid"))
+    return Path(path)
+
+
+GRID_DPI, GRID_PAD, GRID_LINE = 80, 6, 14  # a cell's pixels an inch (as the figures' dpi), the gaps, a title line
+GRID_FONT, GRID_SCALE = cv2.FONT_HERSHEY_SIMPLEX, 0.38
+
+
+def _wrapped(title: str, width: int) -> list[str]:
+    """`title` broken at spaces into lines no wider than `width` pixels (a word longer than that keeps its own line)."""
+    lines: list[str] = []
+    for word in title.split():
+        joined = f"{lines[-1]} {word}" if lines else word
+        if lines and cv2.getTextSize(joined, GRID_FONT, GRID_SCALE, 1)[0][0] <= width:
+            lines[-1] = joined
+        else:
+            lines.append(word)
+    return lines or [""]
+
+
+def _as_rgb(image: np.ndarray) -> np.ndarray:
+    """An RGB uint8 image as is; a grey one stretched from its minimum to its maximum (as matplotlib's grey map does)."""
+    if image.ndim == 3:
+        return np.asarray(image, np.uint8)
+    low, high = float(np.min(image)), float(np.max(image))
+    grey = ((image - low) * (255.0 / (high - low)) if high > low else np.zeros(image.shape)).round().astype(np.uint8)
+    return cv2.cvtColor(grey, cv2.COLOR_GRAY2RGB)
+
+
+def _fitted(image: np.ndarray, cell: int) -> np.ndarray:
+    """`image` scaled to fit a `cell`-pixel square, aspect kept: nearest pixels up (labels stay crisp), areas down."""
+    scale = cell / max(image.shape[:2])
+    if scale == 1:
+        return image
+    size = (max(round(image.shape[1] * scale), 1), max(round(image.shape[0] * scale), 1))
+    return cv2.resize(image, size, interpolation=cv2.INTER_NEAREST if scale > 1 else cv2.INTER_AREA)
 
 
 def save_figure(fig: Figure, path: str | Path, dpi: int = 80) -> Path:
