@@ -14,6 +14,8 @@ INSTANCE_YAML := deploy/dagster.postgres.yaml
 endif
 # MLflow's telemetry off, as deploy/dagster.yaml turns Dagster's off
 export MLFLOW_DISABLE_TELEMETRY ?= true
+# and its tracking server's job runner (GenAI jobs keepoff never runs), whose queue consumers poll at 1.3 cores when idle
+export MLFLOW_SERVER_ENABLE_JOB_EXECUTION ?= false
 CLUSTER_DIR ?= /tmp/keepoff-cluster
 UI_PORT ?= 3000
 MLFLOW_PORT ?= 5000

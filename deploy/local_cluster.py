@@ -150,6 +150,11 @@ def s3_server(folder: Path, bucket: str = BUCKET) -> Iterator[dict[str, str]]:
         yield env
 
 
+# MLflow's server-side jobs (its GenAI evaluation and prompt work) off: keepoff runs none, and their runner's eight
+# queue consumers poll without pause, about 1.3 cores of CPU for an idle tracking server.
+MLFLOW_SERVER_ENV = {"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+
+
 @contextmanager
 def mlflow_server(folder: Path, backend_store_uri: str, artifacts: str, env: dict[str, str]) -> Iterator[str]:
     """An MLflow tracking server on a free loopback port: runs and the registry in `backend_store_uri`, artifacts
@@ -171,7 +176,7 @@ def mlflow_server(folder: Path, backend_store_uri: str, artifacts: str, env: dic
         "1",
     ]
     url = f"http://127.0.0.1:{port}"
-    with _server(command, f"{url}/health", folder / "mlflow.log", env):
+    with _server(command, f"{url}/health", folder / "mlflow.log", {**env, **MLFLOW_SERVER_ENV}):
         yield url
 
 

@@ -110,6 +110,20 @@ def test_the_whole_tiny_graph_on_s3_postgres_and_a_tracking_server_scores_as_on_
     assert any(path.name == "network.pt" for path in artifacts.rglob("*")) and champion.version == "1"
 
 
+def test_the_tracking_server_runs_without_mlflows_job_runner(cluster: local_cluster.Cluster) -> None:
+    """`local_cluster.MLFLOW_SERVER_ENV` holds: no process of MLflow's job runner serves this cluster's tracking server
+    (its queue consumers would poll at over a core of CPU for the whole session)."""
+    runners = []
+    for proc in Path("/proc").iterdir():
+        try:
+            command, environ = (proc / "cmdline").read_bytes(), (proc / "environ").read_bytes().split(b"\0")
+        except (OSError, NotADirectoryError):
+            continue
+        if b"mlflow.server.jobs" in command and f"MLFLOW_TRACKING_URI={cluster.tracking_uri}".encode() in environ:
+            runners.append(command.replace(b"\0", b" ").decode())
+    assert runners == []
+
+
 KILLED_PUBLISH = """
 import sys, time
 import s3fs

@@ -16,6 +16,7 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+from local_cluster import MLFLOW_SERVER_ENV
 from playwright.sync_api import expect, sync_playwright
 
 from keepoff_dagster.resources.mlflow import MODEL_NAME
@@ -80,7 +81,7 @@ def ui_servers(tiny_lake: tuple[Path, Path]):
     mlflow += ["--port", str(ports["mlflow"])]
     servers = {
         "dagster": _start(dagster, {**os.environ, "KEEPOFF_DATA_LAKE": str(lake), "DAGSTER_HOME": str(home)}),
-        "mlflow": _start(mlflow, dict(os.environ)),
+        "mlflow": _start(mlflow, {**os.environ, **MLFLOW_SERVER_ENV}),
     }
     try:
         yield {"servers": servers, "urls": urls}
