@@ -97,7 +97,8 @@ def test_keepoff_segment_decides_at_the_stored_cut() -> None:
 def test_recentring_puts_the_cut_at_one_half_and_keeps_the_order(p: float, cut: float, looks: int) -> None:
     shifted = recentred(np.array([p, cut], np.float32), cut)
     assert shifted[1] == pytest.approx(0.5, abs=1e-5)
-    assert (shifted[0] >= 0.5 - 1e-6) == (p >= cut - 1e-6)
+    if abs(p - cut) > 1e-5:  # nearer than that, float32 (as scans' probabilities are held) may round p past the cut
+        assert (shifted[0] >= 0.5) == (p > cut)
     # fused as the route map fuses (log-odds summed), looks that each decide route make a route cell
     floor = RouteMapConfig().probability_floor
     q = np.clip(shifted[0], floor, 1 - floor)
