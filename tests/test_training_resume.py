@@ -90,8 +90,13 @@ def test_the_curriculum_travels_as_json() -> None:
         assert curriculum_from_dict(json.loads(json.dumps(asdict(config)))) == config
 
 
+# About 6 s of training on a free core (50 ms an iteration): the kill, 0.3 s after the first checkpoint, lands a tenth of
+# the way in, and the three processes' time is mostly their training's.
+ITERATIONS = 120
+
+
 def spec_for(tmp_path: Path, name: str, checkpoints: Path | None) -> Path:
-    config = replace(curriculum("tiny"), stage1=replace(curriculum("tiny").stage1, iterations=300, log_every=5))
+    config = replace(curriculum("tiny"), stage1=replace(curriculum("tiny").stage1, iterations=ITERATIONS, log_every=5))
     spec = TrainingSpec(
         folders=(str(tmp_path / "shards"),),
         curriculum=config,
@@ -123,7 +128,7 @@ def test_killed_and_started_again_the_training_process_ends_with_the_same_weight
     killed.wait(timeout=60)
     assert killed.returncode == -signal.SIGKILL, killed.stderr.read()[-2000:]
     state = torch.load(checkpoint, weights_only=True)
-    assert 0 < state["step"] < 300 and not (tmp_path / "resumed.pt").exists()  # killed mid-run, before the end
+    assert 0 < state["step"] < ITERATIONS and not (tmp_path / "resumed.pt").exists()  # killed mid-run, before the end
     again = train_process(spec_for(tmp_path, "resumed", checkpoints))
     assert again.wait(timeout=600) == 0, again.stderr.read()[-2000:]
     whole = train_process(spec_for(tmp_path, "whole", None))
