@@ -345,9 +345,13 @@ def raw_area(tmp_path: Path) -> Path:
     return raw
 
 
-# The modules that take minutes start first, on workers of their own, so the others fill in around them (xdist hands
-# each worker a module at a time, in collection order; `make test` passes --no-loadscope-reorder).
-LONGEST_FIRST = ("test_graph_stages.py", "test_object_store.py", "test_multiprocess_executor.py")
+# The longest modules first, longest to shortest (as `--durations` last measured them: from about 340 s down to 30 s), so
+# that the short ones fill in around them and no long one is left to run alone at the end (xdist hands each worker a
+# module at a time, in this order; `make test` passes --no-loadscope-reorder). The multiprocess executor's module, which
+# waits on the tiny graph, follows the object store's, whose cluster run the graph is built beside.
+LONGEST_FIRST = ("test_graph_stages.py", "test_object_store.py", "test_multiprocess_executor.py", "test_bad_input.py")
+LONGEST_FIRST += ("test_training_resume.py", "test_assets.py", "test_definitions.py", "test_distributed.py")
+LONGEST_FIRST += ("test_torchrun_stage.py", "test_sim.py", "test_postgres.py", "test_route_study.py")
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
