@@ -121,6 +121,10 @@ def trajectory_png(
     return save_figure(fig, path, dpi=80)
 
 
+GRID_DPI, GRID_PAD, GRID_LINE = 80, 6, 14  # a cell's pixels an inch (as the figures' dpi), the gaps, a title line
+GRID_FONT, GRID_SCALE = cv2.FONT_HERSHEY_SIMPLEX, 0.38
+
+
 def image_grid_png(panels: list[tuple[str, np.ndarray]], path: str | Path, columns: int = 3, size: float = 3.2) -> Path:
     """Titled images (grey, scaled to their own range, or RGB) in a grid of `size` x 80-pixel cells, as a PNG.
 
@@ -141,12 +145,8 @@ def image_grid_png(panels: list[tuple[str, np.ndarray]], path: str | Path, colum
         shown = _fitted(_as_rgb(image), cell)
         y, x = top + strip + (cell - shown.shape[0]) // 2, left + (cell - shown.shape[1]) // 2
         grid[y : y + shown.shape[0], x : x + shown.shape[1]] = shown
-    write_bytes_atomic(path, encode_image(cv2.cvtColor(grid, cv2.COLOR_RGB2BGR), f"{path}: the image grid"))
+    write_bytes_atomic(path, encode_image(cv2.cvtColor(grid, cv2.COLOR_RGB2BGR), f"the image grid {path}"))
     return Path(path)
-
-
-GRID_DPI, GRID_PAD, GRID_LINE = 80, 6, 14  # a cell's pixels an inch (as the figures' dpi), the gaps, a title line
-GRID_FONT, GRID_SCALE = cv2.FONT_HERSHEY_SIMPLEX, 0.38
 
 
 def _wrapped(title: str, width: int) -> list[str]:

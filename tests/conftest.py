@@ -349,9 +349,20 @@ def raw_area(tmp_path: Path) -> Path:
 # that the short ones fill in around them and no long one is left to run alone at the end (xdist hands each worker a
 # module at a time, in this order; `make test` passes --no-loadscope-reorder). The multiprocess executor's module, which
 # waits on the tiny graph, follows the object store's, whose cluster run the graph is built beside.
-LONGEST_FIRST = ("test_graph_stages.py", "test_object_store.py", "test_multiprocess_executor.py", "test_bad_input.py")
-LONGEST_FIRST += ("test_training_resume.py", "test_assets.py", "test_definitions.py", "test_distributed.py")
-LONGEST_FIRST += ("test_torchrun_stage.py", "test_sim.py", "test_postgres.py", "test_route_study.py")
+LONGEST_FIRST = (
+    "test_graph_stages.py",
+    "test_object_store.py",
+    "test_multiprocess_executor.py",
+    "test_bad_input.py",
+    "test_training_resume.py",
+    "test_assets.py",
+    "test_definitions.py",
+    "test_distributed.py",
+    "test_torchrun_stage.py",
+    "test_sim.py",
+    "test_postgres.py",
+    "test_route_study.py",
+)
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

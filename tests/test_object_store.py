@@ -114,10 +114,10 @@ def test_the_tracking_server_runs_without_mlflows_job_runner(cluster: local_clus
     """`local_cluster.MLFLOW_SERVER_ENV` holds: no process of MLflow's job runner serves this cluster's tracking server
     (its queue consumers would poll at over a core of CPU for the whole session)."""
     runners = []
-    for proc in Path("/proc").iterdir():
+    for proc in (p for p in Path("/proc").iterdir() if p.name.isdigit()):
         try:
             command, environ = (proc / "cmdline").read_bytes(), (proc / "environ").read_bytes().split(b"\0")
-        except (OSError, NotADirectoryError):
+        except OSError:  # a process that ended meanwhile
             continue
         if b"mlflow.server.jobs" in command and f"MLFLOW_TRACKING_URI={cluster.tracking_uri}".encode() in environ:
             runners.append(command.replace(b"\0", b" ").decode())
