@@ -167,18 +167,38 @@ def _session_graph(session: str, controller: int, private: Path) -> Path:
     return graph
 
 
+def _session_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The session's temporary folder, which its xdist workers share (a worker's own is inside it)."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
 @pytest.fixture(scope="session")
 def tiny_graph(tmp_path_factory: pytest.TempPathFactory) -> TinyGraph:
     """The tiny graph, built once (or restored from the clone's cache, `_session_graph`): by the first xdist worker
     that asks, under a file lock; the others wait for it. test_graph_stages.py is its one writer (it re-materialises
     and registers on it); other modules read its report or copy its lake as built."""
-    base = tmp_path_factory.getbasetemp()
-    workers = bool(os.environ.get("PYTEST_XDIST_WORKER"))
-    shared = base.parent if workers else base  # the session's temporary folder, which its workers share
+    shared = _session_folder(tmp_path_factory)
+    controller = os.getppid() if os.environ.get("PYTEST_XDIST_WORKER") else os.getpid()
     GRAPH_CACHE.mkdir(parents=True, exist_ok=True)
     with FileLock(str(GRAPH_CACHE.with_name("tiny_graph.lock"))):
-        folder = _session_graph(str(shared), os.getppid() if workers else os.getpid(), shared / "tiny_graph")
+        folder = _session_graph(str(shared), controller, shared / "tiny_graph")
     return TinyGraph(folder / "lake", folder / "dagster_home", json.loads((folder / "report.json").read_text()))
+
+
+@pytest.fixture(scope="session")
+def tiny_simulation(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An uninterrupted one-worker `keepoff simulate --preset tiny` (seed 0), run once a session by the first xdist
+    worker that asks (a file lock): test_sim.py reads it, test_bad_input.py compares its reruns with it. Read only."""
+    from keepoff_dagster.cli import main
+
+    shared = _session_folder(tmp_path_factory)
+    raw = shared / "tiny_simulation" / "raw"  # the command moves its staging folder here when it is whole
+    with FileLock(str(shared / "tiny_simulation.lock")):
+        if not raw.is_dir():
+            raw.parent.mkdir(exist_ok=True)
+            assert main(["simulate", "--preset", "tiny", "--out", str(raw), "--workers", "1"]) == 0
+    return raw
 
 
 def pytest_sessionfinish(session: pytest.Session) -> None:

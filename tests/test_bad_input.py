@@ -302,11 +302,9 @@ def test_segment_writes_masks_named_by_timestamp(capsys, tmp_path: Path, route_m
 
 
 @pytest.fixture(scope="module")
-def tiny_simulation_digest(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
-    """The digest of an uninterrupted one-worker `keepoff simulate --preset tiny` (seed 0), run once for the module."""
-    out = tmp_path_factory.mktemp("reference") / "raw"
-    assert main(["simulate", "--preset", "tiny", "--out", str(out), "--workers", "1"]) == 0
-    return digest(out)
+def tiny_simulation_digest(tiny_simulation: Path) -> dict[str, str]:
+    """The digest of an uninterrupted one-worker `keepoff simulate --preset tiny` (seed 0): conftest's session one."""
+    return digest(tiny_simulation)
 
 
 @pytest.mark.parametrize("signal_number", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])

@@ -176,10 +176,9 @@ def test_each_terrain_has_its_spectral_traits() -> None:
 
 
 @pytest.fixture(scope="module")
-def tiny_raw(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    raw = tmp_path_factory.mktemp("tiny") / "raw"
-    simulate(simulation("tiny"), raw, seed=0, workers=2)
-    return raw
+def tiny_raw(tiny_simulation: Path) -> Path:
+    """The tiny preset, seed 0, simulated by one worker (conftest's session simulation, which test_bad_input shares)."""
+    return tiny_simulation
 
 
 def digest(folder: Path) -> dict[str, str]:
@@ -190,7 +189,7 @@ def digest(folder: Path) -> dict[str, str]:
 
 def test_same_seed_gives_byte_identical_files(tiny_raw: Path, tmp_path: Path) -> None:
     again = tmp_path / "again"
-    simulate(simulation("tiny"), again, seed=0, workers=1)  # in one process, in another order
+    simulate(simulation("tiny"), again, seed=0, workers=2)  # in two worker processes, in another order
     assert digest(again) == digest(tiny_raw)
     other = tmp_path / "other"
     simulate(simulation("tiny", {"sequences": [{"split": "test", "duration_s": 6.0}], "audio.session_s": 1.0}), other, seed=1)
