@@ -19,7 +19,7 @@ from upath import UPath
 from keepoff_dagster.presets import curriculum
 from keepoff_dagster.segmentation.config import curriculum_from_dict
 from keepoff_dagster.segmentation.curriculum import train_curriculum
-from keepoff_dagster.segmentation.distributed import TrainingSpec
+from keepoff_dagster.segmentation.distributed import TrainingSpec, train_from_spec
 
 BIN = Path(sys.executable).parent
 
@@ -91,7 +91,7 @@ def test_the_curriculum_travels_as_json() -> None:
 
 
 # About 6 s of training on a free core (50 ms an iteration): the kill, 0.3 s after the first checkpoint, lands a tenth of
-# the way in, and the three processes' time is mostly their training's.
+# the way in, and the two processes' time is mostly their training's.
 ITERATIONS = 120
 
 
@@ -131,8 +131,7 @@ def test_killed_and_started_again_the_training_process_ends_with_the_same_weight
     assert 0 < state["step"] < ITERATIONS and not (tmp_path / "resumed.pt").exists()  # killed mid-run, before the end
     again = train_process(spec_for(tmp_path, "resumed", checkpoints))
     assert again.wait(timeout=600) == 0, again.stderr.read()[-2000:]
-    whole = train_process(spec_for(tmp_path, "whole", None))
-    assert whole.wait(timeout=600) == 0, whole.stderr.read()[-2000:]
+    train_from_spec(TrainingSpec.read(spec_for(tmp_path, "whole", None)), lambda _: None)  # uninterrupted: in this process
     resumed, uninterrupted = (torch.load(tmp_path / f"{n}.pt", weights_only=True) for n in ("resumed", "whole"))
     assert same_weights(weights(resumed), weights(uninterrupted))
     history = json.loads((tmp_path / "resumed.history.json").read_text())
