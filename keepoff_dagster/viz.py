@@ -57,18 +57,6 @@ def confusion_png(matrices: dict[str, np.ndarray], labels: list[str], path: str 
     return save_figure(fig, path, dpi=90)
 
 
-def feature_examples_png(examples: dict[str, np.ndarray], path: str | Path, title: str) -> Path:
-    """One [bands, frames] feature image per terrain side by side, as a PNG."""
-    fig, axes = pyplot().subplots(1, len(examples), figsize=(3.2 * len(examples), 2.8), squeeze=False)
-    for ax, (name, image) in zip(axes[0], examples.items(), strict=True):
-        ax.imshow(image, origin="lower", aspect="auto", cmap="magma")
-        ax.set_title(name, fontsize=9)
-        ax.set_xlabel("frame (5 ms)")
-    axes[0, 0].set_ylabel("band")
-    fig.suptitle(title, fontsize=10)
-    return save_figure(fig, path, dpi=80)
-
-
 def reliability_png(table: pd.DataFrame, ece: float, path: str | Path, title: str) -> Path:
     """A reliability diagram: accuracy against mean confidence per bin (the diagonal is calibrated), clips per bin below."""
     fig, (top, bottom) = pyplot().subplots(2, 1, figsize=(4.2, 4.6), sharex=True, gridspec_kw={"height_ratios": [3, 1]})
@@ -177,6 +165,19 @@ def _fitted(image: np.ndarray, cell: int) -> np.ndarray:
         return image
     size = (max(round(image.shape[1] * scale), 1), max(round(image.shape[0] * scale), 1))
     return cv2.resize(image, size, interpolation=cv2.INTER_NEAREST if scale > 1 else cv2.INTER_AREA)
+
+
+def feature_examples_png(examples: dict[str, np.ndarray], path: str | Path, title: str) -> Path:
+    """One [bands, frames] feature image per terrain side by side, as a PNG: low bands at the bottom, time across, each
+    stretched over its own range in the magma colours (an image grid: plain images need no axes)."""
+    cell = round(3.2 * GRID_DPI)
+    panels = []
+    for name, image in examples.items():
+        grey = _as_rgb(np.asarray(image, np.float32)[::-1])[..., 0]  # row 0 the highest band, as a spectrogram is read
+        magma = cv2.cvtColor(cv2.applyColorMap(grey, cv2.COLORMAP_MAGMA), cv2.COLOR_BGR2RGB)
+        scaling = cv2.INTER_NEAREST if max(grey.shape) <= cell else cv2.INTER_AREA
+        panels.append((f"{title}, {name}: bands up, 5 ms frames across", cv2.resize(magma, (cell, cell), interpolation=scaling)))
+    return image_grid_png(panels, path, columns=len(panels), size=3.2)
 
 
 def save_figure(fig: Figure, path: str | Path, dpi: int = 80) -> Path:

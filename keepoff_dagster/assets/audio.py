@@ -149,7 +149,7 @@ def _feature_asset(feature: str, name: str, title: str):
         frame["bands"], frame["frames"] = x.shape[1], x.shape[2]
         examples = {t: x[np.flatnonzero(frame["terrain"].to_numpy() == t)[0]] for t in TERRAINS if (frame["terrain"] == t).any()}
         with tempfile.TemporaryDirectory() as tmp:
-            picture = feature_examples_png(examples, Path(tmp) / "examples.png", f"{title}: one clip a terrain")
+            picture = feature_examples_png(examples, Path(tmp) / "examples.png", f"{title}, one clip")
             image = png_markdown(picture, title)
         context.log.info(f"{name}: {len(frame)} clips of {x.shape[1]} x {x.shape[2]}")
         return Output(
