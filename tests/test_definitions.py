@@ -7,12 +7,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pandas as pd
 import pydantic
 import pytest
+from conftest import RUN_CONFIG, RecordedRun, TinyGraph
 from dagster import AssetKey, DagsterInstance, materialize
+from tiny_graph import COMPUTE
 
 from keepoff_dagster import presets
-from keepoff_dagster.assets import recording_catalogue, simulated_recordings
+from keepoff_dagster.assets import recording_catalogue
 from keepoff_dagster.assets.radar import LabellingSettings
 from keepoff_dagster.definitions import build_definitions, defs
 from keepoff_dagster.resources import Compute
@@ -75,23 +78,22 @@ def test_a_corrupt_sequence_fails_only_the_catalogue_check(raw_area: Path) -> No
         assert metadata["skipped"].value == 1 and "seq-test" in table_frame(metadata["skipped_recordings"].value)["path"][0]
 
 
-def test_simulated_recordings_then_catalogue_on_the_tiny_preset(tmp_path: Path) -> None:
-    """The simulator follows the compute resource's preset when its own settings name none."""
-    local_defs = build_definitions(str(tmp_path / "lake"))
-    resources = {**local_defs.resources, "compute": Compute(training_preset="tiny")}
-    run_config = {"ops": {"simulated_recordings": {"config": {"seed": 1, "workers": 1}}}}
-    with DagsterInstance.ephemeral() as instance:
-        result = materialize(
-            [simulated_recordings, recording_catalogue], resources=resources, instance=instance, run_config=run_config
-        )
-        assert result.success
-        metadata = result.asset_materializations_for_node("simulated_recordings")[0].metadata
-        assert metadata["preset"].value == "tiny" and metadata["scans"].value > 0
-        assert metadata["preview"].value.startswith("![preview")
-        catalogue = result.output_for_node("recording_catalogue")
+def test_simulated_recordings_then_catalogue_on_the_tiny_preset(tiny_graph: TinyGraph) -> None:
+    """The simulator follows the compute resource's preset when its own settings name none: the session's tiny graph
+    (compute preset tiny; its simulated_recordings config names a seed and workers, no preset), read as it was built."""
+    assert "preset" not in RUN_CONFIG["ops"]["simulated_recordings"]["config"] and COMPUTE.training_preset == "tiny"
+    defs = tiny_graph.definitions()
+    with tiny_graph.instance() as instance:
+        runs = [RecordedRun(defs, instance, run_id, None) for key, run_id in tiny_graph.report["run_ids"] if key is None]
+        (run,) = [run for run in runs if run.asset_materializations_for_node("simulated_recordings")]
+        assert run.success
+        metadata = run.asset_materializations_for_node("simulated_recordings")[0].metadata
+    assert metadata["preset"].value == "tiny" and metadata["scans"].value > 0
+    assert metadata["preview"].value.startswith("![preview")
+    catalogue = pd.read_parquet(tiny_graph.as_built / "assets" / "recording_catalogue.parquet")
     assert set(catalogue["kind"]) == {"terrain_session", "sequence"}
     assert set(catalogue.loc[catalogue["kind"] == "sequence", "split"]) == {"train", "test"}
-    assert (tmp_path / "lake" / "raw" / "preview.png").is_file()
+    assert (tiny_graph.as_built / "raw" / "preview.png").is_file()
 
 
 @pytest.mark.parametrize(
