@@ -55,7 +55,8 @@ RUN_CONFIG = {
         "simulated_recordings": {"config": {"seed": 2, "workers": 1}},  # the preset: compute.training_preset (tiny)
         "terrain_audio_clips": {"config": {"block_s": 1.0}},
         "audio_terrain_classifier": {"config": {**TRAIN, "accuracy_bound": 0.5}},
-        "audio_feature_comparison": {"config": {**TRAIN, "epochs": 2, "seeds": [0], "clip_lengths": [0.5, 1.0], "block_s": 1.0}},
+        # the comparison's mechanics (three features, two clip lengths): one epoch a training, as nothing is ranked here
+        "audio_feature_comparison": {"config": {**TRAIN, "epochs": 1, "seeds": [0], "clip_lengths": [0.5, 1.0], "block_s": 1.0}},
         "fused_trajectory": {"config": {"ate_ratio_bound": 1.1}},  # 16 s to 24 s drives: too short to average the GPS bias away
         # a 40-iteration model: the gate's mechanics only (every goal at or below what any model reaches)
         "route_segmentation_evaluation": {"config": OPEN_GATE},
