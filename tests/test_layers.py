@@ -92,7 +92,8 @@ def test_nothing_imports_a_private_dagster_module_or_the_research() -> None:
 
 # What only some steps need: every process that loads the graph (each step of the multiprocess executor, the UI's code
 # server, `dagster asset materialize`) would pay for it at start; the steps that need it import it where they use it.
-STEP_ONLY = ("torch", "mlflow", "matplotlib", "scipy.signal", "scipy.stats", "scipy.interpolate", "filterpy", "sklearn")
+STEP_ONLY = ("torch", "mlflow", "matplotlib", "filterpy", "sklearn")
+STEP_ONLY += ("scipy.fft", "scipy.signal", "scipy.stats", "scipy.interpolate")
 
 
 def test_loading_the_graph_imports_nothing_only_some_steps_need() -> None:

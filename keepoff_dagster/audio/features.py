@@ -20,7 +20,6 @@ from functools import lru_cache
 from typing import Literal
 
 import numpy as np
-import scipy.fft
 from numpy.lib.stride_tricks import sliding_window_view
 
 EAR_Q = 9.26449
@@ -163,6 +162,8 @@ def amplitude_spectra(clips: np.ndarray, config: FeatureConfig, nfft: int | None
     frames = sliding_window_view(clips, config.nwin, axis=-1)[..., :: config.nhop, :]
     buffer = np.zeros((*frames.shape[:-1], nfft), dtype=np.float32)
     np.multiply(frames, _window(config.nwin).astype(np.float32), out=buffer[..., : config.nwin])
+    import scipy.fft  # here, not at the top: loading the graph (which imports this module) needs no FFT
+
     return np.abs(scipy.fft.rfft(buffer, axis=-1, workers=1, overwrite_x=True))
 
 
