@@ -139,7 +139,8 @@ def test_the_feature_comparison_trains_on_the_configured_device(clips: pd.DataFr
     for name in ("spectrograms", "mel_spectrograms", "gammatonegrams"):
         folders[name] = UPath(tmp_path / name)  # as the dataset IO manager hands folders on
         write_shards(getattr(audio_assets, name)(build_asset_context(), terrain_audio_clips=clips).value, folders[name])
-    config = ComparisonSettings(epochs=1, seeds=[0], clip_lengths=[0.5, 1.0], block_s=1.0, batch_size=16)
+    # where each training runs, not what it learns: one epoch, no augmentation (NumPy on the host before any device)
+    config = ComparisonSettings(epochs=1, seeds=[0], clip_lengths=[0.5, 1.0], block_s=1.0, batch_size=16, augment_probability=0.0)
     output = audio_assets.audio_feature_comparison(
         build_asset_context(),
         config=config,
