@@ -175,32 +175,26 @@ def test_each_terrain_has_its_spectral_traits() -> None:
         assert f[band][np.argmax(p[band])] == pytest.approx(v / TREAD_PITCH_M, abs=1.5)
 
 
-@pytest.fixture(scope="module")
-def tiny_raw(tiny_simulation: Path) -> Path:
-    """The tiny preset, seed 0, simulated by one worker (conftest's session simulation, which test_bad_input shares)."""
-    return tiny_simulation
-
-
 def digest(folder: Path) -> dict[str, str]:
     return {
         str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()
     }
 
 
-def test_same_seed_gives_byte_identical_files(tiny_raw: Path, tmp_path: Path) -> None:
+def test_same_seed_gives_byte_identical_files(tiny_simulation: Path, tmp_path: Path) -> None:
     again = tmp_path / "again"
     simulate(simulation("tiny"), again, seed=0, workers=2)  # in two worker processes, in another order
-    assert digest(again) == digest(tiny_raw)
+    assert digest(again) == digest(tiny_simulation)
     other = tmp_path / "other"
     simulate(simulation("tiny", {"sequences": [{"split": "test", "duration_s": 6.0}], "audio.session_s": 1.0}), other, seed=1)
-    assert digest(other)["test/test-00-short/radar.timestamps"] != digest(tiny_raw)["test/test-01-short/radar.timestamps"]
+    assert digest(other)["test/test-00-short/radar.timestamps"] != digest(tiny_simulation)["test/test-01-short/radar.timestamps"]
 
 
-def test_the_tiny_dataset_reads_through_the_real_readers(tiny_raw: Path) -> None:
-    catalogue, skipped = discover_recordings(tiny_raw)
+def test_the_tiny_dataset_reads_through_the_real_readers(tiny_simulation: Path) -> None:
+    catalogue, skipped = discover_recordings(tiny_simulation)
     assert skipped.empty
     assert sorted(catalogue.loc[catalogue["kind"] == "terrain_session", "terrain"]) == ["asphalt", "grass", "gravel"]
-    for folder in sorted(tiny_raw.glob("*/*/sequence.json")):
+    for folder in sorted(tiny_simulation.glob("*/*/sequence.json")):
         sequence = Sequence(folder.parent)
         assert sequence.config.provenance["source"] == "keepoff simulator"
         scans = list(sequence.iter_scans())
@@ -216,18 +210,18 @@ def test_the_tiny_dataset_reads_through_the_real_readers(tiny_raw: Path) -> None
         assert len(terrain) >= len(sequence.gps())
         world = json.loads((folder.parent / "ground_truth" / "world" / "world.json").read_text())
         assert any(not p["driven"] for p in world["paths"])  # a path the robot never drives
-    train = Sequence(next((tiny_raw / "train").iterdir()))
+    train = Sequence(next((tiny_simulation / "train").iterdir()))
     assert set(train.true_terrain()[["terrain_left", "terrain_right"]].stack()) >= {"grass", "gravel"}
 
 
-def test_the_tiny_drives_pass_the_tests_ate_bound(tiny_raw: Path) -> None:
+def test_the_tiny_drives_pass_the_tests_ate_bound(tiny_simulation: Path) -> None:
     """Seed 0's 24 s drive once started 123 degrees off (two noisy fixes set the heading) and failed the check."""
     from keepoff_dagster.assets.settings import domain_of
     from keepoff_dagster.assets.trajectory import FusionSettings
     from keepoff_dagster.trajectory.fusion import fuse_recording, gps_in_frame
     from keepoff_dagster.trajectory.odometry import trajectory_errors
 
-    for folder in sorted(tiny_raw.glob("*/*/sequence.json")):
+    for folder in sorted(tiny_simulation.glob("*/*/sequence.json")):
         sequence = Sequence(folder.parent)
         origin = sequence.config.origin
         frame = LocalFrame(origin.latitude, origin.longitude, origin.altitude)
