@@ -44,6 +44,15 @@ def tiny_lake(request: pytest.FixtureRequest) -> tuple[Path, Path]:
     return graph.lake, graph.home
 
 
+# How long a stopped server may take to shut down cleanly. Told to stop, dagster dev's code server may wait for its open
+# calls for DAGSTER_GRPC_SHUTDOWN_GRACE_PERIOD (60 s unless set); two fresh-clone runs of the UI tests spent 61 s in
+# teardown, a server outlasting the minute this module then gave it before SIGKILL. Dagster's own tests give dagit 10 s,
+# then SIGKILL (dagster-io/dagster#29165); these servers hold nothing of the test's to save, and a stop of each took 1 to
+# 2 s when it did not wait.
+STOP_GRACE_S = 10
+DAGSTER_DEV_ENV = {"DAGSTER_GRPC_SHUTDOWN_GRACE_PERIOD": "5"}
+
+
 def _start(command: list[str], env: dict) -> subprocess.Popen:
     """A UI server in its own process group."""
     return subprocess.Popen(
@@ -80,15 +89,13 @@ def ui_servers(tiny_lake: tuple[Path, Path]):
     mlflow += ["--default-artifact-root", str(lake / "mlflow" / "artifacts"), "--host", "127.0.0.1"]
     mlflow += ["--port", str(ports["mlflow"])]
     servers = {
-        "dagster": _start(dagster, {**os.environ, "KEEPOFF_DATA_LAKE": str(lake), "DAGSTER_HOME": str(home)}),
+        "dagster": _start(dagster, {**os.environ, **DAGSTER_DEV_ENV, "KEEPOFF_DATA_LAKE": str(lake), "DAGSTER_HOME": str(home)}),
         "mlflow": _start(mlflow, {**os.environ, **MLFLOW_SERVER_ENV}),
     }
     try:
         yield {"servers": servers, "urls": urls}
     finally:
-        for server in servers.values():
-            if server.poll() is None:
-                _stop(server)
+        _stop([server for server in servers.values() if server.poll() is None])
 
 
 @pytest.fixture(scope="module")
@@ -116,14 +123,17 @@ def page():
         browser.close()
 
 
-def _stop(server: subprocess.Popen) -> None:
-    """SIGTERM to the server's process group; SIGKILL if it has not gone in a minute (a loaded machine's dagster dev)."""
-    os.killpg(server.pid, signal.SIGTERM)
-    try:
-        server.wait(timeout=60)
-    except subprocess.TimeoutExpired:
-        os.killpg(server.pid, signal.SIGKILL)
-        server.wait(timeout=30)
+def _stop(servers: list[subprocess.Popen]) -> None:
+    """SIGTERM to each server's process group at once; SIGKILL to those not gone within `STOP_GRACE_S`."""
+    for server in servers:
+        os.killpg(server.pid, signal.SIGTERM)
+    deadline = time.monotonic() + STOP_GRACE_S
+    for server in servers:
+        try:
+            server.wait(timeout=max(deadline - time.monotonic(), 0.1))
+        except subprocess.TimeoutExpired:
+            os.killpg(server.pid, signal.SIGKILL)
+            server.wait(timeout=30)
 
 
 def _dagster_page(page, url: str) -> None:
