@@ -63,10 +63,11 @@ lint: $(STAMP)
 ui: $(STAMP) dagster-home
 	$(BIN)/dagster dev -w workspace.yaml -h 127.0.0.1 -p $(UI_PORT)
 
+# One server process: a local UI has one user, and each of uvicorn's default four workers imports MLflow (6 s of CPU, 260 MB).
 mlflow: $(STAMP)
 	@mkdir -p $(LAKE)/mlflow/artifacts
 	$(BIN)/mlflow server --backend-store-uri sqlite:///$(LAKE)/mlflow/mlflow.db \
-	  --default-artifact-root $(LAKE)/mlflow/artifacts --host 127.0.0.1 --port $(MLFLOW_PORT)
+	  --default-artifact-root $(LAKE)/mlflow/artifacts --host 127.0.0.1 --port $(MLFLOW_PORT) --workers 1
 
 # The route study: the demo preset's curriculum, three training seeds, on the demo's lake (seed SEED) and on a park
 # simulated with STUDY_SEED, which no setting was tuned on; each lake is brought up to date by the demo first.

@@ -87,7 +87,7 @@ def ui_servers(tiny_lake: tuple[Path, Path]):
     dagster += ["-p", str(ports["dagster"])]
     mlflow = [str(bin_ / "mlflow"), "server", "--backend-store-uri", f"sqlite:///{lake / 'mlflow' / 'mlflow.db'}"]
     mlflow += ["--default-artifact-root", str(lake / "mlflow" / "artifacts"), "--host", "127.0.0.1"]
-    mlflow += ["--port", str(ports["mlflow"])]
+    mlflow += ["--port", str(ports["mlflow"]), "--workers", "1"]
     servers = {
         "dagster": _start(dagster, {**os.environ, **DAGSTER_DEV_ENV, "KEEPOFF_DATA_LAKE": str(lake), "DAGSTER_HOME": str(home)}),
         "mlflow": _start(mlflow, {**os.environ, **MLFLOW_SERVER_ENV}),
