@@ -45,7 +45,7 @@ def tiny_lake(request: pytest.FixtureRequest) -> tuple[Path, Path]:
 
 
 # How long a stopped server may take to shut down cleanly. Told to stop, dagster dev's code server may wait for its open
-# calls for DAGSTER_GRPC_SHUTDOWN_GRACE_PERIOD (60 s unless set); two fresh-clone runs of the UI tests spent 61 s in
+# calls for DAGSTER_GRPC_SHUTDOWN_GRACE_PERIOD (60 s unless set); three fresh-clone runs of the UI tests spent 61 s in
 # teardown, a server outlasting the minute this module then gave it before SIGKILL. Dagster's own tests give dagit 10 s,
 # then SIGKILL (dagster-io/dagster#29165); these servers hold nothing of the test's to save, and a stop of each took 1 to
 # 2 s when it did not wait.
