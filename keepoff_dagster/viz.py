@@ -151,11 +151,13 @@ def _wrapped(title: str, width: int) -> list[str]:
 
 def _as_rgb(image: np.ndarray) -> np.ndarray:
     """An RGB uint8 image as is; a grey one stretched from its minimum to its maximum (as matplotlib's grey map does)."""
-    if image.ndim == 3:
-        return np.asarray(image, np.uint8)
+    return np.asarray(image, np.uint8) if image.ndim == 3 else cv2.cvtColor(_stretched(image), cv2.COLOR_GRAY2RGB)
+
+
+def _stretched(image: np.ndarray) -> np.ndarray:
+    """A grey image as uint8, its minimum at 0 and its maximum at 255 (all 0 where it is flat)."""
     low, high = float(np.min(image)), float(np.max(image))
-    grey = ((image - low) * (255.0 / (high - low)) if high > low else np.zeros(image.shape)).round().astype(np.uint8)
-    return cv2.cvtColor(grey, cv2.COLOR_GRAY2RGB)
+    return ((image - low) * (255.0 / (high - low)) if high > low else np.zeros(image.shape)).round().astype(np.uint8)
 
 
 def _fitted(image: np.ndarray, cell: int) -> np.ndarray:
@@ -170,14 +172,15 @@ def _fitted(image: np.ndarray, cell: int) -> np.ndarray:
 def feature_examples_png(examples: dict[str, np.ndarray], path: str | Path, title: str) -> Path:
     """One [bands, frames] feature image per terrain side by side, as a PNG: low bands at the bottom, time across, each
     stretched over its own range in the magma colours (an image grid: plain images need no axes)."""
-    cell = round(3.2 * GRID_DPI)
+    size = 3.2
+    cell = round(size * GRID_DPI)
     panels = []
     for name, image in examples.items():
-        grey = _as_rgb(np.asarray(image, np.float32)[::-1])[..., 0]  # row 0 the highest band, as a spectrogram is read
+        grey = _stretched(np.asarray(image, np.float32)[::-1])  # row 0 the highest band, as a spectrogram is read
         magma = cv2.cvtColor(cv2.applyColorMap(grey, cv2.COLORMAP_MAGMA), cv2.COLOR_BGR2RGB)
         scaling = cv2.INTER_NEAREST if max(grey.shape) <= cell else cv2.INTER_AREA
         panels.append((f"{title}, {name}: bands up, 5 ms frames across", cv2.resize(magma, (cell, cell), interpolation=scaling)))
-    return image_grid_png(panels, path, columns=len(panels), size=3.2)
+    return image_grid_png(panels, path, columns=len(panels), size=size)
 
 
 def save_figure(fig: Figure, path: str | Path, dpi: int = 80) -> Path:
