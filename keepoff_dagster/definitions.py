@@ -4,7 +4,17 @@ from __future__ import annotations
 
 import os
 
-from dagster import AssetSelection, Definitions, ExecutorDefinition, define_asset_job, multiprocess_executor
+from dagster import (
+    AssetSelection,
+    Definitions,
+    Executor,
+    ExecutorDefinition,
+    InitExecutorContext,
+    define_asset_job,
+    executor,
+    multiple_process_executor_requirements,
+    multiprocess_executor,
+)
 
 from keepoff_dagster.assets import ALL_ASSETS, ALL_CHECKS
 from keepoff_dagster.assets.automation import JOBS, SCHEDULES, SENSORS
@@ -24,11 +34,32 @@ audio_job = define_asset_job(
 everything_job = define_asset_job("everything_job", selection=AssetSelection.all(), description="Materialise the whole graph.")
 
 
+# What a step process starts with: the graph and torch, loaded once a run by the forkserver that every step is forked
+# from. Spawned, each step would import them again (about 6 s of CPU a step, measured: the four per-sequence steps).
+STEP_PRELOAD = ("keepoff_dagster.definitions", "torch")
+
+
+@executor(
+    name="multiprocess",
+    config_schema=multiprocess_executor.config_field,
+    requirements=multiple_process_executor_requirements(),
+)
+def forkserver_multiprocess_executor(init_context: InitExecutorContext) -> Executor:
+    """Dagster's multiprocess executor with its steps forked from a forkserver that preloads `STEP_PRELOAD`, unless the
+    run config names a start method (the same config as Dagster's: `execution: config: start_method: spawn:`)."""
+    config = {"start_method": {"forkserver": {"preload_modules": list(STEP_PRELOAD)}}, **init_context.executor_config}
+    context = InitExecutorContext(
+        job=init_context.job, executor_def=init_context.executor_def, executor_config=config, instance=init_context.instance
+    )
+    return multiprocess_executor.executor_creation_fn(context)
+
+
 def executor_from_environment() -> ExecutorDefinition:
-    """The multiprocess executor, or with KEEPOFF_EXECUTOR=k8s the k8s job executor (a pod a step; needs dagster-k8s)."""
+    """The multiprocess executor (steps forked from a preloaded forkserver), or with KEEPOFF_EXECUTOR=k8s the k8s job
+    executor (a pod a step; needs dagster-k8s)."""
     choice = os.environ.get("KEEPOFF_EXECUTOR", "multiprocess")
     if choice == "multiprocess":
-        return multiprocess_executor
+        return forkserver_multiprocess_executor
     if choice == "k8s":
         try:
             from dagster_k8s import k8s_job_executor

@@ -111,12 +111,10 @@ def test_code_location_loads_from_the_command_line(command: list[str], tmp_path:
 
 
 def test_the_executor_comes_from_the_environment(monkeypatch) -> None:
-    from dagster import multiprocess_executor
-
-    from keepoff_dagster.definitions import executor_from_environment
+    from keepoff_dagster.definitions import executor_from_environment, forkserver_multiprocess_executor
 
     monkeypatch.delenv("KEEPOFF_EXECUTOR", raising=False)
-    assert executor_from_environment() is multiprocess_executor
+    assert executor_from_environment() is forkserver_multiprocess_executor
     monkeypatch.setenv("KEEPOFF_EXECUTOR", "k8s")
     try:
         import dagster_k8s  # noqa: F401

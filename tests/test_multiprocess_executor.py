@@ -6,8 +6,49 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from conftest import TinyGraph
-from dagster import AssetKey
+from dagster import (
+    AssetKey,
+    DagsterInstance,
+    Definitions,
+    MaterializeResult,
+    asset,
+    build_reconstructable_job,
+    define_asset_job,
+    execute_job,
+)
+
+from keepoff_dagster.definitions import STEP_PRELOAD, forkserver_multiprocess_executor
+
+
+@asset
+def what_a_step_starts_with() -> MaterializeResult:
+    """The step's process: which of the preloaded modules it started with (a spawned step has only the graph, which
+    this module imports) and its parent."""
+    return MaterializeResult(metadata={"loaded": [m for m in STEP_PRELOAD if m in sys.modules], "parent": os.getppid()})
+
+
+def step_start_job():
+    """A one-step job under keepoff's executor: reconstructable, so its step runs in a process of its own."""
+    job = define_asset_job("step_start_job", [what_a_step_starts_with.key], executor_def=forkserver_multiprocess_executor)
+    return Definitions(assets=[what_a_step_starts_with], jobs=[job]).resolve_job_def("step_start_job")
+
+
+@pytest.mark.parametrize(
+    ("execution", "loaded"),
+    [({}, list(STEP_PRELOAD)), ({"execution": {"config": {"start_method": {"spawn": {}}}}}, ["keepoff_dagster.definitions"])],
+    ids=["by default, forked from a preloaded forkserver", "spawned when the run config says so"],
+)
+def test_a_step_starts_with_the_graph_and_torch_loaded(tmp_path: Path, execution: dict, loaded: list[str]) -> None:
+    job = build_reconstructable_job(__name__, step_start_job.__name__, reconstructor_working_directory=str(Path(__file__).parent))
+    with DagsterInstance.local_temp(str(tmp_path)) as instance:
+        result = execute_job(job, instance, run_config=execution)
+        assert result.success
+        metadata = instance.get_latest_materialization_event(what_a_step_starts_with.key).asset_materialization.metadata
+    assert metadata["loaded"].value == loaded
+    spawned = "torch" not in loaded
+    assert (metadata["parent"].value == os.getpid()) == spawned  # spawned by this run's process, or forked by its forkserver
 
 
 def test_two_sequence_partitions_at_once_under_the_multiprocess_executor(tiny_graph: TinyGraph, tmp_path: Path) -> None:
