@@ -326,15 +326,23 @@ def worker_processes(config: SimulationConfig, asked: int) -> tuple[int, str | N
     return workers, None if workers == asked else f"{asked} asked: at most the {cores} cores and the {jobs} jobs"
 
 
+WORKER_PRELOAD = ("keepoff_dagster.sim.dataset",)  # what a simulation's worker needs, loaded once by its forkserver
+
+
 def _run_jobs(config: SimulationConfig, out: Path, seed: int, workers: int) -> list[dict[str, object]]:
-    """Every session and sequence, in process or in a pool of spawned workers (`worker_processes`) that die with this
-    process."""
+    """Every session and sequence, in process or in a pool of workers (`worker_processes`) that die with this process.
+
+    The workers are forked from a forkserver that imported this module once (`WORKER_PRELOAD`): each spawned worker
+    imported it again, 3 s of CPU apiece. Forked from a server that runs nothing else, not from this process, which may
+    hold threads (a Dagster step's)."""
     jobs = [(write_session, (config, t, k, seed, out)) for t in TERRAINS for k in range(config.audio.sessions_per_terrain)]
     jobs += [(write_sequence, (config, plan, seed, out)) for plan in sequence_plans(config)]
     workers, _ = worker_processes(config, workers)
     if workers <= 1:
         return [fn(*args) for fn, args in jobs]
-    pool = get_context("spawn").Pool(workers, initializer=_start_worker, initargs=(os.getpid(),))
+    context = get_context("forkserver")
+    context.set_forkserver_preload(list(WORKER_PRELOAD))  # read when this process first starts its forkserver
+    pool = context.Pool(workers, initializer=_start_worker)
     try:
         order = sorted(range(len(jobs)), key=lambda k: jobs[k][0] is write_session)  # the long sequences first
         pending = {k: pool.apply_async(jobs[k][0], jobs[k][1]) for k in order}
@@ -348,13 +356,15 @@ def _run_jobs(config: SimulationConfig, out: Path, seed: int, workers: int) -> l
     return results
 
 
-def _start_worker(parent_pid: int) -> None:
+def _start_worker() -> None:
     """Pool initializer: OpenCV on one thread (the pool has a worker a core: its own threads would only contend), and
-    exit when the parent is gone (killed with SIGKILL, it cannot stop its workers itself)."""
+    exit when the forkserver that forked this worker is gone: it ends with the simulating process, even one killed with
+    SIGKILL, which cannot stop its workers itself."""
     cv2.setNumThreads(1)
+    forkserver = os.getppid()
 
     def watch() -> None:
-        while os.getppid() == parent_pid:
+        while os.getppid() == forkserver:
             time.sleep(0.2)
         os._exit(1)
 
