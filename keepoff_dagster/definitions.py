@@ -34,9 +34,10 @@ audio_job = define_asset_job(
 everything_job = define_asset_job("everything_job", selection=AssetSelection.all(), description="Materialise the whole graph.")
 
 
-# What a step process starts with: the graph and torch, loaded once a run by the forkserver that every step is forked
-# from. Spawned, each step would import them again (about 6 s of CPU a step, measured: the four per-sequence steps).
-STEP_PRELOAD = ("keepoff_dagster.definitions", "torch")
+# What a step process starts with: the graph, torch and pyplot (most steps draw a picture), loaded once a run by the
+# forkserver that every step is forked from. Spawned, each step imported them again: about 6 s of CPU a step, measured on
+# the four per-sequence steps.
+STEP_PRELOAD = ("keepoff_dagster.definitions", "torch", "matplotlib.pyplot")
 
 
 @executor(

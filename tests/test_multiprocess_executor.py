@@ -40,7 +40,7 @@ def step_start_job():
     [({}, list(STEP_PRELOAD)), ({"execution": {"config": {"start_method": {"spawn": {}}}}}, ["keepoff_dagster.definitions"])],
     ids=["by default, forked from a preloaded forkserver", "spawned when the run config says so"],
 )
-def test_a_step_starts_with_the_graph_and_torch_loaded(tmp_path: Path, execution: dict, loaded: list[str]) -> None:
+def test_a_step_starts_with_the_graph_torch_and_pyplot_loaded(tmp_path: Path, execution: dict, loaded: list[str]) -> None:
     job = build_reconstructable_job(__name__, step_start_job.__name__, reconstructor_working_directory=str(Path(__file__).parent))
     with DagsterInstance.local_temp(str(tmp_path)) as instance:
         result = execute_job(job, instance, run_config=execution)
