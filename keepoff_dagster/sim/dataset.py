@@ -326,13 +326,10 @@ def worker_processes(config: SimulationConfig, asked: int) -> tuple[int, str | N
     return workers, None if workers == asked else f"{asked} asked: at most the {cores} cores and the {jobs} jobs"
 
 
-WORKER_PRELOAD = ("keepoff_dagster.sim.dataset",)  # what a simulation's worker needs, loaded once by its forkserver
-
-
 def _run_jobs(config: SimulationConfig, out: Path, seed: int, workers: int) -> list[dict[str, object]]:
     """Every session and sequence, in process or in a pool of workers (`worker_processes`) that die with this process.
 
-    The workers are forked from a forkserver that imported this module once (`WORKER_PRELOAD`): each spawned worker
+    The workers are forked from a forkserver that imported this module (all a worker runs) once: each spawned worker
     imported it again, 3 s of CPU apiece. Forked from a server that runs nothing else, not from this process, which may
     hold threads (a Dagster step's)."""
     jobs = [(write_session, (config, t, k, seed, out)) for t in TERRAINS for k in range(config.audio.sessions_per_terrain)]
@@ -341,7 +338,7 @@ def _run_jobs(config: SimulationConfig, out: Path, seed: int, workers: int) -> l
     if workers <= 1:
         return [fn(*args) for fn, args in jobs]
     context = get_context("forkserver")
-    context.set_forkserver_preload(list(WORKER_PRELOAD))  # read when this process first starts its forkserver
+    context.set_forkserver_preload([__name__])  # read when this process first starts its forkserver
     pool = context.Pool(workers, initializer=_start_worker)
     try:
         order = sorted(range(len(jobs)), key=lambda k: jobs[k][0] is write_session)  # the long sequences first
