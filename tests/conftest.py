@@ -92,15 +92,40 @@ class TinyGraph:
         return DagsterInstance.from_config(str(self.home))
 
     def copy_as_built(self, folder: Path) -> tuple[Path, Path, DagsterInstance]:
-        """The lake as built copied into `folder` (a tracking store of its own), and a new instance there (its home, and
+        """The lake as built copied into `folder` (an empty tracking store of its own), and a new instance there (its home, and
         the instance) that knows the graph's sequence partitions: for a test that materialises without touching the
         session's graph."""
         lake, home = folder / "lake", folder / "dagster_home"
         shutil.copytree(self.as_built, lake)
+        empty_tracking_store(lake)
         home.mkdir(parents=True)
         instance = DagsterInstance.from_config(str(home))
         instance.add_dynamic_partitions("sequence", sorted({key for key, _ in self.report["run_ids"] if key}))
         return lake, home, instance
+
+
+# An MLflow tracking store with no runs, made once and kept in the clone (git-ignored) for the MLflow version pinned:
+# MLflow makes a new store's tables by running its schema migrations, 3 s of CPU a store.
+EMPTY_TRACKING_STORE = ROOT / ".test-cache" / "empty_tracking_store"
+
+
+def empty_tracking_store(lake: Path) -> Path:
+    """A new lake's MLflow tracking store (lake/mlflow/mlflow.db, where its tracking resource looks), with no runs:
+    a copy of `EMPTY_TRACKING_STORE`'s, which the first test process to ask makes (a file lock)."""
+    import mlflow
+
+    template = EMPTY_TRACKING_STORE / f"mlflow-{mlflow.__version__}.db"
+    template.parent.mkdir(parents=True, exist_ok=True)
+    with FileLock(str(template.with_suffix(".lock"))):
+        if not template.is_file():
+            partial = template.with_suffix(".partial")
+            partial.unlink(missing_ok=True)
+            mlflow.MlflowClient(f"sqlite:///{partial}").search_experiments()  # the store made, as the resource makes it
+            partial.rename(template)
+    store = lake / "mlflow" / "mlflow.db"
+    store.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(template, store)
+    return store
 
 
 def _materialise_tiny_graph(folder: Path) -> None:
@@ -112,6 +137,7 @@ def _materialise_tiny_graph(folder: Path) -> None:
     home.mkdir(parents=True)
     shutil.copy(ROOT / "deploy" / "dagster.yaml", home / "dagster.yaml")
     graph = TinyGraph(folder / "lake", home, {})
+    empty_tracking_store(graph.lake)
     progress: list[str] = []
     with graph.instance() as instance:
         report = materialise(graph.definitions(), instance, say=progress.append)

@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from conftest import OPEN_GATE, labelled_shards, write_small_sequence
+from conftest import OPEN_GATE, empty_tracking_store, labelled_shards, write_small_sequence
 from dagster import AssetCheckResult, DagsterInstance, Output, build_asset_context, materialize
 from upath import UPath
 
@@ -198,6 +198,7 @@ def shard_lake(tmp_path: Path) -> tuple[Path, DagsterInstance]:
     shards = lake / "assets" / "labelled_radar_shards"
     labelled_shards(shards / "seq-train", "seq-train", "train", hand_labels=True, scans=3)
     labelled_shards(shards / "seq-test", "seq-test", "test", hand_labels=True, scans=3)
+    empty_tracking_store(lake)
     instance = DagsterInstance.ephemeral()
     instance.add_dynamic_partitions("sequence", ["seq-test", "seq-train"])
     yield lake, instance

@@ -7,6 +7,7 @@ import mlflow
 import numpy as np
 import pandas as pd
 import torch
+from conftest import empty_tracking_store
 from dagster import AssetExecutionContext, DagsterInstance, DynamicPartitionsDefinition, asset, materialize
 from upath import UPath
 
@@ -98,6 +99,7 @@ def test_mlflow_runs_are_tagged_with_run_asset_and_partition(tmp_path: Path) -> 
     lake = DataLake(root=str(tmp_path / "lake"))
     tracking = MlflowTracking(lake=lake)
     assert tracking.resolved_tracking_uri() == f"sqlite:///{tmp_path / 'lake' / 'mlflow' / 'mlflow.db'}"
+    empty_tracking_store(tmp_path / "lake")
 
     @asset
     def tracked(context: AssetExecutionContext, mlflow_tracking: MlflowTracking) -> None:

@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from conftest import keepoff, labelled_shards
+from conftest import empty_tracking_store, keepoff, labelled_shards
 from study import (
     DECISION,
     load_park,
@@ -125,6 +125,7 @@ def test_the_stage1_asset_saves_and_logs_the_weight_average(tmp_path: Path, monk
     shards = lake / "assets" / "labelled_radar_shards"
     labelled_shards(shards / "seq-train", "seq-train", "train", scans=3)
     labelled_shards(shards / "seq-test", "seq-test", "test", scans=3)
+    empty_tracking_store(lake)
     returned, real = [], curriculum_module.train_curriculum
 
     def spy(*args, **kwargs):
