@@ -20,9 +20,8 @@ CLUSTER_DIR ?= /tmp/keepoff-cluster
 UI_PORT ?= 3000
 MLFLOW_PORT ?= 5000
 SEED ?= 0
-# Python caches the bytecode of what it imports (uv compiles the installed packages' as it installs them, not this
-# repository's): with PYTHONDONTWRITEBYTECODE set, as on this machine, every process of the tests and the demo would
-# compile keepoff_dagster again.
+# Python caches the bytecode of what it imports (uv installs none): with PYTHONDONTWRITEBYTECODE set, as on this
+# machine, every process of the tests and the demo would compile dagster, mlflow and torch again.
 unexport PYTHONDONTWRITEBYTECODE
 export UI_PORT MLFLOW_PORT  # the demo's summary and the MLflow links in metadata name these ports
 
@@ -30,15 +29,13 @@ export UI_PORT MLFLOW_PORT  # the demo's summary and the MLflow links in metadat
 
 # Reinstall only when the dependency set changed since the last install (the stamp). uv installs the pinned set
 # (constraints.txt) in seconds where pip takes minutes; it is bootstrapped into the venv by pip, and finds the torch CPU
-# wheel where pip's configuration does (find-links: this machine's disk), so no CUDA build is pulled. It compiles the
-# bytecode once, on every core, as it installs (--compile-bytecode): left to the first processes that import each
-# module, the test workers and their subprocesses compiled the same modules side by side.
+# wheel where pip's configuration does (find-links: this machine's disk), so no CUDA build is pulled.
 UV_VERSION := 0.13.15
 TORCH_WHEELS ?= $(or $(PIP_FIND_LINKS),$(shell $(PYTHON) -m pip config get global.find-links 2>/dev/null))
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	@test -x $(BIN)/uv || $(BIN)/python -m pip install -qq uv==$(UV_VERSION)
-	VIRTUAL_ENV=$(CURDIR)/$(VENV) $(BIN)/uv pip install -q --compile-bytecode --python $(BIN)/python -c constraints.txt \
+	VIRTUAL_ENV=$(CURDIR)/$(VENV) $(BIN)/uv pip install -q --python $(BIN)/python -c constraints.txt \
 	  $(addprefix --find-links ,$(TORCH_WHEELS)) -e '.[dev]'
 	@touch $@
 
@@ -85,7 +82,7 @@ study: demo
 
 # The benchmarks also time the CPU inference runtimes (the `bench` extra: ONNX Runtime, OpenVINO), installed here only.
 bench: $(STAMP)
-	VIRTUAL_ENV=$(CURDIR)/$(VENV) $(BIN)/uv pip install -q --compile-bytecode --python $(BIN)/python -c constraints.txt -e '.[dev,bench]'
+	VIRTUAL_ENV=$(CURDIR)/$(VENV) $(BIN)/uv pip install -q --python $(BIN)/python -c constraints.txt -e '.[dev,bench]'
 	@set -e; for script in $(filter-out bench/timing.py,$(wildcard bench/*.py)); do echo "== $$script"; $(BIN)/python $$script; done
 
 .PHONY: dagster-home
