@@ -17,17 +17,20 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
+
+from timing import measured
+
+from keepoff_dagster import presets
 
 ROOT = Path(__file__).resolve().parent.parent
 KEEPOFF = Path(sys.executable).parent / "keepoff"
-SCAN_SECONDS = 2.0  # the demo preset keeps one sweep in eight of the radar's 4 Hz
 
 
 def drive(folder: Path, scans: int) -> Path:
     """A demo-preset test drive of `scans` scans (its audio sessions as short as the simulator allows): its folder."""
-    sequence = [{"split": "test", "duration_s": scans * SCAN_SECONDS}]
+    radar = presets.simulation("demo").radar  # a scan every scan_stride sweeps of the turning radar
+    sequence = [{"split": "test", "duration_s": scans * radar.scan_stride / radar.rotation_hz}]
     command = [str(KEEPOFF), "simulate", "--preset", "demo", "--out", str(folder / "raw"), "--workers", "1"]
     command += ["--set", f"sequences={json.dumps(sequence)}"]
     command += ["--set", "audio.session_s=1", "--set", "audio.sessions_per_terrain=1"]
@@ -40,14 +43,13 @@ def model_file(folder: Path) -> tuple[Path, str]:
     """The lake's stage-2 model, else an untrained demo-sized one saved into `folder`; and which it is."""
     import torch
 
-    from keepoff_dagster.presets import curriculum
     from keepoff_dagster.resources.lake import DataLake
     from keepoff_dagster.segmentation.unet import UNet, to_artifact
 
     trained = DataLake().asset_file("stage2_route_model", extension=".pt")
     if trained.is_file():
         return trained, "the lake's stage-2 model"
-    config = curriculum("demo")
+    config = presets.curriculum("demo")
     torch.manual_seed(0)
     path = folder / "untrained.pt"
     torch.save(to_artifact(UNet(config.unet).eval(), {"train_width": config.train_width, "views": config.views}), path)
@@ -57,13 +59,8 @@ def model_file(folder: Path) -> tuple[Path, str]:
 def segment(sequence: Path, model: Path, out: Path, threads: int) -> tuple[float, float]:
     """(wall seconds, peak resident MiB) of `keepoff segment` over the sequence's scans, in a process of its own."""
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
-    started = time.perf_counter()
-    child = subprocess.Popen([str(KEEPOFF), "segment", str(sequence), "--out", str(out), "--model", str(model)], env=env)
-    _, status, usage = os.wait4(child.pid, 0)
-    wall = time.perf_counter() - started
-    if os.waitstatus_to_exitcode(status) != 0:
-        raise SystemExit(f"keepoff segment failed (exit {os.waitstatus_to_exitcode(status)})")
-    return wall, usage.ru_maxrss / 1024
+    command = [str(KEEPOFF), "segment", str(sequence), "--out", str(out), "--model", str(model)]
+    return measured(command, "keepoff segment", env=env)
 
 
 def main() -> None:

@@ -17,8 +17,9 @@ import shutil
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
+
+from timing import measured
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "bench" / "results"
@@ -35,13 +36,8 @@ dataset.simulate(presets.simulation(sys.argv[2]), sys.argv[3], seed=int(sys.argv
 def simulate(tree: Path, preset: str, out: Path, seed: int, workers: int) -> tuple[float, float]:
     """(wall seconds, peak resident MiB of the run and its workers) of one simulation with the code in `tree`."""
     env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": "1"}
-    started = time.perf_counter()
-    child = subprocess.Popen([sys.executable, "-c", RUN, str(tree), preset, str(out), str(seed), str(workers)], env=env, cwd=tree)
-    _, status, usage = os.wait4(child.pid, 0)
-    wall = time.perf_counter() - started
-    if os.waitstatus_to_exitcode(status) != 0:
-        raise SystemExit(f"the simulation with {tree} failed (exit {os.waitstatus_to_exitcode(status)})")
-    return wall, usage.ru_maxrss / 1024
+    command = [sys.executable, "-c", RUN, str(tree), preset, str(out), str(seed), str(workers)]
+    return measured(command, f"the simulation with {tree}", env=env, cwd=tree)
 
 
 def digests(folder: Path) -> dict[str, str]:

@@ -110,7 +110,7 @@ EMPTY_TRACKING_STORE = ROOT / ".test-cache" / "empty_tracking_store"
 
 
 def empty_tracking_store(lake: Path) -> Path:
-    """A new lake's MLflow tracking store (lake/mlflow/mlflow.db, where its tracking resource looks), with no runs:
+    """A new lake's MLflow tracking store (where the lake's tracking resource looks), with no runs:
     a copy of `EMPTY_TRACKING_STORE`'s, which the first test process to ask makes (a file lock)."""
     import mlflow
 
@@ -122,7 +122,9 @@ def empty_tracking_store(lake: Path) -> Path:
             partial.unlink(missing_ok=True)
             mlflow.MlflowClient(f"sqlite:///{partial}").search_experiments()  # the store made, as the resource makes it
             partial.rename(template)
-    store = lake / "mlflow" / "mlflow.db"
+    from keepoff_dagster.resources import DataLake, MlflowTracking
+
+    store = Path(MlflowTracking(lake=DataLake(root=str(lake))).resolved_tracking_uri().removeprefix("sqlite:///"))
     store.parent.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(template, store)
     return store
