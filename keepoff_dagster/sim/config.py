@@ -137,12 +137,32 @@ class AudioSimConfig(_Model):
     hiss_level_db: Range = (-16.0, 0.0)
     level_wander_db: float = 3.0
     distractors_per_min: float = 4.0
-    crossfade_s: float = 0.05
+    crossfade_s: float = Field(0.05, description="seconds a wheel hears both terrains as it crosses a path's edge")
     session_cruise_s: Range = Field(
         (2.0, 12.0), description="a terrain session holds each speed this long (a drive's slow bends last up to ~30 s)"
     )
     session_acceleration_mps2: Range = Field((0.1, 0.5), description="accelerating and braking between a session's speeds")
     session_change_s: float = Field(12.0, gt=0, description="a session's motor, wind, hiss and gain are redrawn this often")
+    # What makes real wheel audio hard (docs/audio.md's "Terrain sounds that overlap"); all off by default, on in the
+    # demo and paper presets.
+    terrain_variation: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="how far a terrain's character (stone size, moisture, grass length, surface wear) strays from its"
+        " typical one: drawn every character_change_s in a session, once a drive; 0: always the typical",
+    )
+    character_change_s: float = Field(12.0, description="a session's terrain character is redrawn this often")
+    patch_share: float = Field(
+        0.0, ge=0, lt=1, description="share of the time a wheel also hears a second terrain (grass over gravel, leaves)"
+    )
+    patch_weight: Range = Field((0.15, 0.45), description="the second terrain's share of the contact sound in a patch")
+    patch_s: Range = Field((1.0, 4.0), description="seconds a patch lasts")
+    quiet_share: float = Field(
+        0.0, ge=0, lt=1, description="share of the time the contact sound falls under the motor (soft ground, a slow roll)"
+    )
+    quiet_db: Range = Field((-26.0, -12.0), description="the contact sound's level in a quiet stretch")
+    quiet_s: Range = Field((0.5, 3.0), description="seconds a quiet stretch lasts")
 
 
 class GpsConfig(_Model):
