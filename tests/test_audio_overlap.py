@@ -102,3 +102,9 @@ def test_a_drive_hears_patches_of_other_terrains_beneath_its_own() -> None:
     after = audio.traversal(codes, step, speed, patched, np.random.default_rng(2))
     for wheel in range(2):
         assert share_above(after[:, wheel], 1000) > 2 * share_above(before[:, wheel], 1000)
+
+
+def test_a_session_a_moment_longer_than_its_characters_has_no_piece_shorter_than_a_fade() -> None:
+    config = AudioSimConfig(session_s=12.05, terrain_variation=0.5)  # characters of 12 s: 0.05 s left, under the fade
+    session = audio.terrain_session("grass", config, (0.3, 1.5), np.random.default_rng(1))
+    assert session.shape == (round(12.05 * RATE), 2) and np.isfinite(session).all()

@@ -269,9 +269,10 @@ def _characterful(
     if change_s is None or n <= change_s * rate:
         return CONTACT[terrain](speed, rate, rng, draw_character(rng, variation))
     step, fade = int(change_s * rate), int(FADE_S * rate)
+    starts = range(0, n - fade, step)  # a last piece shorter than the fade goes to the one before
     out = np.zeros(n)
-    for start in range(0, n, step):
-        stop = min(n, start + step + fade)
+    for start in starts:
+        stop = n if start == starts[-1] else start + step + fade
         piece = CONTACT[terrain](speed[start:stop], rate, rng, draw_character(rng, variation))
         if start:
             piece[:fade] *= np.linspace(0, 1, fade)
@@ -324,7 +325,7 @@ def terrain_session(
     if not overlapping(config):
         contact = np.stack([CONTACT[terrain](speed, rate, rng) for _ in range(2)], axis=1)
         return mix(contact, speed, rate, config, rng, config.session_change_s)
-    variety = rng.spawn(1)[0]  # its own stream: the shared sounds draw as they do without it
+    variety = rng.spawn(1)[0]  # the overlapping sounds' own stream (spawning leaves rng's draws as they were)
     contact = np.stack(
         [
             _patched(
@@ -364,7 +365,7 @@ def traversal(
     t_codes = np.arange(len(terrain_codes)) * code_step_s
     t_samples = np.arange(len(speed)) / rate
     sigma = max(config.crossfade_s / 2 / code_step_s, 0.5)
-    variety = rng.spawn(1)[0] if overlapping(config) else None  # its own stream, as in terrain_session
+    variety = rng.spawn(1)[0] if overlapping(config) else None  # the overlapping sounds' own stream
     characters = {name: draw_character(variety, config.terrain_variation) for name in TERRAINS} if variety else {}
     for channel in range(2):
         weights = [
