@@ -77,7 +77,7 @@ def _train(job: tuple) -> dict:
     from keepoff_dagster.audio import comparison
     from keepoff_dagster.audio import features as feat
     from keepoff_dagster.audio.dataset import classify_samples, clip_set, session_clips, traversal_accuracy
-    from keepoff_dagster.audio.training import TrainConfig
+    from keepoff_dagster.audio.training import TrainConfig, artifact
 
     folder, sim_seed, feature, clip_s, train_seed, epochs, tilt_db = job
     torch.set_num_threads(1)
@@ -87,8 +87,9 @@ def _train(job: tuple) -> dict:
     if tilt_db > 0:  # the augmented copies' spectra tilted too: the lever lives here until it is kept
         rng, featurise = np.random.default_rng([train_seed, 44]), data.recompute
         data.recompute = lambda waves: featurise(tilted(waves, rng.uniform(-tilt_db, tilt_db, len(waves))))
-    model, result, _, _ = comparison.evaluate_on(data, TrainConfig(epochs=epochs), train_seed)
-    model_config = {"feature": feature, "clip_s": clip_s, "features": feat.FeatureConfig().__dict__}
+    config = TrainConfig(epochs=epochs)
+    model, result, _, _ = comparison.evaluate_on(data, config, train_seed)
+    model_config = artifact(model, feature, clip_s, feat.FeatureConfig(), config)["config"]  # as the classifier stores it
     row = {"sim_seed": sim_seed, "feature": feature, "clip_s": clip_s, "train_seed": train_seed, **result}
     if clip_s == 0.5:  # the drives are labelled at 2 Hz: only the 0.5 s models label them
         drives = {}

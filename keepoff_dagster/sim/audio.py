@@ -289,8 +289,7 @@ def _rms(sound: np.ndarray) -> float:
 def _patched(
     contact: np.ndarray, terrain: str, speed: np.ndarray, config: AudioSimConfig, rng: np.random.Generator
 ) -> np.ndarray:
-    """A session wheel's sound with patches of another terrain beneath it (at `patch_weight` of its level), and quiet
-    stretches where the contact sound falls to `quiet_db`."""
+    """A session wheel's sound with patches of another terrain beneath it (at `patch_weight` of its level)."""
     rate = config.sample_rate
     others = [t for t in TERRAINS if t != terrain]
     for start, window in _stretches(rng, len(contact), rate, config.patch_share, config.patch_s):
@@ -299,7 +298,7 @@ def _patched(
         weight = rng.uniform(*config.patch_weight) * window
         level = _rms(contact[start:stop]) / _rms(other)
         contact[start:stop] = contact[start:stop] * (1 - weight) + other * (weight * level)
-    return contact * _quiet_gain(rng, len(contact), rate, config)
+    return contact
 
 
 def _quiet_gain(rng: np.random.Generator, n: int, rate: float, config: AudioSimConfig) -> np.ndarray:
@@ -335,6 +334,7 @@ def terrain_session(
                 config,
                 variety,
             )
+            * _quiet_gain(variety, len(speed), rate, config)  # as a drive's wheel: quiet stretches over the patches
             for _ in range(2)
         ],
         axis=1,
