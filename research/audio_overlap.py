@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from keepoff_dagster.audio.augment import AugmentConfig
 from keepoff_dagster.formats import TERRAINS, discover_recordings
 from keepoff_dagster.formats.catalogue import catalogued_sessions
 from keepoff_dagster.presets import simulation
@@ -62,20 +63,13 @@ def _drive(job: tuple) -> None:
     out.with_suffix(".tmp.npz").rename(out)
 
 
-def tilted(clips: np.ndarray, slopes_db: np.ndarray, rate: int = 44_100) -> np.ndarray:
-    """Clips [n, samples] with their spectra tilted by `slopes_db` [n] dB an octave about 1 kHz (flat below 50 Hz): a
-    duller or brighter character of the same terrain, as a lever at training time."""
-    octaves = np.log2(np.maximum(np.fft.rfftfreq(clips.shape[1], 1 / rate), 50.0) / 1000.0)
-    spectra = np.fft.rfft(clips, axis=1) * 10 ** (slopes_db[:, None] * octaves[None, :] / 20)
-    return np.fft.irfft(spectra, n=clips.shape[1], axis=1).astype(np.float32)
-
-
 def _train(job: tuple) -> dict:
     """One CNN (feature, clip length, training seed) on one simulated seed's sessions, scored on clips and drives."""
     import torch
 
     from keepoff_dagster.audio import comparison
     from keepoff_dagster.audio import features as feat
+    from keepoff_dagster.audio.augment import AugmentConfig
     from keepoff_dagster.audio.dataset import classify_samples, clip_set, session_clips, traversal_accuracy
     from keepoff_dagster.audio.training import TrainConfig, artifact
 
@@ -84,10 +78,7 @@ def _train(job: tuple) -> dict:
     started = time.time()
     sessions = catalogued_sessions(discover_recordings(folder)[0])
     data = clip_set(session_clips(sessions, clip_s, block_s=10.0, seed=0), feature, feat.FeatureConfig())
-    if tilt_db > 0:  # the augmented copies' spectra tilted too: the lever lives here until it is kept
-        rng, featurise = np.random.default_rng([train_seed, 44]), data.recompute
-        data.recompute = lambda waves: featurise(tilted(waves, rng.uniform(-tilt_db, tilt_db, len(waves))))
-    config = TrainConfig(epochs=epochs)
+    config = TrainConfig(epochs=epochs, augment=AugmentConfig(tilt_db=tilt_db))
     model, result, _, _ = comparison.evaluate_on(data, config, train_seed)
     model_config = artifact(model, feature, clip_s, feat.FeatureConfig(), config)["config"]  # as the classifier stores it
     row = {"sim_seed": sim_seed, "feature": feature, "clip_s": clip_s, "train_seed": train_seed, **result}
@@ -142,7 +133,9 @@ def main() -> None:
     parser.add_argument("--features", nargs="+", default=["stft", "mel", "gammatone"])
     parser.add_argument("--clip-lengths", type=float, nargs="+", default=[0.25, 0.5, 1.0])
     parser.add_argument("--epochs", type=int, default=20)
-    parser.add_argument("--tilt-db", type=float, default=0.0, help="augmented copies tilted by up to +- this, dB an octave")
+    parser.add_argument(
+        "--tilt-db", type=float, default=AugmentConfig().tilt_db, help="augmented copies tilted by up to +- this, dB an octave"
+    )
     parser.add_argument("--set", dest="overrides", action="append", default=[], type=parse_override)
     args = parser.parse_args()
     overrides = dict(args.overrides)
@@ -155,12 +148,12 @@ def main() -> None:
     print(f"settings {tag}: {json.dumps(overrides)}", flush=True)
     os.environ["OMP_NUM_THREADS"] = "1"
     folders = {s: base / f"seed{s}" for s in args.sim_seeds}
-    sessions = simulation("demo").audio.sessions_per_terrain
+    sessions = simulation("demo", overrides).audio.sessions_per_terrain
     drives = len(sequence_plans(simulation("demo")))
     with get_context("spawn").Pool(2) as pool:
         pool.map(_session, [(overrides, folders[s], s, t, k) for s in args.sim_seeds for t in TERRAINS for k in range(sessions)])
         pool.map(_drive, [(overrides, folders[s], s, i) for s in args.sim_seeds for i in range(drives)])
-        lever = f"_t{args.tilt_db:g}" if args.tilt_db else ""
+        lever = f"_tilt{args.tilt_db:g}"
         done = base / f"rows_e{args.epochs}{lever}.jsonl"
         rows = [json.loads(line) for line in done.read_text().splitlines()] if done.exists() else []
         have = {(r["sim_seed"], r["feature"], r["clip_s"], r["train_seed"]) for r in rows}

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from keepoff_dagster.audio.augment import AugmentConfig, augment, resample
+from keepoff_dagster.audio.augment import TILT_PIVOT_HZ, AugmentConfig, augment, resample, tilt
 from keepoff_dagster.audio.calibration import expected_calibration_error, reliability
 from keepoff_dagster.audio.clips import ClipSet
 from keepoff_dagster.audio.dataset import traversal_accuracy
@@ -37,6 +37,43 @@ def test_reading_past_the_end_continues_the_clip_mirrored_without_a_jump() -> No
     out = resample(ramp, np.array([1.25]))[0]
     assert out.max() <= 1.0 and np.abs(np.diff(out)).max() < 2 * 1.25 / 999  # no click where it turns back
     assert out[-1] == pytest.approx(1 - (1.25 * 999 - 999) / 999, abs=1e-3)
+
+
+def _level_db(signal: np.ndarray, hz: float) -> float:
+    """The level of the tone at `hz` in a clip of whole periods (its rfft bin)."""
+    return float(20 * np.log10(np.abs(np.fft.rfft(signal))[round(hz * len(signal) / RATE)]))
+
+
+@pytest.mark.parametrize("slope", [-3.0, 0.0, 2.5])
+def test_a_tilt_moves_each_tone_by_its_slope_times_its_octaves_from_the_pivot(slope: float) -> None:
+    t = np.arange(RATE // 2) / RATE  # 0.5 s: every tone below a whole number of periods
+    tones = {250.0: 0.2, TILT_PIVOT_HZ: 0.3, 4000.0: 0.1}
+    clip = sum(a * np.sin(2 * np.pi * hz * t) for hz, a in tones.items()).astype(np.float32)
+    out = tilt(np.stack([clip, clip]), np.array([slope, 0.0]), RATE)
+    assert out.dtype == np.float32 and out.shape == (2, len(clip))
+    np.testing.assert_allclose(out[1], clip, atol=1e-5)  # no slope, no change
+    for hz in tones:
+        moved = _level_db(out[0], hz) - _level_db(clip, hz)
+        assert moved == pytest.approx(slope * np.log2(hz / TILT_PIVOT_HZ), abs=0.01)
+
+
+def test_augmentation_tilts_its_copies_only_where_configured() -> None:
+    """With the tilt off, the other changes are drawn as they were; with it on, each copy's balance of low against high
+    bands moves, by up to the configured slope."""
+    rng = np.random.default_rng(3)
+    clips = rng.standard_normal((64, 8000)).astype(np.float32)
+    labels = np.zeros(64, dtype=int)
+    flat = augment(clips, labels, clips, labels, np.random.default_rng(1), AugmentConfig(tilt_db=0.0))
+    tilted = augment(clips, labels, clips, labels, np.random.default_rng(1), AugmentConfig(tilt_db=6.0))
+
+    def balance_db(x: np.ndarray) -> np.ndarray:  # high band against low band, per clip
+        power = np.abs(np.fft.rfft(x, axis=1)) ** 2
+        hz = np.fft.rfftfreq(x.shape[1], 1 / RATE)
+        return 10 * np.log10(power[:, hz > 4000].mean(1) / power[:, (hz > 100) & (hz < 250)].mean(1))
+
+    moved = balance_db(tilted) - balance_db(flat)
+    assert np.abs(moved).max() <= 6.0 * np.log2(16000 / 125) and np.abs(moved).max() > 10.0
+    assert (moved > 3).any() and (moved < -3).any()  # brighter and duller copies both
 
 
 def test_the_background_comes_from_clips_of_the_same_terrain_only() -> None:

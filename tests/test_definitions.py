@@ -176,6 +176,7 @@ def test_each_dagster_config_is_built_from_its_domain_settings_and_a_run_value_r
         assert domain_of(settings()) == domain, settings.__name__
     assert FusionSettings.model_fields["gate_chi2"].default == FusionConfig().gate_chi2
     assert domain_of(TrainingSettings(width=5, augment_probability=0.0)).cnn.width == 5
+    assert domain_of(ClassifierSettings(augment_tilt_db=1.5)).augment.tilt_db == 1.5
     assert domain_of(EvaluationSettings(short_iou_bound=0.3)).goals.iou == {**Goals().iou, "short": 0.3}
     assert domain_of(RouteMapSettings(long_resolution_m=2.0)).resolution_m == {**RouteMapConfig().resolution_m, "long": 2.0}
     with pytest.raises(pydantic.ValidationError):

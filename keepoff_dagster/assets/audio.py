@@ -67,6 +67,11 @@ TrainingSettings = settings(
             "share of training clips changed (speed-like resampling, background, gain); 0: none",
             {"ge": 0, "le": 1},
         ),
+        "augment_tilt_db": (
+            "augment.tilt_db",
+            "changed clips' spectra tilted by up to +- this, dB an octave about 1 kHz (a duller or brighter terrain); 0: none",
+            {"ge": 0},
+        ),
     },
 )
 

@@ -9,7 +9,11 @@ no session holds. Three changes make a clip sound like another moment of a drive
   and distractors with the label still true (the sessions hold no stretches without wheel
   sound, so the background cannot be the non-wheel sound alone);
 - resampling by a speed-like factor, which moves the tread tones, the motor's pitch and the
-  rate of the gravel's impulses together, as driving faster or slower would.
+  rate of the gravel's impulses together, as driving faster or slower would;
+- a spectral tilt, a duller or brighter sound of the same terrain: wet or worn, larger or smaller
+  stones, longer or shorter grass move a terrain's energy between low and high bands more than
+  they change its pattern (docs/audio.md: with the simulator's terrain characters on, the tilt
+  is what kept the worst drive's accuracy up).
 
 It is written here because no maintained library does these on batches of NumPy clips.
 """
@@ -19,6 +23,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from keepoff_dagster.formats.audio import PIPELINE_SAMPLE_RATE
 
 
 @dataclass(frozen=True)
@@ -30,6 +36,19 @@ class AugmentConfig:
     gain_change_db: float = 6.0  # a linear-in-dB ramp across the clip of up to +- this
     background_db: tuple[float, float] = (-12.0, -3.0)  # level of the clip beneath, relative to the clip
     stretch: tuple[float, float] = (0.8, 1.25)  # resampling factor, drawn evenly on a log scale
+    tilt_db: float = 3.0  # the spectrum tilted by up to +- this, dB an octave about TILT_PIVOT_HZ; 0: none
+
+
+TILT_PIVOT_HZ, TILT_FLOOR_HZ = 1000.0, 50.0  # the tilt's 0 dB point, and the frequency below which it stays flat
+
+
+def tilt(clips: np.ndarray, slopes_db: np.ndarray, sample_rate: int) -> np.ndarray:
+    """clips [n, samples] with each spectrum tilted by its `slopes_db` [n], dB an octave about TILT_PIVOT_HZ (flat below
+    TILT_FLOOR_HZ, so the tilt adds no rumble): float32."""
+    hz = np.fft.rfftfreq(clips.shape[1], 1 / sample_rate)
+    octaves = np.log2(np.maximum(hz, TILT_FLOOR_HZ) / TILT_PIVOT_HZ)
+    gain = 10 ** (slopes_db[:, None] * octaves[None, :] / 20)
+    return np.fft.irfft(np.fft.rfft(clips, axis=1) * gain, n=clips.shape[1], axis=1).astype(np.float32)
 
 
 def resample(clips: np.ndarray, factors: np.ndarray) -> np.ndarray:
@@ -55,6 +74,7 @@ def augment(
     pool_labels: np.ndarray,
     rng: np.random.Generator,
     config: AugmentConfig,
+    sample_rate: int = PIPELINE_SAMPLE_RATE,
 ) -> np.ndarray:
     """A changed copy of every clip [n, samples] (float32); its background is a `pool` clip of the same label."""
     n, length = clips.shape
@@ -69,4 +89,7 @@ def augment(
     background *= rms / (np.sqrt(np.mean(background**2, axis=1, keepdims=True)) + 1e-9)
     background *= 10 ** (rng.uniform(*config.background_db, (n, 1)) / 20)
     ramp = np.linspace(0.0, 1.0, length, dtype=np.float32)[None, :] * rng.uniform(-1, 1, (n, 1)).astype(np.float32)
-    return (stretched + background) * 10 ** (ramp * config.gain_change_db / 20)
+    changed = (stretched + background) * 10 ** (ramp * config.gain_change_db / 20)
+    if config.tilt_db <= 0:
+        return changed
+    return tilt(changed, rng.uniform(-config.tilt_db, config.tilt_db, n), sample_rate)
