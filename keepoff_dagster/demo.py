@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import os
+import resource
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -295,6 +296,13 @@ def _names(assets: list[AssetsDefinition]) -> str:
     return ", ".join(a.key.to_user_string() for a in assets)
 
 
+def peak_memory_line() -> str:
+    """This pass's peak resident memory in the demo's process, where every run executes (issue 42 watches that it does not
+    grow). The simulator's workers fork from a server of their own and are not counted: bench/simulator.py measures them."""
+    peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
+    return f"peak resident memory of this pass: {peak_mib:.0f} MiB in the demo's process"
+
+
 def main() -> int:
     lake_root = default_lake_root()
     if is_remote(lake_root) and not os.environ.get("DAGSTER_HOME"):
@@ -335,6 +343,7 @@ def main() -> int:
     )
     for line in summary_lines(read_report(instance), where):  # read from the instance: the same after a no-op pass
         print(line)
+    print(peak_memory_line())
     return 0
 
 

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pydantic
 import pytest
@@ -215,3 +216,16 @@ def test_how_not_what_is_marked_on_the_settings_that_change_only_the_speed() -> 
     simulated = defs.get_assets_def("simulated_recordings")
     assert resolved_config(simulated, {"workers": 1}) == resolved_config(simulated, {"workers": 2})
     assert resolved_config(simulated, {"seed": 1}) != resolved_config(simulated, {"seed": 0})
+
+
+def test_the_demos_memory_line_counts_what_its_process_has_touched() -> None:
+    """`make demo` ends with its process's peak resident memory (issue 42): in MiB, at least an array just touched."""
+    import re
+
+    from keepoff_dagster.demo import peak_memory_line
+
+    touched = np.ones(64 * 2**20, dtype=np.uint8)  # 64 MiB, every page written
+    line = peak_memory_line()
+    assert touched.sum() == 64 * 2**20
+    (mib,) = re.fullmatch(r"peak resident memory of this pass: (\d+) MiB in the demo's process", line).groups()
+    assert 64 <= int(mib) < 64 * 1024
