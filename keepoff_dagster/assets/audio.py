@@ -177,7 +177,7 @@ mel_spectrograms = _feature_asset("mel", "mel_spectrograms", "mel spectrograms")
 gammatonegrams = _feature_asset("gammatone", "gammatonegrams", "gammatonegrams")
 
 
-@versioned_asset(group_name="audio", code_version="3", kinds={"parquet"})  # 3: the augmentation's spectral tilt
+@versioned_asset(group_name="audio", code_version="2", kinds={"parquet"})
 def audio_feature_comparison(
     context: AssetExecutionContext,
     config: ComparisonSettings,
@@ -226,8 +226,7 @@ def audio_feature_comparison(
     )
 
 
-# 4: the augmentation's spectral tilt
-@versioned_asset(group_name="audio", code_version="4", kinds={"pytorch", "mlflow"}, io_manager_key="model_io_manager")
+@versioned_asset(group_name="audio", code_version="3", kinds={"pytorch", "mlflow"}, io_manager_key="model_io_manager")
 def audio_terrain_classifier(
     context: AssetExecutionContext,
     config: ClassifierSettings,
