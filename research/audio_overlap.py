@@ -27,7 +27,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from keepoff_dagster.audio.augment import AugmentConfig
 from keepoff_dagster.formats import TERRAINS, discover_recordings
 from keepoff_dagster.formats.catalogue import catalogued_sessions
 from keepoff_dagster.presets import simulation
@@ -133,9 +132,7 @@ def main() -> None:
     parser.add_argument("--features", nargs="+", default=["stft", "mel", "gammatone"])
     parser.add_argument("--clip-lengths", type=float, nargs="+", default=[0.25, 0.5, 1.0])
     parser.add_argument("--epochs", type=int, default=20)
-    parser.add_argument(
-        "--tilt-db", type=float, default=AugmentConfig().tilt_db, help="augmented copies tilted by up to +- this, dB an octave"
-    )
+    parser.add_argument("--tilt-db", type=float, default=3.0, help="augmented copies tilted by up to +- this, dB an octave")
     parser.add_argument("--set", dest="overrides", action="append", default=[], type=parse_override)
     args = parser.parse_args()
     overrides = dict(args.overrides)
