@@ -80,7 +80,7 @@ study: demo
 	  $(BIN)/python -m keepoff_dagster.demo
 	$(BIN)/python research/route_study.py --lake $(LAKE) --lake $(STUDY_LAKE) $(STUDY_ARGS)
 
-# The benchmarks also time the CPU inference runtimes (the `bench` extra: ONNX Runtime, OpenVINO), installed here only.
+# The benchmarks also time ONNX Runtime beside the product's OpenVINO (the `bench` extra), installed here only.
 bench: $(STAMP)
 	VIRTUAL_ENV=$(CURDIR)/$(VENV) $(BIN)/uv pip install -q --python $(BIN)/python -c constraints.txt -e '.[dev,bench]'
 	@set -e; for script in $(filter-out bench/timing.py,$(wildcard bench/*.py)); do echo "== $$script"; $(BIN)/python $$script; done

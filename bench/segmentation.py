@@ -3,9 +3,10 @@ memory, and the decisions' agreement with plain PyTorch.
 
 Runtimes: plain PyTorch (eval, inference_mode), channels-last memory format, a frozen TorchScript trace
 (torch.jit.freeze + optimize_for_inference, which folds batch norm into the convolutions), ONNX Runtime (the model
-exported by torch.onnx) and OpenVINO (openvino.convert_model of the module); the last two are the `bench` extra
-(`make bench` installs it). Each runtime and width runs in its own subprocess, so that its peak resident memory
-(ru_maxrss, Python and the runtime included) is its own and no runtime's thread pool slows another's. The model is
+exported by torch.onnx; the `bench` extra, which `make bench` installs) and OpenVINO, compiled as the product compiles
+it (`segmentation/runtime.py`, where a batch of scans pays for it). Each runtime and width runs in its own subprocess, so
+that its peak resident memory (ru_maxrss, Python and the runtime included) is its own and no runtime's thread pool slows
+another's. The model is
 the data lake's stage-2 model when there is one (the agreement then is on its test scans at its training width, and
 their route IoU is shown), else a freshly initialised demo-sized U-Net on random scans (speed and agreement only).
 """
@@ -64,14 +65,11 @@ def prepare(model: torch.nn.Module, runtime: str, width: int) -> tuple[Callable[
             options.intra_op_num_threads, options.inter_op_num_threads = THREADS, 1
             session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         return (lambda x: session.run(None, {"scan": x})[0]), time.perf_counter() - started
-    if runtime == "openvino":
-        import openvino
+    if runtime == "openvino":  # the product's runtime (segmentation/runtime.py), as it compiles the model
+        from keepoff_dagster.segmentation.runtime import compile_unet
 
-        converted = openvino.convert_model(model, example_input=example, input=[(-1, 1, width, width)])
-        compiled = openvino.Core().compile_model(
-            converted, "CPU", {"INFERENCE_NUM_THREADS": THREADS, "INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY"}
-        )
-        return (lambda x: compiled(x)[0]), time.perf_counter() - started
+        compiled = compile_unet(model, width, width)
+        return (lambda x: compiled(torch.from_numpy(x)).numpy()), time.perf_counter() - started
     if runtime == "channels_last":
         fast = model.to(memory_format=torch.channels_last)
         return (lambda x: fast(torch.from_numpy(x).contiguous(memory_format=torch.channels_last)).numpy()), 0.0

@@ -219,6 +219,7 @@ def _segment(args: argparse.Namespace) -> int:
     from keepoff_dagster.formats.png import encode_image
     from keepoff_dagster.segmentation.decision import mode_cut
     from keepoff_dagster.segmentation.inference import segment
+    from keepoff_dagster.segmentation.runtime import for_scans
     from keepoff_dagster.segmentation.unet import from_artifact, load_artifact
     from keepoff_dagster.viz import overlay
 
@@ -240,6 +241,8 @@ def _segment(args: argparse.Namespace) -> int:
     if not model_path.exists():
         raise RefusedError(f"{model_path}: no model (materialise stage2_route_model or pass --model)")
     model, config = from_artifact(load_artifact(model_path))
+    width, views = int(config["train_width"]), int(config.get("views", 1))
+    model = for_scans(model, "cpu", width, width, pixels=len(scans) * width**2 * views)  # the scans segmented one by one
     cut = mode_cut(config.get("route_cuts"), args.range_mode or sequence_mode or RANGE_MODES[0])
     started = time.perf_counter()
     route_share, bad, written, renamed = [], [], {}, []
@@ -254,14 +257,7 @@ def _segment(args: argparse.Namespace) -> int:
             if path.stem != str(scan.timestamp_us):
                 renamed.append(f"{path.name} -> {scan.timestamp_us}.png")
             mask, image = segment(
-                model,
-                int(config["train_width"]),
-                scan,
-                range_resolution,
-                args.cart_width,
-                args.cart_resolution,
-                views=int(config.get("views", 1)),
-                cut=cut,
+                model, width, scan, range_resolution, args.cart_width, args.cart_resolution, views=views, cut=cut
             )
             write_mask(staging / f"{scan.timestamp_us}.png", mask)
             overlay_png = encode_image(overlay(image, mask)[:, :, ::-1], "the overlay")  # RGB -> BGR

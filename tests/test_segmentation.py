@@ -224,3 +224,36 @@ def test_predictions_scale_up_before_the_decision_and_the_goals_are_each_checked
     ]
     over = goals["goal"] == "route IoU, short range, over the best single threshold"
     assert goals.loc[over, "bound"].item() == pytest.approx(0.39)
+
+
+def test_openvino_decides_as_pytorch_and_runs_where_the_scans_pay_for_its_compile(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The CPU runtime (segmentation/runtime.py): the same logits as the module to float32 rounding, so the same
+    decisions; `predict` and the pseudo-labels take it only for work above COMPILE_PAYS_PIXELS; new weights, a new
+    compile."""
+    from keepoff_dagster.segmentation import runtime
+    from keepoff_dagster.segmentation.pseudo import pseudo_label_scans
+    from keepoff_dagster.segmentation.training import predict
+
+    torch.manual_seed(0)
+    model = UNet(UNetConfig(depth=2, width=4)).eval()
+    images = normalise(np.random.default_rng(0).integers(0, 256, (4, 64, 64)).astype(np.uint8))
+    x = torch.from_numpy(images[:, None])
+    with torch.no_grad():
+        assert torch.allclose(runtime.compile_unet(model, 64, 64)(x), model(x), atol=1e-4)
+    monkeypatch.setattr(runtime, "_COMPILED", type(runtime._COMPILED)())
+    by_torch = predict(model, images, views=4)  # 64 x 64 x 4 x 4 pixels: far below what pays
+    assert not runtime._COMPILED
+    monkeypatch.setattr(runtime, "COMPILE_PAYS_PIXELS", 0)
+    by_openvino = predict(model, images, views=4)
+    assert list(runtime._COMPILED) == [(runtime.weights_digest(model), 64, 64, torch.get_num_threads())]
+    np.testing.assert_allclose(by_openvino, by_torch, atol=1e-5)
+    assert np.mean((by_openvino >= 0.5) == (by_torch >= 0.5)) >= 0.999
+
+    scan = np.random.default_rng(1).integers(0, 256, (1, 64, 64)).astype(np.uint8)
+    scans = ScanSet(np.array(["a"]), np.arange(1), np.array(["short"]), scan, np.full_like(scan, 255), None, None)
+    pseudo_label_scans(model, scans, PseudoLabelConfig(tile=16, stride=8, rotations=2), np.random.default_rng(0))
+    assert (runtime.weights_digest(model), 16, 16, torch.get_num_threads()) in runtime._COMPILED  # the tiles' shape
+    with torch.no_grad():
+        next(model.parameters()).add_(0.1)  # trained further: compiled again, not the old weights found
+    predict(model, images)
+    assert len({key[0] for key in runtime._COMPILED}) == 2

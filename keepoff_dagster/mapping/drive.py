@@ -21,6 +21,7 @@ from keepoff_dagster.radar.motion import radar_poses
 from keepoff_dagster.radar.scans import compensated_scan, resize_mask
 from keepoff_dagster.segmentation.decision import mode_cut, recentred
 from keepoff_dagster.segmentation.inference import route_probability
+from keepoff_dagster.segmentation.runtime import for_scans
 from keepoff_dagster.segmentation.unet import UNet
 from keepoff_dagster.viz import route_map_png
 
@@ -96,6 +97,7 @@ def map_drive(
     truth = truth_on_map(route_map, world) if world is not None else None
     shadows = ShadowTally(shadow_depth_m, config.route_threshold)
     cut = mode_cut(route_cuts, radar.range_mode)
+    model = for_scans(model, device, train_width, train_width, pixels=len(stamps) * train_width**2 * views)  # the drive's
     for start in range(0, len(stamps), batch_size):
         batch = [int(t) for t in stamps[start : start + batch_size]]
         compensated = [compensated_scan(sequence.read_scan(t), sequence, fused, cartesian) for t in batch]

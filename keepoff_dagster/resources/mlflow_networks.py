@@ -23,6 +23,11 @@ def network_of(artifact: dict, path: str = "network.pt") -> tuple[str, torch.nn.
 
 @torch.no_grad()
 def probabilities(kind: str, network: torch.nn.Module, batch: np.ndarray) -> np.ndarray:
+    """The network's probabilities of a batch; a route batch large enough to pay for it runs through OpenVINO."""
+    if kind == "route":
+        from keepoff_dagster.segmentation.runtime import for_scans
+
+        network = for_scans(network, "cpu", *batch.shape[-2:], pixels=batch.size)
     logits = network.eval()(torch.from_numpy(np.ascontiguousarray(batch, dtype=np.float32)))
     return (torch.sigmoid(logits)[:, 0] if kind == "route" else torch.softmax(logits, dim=1)).numpy()
 

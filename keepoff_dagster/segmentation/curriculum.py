@@ -22,6 +22,7 @@ from keepoff_dagster.formats.sequence import RANGE_MODES
 from keepoff_dagster.segmentation.config import CurriculumConfig
 from keepoff_dagster.segmentation.decision import ShareCuts
 from keepoff_dagster.segmentation.parallel import World, distribute
+from keepoff_dagster.segmentation.runtime import for_scans
 from keepoff_dagster.segmentation.training import Checkpoint, new_model, predict, train_stage
 from keepoff_dagster.segmentation.unet import from_artifact, to_artifact
 
@@ -110,9 +111,10 @@ def train_curriculum(
         done += stage.iterations
     modes = list(groups) if groups is not None else [RANGE_MODES[0]] * len(images)
     counter = ShareCuts(config.route_share)
+    scoring = for_scans(model, device, *images.shape[-2:], pixels=images.size * config.views)  # all the chunks' work
     for start in range(0, len(images), CUT_BATCH):  # predict leaves the model on the CPU
         chunk = slice(start, start + CUT_BATCH)
-        counter.add(predict(model, images[chunk], device=device, views=config.views), modes[chunk])
+        counter.add(predict(scoring, images[chunk], device=device, views=config.views), modes[chunk])
     cuts = counter.cuts()
     if groups is None:
         cuts = dict.fromkeys(RANGE_MODES, cuts[RANGE_MODES[0]])

@@ -11,12 +11,13 @@ from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.formats.radar import RadarScan
 from keepoff_dagster.segmentation.data import normalise
 from keepoff_dagster.segmentation.decision import UNCUT
+from keepoff_dagster.segmentation.runtime import CompiledUNet
 from keepoff_dagster.segmentation.training import predict
 from keepoff_dagster.segmentation.unet import UNet
 
 
 def segment(
-    model: UNet,
+    model: UNet | CompiledUNet,
     train_width: int,
     scan: RadarScan,
     range_resolution: float,
@@ -44,7 +45,7 @@ def segment(
 
 
 def route_probability(
-    model: UNet,
+    model: UNet | CompiledUNet,
     train_width: int,
     images: np.ndarray,
     device: torch.device | str = "cpu",

@@ -23,6 +23,7 @@ from keepoff_dagster.radar.labels import label_precision, summarise_precision
 from keepoff_dagster.radar.shards import png_bytes
 from keepoff_dagster.segmentation.config import PseudoLabelConfig
 from keepoff_dagster.segmentation.data import ScanSet, normalise
+from keepoff_dagster.segmentation.runtime import CompiledUNet, for_scans
 from keepoff_dagster.segmentation.unet import UNet
 
 
@@ -37,7 +38,7 @@ def _rotate(x: torch.Tensor, angle: float, mode: str) -> torch.Tensor:
 
 
 @torch.no_grad()
-def tiled_probability(model: UNet, image: torch.Tensor, tile: int, stride: int, batch: int = 64) -> torch.Tensor:
+def tiled_probability(model: UNet | CompiledUNet, image: torch.Tensor, tile: int, stride: int, batch: int = 64) -> torch.Tensor:
     """Route probability [1, 1, W, W] of one normalised scan from overlapping tiles (overlaps averaged)."""
     width = image.shape[-1]
     pad = (-(width - tile)) % stride
@@ -54,7 +55,11 @@ def tiled_probability(model: UNet, image: torch.Tensor, tile: int, stride: int, 
 
 @torch.no_grad()
 def pseudo_probability(
-    model: UNet, image: np.ndarray, config: PseudoLabelConfig, rng: np.random.Generator, device: torch.device | str = "cpu"
+    model: UNet | CompiledUNet,
+    image: np.ndarray,
+    config: PseudoLabelConfig,
+    rng: np.random.Generator,
+    device: torch.device | str = "cpu",
 ) -> np.ndarray:
     """Rotation-averaged tiled route probability [W, W] of one normalised scan, computed on `device`."""
     model.eval().to(device)
@@ -126,6 +131,9 @@ def pseudo_label_scans(
     """
     images = normalise(scans.images)
     width = scans.images.shape[-1]
+    tiles = (-(-(width - config.tile) // config.stride) + 1) ** 2  # a scan's tiles, its padding included
+    work = len(scans) * max(config.rotations, 1) * tiles * config.tile**2
+    model = for_scans(model.eval(), device, config.tile, config.tile, pixels=work)  # OpenVINO where the tiles pay for it
 
     def own(k: int) -> tuple[np.ndarray, np.ndarray]:
         """The scan's own probability and merged labels (the progress counts these, the costly part)."""

@@ -18,6 +18,7 @@ from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.segmentation.augment import CropSampler
 from keepoff_dagster.segmentation.config import VIEWS, StageConfig, UNetConfig
 from keepoff_dagster.segmentation.parallel import global_mean, global_total, global_weighted_mean, mean_over_ranks
+from keepoff_dagster.segmentation.runtime import CompiledUNet, for_scans  # OpenVINO where scans pay
 from keepoff_dagster.segmentation.unet import UNet
 
 UNLABELLED = 2  # inside the training views only: a pixel of the scan that no source labelled
@@ -275,12 +276,13 @@ def _view(x: torch.Tensor, k: int, inverse: bool = False) -> torch.Tensor:
 
 @torch.no_grad()
 def predict(
-    model: UNet, images: np.ndarray, batch_size: int = 8, device: torch.device | str = "cpu", views: int = 1
+    model: UNet | CompiledUNet, images: np.ndarray, batch_size: int = 8, device: torch.device | str = "cpu", views: int = 1
 ) -> np.ndarray:
     """Route probabilities [n, W, W] float32 of normalised whole scans, computed on `device`, averaged over `views`
     exact rotations and mirrorings of each scan (1: the scan alone; the radar sees a path the same at any heading)."""
     if views not in VIEWS:
         raise ValueError(f"views must be one of {VIEWS}, not {views}")
+    model = for_scans(model.eval(), device, *images.shape[-2:], pixels=images.size * views)
     model.eval().to(device)
     out = []
     for start in range(0, len(images), batch_size):

@@ -1,0 +1,97 @@
+"""The route U-Net on the CPU through OpenVINO, where a batch of scans pays for compiling it.
+
+PyTorch trains the model and stays the runtime elsewhere: on another device, for work too small to pay for the
+compile (`COMPILE_PAYS_PIXELS`), and where OpenVINO is not installed. bench/segmentation.py times both side by side
+(issue 42): OpenVINO ran the demo-size U-Net 1.8 to 3.0 times as fast as plain PyTorch on this 2-core machine, and
+ONNX Runtime, measured beside it, was slower and took more memory and longer to make. A compiled model is made from
+the model's weights once a process for each input shape, and found again by a digest of the weights (a model trained
+further is compiled anew).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import warnings
+from collections import OrderedDict
+
+import numpy as np
+import torch
+
+from keepoff_dagster.segmentation.unet import UNet
+
+# Compiling takes about 3 s on this machine and saves about 0.25 us a scan pixel against PyTorch (bench/segmentation.py,
+# 256 and 512 pixels): it pays from about 12 million pixels (x views, x rotations), some 180 scans of 256 x 256.
+COMPILE_PAYS_PIXELS = 12_000_000
+KEPT = 8  # compiled models kept a process (each a few MB): the last ones asked for
+_COMPILED: OrderedDict[tuple, CompiledUNet] = OrderedDict()
+
+
+class CompiledUNet:
+    """A route U-Net compiled by OpenVINO for this CPU, called as the module is: [n, 1, H, W] float32 to logits.
+
+    `eval`, `to` and `cpu` are there so that code written for the module runs it unchanged (it lives on the CPU)."""
+
+    def __init__(self, compiled: object) -> None:
+        self._compiled = compiled
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.from_numpy(np.asarray(self._compiled(x.contiguous().numpy())[0]))
+
+    def eval(self) -> CompiledUNet:
+        return self
+
+    def to(self, device: torch.device | str) -> CompiledUNet:
+        if torch.device(device).type != "cpu":
+            raise ValueError(f"a model compiled for the CPU cannot run on {device}")
+        return self
+
+    def cpu(self) -> CompiledUNet:
+        return self
+
+
+def openvino_installed() -> bool:
+    return importlib.util.find_spec("openvino") is not None
+
+
+def weights_digest(model: torch.nn.Module) -> str:
+    """A digest of the module's parameters and buffers, in order: the same weights, the same digest."""
+    digest = hashlib.sha256()
+    for name, tensor in model.state_dict().items():
+        digest.update(name.encode())
+        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+def compile_unet(model: UNet, height: int, width: int) -> CompiledUNet:
+    """`model` (in eval mode) compiled by OpenVINO for inputs [any n, 1, height, width] on torch's thread count, float32
+    throughout (the decisions as PyTorch's: bench/segmentation.py and tests/test_segmentation.py measure them)."""
+    import openvino
+
+    threads = torch.get_num_threads()
+    key = (weights_digest(model), height, width, threads)
+    if key in _COMPILED:
+        _COMPILED.move_to_end(key)
+        return _COMPILED[key]
+    model.eval().cpu()
+    with torch.no_grad(), warnings.catch_warnings():  # OpenVINO traces with torch.jit, which torch calls deprecated
+        warnings.filterwarnings("ignore", message=r"`torch\.jit\.trace", category=DeprecationWarning)
+        converted = openvino.convert_model(model, example_input=torch.zeros(1, 1, height, width), input=[(-1, 1, height, width)])
+    settings = {"INFERENCE_NUM_THREADS": threads, "INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY"}
+    _COMPILED[key] = CompiledUNet(openvino.Core().compile_model(converted, "CPU", settings))
+    while len(_COMPILED) > KEPT:
+        _COMPILED.popitem(last=False)
+    return _COMPILED[key]
+
+
+def for_scans(
+    model: UNet | CompiledUNet, device: torch.device | str, height: int, width: int, pixels: int
+) -> UNet | CompiledUNet:
+    """What to run `model` with over `pixels` input pixels of [height, width] inputs on `device`: the compiled model on
+    the CPU where the work pays for compiling it and OpenVINO is installed, else the module itself (or a model already
+    compiled: a caller that knew the whole work compiled it)."""
+    if isinstance(model, CompiledUNet) or torch.device(device).type != "cpu":
+        return model
+    if pixels < COMPILE_PAYS_PIXELS or not openvino_installed():
+        return model
+    return compile_unet(model, height, width)
