@@ -97,7 +97,8 @@ def map_drive(
     truth = truth_on_map(route_map, world) if world is not None else None
     shadows = ShadowTally(shadow_depth_m, config.route_threshold)
     cut = mode_cut(route_cuts, radar.range_mode)
-    model = for_scans(model, device, train_width, train_width, pixels=len(stamps) * train_width**2 * views)  # the drive's
+    # compiled once for the whole drive's scans, where they pay for it, then segmented a batch at a time
+    model = for_scans(model, device, train_width, train_width, pixels=len(stamps) * train_width**2 * views)
     for start in range(0, len(stamps), batch_size):
         batch = [int(t) for t in stamps[start : start + batch_size]]
         compensated = [compensated_scan(sequence.read_scan(t), sequence, fused, cartesian) for t in batch]

@@ -2,8 +2,9 @@
 
 PyTorch trains the model and stays the runtime elsewhere: on another device, for work too small to pay for the
 compile (`COMPILE_PAYS_PIXELS`), and where OpenVINO is not installed. bench/segmentation.py times both side by side
-(issue 42): OpenVINO ran the demo-size U-Net 1.8 to 3.0 times as fast as plain PyTorch on this 2-core machine, and
-ONNX Runtime, measured beside it, was slower and took more memory and longer to make. A compiled model is made from
+(issue 42): OpenVINO ran the demo's stage-2 model 2.1 to 2.9 times as fast as plain PyTorch on this 2-core machine,
+deciding every pixel of its test scans alike; ONNX Runtime, measured beside it, was slower, took more memory and took
+three times as long to make. A compiled model is made from
 the model's weights once a process for each input shape, and found again by a digest of the weights (a model trained
 further is compiled anew).
 """
