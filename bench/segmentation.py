@@ -6,9 +6,9 @@ Runtimes: plain PyTorch (eval, inference_mode), channels-last memory format, a f
 exported by torch.onnx; the `bench` extra, which `make bench` installs) and OpenVINO, compiled as the product compiles
 it (`segmentation/runtime.py`, where a batch of scans pays for it). Each runtime and width runs in its own subprocess, so
 that its peak resident memory (ru_maxrss, Python and the runtime included) is its own and no runtime's thread pool slows
-another's. The model is
-the data lake's stage-2 model when there is one (the agreement then is on its test scans at its training width, and
-their route IoU is shown), else a freshly initialised demo-sized U-Net on random scans (speed and agreement only).
+another's. The model is the data lake's stage-2 model when there is one (the agreement then is on its test scans at its
+training width, and their route IoU is shown), else a freshly initialised demo-sized U-Net on random scans (speed and
+agreement only).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Training-time augmentation of wheel-microphone clips, on the waveform (before the features).
 
 The drives are harder than the terrain sessions: their speed, motor and levels combine in ways
-no session holds. Three changes make a clip sound like another moment of a drive:
+no session holds. Four changes make a clip sound like another moment of a drive:
 
 - a gain change across the clip (a plain gain would be removed by the features' per-clip
   standardisation; a change within the clip, or under the background below, is not);

@@ -133,7 +133,7 @@ def pseudo_label_scans(
     width = scans.images.shape[-1]
     tiles = (-(-(width - config.tile) // config.stride) + 1) ** 2  # a scan's tiles, its padding included
     work = len(scans) * max(config.rotations, 1) * tiles * config.tile**2
-    model = for_scans(model.eval(), device, config.tile, config.tile, pixels=work)  # OpenVINO where the tiles pay for it
+    model = for_scans(model, device, config.tile, config.tile, pixels=work)  # OpenVINO where the tiles pay for it
 
     def own(k: int) -> tuple[np.ndarray, np.ndarray]:
         """The scan's own probability and merged labels (the progress counts these, the costly part)."""

@@ -11,6 +11,7 @@ further is compiled anew).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib.util
 import warnings
@@ -51,6 +52,7 @@ class CompiledUNet:
         return self
 
 
+@functools.cache  # looked up once a process: every prediction asks
 def openvino_installed() -> bool:
     return importlib.util.find_spec("openvino") is not None
 

@@ -282,7 +282,7 @@ def predict(
     exact rotations and mirrorings of each scan (1: the scan alone; the radar sees a path the same at any heading)."""
     if views not in VIEWS:
         raise ValueError(f"views must be one of {VIEWS}, not {views}")
-    model = for_scans(model.eval(), device, *images.shape[-2:], pixels=images.size * views)
+    model = for_scans(model, device, *images.shape[-2:], pixels=images.size * views)
     model.eval().to(device)
     out = []
     for start in range(0, len(images), batch_size):
