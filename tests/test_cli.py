@@ -23,6 +23,15 @@ def test_help_lists_the_commands_of_formats_section_6() -> None:
         assert command in done.stdout
 
 
+def test_a_process_that_segments_scans_imports_no_table_library() -> None:
+    """What a fresh process imports (so a process): the readers of scans and sequences and the route U-Net's inference
+    leave pandas and pyarrow (80 MiB of peak memory and 0.4 s) to the code that reads or writes a table."""
+    modules = "keepoff_dagster.cli keepoff_dagster.formats keepoff_dagster.segmentation.inference keepoff_dagster.sim.config"
+    code = f"import sys; [__import__(m) for m in {modules.split()!r}]; print(sorted({{'pandas', 'pyarrow'}} & set(sys.modules)))"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "[]"
+
+
 def test_evaluate_scores_masks_matched_by_name_as_json(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     truth, predicted = tmp_path / "gt", tmp_path / "pred"
     truth_mask = np.array([[1, 1, 0, 0], [255, 255, 0, 1]], np.uint8)

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-
-import pandas as pd
+from typing import TYPE_CHECKING
 
 from keepoff_dagster.formats.audio import wav_info
 from keepoff_dagster.formats.errors import BadDataError
 from keepoff_dagster.formats.files import source
 from keepoff_dagster.formats.sequence import TERRAINS, Sequence
+
+if TYPE_CHECKING:  # pandas is imported where a table is read or written: with pyarrow, 80 MiB and 0.4 s a process
+    import pandas as pd
 
 SPLITS = ("train", "test")
 CATALOGUE_COLUMNS = {
@@ -41,6 +43,8 @@ def discover_recordings(raw_root: str | os.PathLike[str]) -> tuple[pd.DataFrame,
     with one sequence_id) is left out and listed with its problem in the second frame, so one
     bad folder never hides the good ones.
     """
+    import pandas as pd  # lazily: see the module's imports
+
     root = source(raw_root)  # a local folder or a lake on an object store (the paths recorded are its URLs)
     rows: list[dict[str, object]] = []
     skipped: list[dict[str, str]] = []

@@ -7,10 +7,9 @@ import os
 from collections.abc import Iterator
 from functools import cached_property
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import TYPE_CHECKING, Any, Literal, get_args
 
 import numpy as np
-import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from keepoff_dagster.formats.audio import PIPELINE_SAMPLE_RATE, read_wav
@@ -19,6 +18,9 @@ from keepoff_dagster.formats.files import open_source, source, write_text_atomic
 from keepoff_dagster.formats.masks import read_mask
 from keepoff_dagster.formats.radar import RadarScan, read_radar_timestamps, read_scan
 from keepoff_dagster.formats.tables import read_gps, read_vo
+
+if TYPE_CHECKING:  # pandas is imported where a table is read or written: with pyarrow, 80 MiB and 0.4 s a process
+    import pandas as pd
 
 EARTH_RADIUS_M = 6_371_000.0
 MAX_FIX_DISTANCE_M = 50_000.0  # a park drive stays within a few km of its origin; 50 km leaves room for any drive
@@ -232,6 +234,8 @@ class Sequence:
 
 
 def _read_truth_csv(path: Path, columns: tuple[str, ...]) -> pd.DataFrame:
+    import pandas as pd  # lazily: see the module's imports
+
     try:
         with open_source(path) as file:
             frame = pd.read_csv(file)

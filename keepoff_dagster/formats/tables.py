@@ -5,12 +5,15 @@ from __future__ import annotations
 import logging
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from keepoff_dagster.formats.errors import BadDataError, warn_data
 from keepoff_dagster.formats.files import atomic_path, open_source
+
+if TYPE_CHECKING:  # pandas is imported where a table is read or written: with pyarrow, 80 MiB and 0.4 s a process
+    import pandas as pd
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +38,8 @@ VO_GAP_US = 1_000_000  # VO comes at 10 Hz or more: a second without a pose is a
 
 def _read_csv(path: str | os.PathLike[str], columns: tuple[str, ...], numeric_columns: tuple[str, ...]) -> pd.DataFrame:
     """Read a CSV, check that `columns` are there and that `numeric_columns` hold numbers (or NaN)."""
+    import pandas as pd  # lazily: see the module's imports
+
     try:
         with open_source(path) as file:
             frame = pd.read_csv(file, dtype={"utm_zone": "string"} if "utm_zone" in columns else None)

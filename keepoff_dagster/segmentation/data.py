@@ -11,8 +11,6 @@ import numpy as np
 from scipy import ndimage
 
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
-from keepoff_dagster.formats.shards import shard_dataset
-from keepoff_dagster.radar.shards import png_image
 
 
 @dataclass(frozen=True)
@@ -121,6 +119,10 @@ def load_scans(folders: list[Path], width: int | None) -> ScanSet:
         "hand_label_png",
         "undriven_png",
     ]
+    # the shards' readers (pyarrow, pandas: 80 MiB and 0.4 s) imported here, not by every user of `normalise`
+    from keepoff_dagster.formats.shards import shard_dataset
+    from keepoff_dagster.radar.shards import png_image
+
     dataset = shard_dataset(*folders)
     table = dataset.to_table(columns=columns).to_pandas() if dataset.files else None
     if table is None or table.empty:
