@@ -65,6 +65,7 @@ RUN_CONFIG = {
 REAL_SAMPLE = Path(__file__).resolve().parents[1] / ".." / "shared" / "real" / "oxford-radar-robotcar-sample"
 ROOT = Path(__file__).resolve().parents[1]
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # one test process a core (xdist): torch at one thread in each
+os.environ.setdefault("KEEPOFF_CACHE_DIR", str(ROOT / ".test-cache"))  # converted models: not in the user's ~/.cache
 
 
 @dataclass(frozen=True)

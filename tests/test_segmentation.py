@@ -257,3 +257,36 @@ def test_openvino_decides_as_pytorch_and_runs_where_the_scans_pay_for_its_compil
         next(model.parameters()).add_(0.1)  # trained further: compiled again, not the old weights found
     predict(model, images)
     assert len({key[0] for key in runtime._COMPILED}) == 2
+
+
+def test_a_converted_model_is_cached_by_its_weights_and_read_again_without_tracing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A later process finds OpenVINO's model of the same weights on disk and compiles it without tracing the module (the
+    frontend's 130 MiB of peak memory); a cached file that is not of these weights is converted again, with a warning."""
+    import openvino
+
+    from keepoff_dagster.segmentation import runtime
+
+    monkeypatch.setenv(runtime.CACHE_ENV, str(tmp_path))
+    torch.manual_seed(0)
+    model = UNet(UNetConfig(depth=2, width=4)).eval()
+    x = torch.from_numpy(normalise(np.random.default_rng(0).integers(0, 256, (2, 32, 32)).astype(np.uint8))[:, None])
+    monkeypatch.setattr(runtime, "_COMPILED", type(runtime._COMPILED)())
+    traced = runtime.compile_unet(model, 32, 32)(x)
+    cached = tmp_path / "openvino" / f"{runtime.weights_digest(model)}-32x32.xml"
+    assert sorted(p.name for p in cached.parent.iterdir()) == [cached.with_suffix(".bin").name, cached.name]
+
+    monkeypatch.setattr(runtime, "_COMPILED", type(runtime._COMPILED)())  # as a new process
+    with monkeypatch.context() as patched:
+        patched.setattr(openvino, "convert_model", lambda *args, **kwargs: pytest.fail("traced again"))
+        torch.testing.assert_close(runtime.compile_unet(model, 32, 32)(x), traced, rtol=0, atol=0)
+
+    other = UNet(UNetConfig(depth=2, width=4)).eval()  # other weights' model put where these weights' would be
+    runtime._converted(other, runtime.weights_digest(model) + "x", 32, 32)
+    for suffix in (".xml", ".bin"):
+        cached.with_name(f"{runtime.weights_digest(model)}x-32x32{suffix}").replace(cached.with_suffix(suffix))
+    monkeypatch.setattr(runtime, "_COMPILED", type(runtime._COMPILED)())
+    with pytest.warns(UserWarning, match="not a converted model of these weights"):
+        again = runtime.compile_unet(model, 32, 32)(x)
+    torch.testing.assert_close(again, traced, rtol=0, atol=0)

@@ -4,9 +4,11 @@ PyTorch trains the model and stays the runtime elsewhere: on another device, for
 compile (`COMPILE_PAYS_PIXELS`), and where OpenVINO is not installed. bench/segmentation.py times both side by side
 (issue 42): OpenVINO ran the demo's stage-2 model 2.1 to 2.9 times as fast as plain PyTorch on this 2-core machine,
 deciding every pixel of its test scans alike; ONNX Runtime, measured beside it, was slower, took more memory and took
-three times as long to make. A compiled model is made from
-the model's weights once a process for each input shape, and found again by a digest of the weights (a model trained
-further is compiled anew).
+three times as long to make. A compiled model is made from the model's weights once a process for each input shape,
+and found again by a digest of the weights (a model trained further is compiled anew). The model converted from PyTorch
+(OpenVINO's IR) is cached on disk by the same digest, so a later process reads it instead of tracing the module: the
+trace costs about 1.5 s and 130 MiB of peak memory (OpenVINO's PyTorch frontend), which `keepoff segment` over a short
+drive would otherwise pay every run.
 """
 
 from __future__ import annotations
@@ -14,8 +16,10 @@ from __future__ import annotations
 import functools
 import hashlib
 import importlib.util
+import os
 import warnings
 from collections import OrderedDict
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -26,6 +30,8 @@ from keepoff_dagster.segmentation.unet import UNet
 # 256 and 512 pixels): it pays from about 12 million pixels (x views, x rotations), some 180 scans of 256 x 256.
 COMPILE_PAYS_PIXELS = 12_000_000
 KEPT = 8  # compiled models kept a process (each a few MB): the last ones asked for
+CACHE_ENV = "KEEPOFF_CACHE_DIR"  # where converted models are kept; by default $XDG_CACHE_HOME/keepoff or ~/.cache/keepoff
+DIGEST_KEY = "keepoff_weights_digest"  # the converted model's record of the weights it was made from
 _COMPILED: OrderedDict[tuple, CompiledUNet] = OrderedDict()
 
 
@@ -66,22 +72,58 @@ def weights_digest(model: torch.nn.Module) -> str:
     return digest.hexdigest()
 
 
+def cache_folder() -> Path:
+    """Where converted models are kept: $KEEPOFF_CACHE_DIR, else the user's cache folder (XDG's rule)."""
+    if os.environ.get(CACHE_ENV):
+        return Path(os.environ[CACHE_ENV]) / "openvino"
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "keepoff" / "openvino"
+
+
+def _converted(model: UNet, digest: str, height: int, width: int) -> object:
+    """OpenVINO's model of `model` for inputs [any n, 1, height, width]: read from the cache where one made from these
+    weights is there, else traced from the module and cached (where the folder cannot be written, not cached)."""
+    import openvino
+
+    path = cache_folder() / f"{digest}-{height}x{width}.xml"
+    if path.is_file():
+        try:
+            cached = openvino.Core().read_model(path)
+            if cached.get_rt_info(DIGEST_KEY).astype(str) == digest:
+                return cached
+        except RuntimeError:  # unreadable, or made by a build that wrote no digest: made again below
+            pass
+        warnings.warn(f"{path}: not a converted model of these weights; converting again", stacklevel=3)
+    model.eval().cpu()
+    with torch.no_grad(), warnings.catch_warnings():  # OpenVINO traces with torch.jit, which torch calls deprecated
+        warnings.filterwarnings("ignore", message=r"`torch\.jit\.trace", category=DeprecationWarning)
+        converted = openvino.convert_model(model, example_input=torch.zeros(1, 1, height, width), input=[(-1, 1, height, width)])
+    converted.set_rt_info(digest, DIGEST_KEY)
+    partial = path.with_name(f"{path.stem}.{os.getpid()}.partial.xml")
+    try:  # the weights (.bin) put in place before the graph (.xml) that names them: a reader finds both or neither
+        path.parent.mkdir(parents=True, exist_ok=True)
+        openvino.save_model(converted, partial, compress_to_fp16=False)
+        os.replace(partial.with_suffix(".bin"), path.with_suffix(".bin"))
+        os.replace(partial, path)
+    except OSError:
+        partial.unlink(missing_ok=True)
+        partial.with_suffix(".bin").unlink(missing_ok=True)
+    return converted
+
+
 def compile_unet(model: UNet, height: int, width: int) -> CompiledUNet:
     """`model` (in eval mode) compiled by OpenVINO for inputs [any n, 1, height, width] on torch's thread count, float32
     throughout (the decisions as PyTorch's: bench/segmentation.py and tests/test_segmentation.py measure them)."""
     import openvino
 
     threads = torch.get_num_threads()
-    key = (weights_digest(model), height, width, threads)
+    digest = weights_digest(model)
+    key = (digest, height, width, threads)
     if key in _COMPILED:
         _COMPILED.move_to_end(key)
         return _COMPILED[key]
-    model.eval().cpu()
-    with torch.no_grad(), warnings.catch_warnings():  # OpenVINO traces with torch.jit, which torch calls deprecated
-        warnings.filterwarnings("ignore", message=r"`torch\.jit\.trace", category=DeprecationWarning)
-        converted = openvino.convert_model(model, example_input=torch.zeros(1, 1, height, width), input=[(-1, 1, height, width)])
     settings = {"INFERENCE_NUM_THREADS": threads, "INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY"}
-    _COMPILED[key] = CompiledUNet(openvino.Core().compile_model(converted, "CPU", settings))
+    compiled = openvino.Core().compile_model(_converted(model, digest, height, width), "CPU", settings)
+    _COMPILED[key] = CompiledUNet(compiled)
     while len(_COMPILED) > KEPT:
         _COMPILED.popitem(last=False)
     return _COMPILED[key]
