@@ -290,3 +290,8 @@ def test_a_converted_model_is_cached_by_its_weights_and_read_again_without_traci
     with pytest.warns(UserWarning, match="not a converted model of these weights"):
         again = runtime.compile_unet(model, 32, 32)(x)
     torch.testing.assert_close(again, traced, rtol=0, atol=0)
+
+    monkeypatch.setenv(runtime.CACHE_ENV, str(cached))  # a cache folder that cannot be made: compiled, nothing cached
+    monkeypatch.setattr(runtime, "_COMPILED", type(runtime._COMPILED)())
+    torch.testing.assert_close(runtime.compile_unet(model, 32, 32)(x), traced, rtol=0, atol=0)
+    assert sorted(p.name for p in cached.parent.iterdir()) == [cached.with_suffix(".bin").name, cached.name]

@@ -13,6 +13,7 @@ drive would otherwise pay every run.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import importlib.util
@@ -104,9 +105,10 @@ def _converted(model: UNet, digest: str, height: int, width: int) -> object:
         openvino.save_model(converted, partial, compress_to_fp16=False)
         os.replace(partial.with_suffix(".bin"), path.with_suffix(".bin"))
         os.replace(partial, path)
-    except OSError:
-        partial.unlink(missing_ok=True)
-        partial.with_suffix(".bin").unlink(missing_ok=True)
+    except (OSError, RuntimeError):  # RuntimeError: OpenVINO's own, for a folder it cannot write
+        for left in (partial, partial.with_suffix(".bin")):
+            with contextlib.suppress(OSError):
+                left.unlink(missing_ok=True)
     return converted
 
 
