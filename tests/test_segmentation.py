@@ -228,8 +228,8 @@ def test_predictions_scale_up_before_the_decision_and_the_goals_are_each_checked
 
 def test_openvino_decides_as_pytorch_and_runs_where_the_scans_pay_for_its_compile(monkeypatch: pytest.MonkeyPatch) -> None:
     """The CPU runtime (segmentation/runtime.py): the same logits as the module to float32 rounding, so the same
-    decisions; `predict` and the pseudo-labels take it only for work above COMPILE_PAYS_PIXELS; new weights, a new
-    compile."""
+    decisions; `predict` and the pseudo-labels take it only for work above COMPILE_PAYS_PIXELS; one compiled model
+    kept (each holds its intermediate tensors); new weights, a new compile."""
     from keepoff_dagster.segmentation import runtime
     from keepoff_dagster.segmentation.pseudo import pseudo_label_scans
     from keepoff_dagster.segmentation.training import predict
@@ -252,11 +252,13 @@ def test_openvino_decides_as_pytorch_and_runs_where_the_scans_pay_for_its_compil
     scan = np.random.default_rng(1).integers(0, 256, (1, 64, 64)).astype(np.uint8)
     scans = ScanSet(np.array(["a"]), np.arange(1), np.array(["short"]), scan, np.full_like(scan, 255), None, None)
     pseudo_label_scans(model, scans, PseudoLabelConfig(tile=16, stride=8, rotations=2), np.random.default_rng(0))
-    assert (runtime.weights_digest(model), 16, 16, torch.get_num_threads()) in runtime._COMPILED  # the tiles' shape
+    before = runtime.weights_digest(model)
+    assert list(runtime._COMPILED) == [(before, 16, 16, torch.get_num_threads())]  # the tiles' shape, the one kept
     with torch.no_grad():
         next(model.parameters()).add_(0.1)  # trained further: compiled again, not the old weights found
     predict(model, images)
-    assert len({key[0] for key in runtime._COMPILED}) == 2
+    assert list(runtime._COMPILED) == [(runtime.weights_digest(model), 64, 64, torch.get_num_threads())]
+    assert before != runtime.weights_digest(model)
 
 
 def test_a_converted_model_is_cached_by_its_weights_and_read_again_without_tracing(

@@ -4,8 +4,8 @@ PyTorch trains the model and stays the runtime elsewhere: on another device, for
 compile (`COMPILE_PAYS_PIXELS`), and where OpenVINO is not installed. bench/segmentation.py times both side by side
 (issue 42): OpenVINO ran the demo's stage-2 model 2.1 to 2.9 times as fast as plain PyTorch on this 2-core machine,
 deciding every pixel of its test scans alike; ONNX Runtime, measured beside it, was slower, took more memory and took
-three times as long to make. A compiled model is made from the model's weights once a process for each input shape,
-and found again by a digest of the weights (a model trained further is compiled anew). The model converted from PyTorch
+three times as long to make. The last model compiled is kept, one a process (for memory), and found
+again by a digest of its weights and the input shape (a model trained further is compiled anew). The model converted from PyTorch
 (OpenVINO's IR) is cached on disk by the same digest, so a later process reads it instead of tracing the module: the
 trace costs about 1.5 s and 130 MiB of peak memory (OpenVINO's PyTorch frontend), which `keepoff segment` over a short
 drive would otherwise pay every run.
@@ -19,7 +19,6 @@ import hashlib
 import importlib.util
 import os
 import warnings
-from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -30,10 +29,12 @@ from keepoff_dagster.segmentation.unet import UNet
 # Compiling takes about 3 s on this machine and saves about 0.25 us a scan pixel against PyTorch (bench/segmentation.py,
 # 256 and 512 pixels): it pays from about 12 million pixels (x views, x rotations), some 180 scans of 256 x 256.
 COMPILE_PAYS_PIXELS = 12_000_000
-KEPT = 8  # compiled models kept a process (each a few MB): the last ones asked for
 CACHE_ENV = "KEEPOFF_CACHE_DIR"  # where converted models are kept; by default $XDG_CACHE_HOME/keepoff or ~/.cache/keepoff
 DIGEST_KEY = "keepoff_weights_digest"  # the converted model's record of the weights it was made from
-_COMPILED: OrderedDict[tuple, CompiledUNet] = OrderedDict()
+# One compiled model a process, the last asked for: each holds the intermediate tensors of its last inputs (about 115 MB
+# at 8 x 4 views of 256 x 256), which eight kept models made 460 MB more than PyTorch's peak; another model is compiled
+# again from the disk cache in 0.2 s.
+_COMPILED: dict[tuple, CompiledUNet] = {}
 
 
 class CompiledUNet:
@@ -120,14 +121,10 @@ def compile_unet(model: UNet, height: int, width: int) -> CompiledUNet:
     threads = torch.get_num_threads()
     digest = weights_digest(model)
     key = (digest, height, width, threads)
-    if key in _COMPILED:
-        _COMPILED.move_to_end(key)
-        return _COMPILED[key]
-    settings = {"INFERENCE_NUM_THREADS": threads, "INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY"}
-    compiled = openvino.Core().compile_model(_converted(model, digest, height, width), "CPU", settings)
-    _COMPILED[key] = CompiledUNet(compiled)
-    while len(_COMPILED) > KEPT:
-        _COMPILED.popitem(last=False)
+    if key not in _COMPILED:
+        _COMPILED.clear()  # the model compiled before freed first: the two are never held at once
+        settings = {"INFERENCE_NUM_THREADS": threads, "INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY"}
+        _COMPILED[key] = CompiledUNet(openvino.Core().compile_model(_converted(model, digest, height, width), "CPU", settings))
     return _COMPILED[key]
 
 
