@@ -26,7 +26,7 @@ from keepoff_dagster.segmentation.training import (
     masked_loss,
     pu_loss,
 )
-from keepoff_dagster.segmentation.unet import UNet, UNetConfig, from_artifact, load_artifact, to_artifact
+from keepoff_dagster.segmentation.unet import UNet, UNetConfig, from_artifact, load_artifact, to_artifact, weights_digest
 
 
 def test_unet_keeps_the_size_and_round_trips_as_a_state_dict(tmp_path: Path) -> None:
@@ -228,8 +228,8 @@ def test_predictions_scale_up_before_the_decision_and_the_goals_are_each_checked
 
 def test_openvino_decides_as_pytorch_and_runs_where_the_scans_pay_for_its_compile(monkeypatch: pytest.MonkeyPatch) -> None:
     """The CPU runtime (segmentation/runtime.py): the same logits as the module to float32 rounding, so the same
-    decisions; `predict` and the pseudo-labels take it only for work above COMPILE_PAYS_PIXELS; one compiled model
-    kept (each holds its intermediate tensors); new weights, a new compile."""
+    decisions; `predict` and the pseudo-labels compile only for work above COMPILE_PAYS_PIXELS, the pseudo-labels for
+    the tiles' shape; a model trained further runs with its new weights, not the old ones found in the cache."""
     from keepoff_dagster.segmentation import runtime
     from keepoff_dagster.segmentation.pseudo import pseudo_label_scans
     from keepoff_dagster.segmentation.training import predict
@@ -240,32 +240,31 @@ def test_openvino_decides_as_pytorch_and_runs_where_the_scans_pay_for_its_compil
     x = torch.from_numpy(images[:, None])
     with torch.no_grad():
         assert torch.allclose(runtime.compile_unet(model, 64, 64)(x), model(x), atol=1e-4)
-    monkeypatch.setattr(runtime, "_COMPILED", type(runtime._COMPILED)())
+    compiled, compile_unet = [], runtime.compile_unet
+    monkeypatch.setattr(runtime, "compile_unet", lambda m, h, w: compiled.append((h, w)) or compile_unet(m, h, w))
     by_torch = predict(model, images, views=4)  # 64 x 64 x 4 x 4 pixels: far below what pays
-    assert not runtime._COMPILED
+    assert compiled == []
     monkeypatch.setattr(runtime, "COMPILE_PAYS_PIXELS", 0)
     by_openvino = predict(model, images, views=4)
-    assert list(runtime._COMPILED) == [(runtime.weights_digest(model), 64, 64, torch.get_num_threads())]
+    assert compiled == [(64, 64)]
     np.testing.assert_allclose(by_openvino, by_torch, atol=1e-5)
     assert np.mean((by_openvino >= 0.5) == (by_torch >= 0.5)) >= 0.999
 
     scan = np.random.default_rng(1).integers(0, 256, (1, 64, 64)).astype(np.uint8)
     scans = ScanSet(np.array(["a"]), np.arange(1), np.array(["short"]), scan, np.full_like(scan, 255), None, None)
     pseudo_label_scans(model, scans, PseudoLabelConfig(tile=16, stride=8, rotations=2), np.random.default_rng(0))
-    before = runtime.weights_digest(model)
-    assert list(runtime._COMPILED) == [(before, 16, 16, torch.get_num_threads())]  # the tiles' shape, the one kept
+    assert compiled[-1] == (16, 16)  # the tiles' shape
     with torch.no_grad():
-        next(model.parameters()).add_(0.1)  # trained further: compiled again, not the old weights found
-    predict(model, images)
-    assert list(runtime._COMPILED) == [(runtime.weights_digest(model), 64, 64, torch.get_num_threads())]
-    assert before != runtime.weights_digest(model)
+        next(model.parameters()).add_(0.1)  # trained further: converted again, not the old weights found
+        np.testing.assert_allclose(predict(model, images), torch.sigmoid(model(x))[:, 0].numpy(), atol=1e-5)
 
 
 def test_a_converted_model_is_cached_by_its_weights_and_read_again_without_tracing(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A later process finds OpenVINO's model of the same weights on disk and compiles it without tracing the module (the
-    frontend's 130 MiB of peak memory); a cached file that is not of these weights is converted again, with a warning."""
+    frontend's 130 MiB of peak memory); a cached file that is not of these weights is converted again, with a warning;
+    a cache folder that cannot be made caches nothing."""
     import openvino
 
     from keepoff_dagster.segmentation import runtime
@@ -274,26 +273,22 @@ def test_a_converted_model_is_cached_by_its_weights_and_read_again_without_traci
     torch.manual_seed(0)
     model = UNet(UNetConfig(depth=2, width=4)).eval()
     x = torch.from_numpy(normalise(np.random.default_rng(0).integers(0, 256, (2, 32, 32)).astype(np.uint8))[:, None])
-    monkeypatch.setattr(runtime, "_COMPILED", type(runtime._COMPILED)())
     traced = runtime.compile_unet(model, 32, 32)(x)
-    cached = tmp_path / "openvino" / f"{runtime.weights_digest(model)}-32x32.xml"
+    cached = tmp_path / "openvino" / f"{weights_digest(model.state_dict())}-32x32.xml"
     assert sorted(p.name for p in cached.parent.iterdir()) == [cached.with_suffix(".bin").name, cached.name]
 
-    monkeypatch.setattr(runtime, "_COMPILED", type(runtime._COMPILED)())  # as a new process
     with monkeypatch.context() as patched:
         patched.setattr(openvino, "convert_model", lambda *args, **kwargs: pytest.fail("traced again"))
         torch.testing.assert_close(runtime.compile_unet(model, 32, 32)(x), traced, rtol=0, atol=0)
 
     other = UNet(UNetConfig(depth=2, width=4)).eval()  # other weights' model put where these weights' would be
-    runtime._converted(other, runtime.weights_digest(model) + "x", 32, 32)
+    runtime._converted(other, weights_digest(model.state_dict()) + "x", 32, 32)
     for suffix in (".xml", ".bin"):
-        cached.with_name(f"{runtime.weights_digest(model)}x-32x32{suffix}").replace(cached.with_suffix(suffix))
-    monkeypatch.setattr(runtime, "_COMPILED", type(runtime._COMPILED)())
+        cached.with_name(f"{weights_digest(model.state_dict())}x-32x32{suffix}").replace(cached.with_suffix(suffix))
     with pytest.warns(UserWarning, match="not a converted model of these weights"):
         again = runtime.compile_unet(model, 32, 32)(x)
     torch.testing.assert_close(again, traced, rtol=0, atol=0)
 
     monkeypatch.setenv(runtime.CACHE_ENV, str(cached))  # a cache folder that cannot be made: compiled, nothing cached
-    monkeypatch.setattr(runtime, "_COMPILED", type(runtime._COMPILED)())
     torch.testing.assert_close(runtime.compile_unet(model, 32, 32)(x), traced, rtol=0, atol=0)
     assert sorted(p.name for p in cached.parent.iterdir()) == [cached.with_suffix(".bin").name, cached.name]

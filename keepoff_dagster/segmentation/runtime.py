@@ -1,21 +1,19 @@
 """The route U-Net on the CPU through OpenVINO, where a batch of scans pays for compiling it.
 
-PyTorch trains the model and stays the runtime elsewhere: on another device, for work too small to pay for the
-compile (`COMPILE_PAYS_PIXELS`), and where OpenVINO is not installed. bench/segmentation.py times both side by side
-(issue 42): OpenVINO ran the demo's stage-2 model 2.1 to 2.9 times as fast as plain PyTorch on this 2-core machine,
-deciding every pixel of its test scans alike; ONNX Runtime, measured beside it, was slower, took more memory and took
-three times as long to make. The last model compiled is kept, one a process (for memory), and found
-again by a digest of its weights and the input shape (a model trained further is compiled anew). The model converted from PyTorch
-(OpenVINO's IR) is cached on disk by the same digest, so a later process reads it instead of tracing the module: the
-trace costs about 1.5 s and 130 MiB of peak memory (OpenVINO's PyTorch frontend), which `keepoff segment` over a short
-drive would otherwise pay every run.
+PyTorch trains the model and stays the runtime elsewhere: on another device, for work too small to pay for the compile
+(`COMPILE_PAYS_PIXELS`), and where OpenVINO is not installed. bench/segmentation.py times both side by side (issue
+42): OpenVINO ran the demo's stage-2 model 2.1 to 2.9 times as fast as plain PyTorch on this 2-core machine, deciding
+every pixel of its test scans alike; ONNX Runtime, measured beside it, was slower, took more memory and took three
+times as long to make. The model converted from PyTorch (OpenVINO's IR) is cached on disk by a digest of its weights,
+so a later process reads it instead of tracing the module: the trace costs about 1.5 s and 130 MiB of peak memory
+(OpenVINO's PyTorch frontend), which `keepoff segment` over a short drive would otherwise pay every run. A compiled
+model lives as long as its caller holds it.
 """
 
 from __future__ import annotations
 
 import contextlib
 import functools
-import hashlib
 import importlib.util
 import os
 import warnings
@@ -24,17 +22,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from keepoff_dagster.segmentation.unet import UNet
+from keepoff_dagster.segmentation.unet import UNet, weights_digest
 
 # Compiling takes about 3 s on this machine and saves about 0.25 us a scan pixel against PyTorch (bench/segmentation.py,
 # 256 and 512 pixels): it pays from about 12 million pixels (x views, x rotations), some 180 scans of 256 x 256.
 COMPILE_PAYS_PIXELS = 12_000_000
 CACHE_ENV = "KEEPOFF_CACHE_DIR"  # where converted models are kept; by default $XDG_CACHE_HOME/keepoff or ~/.cache/keepoff
 DIGEST_KEY = "keepoff_weights_digest"  # the converted model's record of the weights it was made from
-# One compiled model a process, the last asked for: each holds the intermediate tensors of its last inputs (about 115 MB
-# at 8 x 4 views of 256 x 256), which eight kept models made 460 MB more than PyTorch's peak; another model is compiled
-# again from the disk cache in 0.2 s.
-_COMPILED: dict[tuple, CompiledUNet] = {}
 
 
 class CompiledUNet:
@@ -65,20 +59,27 @@ def openvino_installed() -> bool:
     return importlib.util.find_spec("openvino") is not None
 
 
-def weights_digest(model: torch.nn.Module) -> str:
-    """A digest of the module's parameters and buffers, in order: the same weights, the same digest."""
-    digest = hashlib.sha256()
-    for name, tensor in model.state_dict().items():
-        digest.update(name.encode())
-        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
-    return digest.hexdigest()
-
-
 def cache_folder() -> Path:
     """Where converted models are kept: $KEEPOFF_CACHE_DIR, else the user's cache folder (XDG's rule)."""
     if os.environ.get(CACHE_ENV):
         return Path(os.environ[CACHE_ENV]) / "openvino"
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "keepoff" / "openvino"
+
+
+def _cached(path: Path, digest: str) -> object | None:
+    """OpenVINO's model at `path` if it is there and records `digest`, else None (with a warning if it is there)."""
+    import openvino
+
+    if not path.is_file():
+        return None
+    try:
+        cached = openvino.Core().read_model(path)
+        if cached.get_rt_info(DIGEST_KEY).astype(str) == digest:
+            return cached
+    except RuntimeError:  # unreadable, or made by a build that wrote no digest: made again
+        pass
+    warnings.warn(f"{path}: not a converted model of these weights; converting again", stacklevel=4)
+    return None
 
 
 def _converted(model: UNet, digest: str, height: int, width: int) -> object:
@@ -87,14 +88,9 @@ def _converted(model: UNet, digest: str, height: int, width: int) -> object:
     import openvino
 
     path = cache_folder() / f"{digest}-{height}x{width}.xml"
-    if path.is_file():
-        try:
-            cached = openvino.Core().read_model(path)
-            if cached.get_rt_info(DIGEST_KEY).astype(str) == digest:
-                return cached
-        except RuntimeError:  # unreadable, or made by a build that wrote no digest: made again below
-            pass
-        warnings.warn(f"{path}: not a converted model of these weights; converting again", stacklevel=3)
+    found = _cached(path, digest)
+    if found is not None:
+        return found
     model.eval().cpu()
     with torch.no_grad(), warnings.catch_warnings():  # OpenVINO traces with torch.jit, which torch calls deprecated
         warnings.filterwarnings("ignore", message=r"`torch\.jit\.trace", category=DeprecationWarning)
@@ -115,17 +111,18 @@ def _converted(model: UNet, digest: str, height: int, width: int) -> object:
 
 def compile_unet(model: UNet, height: int, width: int) -> CompiledUNet:
     """`model` (in eval mode) compiled by OpenVINO for inputs [any n, 1, height, width] on torch's thread count, float32
-    throughout (the decisions as PyTorch's: bench/segmentation.py and tests/test_segmentation.py measure them)."""
+    throughout (the decisions as PyTorch's: bench/segmentation.py and tests/test_segmentation.py measure them).
+
+    Not kept by this module: a compiled model holds the intermediate tensors of its last inputs (about 115 MB at 8 x 4
+    views of 256 x 256), freed with it when its caller is done, as PyTorch frees a forward pass's activations (eight
+    kept made four models' predictions in one process peak at 891 MiB against PyTorch's 481). Compiling again from the
+    disk cache takes 0.2 s."""
     import openvino
 
     threads = torch.get_num_threads()
-    digest = weights_digest(model)
-    key = (digest, height, width, threads)
-    if key not in _COMPILED:
-        _COMPILED.clear()  # the model compiled before freed first: the two are never held at once
-        settings = {"INFERENCE_NUM_THREADS": threads, "INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY"}
-        _COMPILED[key] = CompiledUNet(openvino.Core().compile_model(_converted(model, digest, height, width), "CPU", settings))
-    return _COMPILED[key]
+    converted = _converted(model, weights_digest(model.state_dict()), height, width)
+    settings = {"INFERENCE_NUM_THREADS": threads, "INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY"}
+    return CompiledUNet(openvino.Core().compile_model(converted, "CPU", settings))
 
 
 def for_scans(
