@@ -3,12 +3,13 @@ memory, and the decisions' agreement with plain PyTorch.
 
 Runtimes: plain PyTorch (eval, inference_mode), channels-last memory format, a frozen TorchScript trace
 (torch.jit.freeze + optimize_for_inference, which folds batch norm into the convolutions), ONNX Runtime (the model
-exported by torch.onnx; the `bench` extra, which `make bench` installs) and OpenVINO, compiled as the product compiles
-it (`segmentation/runtime.py`, where a batch of scans pays for it). Each runtime and width runs in its own subprocess, so
-that its peak resident memory (ru_maxrss, Python and the runtime included) is its own and no runtime's thread pool slows
-another's. The model is the data lake's stage-2 model when there is one (the agreement then is on its test scans at its
-training width, and their route IoU is shown), else a freshly initialised demo-sized U-Net on random scans (speed and
-agreement only).
+exported by torch.onnx; the `bench` extra, which `make bench` installs), OpenVINO, compiled as the product compiles it
+(`segmentation/runtime.py`, where a batch of scans pays for it), and OpenVINO quantised to int8 after training by NNCF
+(the `bench` extra; calibrated on training scans), which the product does not use. Each runtime and width runs in its
+own subprocess, so that its peak resident memory (ru_maxrss, Python and the runtime included) is its own and no
+runtime's thread pool slows another's. The model is the data lake's stage-2 model when there is one (the agreement then
+is on its test scans at its training width, and their route IoU is shown), else a freshly initialised demo-sized U-Net
+on random scans (speed and agreement only).
 """
 
 from __future__ import annotations
@@ -32,7 +33,8 @@ from keepoff_dagster.resources.lake import DataLake
 ROOT = Path(__file__).resolve().parents[1]
 LAKE = DataLake()  # $KEEPOFF_DATA_LAKE, else ./data_lake (make exports it)
 MODEL = LAKE.asset_file("stage2_route_model", extension=".pt")
-RUNTIMES = ("pytorch", "channels_last", "torchscript_frozen", "onnxruntime", "openvino")
+RUNTIMES = ("pytorch", "channels_last", "torchscript_frozen", "onnxruntime", "openvino", "openvino_int8")
+CALIBRATION_SCANS = 300  # int8's calibration: training scans (never the test scans it is compared on), or random ones
 THREADS = 2
 BATCHES = (1, 8)
 AGREEMENT_SCANS = 16  # random scans, when no trained model's test scans are there to agree on
@@ -70,6 +72,19 @@ def prepare(model: torch.nn.Module, runtime: str, width: int) -> tuple[Callable[
 
         compiled = compile_unet(model, width, width)
         return (lambda x: compiled(torch.from_numpy(x)).numpy()), time.perf_counter() - started
+    if runtime == "openvino_int8":  # post-training int8 by NNCF (the bench extra), calibrated on training scans
+        import nncf
+        import openvino
+
+        from keepoff_dagster.segmentation.runtime import _converted
+        from keepoff_dagster.segmentation.unet import weights_digest
+
+        calibration = nncf.Dataset(list(calibration_scans(width)))
+        converted = _converted(model, weights_digest(model.state_dict()), width, width)
+        quantised = nncf.quantize(converted, calibration, subset_size=CALIBRATION_SCANS)
+        settings = {"INFERENCE_NUM_THREADS": THREADS, "PERFORMANCE_HINT": "LATENCY"}
+        compiled = openvino.Core().compile_model(quantised, "CPU", settings)
+        return (lambda x: compiled(x)[0]), time.perf_counter() - started
     if runtime == "channels_last":
         fast = model.to(memory_format=torch.channels_last)
         return (lambda x: fast(torch.from_numpy(x).contiguous(memory_format=torch.channels_last)).numpy()), 0.0
@@ -91,6 +106,17 @@ def agreement_scans(config: dict, trained: bool) -> tuple[np.ndarray, np.ndarray
         return normalise(scans.images)[:, None], scans.hand_labels
     rng = np.random.default_rng(0)
     return normalise(rng.integers(0, 256, (AGREEMENT_SCANS, width, width)).astype(np.uint8))[:, None], None
+
+
+def calibration_scans(width: int) -> np.ndarray:
+    """Normalised scans [n, 1, 1, W, W] to calibrate int8 on: the lake's training scans, else random ones."""
+    from keepoff_dagster.segmentation.data import load_scans, normalise
+
+    if MODEL.is_file():
+        images = load_scans(LAKE.shard_folders("train"), width).images[:CALIBRATION_SCANS]
+    else:
+        images = np.random.default_rng(2).integers(0, 256, (CALIBRATION_SCANS // 10, width, width)).astype(np.uint8)
+    return normalise(images)[:, None, None]
 
 
 def run_one(runtime: str, width: int) -> dict:
