@@ -37,11 +37,16 @@ def _rotate(x: torch.Tensor, angle: float, mode: str) -> torch.Tensor:
     return F.grid_sample(x, grid, mode=mode, padding_mode="zeros", align_corners=False)
 
 
+def tile_padding(width: int, tile: int, stride: int) -> int:
+    """Pixels added to a scan's right and bottom so that tiles of `tile` at `stride` cover it exactly."""
+    return (-(width - tile)) % stride
+
+
 @torch.no_grad()
 def tiled_probability(model: UNet | CompiledUNet, image: torch.Tensor, tile: int, stride: int, batch: int = 64) -> torch.Tensor:
     """Route probability [1, 1, W, W] of one normalised scan from overlapping tiles (overlaps averaged)."""
     width = image.shape[-1]
-    pad = (-(width - tile)) % stride
+    pad = tile_padding(width, tile, stride)
     padded = F.pad(image, (0, pad, 0, pad))
     size = padded.shape[-1]
     tiles = F.unfold(padded, tile, stride=stride)  # [1, tile*tile, L]
@@ -131,7 +136,8 @@ def pseudo_label_scans(
     """
     images = normalise(scans.images)
     width = scans.images.shape[-1]
-    tiles = (-(-(width - config.tile) // config.stride) + 1) ** 2  # a scan's tiles, its padding included
+    side = (width + tile_padding(width, config.tile, config.stride) - config.tile) // config.stride + 1
+    tiles = side**2  # a scan's tiles, as tiled_probability cuts them
     work = len(scans) * max(config.rotations, 1) * tiles * config.tile**2
     model = for_scans(model, device, config.tile, config.tile, pixels=work)  # OpenVINO where the tiles pay for it
 
