@@ -87,6 +87,23 @@ def test_the_received_levels_draw_as_exponential_and_gamma_did() -> None:
     np.testing.assert_array_equal(_received_levels(ground, echoes, config, fast_rng), expected)
 
 
+def test_without_speckle_each_cell_is_received_at_its_mean_and_the_draws_are_the_same() -> None:
+    config, plain = RadarSimConfig(speckle=False), RadarSimConfig()
+    rng = np.random.default_rng(5)
+    ground, echoes = rng.gamma(1, 1e-3, (40, 200)), np.where(rng.random((40, 200)) < 0.05, 1.0, 0.0)
+    off_rng, on_rng, noise_rng = np.random.default_rng(11), np.random.default_rng(11), np.random.default_rng(11)
+    off = _received_levels(ground, echoes, config, off_rng)
+    on = _received_levels(ground, echoes, plain, on_rng)
+    noise_rng.standard_exponential(ground.shape)  # the ground's and echoes' fading, drawn and not used
+    noise_rng.gamma(8.0, 1 / 8.0, echoes.shape)
+    noise = 10 ** ((config.noise_floor_level - config.level_at_reference) * config.db_per_level / 10)
+    power = ground + echoes + noise * noise_rng.standard_exponential(ground.shape)
+    expected = np.clip(np.round(config.level_at_reference + 10 * np.log10(power) / config.db_per_level), 0, 255)
+    np.testing.assert_array_equal(off, expected.astype(np.uint8))
+    assert off_rng.random() == on_rng.random()  # what is drawn after the scan is drawn alike: the same park and drives
+    assert np.std(off[echoes == 0].astype(float)) < np.std(on[echoes == 0].astype(float))
+
+
 @settings(max_examples=80, deadline=None)
 @given(
     forward=st.floats(-60, 60),

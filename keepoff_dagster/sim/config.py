@@ -123,6 +123,11 @@ class RadarSimConfig(_Model):
     ghost_db: float = -22.0
     ghost_offset_m: float = 1.5
     scan_stride: int = Field(4, ge=1, description="Write one sweep in this many (the radar still spins at rotation_hz).")
+    speckle: bool = Field(
+        True,
+        description="False: no fading on the ground and echoes (each cell at its mean; receiver noise and texture stay), "
+        "with the same random draws, so the same park and drives: a diagnostic of what the speckle costs (issue 41).",
+    )
 
 
 class AudioSimConfig(_Model):

@@ -174,11 +174,16 @@ def _with_ghosts(echoes: np.ndarray, config: RadarSimConfig, res: float) -> np.n
 
 def _received_levels(ground: np.ndarray, echoes: np.ndarray, config: RadarSimConfig, rng: np.random.Generator) -> np.ndarray:
     """The uint8 levels [A, B] received: speckle on the ground (exponential) and on the echoes (gamma), then receiver
-    noise, drawn in that order, in dB. In place: these are the scan's largest arrays. (standard_exponential draws
-    what exponential(1.0) draws, in numpy's faster fill loop.)"""
+    noise, drawn in that order, in dB (`speckle` off: the same draws, the ground and echoes at their mean). In place:
+    these are the scan's largest arrays. (standard_exponential draws what exponential(1.0) draws, in numpy's faster
+    fill loop.)"""
     power = rng.standard_exponential(ground.shape)
+    if not config.speckle:  # each cell at the fading's mean; drawn all the same, so the park is too
+        power.fill(1.0)
     power *= ground
     speckled = rng.gamma(8.0, 1 / 8.0, echoes.shape)
+    if not config.speckle:
+        speckled.fill(1.0)
     speckled *= echoes
     power += speckled
     receiver = rng.standard_exponential(ground.shape)
