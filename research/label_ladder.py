@@ -1,0 +1,243 @@
+"""What the weak labels lack (issue 41): the label ladder. The demo's stage 1 (U-Net, 64-pixel crops, 700 steps) trained
+on hand labels restricted step by step to what the weak labels cover, and on the audio labels themselves, each with
+several training seeds on a lake's training scans, scored on its test scans at the training width.
+
+The rungs (hand labels diagnose only: nothing read off them becomes a setting):
+- `hand@swaths`: hand labels on the pixels the audio labelled (the wheel swaths): coverage without the audio's errors;
+- `hand@path-width`: those, and the hand route pixels of the driven path across its width (the route components
+  within 4 m of the swaths that the swaths touch): the path's full width where the vehicle drove, nothing around it;
+- `hand@track<R>m`: every hand label within R metres of the swaths (the path and what lies around the track);
+- `hand@radar<R>m`: every hand label within R metres of the radar (dense near labels, driven or not);
+- `hand`: every hand label (the reference's labels), with the masked loss and (`hand-pu`) with the reference's nnPU;
+- `audio@swaths`: the audio labels with the masked loss (no unlabelled pixels), and `audio-pu`: the weak stage 1 as
+  the product trains it (nnPU: the unlabelled pixels count);
+- `grown`, `grown-pu`: a label-free factor, the audio labels grown by appearance (`grown_labels`), masked and nnPU.
+Hand rungs train with the masked, class-weighted loss (their labels are exact where given); each row also says how
+many pixels a scan labels and their route share.
+
+    .venv/bin/python research/label_ladder.py --lake data_lake --out research/results/label_ladder_seed0.jsonl
+    .venv/bin/python research/label_ladder.py --table research/results/label_ladder_*.jsonl
+
+One thread a process (run parks side by side); rows already in `--out` are not trained again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+from lakes import lake_splits, park_name
+from scipy import ndimage
+
+from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
+from keepoff_dagster.presets import curriculum
+from keepoff_dagster.resources.lake import DataLake
+from keepoff_dagster.segmentation.data import ScanSet, normalise
+from keepoff_dagster.segmentation.evaluation import threshold_predictions
+from keepoff_dagster.segmentation.metrics import evaluate
+from keepoff_dagster.segmentation.threshold import best_threshold_iou, smoothed_ring_normalised
+from keepoff_dagster.segmentation.training import new_model, predict, train_stage
+
+RUNGS = (
+    "audio@swaths",
+    "audio-pu",
+    "hand@swaths",
+    "hand@path-width",
+    "hand@track1.2m",
+    "hand@track3m",
+    "hand@track6m",
+    "hand@track12m",
+    "hand@radar10m",
+    "hand@radar20m",
+    "hand",
+    "hand-pu",
+    "grown",
+    "grown-pu",
+)
+PATH_REACH_M = 4.0  # a path is at most 6 m wide and the swaths lie on it: its width is within 4 m of them
+
+
+def track_distance_m(scans: ScanSet) -> np.ndarray:
+    """[n, W, W] metres from each pixel to the nearest audio-labelled pixel of its scan (inf on a scan without one)."""
+    out = np.full(scans.labels.shape, np.inf, np.float32)
+    for i, (labels, metres) in enumerate(zip(scans.labels, scans.resolutions, strict=True)):
+        if (labels != UNKNOWN).any():
+            out[i] = ndimage.distance_transform_edt(labels == UNKNOWN) * metres
+    return out
+
+
+def radar_distance_m(scans: ScanSet) -> np.ndarray:
+    """[n, W, W] metres from each pixel to the radar at the scan's centre."""
+    width = scans.labels.shape[-1]
+    centre = (width - 1) / 2
+    yy, xx = np.mgrid[:width, :width]
+    pixels = np.hypot(yy - centre, xx - centre).astype(np.float32)
+    return pixels[None] * scans.resolutions[:, None, None].astype(np.float32)
+
+
+def driven_path_width(scans: ScanSet, near_track: np.ndarray) -> np.ndarray:
+    """[n, W, W] bool: hand route pixels within `PATH_REACH_M` of the swaths, in route components a swath's hand route
+    pixel lies in (the driven path across its width, not a parallel path nearby)."""
+    out = np.zeros(scans.labels.shape, bool)
+    for i, (hand, labels) in enumerate(zip(scans.hand_labels, scans.labels, strict=True)):
+        components, _ = ndimage.label((hand == ROUTE) & near_track[i])
+        driven = np.unique(components[(labels != UNKNOWN) & (hand == ROUTE)])
+        out[i] = np.isin(components, driven[driven > 0])
+    return out
+
+
+def grown_labels(scans: ScanSet, box: int, reach_m: float = PATH_REACH_M, around_m: float = 12.0) -> np.ndarray:
+    """The audio labels grown by appearance, no hand label read (a label-free factor): route across the driven path's
+    width (pixels within `reach_m` of the swaths whose smoothed scan lies within the scan's route swaths' 10th to 90th
+    percentile, in components a route swath touches), and not route for what lies within `around_m` of the track and
+    looks unlike the route (beyond that band by half its width); the audio's own labels kept where they are."""
+    out = scans.labels.copy()
+    distance = track_distance_m(scans)
+    for i, (image, labels) in enumerate(zip(scans.images, scans.labels, strict=True)):
+        route = labels == ROUTE
+        if route.sum() < 10:
+            continue
+        smoothed = smoothed_ring_normalised(image, box)
+        low, high = np.quantile(smoothed[route], [0.1, 0.9])
+        margin = (high - low) / 2
+        components, _ = ndimage.label((smoothed >= low) & (smoothed <= high) & (distance[i] <= reach_m))
+        touched = np.unique(components[route])
+        grown = np.isin(components, touched[touched > 0])
+        unlike = ((smoothed < low - margin) | (smoothed > high + margin)) & (distance[i] <= around_m) & ~grown
+        unknown = labels == UNKNOWN
+        out[i][unknown & grown] = ROUTE
+        out[i][unknown & unlike] = NOT_ROUTE
+    return out
+
+
+def rung_labels(rung: str, scans: ScanSet, box: int = 5) -> np.ndarray:
+    """The [n, W, W] uint8 labels a rung trains on (255 unlabelled)."""
+    hand, audio = scans.hand_labels, scans.labels
+    swaths = audio != UNKNOWN
+    if rung in ("audio@swaths", "audio-pu"):
+        return audio
+    if rung in ("hand", "hand-pu"):
+        return hand
+    if rung in ("grown", "grown-pu"):
+        return grown_labels(scans, box)
+    if rung == "hand@swaths":
+        keep = swaths
+    elif rung == "hand@path-width":
+        keep = swaths | driven_path_width(scans, track_distance_m(scans) <= PATH_REACH_M)
+    elif rung.startswith("hand@track"):
+        keep = track_distance_m(scans) <= float(rung.removeprefix("hand@track").removesuffix("m"))
+    elif rung.startswith("hand@radar"):
+        keep = radar_distance_m(scans) <= float(rung.removeprefix("hand@radar").removesuffix("m"))
+    else:
+        raise SystemExit(f"label_ladder: no rung {rung!r} (known: {', '.join(RUNGS)})")
+    return np.where(keep, hand, UNKNOWN).astype(np.uint8)
+
+
+def scores(probability: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """Ranking (the best single threshold's IoU, an oracle) and the decision at p >= 0.5."""
+    half = evaluate((probability >= 0.5).astype(np.uint8), truth)
+    return {
+        "ranking": best_threshold_iou(list(probability), list(truth))["iou"],
+        "iou_at_half": half["route_iou"],
+        "precision": half["precision"],
+        "recall": half["recall"],
+    }
+
+
+def run(args: argparse.Namespace) -> None:
+    torch.set_num_threads(1)
+    lake = DataLake(root=str(Path(args.lake).resolve()))
+    park = park_name(Path(lake.root))
+    preset = curriculum("demo")
+    train, test = lake_splits(lake, preset.train_width)
+    bands = {mode: test.select(test.range_modes == mode) for mode in ("short", "long")}
+    out = Path(args.out)
+    done = set()
+    if out.is_file():
+        done = {(r["rung"], r["seed"], r["steps"]) for r in map(json.loads, out.read_text().splitlines())}
+    thresholds = {mode: threshold_predictions(s, preset.threshold_box)[1]["iou"] for mode, s in bands.items()}
+    images = normalise(train.images)
+    test_images = {mode: normalise(s.images) for mode, s in bands.items()}
+    for rung in args.rungs:
+        labels = rung_labels(rung, train, preset.threshold_box)
+        labelled = labels != UNKNOWN
+        pu = rung.endswith("-pu")
+        steps = preset.stage1.iterations * args.steps
+        stage = replace(
+            preset.stage1,
+            iterations=steps,
+            log_every=steps,
+            route_prior=preset.stage1.route_prior if pu else 0.0,
+        )
+        for seed in args.seeds:
+            if (rung, seed, steps) in done:
+                continue
+            model = new_model(preset.unet, seed)
+            start = time.perf_counter()
+            result = train_stage(model, images, labels, stage, seed=seed, groups=list(train.range_modes))
+            seconds = time.perf_counter() - start
+            row = {
+                "park": park,
+                "rung": rung,
+                "seed": seed,
+                "steps": steps,
+                "labelled_per_scan": float(labelled.sum() / len(labels)),
+                "route_share_of_labelled": float((labels == ROUTE).sum() / max(labelled.sum(), 1)),
+                "not_route_per_scan": float((labels == NOT_ROUTE).sum() / len(labels)),
+                "train_s": round(seconds, 1),
+            }
+            for weights in ("average", "last"):
+                if weights == "last":
+                    model.load_state_dict(result.last_iterate)
+                for mode, scans in bands.items():
+                    figures = scores(predict(model, test_images[mode]), scans.hand_labels)
+                    row |= {f"{mode}_{weights}_{k}": round(v, 4) for k, v in figures.items()}
+            row |= {f"{mode}_oracle_threshold": round(v, 4) for mode, v in thresholds.items()}
+            with out.open("a") as sink:
+                sink.write(json.dumps(row) + "\n")
+            print(json.dumps(row), flush=True)
+
+
+def table(paths: list[str]) -> None:
+    """Mean +- sd over seeds a park and rung, of the weight average's figures (the model the product keeps)."""
+    rows = pd.DataFrame([json.loads(line) for p in paths for line in Path(p).read_text().splitlines()])
+    figures = ["short_average_ranking", "short_average_iou_at_half", "long_average_ranking", "short_last_ranking"]
+    order = {rung: i for i, rung in enumerate(RUNGS)}
+    for park, runs in rows.groupby("park"):
+        oracle = runs["short_oracle_threshold"].iloc[0], runs["long_oracle_threshold"].iloc[0]
+        print(f"\n{park}: the oracle threshold on the smoothed scan {oracle[0]:.3f} short, {oracle[1]:.3f} long\n")
+        print("| labels | steps | seeds | labelled px a scan (route share) | " + " | ".join(figures) + " | train s |")
+        print("| --- " * (len(figures) + 5) + "|")
+        groups = sorted(runs.groupby(["rung", "steps"]), key=lambda g: (order.get(g[0][0], 99), g[0][1]))
+        for (rung, steps), runs_of in groups:
+            cells = [f"{runs_of[f].mean():.3f} +- {runs_of[f].std(ddof=1) if len(runs_of) > 1 else 0:.3f}" for f in figures]
+            coverage = f"{runs_of['labelled_per_scan'].iloc[0]:.0f} ({runs_of['route_share_of_labelled'].iloc[0]:.2f})"
+            seconds = runs_of["train_s"].mean()
+            print(f"| {rung} | {steps} | {len(runs_of)} | {coverage} | " + " | ".join(cells) + f" | {seconds:.0f} |")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--lake", help="a lake with labelled_radar_shards (make demo; research/park_lake.py)")
+    parser.add_argument("--out", help="the JSON-lines file the runs are appended to")
+    parser.add_argument("--rungs", nargs="+", default=list(RUNGS))
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--steps", type=int, default=1, help="stage 1's iterations times this")
+    parser.add_argument("--table", nargs="+", help="summarise these JSON-lines files instead of training")
+    args = parser.parse_args()
+    if args.table:
+        table(args.table)
+    else:
+        if not args.lake or not args.out:
+            parser.error("--lake and --out are needed to train")
+        run(args)
+
+
+if __name__ == "__main__":
+    main()
