@@ -17,6 +17,7 @@ many pixels a scan labels and their route share.
 
     .venv/bin/python research/label_ladder.py --lake data_lake --out research/results/label_ladder_seed0.jsonl
     .venv/bin/python research/label_ladder.py --table research/results/label_ladder_*.jsonl
+    .venv/bin/python research/label_ladder.py --labels data_lake /tmp/keepoff-seed1
 
 One thread a process (run parks side by side); rows already in `--out` are not trained again.
 """
@@ -222,6 +223,25 @@ def table(paths: list[str]) -> None:
             print(f"| {rung} | {steps} | {len(runs_of)} | {coverage} | " + " | ".join(cells) + f" | {seconds:.0f} |")
 
 
+def label_quality(lakes: list[str]) -> None:
+    """Each rung's labels on each lake's training scans: pixels a scan, and the share of its route and not-route labels
+    that the hand labels agree with (1 for the hand rungs; the audio's errors; how wrong growing by appearance is)."""
+    print("| park | labels | labelled px a scan | route px a scan (right) | not-route px a scan (right) |")
+    print("| --- | --- | --- | --- | --- |")
+    for given in lakes:
+        lake = DataLake(root=str(Path(given).resolve()))
+        train, _ = lake_splits(lake, curriculum("demo").train_width)
+        known = train.hand_labels != UNKNOWN
+        for rung in [r for r in RUNGS if not r.endswith("-pu")]:  # a -pu rung labels as its masked twin
+            labels = rung_labels(rung, train)
+            route, not_route = (labels == ROUTE) & known, (labels == NOT_ROUTE) & known
+            right = [(train.hand_labels[m] == value).mean() for m, value in ((route, ROUTE), (not_route, NOT_ROUTE))]
+            print(
+                f"| {park_name(Path(lake.root))} | {rung} | {(labels != UNKNOWN).sum() / len(labels):.0f} "
+                f"| {route.sum() / len(labels):.0f} ({right[0]:.3f}) | {not_route.sum() / len(labels):.0f} ({right[1]:.3f}) |"
+            )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--lake", help="a lake with labelled_radar_shards (make demo; research/park_lake.py)")
@@ -230,9 +250,12 @@ def main() -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--steps", type=int, default=1, help="stage 1's iterations times this")
     parser.add_argument("--table", nargs="+", help="summarise these JSON-lines files instead of training")
+    parser.add_argument("--labels", nargs="+", metavar="LAKE", help="each rung's labels against the hand labels, no training")
     args = parser.parse_args()
     if args.table:
         table(args.table)
+    elif args.labels:
+        label_quality(args.labels)
     else:
         if not args.lake or not args.out:
             parser.error("--lake and --out are needed to train")
