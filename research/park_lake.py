@@ -11,7 +11,7 @@ import argparse
 import os
 import sys
 
-from dagster import DagsterInstance
+from dagster import AssetSelection, DagsterInstance
 
 from keepoff_dagster.definitions import build_definitions
 from keepoff_dagster.demo import demo_run_config, materialise_graph
@@ -19,17 +19,6 @@ from keepoff_dagster.resources import DataLake, default_lake_root
 from keepoff_dagster.staleness import Lineage
 
 TARGET = "labelled_radar_shards"
-
-
-def ancestors(lineage: Lineage, key) -> set:
-    """`key` and every asset it is made from."""
-    seen, todo = set(), [key]
-    while todo:
-        current = todo.pop()
-        if current not in seen:
-            seen.add(current)
-            todo += lineage.parents.get(current, ())
-    return seen
 
 
 def main() -> int:
@@ -41,9 +30,8 @@ def main() -> int:
     os.environ.setdefault("DAGSTER_HOME", str(DataLake(root=root).dagster_home()))
     os.makedirs(os.environ["DAGSTER_HOME"], exist_ok=True)
     defs = build_definitions(root)
-    lineage = Lineage(defs)
-    keep = ancestors(lineage, next(k for k in lineage.order if k.to_user_string() == TARGET))
-    leave = tuple(k.to_user_string() for k in lineage.order if k not in keep)
+    keep = AssetSelection.assets(TARGET).upstream().resolve(defs.resolve_asset_graph())  # it and what it is made from
+    leave = tuple(k.to_user_string() for k in Lineage(defs).order if k not in keep)
     run_config = demo_run_config(args.seed)
     run_config["ops"]["simulated_recordings"]["config"]["overrides"] = args.set
     runs = materialise_graph(defs, DagsterInstance.get(), run_config, print, log=None, leave=leave)
