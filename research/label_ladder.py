@@ -11,7 +11,11 @@ The rungs (hand labels diagnose only: nothing read off them becomes a setting):
 - `hand`: every hand label (the reference's labels), with the masked loss and (`hand-pu`) with the reference's nnPU;
 - `audio@swaths`: the audio labels with the masked loss (no unlabelled pixels), and `audio-pu`: the weak stage 1 as
   the product trains it (nnPU: the unlabelled pixels count);
-- `grown`, `grown-pu`: a label-free factor, the audio labels grown by appearance (`grown_labels`), masked and nnPU.
+- `grown`, `grown-pu`: a label-free factor, the audio labels grown by appearance (`grown_labels`), masked and nnPU;
+- `hand-not-route@track12m`: hand labels on the swaths and the hand not-route labels within 12 m of the track (the
+  ground about the track without the path's width or the other routes: how much of `hand@track12m` the not-route is);
+- `unlike`, `unlike-pu`, `bright`, `bright-pu`: a label-free factor, the audio labels and not route where the ground
+  within 12 m of the track looks unlike the route swaths, either side or only brighter (`unlike_labels`).
 Hand rungs train with the masked, class-weighted loss (their labels are exact where given); each row also says how
 many pixels a scan labels and their route share.
 
@@ -34,6 +38,7 @@ import numpy as np
 import pandas as pd
 import torch
 from lakes import lake_splits, park_name
+from looks import looks_images
 from scipy import ndimage
 
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
@@ -60,6 +65,11 @@ RUNGS = (
     "hand-pu",
     "grown",
     "grown-pu",
+    "hand-not-route@track12m",
+    "unlike",
+    "unlike-pu",
+    "bright",
+    "bright-pu",
 )
 PATH_REACH_M = 4.0  # a path is at most 6 m wide and the swaths lie on it: its width is within 4 m of them
 
@@ -93,6 +103,12 @@ def driven_path_width(scans: ScanSet, near_track: np.ndarray) -> np.ndarray:
     return out
 
 
+def route_swath_band(smoothed: np.ndarray, route: np.ndarray) -> tuple[float, float, float]:
+    """The smoothed scan's 10th and 90th percentile on the scan's route swaths, and half that band's width."""
+    low, high = np.quantile(smoothed[route], [0.1, 0.9])
+    return float(low), float(high), float(high - low) / 2
+
+
 def grown_labels(scans: ScanSet, box: int, reach_m: float = PATH_REACH_M, around_m: float = 12.0) -> np.ndarray:
     """The audio labels grown by appearance, no hand label read (a label-free factor): route across the driven path's
     width (pixels within `reach_m` of the swaths whose smoothed scan lies within the scan's route swaths' 10th to 90th
@@ -105,8 +121,7 @@ def grown_labels(scans: ScanSet, box: int, reach_m: float = PATH_REACH_M, around
         if route.sum() < 10:
             continue
         smoothed = smoothed_ring_normalised(image, box)
-        low, high = np.quantile(smoothed[route], [0.1, 0.9])
-        margin = (high - low) / 2
+        low, high, margin = route_swath_band(smoothed, route)
         components, _ = ndimage.label((smoothed >= low) & (smoothed <= high) & (distance[i] <= reach_m))
         touched = np.unique(components[route])
         grown = np.isin(components, touched[touched > 0])
@@ -114,6 +129,25 @@ def grown_labels(scans: ScanSet, box: int, reach_m: float = PATH_REACH_M, around
         unknown = labels == UNKNOWN
         out[i][unknown & grown] = ROUTE
         out[i][unknown & unlike] = NOT_ROUTE
+    return out
+
+
+def unlike_labels(scans: ScanSet, box: int, bright_only: bool, around_m: float = 12.0) -> np.ndarray:
+    """The audio labels and, no hand label read (a label-free factor), not route for the ground within `around_m` of
+    the track whose smoothed scan lies beyond the scan's route swaths' band by half its width (either side, or only
+    brighter with `bright_only`): the not-route variety about the track that the swaths lack, no route grown."""
+    out = scans.labels.copy()
+    distance = track_distance_m(scans)
+    for i, (image, labels) in enumerate(zip(scans.images, scans.labels, strict=True)):
+        route = labels == ROUTE
+        if route.sum() < 10:
+            continue
+        smoothed = smoothed_ring_normalised(image, box)
+        low, high, margin = route_swath_band(smoothed, route)
+        unlike = smoothed > high + margin
+        if not bright_only:
+            unlike |= smoothed < low - margin
+        out[i][(labels == UNKNOWN) & unlike & (distance[i] <= around_m)] = NOT_ROUTE
     return out
 
 
@@ -127,6 +161,10 @@ def rung_labels(rung: str, scans: ScanSet, box: int = 5) -> np.ndarray:
         return hand
     if rung in ("grown", "grown-pu"):
         return grown_labels(scans, box)
+    if rung.removesuffix("-pu") in ("unlike", "bright"):
+        return unlike_labels(scans, box, bright_only=rung.startswith("bright"))
+    if rung == "hand-not-route@track12m":
+        return np.where(swaths | ((hand == NOT_ROUTE) & (track_distance_m(scans) <= 12.0)), hand, UNKNOWN).astype(np.uint8)
     if rung == "hand@swaths":
         keep = swaths
     elif rung == "hand@path-width":
@@ -161,7 +199,11 @@ def run(args: argparse.Namespace) -> None:
     out = Path(args.out)
     done = set()
     if out.is_file():
-        done = {(r["rung"], r["seed"], r["steps"]) for r in map(json.loads, out.read_text().splitlines())}
+        done = {(r["rung"], r["seed"], r["steps"], r.get("looks", 1)) for r in map(json.loads, out.read_text().splitlines())}
+    if args.looks > 1:  # the inputs from registered looks (the oracle threshold on them too); the labels one scan's
+        cache = Path(lake.root) / "research_looks"
+        train = replace(train, images=looks_images(lake, train, args.looks, cache))
+        bands = {mode: replace(s, images=looks_images(lake, s, args.looks, cache)) for mode, s in bands.items()}
     thresholds = {mode: threshold_predictions(s, preset.threshold_box)[1]["iou"] for mode, s in bands.items()}
     images = normalise(train.images)
     test_images = {mode: normalise(s.images) for mode, s in bands.items()}
@@ -177,7 +219,7 @@ def run(args: argparse.Namespace) -> None:
             route_prior=preset.stage1.route_prior if pu else 0.0,
         )
         for seed in args.seeds:
-            if (rung, seed, steps) in done:
+            if (rung, seed, steps, args.looks) in done:
                 continue
             model = new_model(preset.unet, seed)
             start = time.perf_counter()
@@ -188,6 +230,7 @@ def run(args: argparse.Namespace) -> None:
                 "rung": rung,
                 "seed": seed,
                 "steps": steps,
+                "looks": args.looks,
                 "labelled_per_scan": float(labelled.sum() / len(labels)),
                 "route_share_of_labelled": float((labels == ROUTE).sum() / max(labelled.sum(), 1)),
                 "not_route_per_scan": float((labels == NOT_ROUTE).sum() / len(labels)),
@@ -207,23 +250,23 @@ def run(args: argparse.Namespace) -> None:
 
 def table(paths: list[str]) -> None:
     """Mean +- sd over seeds a park and rung, of the weight average's figures (the model the product keeps)."""
-    rows = pd.DataFrame([json.loads(line) for p in paths for line in Path(p).read_text().splitlines()])
+    rows = pd.DataFrame([{"looks": 1} | json.loads(line) for p in paths for line in Path(p).read_text().splitlines()])
     figures = ["short_average_ranking", "short_average_iou_at_half", "long_average_ranking", "short_last_ranking"]
     order = {rung: i for i, rung in enumerate(RUNGS)}
     for park, runs in rows.groupby("park"):
         oracle = runs["short_oracle_threshold"].iloc[0], runs["long_oracle_threshold"].iloc[0]
         print(f"\n{park}: the oracle threshold on the smoothed scan {oracle[0]:.3f} short, {oracle[1]:.3f} long\n")
-        print("| labels | steps | seeds | labelled px a scan (route share) | " + " | ".join(figures) + " | train s |")
-        print("| --- " * (len(figures) + 5) + "|")
-        groups = sorted(runs.groupby(["rung", "steps"]), key=lambda g: (order.get(g[0][0], 99), g[0][1]))
-        for (rung, steps), runs_of in groups:
+        print("| labels | steps | looks | seeds | labelled px a scan (route share) | " + " | ".join(figures) + " | train s |")
+        print("| --- " * (len(figures) + 6) + "|")
+        groups = sorted(runs.groupby(["rung", "steps", "looks"]), key=lambda g: (order.get(g[0][0], 99), *g[0][1:]))
+        for (rung, steps, looks), runs_of in groups:
             cells = [f"{runs_of[f].mean():.3f} +- {runs_of[f].std(ddof=1) if len(runs_of) > 1 else 0:.3f}" for f in figures]
             coverage = f"{runs_of['labelled_per_scan'].iloc[0]:.0f} ({runs_of['route_share_of_labelled'].iloc[0]:.2f})"
             seconds = runs_of["train_s"].mean()
-            print(f"| {rung} | {steps} | {len(runs_of)} | {coverage} | " + " | ".join(cells) + f" | {seconds:.0f} |")
+            print(f"| {rung} | {steps} | {looks} | {len(runs_of)} | {coverage} | " + " | ".join(cells) + f" | {seconds:.0f} |")
 
 
-def label_quality(lakes: list[str]) -> None:
+def label_quality(lakes: list[str], rungs: list[str]) -> None:
     """Each rung's labels on each lake's training scans: pixels a scan, and the share of its route and not-route labels
     that the hand labels agree with (1 for the hand rungs; the audio's errors; how wrong growing by appearance is)."""
     print("| park | labels | labelled px a scan | route px a scan (right) | not-route px a scan (right) |")
@@ -232,7 +275,7 @@ def label_quality(lakes: list[str]) -> None:
         lake = DataLake(root=str(Path(given).resolve()))
         train, _ = lake_splits(lake, curriculum("demo").train_width)
         known = train.hand_labels != UNKNOWN
-        for rung in [r for r in RUNGS if not r.endswith("-pu")]:  # a -pu rung labels as its masked twin
+        for rung in [r for r in rungs if not r.endswith("-pu")]:  # a -pu rung labels as its masked twin
             labels = rung_labels(rung, train)
             route, not_route = (labels == ROUTE) & known, (labels == NOT_ROUTE) & known
             right = [(train.hand_labels[m] == value).mean() for m, value in ((route, ROUTE), (not_route, NOT_ROUTE))]
@@ -249,13 +292,14 @@ def main() -> None:
     parser.add_argument("--rungs", nargs="+", default=list(RUNGS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--steps", type=int, default=1, help="stage 1's iterations times this")
+    parser.add_argument("--looks", type=int, default=1, help="the input from this many registered scans (looks.py)")
     parser.add_argument("--table", nargs="+", help="summarise these JSON-lines files instead of training")
     parser.add_argument("--labels", nargs="+", metavar="LAKE", help="each rung's labels against the hand labels, no training")
     args = parser.parse_args()
     if args.table:
         table(args.table)
     elif args.labels:
-        label_quality(args.labels)
+        label_quality(args.labels, args.rungs)
     else:
         if not args.lake or not args.out:
             parser.error("--lake and --out are needed to train")
