@@ -27,6 +27,7 @@ from pathlib import Path
 
 import pandas as pd
 import torch
+from label_ladder import unlike_labels
 from lakes import lake_park
 from study import FIGURES, METHODS, markdown, read_runs, run_study, summarise
 
@@ -93,6 +94,13 @@ def main() -> int:
     parser.add_argument("--out", default=str(ROOT / "research" / "results" / "route_study"), help="path stem of .md/.csv")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--product-only", action="store_true", help="score each model the product's way alone")
+    parser.add_argument(
+        "--weak-labels",
+        choices=("audio", "bright", "unlike"),
+        default="audio",
+        help="what stage 1 and the pseudo-labels merge with learn from: the audio labels, or with not-route where the "
+        "ground within 12 m of the track looks unlike the route swaths (brighter, or either side: label_ladder.py)",
+    )
     args = parser.parse_args()
     if args.runs:
         runs = pd.concat([read_runs(path) for path in args.runs], ignore_index=True)
@@ -116,6 +124,16 @@ def main() -> int:
         print(f"route_study: {error}", file=sys.stderr)
         return 1
     parks = [park.learning_also(also) for park in parks]
+    if args.weak_labels != "audio":  # a label-free factor of issue 41, on each park's training scans (no hand label read)
+        bright = args.weak_labels == "bright"
+        parks = [
+            replace(
+                p,
+                name=f"{p.name}, {args.weak_labels} not-route",
+                train=replace(p.train, labels=unlike_labels(p.train, base.threshold_box, bright_only=bright)),
+            )
+            for p in parks
+        ]
     if args.drive_share < 1:  # every training drive, each park's own and the others', cut short alike
         share = args.drive_share
         parks = [replace(p, name=f"{p.name}, each drive's first {share:.0%}", train=p.train.leading(share)) for p in parks]
