@@ -96,10 +96,11 @@ def main() -> int:
     parser.add_argument("--product-only", action="store_true", help="score each model the product's way alone")
     parser.add_argument(
         "--weak-labels",
-        choices=("audio", "bright", "unlike"),
+        choices=("audio", "bright", "unlike", "bright-stage1"),
         default="audio",
         help="what stage 1 and the pseudo-labels merge with learn from: the audio labels, or with not-route where the "
-        "ground within 12 m of the track looks unlike the route swaths (brighter, or either side: label_ladder.py)",
+        "ground within 12 m of the track looks unlike the route swaths (brighter, or either side: label_ladder.py); "
+        "bright-stage1: those in stage 1 alone, the pseudo-labels merged with the audio labels",
     )
     args = parser.parse_args()
     if args.runs:
@@ -125,14 +126,12 @@ def main() -> int:
         return 1
     parks = [park.learning_also(also) for park in parks]
     if args.weak_labels != "audio":  # a label-free factor of issue 41, on each park's training scans (no hand label read)
-        bright = args.weak_labels == "bright"
+        bright, stage1_only = args.weak_labels != "unlike", args.weak_labels.endswith("-stage1")
+        named = [replace(p, name=f"{p.name}, {args.weak_labels} not-route") for p in parks]
+        labelled = [unlike_labels(p.train, base.threshold_box, bright_only=bright) for p in parks]
         parks = [
-            replace(
-                p,
-                name=f"{p.name}, {args.weak_labels} not-route",
-                train=replace(p.train, labels=unlike_labels(p.train, base.threshold_box, bright_only=bright)),
-            )
-            for p in parks
+            replace(p, stage1_labels=labels) if stage1_only else replace(p, train=replace(p.train, labels=labels))
+            for p, labels in zip(named, labelled, strict=True)
         ]
     if args.drive_share < 1:  # every training drive, each park's own and the others', cut short alike
         share = args.drive_share

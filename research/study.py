@@ -47,6 +47,7 @@ class Park:
     name: str
     train: ScanSet
     test: ScanSet
+    stage1_labels: np.ndarray | None = None  # what stage 1 learns from where not the weak labels (a research factor)
 
     def learning_also(self, others: Sequence[Park]) -> Park:
         """This park's test scans, learnt from its own training scans and the others' (more parks to learn from)."""
@@ -129,7 +130,8 @@ def train_methods(
         runs = {} if stage1_runs is None else stage1_runs
         key = stage1_key(park, config, seed)
         if key not in runs:
-            runs[key] = train_curriculum(config, ("stage1",), images, park.train.labels, **options)
+            labels = park.train.labels if park.stage1_labels is None else park.stage1_labels
+            runs[key] = train_curriculum(config, ("stage1",), images, labels, **options)
         trained["stage1"] = runs[key]
     if "stage2" in methods:
         merged = pseudo_labelled(trained["stage1"].artifact, park.train, config, seed, device)
