@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -103,10 +104,15 @@ def driven_path_width(scans: ScanSet, near_track: np.ndarray) -> np.ndarray:
     return out
 
 
-def route_swath_band(smoothed: np.ndarray, route: np.ndarray) -> tuple[float, float, float]:
-    """The smoothed scan's 10th and 90th percentile on the scan's route swaths, and half that band's width."""
-    low, high = np.quantile(smoothed[route], [0.1, 0.9])
-    return float(low), float(high), float(high - low) / 2
+def route_swath_bands(scans: ScanSet, box: int) -> Iterator[tuple[int, np.ndarray, float, float, float]]:
+    """Each scan with 10 route-swath pixels or more: its index, its smoothed ring-normalised scan, and that scan's 10th
+    and 90th percentile on the route swaths with half their difference (the route's band and the margin about it)."""
+    for i, (image, labels) in enumerate(zip(scans.images, scans.labels, strict=True)):
+        route = labels == ROUTE
+        if route.sum() >= 10:
+            smoothed = smoothed_ring_normalised(image, box)
+            low, high = np.quantile(smoothed[route], [0.1, 0.9])
+            yield i, smoothed, float(low), float(high), float(high - low) / 2
 
 
 def grown_labels(scans: ScanSet, box: int, reach_m: float = PATH_REACH_M, around_m: float = 12.0) -> np.ndarray:
@@ -116,14 +122,10 @@ def grown_labels(scans: ScanSet, box: int, reach_m: float = PATH_REACH_M, around
     looks unlike the route (beyond that band by half its width); the audio's own labels kept where they are."""
     out = scans.labels.copy()
     distance = track_distance_m(scans)
-    for i, (image, labels) in enumerate(zip(scans.images, scans.labels, strict=True)):
-        route = labels == ROUTE
-        if route.sum() < 10:
-            continue
-        smoothed = smoothed_ring_normalised(image, box)
-        low, high, margin = route_swath_band(smoothed, route)
+    for i, smoothed, low, high, margin in route_swath_bands(scans, box):
+        labels = scans.labels[i]
         components, _ = ndimage.label((smoothed >= low) & (smoothed <= high) & (distance[i] <= reach_m))
-        touched = np.unique(components[route])
+        touched = np.unique(components[labels == ROUTE])
         grown = np.isin(components, touched[touched > 0])
         unlike = ((smoothed < low - margin) | (smoothed > high + margin)) & (distance[i] <= around_m) & ~grown
         unknown = labels == UNKNOWN
@@ -138,16 +140,11 @@ def unlike_labels(scans: ScanSet, box: int, bright_only: bool, around_m: float =
     brighter with `bright_only`): the not-route variety about the track that the swaths lack, no route grown."""
     out = scans.labels.copy()
     distance = track_distance_m(scans)
-    for i, (image, labels) in enumerate(zip(scans.images, scans.labels, strict=True)):
-        route = labels == ROUTE
-        if route.sum() < 10:
-            continue
-        smoothed = smoothed_ring_normalised(image, box)
-        low, high, margin = route_swath_band(smoothed, route)
+    for i, smoothed, low, high, margin in route_swath_bands(scans, box):
         unlike = smoothed > high + margin
         if not bright_only:
             unlike |= smoothed < low - margin
-        out[i][(labels == UNKNOWN) & unlike & (distance[i] <= around_m)] = NOT_ROUTE
+        out[i][(scans.labels[i] == UNKNOWN) & unlike & (distance[i] <= around_m)] = NOT_ROUTE
     return out
 
 
