@@ -125,7 +125,10 @@ def main() -> int:
         print(f"route_study: {error}", file=sys.stderr)
         return 1
     parks = [park.learning_also(also) for park in parks]
-    if args.weak_labels != "audio":  # a label-free factor of issue 41, on each park's training scans (no hand label read)
+    if args.drive_share < 1:  # every training drive, each park's own and the others', cut short alike
+        share = args.drive_share
+        parks = [replace(p, name=f"{p.name}, each drive's first {share:.0%}", train=p.train.leading(share)) for p in parks]
+    if args.weak_labels != "audio":  # issue 41: a label-free factor on the scans each park learns from
         bright, stage1_only = args.weak_labels != "unlike", args.weak_labels.endswith("-stage1")
         named = [replace(p, name=f"{p.name}, {args.weak_labels} not-route") for p in parks]
         labelled = [unlike_labels(p.train, base.threshold_box, bright_only=bright) for p in parks]
@@ -133,9 +136,6 @@ def main() -> int:
             replace(p, stage1_labels=labels) if stage1_only else replace(p, train=replace(p.train, labels=labels))
             for p, labels in zip(named, labelled, strict=True)
         ]
-    if args.drive_share < 1:  # every training drive, each park's own and the others', cut short alike
-        share = args.drive_share
-        parks = [replace(p, name=f"{p.name}, each drive's first {share:.0%}", train=p.train.leading(share)) for p in parks]
     started = time.perf_counter()
     stage1_runs: dict = {}  # configurations that differ after stage 1 share its training
     runs = pd.concat(
