@@ -115,6 +115,12 @@ def route_swath_bands(scans: ScanSet, box: int) -> Iterator[tuple[int, np.ndarra
             yield i, smoothed, float(low), float(high), float(high - low) / 2
 
 
+def unlike_route(smoothed: np.ndarray, low: float, high: float, margin: float, bright_only: bool) -> np.ndarray:
+    """Where a smoothed scan lies beyond the route's band [low, high] by `margin`: above it, or either side."""
+    above = smoothed > high + margin
+    return above if bright_only else above | (smoothed < low - margin)
+
+
 def grown_labels(scans: ScanSet, box: int, reach_m: float = PATH_REACH_M, around_m: float = 12.0) -> np.ndarray:
     """The audio labels grown by appearance, no hand label read (a label-free factor): route across the driven path's
     width (pixels within `reach_m` of the swaths whose smoothed scan lies within the scan's route swaths' 10th to 90th
@@ -127,7 +133,8 @@ def grown_labels(scans: ScanSet, box: int, reach_m: float = PATH_REACH_M, around
         components, _ = ndimage.label((smoothed >= low) & (smoothed <= high) & (distance[i] <= reach_m))
         touched = np.unique(components[labels == ROUTE])
         grown = np.isin(components, touched[touched > 0])
-        unlike = ((smoothed < low - margin) | (smoothed > high + margin)) & (distance[i] <= around_m) & ~grown
+        # beyond the band, so never a grown pixel (those lie in it)
+        unlike = unlike_route(smoothed, low, high, margin, bright_only=False) & (distance[i] <= around_m)
         unknown = labels == UNKNOWN
         out[i][unknown & grown] = ROUTE
         out[i][unknown & unlike] = NOT_ROUTE
@@ -141,9 +148,7 @@ def unlike_labels(scans: ScanSet, box: int, bright_only: bool, around_m: float =
     out = scans.labels.copy()
     distance = track_distance_m(scans)
     for i, smoothed, low, high, margin in route_swath_bands(scans, box):
-        unlike = smoothed > high + margin
-        if not bright_only:
-            unlike |= smoothed < low - margin
+        unlike = unlike_route(smoothed, low, high, margin, bright_only)
         out[i][(scans.labels[i] == UNKNOWN) & unlike & (distance[i] <= around_m)] = NOT_ROUTE
     return out
 
@@ -160,14 +165,15 @@ def rung_labels(rung: str, scans: ScanSet, box: int = 5) -> np.ndarray:
         return grown_labels(scans, box)
     if rung.removesuffix("-pu") in ("unlike", "bright"):
         return unlike_labels(scans, box, bright_only=rung.startswith("bright"))
-    if rung == "hand-not-route@track12m":
-        return np.where(swaths | ((hand == NOT_ROUTE) & (track_distance_m(scans) <= 12.0)), hand, UNKNOWN).astype(np.uint8)
     if rung == "hand@swaths":
         keep = swaths
     elif rung == "hand@path-width":
         keep = swaths | driven_path_width(scans, track_distance_m(scans) <= PATH_REACH_M)
     elif rung.startswith("hand@track"):
         keep = track_distance_m(scans) <= float(rung.removeprefix("hand@track").removesuffix("m"))
+    elif rung.startswith("hand-not-route@track"):  # the swaths, and the not-route alone within R m of them
+        near = track_distance_m(scans) <= float(rung.removeprefix("hand-not-route@track").removesuffix("m"))
+        keep = swaths | ((hand == NOT_ROUTE) & near)
     elif rung.startswith("hand@radar"):
         keep = radar_distance_m(scans) <= float(rung.removeprefix("hand@radar").removesuffix("m"))
     else:

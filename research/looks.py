@@ -17,21 +17,12 @@ import pandas as pd
 
 from keepoff_dagster.formats.cartesian import CartesianConfig
 from keepoff_dagster.formats.sequence import Sequence
-from keepoff_dagster.radar.motion import SweepMotion, compensated_cartesian, radar_poses
+from keepoff_dagster.radar.motion import compensated_cartesian, radar_poses, sweep_motion
 from keepoff_dagster.radar.shards import shard_geometry
 from keepoff_dagster.resources.lake import RAW, DataLake
 from keepoff_dagster.segmentation.data import ScanSet, reduce_image
-from keepoff_dagster.trajectory.frames import world_to_vehicle
 
 DB_PER_LEVEL = 0.5
-
-
-def motion_in_frame(poses: pd.DataFrame, reference: tuple[float, float, float]) -> SweepMotion:
-    """A sweep's per-azimuth radar poses (world) in the frame of another scan's first azimuth `reference`."""
-    forward, right = world_to_vehicle(poses["x"].to_numpy(), poses["y"].to_numpy(), reference)
-    turn = np.unwrap(poses["yaw"].to_numpy() - reference[2])
-    turn -= 2 * np.pi * np.round(turn[0] / (2 * np.pi))  # the first azimuth's turn within half a turn of the frame's
-    return SweepMotion(forward, right, turn, reference)
 
 
 def window(index: int, count: int, looks: int) -> range:
@@ -56,13 +47,12 @@ def drive_looks(sequence: Sequence, fused: pd.DataFrame, cartesian: CartesianCon
     out = []
     for timestamp in timestamps:
         index = int(np.flatnonzero(every == timestamp)[0])
-        _, own = scan(index)
-        reference = (float(own["x"].iloc[0]), float(own["y"].iloc[0]), float(own["yaw"].iloc[0]))
+        reference = sweep_motion(scan(index)[1]).reference  # the labelled scan's first azimuth: its frame
         power = np.zeros((cartesian.width, cartesian.width), np.float64)
         members = window(index, len(every), looks)
         for k in members:
             look, at = scan(k)
-            motion = motion_in_frame(at, reference)
+            motion = sweep_motion(at, reference)
             levels = compensated_cartesian(
                 look.power, look.azimuths_rad, motion, radar.range_resolution_m, cartesian.width, resolution
             )

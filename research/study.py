@@ -106,8 +106,10 @@ def pseudo_labelled(model_artifact: dict, scans: ScanSet, config: CurriculumConf
 
 
 def stage1_key(park: Park, config: CurriculumConfig, seed: int) -> str:
-    """What stage 1 on the audio labels depends on: configurations that differ after it share its training."""
-    return json.dumps([park.name, seed, asdict(config.unet), asdict(config.stage1), config.train_width], default=str)
+    """What stage 1 depends on (the park, and whether it learns from labels of its own rather than the weak labels):
+    configurations that differ after it share its training."""
+    own_labels = park.stage1_labels is not None
+    return json.dumps([park.name, own_labels, seed, asdict(config.unet), asdict(config.stage1), config.train_width], default=str)
 
 
 def train_methods(

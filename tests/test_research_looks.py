@@ -9,8 +9,9 @@ import numpy as np
 import pandas as pd
 from conftest import TinyGraph
 from lakes import lake_splits
-from looks import looks_images, motion_in_frame, window
+from looks import looks_images, window
 
+from keepoff_dagster.radar.motion import sweep_motion
 from keepoff_dagster.resources.lake import DataLake
 
 
@@ -23,7 +24,7 @@ def test_the_window_is_centred_and_shifted_inwards_at_a_drives_ends() -> None:
 def test_a_sweep_in_its_own_frame_starts_at_the_origin_whatever_its_heading() -> None:
     yaw = np.array([3.1, 3.13, 3.16 - 2 * np.pi, 3.19 - 2 * np.pi])  # turning left across the +-pi seam
     poses = pd.DataFrame({"x": [10.0, 10.1, 10.2, 10.3], "y": [5.0, 5.0, 5.0, 5.0], "yaw": yaw})
-    motion = motion_in_frame(poses, (10.0, 5.0, 3.1))
+    motion = sweep_motion(poses, (10.0, 5.0, 3.1))
     assert motion.forward[0] == 0 and motion.right[0] == 0 and motion.turn[0] == 0
     assert np.allclose(np.diff(motion.turn), 0.03, atol=1e-3) and motion.turn[-1] > 0  # unwrapped, no jump of 2 pi
 

@@ -45,9 +45,12 @@ def radar_poses(fused: pd.DataFrame, timestamps_us: np.ndarray, mount: Extrinsic
     return pd.DataFrame({"timestamp": vehicle["timestamp"], "x": east, "y": north, "yaw": vehicle["yaw"] - mount.yaw})
 
 
-def sweep_motion(poses: pd.DataFrame) -> SweepMotion:
-    """The motion of a sweep from its per-azimuth radar poses (row 0 first)."""
-    reference = (float(poses["x"].iloc[0]), float(poses["y"].iloc[0]), float(poses["yaw"].iloc[0]))
+def sweep_motion(poses: pd.DataFrame, reference: tuple[float, float, float] | None = None) -> SweepMotion:
+    """The motion of a sweep from its per-azimuth radar poses (row 0 first), in the frame of `reference` (a radar pose
+    in the world: another scan's first azimuth, to register that scan's neighbours; default the sweep's own first).
+    A turn off by whole turns from the frame's heading is the same rotation, so the yaw is unwrapped along the sweep."""
+    if reference is None:
+        reference = (float(poses["x"].iloc[0]), float(poses["y"].iloc[0]), float(poses["yaw"].iloc[0]))
     forward, right = world_to_vehicle(poses["x"].to_numpy(), poses["y"].to_numpy(), reference)
     turn = np.unwrap(poses["yaw"].to_numpy()) - reference[2]
     return SweepMotion(forward, right, turn, reference)
