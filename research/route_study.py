@@ -29,7 +29,7 @@ import pandas as pd
 import torch
 from label_ladder import unlike_labels
 from lakes import lake_park
-from study import FIGURES, METHODS, markdown, read_runs, run_study, summarise
+from study import FIGURES, METHODS, STAGE2_PRIORS, markdown, read_runs, run_study, summarise
 
 from keepoff_dagster import presets
 from keepoff_dagster.formats.files import write_text_atomic
@@ -102,6 +102,19 @@ def main() -> int:
         "ground within 12 m of the track looks unlike the route swaths (brighter, or either side: label_ladder.py); "
         "bright-stage1: those in stage 1 alone, the pseudo-labels merged with the audio labels",
     )
+    parser.add_argument(
+        "--stage2-prior",
+        choices=STAGE2_PRIORS,
+        default="preset",
+        help="stage 2's PU route prior: the preset's, or stage 1's estimate of the route share among the pixels its "
+        "pseudo-labels leave unlabelled (label-free)",
+    )
+    parser.add_argument(
+        "--stage1-checkpoints",
+        type=Path,
+        metavar="DIR",
+        help="keep each stage 1 trained there and read it back in a later study with the same park, labels and seed",
+    )
     args = parser.parse_args()
     if args.runs:
         runs = pd.concat([read_runs(path) for path in args.runs], ignore_index=True)
@@ -146,10 +159,12 @@ def main() -> int:
                 args.seeds,
                 args.methods,
                 preset=args.preset,
-                configuration=name,
+                configuration=name if args.stage2_prior == "preset" else f"{name}, stage-2 prior by stage 1",
                 say=lambda line: print(f"[{(time.perf_counter() - started) / 60:.1f} min] {line}", flush=True),
                 stage1_runs=stage1_runs,
                 product_only=args.product_only,
+                checkpoints=args.stage1_checkpoints,
+                stage2_prior=args.stage2_prior,
             )
             for name, config in curricula.items()
         ],

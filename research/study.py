@@ -14,15 +14,17 @@ ranks pixels apart from where its p = 0.5 falls.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import torch
 
+from keepoff_dagster.formats.masks import ROUTE, UNKNOWN
 from keepoff_dagster.radar.shards import png_image, shard_split
 from keepoff_dagster.segmentation.config import CurriculumConfig
 from keepoff_dagster.segmentation.curriculum import Trained, train_curriculum
@@ -92,17 +94,31 @@ def variants(config: CurriculumConfig) -> list[Variant]:
     return list(dict.fromkeys(chosen))
 
 
-def pseudo_labelled(model_artifact: dict, scans: ScanSet, config: CurriculumConfig, seed: int, device) -> np.ndarray:
-    """Stage 1's pseudo-labels merged with the audio labels [n, W, W], a generator a training sequence (seed, index)
-    as the `pseudo_labels` asset draws them."""
+def pseudo_labelled(
+    model_artifact: dict, scans: ScanSet, config: CurriculumConfig, seed: int, device
+) -> tuple[np.ndarray, np.ndarray]:
+    """Stage 1's pseudo-labels merged with the audio labels [n, W, W] and the probability they were cut from (8-bit,
+    as stored), a generator a training sequence (seed, index) as the `pseudo_labels` asset draws them."""
     model, _ = from_artifact(model_artifact)
-    merged = np.empty_like(scans.labels)
+    merged, probability = np.empty_like(scans.labels), np.empty(scans.labels.shape, np.float32)
     for index, sequence in enumerate(dict.fromkeys(scans.sequence_ids)):
         pick = np.flatnonzero(scans.sequence_ids == sequence)
         rng = np.random.default_rng([seed, index])
         table, _ = pseudo_label_scans(model, scans.select(pick), config.pseudo, rng, None, device)
         merged[pick] = np.stack([png_image(value) for value in table["pseudo_label_png"]])
-    return merged
+        probability[pick] = np.stack([png_image(value) for value in table["probability_png"]]) / 255.0
+    return merged, probability
+
+
+STAGE2_PRIORS = ("preset", "stage1")
+
+
+def unlabelled_route_share(merged: np.ndarray, probability: np.ndarray) -> float:
+    """Stage 1's own estimate of the route share among the pixels stage 2's labels leave unlabelled (its mean
+    probability there): label-free, what stage 2's PU risk could assume in place of the preset's prior, which was set
+    for stage 1's scans, where the unlabelled pixels are nearly the whole scan."""
+    unlabelled = merged == UNKNOWN
+    return float(probability[unlabelled].mean()) if unlabelled.any() else 0.0
 
 
 def stage1_key(park: Park, config: CurriculumConfig, seed: int) -> str:
@@ -110,6 +126,12 @@ def stage1_key(park: Park, config: CurriculumConfig, seed: int) -> str:
     configurations that differ after it share its training."""
     own_labels = park.stage1_labels is not None
     return json.dumps([park.name, own_labels, seed, asdict(config.unet), asdict(config.stage1), config.train_width], default=str)
+
+
+def stage1_checkpoints(folder: Path | None, key: str) -> Path | None:
+    """Where stage 1 of `key` keeps its checkpoint (None: nowhere): a finished one is read back, not trained again;
+    the product's checkpoint also fingerprints the scans and labels, so a stale one is trained afresh."""
+    return folder / hashlib.sha1(key.encode()).hexdigest()[:16] if folder is not None else None
 
 
 def train_methods(
@@ -121,10 +143,17 @@ def train_methods(
     seed: int,
     device,
     stage1_runs: dict[str, Trained] | None = None,
+    checkpoints: Path | None = None,
+    stage2_prior: str = "preset",
+    say: Callable[[str], None] = print,
 ) -> dict[str, Trained]:
     """The methods trained on a park with one seed: stage 1 on the audio labels, stage 2 fine-tuned from it on its
     pseudo-labels, the reference (both stages) on the hand labels. `stage1_runs` keeps stage 1 by `stage1_key`
-    across calls, so a configuration that changes only the pseudo-labels or stage 2 reuses it."""
+    across calls, so a configuration that changes only the pseudo-labels or stage 2 reuses it; `checkpoints`, a
+    folder, keeps it across processes. `stage2_prior` "stage1": stage 2's PU prior is stage 1's estimate of the route
+    share among the pixels its pseudo-labels leave unlabelled (`unlabelled_route_share`)."""
+    if stage2_prior not in STAGE2_PRIORS:
+        raise ValueError(f"stage2_prior {stage2_prior!r}: choose from {STAGE2_PRIORS}")
     images, groups = normalise(park.train.images), list(park.train.range_modes)
     options = {"preset": preset, "seed": seed, "device": device, "groups": groups}
     trained: dict[str, Trained] = {}
@@ -133,11 +162,24 @@ def train_methods(
         key = stage1_key(park, config, seed)
         if key not in runs:
             labels = park.train.labels if park.stage1_labels is None else park.stage1_labels
-            runs[key] = train_curriculum(config, ("stage1",), images, labels, **options)
+            folder = stage1_checkpoints(checkpoints, key)
+            runs[key] = train_curriculum(config, ("stage1",), images, labels, checkpoints=folder, **options)
         trained["stage1"] = runs[key]
     if "stage2" in methods:
-        merged = pseudo_labelled(trained["stage1"].artifact, park.train, config, seed, device)
-        trained["stage2"] = train_curriculum(config, ("stage2",), images, merged, start=trained["stage1"].artifact, **options)
+        merged, probability = pseudo_labelled(trained["stage1"].artifact, park.train, config, seed, device)
+        stage2 = config
+        if stage2_prior == "stage1":
+            prior = unlabelled_route_share(merged, probability)
+            stage2 = replace(config, stage2=replace(config.stage2, route_prior=prior))
+        if park.train.hand_labels is not None:  # a diagnostic only: the hand labels never set the prior
+            unlabelled = merged == UNKNOWN
+            truth = float((park.train.hand_labels[unlabelled] == ROUTE).mean()) if unlabelled.any() else 0.0
+            say(
+                f"{park.name}, seed {seed}: stage 2's unlabelled pixels {unlabelled.mean():.1%} of the scans, route "
+                f"share by stage 1 {unlabelled_route_share(merged, probability):.3f}, by the hand labels {truth:.3f}; "
+                f"prior {stage2.stage2.route_prior:.3f}"
+            )
+        trained["stage2"] = train_curriculum(stage2, ("stage2",), images, merged, start=trained["stage1"].artifact, **options)
     if "reference" in methods:
         if park.train.hand_labels is None:
             raise ValueError(f"{park.name}: the training sequences have no hand labels: no reference")
@@ -157,12 +199,15 @@ def run_study(
     say: Callable[[str], None] = print,
     stage1_runs: dict[str, Trained] | None = None,
     product_only: bool = False,
+    checkpoints: Path | None = None,
+    stage2_prior: str = "preset",
 ) -> pd.DataFrame:
     """A row a park, seed, method, scoring variant, range mode and band (`evaluation.band_table`'s figures).
 
     The best single threshold is scored once a park (it has no seed; it is chosen with the test truth in hand).
     Pass the same `stage1_runs` dict to the calls of one study to train each distinct stage 1 once; `product_only`
-    scores each model the product's way alone (and at the share cut), not also without each averaging.
+    scores each model the product's way alone (and at the share cut), not also without each averaging;
+    `checkpoints` and `stage2_prior` as `train_methods` takes them.
     """
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
@@ -175,7 +220,16 @@ def run_study(
         for seed in seeds:
             say(f"{park.name}, seed {seed}: training {', '.join(methods)}")
             for method, trained in train_methods(
-                park, config, methods, preset=preset, seed=seed, device=device, stage1_runs=stage1_runs
+                park,
+                config,
+                methods,
+                preset=preset,
+                seed=seed,
+                device=device,
+                stage1_runs=stage1_runs,
+                checkpoints=checkpoints,
+                stage2_prior=stage2_prior,
+                say=say,
             ).items():
                 chosen = variants(config)
                 for variant in chosen[:1] if product_only else chosen:

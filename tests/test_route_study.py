@@ -30,7 +30,7 @@ from keepoff_dagster.segmentation.curriculum import train_curriculum
 from keepoff_dagster.segmentation.data import ScanSet, load_scans, normalise
 from keepoff_dagster.segmentation.evaluation import band_table
 from keepoff_dagster.segmentation.metrics import RANGE_BANDS_M, evaluate_bands
-from keepoff_dagster.segmentation.training import predict
+from keepoff_dagster.segmentation.training import TrainingState, predict
 from keepoff_dagster.segmentation.unet import UNet
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -215,6 +215,53 @@ def test_configurations_that_differ_after_stage1_share_its_training(tiny_lake: P
     assert len(shared) == 1 and rings["stage1"] is cuts["stage1"]  # one stage 1 for both
     train_methods(park, with_overrides(config, {"stage1.learning_rate": 1e-3}), **options)
     assert len(shared) == 2  # another stage 1: trained afresh
+
+
+def test_stage1_is_read_back_from_its_checkpoint_and_stage2_can_take_stage1s_prior(
+    tiny_lake: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import study
+
+    config = with_overrides(curriculum("tiny"), {"stage1.iterations": 2, "stage2.iterations": 1})
+    folders = sorted((tiny_lake / "assets" / "labelled_radar_shards").iterdir())
+    park = load_park("tiny park", folders, config.train_width)
+    options = {"preset": "tiny", "seed": 0, "device": "cpu", "checkpoints": tmp_path, "say": lambda line: None}
+    first = train_methods(park, config, ("stage1",), **options)["stage1"]
+    assert list(tmp_path.glob("*/0-stage1.pt"))
+    with monkeypatch.context() as patched:  # read back: not one optimiser step
+
+        def no_step(self) -> None:
+            raise AssertionError("stage 1 trained again")
+
+        patched.setattr(TrainingState, "step", no_step)
+        again = train_methods(park, config, ("stage1",), **options)["stage1"]
+    for name, tensor in first.artifact["state_dict"].items():  # the finished checkpoint, not a second training
+        assert torch.equal(tensor, again.artifact["state_dict"][name])
+    assert again.history == first.history
+    seen: list[float] = []
+    real = study.train_curriculum
+
+    def recording(config, stages, *args, **kwargs):
+        if stages == ("stage2",):
+            seen.append(config.stage2.route_prior)
+        return real(config, stages, *args, **kwargs)
+
+    monkeypatch.setattr(study, "train_curriculum", recording)
+    train_methods(park, config, ("stage1", "stage2"), stage2_prior="stage1", **options)
+    merged, probability = study.pseudo_labelled(first.artifact, park.train, config, 0, "cpu")
+    assert seen == [pytest.approx(study.unlabelled_route_share(merged, probability))]
+    assert 0 < seen[0] < 1 and seen[0] != config.stage2.route_prior
+    with pytest.raises(ValueError, match="stage2_prior"):
+        train_methods(park, config, ("stage2",), stage2_prior="hand", **options)
+
+
+def test_unlabelled_route_share_is_the_mean_probability_where_the_labels_say_nothing() -> None:
+    import study
+
+    merged = np.array([[ROUTE, UNKNOWN], [UNKNOWN, NOT_ROUTE]], np.uint8)
+    probability = np.array([[0.9, 0.2], [0.4, 0.0]], np.float32)
+    assert study.unlabelled_route_share(merged, probability) == pytest.approx(0.3)
+    assert study.unlabelled_route_share(np.zeros((2, 2), np.uint8), probability) == 0.0
 
 
 def test_a_park_learns_also_from_other_parks_training_scans_and_is_scored_on_its_own_test_scans(tiny_lake: Path) -> None:
