@@ -26,7 +26,7 @@ import torch
 
 from keepoff_dagster.formats.masks import ROUTE, UNKNOWN
 from keepoff_dagster.radar.shards import png_image, shard_split
-from keepoff_dagster.segmentation.config import CurriculumConfig
+from keepoff_dagster.segmentation.config import CurriculumConfig, PseudoLabelConfig, StageConfig
 from keepoff_dagster.segmentation.curriculum import Trained, train_curriculum
 from keepoff_dagster.segmentation.data import ScanSet, load_scans, normalise
 from keepoff_dagster.segmentation.decision import decide, scan_cuts
@@ -125,7 +125,15 @@ def stage1_key(park: Park, config: CurriculumConfig, seed: int) -> str:
     """What stage 1 depends on (the park, and whether it learns from labels of its own rather than the weak labels):
     configurations that differ after it share its training."""
     own_labels = park.stage1_labels is not None
-    return json.dumps([park.name, own_labels, seed, asdict(config.unet), asdict(config.stage1), config.train_width], default=str)
+    stored = [config.train_width, config.route_share, config.views]  # the stored cuts are stage 1's too
+    return json.dumps([park.name, own_labels, seed, asdict(config.unet), asdict(config.stage1), *stored], default=str)
+
+
+def stage1_alone(config: CurriculumConfig) -> CurriculumConfig:
+    """The curriculum with what stage 1 never reads (pseudo-labels, stage 2, the baseline) at their defaults: the
+    product's checkpoint fingerprints the whole curriculum, so configurations that differ after stage 1 share its
+    checkpoint only this way."""
+    return replace(config, pseudo=PseudoLabelConfig(), stage2=StageConfig(), baseline=StageConfig())
 
 
 def stage1_checkpoints(folder: Path | None, key: str) -> Path | None:
@@ -163,7 +171,7 @@ def train_methods(
         if key not in runs:
             labels = park.train.labels if park.stage1_labels is None else park.stage1_labels
             folder = stage1_checkpoints(checkpoints, key)
-            runs[key] = train_curriculum(config, ("stage1",), images, labels, checkpoints=folder, **options)
+            runs[key] = train_curriculum(stage1_alone(config), ("stage1",), images, labels, checkpoints=folder, **options)
         trained["stage1"] = runs[key]
     if "stage2" in methods:
         merged, probability = pseudo_labelled(trained["stage1"].artifact, park.train, config, seed, device)

@@ -234,7 +234,8 @@ def test_stage1_is_read_back_from_its_checkpoint_and_stage2_can_take_stage1s_pri
             raise AssertionError("stage 1 trained again")
 
         patched.setattr(TrainingState, "step", no_step)
-        again = train_methods(park, config, ("stage1",), **options)["stage1"]
+        after = with_overrides(config, {"pseudo.rings": 4, "stage2.iterations": 3})  # differs after stage 1 alone
+        again = train_methods(park, after, ("stage1",), **options)["stage1"]
     for name, tensor in first.artifact["state_dict"].items():  # the finished checkpoint, not a second training
         assert torch.equal(tensor, again.artifact["state_dict"][name])
     assert again.history == first.history
