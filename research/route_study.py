@@ -13,7 +13,8 @@ alone, so the table shows what each averaging does to the spread between seeds (
 `--train-also LAKE` adds that lake's training scans to every park's (more parks to learn from; each park is still
 scored on its own test scans); `--drive-share F` keeps each training drive's first F of its scans (more drives
 against more scans). `--runs A_runs.csv B_runs.csv --out STEM` tables studies run apart (other parks, other
-configurations) as one, without training.
+configurations) as one, without training. `--stage1-checkpoints DIR` keeps each stage 1 there, so a later study of
+what follows it (pseudo-labels, stage 2) reads it back instead of training it again.
 """
 
 from __future__ import annotations
