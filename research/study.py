@@ -116,7 +116,8 @@ STAGE2_PRIORS = ("preset", "stage1")
 def unlabelled_route_share(merged: np.ndarray, probability: np.ndarray) -> float:
     """Stage 1's own estimate of the route share among the pixels stage 2's labels leave unlabelled (its mean
     probability there): label-free, what stage 2's PU risk could assume in place of the preset's prior, which was set
-    for stage 1's scans, where the unlabelled pixels are nearly the whole scan."""
+    for stage 1's scans, where the unlabelled pixels are nearly the whole scan (on the demo's parks it overshoots: 0.23
+    to 0.31 where the hand labels say 0.07 to 0.14; docs/research_log.md)."""
     unlabelled = merged == UNKNOWN
     return float(probability[unlabelled].mean()) if unlabelled.any() else 0.0
 
@@ -175,16 +176,15 @@ def train_methods(
         trained["stage1"] = runs[key]
     if "stage2" in methods:
         merged, probability = pseudo_labelled(trained["stage1"].artifact, park.train, config, seed, device)
-        stage2 = config
+        estimate, stage2 = unlabelled_route_share(merged, probability), config
         if stage2_prior == "stage1":
-            prior = unlabelled_route_share(merged, probability)
-            stage2 = replace(config, stage2=replace(config.stage2, route_prior=prior))
+            stage2 = replace(config, stage2=replace(config.stage2, route_prior=estimate))
         if park.train.hand_labels is not None:  # a diagnostic only: the hand labels never set the prior
             unlabelled = merged == UNKNOWN
             truth = float((park.train.hand_labels[unlabelled] == ROUTE).mean()) if unlabelled.any() else 0.0
             say(
                 f"{park.name}, seed {seed}: stage 2's unlabelled pixels {unlabelled.mean():.1%} of the scans, route "
-                f"share by stage 1 {unlabelled_route_share(merged, probability):.3f}, by the hand labels {truth:.3f}; "
+                f"share by stage 1 {estimate:.3f}, by the hand labels {truth:.3f}; "
                 f"prior {stage2.stage2.route_prior:.3f}"
             )
         trained["stage2"] = train_curriculum(stage2, ("stage2",), images, merged, start=trained["stage1"].artifact, **options)

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+import study
 import torch
 from conftest import empty_tracking_store, keepoff, labelled_shards
 from study import (
@@ -220,8 +221,6 @@ def test_configurations_that_differ_after_stage1_share_its_training(tiny_lake: P
 def test_stage1_is_read_back_from_its_checkpoint_and_stage2_can_take_stage1s_prior(
     tiny_lake: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import study
-
     config = with_overrides(curriculum("tiny"), {"stage1.iterations": 2, "stage2.iterations": 1})
     folders = sorted((tiny_lake / "assets" / "labelled_radar_shards").iterdir())
     park = load_park("tiny park", folders, config.train_width)
@@ -257,8 +256,6 @@ def test_stage1_is_read_back_from_its_checkpoint_and_stage2_can_take_stage1s_pri
 
 
 def test_unlabelled_route_share_is_the_mean_probability_where_the_labels_say_nothing() -> None:
-    import study
-
     merged = np.array([[ROUTE, UNKNOWN], [UNKNOWN, NOT_ROUTE]], np.uint8)
     probability = np.array([[0.9, 0.2], [0.4, 0.0]], np.float32)
     assert study.unlabelled_route_share(merged, probability) == pytest.approx(0.3)
