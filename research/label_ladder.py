@@ -20,7 +20,8 @@ Hand rungs train with the masked, class-weighted loss (their labels are exact wh
 many pixels a scan labels and their route share.
 
     .venv/bin/python research/label_ladder.py --lake data_lake --out research/results/label_ladder_seed0.jsonl
-    .venv/bin/python research/label_ladder.py --table research/results/label_ladder_*.jsonl
+    .venv/bin/python research/label_ladder.py --table research/results/label_ladder_*.jsonl \\
+        --steps-plot research/results/ceiling_steps.png
     .venv/bin/python research/label_ladder.py --labels data_lake /tmp/keepoff-seed1
 
 One thread a process (run parks side by side); rows already in `--out` are not trained again.
@@ -251,9 +252,46 @@ def run(args: argparse.Namespace) -> None:
             print(json.dumps(row), flush=True)
 
 
+def read_rows(paths: list[str]) -> pd.DataFrame:
+    """The runs of the JSON-lines files, a row each (runs from before `--looks` had one look)."""
+    return pd.DataFrame([{"looks": 1} | json.loads(line) for p in paths for line in Path(p).read_text().splitlines()])
+
+
+def steps_plot(paths: list[str], out: Path) -> None:
+    """The ceiling over steps (item 1): short- and long-range ranking of the hand rungs against stage 1's steps, a
+    panel a park, each run a point and each rung's seed mean a line, the oracle threshold dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_rows(paths)
+    rows = rows[rows["rung"].isin(["hand", "hand-pu"]) & (rows["looks"] == 1)]
+    parks = sorted(rows["park"].unique())
+    figure, axes = plt.subplots(1, len(parks), figsize=(5 * len(parks), 4), sharey=True, squeeze=False)
+    for axis, park in zip(axes[0], parks, strict=True):
+        runs = rows[rows["park"] == park]
+        styles = {("hand", "short"): "C0-", ("hand-pu", "short"): "C1-", ("hand", "long"): "C0:", ("hand-pu", "long"): "C1:"}
+        for (rung, band), style in styles.items():
+            of = runs[runs["rung"] == rung]
+            figure_name = f"{band}_average_ranking"
+            axis.plot(of["steps"], of[figure_name], style[:2] + "o", alpha=0.4, linestyle="none")
+            means = of.groupby("steps")[figure_name].mean()
+            label = f"{band}, {'masked loss' if rung == 'hand' else 'nnPU (the reference)'}"
+            axis.plot(means.index, means.values, style, label=label)
+        axis.axhline(runs["short_oracle_threshold"].iloc[0], color="grey", linestyle="--", label="short, oracle threshold")
+        axis.set(xscale="log", title=park, xlabel="stage 1 steps (crops of 64, batch 32)", ylabel="ranking (best-threshold IoU)")
+        axis.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    figure.suptitle("Hand labels, the demo's U-Net: the ceiling over steps")
+    figure.tight_layout()
+    figure.savefig(out, dpi=100)
+    print(f"{out}")
+
+
 def table(paths: list[str]) -> None:
     """Mean +- sd over seeds a park and rung, of the weight average's figures (the model the product keeps)."""
-    rows = pd.DataFrame([{"looks": 1} | json.loads(line) for p in paths for line in Path(p).read_text().splitlines()])
+    rows = read_rows(paths)
     figures = ["short_average_ranking", "short_average_iou_at_half", "long_average_ranking", "short_last_ranking"]
     order = {rung: i for i, rung in enumerate(RUNGS)}
     for park, runs in rows.groupby("park"):
@@ -298,9 +336,12 @@ def main() -> None:
     parser.add_argument("--looks", type=int, default=1, help="the input from this many registered scans (looks.py)")
     parser.add_argument("--table", nargs="+", help="summarise these JSON-lines files instead of training")
     parser.add_argument("--labels", nargs="+", metavar="LAKE", help="each rung's labels against the hand labels, no training")
+    parser.add_argument("--steps-plot", type=Path, metavar="PNG", help="with --table: the hand rungs' ranking over steps")
     args = parser.parse_args()
     if args.table:
         table(args.table)
+        if args.steps_plot:
+            steps_plot(args.table, args.steps_plot)
     elif args.labels:
         label_quality(args.labels, args.rungs)
     else:
