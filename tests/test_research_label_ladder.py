@@ -1,0 +1,54 @@
+"""The label ladder's label-free factor and its ceiling plot (research/label_ladder.py, issue 41)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from conftest import TinyGraph
+from label_ladder import steps_plot, track_distance_m, unlike_labels, unlike_route
+from lakes import lake_splits
+
+from keepoff_dagster.formats.masks import NOT_ROUTE, UNKNOWN
+from keepoff_dagster.resources.lake import DataLake
+
+
+def test_unlike_the_route_is_beyond_its_band_by_the_margin_above_or_either_side() -> None:
+    smoothed = np.array([0.0, 0.35, 0.5, 0.65, 1.0])
+    assert unlike_route(smoothed, 0.4, 0.6, 0.1, bright_only=True).tolist() == [False, False, False, False, True]
+    assert unlike_route(smoothed, 0.4, 0.6, 0.1, bright_only=False).tolist() == [True, False, False, False, True]
+
+
+def test_the_unlike_labels_add_only_not_route_near_the_track_and_keep_the_audios(tiny_graph: TinyGraph) -> None:
+    train, _ = lake_splits(DataLake(root=str(tiny_graph.as_built)), 128)
+    near = track_distance_m(train) <= 12.0
+    bright, either = (unlike_labels(train, 5, bright_only=flag) for flag in (True, False))
+    audio = train.labels != UNKNOWN
+    for labels in (bright, either):
+        assert np.array_equal(labels[audio], train.labels[audio])  # the audio's labels where it gave them
+        added = (labels != train.labels) & ~audio
+        assert added.any() and (labels[added] == NOT_ROUTE).all() and near[added].all()
+    assert ((bright != UNKNOWN) <= (either != UNKNOWN)).all()  # brighter is one side of unlike
+
+
+def test_the_ceiling_plot_draws_each_park_from_the_ladders_rows(tmp_path: Path) -> None:
+    rows = [
+        {
+            "park": park,
+            "rung": rung,
+            "seed": 0,
+            "steps": steps,
+            "short_average_ranking": 0.3 + steps / 1e5,
+            "long_average_ranking": 0.1,
+            "short_oracle_threshold": 0.26,
+        }
+        for park in ("demo seed 0", "demo seed 1")
+        for rung in ("hand", "hand-pu", "audio-pu")
+        for steps in (700, 2800)
+    ]
+    runs = tmp_path / "runs.jsonl"
+    runs.write_text("\n".join(map(json.dumps, rows)))
+    out = tmp_path / "ceiling.png"
+    steps_plot([str(runs)], out)
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
