@@ -21,7 +21,7 @@ many pixels a scan labels and their route share.
 
     .venv/bin/python research/label_ladder.py --lake data_lake --out research/results/label_ladder_seed0.jsonl
     .venv/bin/python research/label_ladder.py --table research/results/label_ladder_*.jsonl \\
-        --steps-plot research/results/ceiling_steps.png
+        --steps-plot research/results/label_ladder_ceiling_steps.png
     .venv/bin/python research/label_ladder.py --labels data_lake /tmp/keepoff-seed1
 
 One thread a process (run parks side by side); rows already in `--out` are not trained again.
