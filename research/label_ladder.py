@@ -286,7 +286,7 @@ def steps_plot(paths: list[str], out: Path) -> None:
     figure.suptitle("Hand labels, the demo's U-Net: the ceiling over steps")
     figure.tight_layout()
     figure.savefig(out, dpi=100)
-    print(f"{out}")
+    print(out)
 
 
 def table(paths: list[str]) -> None:

@@ -122,19 +122,18 @@ def unlabelled_route_share(merged: np.ndarray, probability: np.ndarray) -> float
     return float(probability[unlabelled].mean()) if unlabelled.any() else 0.0
 
 
-def stage1_key(park: Park, config: CurriculumConfig, seed: int) -> str:
-    """What stage 1 depends on (the park, and whether it learns from labels of its own rather than the weak labels):
-    configurations that differ after it share its training."""
-    own_labels = park.stage1_labels is not None
-    stored = [config.train_width, config.route_share, config.views]  # the stored cuts are stage 1's too
-    return json.dumps([park.name, own_labels, seed, asdict(config.unet), asdict(config.stage1), *stored], default=str)
-
-
 def stage1_alone(config: CurriculumConfig) -> CurriculumConfig:
     """The curriculum with what stage 1 never reads (pseudo-labels, stage 2, the baseline) at their defaults: the
     product's checkpoint fingerprints the whole curriculum, so configurations that differ after stage 1 share its
     checkpoint only this way."""
     return replace(config, pseudo=PseudoLabelConfig(), stage2=StageConfig(), baseline=StageConfig())
+
+
+def stage1_key(park: Park, config: CurriculumConfig, seed: int) -> str:
+    """What stage 1 depends on (the park, whether it learns from labels of its own rather than the weak labels, the
+    seed, and the curriculum as stage 1 reads it): configurations that differ after it share its training."""
+    own_labels = park.stage1_labels is not None
+    return json.dumps([park.name, own_labels, seed, asdict(stage1_alone(config))], default=str)
 
 
 def stage1_checkpoints(folder: Path | None, key: str) -> Path | None:
