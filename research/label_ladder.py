@@ -23,6 +23,12 @@ many pixels a scan labels and their route share.
     .venv/bin/python research/label_ladder.py --table research/results/label_ladder_*.jsonl \\
         --steps-plot research/results/label_ladder_ceiling_steps.png
     .venv/bin/python research/label_ladder.py --labels data_lake /tmp/keepoff-seed1
+    .venv/bin/python research/label_ladder.py --lake data_lake --out ... --rungs hand-pu --unet-width 16 --train-width 512
+
+`--unet-width` and `--train-width` move the ceiling's model and resolution (item 1); a wider training width keeps the
+crops and the elastic deformation at the same metres, so it costs the square of the ratio in pixels a step. `--polar`
+(item 3's polar input) trains and predicts on range-azimuth images resampled from the stored Cartesian scans (a W x W
+image: W azimuths, W range columns out to the square's corners; `to_polar`) and scores in the Cartesian frame.
 
 One thread a process (run parks side by side); rows already in `--out` are not trained again.
 """
@@ -36,6 +42,7 @@ from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pandas as pd
 import torch
@@ -46,6 +53,7 @@ from scipy import ndimage
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.presets import curriculum
 from keepoff_dagster.resources.lake import DataLake
+from keepoff_dagster.segmentation.config import StageConfig
 from keepoff_dagster.segmentation.data import ScanSet, normalise
 from keepoff_dagster.segmentation.evaluation import threshold_predictions
 from keepoff_dagster.segmentation.metrics import evaluate
@@ -182,6 +190,42 @@ def rung_labels(rung: str, scans: ScanSet, box: int = 5) -> np.ndarray:
     return np.where(keep, hand, UNKNOWN).astype(np.uint8)
 
 
+def stage_at(stage: StageConfig, train_width: int, preset_width: int) -> StageConfig:
+    """`stage` at another training width, its crops and elastic deformation covering the same metres."""
+    ratio = train_width / preset_width
+    augment = stage.augment
+    scaled = replace(
+        augment, elastic_alpha_px=augment.elastic_alpha_px * ratio, elastic_sigma_px=augment.elastic_sigma_px * ratio
+    )
+    return replace(stage, crop=round(stage.crop * ratio), augment=scaled)
+
+
+def polar_geometry(width: int) -> tuple[tuple[float, float], float]:
+    """The Cartesian centre and the radius out to the square's corners that a W x W polar image spans."""
+    return ((width - 1) / 2, (width - 1) / 2), width / np.sqrt(2)
+
+
+def to_polar(images: np.ndarray, labels: bool = False) -> np.ndarray:
+    """[n, W, W] Cartesian scans (float) or label masks (uint8, nearest) as [n, W, W] range-azimuth images: rows the
+    azimuth, columns the range from the radar out to the corners; what lies outside the square is 0 (or unknown)."""
+    width = images.shape[-1]
+    centre, radius = polar_geometry(width)
+    interpolation = cv2.INTER_NEAREST if labels else cv2.INTER_LINEAR
+    flags = interpolation | cv2.WARP_POLAR_LINEAR | cv2.WARP_FILL_OUTLIERS
+    if labels:  # + 1 so that outside the square (0 after the warp) comes back unknown
+        shifted = [cv2.warpPolar(m.astype(np.uint16) + 1, (width, width), centre, radius, flags) for m in images]
+        return np.where(np.stack(shifted) == 0, UNKNOWN, np.stack(shifted).astype(np.int32) - 1).astype(np.uint8)
+    return np.stack([cv2.warpPolar(image, (width, width), centre, radius, flags) for image in images])
+
+
+def from_polar(polar: np.ndarray) -> np.ndarray:
+    """[n, W, W] range-azimuth probabilities back in the Cartesian frame (bilinear), to score like every method."""
+    width = polar.shape[-1]
+    centre, radius = polar_geometry(width)
+    flags = cv2.INTER_LINEAR | cv2.WARP_POLAR_LINEAR | cv2.WARP_INVERSE_MAP | cv2.WARP_FILL_OUTLIERS
+    return np.stack([cv2.warpPolar(p, (width, width), centre, radius, flags) for p in polar])
+
+
 def scores(probability: np.ndarray, truth: np.ndarray) -> dict[str, float]:
     """Ranking (the best single threshold's IoU, an oracle) and the decision at p >= 0.5."""
     half = evaluate((probability >= 0.5).astype(np.uint8), truth)
@@ -198,12 +242,14 @@ def run(args: argparse.Namespace) -> None:
     lake = DataLake(root=str(Path(args.lake).resolve()))
     park = park_name(Path(lake.root))
     preset = curriculum("demo")
-    train, test = lake_splits(lake, preset.train_width)
+    width = args.train_width or preset.train_width
+    unet = replace(preset.unet, width=args.unet_width or preset.unet.width)
+    train, test = lake_splits(lake, width)
     bands = {mode: test.select(test.range_modes == mode) for mode in ("short", "long")}
     out = Path(args.out)
     done = set()
     if out.is_file():
-        done = {(r["rung"], r["seed"], r["steps"], r.get("looks", 1)) for r in map(json.loads, out.read_text().splitlines())}
+        done = {run_key(r) for r in map(json.loads, out.read_text().splitlines())}
     if args.looks > 1:  # the inputs from registered looks (the oracle threshold on them too); the labels one scan's
         cache = Path(lake.root) / "research_looks"
         train = replace(train, images=looks_images(lake, train, args.looks, cache))
@@ -211,30 +257,34 @@ def run(args: argparse.Namespace) -> None:
     thresholds = {mode: threshold_predictions(s, preset.threshold_box)[1]["iou"] for mode, s in bands.items()}
     images = normalise(train.images)
     test_images = {mode: normalise(s.images) for mode, s in bands.items()}
+    if args.polar:
+        images, test_images = to_polar(images), {mode: to_polar(x) for mode, x in test_images.items()}
+    back = from_polar if args.polar else np.asarray
     for rung in args.rungs:
         labels = rung_labels(rung, train, preset.threshold_box)
         labelled = labels != UNKNOWN
         pu = rung.endswith("-pu")
         steps = preset.stage1.iterations * args.steps
+        stage = stage_at(preset.stage1, width, preset.train_width)
+        if args.polar:  # a turn of the scan is a shift along the azimuth rows there, not a rotation of the image
+            stage = replace(stage, augment=replace(stage.augment, rotate=False))
         stage = replace(
-            preset.stage1,
+            stage,
             iterations=steps,
             log_every=steps,
             route_prior=preset.stage1.route_prior if pu else 0.0,
         )
         for seed in args.seeds:
-            if (rung, seed, steps, args.looks) in done:
+            row = {"park": park, "rung": rung, "seed": seed, "steps": steps, "looks": args.looks}
+            row |= {"unet_width": unet.width, "train_width": width, "polar": args.polar}
+            if run_key(row) in done:
                 continue
-            model = new_model(preset.unet, seed)
+            model = new_model(unet, seed)
             start = time.perf_counter()
-            result = train_stage(model, images, labels, stage, seed=seed, groups=list(train.range_modes))
+            framed = to_polar(labels, labels=True) if args.polar else labels
+            result = train_stage(model, images, framed, stage, seed=seed, groups=list(train.range_modes))
             seconds = time.perf_counter() - start
-            row = {
-                "park": park,
-                "rung": rung,
-                "seed": seed,
-                "steps": steps,
-                "looks": args.looks,
+            row |= {
                 "labelled_per_scan": float(labelled.sum() / len(labels)),
                 "route_share_of_labelled": float((labels == ROUTE).sum() / max(labelled.sum(), 1)),
                 "not_route_per_scan": float((labels == NOT_ROUTE).sum() / len(labels)),
@@ -244,7 +294,7 @@ def run(args: argparse.Namespace) -> None:
                 if weights == "last":
                     model.load_state_dict(result.last_iterate)
                 for mode, scans in bands.items():
-                    figures = scores(predict(model, test_images[mode]), scans.hand_labels)
+                    figures = scores(back(predict(model, test_images[mode])), scans.hand_labels)
                     row |= {f"{mode}_{weights}_{k}": round(v, 4) for k, v in figures.items()}
             row |= {f"{mode}_oracle_threshold": round(v, 4) for mode, v in thresholds.items()}
             with out.open("a") as sink:
@@ -252,9 +302,19 @@ def run(args: argparse.Namespace) -> None:
             print(json.dumps(row), flush=True)
 
 
+# what runs from before these settings trained with
+DEFAULTS = {"looks": 1, "unet_width": 8, "train_width": 256, "polar": False}
+
+
+def run_key(row: dict) -> tuple:
+    """What makes a run: its rung, seed, steps, looks, U-Net width, training width and frame."""
+    row = DEFAULTS | row
+    return tuple(row[k] for k in ("rung", "seed", "steps", *DEFAULTS))
+
+
 def read_rows(paths: list[str]) -> pd.DataFrame:
-    """The runs of the JSON-lines files, a row each (runs from before `--looks` had one look)."""
-    return pd.DataFrame([{"looks": 1} | json.loads(line) for p in paths for line in Path(p).read_text().splitlines()])
+    """The runs of the JSON-lines files, a row each (runs from before a setting ran at its default)."""
+    return pd.DataFrame([DEFAULTS | json.loads(line) for p in paths for line in Path(p).read_text().splitlines()])
 
 
 def steps_plot(paths: list[str], out: Path) -> None:
@@ -266,7 +326,7 @@ def steps_plot(paths: list[str], out: Path) -> None:
     import matplotlib.pyplot as plt
 
     rows = read_rows(paths)
-    rows = rows[rows["rung"].isin(["hand", "hand-pu"]) & (rows["looks"] == 1)]
+    rows = rows[rows["rung"].isin(["hand", "hand-pu"]) & (rows[list(DEFAULTS)] == pd.Series(DEFAULTS)).all(axis=1)]
     parks = sorted(rows["park"].unique())
     figure, axes = plt.subplots(1, len(parks), figsize=(5 * len(parks), 4), sharey=True, squeeze=False)
     for axis, park in zip(axes[0], parks, strict=True):
@@ -294,17 +354,23 @@ def table(paths: list[str]) -> None:
     rows = read_rows(paths)
     figures = ["short_average_ranking", "short_average_iou_at_half", "long_average_ranking", "short_last_ranking"]
     order = {rung: i for i, rung in enumerate(RUNGS)}
-    for park, runs in rows.groupby("park"):
+    for (park, width), runs in rows.groupby(["park", "train_width"]):  # the oracle threshold is the resolution's
         oracle = runs["short_oracle_threshold"].iloc[0], runs["long_oracle_threshold"].iloc[0]
-        print(f"\n{park}: the oracle threshold on the smoothed scan {oracle[0]:.3f} short, {oracle[1]:.3f} long\n")
-        print("| labels | steps | looks | seeds | labelled px a scan (route share) | " + " | ".join(figures) + " | train s |")
-        print("| --- " * (len(figures) + 6) + "|")
-        groups = sorted(runs.groupby(["rung", "steps", "looks"]), key=lambda g: (order.get(g[0][0], 99), *g[0][1:]))
-        for (rung, steps, looks), runs_of in groups:
+        print(f"\n{park} at {width} px: the oracle threshold on the smoothed scan {oracle[0]:.3f} short, {oracle[1]:.3f} long\n")
+        print(
+            "| labels | steps | looks | U-Net width | training width | polar | seeds | labelled px a scan (route share) | "
+            + " | ".join(figures)
+            + " | train s |"
+        )
+        print("| --- " * (len(figures) + 9) + "|")
+        keys = ["rung", "steps", *DEFAULTS]
+        groups = sorted(runs.groupby(keys), key=lambda g: (order.get(g[0][0], 99), *g[0][1:]))
+        for (rung, steps, looks, unet_width, train_width, polar), runs_of in groups:
             cells = [f"{runs_of[f].mean():.3f} +- {runs_of[f].std(ddof=1) if len(runs_of) > 1 else 0:.3f}" for f in figures]
             coverage = f"{runs_of['labelled_per_scan'].iloc[0]:.0f} ({runs_of['route_share_of_labelled'].iloc[0]:.2f})"
             seconds = runs_of["train_s"].mean()
-            print(f"| {rung} | {steps} | {looks} | {len(runs_of)} | {coverage} | " + " | ".join(cells) + f" | {seconds:.0f} |")
+            setting = f"{rung} | {steps} | {looks} | {unet_width} | {train_width} | {'yes' if polar else 'no'}"
+            print(f"| {setting} | {len(runs_of)} | {coverage} | " + " | ".join(cells) + f" | {seconds:.0f} |")
 
 
 def label_quality(lakes: list[str], rungs: list[str]) -> None:
@@ -334,6 +400,9 @@ def main() -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--steps", type=int, default=1, help="stage 1's iterations times this")
     parser.add_argument("--looks", type=int, default=1, help="the input from this many registered scans (looks.py)")
+    parser.add_argument("--unet-width", type=int, default=0, help="the U-Net's first-level channels (0: the preset's)")
+    parser.add_argument("--train-width", type=int, default=0, help="the scans' width to train and score at (0: the preset's)")
+    parser.add_argument("--polar", action="store_true", help="train and predict on range-azimuth images (to_polar)")
     parser.add_argument("--table", nargs="+", help="summarise these JSON-lines files instead of training")
     parser.add_argument("--labels", nargs="+", metavar="LAKE", help="each rung's labels against the hand labels, no training")
     parser.add_argument("--steps-plot", type=Path, metavar="PNG", help="with --table: the hand rungs' ranking over steps")

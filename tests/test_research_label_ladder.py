@@ -7,10 +7,11 @@ from pathlib import Path
 
 import numpy as np
 from conftest import TinyGraph
-from label_ladder import steps_plot, track_distance_m, unlike_labels, unlike_route
+from label_ladder import from_polar, run_key, stage_at, steps_plot, to_polar, track_distance_m, unlike_labels, unlike_route
 from lakes import lake_splits
 
-from keepoff_dagster.formats.masks import NOT_ROUTE, UNKNOWN
+from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
+from keepoff_dagster.presets import curriculum
 from keepoff_dagster.resources.lake import DataLake
 
 
@@ -52,3 +53,35 @@ def test_the_ceiling_plot_draws_each_park_from_the_ladders_rows(tmp_path: Path) 
     out = tmp_path / "ceiling.png"
     steps_plot([str(runs)], out)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_wider_training_width_keeps_the_crops_and_the_deformation_in_metres() -> None:
+    stage = curriculum("demo").stage1
+    wider = stage_at(stage, 512, 256)
+    assert wider.crop == 2 * stage.crop and wider.iterations == stage.iterations
+    assert wider.augment.elastic_alpha_px == 2 * stage.augment.elastic_alpha_px
+    assert wider.augment.elastic_sigma_px == 2 * stage.augment.elastic_sigma_px
+    assert stage_at(stage, 256, 256) == stage
+
+
+def test_runs_from_before_a_setting_count_as_its_default() -> None:
+    old = {"rung": "hand-pu", "seed": 0, "steps": 700}
+    assert run_key(old) == run_key(old | {"looks": 1, "unet_width": 8, "train_width": 256, "polar": False})
+    assert run_key(old) != run_key(old | {"unet_width": 16}) != run_key(old | {"polar": True})
+
+
+def test_the_polar_frame_keeps_a_ring_a_column_and_labels_outside_the_square_unknown() -> None:
+    width = 64
+    yy, xx = np.mgrid[:width, :width] - (width - 1) / 2
+    ring = (np.abs(np.hypot(yy, xx) - 20) < 2).astype(np.float32)  # a ring 20 px from the radar
+    polar = to_polar(ring[None])[0]
+    columns = polar.mean(axis=0)  # every azimuth sees it at the same range
+    assert abs(int(np.argmax(columns)) - round(20 / (width / np.sqrt(2)) * width)) <= 1
+    assert polar[:, np.argmax(columns)].min() > 0.5
+    back = from_polar(polar[None])[0]
+    assert np.abs(back - ring)[np.hypot(yy, xx) < 30].mean() < 0.1
+    mask = np.full((1, width, width), NOT_ROUTE, np.uint8)
+    mask[0, :, :4] = ROUTE
+    labels = to_polar(mask, labels=True)[0]
+    assert set(np.unique(labels)) == {NOT_ROUTE, ROUTE, UNKNOWN}  # the corners' diagonal reaches past the square
+    assert (labels[:, : width // 2] != UNKNOWN).all()  # within the inscribed disc everything is inside
