@@ -55,6 +55,7 @@ from keepoff_dagster.presets import curriculum
 from keepoff_dagster.resources.lake import DataLake
 from keepoff_dagster.segmentation.config import StageConfig
 from keepoff_dagster.segmentation.data import ScanSet, normalise
+from keepoff_dagster.segmentation.decision import share_cuts
 from keepoff_dagster.segmentation.evaluation import threshold_predictions
 from keepoff_dagster.segmentation.metrics import evaluate
 from keepoff_dagster.segmentation.threshold import best_threshold_iou, smoothed_ring_normalised
@@ -290,12 +291,21 @@ def run(args: argparse.Namespace) -> None:
                 "not_route_per_scan": float((labels == NOT_ROUTE).sum() / len(labels)),
                 "train_s": round(seconds, 1),
             }
+            # the product's label-free decision: the cut above which the training scans' route share of the disc lies
+            cuts = share_cuts(back(predict(model, images)), list(train.range_modes), preset.route_share)
             for weights in ("average", "last"):
                 if weights == "last":
                     model.load_state_dict(result.last_iterate)
                 for mode, scans in bands.items():
-                    figures = scores(back(predict(model, test_images[mode])), scans.hand_labels)
+                    probability = back(predict(model, test_images[mode]))
+                    figures = scores(probability, scans.hand_labels)
                     row |= {f"{mode}_{weights}_{k}": round(v, 4) for k, v in figures.items()}
+                    if weights == "average":
+                        decided = (probability >= cuts[mode]).astype(np.uint8)
+                        row[f"{mode}_average_iou_at_share_cut"] = round(evaluate(decided, scans.hand_labels)["route_iou"], 4)
+                    if not args.polar:  # the control for polar input: a Cartesian model's output through the same resampling
+                        resampled = from_polar(to_polar(probability))
+                        row[f"{mode}_{weights}_ranking_resampled"] = round(scores(resampled, scans.hand_labels)["ranking"], 4)
             row |= {f"{mode}_oracle_threshold": round(v, 4) for mode, v in thresholds.items()}
             with out.open("a") as sink:
                 sink.write(json.dumps(row) + "\n")
@@ -313,8 +323,11 @@ def run_key(row: dict) -> tuple:
 
 
 def read_rows(paths: list[str]) -> pd.DataFrame:
-    """The runs of the JSON-lines files, a row each (runs from before a setting ran at its default)."""
-    return pd.DataFrame([DEFAULTS | json.loads(line) for p in paths for line in Path(p).read_text().splitlines()])
+    """The runs of the JSON-lines files, a row each (runs from before a setting ran at its default); a run in two files
+    (a rerun that scores more figures; training is deterministic) counts once, as the later file has it. A lake's
+    park is named by its simulation's preset and seed alone, so parks simulated with other settings are tabled apart."""
+    rows = pd.DataFrame([DEFAULTS | json.loads(line) for p in paths for line in Path(p).read_text().splitlines()])
+    return rows.drop_duplicates(["park", "rung", "seed", "steps", *DEFAULTS], keep="last")
 
 
 def steps_plot(paths: list[str], out: Path) -> None:
@@ -349,10 +362,18 @@ def steps_plot(paths: list[str], out: Path) -> None:
     print(out)
 
 
+def cell(values: pd.Series) -> str:
+    """Mean +- sd over seeds (n/a where no run has the figure; sd 0 for one run)."""
+    if values.empty:
+        return "n/a"
+    return f"{values.mean():.3f} +- {values.std(ddof=1) if len(values) > 1 else 0:.3f}"
+
+
 def table(paths: list[str]) -> None:
     """Mean +- sd over seeds a park and rung, of the weight average's figures (the model the product keeps)."""
     rows = read_rows(paths)
     figures = ["short_average_ranking", "short_average_iou_at_half", "long_average_ranking", "short_last_ranking"]
+    figures += [f for f in ("short_average_iou_at_share_cut", "long_average_iou_at_share_cut") if f in rows]  # since stop 59
     order = {rung: i for i, rung in enumerate(RUNGS)}
     for (park, width), runs in rows.groupby(["park", "train_width"]):  # the oracle threshold is the resolution's
         oracle = runs["short_oracle_threshold"].iloc[0], runs["long_oracle_threshold"].iloc[0]
@@ -366,7 +387,7 @@ def table(paths: list[str]) -> None:
         keys = ["rung", "steps", *DEFAULTS]
         groups = sorted(runs.groupby(keys), key=lambda g: (order.get(g[0][0], 99), *g[0][1:]))
         for (rung, steps, looks, unet_width, train_width, polar), runs_of in groups:
-            cells = [f"{runs_of[f].mean():.3f} +- {runs_of[f].std(ddof=1) if len(runs_of) > 1 else 0:.3f}" for f in figures]
+            cells = [cell(runs_of[f].dropna()) for f in figures]
             coverage = f"{runs_of['labelled_per_scan'].iloc[0]:.0f} ({runs_of['route_share_of_labelled'].iloc[0]:.2f})"
             seconds = runs_of["train_s"].mean()
             setting = f"{rung} | {steps} | {looks} | {unet_width} | {train_width} | {'yes' if polar else 'no'}"

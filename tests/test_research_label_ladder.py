@@ -7,7 +7,17 @@ from pathlib import Path
 
 import numpy as np
 from conftest import TinyGraph
-from label_ladder import from_polar, run_key, stage_at, steps_plot, to_polar, track_distance_m, unlike_labels, unlike_route
+from label_ladder import (
+    from_polar,
+    read_rows,
+    run_key,
+    stage_at,
+    steps_plot,
+    to_polar,
+    track_distance_m,
+    unlike_labels,
+    unlike_route,
+)
 from lakes import lake_splits
 
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
@@ -85,3 +95,13 @@ def test_the_polar_frame_keeps_a_ring_a_column_and_labels_outside_the_square_unk
     labels = to_polar(mask, labels=True)[0]
     assert set(np.unique(labels)) == {NOT_ROUTE, ROUTE, UNKNOWN}  # the corners' diagonal reaches past the square
     assert (labels[:, : width // 2] != UNKNOWN).all()  # within the inscribed disc everything is inside
+
+
+def test_a_run_in_two_files_counts_once_as_the_later_file_has_it(tmp_path: Path) -> None:
+    run = {"park": "demo seed 0", "rung": "audio-pu", "seed": 0, "steps": 700, "short_average_ranking": 0.2}
+    first, rerun = tmp_path / "first.jsonl", tmp_path / "rerun.jsonl"
+    first.write_text(json.dumps(run) + "\n" + json.dumps(run | {"seed": 1}))
+    rerun.write_text(json.dumps(run | {"short_average_iou_at_share_cut": 0.25}))
+    rows = read_rows([str(first), str(rerun)])
+    assert sorted(rows["seed"]) == [0, 1]
+    assert rows.set_index("seed").loc[0, "short_average_iou_at_share_cut"] == 0.25
