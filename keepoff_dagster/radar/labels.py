@@ -42,8 +42,8 @@ class LabelConfig:
     # which `heading_sigmas` of the scan pose's heading uncertainty would move them `max_misplacement_m`.
     max_misplacement_m: float = 1.5
     heading_sigmas: float = 2.0
-    # Route between the wheels where all of them heard gravel over one clip (issue 41's label geometry; off: measured in
-    # research/label_ladder.py, not in any preset).
+    # Route between the wheels where all of them heard gravel over one clip (issue 41's label geometry; off in every
+    # preset: on the demo's parks stage 1 learnt no more from it, docs/research_log.md).
     footprint: bool = False
 
     def label_range_m(self, sigma_yaw_rad: float, max_range_m: float) -> float:
