@@ -1,18 +1,13 @@
 """A second park for the route research: the demo graph materialised with another simulation seed, only as far as the
 labelled radar shards (the route trainings, pseudo-labels and evaluation left out: the research trains its own), with
-simulator settings of the research's own where given (`--set radar.speckle=false`: issue 41's speckle-free park) and
-labelling settings where given (`--label footprint=true`: issue 41's label geometry; on a copy of a park's lake only the
-shards are made again).
+simulator settings of the research's own where given (`--set radar.speckle=false`: issue 41's speckle-free park).
 
     KEEPOFF_DATA_LAKE=/tmp/keepoff-seed1 .venv/bin/python research/park_lake.py --seed 1
-    cp -r /tmp/keepoff-seed1 /tmp/keepoff-seed1-footprint
-    KEEPOFF_DATA_LAKE=/tmp/keepoff-seed1-footprint .venv/bin/python research/park_lake.py --seed 1 --label footprint=true
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
@@ -30,7 +25,6 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seed", type=int, required=True, help="the simulation seed (the demo's is 0)")
     parser.add_argument("--set", nargs="*", default=[], help="simulator overrides, section.field=value")
-    parser.add_argument("--label", nargs="*", default=[], help="labelling settings, field=value (LabellingSettings)")
     args = parser.parse_args()
     root = default_lake_root()
     os.environ.setdefault("DAGSTER_HOME", str(DataLake(root=root).dagster_home()))
@@ -40,10 +34,6 @@ def main() -> int:
     leave = tuple(k.to_user_string() for k in Lineage(defs).order if k not in keep)
     run_config = demo_run_config(args.seed)
     run_config["ops"]["simulated_recordings"]["config"]["overrides"] = args.set
-    labelling = {name: json.loads(value) for name, value in (setting.split("=", 1) for setting in args.label)}  # true, 0.5
-    if labelling:
-        shards = run_config["ops"].setdefault(TARGET, {"config": {}})
-        shards["config"] = {**shards.get("config", {}), **labelling}
     runs = materialise_graph(defs, DagsterInstance.get(), run_config, print, log=None, leave=leave)
     return 0 if all(run.success for _, run in runs) else 1
 

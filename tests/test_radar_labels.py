@@ -108,33 +108,6 @@ def test_paint_labels_draws_confident_swaths_and_leaves_the_rest_unknown() -> No
     assert 1 <= width <= 3  # 0.4 m wheel at 0.2 m a pixel
 
 
-def test_the_footprint_fills_between_the_wheels_only_where_both_heard_gravel() -> None:
-    """Two wheels 0.6 m apart heading east; both on gravel for 10 m, then the right one on grass: with the footprint,
-    the ground between them is route over the first 10 m only; without it, only the swaths are."""
-    clips = []
-    for k, x in enumerate(np.arange(0.0, 20.0)):
-        for microphone, north in (("front_left", 0.3), ("front_right", -0.3)):
-            terrain = "grass" if microphone == "front_right" and x >= 10 else "gravel"
-            clips.append(track([(x, north, terrain, 0.99)]).assign(timestamp=k, microphone=microphone))
-    wheels = pd.concat(clips, ignore_index=True)
-    # Radar at the origin facing north (forward): east is +y.
-    paint = {
-        on: paint_labels(wheels, (0.0, 0.0, np.pi / 2), 512, 0.1, 25.0, LabelConfig(0.9, 0.2, footprint=on))
-        for on in (False, True)
-    }
-    row, _ = metric_to_pixel(np.array([0.0, 0.3, -0.3]), np.zeros(3), 512, 0.1)
-    middle, left, right = np.round(row).astype(int)
-    column = {x: round(metric_to_pixel(0.0, x, 512, 0.1)[1]) for x in (5.0, 15.0)}
-    assert paint[True][middle, column[5.0]] == ROUTE and paint[False][middle, column[5.0]] == UNKNOWN
-    assert paint[True][middle, column[15.0]] == UNKNOWN  # one wheel on grass: no footprint
-    for on in (False, True):
-        assert paint[on][left, column[5.0]] == ROUTE and paint[on][right, column[15.0]] == NOT_ROUTE
-    between = (paint[True][:, column[5.0]] == ROUTE).sum()
-    assert 6 <= between <= 9  # 0.6 m apart and a 0.2 m wheel each side: 0.8 m at 0.1 m a pixel
-    added = (paint[True] == ROUTE) & (paint[False] != ROUTE)
-    assert set(np.unique(paint[False][added])) == {UNKNOWN}  # only unknown pixels become route
-
-
 def test_label_precision_counts_against_the_truth() -> None:
     truth = np.array([[1, 1, 0, 0, 255]], np.uint8)
     labels = np.array([[1, 255, 1, 0, 1]], np.uint8)

@@ -57,7 +57,6 @@ LabellingSettings = settings(
             "labels stop at the range where heading_sigmas of the scan pose's heading uncertainty moves them this far",
         ),
         "heading_sigmas": ("heading_sigmas", "how many sigmas of heading error max_misplacement_m allows"),
-        "footprint": ("footprint", "route between the wheels where all of them heard gravel over one clip (research)"),
     },
     base=GeometrySettings,
     min_labelled_pixels=(int, Field(20, description="the coverage check: a scan with fewer labelled pixels is unlabelled")),

@@ -2,10 +2,8 @@
 
 Every confident clip of every wheel, before and after the scan, is drawn as a swath of the
 wheel's width along the ground it heard (start, centre and end positions): 1 (route) where the
-audio said gravel, 0 where it said grass or asphalt. With `footprint`, the ground between the
-wheels is route too where every wheel heard gravel over the same clip (the vehicle drove on it).
-Where the two disagree, or nothing was heard, or beyond the radar's range, the mask stays 255
-(unknown).
+audio said gravel, 0 where it said grass or asphalt. Where the two disagree, or nothing was
+heard, or beyond the radar's range, the mask stays 255 (unknown).
 """
 
 from __future__ import annotations
@@ -42,9 +40,6 @@ class LabelConfig:
     # which `heading_sigmas` of the scan pose's heading uncertainty would move them `max_misplacement_m`.
     max_misplacement_m: float = 1.5
     heading_sigmas: float = 2.0
-    # Route between the wheels where all of them heard gravel over one clip (issue 41's label geometry; off in every
-    # preset: on the demo's parks stage 1 learnt no more from it, docs/research_log.md).
-    footprint: bool = False
 
     def label_range_m(self, sigma_yaw_rad: float, max_range_m: float) -> float:
         """How far from the radar labels can be trusted, given the heading uncertainty of the scan's pose."""
@@ -78,9 +73,6 @@ def paint_labels(
             cv2.polylines(
                 layer, list(swaths[near]), isClosed=False, color=1, thickness=thickness, lineType=cv2.LINE_8, shift=_SHIFT
             )
-        hulls = footprints(rows, swaths, near, track["microphone"].nunique()) if is_route and config.footprint else []
-        if hulls:
-            cv2.fillPoly(layer, hulls, 1, cv2.LINE_8, _SHIFT)
         layers.append(layer.astype(bool))
     route, other = layers
     mask = np.full((cart_width, cart_width), UNKNOWN, np.uint8)
@@ -88,18 +80,6 @@ def paint_labels(
     mask[other & ~route] = NOT_ROUTE
     mask[~within_range(cart_width, cart_resolution, max_range_m)] = UNKNOWN
     return mask
-
-
-def footprints(rows: pd.DataFrame, swaths: np.ndarray, near: np.ndarray, wheels: int) -> list[np.ndarray]:
-    """The convex hull of the wheels' start and end points for each clip (timestamp) at which all `wheels` wheels heard
-    gravel and lie near the image: the ground between them, as cv2 fixed-point polygons."""
-    clip = rows["timestamp"].to_numpy()
-    stamps, counts = np.unique(clip[near], return_counts=True)
-    hulls = []
-    for stamp in stamps[counts == wheels]:
-        corners = swaths[(clip == stamp) & near][:, [0, 2]].reshape(-1, 2)  # each wheel's start and end
-        hulls.append(cv2.convexHull(corners).reshape(-1, 2))
-    return hulls
 
 
 def label_precision(labels: np.ndarray, truth: np.ndarray) -> dict[str, float]:
