@@ -55,7 +55,7 @@ from keepoff_dagster.presets import curriculum
 from keepoff_dagster.resources.lake import DataLake
 from keepoff_dagster.segmentation.config import StageConfig
 from keepoff_dagster.segmentation.data import ScanSet, normalise
-from keepoff_dagster.segmentation.decision import share_cuts
+from keepoff_dagster.segmentation.decision import decide, share_cuts
 from keepoff_dagster.segmentation.evaluation import threshold_predictions
 from keepoff_dagster.segmentation.metrics import evaluate
 from keepoff_dagster.segmentation.threshold import best_threshold_iou, smoothed_ring_normalised
@@ -206,25 +206,26 @@ def polar_geometry(width: int) -> tuple[tuple[float, float], float]:
     return ((width - 1) / 2, (width - 1) / 2), width / np.sqrt(2)
 
 
+def warp_polar(images: np.ndarray, flags: int) -> np.ndarray:
+    """Each of [n, W, W] through cv2.warpPolar over `polar_geometry` with `flags` (linear in range, outliers filled)."""
+    width = images.shape[-1]
+    centre, radius = polar_geometry(width)
+    flags |= cv2.WARP_POLAR_LINEAR | cv2.WARP_FILL_OUTLIERS
+    return np.stack([cv2.warpPolar(image, (width, width), centre, radius, flags) for image in images])
+
+
 def to_polar(images: np.ndarray, labels: bool = False) -> np.ndarray:
     """[n, W, W] Cartesian scans (float) or label masks (uint8, nearest) as [n, W, W] range-azimuth images: rows the
     azimuth, columns the range from the radar out to the corners; what lies outside the square is 0 (or unknown)."""
-    width = images.shape[-1]
-    centre, radius = polar_geometry(width)
-    interpolation = cv2.INTER_NEAREST if labels else cv2.INTER_LINEAR
-    flags = interpolation | cv2.WARP_POLAR_LINEAR | cv2.WARP_FILL_OUTLIERS
-    if labels:  # + 1 so that outside the square (0 after the warp) comes back unknown
-        shifted = [cv2.warpPolar(m.astype(np.uint16) + 1, (width, width), centre, radius, flags) for m in images]
-        return np.where(np.stack(shifted) == 0, UNKNOWN, np.stack(shifted).astype(np.int32) - 1).astype(np.uint8)
-    return np.stack([cv2.warpPolar(image, (width, width), centre, radius, flags) for image in images])
+    if not labels:
+        return warp_polar(images, cv2.INTER_LINEAR)
+    shifted = warp_polar(images.astype(np.uint16) + 1, cv2.INTER_NEAREST)  # + 1: outside the square (0) is unknown
+    return np.where(shifted == 0, UNKNOWN, shifted.astype(np.int32) - 1).astype(np.uint8)
 
 
 def from_polar(polar: np.ndarray) -> np.ndarray:
     """[n, W, W] range-azimuth probabilities back in the Cartesian frame (bilinear), to score like every method."""
-    width = polar.shape[-1]
-    centre, radius = polar_geometry(width)
-    flags = cv2.INTER_LINEAR | cv2.WARP_POLAR_LINEAR | cv2.WARP_INVERSE_MAP | cv2.WARP_FILL_OUTLIERS
-    return np.stack([cv2.warpPolar(p, (width, width), centre, radius, flags) for p in polar])
+    return warp_polar(polar, cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
 
 
 def scores(probability: np.ndarray, truth: np.ndarray) -> dict[str, float]:
@@ -264,6 +265,11 @@ def run(args: argparse.Namespace) -> None:
     for rung in args.rungs:
         labels = rung_labels(rung, train, preset.threshold_box)
         labelled = labels != UNKNOWN
+        coverage = {
+            "labelled_per_scan": float(labelled.sum() / len(labels)),
+            "route_share_of_labelled": float((labels == ROUTE).sum() / max(labelled.sum(), 1)),
+            "not_route_per_scan": float((labels == NOT_ROUTE).sum() / len(labels)),
+        }
         pu = rung.endswith("-pu")
         steps = preset.stage1.iterations * args.steps
         stage = stage_at(preset.stage1, width, preset.train_width)
@@ -275,6 +281,7 @@ def run(args: argparse.Namespace) -> None:
             log_every=steps,
             route_prior=preset.stage1.route_prior if pu else 0.0,
         )
+        framed = to_polar(labels, labels=True) if args.polar else labels
         for seed in args.seeds:
             row = {"park": park, "rung": rung, "seed": seed, "steps": steps, "looks": args.looks}
             row |= {"unet_width": unet.width, "train_width": width, "polar": args.polar}
@@ -282,15 +289,9 @@ def run(args: argparse.Namespace) -> None:
                 continue
             model = new_model(unet, seed)
             start = time.perf_counter()
-            framed = to_polar(labels, labels=True) if args.polar else labels
             result = train_stage(model, images, framed, stage, seed=seed, groups=list(train.range_modes))
             seconds = time.perf_counter() - start
-            row |= {
-                "labelled_per_scan": float(labelled.sum() / len(labels)),
-                "route_share_of_labelled": float((labels == ROUTE).sum() / max(labelled.sum(), 1)),
-                "not_route_per_scan": float((labels == NOT_ROUTE).sum() / len(labels)),
-                "train_s": round(seconds, 1),
-            }
+            row |= coverage | {"train_s": round(seconds, 1)}
             # the product's label-free decision: the cut above which the training scans' route share of the disc lies
             cuts = share_cuts(back(predict(model, images)), list(train.range_modes), preset.route_share)
             for weights in ("average", "last"):
@@ -301,8 +302,8 @@ def run(args: argparse.Namespace) -> None:
                     figures = scores(probability, scans.hand_labels)
                     row |= {f"{mode}_{weights}_{k}": round(v, 4) for k, v in figures.items()}
                     if weights == "average":
-                        decided = (probability >= cuts[mode]).astype(np.uint8)
-                        row[f"{mode}_average_iou_at_share_cut"] = round(evaluate(decided, scans.hand_labels)["route_iou"], 4)
+                        decided = evaluate(decide(probability, cuts[mode]), scans.hand_labels)
+                        row[f"{mode}_average_iou_at_share_cut"] = round(decided["route_iou"], 4)
                     if not args.polar:  # the control for polar input: a Cartesian model's output through the same resampling
                         resampled = from_polar(to_polar(probability))
                         row[f"{mode}_{weights}_ranking_resampled"] = round(scores(resampled, scans.hand_labels)["ranking"], 4)
@@ -314,12 +315,13 @@ def run(args: argparse.Namespace) -> None:
 
 # what runs from before these settings trained with
 DEFAULTS = {"looks": 1, "unet_width": 8, "train_width": 256, "polar": False}
+RUN_KEYS = ("rung", "seed", "steps", *DEFAULTS)  # what makes a run (a park's)
 
 
 def run_key(row: dict) -> tuple:
     """What makes a run: its rung, seed, steps, looks, U-Net width, training width and frame."""
     row = DEFAULTS | row
-    return tuple(row[k] for k in ("rung", "seed", "steps", *DEFAULTS))
+    return tuple(row[k] for k in RUN_KEYS)
 
 
 def read_rows(paths: list[str]) -> pd.DataFrame:
@@ -327,7 +329,7 @@ def read_rows(paths: list[str]) -> pd.DataFrame:
     (a rerun that scores more figures; training is deterministic) counts once, as the later file has it. A lake's
     park is named by its simulation's preset and seed alone, so parks simulated with other settings are tabled apart."""
     rows = pd.DataFrame([DEFAULTS | json.loads(line) for p in paths for line in Path(p).read_text().splitlines()])
-    return rows.drop_duplicates(["park", "rung", "seed", "steps", *DEFAULTS], keep="last")
+    return rows.drop_duplicates(["park", *RUN_KEYS], keep="last")
 
 
 def steps_plot(paths: list[str], out: Path) -> None:
