@@ -109,6 +109,7 @@ def train_curriculum(
         )
         history += [{**row, "step": done + row["step"]} for row in rows]
         done += stage.iterations
+    model.to(memory_format=torch.contiguous_format)  # trained channels-last on the CPU; stored and scored as built
     modes = list(groups) if groups is not None else [RANGE_MODES[0]] * len(images)
     counter = ShareCuts(config.route_share)
     scoring = for_scans(model, device, *images.shape[-2:], pixels=images.size * config.views)  # all the chunks' work

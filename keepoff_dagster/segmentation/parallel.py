@@ -83,10 +83,18 @@ def _global_batch_norm(module: nn.Module, device: torch.device) -> nn.Module:
     return module
 
 
+def memory_format(device: torch.device | str) -> torch.memory_format:
+    """How training lays out the U-Net's weights and batches on `device`: channels-last on the CPU, where oneDNN's
+    convolutions take it (a demo-size stage-1 step 1.2 times as fast on 2 threads, 1.7 on one: bench/training.py), the
+    default elsewhere."""
+    return torch.channels_last if torch.device(device).type == "cpu" else torch.contiguous_format
+
+
 def distribute(model: nn.Module, world: World) -> nn.Module:
-    """The model on the world's device, then (a world of more than one) with global batch norm, wrapped in
-    DistributedDataParallel (`device_ids` on CUDA), which broadcasts rank 0's weights so every rank starts alike."""
-    model.to(world.device)
+    """The model on the world's device in its training layout (`memory_format`), then (a world of more than one) with
+    global batch norm, wrapped in DistributedDataParallel (`device_ids` on CUDA), which broadcasts rank 0's weights so
+    every rank starts alike."""
+    model.to(world.device, memory_format=memory_format(world.device))
     if world.size == 1:
         return model
     from torch.nn.parallel import DistributedDataParallel

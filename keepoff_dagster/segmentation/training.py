@@ -17,7 +17,13 @@ from keepoff_dagster.formats.files import write_bytes_atomic
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
 from keepoff_dagster.segmentation.augment import CropSampler
 from keepoff_dagster.segmentation.config import VIEWS, StageConfig, UNetConfig
-from keepoff_dagster.segmentation.parallel import global_mean, global_total, global_weighted_mean, mean_over_ranks
+from keepoff_dagster.segmentation.parallel import (
+    global_mean,
+    global_total,
+    global_weighted_mean,
+    mean_over_ranks,
+    memory_format,
+)
 from keepoff_dagster.segmentation.runtime import CompiledUNet, for_scans  # OpenVINO where scans pay
 from keepoff_dagster.segmentation.unet import UNet
 
@@ -161,15 +167,16 @@ def train_stage(
     """
     sampler, weights = _stage_data(images, labels, config, seed, groups)
     module = getattr(model, "module", model)  # under DistributedDataParallel: the U-Net it wraps
+    layout = memory_format(device)
     if module is model:
-        model.to(device)  # a wrapped model was placed before DistributedDataParallel wrapped it
+        model.to(device, memory_format=layout)  # a wrapped model was placed before DistributedDataParallel wrapped it
     state = TrainingState.start(model, module, sampler, config)
     history, first = state.restore(checkpoint.load() if checkpoint else None)
     losses, counts = [], np.zeros(3)
     model.train()
     for step in range(first, config.iterations + 1):
         x, y = sampler.sample(config.batch_size, whole=config.crop == 0, rank=rank, world=world)
-        x, y = x.to(device), y.to(device)
+        x, y = x.to(device, memory_format=layout), y.to(device)
         logits = model(x)
         loss = stage_loss(logits, y, weights, config)
         state.optimiser.zero_grad(set_to_none=True)
@@ -185,7 +192,7 @@ def train_stage(
             losses, counts = [], np.zeros(3)
             if checkpoint and rank == 0:
                 checkpoint.save(state.saved(step, history))
-    last = {k: v.detach().cpu().clone() for k, v in module.state_dict().items()}
+    last = {k: v.detach().cpu().clone(memory_format=torch.contiguous_format) for k, v in module.state_dict().items()}
     if state.average is not None:
         module.load_state_dict(state.average.module.state_dict())
     return Stage(history, last)
