@@ -34,15 +34,21 @@ def confusion(predicted: np.ndarray, truth: np.ndarray, region: np.ndarray | Non
     known = truth != UNKNOWN
     if region is not None:
         known &= region
-    p, t = (predicted == ROUTE) & known, (truth == ROUTE) & known
-    abstain = (predicted == UNKNOWN) & known
+    p, t, abstain = predicted == ROUTE, truth == ROUTE, predicted == UNKNOWN
+    for mask in (p, t, abstain):
+        mask &= known
+    # Counted, not summed (count_nonzero is a tenth of a bool sum's time), and each count of a combination derived from
+    # the counts of its parts: a route prediction never abstains, so p and abstain are disjoint within the known pixels.
+    count = np.count_nonzero
+    tp, missed_unknown = count(p & t), count(abstain & t)
+    routes, predicted_routes, abstained = count(t), count(p), count(abstain)
     return {
-        "tp": int((p & t).sum()),
-        "fp": int((p & ~t).sum()),
-        "fn": int((~p & t & ~abstain).sum()),
-        "tn": int((~p & ~t & known & ~abstain).sum()),
-        "unknown_route": int((abstain & t).sum()),
-        "unknown_not_route": int((abstain & ~t).sum()),
+        "tp": tp,
+        "fp": predicted_routes - tp,
+        "fn": routes - tp - missed_unknown,
+        "tn": count(known) - predicted_routes - routes - abstained + tp + missed_unknown,
+        "unknown_route": missed_unknown,
+        "unknown_not_route": abstained - missed_unknown,
     }
 
 

@@ -7,11 +7,11 @@ truth in hand (either polarity), gives the best route IoU brightness can reach.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 from keepoff_dagster.formats.cartesian import pixel_ranges, polar_to_cartesian
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
@@ -51,12 +51,35 @@ def best_threshold_iou(images: list[np.ndarray], masks: list[np.ndarray], bins: 
     return best
 
 
+@functools.cache
+def _rings(width: int) -> np.ndarray:
+    """Each pixel's one-pixel range ring [W, W] (int64, read-only): the rings the baselines normalise by."""
+    ring = pixel_ranges(width).astype(np.int64)
+    ring.flags.writeable = False
+    return ring
+
+
+def ring_medians(image: np.ndarray) -> np.ndarray:
+    """The median level of each one-pixel range ring of a uint8 Cartesian scan [W, W], ring 0 outwards (float64; the
+    mean of the middle two where a ring has an even count, as numpy's median). From each ring's histogram of the 256
+    levels: a count a pixel and a pass over 256 levels a ring, where scipy's `ndimage.median` sorts every ring (25
+    times the time a 512-pixel scan)."""
+    if image.dtype != np.uint8:
+        raise TypeError(f"ring medians are of uint8 scans, not {image.dtype}")
+    ring = _rings(image.shape[0])
+    rings = int(ring.max()) + 1
+    counts = np.bincount((ring * 256 + image).ravel(), minlength=rings * 256).reshape(rings, 256).cumsum(axis=1)
+    total = counts[:, -1:]
+    lower = (counts > (total - 1) // 2).argmax(axis=1)
+    upper = (counts > total // 2).argmax(axis=1)
+    return (lower + upper) / 2
+
+
 def smoothed_ring_normalised(image: np.ndarray, box: int = 5) -> np.ndarray:
-    """The same baseline from a Cartesian scan alone: each one-pixel range ring's median subtracted, then box-smoothed."""
-    ring = pixel_ranges(image.shape[0]).astype(np.int64)
+    """The same baseline from a stored (uint8) Cartesian scan alone: each one-pixel range ring's median subtracted,
+    then box-smoothed."""
     values = image.astype(np.float32)
-    medians = ndimage.median(values, labels=ring, index=np.arange(ring.max() + 1))
-    return cv2.blur(values - np.asarray(medians, np.float32)[ring], (box, box))
+    return cv2.blur(values - ring_medians(image).astype(np.float32)[_rings(image.shape[0])], (box, box))
 
 
 @dataclass(frozen=True)
