@@ -63,18 +63,27 @@ class ScanSet:
         return ScanSet(**values)
 
 
-def _blocks(mask: np.ndarray, factor: int) -> np.ndarray:
-    """A square mask as [w, factor, w, factor] blocks of factor x factor pixels (w = its width // factor)."""
+def _planes(mask: np.ndarray, factor: int) -> list[np.ndarray]:
+    """A square mask's factor x factor strided planes [w, w] (w = its width // factor): plane (i, j) holds pixel (i, j)
+    of every block. Elementwise operations over them reduce the blocks several times faster than a reduction over a
+    [w, factor, w, factor] view's strided axes."""
     w = mask.shape[0] // factor
-    return mask[: w * factor, : w * factor].reshape(w, factor, w, factor)
+    return [mask[i : w * factor : factor, j : w * factor : factor] for i in range(factor) for j in range(factor)]
+
+
+def _counts(mask: np.ndarray, value: int, factor: int) -> np.ndarray:
+    """How many pixels of each factor x factor block of `mask` are `value` (int64 [w, w])."""
+    total = np.zeros([mask.shape[0] // factor] * 2, np.int64)
+    for plane in _planes(mask, factor):
+        total += plane == value
+    return total
 
 
 def reduce_labels(mask: np.ndarray, factor: int) -> np.ndarray:
     """Weak labels at 1/factor the width: a block takes the one label its pixels carry; conflicting or empty blocks are 255."""
     if factor == 1:
         return mask
-    blocks = _blocks(mask, factor)
-    route, other = (blocks == ROUTE).any(axis=(1, 3)), (blocks == NOT_ROUTE).any(axis=(1, 3))
+    route, other = _counts(mask, ROUTE, factor) > 0, _counts(mask, NOT_ROUTE, factor) > 0
     out = np.full(route.shape, UNKNOWN, np.uint8)
     out[route & ~other], out[other & ~route] = ROUTE, NOT_ROUTE
     return out
@@ -84,18 +93,21 @@ def reduce_truth(mask: np.ndarray, factor: int) -> np.ndarray:
     """A true mask at 1/factor the width by majority of the known pixels of a block (ties: not route; none known: 255)."""
     if factor == 1:
         return mask
-    blocks = _blocks(mask, factor)
-    route, other = (blocks == ROUTE).sum(axis=(1, 3)), (blocks == NOT_ROUTE).sum(axis=(1, 3))
+    route, other = _counts(mask, ROUTE, factor), _counts(mask, NOT_ROUTE, factor)
     out = np.where(route > other, ROUTE, NOT_ROUTE).astype(np.uint8)
     out[route + other == 0] = UNKNOWN
     return out
 
 
 def reduce_any(mask: np.ndarray, factor: int) -> np.ndarray:
-    """A 0/1 mask at 1/factor the width: 1 where any pixel of the block is 1."""
+    """A 0/1 mask at 1/factor the width: 1 where any pixel of the block is 1 (the block's largest value)."""
     if factor == 1:
         return mask
-    return _blocks(mask, factor).max(axis=(1, 3))
+    planes = _planes(mask, factor)
+    out = planes[0].copy()
+    for plane in planes[1:]:
+        np.maximum(out, plane, out=out)
+    return out
 
 
 def reduce_image(image: np.ndarray, factor: int) -> np.ndarray:

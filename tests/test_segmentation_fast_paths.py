@@ -1,5 +1,6 @@
-"""Each hand-written fast path of the evaluation counts what the plain NumPy or SciPy expression it replaced counts,
-exactly: the ring medians the brightness baselines subtract, and the confusion counts every route figure is made of."""
+"""Each hand-written fast path of the segmentation computes what the plain NumPy or SciPy expression it replaced
+computes, exactly: the masks reduced to the training width, the ring medians the brightness baselines subtract, and the
+confusion counts every route figure is made of."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from scipy import ndimage
 
 from keepoff_dagster.formats.cartesian import pixel_ranges
 from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE, UNKNOWN
+from keepoff_dagster.segmentation.data import reduce_any, reduce_labels, reduce_truth
 from keepoff_dagster.segmentation.metrics import confusion
 from keepoff_dagster.segmentation.threshold import ring_medians
 
@@ -62,3 +64,39 @@ def test_confusion_counts_what_the_boolean_sums_counted(
     truth = rng.choice(classes, shape)
     region = rng.random(shape[1:]) < 0.5 if with_region else None
     assert confusion(predicted, truth, region) == _confusion_as_it_was(predicted, truth, region)
+
+
+def _blocks(mask: np.ndarray, factor: int) -> np.ndarray:
+    w = mask.shape[0] // factor
+    return mask[: w * factor, : w * factor].reshape(w, factor, w, factor)
+
+
+def _labels_as_they_were(mask: np.ndarray, factor: int) -> np.ndarray:
+    blocks = _blocks(mask, factor)
+    route, other = (blocks == ROUTE).any(axis=(1, 3)), (blocks == NOT_ROUTE).any(axis=(1, 3))
+    out = np.full(route.shape, UNKNOWN, np.uint8)
+    out[route & ~other], out[other & ~route] = ROUTE, NOT_ROUTE
+    return out
+
+
+def _truth_as_it_was(mask: np.ndarray, factor: int) -> np.ndarray:
+    blocks = _blocks(mask, factor)
+    route, other = (blocks == ROUTE).sum(axis=(1, 3)), (blocks == NOT_ROUTE).sum(axis=(1, 3))
+    out = np.where(route > other, ROUTE, NOT_ROUTE).astype(np.uint8)
+    out[route + other == 0] = UNKNOWN
+    return out
+
+
+@settings(max_examples=60, deadline=None)
+@given(width=st.integers(4, 40), factor=st.integers(2, 4), known=st.floats(0.0, 1.0), seed=st.integers(0, 2**16))
+def test_masks_reduced_by_strided_planes_are_the_block_reductions(width: int, factor: int, known: float, seed: int) -> None:
+    """Sparse and dense labels, widths the factor does not divide (the last pixels dropped, as before)."""
+    rng = np.random.default_rng(seed)
+    mask = np.where(rng.random((width, width)) < known, rng.choice([ROUTE, NOT_ROUTE], (width, width)), UNKNOWN)
+    mask = mask.astype(np.uint8)
+    np.testing.assert_array_equal(reduce_labels(mask, factor), _labels_as_they_were(mask, factor))
+    np.testing.assert_array_equal(reduce_truth(mask, factor), _truth_as_it_was(mask, factor))
+    flags = (rng.random((width, width)) < known).astype(np.uint8)
+    reduced = reduce_any(flags, factor)
+    assert reduced.dtype == flags.dtype
+    np.testing.assert_array_equal(reduced, _blocks(flags, factor).max(axis=(1, 3)))
