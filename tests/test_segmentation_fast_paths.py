@@ -63,7 +63,9 @@ def test_confusion_counts_what_the_boolean_sums_counted(
     predicted = rng.choice(classes if abstaining else classes[:2], shape)
     truth = rng.choice(classes, shape)
     region = rng.random(shape[1:]) < 0.5 if with_region else None
-    assert confusion(predicted, truth, region) == _confusion_as_it_was(predicted, truth, region)
+    counts = confusion(predicted, truth, region)
+    assert counts == _confusion_as_it_was(predicted, truth, region)
+    assert all(type(v) is int for v in counts.values())  # JSON and tables take them as they are
 
 
 def _blocks(mask: np.ndarray, factor: int) -> np.ndarray:

@@ -25,6 +25,12 @@ def band_key(band: tuple[float, float]) -> str:
     return f"{band[0]:g}_{band[1]:g}m"
 
 
+def _count(mask: np.ndarray) -> int:
+    """The set pixels of a bool mask, as a Python int (JSON and tables take it as it is): count_nonzero is a tenth of
+    a bool sum's time."""
+    return int(np.count_nonzero(mask))
+
+
 def confusion(predicted: np.ndarray, truth: np.ndarray, region: np.ndarray | None = None) -> dict[str, int]:
     """Pixel counts of the route class over known pixels (and `region`, when given), of masks of any shape.
 
@@ -37,16 +43,15 @@ def confusion(predicted: np.ndarray, truth: np.ndarray, region: np.ndarray | Non
     p, t, abstain = predicted == ROUTE, truth == ROUTE, predicted == UNKNOWN
     for mask in (p, t, abstain):
         mask &= known
-    # Counted, not summed (count_nonzero is a tenth of a bool sum's time), and each count of a combination derived from
-    # the counts of its parts: a route prediction never abstains, so p and abstain are disjoint within the known pixels.
-    count = np.count_nonzero
-    tp, missed_unknown = count(p & t), count(abstain & t)
-    routes, predicted_routes, abstained = count(t), count(p), count(abstain)
+    # Counted (`_count`), not summed, and each count of a combination derived from the counts of its parts: a route
+    # prediction never abstains, so p and abstain are disjoint within the known pixels.
+    tp, missed_unknown = _count(p & t), _count(abstain & t)
+    routes, predicted_routes, abstained = _count(t), _count(p), _count(abstain)
     return {
         "tp": tp,
         "fp": predicted_routes - tp,
         "fn": routes - tp - missed_unknown,
-        "tn": count(known) - predicted_routes - routes - abstained + tp + missed_unknown,
+        "tn": _count(known) - predicted_routes - routes - abstained + tp + missed_unknown,
         "unknown_route": missed_unknown,
         "unknown_not_route": abstained - missed_unknown,
     }
