@@ -30,7 +30,7 @@ SCANS = 16
 
 
 def run_one(stage: str, layout: str, threads: int) -> dict:
-    """In a subprocess: steps a second of `stage` in `layout` on `threads`, and the trained weights' digest values."""
+    """In a subprocess: steps a second of `stage` in `layout` on `threads`, and the weights after one step."""
     from keepoff_dagster.formats.masks import NOT_ROUTE, ROUTE
     from keepoff_dagster.presets import curriculum
     from keepoff_dagster.segmentation import training

@@ -85,8 +85,8 @@ def _global_batch_norm(module: nn.Module, device: torch.device) -> nn.Module:
 
 def memory_format(device: torch.device | str) -> torch.memory_format:
     """How training lays out the U-Net's weights and batches on `device`: channels-last on the CPU, where oneDNN's
-    convolutions take it (a demo-size stage-1 step 1.2 times as fast on 2 threads, 1.7 on one: bench/training.py), the
-    default elsewhere."""
+    convolutions take it (demo-size steps 1.2 to 3 times as fast on 2 threads, 1.5 to 2 on one: bench/training.py),
+    the default elsewhere."""
     return torch.channels_last if torch.device(device).type == "cpu" else torch.contiguous_format
 
 

@@ -62,8 +62,8 @@ def _rings(width: int) -> np.ndarray:
 def ring_medians(image: np.ndarray) -> np.ndarray:
     """The median level of each one-pixel range ring of a uint8 Cartesian scan [W, W], ring 0 outwards (float64; the
     mean of the middle two where a ring has an even count, as numpy's median). From each ring's histogram of the 256
-    levels: a count a pixel and a pass over 256 levels a ring, where scipy's `ndimage.median` sorts every ring (25
-    times the time a 512-pixel scan)."""
+    levels: a count a pixel and a pass over 256 levels a ring, where scipy's `ndimage.median` sorts every ring (about
+    25 times as long at 512 pixels)."""
     if image.dtype != np.uint8:
         raise TypeError(f"ring medians are of uint8 scans, not {image.dtype}")
     ring = _rings(image.shape[0])
