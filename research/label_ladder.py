@@ -386,7 +386,7 @@ def table(paths: list[str]) -> None:
             + " | train s |"
         )
         print("| --- " * (len(figures) + 9) + "|")
-        keys = ["rung", "steps", *DEFAULTS]
+        keys = [k for k in RUN_KEYS if k != "seed"]  # a row a setting, its seeds pooled
         groups = sorted(runs.groupby(keys), key=lambda g: (order.get(g[0][0], 99), *g[0][1:]))
         for (rung, steps, looks, unet_width, train_width, polar), runs_of in groups:
             cells = [cell(runs_of[f].dropna()) for f in figures]

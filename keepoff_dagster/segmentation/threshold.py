@@ -52,11 +52,12 @@ def best_threshold_iou(images: list[np.ndarray], masks: list[np.ndarray], bins: 
 
 
 @functools.cache
-def _rings(width: int) -> np.ndarray:
-    """Each pixel's one-pixel range ring [W, W] (int64, read-only): the rings the baselines normalise by."""
+def _rings(width: int) -> tuple[np.ndarray, int]:
+    """Each pixel's one-pixel range ring [W, W] (int64, read-only), the rings the baselines normalise by, and how many
+    there are."""
     ring = pixel_ranges(width).astype(np.int64)
     ring.flags.writeable = False
-    return ring
+    return ring, int(ring.max()) + 1
 
 
 def ring_medians(image: np.ndarray) -> np.ndarray:
@@ -66,8 +67,7 @@ def ring_medians(image: np.ndarray) -> np.ndarray:
     25 times as long at 512 pixels)."""
     if image.dtype != np.uint8:
         raise TypeError(f"ring medians are of uint8 scans, not {image.dtype}")
-    ring = _rings(image.shape[0])
-    rings = int(ring.max()) + 1
+    ring, rings = _rings(image.shape[0])
     counts = np.bincount((ring * 256 + image).ravel(), minlength=rings * 256).reshape(rings, 256).cumsum(axis=1)
     total = counts[:, -1:]
     lower = (counts > (total - 1) // 2).argmax(axis=1)
@@ -79,7 +79,7 @@ def smoothed_ring_normalised(image: np.ndarray, box: int = 5) -> np.ndarray:
     """The same baseline from a stored (uint8) Cartesian scan alone: each one-pixel range ring's median subtracted,
     then box-smoothed."""
     values = image.astype(np.float32)
-    return cv2.blur(values - ring_medians(image).astype(np.float32)[_rings(image.shape[0])], (box, box))
+    return cv2.blur(values - ring_medians(image).astype(np.float32)[_rings(image.shape[0])[0]], (box, box))
 
 
 @dataclass(frozen=True)
