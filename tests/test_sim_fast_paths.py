@@ -10,14 +10,15 @@ from __future__ import annotations
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.ndimage import convolve1d
+from scipy.ndimage import convolve1d, gaussian_filter
+from scipy.special import gammaincinv, ndtr
 
 from keepoff_dagster.formats.cartesian import pixel_coordinates
 from keepoff_dagster.sim.audio import _amplitude, _impulses, _ring
 from keepoff_dagster.sim.config import RadarSimConfig
 from keepoff_dagster.sim.radar import _blur, _kernels, _received_levels, _transmission
 from keepoff_dagster.sim.truth import WALKER_RADIUS_M, _pixels_near
-from keepoff_dagster.sim.world import BENCH, GRASS, HEDGE, World
+from keepoff_dagster.sim.world import BENCH, GRASS, HEDGE, QUANTILE_REACH, World, _table_quantiles, gamma_quantiles
 from keepoff_dagster.trajectory.frames import vehicle_to_world
 
 
@@ -143,3 +144,24 @@ def test_sampling_the_ground_once_is_sampling_terrain_and_blockers_apart() -> No
     terrain, blockers = world.sample_ground(east, north)  # a third of the points lie beyond the 20 m tile
     np.testing.assert_array_equal(terrain, world.sample(world.terrain, east, north, outside=GRASS))
     np.testing.assert_array_equal(blockers, world.sample(world.blockers, east, north))
+
+
+@settings(max_examples=12, deadline=None)
+@given(shape=st.floats(2.0, 8.0), correlation=st.floats(0.5, 4.0), seed=st.integers(0, 2**16))
+def test_the_texture_quantiles_are_the_ufuncs_float32_to_the_bit(shape: float, correlation: float, seed: int) -> None:
+    gaussian = gaussian_filter(np.random.default_rng(seed).standard_normal((300, 300)), correlation, mode="wrap")
+    gaussian /= gaussian.std()
+    gaussian[0, :4] = -9.0, 9.0, np.nextafter(QUANTILE_REACH, 0), -QUANTILE_REACH  # beyond the table and at its ends
+    expected = (gammaincinv(shape, ndtr(gaussian)) / shape).astype(np.float32)
+    np.testing.assert_array_equal(gamma_quantiles(gaussian, shape), expected)
+
+
+def test_the_quantile_table_is_within_its_margin_everywhere() -> None:
+    """The rule the float32 rests on: the table's float64 lies within the margin it allows of the ufuncs' value, at
+    every standard normal value it covers (a dense grid, the configurable shapes' ends and between)."""
+    gaussian = np.linspace(-QUANTILE_REACH, QUANTILE_REACH, 2_000_001)
+    for shape in (2.0, 3.3, 4.0, 8.0):
+        quantile, margin, beyond = _table_quantiles(gaussian, shape)
+        exact = gammaincinv(shape, ndtr(gaussian)) / shape
+        assert not beyond.any()
+        assert np.all(np.abs(exact / quantile - 1) < margin / 10)  # a tenth: the table's error is not what the margin is for

@@ -7,12 +7,13 @@ Local frame: x east, y north (metres), the tile centred on (0, 0). Rasters are i
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import cv2
 import numpy as np
 from scipy.interpolate import splev, splprep
 from scipy.ndimage import gaussian_filter
-from scipy.special import gammaincinv, ndtr
+from scipy.special import gammaincinv, gammaln, ndtr
 
 from keepoff_dagster.formats.sequence import TERRAINS
 from keepoff_dagster.sim.config import RadarSimConfig, WorldConfig
@@ -22,6 +23,8 @@ HEDGE, BENCH = 1, 2
 TREE, LAMP = 1, 2
 TEXTURE_RESOLUTION_M = 0.25
 VEGETATION_RESOLUTION_M = 2.0
+QUANTILE_REACH = 5.5  # the texture's quantile table covers standard normal values within this; scipy beyond (rare)
+QUANTILE_KNOTS = 1 << 14
 
 
 @dataclass(frozen=True)
@@ -246,7 +249,47 @@ def _gamma_field(rng: np.random.Generator, shape: tuple[int, int], correlation_c
     """A spatially correlated field with gamma(shape k, mean 1) marginals (Gaussian copula)."""
     gaussian = gaussian_filter(rng.standard_normal(shape), correlation_cells, mode="wrap")
     gaussian /= gaussian.std()
-    return (gammaincinv(gamma_shape, ndtr(gaussian)) / gamma_shape).astype(np.float32)
+    return gamma_quantiles(gaussian, gamma_shape)
+
+
+@lru_cache(maxsize=4)
+def _quantile_table(shape: float) -> tuple[np.ndarray, ...]:
+    """Cubic Hermite pieces of log(gammaincinv(shape, ndtr(g)) / shape) between knots of g, each (value, slope, and
+    the t**2 and t**3 coefficients in t, the step's fraction), and how far, relative, the ufuncs' own value may lie
+    from the exact one in each step: near 1, ndtr rounds to a float64 the quantile is steep in."""
+    g = np.linspace(-QUANTILE_REACH, QUANTILE_REACH, QUANTILE_KNOTS + 1)
+    x = gammaincinv(shape, ndtr(g))
+    log_density = (shape - 1) * np.log(x) - x - gammaln(shape)  # the gamma pdf at x
+    slope = np.exp(-0.5 * g**2 - 0.5 * np.log(2 * np.pi) - log_density) / x * (g[1] - g[0])  # d log x per step
+    value = np.log(x / shape)
+    rise = np.diff(value)
+    square = 3 * rise - 2 * slope[:-1] - slope[1:]
+    cube = slope[:-1] + slope[1:] - 2 * rise
+    stray = 1e-12 + 8 * np.finfo(np.float64).eps / (np.exp(log_density) * x)
+    return value[:-1], slope[:-1], square, cube, np.maximum(stray[:-1], stray[1:])
+
+
+def _table_quantiles(gaussian: np.ndarray, shape: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The table's float64 quantiles of standard normal values, the relative margin within which the ufuncs' value
+    lies (their own straying; the table's error is far below 1e-12: tests/test_sim_fast_paths.py), and the values the
+    table does not cover."""
+    value, slope, square, cube, stray = _quantile_table(float(shape))
+    step = (gaussian + QUANTILE_REACH) * (QUANTILE_KNOTS / (2 * QUANTILE_REACH))
+    knot = np.clip(np.floor(step), 0, QUANTILE_KNOTS - 1).astype(np.intp)
+    t = step - knot
+    quantile = np.exp(value[knot] + t * (slope[knot] + t * (square[knot] + t * cube[knot])))
+    return quantile, stray[knot] + 1e-12, (t < 0) | (t > 1) | ~np.isfinite(quantile)
+
+
+def gamma_quantiles(gaussian: np.ndarray, shape: float) -> np.ndarray:
+    """float32 (gammaincinv(shape, ndtr(g)) / shape) of standard normal values, the same to the bit as those ufuncs
+    (a microsecond a value) at a tenth of their cost: a table, and the ufuncs themselves for the values whose float32
+    the margin leaves in doubt (1 in 10**4 or so) and those beyond the table."""
+    quantile, margin, beyond = _table_quantiles(gaussian, shape)
+    below, above = (quantile * (1 - margin)).astype(np.float32), (quantile * (1 + margin)).astype(np.float32)
+    unsure = (below != above) | beyond
+    above[unsure] = (gammaincinv(shape, ndtr(gaussian[unsure])) / shape).astype(np.float32)
+    return above
 
 
 def place_obstacles(
