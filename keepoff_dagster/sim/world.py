@@ -25,6 +25,7 @@ TEXTURE_RESOLUTION_M = 0.25
 VEGETATION_RESOLUTION_M = 2.0
 QUANTILE_REACH = 5.5  # the texture's quantile table covers standard normal values within this; scipy beyond (rare)
 QUANTILE_KNOTS = 1 << 14
+QUANTILE_BLOCK = 1 << 18
 
 
 @dataclass(frozen=True)
@@ -284,12 +285,18 @@ def _table_quantiles(gaussian: np.ndarray, shape: float) -> tuple[np.ndarray, np
 def gamma_quantiles(gaussian: np.ndarray, shape: float) -> np.ndarray:
     """float32 (gammaincinv(shape, ndtr(g)) / shape) of standard normal values, the same to the bit as those ufuncs
     (a microsecond a value) at a tenth of their cost: a table, and the ufuncs themselves for the values whose float32
-    the margin leaves in doubt (1 in 10**4 or so) and those beyond the table."""
-    quantile, margin, beyond = _table_quantiles(gaussian, shape)
-    below, above = (quantile * (1 - margin)).astype(np.float32), (quantile * (1 + margin)).astype(np.float32)
-    unsure = (below != above) | beyond
-    above[unsure] = (gammaincinv(shape, ndtr(gaussian[unsure])) / shape).astype(np.float32)
-    return above
+    the margin leaves in doubt (1 in 10**4 or so) and those beyond the table. In blocks of QUANTILE_BLOCK values, so
+    that the table's temporaries take no more memory than the ufuncs' did."""
+    out = np.empty(gaussian.shape, np.float32)
+    flat, into = gaussian.reshape(-1), out.reshape(-1)
+    for start in range(0, flat.size, QUANTILE_BLOCK):
+        block = flat[start : start + QUANTILE_BLOCK]
+        quantile, margin, beyond = _table_quantiles(block, shape)
+        below, above = (quantile * (1 - margin)).astype(np.float32), (quantile * (1 + margin)).astype(np.float32)
+        unsure = (below != above) | beyond
+        above[unsure] = (gammaincinv(shape, ndtr(block[unsure])) / shape).astype(np.float32)
+        into[start : start + QUANTILE_BLOCK] = above
+    return out
 
 
 def place_obstacles(
