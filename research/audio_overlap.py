@@ -11,7 +11,8 @@ GPS epochs, its worst drive, the ECE, as `traversal_terrain` scores them). The g
 
     .venv/bin/python research/audio_overlap.py [--sim-seeds 0 1] [--train-seeds 0 1 2] [--set audio.x=v ...]
 
-Writes research/results/audio_overlap/<settings>/rows.jsonl (an interrupted run resumes) and prints the tables.
+Writes research/results/audio_overlap/<settings>/rows.jsonl (an interrupted run resumes) and prints the tables; each
+drive's clip predictions are kept under <settings>/seed<s>/predictions/ for labelling rules studied afterwards.
 """
 
 from __future__ import annotations
@@ -91,6 +92,9 @@ def _train(job: tuple) -> dict:
                 | {column: np.asarray(TERRAINS)[drive["truth"][:, k]] for k, column in enumerate(WHEELS)}
             )
             drives[path.stem] = traversal_accuracy(predictions, truth, WHEELS)
+            kept = folder / "predictions" / f"{feature}_tilt{tilt_db:g}_e{epochs}_seed{train_seed}" / f"{path.stem}.csv"
+            kept.parent.mkdir(parents=True, exist_ok=True)
+            predictions.to_csv(kept, index=False)  # for labelling rules studied afterwards (ensembles, smoothing)
         row["traversal_accuracy"] = float(np.mean([d["accuracy"] for d in drives.values()]))
         row["worst_drive"] = min(d["accuracy"] for d in drives.values())
         row["worst_ece"] = max(d["ece"] for d in drives.values())
