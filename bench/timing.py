@@ -29,7 +29,7 @@ def measured(command: list[str], what: str, **popen: object) -> tuple[float, flo
     and its exit status.
 
     The peak is the larger of ru_maxrss from wait4 (the largest process of those waited for) and the largest sum,
-    sampled ten times a second, of the proportional set sizes of the command's whole process tree: a pool's workers
+    sampled five times a second, of the proportional set sizes of the command's whole process tree: a pool's workers
     forked by a forkserver are waited for by the forkserver, not by the command, so wait4 alone misses them."""
     started = time.perf_counter()
     child = subprocess.Popen(command, **popen)
@@ -37,7 +37,7 @@ def measured(command: list[str], what: str, **popen: object) -> tuple[float, flo
     done = threading.Event()
 
     def sample() -> None:
-        while not done.wait(0.1):
+        while not done.wait(0.2):
             tree_peak[0] = max(tree_peak[0], sum(_proportional_mib(pid) for pid in _tree(child.pid)))
 
     sampler = threading.Thread(target=sample, daemon=True)

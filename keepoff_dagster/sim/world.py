@@ -266,14 +266,14 @@ def _quantile_table(shape: float) -> tuple[np.ndarray, ...]:
     rise = np.diff(value)
     square = 3 * rise - 2 * slope[:-1] - slope[1:]
     cube = slope[:-1] + slope[1:] - 2 * rise
-    stray = 1e-12 + 8 * np.finfo(np.float64).eps / (np.exp(log_density) * x)
+    stray = 8 * np.finfo(np.float64).eps / (np.exp(log_density) * x)  # ndtr's rounding, through the quantile's slope
     return value[:-1], slope[:-1], square, cube, np.maximum(stray[:-1], stray[1:])
 
 
 def _table_quantiles(gaussian: np.ndarray, shape: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The table's float64 quantiles of standard normal values, the relative margin within which the ufuncs' value
-    lies (their own straying; the table's error is far below 1e-12: tests/test_sim_fast_paths.py), and the values the
-    table does not cover."""
+    lies (where ndtr's rounding strays it, and 1e-12 for the table's error and the ufuncs' own, both far below that:
+    tests/test_sim_fast_paths.py), and the values the table does not cover."""
     value, slope, square, cube, stray = _quantile_table(float(shape))
     step = (gaussian + QUANTILE_REACH) * (QUANTILE_KNOTS / (2 * QUANTILE_REACH))
     knot = np.clip(np.floor(step), 0, QUANTILE_KNOTS - 1).astype(np.intp)
