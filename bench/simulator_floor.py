@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import tempfile
 import time
 from collections import defaultdict
@@ -71,14 +72,11 @@ def main() -> None:
     png.cv2.imencode = timed("PNG encoding", cv2.imencode)
 
     config = presets.simulation(args.preset)
-    out = Path(tempfile.mkdtemp(prefix="keepoff-floor-"))
+    out = Path(tempfile.mkdtemp(prefix="keepoff-floor-")) / "raw"
     start = time.perf_counter()
-    for terrain in dataset.TERRAINS:
-        for index in range(config.audio.sessions_per_terrain):
-            dataset.write_session(config, terrain, index, args.seed, out)
-    for plan in dataset.sequence_plans(config):
-        dataset.write_sequence(config, plan, args.seed, out)
+    dataset.simulate(config, out, seed=args.seed, workers=1)  # in this process: every job's calls are timed here
     total = time.perf_counter() - start
+    shutil.rmtree(out.parent)
 
     fixed = sum(spent.values())
     report = {"preset": args.preset, "seed": args.seed, "total_s": round(total, 1), "fixed_s": round(fixed, 1)}

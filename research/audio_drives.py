@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import torch
+from audio_labelling import WHEELS, along_track, drive_truth
 
 from keepoff_dagster.audio import comparison
 from keepoff_dagster.audio import features as feat
@@ -46,7 +47,6 @@ ROOT = Path(__file__).resolve().parents[1]
 CACHE = ROOT / "research" / "results" / "audio_drives"
 CLIP_S = 0.5
 SWITCH_M = 5.0  # the speed prior: a wheel changes terrain about once in this many metres
-WHEELS = ("terrain_left", "terrain_right")  # the ground-truth columns, channel 0 then 1
 TO_PIPELINE = np.array([TERRAINS.index(name) for name in TERRAINS])  # simulator codes -> classifier labels
 
 
@@ -88,21 +88,7 @@ def simulate(seeds: list[int]) -> None:
 
 def speed_prior(probabilities: np.ndarray, metres: np.ndarray) -> np.ndarray:
     """Forward-backward over one wheel's clips [n, classes]: staying on a terrain has probability exp(-metres / SWITCH_M)."""
-    n, k = probabilities.shape
-    stay = np.exp(-metres[1:] / SWITCH_M)
-    forward = np.empty_like(probabilities)
-    forward[0] = probabilities[0] / probabilities[0].sum()
-    for i in range(1, n):
-        moved = stay[i - 1] * forward[i - 1] + (1 - stay[i - 1]) * (1 - forward[i - 1]) / (k - 1)
-        forward[i] = moved * probabilities[i]
-        forward[i] /= forward[i].sum()
-    backward = np.ones_like(probabilities)
-    for i in range(n - 2, -1, -1):
-        message = probabilities[i + 1] * backward[i + 1]
-        backward[i] = stay[i] * message + (1 - stay[i]) * (message.sum() - message) / (k - 1)
-        backward[i] /= backward[i].sum()
-    posterior = forward * backward
-    return posterior / posterior.sum(axis=1, keepdims=True)
+    return along_track(probabilities, -np.expm1(-metres[1:] / SWITCH_M))
 
 
 def score_drives(model, feature: str, seed: int, prior: bool) -> dict:
@@ -123,12 +109,7 @@ def score_drives(model, feature: str, seed: int, prior: bool) -> dict:
                 metres = drive["clip_speed"][: len(rows)] * CLIP_S
                 predictions.loc[rows, columns] = speed_prior(predictions.loc[rows, columns].to_numpy(np.float64), metres)
             predictions["terrain"] = np.asarray(TERRAINS)[predictions[columns].to_numpy().argmax(1)]
-        truth = pd.DataFrame(
-            {
-                "timestamp": np.round(drive["t_gps"] * 1e6).astype(np.int64),
-                **{column: np.asarray(TERRAINS)[drive["truth"][:, k]] for k, column in enumerate(WHEELS)},
-            }
-        )
+        truth = drive_truth(drive["t_gps"], drive["truth"])
         found = traversal_matches(predictions, truth, WHEELS)
         per_drive[path.stem] = float((found["true"] == found["predicted"]).mean())
         matches.append(found)

@@ -25,7 +25,7 @@ import pandas as pd
 from keepoff_dagster.audio.dataset import traversal_accuracy
 from keepoff_dagster.formats import TERRAINS
 
-WHEELS = ("terrain_left", "terrain_right")
+WHEELS = ("terrain_left", "terrain_right")  # the ground-truth columns, channel 0 then 1
 FEATURES = ("stft", "mel", "gammatone")
 
 
@@ -47,22 +47,33 @@ def combined(frames: list[pd.DataFrame], switch: float = 0.0) -> pd.DataFrame:
     return out
 
 
-def along_track(probabilities: np.ndarray, switch: float) -> np.ndarray:
-    """Forward-backward over one wheel's clips [n, terrains] in time order: the terrain stays from clip to clip with
-    probability 1 - `switch`, else moves to another at random; the CNN's probabilities as the clips' evidence."""
+def along_track(probabilities: np.ndarray, switch: float | np.ndarray) -> np.ndarray:
+    """Forward-backward over one wheel's clips [n, terrains] in time order: the terrain moves from clip to clip to
+    another at random with probability `switch` (one, or one a step [n - 1]), else stays; the CNN's probabilities as
+    the clips' evidence."""
     n, k = probabilities.shape
+    stay = 1 - np.broadcast_to(np.asarray(switch, np.float64), (max(n - 1, 0),))
     forward = np.empty_like(probabilities)
     forward[0] = probabilities[0] / probabilities[0].sum()
     for i in range(1, n):
-        forward[i] = ((1 - switch) * forward[i - 1] + switch * (1 - forward[i - 1]) / (k - 1)) * probabilities[i]
+        forward[i] = (stay[i - 1] * forward[i - 1] + (1 - stay[i - 1]) * (1 - forward[i - 1]) / (k - 1)) * probabilities[i]
         forward[i] /= forward[i].sum()
     backward = np.ones_like(probabilities)
     for i in range(n - 2, -1, -1):
         message = probabilities[i + 1] * backward[i + 1]
-        backward[i] = (1 - switch) * message + switch * (message.sum() - message) / (k - 1)
+        backward[i] = stay[i] * message + (1 - stay[i]) * (message.sum() - message) / (k - 1)
         backward[i] /= backward[i].sum()
     posterior = forward * backward
     return posterior / posterior.sum(axis=1, keepdims=True)
+
+
+def drive_truth(t_gps: np.ndarray, codes: np.ndarray) -> pd.DataFrame:
+    """The true terrain under each wheel at a drive's GPS epochs (s from its start; codes [epochs, 2] into TERRAINS),
+    as `traversal_accuracy` takes it."""
+    return pd.DataFrame(
+        {"timestamp": np.round(t_gps * 1e6).astype(np.int64)}
+        | {column: np.asarray(TERRAINS)[codes[:, k]] for k, column in enumerate(WHEELS)}
+    )
 
 
 def scores(park: Path, members: tuple[str, ...], seed: int, tilt_db: float, epochs: int, switch: float) -> dict | None:
@@ -73,10 +84,7 @@ def scores(park: Path, members: tuple[str, ...], seed: int, tilt_db: float, epoc
         if not all(p.exists() for p in kept):
             return None
         drive = np.load(path)
-        truth = pd.DataFrame(
-            {"timestamp": np.round(drive["t_gps"] * 1e6).astype(np.int64)}
-            | {column: np.asarray(TERRAINS)[drive["truth"][:, k]] for k, column in enumerate(WHEELS)}
-        )
+        truth = drive_truth(drive["t_gps"], drive["truth"])
         drives[path.stem] = traversal_accuracy(combined([pd.read_csv(p) for p in kept], switch), truth, WHEELS)
     worst = min(drives, key=lambda name: drives[name]["accuracy"])
     return {

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from audio_labelling import WHEELS, drive_truth
 
 from keepoff_dagster.formats import TERRAINS, discover_recordings
 from keepoff_dagster.formats.catalogue import catalogued_sessions
@@ -37,7 +38,6 @@ from keepoff_dagster.sim.navigation import nominal_gps_times
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "research" / "results" / "audio_overlap"
-WHEELS = ("terrain_left", "terrain_right")
 PAPER = {"stft": 0.985, "mel": 0.988, "gammatone": 0.994}
 
 
@@ -87,10 +87,7 @@ def _train(job: tuple) -> dict:
         for path in sorted((folder / "drives").glob("*.npz")):
             drive = np.load(path)
             predictions = classify_samples(model, model_config, drive["samples"], 44_100, 0)
-            truth = pd.DataFrame(
-                {"timestamp": np.round(drive["t_gps"] * 1e6).astype(np.int64)}
-                | {column: np.asarray(TERRAINS)[drive["truth"][:, k]] for k, column in enumerate(WHEELS)}
-            )
+            truth = drive_truth(drive["t_gps"], drive["truth"])
             drives[path.stem] = traversal_accuracy(predictions, truth, WHEELS)
             kept = folder / "predictions" / f"{feature}_tilt{tilt_db:g}_e{epochs}_seed{train_seed}" / f"{path.stem}.csv"
             kept.parent.mkdir(parents=True, exist_ok=True)

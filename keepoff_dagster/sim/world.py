@@ -256,8 +256,9 @@ def _gamma_field(rng: np.random.Generator, shape: tuple[int, int], correlation_c
 @lru_cache(maxsize=4)
 def _quantile_table(shape: float) -> tuple[np.ndarray, ...]:
     """Cubic Hermite pieces of log(gammaincinv(shape, ndtr(g)) / shape) between knots of g, each (value, slope, and
-    the t**2 and t**3 coefficients in t, the step's fraction), and how far, relative, the ufuncs' own value may lie
-    from the exact one in each step: near 1, ndtr rounds to a float64 the quantile is steep in."""
+    the t**2 and t**3 coefficients in t, the step's fraction), and each step's relative margin: where ndtr's rounding
+    near 1 (a float64 the quantile is steep in) strays the ufuncs' own value, and 1e-12 for the table's error and the
+    ufuncs' own, both far below that (tests/test_sim_fast_paths.py)."""
     g = np.linspace(-QUANTILE_REACH, QUANTILE_REACH, QUANTILE_KNOTS + 1)
     x = gammaincinv(shape, ndtr(g))
     log_density = (shape - 1) * np.log(x) - x - gammaln(shape)  # the gamma pdf at x
@@ -267,19 +268,18 @@ def _quantile_table(shape: float) -> tuple[np.ndarray, ...]:
     square = 3 * rise - 2 * slope[:-1] - slope[1:]
     cube = slope[:-1] + slope[1:] - 2 * rise
     stray = 8 * np.finfo(np.float64).eps / (np.exp(log_density) * x)  # ndtr's rounding, through the quantile's slope
-    return value[:-1], slope[:-1], square, cube, np.maximum(stray[:-1], stray[1:])
+    return value[:-1], slope[:-1], square, cube, np.maximum(stray[:-1], stray[1:]) + 1e-12
 
 
 def _table_quantiles(gaussian: np.ndarray, shape: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The table's float64 quantiles of standard normal values, the relative margin within which the ufuncs' value
-    lies (where ndtr's rounding strays it, and 1e-12 for the table's error and the ufuncs' own, both far below that:
-    tests/test_sim_fast_paths.py), and the values the table does not cover."""
-    value, slope, square, cube, stray = _quantile_table(float(shape))
+    lies (`_quantile_table`), and the values the table does not cover."""
+    value, slope, square, cube, margin = _quantile_table(float(shape))
     step = (gaussian + QUANTILE_REACH) * (QUANTILE_KNOTS / (2 * QUANTILE_REACH))
     knot = np.clip(np.floor(step), 0, QUANTILE_KNOTS - 1).astype(np.intp)
     t = step - knot
     quantile = np.exp(value[knot] + t * (slope[knot] + t * (square[knot] + t * cube[knot])))
-    return quantile, stray[knot] + 1e-12, (t < 0) | (t > 1) | ~np.isfinite(quantile)
+    return quantile, margin[knot], (t < 0) | (t > 1) | ~np.isfinite(quantile)
 
 
 def gamma_quantiles(gaussian: np.ndarray, shape: float) -> np.ndarray:
