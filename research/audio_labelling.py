@@ -1,6 +1,10 @@
 """Labelling rules over the drives' kept clip predictions (research/audio_overlap.py): each feature's CNN alone, the
 features' CNNs together (their probabilities averaged), and either smoothed along each wheel's track (forward-backward
-with a terrain change's probability a clip), over training seeds and simulated parks.
+with a terrain change's probability a clip), over training seeds and simulated parks; with `--prior 1`, the drive's own
+terrain shares first (the CNNs learnt on balanced sessions; a park drive hears what its route crosses), with
+`--quiet-db`, a wheel's clips that fall that far below the other wheel's level heard as nothing (the contact sound
+under the motor), with `--floor`, what a clip classifier that heard every clip's majority terrain would score and each
+rule against that majority, and with `--clip-phase`, the predictions of the drives' clips cut from that time on.
 
 A drive keeps one character a terrain, so one CNN's confident mistake on a character lasts as long as the wheel is on
 it; CNNs on other features hear the character otherwise. Scored as `traversal_terrain` scores a drive: traversal
@@ -8,8 +12,9 @@ accuracy at the GPS epochs, the worst drive, and the largest ECE of a drive; mea
 training seeds.
 
     .venv/bin/python research/audio_labelling.py research/results/audio_overlap/<settings> [--switch 0 0.02] [--tilt-db 3]
+        [--prior 0 1] [--quiet-db 0 2] [--floor] [--clip-phase 0.25]
 
-Writes <settings>/labelling_e<epochs>_tilt<tilt>.md and prints it. Mistakes a clip or two long (a patch of another
+Writes <settings>/labelling_e<epochs>_tilt<tilt><--out>.md and prints it. Mistakes a clip or two long (a patch of another
 terrain beneath the wheel) the smoothing can undo; a character misheard for tens of seconds it cannot.
 """
 
@@ -21,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from scipy.ndimage import median_filter
 
 from keepoff_dagster.audio.dataset import traversal_accuracy
 from keepoff_dagster.formats import TERRAINS
@@ -30,13 +36,22 @@ FEATURES = ("stft", "mel", "gammatone")
 
 
 COLUMNS = [f"p_{t}" for t in TERRAINS]
+RATE = 44_100  # the drives' audio (the demo preset's)
 
 
-def combined(frames: list[pd.DataFrame], switch: float = 0.0) -> pd.DataFrame:
-    """The clips' probabilities averaged over CNNs (the same clips in the same order), smoothed along each wheel's
-    track when `switch` (a terrain change's probability a clip) is set, the terrain their argmax."""
+def combined(
+    frames: list[pd.DataFrame], switch: float = 0.0, prior: bool = False, quiet: np.ndarray | None = None
+) -> pd.DataFrame:
+    """The clips' probabilities averaged over CNNs (the same clips in the same order); re-weighted by the drive's own
+    terrain shares where `prior` (`drive_prior`); uniform on the clips `quiet` marks (a bool per row: heard nothing);
+    smoothed along each wheel's track when `switch` (a terrain change's probability a clip) is set; the terrain their
+    argmax."""
     out = frames[0].drop(columns=[*COLUMNS, "terrain"]).copy()
     mean = np.mean([f[COLUMNS].to_numpy() for f in frames], axis=0)
+    if prior:
+        mean = drive_prior(mean)[0]
+    if quiet is not None:
+        mean[quiet] = 1 / mean.shape[1]
     if switch:
         for channel in np.unique(out["channel"]):
             rows = np.flatnonzero(out["channel"].to_numpy() == channel)
@@ -45,6 +60,39 @@ def combined(frames: list[pd.DataFrame], switch: float = 0.0) -> pd.DataFrame:
     out["terrain"] = np.asarray(TERRAINS)[mean.argmax(1)]
     out[COLUMNS] = mean
     return out
+
+
+def drive_prior(probabilities: np.ndarray, iterations: int = 200, tolerance: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """A drive's terrain shares by EM from its clips' probabilities [n, terrains] of a CNN trained on balanced classes
+    (Saerens, Latinne and Decaestecker 2002, "Adjusting the outputs of a classifier to new a priori probabilities"), and
+    the probabilities re-weighted by them: a terrain the drive hardly crosses needs stronger evidence."""
+    k = probabilities.shape[1]
+    shares = np.full(k, 1 / k)
+    for _ in range(iterations):
+        posterior = probabilities * shares * k  # the training prior is 1 / k a terrain
+        posterior /= posterior.sum(axis=1, keepdims=True)
+        previous, shares = shares, posterior.mean(axis=0)
+        if np.abs(shares - previous).max() < tolerance:
+            break
+    posterior = probabilities * shares * k
+    return posterior / posterior.sum(axis=1, keepdims=True), shares
+
+
+def quiet_clips(levels_db: np.ndarray, drop_db: float, width: int = 21) -> np.ndarray:
+    """[n, 2] True where a wheel's clip (rows in time order, a column a wheel) lies `drop_db` below the other wheel's
+    level, against their offset's running median over `width` clips: the wheel's contact sound fell under the motor,
+    which both hear alike (a terrain change moves both wheels, nearly always together)."""
+    offset = levels_db[:, 0] - levels_db[:, 1]
+    offset = offset - median_filter(offset, size=width, mode="nearest")
+    return np.stack([offset < -drop_db, offset > drop_db], axis=1)
+
+
+def clip_levels(samples: np.ndarray, starts_us: np.ndarray, rate: int, clip_s: float) -> np.ndarray:
+    """Each clip's level in dB [clips, channels] (mean square of the samples from each start, `clip_s` long)."""
+    n = round(clip_s * rate)
+    first = np.round(starts_us * 1e-6 * rate).astype(np.int64)
+    clips = samples[first[:, None] + np.arange(n)].astype(np.float64)  # [clips, n, channels]
+    return 10 * np.log10(np.mean(clips**2, axis=1) + 1e-20)
 
 
 def along_track(probabilities: np.ndarray, switch: float | np.ndarray) -> np.ndarray:
@@ -76,23 +124,64 @@ def drive_truth(t_gps: np.ndarray, codes: np.ndarray) -> pd.DataFrame:
     )
 
 
-def scores(park: Path, members: tuple[str, ...], seed: int, tilt_db: float, epochs: int, switch: float) -> dict | None:
+def quiet_rows(frame: pd.DataFrame, samples: np.ndarray, rate: int, drop_db: float) -> np.ndarray:
+    """`quiet_clips` for each row of a drive's clip predictions (any order), from the drive's samples [n, 2]."""
+    starts = np.unique(frame["t_start_us"].to_numpy())
+    clip_s = float((frame["t_end_us"] - frame["t_start_us"]).iloc[0]) * 1e-6
+    quiet = quiet_clips(clip_levels(samples, starts, rate, clip_s), drop_db)
+    return quiet[np.searchsorted(starts, frame["t_start_us"].to_numpy()), frame["channel"].to_numpy()]
+
+
+def scores(
+    park: Path, members: tuple[str, ...], seed: int, args: argparse.Namespace, switch: float, drop_db: float
+) -> dict | None:
     """Every drive of `park` labelled by `members` (features) of training seed `seed`: accuracy, worst drive, ECE."""
     drives = {}
     for path in sorted((park / "drives").glob("*.npz")):
-        kept = [park / "predictions" / f"{f}_tilt{tilt_db:g}_e{epochs}_seed{seed}" / f"{path.stem}.csv" for f in members]
+        name = f"_tilt{args.tilt_db:g}_e{args.epochs}_seed{seed}" + (f"_phase{args.clip_phase:g}" if args.clip_phase else "")
+        kept = [park / "predictions" / f"{f}{name}" / f"{path.stem}.csv" for f in members]
         if not all(p.exists() for p in kept):
             return None
         drive = np.load(path)
         truth = drive_truth(drive["t_gps"], drive["truth"])
-        drives[path.stem] = traversal_accuracy(combined([pd.read_csv(p) for p in kept], switch), truth, WHEELS)
+        frames = [pd.read_csv(p) for p in kept]
+        quiet = quiet_rows(frames[0], drive["samples"], RATE, drop_db) if drop_db else None
+        labels = combined(frames, switch, args.use_prior, quiet)
+        drives[path.stem] = traversal_accuracy(labels, truth, WHEELS)
+        if args.majority:
+            heard = drive_truth(drive["t_gps"], args.majority[path.stem])
+            drives[path.stem]["against_majority"] = traversal_accuracy(labels, heard, WHEELS)["accuracy"]
     worst = min(drives, key=lambda name: drives[name]["accuracy"])
     return {
         "traversal_accuracy": float(np.mean([d["accuracy"] for d in drives.values()])),
         "worst_drive": drives[worst]["accuracy"],
         "worst_name": worst,
         "worst_ece": max(d["ece"] for d in drives.values()),
+        "worst_against_majority": min(d.get("against_majority", np.nan) for d in drives.values()),
     }
+
+
+def clip_majority(park: Path, phase_s: float = 0.0) -> dict[str, np.ndarray]:
+    """Per drive of `park` (folder seed<s>: the demo preset's park with that seed), the terrain under each wheel for
+    most of the clip holding each GPS epoch (at 10 ms; the clips of 0.5 s start at `phase_s`) [epochs, 2]: what a clip
+    classifier at its best hears there. With the clips from 0 the epochs fall on the clips' edges, so a change just
+    after an epoch is a mistake for any clip classifier. Cached in the park's folder."""
+    from keepoff_dagster.presets import simulation
+    from keepoff_dagster.sim.dataset import build_tile, sequence_plans, wheel_terrain_at
+
+    cache = park / f"clip_majority_phase{phase_s:g}.npz"
+    if cache.exists():
+        return dict(np.load(cache))
+    config, seed, out = simulation("demo"), int(park.name.removeprefix("seed")), {}
+    for plan in sequence_plans(config):
+        t_gps = np.load(park / "drives" / f"{plan.sequence_id}.npz")["t_gps"]
+        world, trajectory = build_tile(config, plan, seed)
+        starts = phase_s + np.floor((t_gps - phase_s) / 0.5 + 1e-9) * 0.5
+        codes = wheel_terrain_at(config, world, trajectory, (starts[:, None] + np.arange(50) * 0.01).ravel())
+        votes = (codes.reshape(len(t_gps), 50, 2, 1) == np.arange(len(TERRAINS))).sum(axis=1)  # [epochs, 2, terrains]
+        out[plan.sequence_id] = votes.argmax(axis=-1)
+    np.savez(cache, **out)
+    return out
 
 
 def main() -> None:
@@ -103,23 +192,44 @@ def main() -> None:
     parser.add_argument("--train-seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--switch", type=float, nargs="+", default=[0.0], help="terrain changes a clip (0: no smoothing)")
     parser.add_argument("--features", nargs="+", default=list(FEATURES), help="the CNNs alone, and in every combination")
+    parser.add_argument("--prior", type=int, nargs="+", default=[0], help="1: each drive's terrain shares first (EM)")
+    parser.add_argument("--quiet-db", type=float, nargs="+", default=[0.0], help="quiet_clips' drop (0: off)")
+    parser.add_argument("--floor", action="store_true", help="also the clip-majority classifier's score on each park")
+    parser.add_argument("--clip-phase", type=float, default=0.0, help="the predictions of clips from this time, s")
+    parser.add_argument("--out", default="", help="a suffix for the table's file name")
     args = parser.parse_args()
     rules = [c for size in range(1, len(args.features) + 1) for c in itertools.combinations(args.features, size)]
-    head = "| park | CNNs | switch a clip | traversal accuracy | worst drive | largest ECE of a drive | worst drives |"
-    lines = [head, "|" + " --- |" * 7]
+    head = (
+        "| park | CNNs | drive prior | quiet drop dB | switch a clip | traversal accuracy | worst drive | lowest worst drive"
+        " | largest ECE of a drive | worst drive against each clip's majority terrain | worst drives |"
+    )
+    lines = [head, "|" + " --- |" * 11]
     for park in sorted(args.settings.glob("seed*")):
-        for members, switch in itertools.product(rules, args.switch):
-            rows = [r for s in args.train_seeds if (r := scores(park, members, s, args.tilt_db, args.epochs, switch))]
+        args.majority = clip_majority(park, args.clip_phase) if args.floor else None
+        if args.majority:
+            floor = []
+            for name, heard in args.majority.items():
+                truth = np.load(park / "drives" / f"{name}.npz")["truth"]
+                floor.append((heard == truth).mean())
+            lines.append(
+                f"| {park.name} | each clip's majority terrain | | | | {np.mean(floor):.4f} | {min(floor):.4f} | "
+                f"{min(floor):.4f} | | 1 | |"
+            )
+        for members, prior, drop_db, switch in itertools.product(rules, args.prior, args.quiet_db, args.switch):
+            args.use_prior = bool(prior)
+            rows = [r for s in args.train_seeds if (r := scores(park, members, s, args, switch, drop_db))]
             if not rows:
                 continue
             frame = pd.DataFrame(rows)
             cells = [f"{frame[m].mean():.4f} +- {frame[m].std(ddof=0):.4f}" for m in ("traversal_accuracy", "worst_drive")]
+            majority = f"{frame['worst_against_majority'].mean():.4f}" if args.majority else ""
             lines.append(
-                f"| {park.name} | {' + '.join(members)} | {switch:g} | {' | '.join(cells)} | {frame['worst_ece'].mean():.3f} | "
+                f"| {park.name} | {' + '.join(members)} | {'yes' if prior else 'no'} | {drop_db:g} | {switch:g} | "
+                f"{' | '.join(cells)} | {frame['worst_drive'].min():.4f} | {frame['worst_ece'].mean():.3f} | {majority} | "
                 f"{', '.join(frame['worst_name'])} ({len(rows)} seeds) |"
             )
     text = "\n".join(lines) + "\n"
-    (args.settings / f"labelling_e{args.epochs}_tilt{args.tilt_db:g}.md").write_text(text)
+    (args.settings / f"labelling_e{args.epochs}_tilt{args.tilt_db:g}{args.out}.md").write_text(text)
     print(text)
 
 

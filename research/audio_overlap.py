@@ -73,7 +73,7 @@ def _train(job: tuple) -> dict:
     from keepoff_dagster.audio.dataset import classify_samples, clip_set, session_clips, traversal_accuracy
     from keepoff_dagster.audio.training import TrainConfig, artifact
 
-    folder, sim_seed, feature, clip_s, train_seed, epochs, tilt_db = job
+    folder, sim_seed, feature, clip_s, train_seed, epochs, tilt_db, phases_s = job
     torch.set_num_threads(1)
     started = time.time()
     sessions = catalogued_sessions(discover_recordings(folder)[0])
@@ -86,12 +86,15 @@ def _train(job: tuple) -> dict:
         drives = {}
         for path in sorted((folder / "drives").glob("*.npz")):
             drive = np.load(path)
-            predictions = classify_samples(model, model_config, drive["samples"], 44_100, 0)
-            truth = drive_truth(drive["t_gps"], drive["truth"])
-            drives[path.stem] = traversal_accuracy(predictions, truth, WHEELS)
-            kept = folder / "predictions" / f"{feature}_tilt{tilt_db:g}_e{epochs}_seed{train_seed}" / f"{path.stem}.csv"
-            kept.parent.mkdir(parents=True, exist_ok=True)
-            predictions.to_csv(kept, index=False)  # for labelling rules studied afterwards (ensembles, smoothing)
+            for phase in phases_s:  # the drive's clips start this late (--clip-phase): the first is scored here
+                first = round(phase * 44_100)
+                predictions = classify_samples(model, model_config, drive["samples"][first:], 44_100, round(phase * 1e6))
+                name = f"{feature}_tilt{tilt_db:g}_e{epochs}_seed{train_seed}{f'_phase{phase:g}' if phase else ''}"
+                kept = folder / "predictions" / name / f"{path.stem}.csv"
+                kept.parent.mkdir(parents=True, exist_ok=True)
+                predictions.to_csv(kept, index=False)  # for labelling rules studied afterwards (ensembles, smoothing)
+                if phase == phases_s[0]:
+                    drives[path.stem] = traversal_accuracy(predictions, drive_truth(drive["t_gps"], drive["truth"]), WHEELS)
         row["traversal_accuracy"] = float(np.mean([d["accuracy"] for d in drives.values()]))
         row["worst_drive"] = min(d["accuracy"] for d in drives.values())
         row["worst_ece"] = max(d["ece"] for d in drives.values())
@@ -134,6 +137,13 @@ def main() -> None:
     parser.add_argument("--clip-lengths", type=float, nargs="+", default=[0.25, 0.5, 1.0])
     parser.add_argument("--epochs", type=int, default=20)
     parser.add_argument("--tilt-db", type=float, default=3.0, help="augmented copies tilted by up to +- this, dB an octave")
+    parser.add_argument(
+        "--clip-phase",
+        type=float,
+        nargs="+",
+        default=[0.0],
+        help="the drives' clips start this late, s (0.25: centred on the GPS epochs); each kept, the first scored",
+    )
     parser.add_argument("--set", dest="overrides", action="append", default=[], type=parse_override)
     args = parser.parse_args()
     overrides = dict(args.overrides)
@@ -151,18 +161,18 @@ def main() -> None:
     with get_context("spawn").Pool(2) as pool:
         pool.map(_session, [(overrides, folders[s], s, t, k) for s in args.sim_seeds for t in TERRAINS for k in range(sessions)])
         pool.map(_drive, [(overrides, folders[s], s, i) for s in args.sim_seeds for i in range(drives)])
-        lever = f"_tilt{args.tilt_db:g}"
+        lever = f"_tilt{args.tilt_db:g}" + (f"_phase{args.clip_phase[0]:g}" if args.clip_phase[0] else "")
         done = base / f"rows_e{args.epochs}{lever}.jsonl"
         rows = [json.loads(line) for line in done.read_text().splitlines()] if done.exists() else []
         have = {(r["sim_seed"], r["feature"], r["clip_s"], r["train_seed"]) for r in rows}
         jobs = [
-            (folders[s], s, f, 0.5, t, args.epochs, args.tilt_db)
+            (folders[s], s, f, 0.5, t, args.epochs, args.tilt_db, args.clip_phase)
             for s in args.sim_seeds
             for f in args.features
             for t in args.train_seeds
         ]
         jobs += [
-            (folders[s], s, "gammatone", c, t, args.epochs, args.tilt_db)
+            (folders[s], s, "gammatone", c, t, args.epochs, args.tilt_db, args.clip_phase)
             for s in args.sim_seeds
             for c in args.clip_lengths
             if c != 0.5

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
-from audio_labelling import along_track, combined
+from audio_labelling import along_track, clip_levels, combined, drive_prior, quiet_clips
 
 
 def clips(probabilities: np.ndarray, channel: int = 0) -> pd.DataFrame:
@@ -38,3 +38,51 @@ def test_combined_averages_the_cnns_and_smooths_each_wheel_in_time_order() -> No
     for channel, p in ((0, a), (1, b)):
         own = smoothed[smoothed["channel"] == channel].sort_values("t_start_us")
         assert np.allclose(own[["p_grass", "p_gravel", "p_asphalt"]].to_numpy(), along_track(p, 0.05))
+
+
+def test_the_drive_prior_finds_the_drives_shares_and_a_terrain_it_never_crosses_needs_stronger_evidence() -> None:
+    rng = np.random.default_rng(1)
+    truth = rng.choice(3, size=4000, p=[0.7, 0.3, 0.0])  # a park drive: grass and gravel, no asphalt
+    likelihood = rng.dirichlet([1.0, 1.0, 1.0], size=len(truth)) + 0.5 * np.eye(3)[truth]
+    balanced = likelihood / likelihood.sum(1, keepdims=True)  # what a CNN trained on balanced sessions reports
+    posterior, shares = drive_prior(balanced)
+    assert np.allclose(posterior.sum(1), 1.0)
+    assert shares[0] > shares[1] > 0.1 > 0.01 > shares[2] and abs(shares.sum() - 1) < 1e-9
+    assert (posterior.argmax(1) == truth).mean() > (balanced.argmax(1) == truth).mean()
+    ambiguous = np.array([[0.45, 0.1, 0.45]])
+    assert (ambiguous * shares).argmax() == 0  # grass or asphalt alike: grass, which the drive crosses
+    even = rng.dirichlet([2.0, 2.0, 2.0], size=3000)
+    even = np.concatenate([even, even[:, [1, 2, 0]], even[:, [2, 0, 1]]])  # every terrain alike: the prior stays even
+    assert np.allclose(drive_prior(even)[1], 1 / 3, atol=1e-6)
+
+
+def test_a_wheel_that_falls_under_the_motor_alone_is_quiet_and_a_change_both_wheels_hear_is_not() -> None:
+    levels = np.full((60, 2), -45.0)
+    levels[:, 1] -= 1.5  # the microphones' own offset
+    levels[10:14, 0] -= 4.0  # the left wheel's contact sound under the motor for two seconds
+    levels[30:, :] -= 3.0  # both wheels onto quieter ground
+    quiet = quiet_clips(levels, drop_db=2.0)
+    assert quiet[10:14, 0].all() and quiet.sum() == 4
+    levels[40:44, 1] -= 5.0  # now the right wheel
+    assert quiet_clips(levels, drop_db=2.0)[40:44, 1].all()
+
+
+def test_clip_levels_are_each_clips_mean_square_in_db() -> None:
+    rate, t = 1000, np.arange(3000) / 1000
+    samples = np.stack([0.1 * np.sin(2 * np.pi * 50 * t), 0.01 * np.sin(2 * np.pi * 70 * t)], axis=1)
+    samples[1000:1500, 0] *= 10
+    levels = clip_levels(samples, np.array([0, 500_000, 1_000_000, 2_500_000]), rate, 0.5)
+    assert np.allclose(levels[:, 1], 20 * np.log10(0.01 / np.sqrt(2)), atol=1e-6)
+    assert np.allclose(levels[[0, 1, 3], 0], 20 * np.log10(0.1 / np.sqrt(2)), atol=1e-6)
+    assert abs(levels[2, 0] - 20 * np.log10(1 / np.sqrt(2))) < 1e-6
+
+
+def test_combined_with_the_prior_and_quiet_clips_takes_the_neighbours_word_for_a_clip_heard_as_nothing() -> None:
+    p = np.tile([0.1, 0.88, 0.02], (20, 1))
+    p[8:11] = [0.01, 0.01, 0.98]  # the quiet stretch, heard confidently as asphalt
+    frame = pd.concat([clips(p, 0), clips(p[:, [1, 0, 2]], 1)])
+    quiet = ((frame["channel"] == 0) & frame["t_start_us"].between(8 * 500_000, 10 * 500_000)).to_numpy()
+    left = lambda out: out[out["channel"] == 0].sort_values("t_start_us")["terrain"].to_numpy()  # noqa: E731
+    assert (left(combined([frame], 0.05))[8:11] == "asphalt").all()  # three confident clips outweigh the track
+    assert (left(combined([frame], 0.05, quiet=quiet)) == "gravel").all()
+    assert (left(combined([frame], 0.0, prior=True)) == left(combined([frame], 0.0))).all()  # a prior alone: the same calls here
