@@ -133,9 +133,17 @@ def quiet_rows(frame: pd.DataFrame, samples: np.ndarray, rate: int, drop_db: flo
 
 
 def scores(
-    park: Path, members: tuple[str, ...], seed: int, args: argparse.Namespace, switch: float, drop_db: float
+    park: Path,
+    members: tuple[str, ...],
+    seed: int,
+    args: argparse.Namespace,
+    rule: tuple[bool, float, float],
+    majority: dict[str, np.ndarray] | None = None,
 ) -> dict | None:
-    """Every drive of `park` labelled by `members` (features) of training seed `seed`: accuracy, worst drive, ECE."""
+    """Every drive of `park` labelled by `members` (features) of training seed `seed` with `rule` (the drive prior,
+    the quiet drop in dB, the switch): accuracy, worst drive, ECE, and the worst drive against `majority`
+    (`clip_majority`) where given."""
+    prior, drop_db, switch = rule
     drives = {}
     for path in sorted((park / "drives").glob("*.npz")):
         name = f"_tilt{args.tilt_db:g}_e{args.epochs}_seed{seed}" + (f"_phase{args.clip_phase:g}" if args.clip_phase else "")
@@ -146,10 +154,10 @@ def scores(
         truth = drive_truth(drive["t_gps"], drive["truth"])
         frames = [pd.read_csv(p) for p in kept]
         quiet = quiet_rows(frames[0], drive["samples"], RATE, drop_db) if drop_db else None
-        labels = combined(frames, switch, args.use_prior, quiet)
+        labels = combined(frames, switch, prior, quiet)
         drives[path.stem] = traversal_accuracy(labels, truth, WHEELS)
-        if args.majority:
-            heard = drive_truth(drive["t_gps"], args.majority[path.stem])
+        if majority:
+            heard = drive_truth(drive["t_gps"], majority[path.stem])
             drives[path.stem]["against_majority"] = traversal_accuracy(labels, heard, WHEELS)["accuracy"]
     worst = min(drives, key=lambda name: drives[name]["accuracy"])
     return {
@@ -205,10 +213,10 @@ def main() -> None:
     )
     lines = [head, "|" + " --- |" * 11]
     for park in sorted(args.settings.glob("seed*")):
-        args.majority = clip_majority(park, args.clip_phase) if args.floor else None
-        if args.majority:
+        majority = clip_majority(park, args.clip_phase) if args.floor else None
+        if majority:
             floor = []
-            for name, heard in args.majority.items():
+            for name, heard in majority.items():
                 truth = np.load(park / "drives" / f"{name}.npz")["truth"]
                 floor.append((heard == truth).mean())
             lines.append(
@@ -216,16 +224,16 @@ def main() -> None:
                 f"{min(floor):.4f} | | 1 | |"
             )
         for members, prior, drop_db, switch in itertools.product(rules, args.prior, args.quiet_db, args.switch):
-            args.use_prior = bool(prior)
-            rows = [r for s in args.train_seeds if (r := scores(park, members, s, args, switch, drop_db))]
+            rule = (bool(prior), drop_db, switch)
+            rows = [r for s in args.train_seeds if (r := scores(park, members, s, args, rule, majority))]
             if not rows:
                 continue
             frame = pd.DataFrame(rows)
             cells = [f"{frame[m].mean():.4f} +- {frame[m].std(ddof=0):.4f}" for m in ("traversal_accuracy", "worst_drive")]
-            majority = f"{frame['worst_against_majority'].mean():.4f}" if args.majority else ""
+            against = f"{frame['worst_against_majority'].mean():.4f}" if majority else ""
             lines.append(
                 f"| {park.name} | {' + '.join(members)} | {'yes' if prior else 'no'} | {drop_db:g} | {switch:g} | "
-                f"{' | '.join(cells)} | {frame['worst_drive'].min():.4f} | {frame['worst_ece'].mean():.3f} | {majority} | "
+                f"{' | '.join(cells)} | {frame['worst_drive'].min():.4f} | {frame['worst_ece'].mean():.3f} | {against} | "
                 f"{', '.join(frame['worst_name'])} ({len(rows)} seeds) |"
             )
     text = "\n".join(lines) + "\n"

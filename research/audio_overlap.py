@@ -12,7 +12,8 @@ GPS epochs, its worst drive, the ECE, as `traversal_terrain` scores them). The g
     .venv/bin/python research/audio_overlap.py [--sim-seeds 0 1] [--train-seeds 0 1 2] [--set audio.x=v ...]
 
 Writes research/results/audio_overlap/<settings>/rows.jsonl (an interrupted run resumes) and prints the tables; each
-drive's clip predictions are kept under <settings>/seed<s>/predictions/ for labelling rules studied afterwards.
+drive's clip predictions are kept under <settings>/seed<s>/predictions/ for labelling rules studied afterwards, for
+each `--clip-phase` (the drives' clips cut from that time: 0.25 s centres them on the simulator's GPS fixes).
 """
 
 from __future__ import annotations
