@@ -21,13 +21,16 @@ terrain beneath the wheel) the smoothing can undo; a character misheard for tens
 from __future__ import annotations
 
 import argparse
+import functools
 import itertools
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 from scipy.ndimage import median_filter
 
+from keepoff_dagster.audio.clips import cut_clips
 from keepoff_dagster.audio.dataset import traversal_accuracy
 from keepoff_dagster.formats import TERRAINS
 
@@ -37,6 +40,7 @@ FEATURES = ("stft", "mel", "gammatone")
 
 COLUMNS = [f"p_{t}" for t in TERRAINS]
 RATE = 44_100  # the drives' audio (the demo preset's)
+CLIP_S = 0.5  # the drives' clips (audio_overlap.py labels them with the 0.5 s models only)
 
 
 def combined(
@@ -87,12 +91,10 @@ def quiet_clips(levels_db: np.ndarray, drop_db: float, width: int = 21) -> np.nd
     return np.stack([offset < -drop_db, offset > drop_db], axis=1)
 
 
-def clip_levels(samples: np.ndarray, starts_us: np.ndarray, rate: int, clip_s: float) -> np.ndarray:
-    """Each clip's level in dB [clips, channels] (mean square of the samples from each start, `clip_s` long)."""
-    n = round(clip_s * rate)
-    first = np.round(starts_us * 1e-6 * rate).astype(np.int64)
-    clips = samples[first[:, None] + np.arange(n)].astype(np.float64)  # [clips, n, channels]
-    return 10 * np.log10(np.mean(clips**2, axis=1) + 1e-20)
+def clip_levels(samples: np.ndarray, rate: int, clip_s: float) -> np.ndarray:
+    """The level in dB [clips, channels] (mean square) of each clip `cut_clips` cuts from a [samples, channels]
+    recording: the clips the CNN hears."""
+    return 10 * np.log10(np.mean(np.square(cut_clips(samples, rate, clip_s), dtype=np.float64), axis=-1) + 1e-20)
 
 
 def along_track(probabilities: np.ndarray, switch: float | np.ndarray) -> np.ndarray:
@@ -124,54 +126,79 @@ def drive_truth(t_gps: np.ndarray, codes: np.ndarray) -> pd.DataFrame:
     )
 
 
-def quiet_rows(frame: pd.DataFrame, samples: np.ndarray, rate: int, drop_db: float) -> np.ndarray:
-    """`quiet_clips` for each row of a drive's clip predictions (any order), from the drive's samples [n, 2]."""
-    starts = np.unique(frame["t_start_us"].to_numpy())
-    clip_s = float((frame["t_end_us"] - frame["t_start_us"]).iloc[0]) * 1e-6
-    quiet = quiet_clips(clip_levels(samples, starts, rate, clip_s), drop_db)
-    return quiet[np.searchsorted(starts, frame["t_start_us"].to_numpy()), frame["channel"].to_numpy()]
+@dataclass(frozen=True)
+class Drive:
+    """One simulated drive as the rules score it: the true terrain under each wheel at its GPS epochs (codes
+    [epochs, 2] and as `traversal_accuracy` takes it) and the level of each clip it was cut into (`clip_levels`)."""
+
+    codes: np.ndarray
+    truth: pd.DataFrame
+    t_gps: np.ndarray
+    levels: np.ndarray
+
+
+def park_drives(park: Path, phase_s: float) -> dict[str, Drive]:
+    """Every drive of `park`, its clips of CLIP_S cut from `phase_s` on (as audio_overlap.py cut them): read once."""
+    drives = {}
+    for path in sorted((park / "drives").glob("*.npz")):
+        drive = np.load(path)
+        levels = clip_levels(drive["samples"][round(phase_s * RATE) :], RATE, CLIP_S)
+        drives[path.stem] = Drive(drive["truth"], drive_truth(drive["t_gps"], drive["truth"]), drive["t_gps"], levels)
+    return drives
+
+
+@functools.cache
+def kept_predictions(path: Path) -> pd.DataFrame:
+    """A drive's kept clip predictions (read once; `combined` copies what it changes)."""
+    return pd.read_csv(path)
+
+
+def quiet_rows(frame: pd.DataFrame, levels: np.ndarray, phase_s: float, drop_db: float) -> np.ndarray:
+    """`quiet_clips` for each row of a drive's clip predictions (any order), from its clips' levels (cut from
+    `phase_s`)."""
+    clip = np.round((frame["t_start_us"].to_numpy() * 1e-6 - phase_s) / CLIP_S).astype(np.intp)
+    return quiet_clips(levels, drop_db)[clip, frame["channel"].to_numpy()]
 
 
 def scores(
     park: Path,
+    drives: dict[str, Drive],
     members: tuple[str, ...],
     seed: int,
     args: argparse.Namespace,
     rule: tuple[bool, float, float],
     majority: dict[str, np.ndarray] | None = None,
 ) -> dict | None:
-    """Every drive of `park` labelled by `members` (features) of training seed `seed` with `rule` (the drive prior,
-    the quiet drop in dB, the switch): accuracy, worst drive, ECE, and the worst drive against `majority`
+    """Every drive of `park` (`park_drives`) labelled by `members` (features) of training seed `seed` with `rule` (the
+    drive prior, the quiet drop in dB, the switch): accuracy, worst drive, ECE, and the worst drive against `majority`
     (`clip_majority`) where given."""
     prior, drop_db, switch = rule
-    drives = {}
-    for path in sorted((park / "drives").glob("*.npz")):
-        name = f"_tilt{args.tilt_db:g}_e{args.epochs}_seed{seed}" + (f"_phase{args.clip_phase:g}" if args.clip_phase else "")
-        kept = [park / "predictions" / f"{f}{name}" / f"{path.stem}.csv" for f in members]
+    name = f"_tilt{args.tilt_db:g}_e{args.epochs}_seed{seed}" + (f"_phase{args.clip_phase:g}" if args.clip_phase else "")
+    scored = {}
+    for stem, drive in drives.items():
+        kept = [park / "predictions" / f"{f}{name}" / f"{stem}.csv" for f in members]
         if not all(p.exists() for p in kept):
             return None
-        drive = np.load(path)
-        truth = drive_truth(drive["t_gps"], drive["truth"])
-        frames = [pd.read_csv(p) for p in kept]
-        quiet = quiet_rows(frames[0], drive["samples"], RATE, drop_db) if drop_db else None
+        frames = [kept_predictions(p) for p in kept]
+        quiet = quiet_rows(frames[0], drive.levels, args.clip_phase, drop_db) if drop_db else None
         labels = combined(frames, switch, prior, quiet)
-        drives[path.stem] = traversal_accuracy(labels, truth, WHEELS)
+        scored[stem] = traversal_accuracy(labels, drive.truth, WHEELS)
         if majority:
-            heard = drive_truth(drive["t_gps"], majority[path.stem])
-            drives[path.stem]["against_majority"] = traversal_accuracy(labels, heard, WHEELS)["accuracy"]
-    worst = min(drives, key=lambda name: drives[name]["accuracy"])
+            heard = drive_truth(drive.t_gps, majority[stem])
+            scored[stem]["against_majority"] = traversal_accuracy(labels, heard, WHEELS)["accuracy"]
+    worst = min(scored, key=lambda stem: scored[stem]["accuracy"])
     return {
-        "traversal_accuracy": float(np.mean([d["accuracy"] for d in drives.values()])),
-        "worst_drive": drives[worst]["accuracy"],
+        "traversal_accuracy": float(np.mean([d["accuracy"] for d in scored.values()])),
+        "worst_drive": scored[worst]["accuracy"],
         "worst_name": worst,
-        "worst_ece": max(d["ece"] for d in drives.values()),
-        "worst_against_majority": min(d.get("against_majority", np.nan) for d in drives.values()),
+        "worst_ece": max(d["ece"] for d in scored.values()),
+        "worst_against_majority": min(d.get("against_majority", np.nan) for d in scored.values()),
     }
 
 
 def clip_majority(park: Path, phase_s: float = 0.0) -> dict[str, np.ndarray]:
     """Per drive of `park` (folder seed<s>: the demo preset's park with that seed), the terrain under each wheel for
-    most of the clip holding each GPS epoch (at 10 ms; the clips of 0.5 s start at `phase_s`) [epochs, 2]: what a clip
+    most of the clip holding each GPS epoch (at 10 ms; the clips of CLIP_S start at `phase_s`) [epochs, 2]: what a clip
     classifier at its best hears there. With the clips from 0 the epochs fall on the clips' edges, so a change just
     after an epoch is a mistake for any clip classifier. Cached in the park's folder."""
     from keepoff_dagster.presets import simulation
@@ -184,9 +211,10 @@ def clip_majority(park: Path, phase_s: float = 0.0) -> dict[str, np.ndarray]:
     for plan in sequence_plans(config):
         t_gps = np.load(park / "drives" / f"{plan.sequence_id}.npz")["t_gps"]
         world, trajectory = build_tile(config, plan, seed)
-        starts = phase_s + np.floor((t_gps - phase_s) / 0.5 + 1e-9) * 0.5
-        codes = wheel_terrain_at(config, world, trajectory, (starts[:, None] + np.arange(50) * 0.01).ravel())
-        votes = (codes.reshape(len(t_gps), 50, 2, 1) == np.arange(len(TERRAINS))).sum(axis=1)  # [epochs, 2, terrains]
+        starts = phase_s + np.floor((t_gps - phase_s) / CLIP_S + 1e-9) * CLIP_S
+        steps = round(CLIP_S / 0.01)
+        codes = wheel_terrain_at(config, world, trajectory, (starts[:, None] + np.arange(steps) * 0.01).ravel())
+        votes = (codes.reshape(len(t_gps), steps, 2, 1) == np.arange(len(TERRAINS))).sum(axis=1)  # [epochs, 2, terrains]
         out[plan.sequence_id] = votes.argmax(axis=-1)
     np.savez(cache, **out)
     return out
@@ -213,19 +241,17 @@ def main() -> None:
     )
     lines = [head, "|" + " --- |" * 11]
     for park in sorted(args.settings.glob("seed*")):
+        drives = park_drives(park, args.clip_phase)
         majority = clip_majority(park, args.clip_phase) if args.floor else None
         if majority:
-            floor = []
-            for name, heard in majority.items():
-                truth = np.load(park / "drives" / f"{name}.npz")["truth"]
-                floor.append((heard == truth).mean())
+            floor = [(heard == drives[name].codes).mean() for name, heard in majority.items()]
             lines.append(
                 f"| {park.name} | each clip's majority terrain | | | | {np.mean(floor):.4f} | {min(floor):.4f} | "
                 f"{min(floor):.4f} | | 1 | |"
             )
         for members, prior, drop_db, switch in itertools.product(rules, args.prior, args.quiet_db, args.switch):
             rule = (bool(prior), drop_db, switch)
-            rows = [r for s in args.train_seeds if (r := scores(park, members, s, args, rule, majority))]
+            rows = [r for s in args.train_seeds if (r := scores(park, drives, members, s, args, rule, majority))]
             if not rows:
                 continue
             frame = pd.DataFrame(rows)

@@ -71,7 +71,7 @@ def test_clip_levels_are_each_clips_mean_square_in_db() -> None:
     rate, t = 1000, np.arange(3000) / 1000
     samples = np.stack([0.1 * np.sin(2 * np.pi * 50 * t), 0.01 * np.sin(2 * np.pi * 70 * t)], axis=1)
     samples[1000:1500, 0] *= 10
-    levels = clip_levels(samples, np.array([0, 500_000, 1_000_000, 2_500_000]), rate, 0.5)
+    levels = clip_levels(samples, rate, 0.5)[[0, 1, 2, 5]]  # the clips from 0, 0.5, 1 and 2.5 s
     assert np.allclose(levels[:, 1], 20 * np.log10(0.01 / np.sqrt(2)), atol=1e-6)
     assert np.allclose(levels[[0, 1, 3], 0], 20 * np.log10(0.1 / np.sqrt(2)), atol=1e-6)
     assert abs(levels[2, 0] - 20 * np.log10(1 / np.sqrt(2))) < 1e-6
