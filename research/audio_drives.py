@@ -29,13 +29,14 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import torch
-from audio_labelling import WHEELS, along_track, drive_truth
+from audio_labelling import WHEELS, drive_truth
 
 from keepoff_dagster.audio import comparison
 from keepoff_dagster.audio import features as feat
 from keepoff_dagster.audio.augment import AugmentConfig
 from keepoff_dagster.audio.calibration import expected_calibration_error
 from keepoff_dagster.audio.dataset import classify_samples, clip_set, session_clips, traversal_matches
+from keepoff_dagster.audio.labelling import along_track
 from keepoff_dagster.audio.training import TrainConfig
 from keepoff_dagster.formats import TERRAINS, discover_recordings
 from keepoff_dagster.formats.catalogue import catalogued_sessions

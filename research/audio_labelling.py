@@ -28,17 +28,15 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from scipy.ndimage import median_filter
 
-from keepoff_dagster.audio.clips import cut_clips
 from keepoff_dagster.audio.dataset import traversal_accuracy
+from keepoff_dagster.audio.labelling import LabellingConfig, clip_levels, label_clips, quiet_clips
 from keepoff_dagster.formats import TERRAINS
 
 WHEELS = ("terrain_left", "terrain_right")  # the ground-truth columns, channel 0 then 1
 FEATURES = ("stft", "mel", "gammatone")
 
 
-COLUMNS = [f"p_{t}" for t in TERRAINS]
 RATE = 44_100  # the drives' audio (the demo preset's)
 CLIP_S = 0.5  # the drives' clips (audio_overlap.py labels them with the 0.5 s models only)
 
@@ -46,75 +44,9 @@ CLIP_S = 0.5  # the drives' clips (audio_overlap.py labels them with the 0.5 s m
 def combined(
     frames: list[pd.DataFrame], switch: float = 0.0, prior: bool = False, quiet: np.ndarray | None = None
 ) -> pd.DataFrame:
-    """The clips' probabilities averaged over CNNs (the same clips in the same order); re-weighted by the drive's own
-    terrain shares where `prior` (`drive_prior`); uniform on the clips `quiet` marks (a bool per row: heard nothing);
-    smoothed along each wheel's track when `switch` (a terrain change's probability a clip) is set; the terrain their
-    argmax."""
-    out = frames[0].drop(columns=[*COLUMNS, "terrain"]).copy()
-    mean = np.mean([f[COLUMNS].to_numpy() for f in frames], axis=0)
-    if prior:
-        mean = drive_prior(mean)[0]
-    if quiet is not None:
-        mean[quiet] = 1 / mean.shape[1]
-    if switch:
-        for channel in np.unique(out["channel"]):
-            rows = np.flatnonzero(out["channel"].to_numpy() == channel)
-            rows = rows[np.argsort(out["t_start_us"].to_numpy()[rows])]
-            mean[rows] = along_track(mean[rows], switch)
-    out["terrain"] = np.asarray(TERRAINS)[mean.argmax(1)]
-    out[COLUMNS] = mean
-    return out
-
-
-def drive_prior(probabilities: np.ndarray, iterations: int = 200, tolerance: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
-    """A drive's terrain shares by EM from its clips' probabilities [n, terrains] of a CNN trained on balanced classes
-    (Saerens, Latinne and Decaestecker 2002, "Adjusting the outputs of a classifier to new a priori probabilities"), and
-    the probabilities re-weighted by them: a terrain the drive hardly crosses needs stronger evidence."""
-    k = probabilities.shape[1]
-    shares = np.full(k, 1 / k)
-    for _ in range(iterations):
-        posterior = probabilities * shares * k  # the training prior is 1 / k a terrain
-        posterior /= posterior.sum(axis=1, keepdims=True)
-        previous, shares = shares, posterior.mean(axis=0)
-        if np.abs(shares - previous).max() < tolerance:
-            break
-    posterior = probabilities * shares * k
-    return posterior / posterior.sum(axis=1, keepdims=True), shares
-
-
-def quiet_clips(levels_db: np.ndarray, drop_db: float, width: int = 21) -> np.ndarray:
-    """[n, 2] True where a wheel's clip (rows in time order, a column a wheel) lies `drop_db` below the other wheel's
-    level, against their offset's running median over `width` clips: the wheel's contact sound fell under the motor,
-    which both hear alike (a terrain change moves both wheels, nearly always together)."""
-    offset = levels_db[:, 0] - levels_db[:, 1]
-    offset = offset - median_filter(offset, size=width, mode="nearest")
-    return np.stack([offset < -drop_db, offset > drop_db], axis=1)
-
-
-def clip_levels(samples: np.ndarray, rate: int, clip_s: float) -> np.ndarray:
-    """The level in dB [clips, channels] (mean square) of each clip `cut_clips` cuts from a [samples, channels]
-    recording: the clips the CNN hears."""
-    return 10 * np.log10(np.mean(np.square(cut_clips(samples, rate, clip_s), dtype=np.float64), axis=-1) + 1e-20)
-
-
-def along_track(probabilities: np.ndarray, switch: float | np.ndarray) -> np.ndarray:
-    """Forward-backward over one wheel's clips [n, terrains] in time order: the terrain moves from clip to clip to
-    another at random with probability `switch` (one, or one a step [n - 1]), else stays; the CNN's probabilities as
-    the clips' evidence."""
-    n, k = probabilities.shape
-    stay = 1 - np.broadcast_to(np.asarray(switch, np.float64), (max(n - 1, 0),))
-    forward = np.empty_like(probabilities)
-    forward[0] = probabilities[0] / probabilities[0].sum()
-    for i in range(1, n):
-        forward[i] = (stay[i - 1] * forward[i - 1] + (1 - stay[i - 1]) * (1 - forward[i - 1]) / (k - 1)) * probabilities[i]
-        forward[i] /= forward[i].sum()
-    backward = np.ones_like(probabilities)
-    for i in range(n - 2, -1, -1):
-        message = probabilities[i + 1] * backward[i + 1]
-        backward[i] = stay[i] * message + (1 - stay[i]) * (message.sum() - message) / (k - 1)
-        backward[i] /= backward[i].sum()
-    posterior = forward * backward
-    return posterior / posterior.sum(axis=1, keepdims=True)
+    """The product's `label_clips` with one rule's settings: the CNNs' probabilities averaged, the drive prior where
+    `prior`, uniform where `quiet` (a bool a row), smoothed along each wheel's track where `switch`."""
+    return label_clips(frames, LabellingConfig(drive_prior=prior, switch=switch), quiet).drop(columns="quiet")
 
 
 def drive_truth(t_gps: np.ndarray, codes: np.ndarray) -> pd.DataFrame:

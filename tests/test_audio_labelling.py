@@ -1,15 +1,31 @@
-"""The labelling rules of issue 44's research (research/audio_labelling.py): CNNs' probabilities averaged, and smoothed
-along a wheel's track."""
+"""A drive's terrain labels from its clips (audio.labelling): the CNNs' probabilities averaged, the drive's own
+terrain shares, a wheel under the motor heard as nothing, smoothed along a wheel's track."""
 
 from __future__ import annotations
 
 import numpy as np
 import pandas as pd
-from audio_labelling import along_track, clip_levels, combined, drive_prior, quiet_clips
+import pytest
+
+from keepoff_dagster.audio.labelling import (
+    LabellingConfig,
+    along_track,
+    clip_levels,
+    drive_prior,
+    fix_phase_s,
+    label_clips,
+    quiet_clips,
+)
+
+OFF = LabellingConfig(drive_prior=False, quiet_db=0.0, switch=0.0)
+
+
+def combined(frames: list[pd.DataFrame], switch: float = 0.0, prior: bool = False, quiet=None) -> pd.DataFrame:
+    return label_clips(frames, LabellingConfig(drive_prior=prior, switch=switch), quiet)
 
 
 def clips(probabilities: np.ndarray, channel: int = 0) -> pd.DataFrame:
-    """A wheel's clip predictions as research/audio_overlap.py keeps them (shuffled rows: order by time is the rule's)."""
+    """A wheel's clip predictions in shuffled rows: order by time is the rule's."""
     n = len(probabilities)
     frame = pd.DataFrame({"t_start_us": np.arange(n) * 500_000, "t_end_us": np.arange(1, n + 1) * 500_000, "channel": channel})
     frame["terrain"] = np.asarray(["grass", "gravel", "asphalt"])[probabilities.argmax(1)]
@@ -86,3 +102,31 @@ def test_combined_with_the_prior_and_quiet_clips_takes_the_neighbours_word_for_a
     assert (left(combined([frame], 0.05))[8:11] == "asphalt").all()  # three confident clips outweigh the track
     assert (left(combined([frame], 0.05, quiet=quiet)) == "gravel").all()
     assert (left(combined([frame], 0.0, prior=True)) == left(combined([frame], 0.0))).all()  # a prior alone: the same calls here
+
+
+def test_label_clips_refuses_predictions_of_other_clips_and_marks_the_quiet_ones() -> None:
+    rng = np.random.default_rng(2)
+    a = clips(rng.dirichlet(np.ones(3), 12))
+    with pytest.raises(ValueError, match="same clips"):
+        label_clips([a, a.sort_values("t_start_us")], OFF)
+    quiet = np.zeros(12, bool)
+    quiet[3] = True
+    out = label_clips([a], OFF, quiet)
+    assert out["quiet"].tolist() == quiet.tolist()
+    assert np.allclose(out[["p_grass", "p_gravel", "p_asphalt"]].to_numpy()[3], 1 / 3)
+    assert label_clips([a.iloc[:0]], LabellingConfig()).empty  # a drive without clips: no labels, no error
+
+
+def test_quiet_clips_compare_each_wheel_with_the_others_and_never_a_lone_microphone() -> None:
+    levels = np.full((40, 3), -40.0)
+    levels[5:9, 2] -= 4.0
+    assert np.flatnonzero(quiet_clips(levels, 2.0).any(axis=0)).tolist() == [2]
+    assert not quiet_clips(levels[:, :1] - 10, 2.0).any()
+    assert not quiet_clips(levels, 0.0).any()  # 0 dB: the rule off
+
+
+def test_the_clips_are_cut_so_that_one_is_centred_on_each_fix() -> None:
+    for start_us, fix_us in ((0, 500_000), (1_000_000, 1_700_000), (3_000_000, 3_100_000)):
+        phase = fix_phase_s(fix_us, start_us, 0.5)
+        assert 0 <= phase < 0.5
+        assert abs(((fix_us - start_us) * 1e-6 - phase) % 0.5 - 0.25) < 1e-9  # the fix half a clip into its clip
