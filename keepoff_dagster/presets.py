@@ -45,6 +45,12 @@ STORED = CartesianConfig(512, {"short": 0.2, "long": 0.78})
 # between runs, so the middle of the specification's range stays.
 ROUTE_PRIOR = 0.10
 
+# What makes real wheel audio hard (docs/audio.md, "Terrain sounds that overlap"): a terrain's character strays 0.3 of
+# the way to its neighbours' (stone size, moisture, cover, wear), 4 % of the time a wheel also hears a patch of another
+# terrain, 1 % of the time its contact sound falls 8 to 20 dB under the motor. With them the best feature's clips sit in
+# the paper's band (98 % to 99.6 %) and the drives' labels need the two CNNs and `audio.labelling`'s rules to hold 0.98.
+OVERLAPPING_SOUNDS = {"terrain_variation": 0.3, "patch_share": 0.04, "quiet_share": 0.01, "quiet_db": (-20.0, -8.0)}
+
 
 def _whole(iterations: int, batch: int, lr: float) -> StageConfig:
     """Whole scans: rotations and flips about the centre, no crops, no elastic deformation, no rescaling."""
@@ -101,7 +107,7 @@ PRESETS: dict[str, Preset] = {
     "demo": Preset(
         simulation={
             "radar": {"scan_stride": 8},  # one sweep in eight: 60 scans a 2-minute drive, consecutive ones 2 s apart
-            "audio": {"sessions_per_terrain": 3, "session_s": 60.0},  # 3 minutes a terrain, split in 10 s blocks
+            "audio": {"sessions_per_terrain": 3, "session_s": 60.0, **OVERLAPPING_SOUNDS},  # 3 minutes a terrain, 10 s blocks
             # three parks a range mode to train on and two to test on, each drive on its own tile: a model fitted to
             # one park scored less than a threshold on another (issue 24), and one test drive a mode is no test.
             # 80 s drives (40 scans each): the training's cost is set by its iterations, not by the scans. The test
@@ -133,7 +139,7 @@ PRESETS: dict[str, Preset] = {
     "paper": Preset(
         simulation={
             "radar": {"scan_stride": 1},  # every sweep, 4 Hz, as the radar records
-            "audio": {"sessions_per_terrain": 3, "session_s": 300.0},  # 15 minutes a terrain
+            "audio": {"sessions_per_terrain": 3, "session_s": 300.0, **OVERLAPPING_SOUNDS},  # 15 minutes a terrain
             # two drives a range mode to train on (5.5 minutes each), one to test on: the paper's proportions
             "sequences": [
                 {"split": "train", "range_mode": "short", "duration_s": 330.0},

@@ -94,15 +94,26 @@ class RouteMap:
 
 
 @dataclass(frozen=True)
+class Classifier:
+    """One terrain CNN: its feature, held-out test accuracy and MLflow run."""
+
+    asset: str
+    feature: Any
+    accuracy: float
+    run: Any
+
+
+CLASSIFIERS = ("audio_terrain_classifier", "mel_terrain_classifier")
+
+
+@dataclass(frozen=True)
 class DemoReport:
     """Everything the demo's summary says, as read from the instance."""
 
     simulated: dict[str, Any] | None  # preset, seed, scans: None when raw/ holds real recordings
     terrain_sessions: Any
     sequence_count: Any
-    classifier_feature: Any
-    classifier_accuracy: float
-    classifier_run: Any
+    classifiers: list[Classifier]  # the CNNs the drives' labels average
     feature_accuracy: dict[str, float]
     sequences: list[SequenceResult]
     segmentation: Segmentation | None
@@ -146,7 +157,7 @@ def read_report(instance: DagsterInstance) -> DemoReport:
         )
     simulated = latest_metadata(instance, "simulated_recordings")
     catalogue = latest_metadata(instance, "recording_catalogue")
-    classifier = latest_metadata(instance, "audio_terrain_classifier")
+    classifiers = [(name, latest_metadata(instance, name)) for name in CLASSIFIERS]
     comparison = latest_metadata(instance, "audio_feature_comparison")
     evaluation = latest_metadata(instance, "route_segmentation_evaluation")
     registered = latest_metadata(instance, "registered_route_model")
@@ -155,9 +166,11 @@ def read_report(instance: DagsterInstance) -> DemoReport:
         simulated={k: simulated[k] for k in ("preset", "seed", "scans")} if simulated.get("simulated") else None,
         terrain_sessions=catalogue.get("terrain_sessions"),
         sequence_count=catalogue.get("sequences"),
-        classifier_feature=classifier.get("feature"),
-        classifier_accuracy=classifier.get("test_accuracy", NAN),
-        classifier_run=classifier.get("mlflow_run"),
+        classifiers=[
+            Classifier(name, found.get("feature"), found.get("test_accuracy", NAN), found.get("mlflow_run"))
+            for name, found in classifiers
+            if found
+        ],
         feature_accuracy={k.removeprefix("accuracy_"): v for k, v in comparison.items() if k.startswith("accuracy_")},
         sequences=sequences,
         segmentation=Segmentation(
@@ -202,8 +215,9 @@ def summary_lines(report: DemoReport, where: Where) -> list[str]:
             f"preview {where.lake_root}/raw/preview.png"
         )
     lines.append(f"raw recordings:   {report.terrain_sessions} terrain sessions, {report.sequence_count} sequences")
-    lines.append(f"audio classifier: {report.classifier_feature} CNN, held-out test accuracy {report.classifier_accuracy:.4f}")
-    lines.append(f"  MLflow run:     {report.classifier_run}")
+    for classifier in report.classifiers:
+        lines.append(f"audio classifier: {classifier.feature} CNN, held-out test accuracy {classifier.accuracy:.4f}")
+        lines.append(f"  MLflow run:     {classifier.run}")
     if report.feature_accuracy:
         lines.append("audio features:   " + ", ".join(f"{k} {v:.4f}" for k, v in report.feature_accuracy.items()))
     else:

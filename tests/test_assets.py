@@ -16,7 +16,13 @@ from upath import UPath
 
 from keepoff_dagster import presets
 from keepoff_dagster.assets import audio as audio_assets
-from keepoff_dagster.assets.audio import ClipSettings, ComparisonSettings, terrain_audio_clips, traversal_terrain
+from keepoff_dagster.assets.audio import (
+    ClipSettings,
+    ComparisonSettings,
+    TraversalSettings,
+    terrain_audio_clips,
+    traversal_terrain,
+)
 from keepoff_dagster.assets.raw import recording_catalogue
 from keepoff_dagster.assets.training import pseudo_labels
 from keepoff_dagster.assets.trajectory import FusionSettings, fused_trajectory
@@ -159,11 +165,15 @@ def test_traversal_terrain_classifies_on_the_configured_device(catalogue: pd.Dat
     artifact = classifier_artifact(model, "gammatone", 0.5, FeatureConfig(), TrainConfig())
     output = traversal_terrain(
         build_asset_context(partition_key="seq-train"),
+        config=TraversalSettings(),
         compute=FakeDeviceCompute(threads=1),
         recording_catalogue=catalogue,
         audio_terrain_classifier=artifact,
+        mel_terrain_classifier=classifier_artifact(model, "mel", 0.5, FeatureConfig(), TrainConfig()),
     )
-    assert len(output.value) == 4 and set(output.value["sequence_id"]) == {"seq-train"}  # 1 s: two clips a channel
+    # 1 s with a GPS fix at 0.5 s: the clips cut about the fix, one whole clip a channel (0.25 to 0.75 s)
+    assert len(output.value) == 2 and set(output.value["sequence_id"]) == {"seq-train"}
+    assert (output.value["t_start_us"] % 1_000_000 == 250_000).all()
     assert devices_seen == [("traversal_test", FAKE_DEVICE)]
 
 

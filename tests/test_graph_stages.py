@@ -89,12 +89,13 @@ def test_the_audio_graph_materialises_with_passing_checks(audio_run) -> None:
     lake, result, _, keys, _ = audio_run
     assert result.success
     assert sorted(keys) == ["test-01-short", "train-00-short"]
-    checks = {e.check_name: e.passed for e in result.get_asset_check_evaluations()}
+    checks = {(e.asset_key.to_user_string(), e.check_name): e.passed for e in result.get_asset_check_evaluations()}
     assert checks == {
-        "every_recording_is_readable": True,
-        "terrain_sessions_are_stereo_44k": True,
-        "clip_classes_are_balanced": True,
-        "classifier_accuracy_above_bound": True,
+        ("recording_catalogue", "every_recording_is_readable"): True,
+        ("recording_catalogue", "terrain_sessions_are_stereo_44k"): True,
+        ("terrain_audio_clips", "clip_classes_are_balanced"): True,
+        ("audio_terrain_classifier", "classifier_accuracy_above_bound"): True,
+        ("mel_terrain_classifier", "classifier_accuracy_above_bound"): True,
     }
     for name in ("spectrograms", "mel_spectrograms", "gammatonegrams"):
         shards = sorted((lake / "assets" / name).glob("part-*.parquet"))
@@ -118,6 +119,8 @@ def test_the_classifier_is_a_state_dict_with_its_mlflow_run(audio_run) -> None:
     run = client.get_run(run_id)
     assert run.data.params["feature"] == "gammatone" and "test_accuracy" in run.data.metrics
     assert float(run.data.params["augment_probability"]) > 0  # trained on augmented clips
+    assert result.output_for_node("mel_terrain_classifier")["config"]["feature"] == "mel"  # the second CNN
+    assert (lake / "assets" / "mel_terrain_classifier.pt").is_file()
     assert len(client.get_metric_history(run_id, "val_accuracy")) >= 1  # per-epoch metrics
     assert {a.path for a in client.list_artifacts(run_id)} >= {"confusion_matrix.png", "audio_terrain_classifier.pt"}
     assert run.data.tags["dagster.asset_key"] == "audio_terrain_classifier"

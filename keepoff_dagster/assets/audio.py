@@ -28,6 +28,7 @@ from keepoff_dagster.audio import features as feat
 from keepoff_dagster.audio.clips import ClipSet
 from keepoff_dagster.audio.config import TrainConfig
 from keepoff_dagster.audio.dataset import featurise, session_clips
+from keepoff_dagster.audio.labelling import LabellingConfig
 from keepoff_dagster.formats import TERRAINS
 from keepoff_dagster.formats.audio import PIPELINE_SAMPLE_RATE
 from keepoff_dagster.formats.catalogue import catalogued_sessions
@@ -85,6 +86,32 @@ class ComparisonSettings(TrainingSettings):
 class ClassifierSettings(TrainingSettings):
     feature: str = Field("gammatone", description="stft | mel | gammatone (the paper's choice)")
     accuracy_bound: float = Field(0.95, description="the blocking check's bound on held-out test accuracy")
+
+
+class MelClassifierSettings(ClassifierSettings):
+    feature: str = Field("mel", description="stft | mel | gammatone (the second CNN: it hears a terrain's character otherwise)")
+
+
+LABELLING = LabellingConfig()  # the one source of the drives' labelling defaults
+
+TraversalSettings = settings(
+    "TraversalSettings",
+    LABELLING,
+    {
+        "drive_prior": ("drive_prior", "re-weight the CNNs by the drive's own terrain shares (EM over its clips)"),
+        "quiet_db": (
+            "quiet_db",
+            "a wheel's clip this many dB below the other wheel's level is heard as nothing; 0: off",
+            {"ge": 0},
+        ),
+        "switch": (
+            "switch",
+            "a terrain change's probability a clip along each wheel's track; 0: no smoothing",
+            {"ge": 0, "lt": 1},
+        ),
+        "centred_on_fixes": ("centred_on_fixes", "cut the clips about the GPS fixes, where the labels are read"),
+    },
+)
 
 
 def _clip_samples(clips: pd.DataFrame) -> np.ndarray:
@@ -226,55 +253,80 @@ def audio_feature_comparison(
     )
 
 
-@versioned_asset(group_name="audio", code_version="3", kinds={"pytorch", "mlflow"}, io_manager_key="model_io_manager")
-def audio_terrain_classifier(
-    context: AssetExecutionContext,
-    config: ClassifierSettings,
-    compute: Compute,
-    mlflow: MlflowTracking,
-    terrain_audio_clips: pd.DataFrame,
-    spectrograms: UPath,
-    mel_spectrograms: UPath,
-    gammatonegrams: UPath,
-) -> Output[dict]:
-    """The terrain CNN on the chosen feature (config.feature: one of the three feature sets; the paper's gammatonegram
-    by default), trained with augmented clips at the length they were cut at: state_dict plus config, with its MLflow
-    run."""
-    from keepoff_dagster.audio import comparison
-    from keepoff_dagster.audio.training import artifact as classifier_artifact
+def _classifier_asset(name: str, settings_type: type[ClassifierSettings], description: str):
+    """A terrain CNN asset on its settings' feature, trained with augmented clips at the length they were cut at:
+    state_dict plus config, with its MLflow run."""
 
-    folder = _by_feature(spectrograms, mel_spectrograms, gammatonegrams)[config.feature]
-    data = _load_features(folder, config.feature, terrain_audio_clips)
-    clip_s = float(terrain_audio_clips["clip_s"].iloc[0])  # what terrain_audio_clips cut (its ClipSettings.clip_s)
-    train_config = domain_of(config)
-    with mlflow.run(context) as run:
-        run.log(params=_classifier_params(config.feature, clip_s, compute.seed, train_config))
+    @versioned_asset(
+        name=name,
+        group_name="audio",
+        code_version="3",
+        kinds={"pytorch", "mlflow"},
+        io_manager_key="model_io_manager",
+        description=description,
+    )
+    def _classifier(
+        context: AssetExecutionContext,
+        config: settings_type,  # type: ignore[valid-type]
+        compute: Compute,
+        mlflow: MlflowTracking,
+        terrain_audio_clips: pd.DataFrame,
+        spectrograms: UPath,
+        mel_spectrograms: UPath,
+        gammatonegrams: UPath,
+    ) -> Output[dict]:
+        from keepoff_dagster.audio import comparison
+        from keepoff_dagster.audio.training import artifact as classifier_artifact
 
-        def on_epoch(epoch: int, row: dict[str, float]) -> None:
-            run.log(metrics={k: v for k, v in row.items() if k != "epoch"}, step=epoch)
-            context.log.info(f"epoch {epoch}: train loss {row['train_loss']:.4f}, validation accuracy {row['val_accuracy']:.4f}")
+        folder = _by_feature(spectrograms, mel_spectrograms, gammatonegrams)[config.feature]
+        data = _load_features(folder, config.feature, terrain_audio_clips)
+        clip_s = float(terrain_audio_clips["clip_s"].iloc[0])  # what terrain_audio_clips cut (its ClipSettings.clip_s)
+        train_config = domain_of(config)
+        with mlflow.run(context) as run:
+            run.log(params=_classifier_params(config.feature, clip_s, compute.seed, train_config))
 
-        device = compute.torch_device()
-        model, result, matrix, history = comparison.evaluate_on(data, train_config, compute.seed, on_epoch, device)
-        run.log(metrics={f"test_{k}": v for k, v in result.items() if k not in ("test_clips", "epochs")})
-        artifact = classifier_artifact(model, config.feature, clip_s, feat.FeatureConfig(), train_config)
-        with tempfile.TemporaryDirectory() as tmp:
-            files = _classifier_files(artifact, config.feature, matrix, Path(tmp))
-            run.log(files=files)
-            image = png_markdown(files[0], "confusion matrix")
-        run.log_model(artifact, data.x[:1, None].astype(np.float32))  # one clip: the input example
-    metadata = {
-        "test_accuracy": result["accuracy"],
-        "test_clips": result["test_clips"],
-        "epochs": len(history),
-        "accuracy_bound": config.accuracy_bound,
-        "feature": config.feature,
-        "clip_s": clip_s,
-        "confusion_matrix": MetadataValue.md(image),
-        **run.metadata(),
-        **{k: v for k, v in result.items() if k.startswith(("precision_", "recall_"))},
-    }
-    return Output(artifact, metadata=metadata)
+            def on_epoch(epoch: int, row: dict[str, float]) -> None:
+                run.log(metrics={k: v for k, v in row.items() if k != "epoch"}, step=epoch)
+                context.log.info(
+                    f"epoch {epoch}: train loss {row['train_loss']:.4f}, validation accuracy {row['val_accuracy']:.4f}"
+                )
+
+            device = compute.torch_device()
+            model, result, matrix, history = comparison.evaluate_on(data, train_config, compute.seed, on_epoch, device)
+            run.log(metrics={f"test_{k}": v for k, v in result.items() if k not in ("test_clips", "epochs")})
+            artifact = classifier_artifact(model, config.feature, clip_s, feat.FeatureConfig(), train_config)
+            with tempfile.TemporaryDirectory() as tmp:
+                files = _classifier_files(artifact, name, config.feature, matrix, Path(tmp))
+                run.log(files=files)
+                image = png_markdown(files[0], "confusion matrix")
+            run.log_model(artifact, data.x[:1, None].astype(np.float32))  # one clip: the input example
+        metadata = {
+            "test_accuracy": result["accuracy"],
+            "test_clips": result["test_clips"],
+            "epochs": len(history),
+            "accuracy_bound": config.accuracy_bound,
+            "feature": config.feature,
+            "clip_s": clip_s,
+            "confusion_matrix": MetadataValue.md(image),
+            **run.metadata(),
+            **{k: v for k, v in result.items() if k.startswith(("precision_", "recall_"))},
+        }
+        return Output(artifact, metadata=metadata)
+
+    return _classifier
+
+
+audio_terrain_classifier = _classifier_asset(
+    "audio_terrain_classifier",
+    ClassifierSettings,
+    "The terrain CNN on the paper's gammatonegram (config.feature: any of the three feature sets).",
+)
+mel_terrain_classifier = _classifier_asset(
+    "mel_terrain_classifier",
+    MelClassifierSettings,
+    "The second terrain CNN, on the mel spectrogram: averaged with the first, it hears a terrain's character otherwise"
+    ' (docs/audio.md, "Terrain sounds that overlap").',
+)
 
 
 def _classifier_params(feature: str, clip_s: float, seed: int, train_config: "TrainConfig") -> dict:
@@ -292,38 +344,46 @@ def _classifier_params(feature: str, clip_s: float, seed: int, train_config: "Tr
     }
 
 
-def _classifier_files(artifact: dict, feature: str, matrix: np.ndarray, folder: Path) -> list[Path]:
-    """The run's files in `folder`: the held-out confusion matrix (PNG) and the classifier's model file."""
+def _classifier_files(artifact: dict, name: str, feature: str, matrix: np.ndarray, folder: Path) -> list[Path]:
+    """The run's files in `folder`: the held-out confusion matrix (PNG) and the classifier's model file (`name`.pt)."""
     from keepoff_dagster.audio.model import save_artifact
 
     picture = confusion_png({f"{feature}: held-out test clips": matrix}, list(TERRAINS), folder / "confusion_matrix.png")
-    save_artifact(folder / "audio_terrain_classifier.pt", artifact)
-    return [picture, folder / "audio_terrain_classifier.pt"]
+    save_artifact(folder / f"{name}.pt", artifact)
+    return [picture, folder / f"{name}.pt"]
 
 
 @versioned_asset(
     group_name="audio",
-    code_version="2",
+    code_version="3",
     kinds={"parquet"},
     partitions_def=sequence_partitions,
-    metadata={SETTINGS_READ: []},  # compute only says where the classifier runs
+    metadata={SETTINGS_READ: []},  # compute only says where the classifiers run
 )
 def traversal_terrain(
-    context: AssetExecutionContext, compute: Compute, recording_catalogue: pd.DataFrame, audio_terrain_classifier: dict
+    context: AssetExecutionContext,
+    config: TraversalSettings,  # type: ignore[valid-type]
+    compute: Compute,
+    recording_catalogue: pd.DataFrame,
+    audio_terrain_classifier: dict,
+    mel_terrain_classifier: dict,
 ) -> Output[pd.DataFrame]:
-    """Terrain under each wheel from the sequence's traversal audio, at 2 Hz (0.5 s clips), per microphone.
+    """Terrain under each wheel from the sequence's traversal audio, at 2 Hz (0.5 s clips centred on the GPS fixes),
+    per microphone: the two CNNs averaged, the drive's own terrain shares, a wheel under the motor heard as nothing,
+    smoothed along each wheel's track (`audio.labelling`).
 
     Where the sequence has ground truth: the accuracy, and how far the confidence can be trusted (ECE, reliability).
     """
     from keepoff_dagster.audio import comparison
     from keepoff_dagster.audio.model import from_artifact
 
-    model, model_config = from_artifact(audio_terrain_classifier)
+    members = [from_artifact(audio_terrain_classifier), from_artifact(mel_terrain_classifier)]
     sequence = catalogued_sequence(recording_catalogue, context.partition_key)
     with recorded_warnings() as warned:  # a truncated WAV, say: recorded in the metadata, not only logged
-        predictions, result = comparison.traversal_test(model, model_config, sequence, compute.torch_device())
+        predictions, result = comparison.traversal_test(members, sequence, domain_of(config), compute.torch_device())
     predictions.insert(0, "sequence_id", context.partition_key)
     metadata = {"clips": len(predictions), **{f"share_{t}": float((predictions["terrain"] == t).mean()) for t in TERRAINS}}
+    metadata["share_quiet"] = float(predictions["quiet"].mean()) if len(predictions) else 0.0
     metadata |= warnings_metadata(context, warned)
     if result:
         with tempfile.TemporaryDirectory() as tmp:
@@ -373,16 +433,27 @@ def clip_classes_are_balanced(terrain_audio_clips: pd.DataFrame) -> AssetCheckRe
     )
 
 
-@asset_check(asset=audio_terrain_classifier, blocking=True, description="Held-out test accuracy at least the configured bound.")
-def classifier_accuracy_above_bound(context: AssetCheckExecutionContext) -> AssetCheckResult:
-    event = context.instance.get_latest_materialization_event(AssetKey("audio_terrain_classifier"))
-    metadata = event.asset_materialization.metadata if event and event.asset_materialization else {}
-    accuracy, bound = metadata.get("test_accuracy"), metadata.get("accuracy_bound")
-    if accuracy is None or bound is None:
-        return AssetCheckResult(passed=False, metadata={"reason": "no test accuracy recorded"})
-    return AssetCheckResult(
-        passed=accuracy.value >= bound.value, metadata={"test_accuracy": accuracy.value, "bound": bound.value}
+def _accuracy_check(classifier):
+    """The blocking check of a classifier asset: its held-out test accuracy at least its configured bound."""
+    key = classifier.key
+
+    @asset_check(
+        asset=classifier,
+        name="classifier_accuracy_above_bound",
+        blocking=True,
+        description="Held-out test accuracy at least the configured bound.",
     )
+    def _check(context: AssetCheckExecutionContext) -> AssetCheckResult:
+        event = context.instance.get_latest_materialization_event(key)
+        metadata = event.asset_materialization.metadata if event and event.asset_materialization else {}
+        accuracy, bound = metadata.get("test_accuracy"), metadata.get("accuracy_bound")
+        if accuracy is None or bound is None:
+            return AssetCheckResult(passed=False, metadata={"reason": "no test accuracy recorded"})
+        return AssetCheckResult(
+            passed=accuracy.value >= bound.value, metadata={"test_accuracy": accuracy.value, "bound": bound.value}
+        )
+
+    return _check
 
 
 AUDIO_ASSETS = [
@@ -392,6 +463,11 @@ AUDIO_ASSETS = [
     gammatonegrams,
     audio_feature_comparison,
     audio_terrain_classifier,
+    mel_terrain_classifier,
     traversal_terrain,
 ]
-AUDIO_CHECKS = [terrain_sessions_are_stereo_44k, clip_classes_are_balanced, classifier_accuracy_above_bound]
+AUDIO_CHECKS = [
+    terrain_sessions_are_stereo_44k,
+    clip_classes_are_balanced,
+    *(_accuracy_check(classifier) for classifier in (audio_terrain_classifier, mel_terrain_classifier)),
+]

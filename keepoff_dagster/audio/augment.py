@@ -13,7 +13,7 @@ no session holds. Four changes make a clip sound like another moment of a drive:
 - a spectral tilt, a duller or brighter sound of the same terrain: wet or worn, larger or smaller
   stones, longer or shorter grass move a terrain's energy between low and high bands more than
   they change its pattern (docs/audio.md: with the simulator's terrain characters on, the tilt
-  is what kept the worst drive's accuracy up; off by default while they are off).
+  is what kept the worst drive's accuracy up).
 
 It is written here because no maintained library does these on batches of NumPy clips.
 """
@@ -36,9 +36,9 @@ class AugmentConfig:
     gain_change_db: float = 6.0  # a linear-in-dB ramp across the clip of up to +- this
     background_db: tuple[float, float] = (-12.0, -3.0)  # level of the clip beneath, relative to the clip
     stretch: tuple[float, float] = (0.8, 1.25)  # resampling factor, drawn evenly on a log scale
-    # the spectrum tilted by up to +- this, dB an octave about TILT_PIVOT_HZ; 0: none. Off while the simulator's overlapping
-    # sounds are off in every preset (with them on, 3 lifts the worst drive most: docs/audio.md)
-    tilt_db: float = 0.0
+    # the spectrum tilted by up to +- this, dB an octave about TILT_PIVOT_HZ; 0: none. 3 lifted the worst drive most with
+    # the simulator's overlapping sounds on (docs/audio.md)
+    tilt_db: float = 3.0
 
 
 TILT_PIVOT_HZ, TILT_FLOOR_HZ = 1000.0, 50.0  # the tilt's 0 dB point, and the frequency below which it stays flat

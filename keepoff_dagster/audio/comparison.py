@@ -13,7 +13,14 @@ import torch
 
 from keepoff_dagster.audio import features as feat
 from keepoff_dagster.audio.clips import ClipSet
-from keepoff_dagster.audio.dataset import classify_samples, clip_set, session_clips, traversal_accuracy
+from keepoff_dagster.audio.dataset import (
+    PREDICTION_COLUMNS,
+    classify_samples,
+    clip_set,
+    session_clips,
+    traversal_accuracy,
+)
+from keepoff_dagster.audio.labelling import LabellingConfig, clip_levels, fix_phase_s, label_clips, quiet_clips
 from keepoff_dagster.audio.model import TerrainCNN
 from keepoff_dagster.audio.training import TrainConfig, confusion, predict_proba, scores, train
 from keepoff_dagster.formats import TERRAINS, Sequence
@@ -140,14 +147,31 @@ def markdown_comparison(features: pd.DataFrame) -> str:
 
 
 def traversal_test(
-    model: TerrainCNN, model_config: dict, sequence: Sequence, device: torch.device | str = "cpu"
+    members: list[tuple[TerrainCNN, dict]],
+    sequence: Sequence,
+    labelling: LabellingConfig,
+    device: torch.device | str = "cpu",
 ) -> tuple[pd.DataFrame, dict]:
-    """Classify a sequence's traversal audio at 2 Hz (on `device`); compare with the true terrain under each wheel,
-    if known."""
-    parts = []
+    """Label a sequence's traversal audio at 2 Hz with the CNNs `members` (model, config) on `device`, by `labelling`
+    (`label_clips`: the clips about the GPS fixes where it says so); compare with the true terrain under each wheel, if
+    known."""
+    clip_s = {float(config["clip_s"]) for _, config in members}
+    if len(clip_s) != 1:
+        raise ValueError(f"the terrain classifiers hear clips of different lengths ({sorted(clip_s)} s): train them alike")
+    (length,) = clip_s
+    fix_us = int(sequence.gps()["timestamp"].iloc[0]) if labelling.centred_on_fixes else None
+    frames: list[list[pd.DataFrame]] = [[] for _ in members]
+    quiet = []
     for path in sequence.audio_paths:
         samples, rate = sequence.read_audio(path)
-        parts.append(classify_samples(model, model_config, samples, rate, int(path.stem), device))
-    predictions = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
+        start_us = int(path.stem)
+        first = round(fix_phase_s(fix_us, start_us, length) * rate) if fix_us is not None else 0
+        samples, start_us = samples[first:], start_us + round(first / rate * 1e6)
+        for part, (model, config) in zip(frames, members, strict=True):
+            part.append(classify_samples(model, config, samples, rate, start_us, device))
+        quiet.append(quiet_clips(clip_levels(samples, rate, length), labelling.quiet_db, labelling.quiet_width).ravel())
+    if not quiet:
+        return pd.DataFrame(columns=[*PREDICTION_COLUMNS, "quiet"]), {}
+    predictions = label_clips([pd.concat(part, ignore_index=True) for part in frames], labelling, np.concatenate(quiet))
     result = traversal_accuracy(predictions, sequence.true_terrain()) if sequence.has_ground_truth else {}
     return predictions, result

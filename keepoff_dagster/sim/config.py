@@ -148,8 +148,8 @@ class AudioSimConfig(_Model):
     )
     session_acceleration_mps2: Range = Field((0.1, 0.5), description="accelerating and braking between a session's speeds")
     session_change_s: float = Field(12.0, gt=0, description="a session's motor, wind, hiss and gain are redrawn this often")
-    # What makes real wheel audio hard (docs/audio.md's "Terrain sounds that overlap"); all off by default and in every
-    # preset until the drives' labels hold with them on.
+    # What makes real wheel audio hard (docs/audio.md's "Terrain sounds that overlap"); off by default (the tiny preset's
+    # mechanics), on in the demo and paper presets (presets.OVERLAPPING_SOUNDS).
     terrain_variation: float = Field(
         0.0,
         ge=0,
