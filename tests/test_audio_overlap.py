@@ -8,7 +8,7 @@ import pytest
 from scipy.signal import welch
 
 from keepoff_dagster.formats import TERRAINS
-from keepoff_dagster.presets import simulation
+from keepoff_dagster.presets import OVERLAPPING_SOUNDS, simulation
 from keepoff_dagster.sim import audio
 from keepoff_dagster.sim.audio import Character, asphalt, grass, gravel
 from keepoff_dagster.sim.config import AudioSimConfig
@@ -73,8 +73,13 @@ def test_patches_cover_their_share_at_their_weight() -> None:
     assert (np.count_nonzero(patches > 0, axis=1) >= 1).any()
 
 
-def test_the_overlapping_sounds_are_off_by_default_and_in_the_tests_preset() -> None:
+def test_the_overlapping_sounds_are_off_by_default_and_in_the_tests_preset_and_on_in_the_demo_and_paper() -> None:
     assert not audio.overlapping(AudioSimConfig()) and not audio.overlapping(simulation("tiny").audio)
+    for name in ("demo", "paper"):  # issue 44: every setting of OVERLAPPING_SOUNDS reaches the preset's audio
+        preset = simulation(name).audio
+        assert {k: getattr(preset, k) for k in OVERLAPPING_SOUNDS} == {
+            k: tuple(v) if isinstance(v, tuple) else v for k, v in OVERLAPPING_SOUNDS.items()
+        }
     assert audio.overlapping(AudioSimConfig(**OVERLAP)) and all(
         audio.overlapping(AudioSimConfig(**{k: v})) for k, v in OVERLAP.items()
     )
