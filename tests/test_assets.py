@@ -177,6 +177,19 @@ def test_traversal_terrain_classifies_on_the_configured_device(catalogue: pd.Dat
     assert devices_seen == [("traversal_test", FAKE_DEVICE)]
 
 
+def test_traversal_terrain_refuses_classifiers_that_hear_clips_of_different_lengths(catalogue: pd.DataFrame) -> None:
+    model = TerrainCNN(CnnConfig()).eval()
+    with pytest.raises(ValueError, match=r"clips of different lengths \(\[0\.5, 1\.0\] s\)"):
+        traversal_terrain(
+            build_asset_context(partition_key="seq-train"),
+            config=TraversalSettings(),
+            compute=FakeDeviceCompute(threads=1),
+            recording_catalogue=catalogue,
+            audio_terrain_classifier=classifier_artifact(model, "gammatone", 0.5, FeatureConfig(), TrainConfig()),
+            mel_terrain_classifier=classifier_artifact(model, "mel", 1.0, FeatureConfig(), TrainConfig()),
+        )
+
+
 def tiny_unet() -> dict:
     torch.manual_seed(0)
     config = presets.curriculum("tiny")
