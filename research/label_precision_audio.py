@@ -12,18 +12,21 @@ With --reliability, also the reliability diagram of every drive's traversal pred
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from keepoff_dagster.audio.calibration import expected_calibration_error, reliability
-from keepoff_dagster.audio.dataset import traversal_matches
+from keepoff_dagster.audio.dataset import clips_holding, traversal_matches
 from keepoff_dagster.formats import TERRAINS, Sequence
+from keepoff_dagster.formats.cartesian import CartesianConfig
 from keepoff_dagster.formats.catalogue import SPLITS
 from keepoff_dagster.presets import PRESETS
 from keepoff_dagster.radar.labels import LabelConfig, summarise_precision
 from keepoff_dagster.radar.scans import label_scan
+from keepoff_dagster.sim.dataset import MARKER
 from keepoff_dagster.trajectory.terrain_track import label_track
 from keepoff_dagster.viz import reliability_png
 
@@ -34,9 +37,7 @@ def perfect(predictions: pd.DataFrame, sequence: Sequence) -> pd.DataFrame:
     rows = []
     for channel, column in enumerate(("terrain_left", "terrain_right")):
         own = predictions[predictions["channel"] == channel].sort_values("t_start_us").reset_index(drop=True)
-        stamps = truth["timestamp"].to_numpy()
-        index = np.searchsorted(own["t_start_us"].to_numpy(), stamps, side="right") - 1
-        inside = (index >= 0) & (stamps < own["t_end_us"].to_numpy()[np.clip(index, 0, len(own) - 1)])
+        index, inside = clips_holding(own, truth["timestamp"].to_numpy())
         clips = own.iloc[index[inside]].copy()
         clips["terrain"] = truth[column].to_numpy()[inside]
         for terrain in TERRAINS:
@@ -45,10 +46,9 @@ def perfect(predictions: pd.DataFrame, sequence: Sequence) -> pd.DataFrame:
     return pd.concat(rows, ignore_index=True)
 
 
-def counts(sequence: Sequence, fused: pd.DataFrame, predictions: pd.DataFrame) -> pd.DataFrame:
-    """Each scan's label-quality counts, the sequence's scans painted from `predictions`."""
+def counts(sequence: Sequence, fused: pd.DataFrame, predictions: pd.DataFrame, cartesian: CartesianConfig) -> pd.DataFrame:
+    """Each scan's label-quality counts, the sequence's scans painted from `predictions` at `cartesian`."""
     track = label_track(predictions, fused, sequence.config.microphones)
-    cartesian = PRESETS["demo"].geometry
     return pd.DataFrame(
         [label_scan(scan, sequence, fused, track, cartesian, LabelConfig()).quality for scan in sequence.iter_scans()]
     )
@@ -77,11 +77,13 @@ def main() -> None:
     rows, every_match = [], []
     for lake in args.lakes:
         pooled: dict[str, list[pd.DataFrame]] = {"audio": [], "truth": []}
+        cartesian = PRESETS[json.loads((lake / "raw" / MARKER).read_text())["preset"]].geometry  # as the lake stored them
         for folder in sorted(p for split in SPLITS for p in (lake / "raw" / split).glob("*") if p.is_dir()):
             sequence = Sequence(folder)
             fused = pd.read_parquet(lake / "assets" / "fused_trajectory" / f"{folder.name}.parquet")
             predictions = pd.read_parquet(lake / "assets" / "traversal_terrain" / f"{folder.name}.parquet")
-            audio, truth = counts(sequence, fused, predictions), counts(sequence, fused, perfect(predictions, sequence))
+            audio = counts(sequence, fused, predictions, cartesian)
+            truth = counts(sequence, fused, perfect(predictions, sequence), cartesian)
             pooled["audio"].append(audio)
             pooled["truth"].append(truth)
             matches = traversal_matches(predictions, sequence.true_terrain())

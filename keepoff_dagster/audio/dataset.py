@@ -98,6 +98,15 @@ def classify_samples(
     return frame
 
 
+def clips_holding(clips: pd.DataFrame, stamps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each timestamp, the row of `clips` (one channel's, sorted by t_start_us) whose [t_start_us, t_end_us) holds
+    it, and whether one does."""
+    starts, ends = clips["t_start_us"].to_numpy(), clips["t_end_us"].to_numpy()
+    index = np.searchsorted(starts, stamps, side="right") - 1
+    inside = (index >= 0) & (stamps < ends[np.clip(index, 0, len(ends) - 1)])
+    return index, inside
+
+
 def traversal_matches(
     predictions: pd.DataFrame, truth: pd.DataFrame, wheel_columns: tuple[str, str] = ("terrain_left", "terrain_right")
 ) -> pd.DataFrame:
@@ -105,10 +114,8 @@ def traversal_matches(
     parts = []
     for channel, column in enumerate(wheel_columns):
         own = predictions[predictions["channel"] == channel].sort_values("t_start_us")
-        starts, ends = own["t_start_us"].to_numpy(), own["t_end_us"].to_numpy()
         stamps = truth["timestamp"].to_numpy()
-        index = np.searchsorted(starts, stamps, side="right") - 1
-        inside = (index >= 0) & (stamps < ends[np.clip(index, 0, len(ends) - 1)])
+        index, inside = clips_holding(own, stamps)
         probabilities = own[[f"p_{t}" for t in TERRAINS]].to_numpy()[index[inside]]
         parts.append(
             pd.DataFrame(
