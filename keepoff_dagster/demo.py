@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import os
 import resource
+import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -36,12 +37,13 @@ from keepoff_dagster.resources import DataLake, default_lake_root
 from keepoff_dagster.resources.lake import LOGS
 from keepoff_dagster.staleness import Lineage, Phase, RunPlan, phases, to_run, up_to_date
 
-# The demo's one change to the assets' defaults: the feature comparison, when it runs (it is off the demo's path,
-# below), trains one seed, not three (docs/audio.md's three-seed figures come from the defaults).
-DEMO_RUN_CONFIG = {"ops": {"audio_feature_comparison": {"config": {"seeds": [0]}}}}
-# Assets the demo leaves to the UI: the feature comparison's five trainings took 2.5 of the demo's 18 minutes with ten
-# drives, and every feature ties at 1.000 (docs/audio.md); nothing reads it.
-OFF_THE_DEMO_PATH = ("audio_feature_comparison",)
+# The demo's one change to the assets' defaults: the feature comparison's cheap common budget, 5 epochs of the 0.5 s
+# clips (the other lengths the same steps) for its three seeds, where the defaults train up to 20 (docs/audio.md).
+DEMO_RUN_CONFIG = {"ops": {"audio_feature_comparison": {"config": {"epochs": 5}}}}
+# Assets that nothing reads, run beside the path: in a process of their own on one thread, started as soon as their
+# phase has run, while the path goes on (the comparison's fifteen trainings would hold every later phase back).
+BESIDE_THE_PATH = ("audio_feature_comparison",)
+BESIDE_FLAG = "--beside"  # `python -m keepoff_dagster.demo --beside`: the process that runs them
 SEED_ENV = "KEEPOFF_DEMO_SEED"  # `make demo SEED=1 LAKE=/tmp/other`: the same graph on a park the tuning never saw
 
 
@@ -214,6 +216,7 @@ def materialise_graph(
     skip_up_to_date: bool = True,
     log: Path | None = None,
     leave: tuple[str, ...] = (),
+    after_phase: Callable[[Phase], None] | None = None,
 ) -> list[tuple[str | None, ExecuteInProcessResult]]:
     """Every phase in order, one run of its job a phase (a run a sequence for per-sequence phases); stops at a failed
     step.
@@ -224,13 +227,13 @@ def materialise_graph(
     each run starts, as each of its steps succeeds and as it ends (one for a run with nothing to
     do), with the progress in steps and an estimate of what is left from the steps' last durations;
     with `log` Dagster's own logs go to that file instead of the terminal. The assets named in
-    `leave` (none of whose readers runs) are not materialised.
+    `leave` (none of whose readers runs) are not materialised. `after_phase` is called with each phase of
+    the whole graph once the pass has brought it up to date (leaving out `leave`).
     """
     runs: list[tuple[str | None, ExecuteInProcessResult]] = []
     lineage = Lineage(defs, run_config)
     every_phase = phases(defs, lineage)
     plan = [Phase(p.number, p.partitioned, [a for a in p.members if a.key.to_user_string() not in leave]) for p in every_phase]
-    plan = [p for p in plan if p.members]
     clock = StepClock(instance, lineage)
     where: dict[str, object] = {}  # the running run's phase and partition, for the step lines
     by_step = {a.node_def.name: key for key, a in lineage.definition.items()}
@@ -248,6 +251,10 @@ def materialise_graph(
         loggers={"console": colored_console_logger, "steps": step_logger(on_step)},
     )
     for number, phase in enumerate(plan):
+        if not phase.members:
+            if after_phase:
+                after_phase(every_phase[number])
+            continue
         sequences = lineage.sequences(instance)  # known once the catalogue has run (each run makes the lineage forget)
         keys = sequences if phase.partitioned else [None]
         plans = {  # a partition's run changes no other partition's plan: each computed once, as the phase starts
@@ -287,6 +294,8 @@ def materialise_graph(
             say(f"demo {clock.line()}: {phase.name}{label}: {outcome} in {_minutes(time.perf_counter() - began)}{held}")
             if not run.success and not failed:
                 return runs
+        if after_phase:
+            after_phase(every_phase[number])
     clock.replan([])
     say(f"demo {clock.line()}: done")
     return runs
@@ -303,7 +312,37 @@ def peak_memory_line() -> str:
     return f"peak resident memory of this pass: {peak_mib:.0f} MiB in the demo's process"
 
 
+class BesideThePath:
+    """The assets of `BESIDE_THE_PATH`, run by a process of their own (`BESIDE_FLAG`, one thread) that the pass starts
+    once their phase has run, and waits for at its end."""
+
+    def __init__(self, defs: Definitions, say: Callable[[str], None]) -> None:
+        keys = {AssetKey.from_user_string(name) for name in BESIDE_THE_PATH}
+        self.say, self.keys = say, keys & set(Lineage(defs).definition)
+        self.process: subprocess.Popen | None = None
+        self.started = 0.0
+
+    def after_phase(self, phase: Phase) -> None:
+        """Start the process once the phase that holds them has run on the path (their parents are then made)."""
+        if self.process is None and self.keys and any(k in a.keys for a in phase.members for k in self.keys):
+            env = {**os.environ, "OMP_NUM_THREADS": "1"}  # a core of its own: the path's steps keep theirs
+            self.process = subprocess.Popen([sys.executable, "-m", "keepoff_dagster.demo", BESIDE_FLAG], env=env)
+            self.started = time.perf_counter()
+            self.say(f"demo: {', '.join(sorted(k.to_user_string() for k in self.keys))} started beside the path")
+
+    def wait(self) -> bool:
+        """Wait for the process (if started); whether it succeeded."""
+        if self.process is None:
+            return True
+        if self.process.poll() is None:
+            self.say("demo: waiting for the assets beside the path ...")
+        code = self.process.wait()
+        self.say(f"demo: beside the path: {'done' if code == 0 else 'FAILED'} in {_minutes(time.perf_counter() - self.started)}")
+        return code == 0
+
+
 def main() -> int:
+    beside = BESIDE_FLAG in sys.argv[1:]
     lake_root = default_lake_root()
     if is_remote(lake_root) and not os.environ.get("DAGSTER_HOME"):
         print(
@@ -320,14 +359,26 @@ def main() -> int:
     lake = defs.resources["lake"]
     log = lake.local_path(LOGS, "demo.log")  # a remote lake: in the cache, sent there at the end
     log.parent.mkdir(parents=True, exist_ok=True)
+    terminal = os.fdopen(os.dup(1), "w", buffering=1)  # progress lines reach it while Dagster's logs go to the log file
+    if beside:  # the process that BesideThePath starts: only those assets, the rest left as the path made them
+        leave = tuple(k.to_user_string() for k in Lineage(defs).order if k.to_user_string() not in BESIDE_THE_PATH)
+        runs = materialise_graph(
+            defs, instance, run_config, lambda line: print(f"beside: {line}", file=terminal), log=log, leave=leave
+        )
+        return 0 if all(run.success for _, run in runs) else 1
     with open(log, "a") as sink:
         sink.write(f"\n==== make demo, {time.strftime('%Y-%m-%d %H:%M:%S')} ====\n")
-    terminal = os.fdopen(os.dup(1), "w", buffering=1)  # progress lines reach it while Dagster's logs go to the log file
-    runs = materialise_graph(
-        defs, instance, run_config, lambda line: print(line, file=terminal), log=log, leave=OFF_THE_DEMO_PATH
-    )
+
+    def say(line: str) -> None:
+        print(line, file=terminal)
+
+    side = BesideThePath(defs, say)
+    runs = materialise_graph(defs, instance, run_config, say, log=log, leave=BESIDE_THE_PATH, after_phase=side.after_phase)
+    side_ok = side.wait()
     lake.publish(LOGS)  # a remote lake: the pass's log sent there
-    if any(not run.success and all(e.passed for e in run.get_asset_check_evaluations() if e.blocking) for _, run in runs):
+    if not side_ok or any(
+        not run.success and all(e.passed for e in run.get_asset_check_evaluations() if e.blocking) for _, run in runs
+    ):
         print(
             f"demo: a step failed; its logs are in {lake.readable('logs', 'demo.log')} and the Dagster UI (make ui)",
             file=sys.stderr,

@@ -114,7 +114,8 @@ class DemoReport:
     terrain_sessions: Any
     sequence_count: Any
     classifiers: list[Classifier]  # the CNNs the drives' labels average
-    feature_accuracy: dict[str, float]
+    feature_ranking: pd.DataFrame | None  # feature, accuracy_mean, accuracy_std, seeds, paper: best first
+    clip_lengths: pd.DataFrame | None  # the gammatonegram's clip_s, accuracy_mean, accuracy_std, seeds
     sequences: list[SequenceResult]
     segmentation: Segmentation | None
     registered: tuple[str, str] | None  # (uri, version)
@@ -171,7 +172,8 @@ def read_report(instance: DagsterInstance) -> DemoReport:
             for name, found in classifiers
             if found
         ],
-        feature_accuracy={k.removeprefix("accuracy_"): v for k, v in comparison.items() if k.startswith("accuracy_")},
+        feature_ranking=table_frame(comparison["feature_ranking"]) if "feature_ranking" in comparison else None,
+        clip_lengths=table_frame(comparison["clip_length_table"]) if "clip_length_table" in comparison else None,
         sequences=sequences,
         segmentation=Segmentation(
             evaluation["test_scans"],
@@ -218,10 +220,21 @@ def summary_lines(report: DemoReport, where: Where) -> list[str]:
     for classifier in report.classifiers:
         lines.append(f"audio classifier: {classifier.feature} CNN, held-out test accuracy {classifier.accuracy:.4f}")
         lines.append(f"  MLflow run:     {classifier.run}")
-    if report.feature_accuracy:
-        lines.append("audio features:   " + ", ".join(f"{k} {v:.4f}" for k, v in report.feature_accuracy.items()))
+    if (ranking := report.feature_ranking) is not None:
+        seeds = int(ranking["seeds"].min())
+        ranked = [f"{r.feature} {r.accuracy_mean:.4f} +- {r.accuracy_std:.4f} ({r.paper:.3f})" for r in ranking.itertuples()]
+        lines.append(
+            f"audio features:   held-out clip accuracy, mean +- sd over {seeds} seed{'s' * (seeds != 1)} (the paper's): "
+            + ", ".join(ranked)
+        )
     else:
-        lines.append("audio features:   not compared by the demo (materialise audio_feature_comparison in the UI)")
+        lines.append("audio features:   not compared yet (audio_feature_comparison)")
+    if (lengths := report.clip_lengths) is not None:
+        lines.append(
+            "  clip lengths:   gammatonegram "
+            + ", ".join(f"{r.clip_s:g} s {r.accuracy_mean:.4f} +- {r.accuracy_std:.4f}" for r in lengths.itertuples())
+            + " (the paper: longer clips score higher)"
+        )
     for sequence in report.sequences:
         lines.append(f"sequence {sequence.sequence_id}:")
         if (audio := sequence.traversal) is not None:

@@ -169,3 +169,39 @@ def test_augmented_copies_are_featurised_once_per_training_clip_and_only_with_wa
     assert copies.shape == (2, 6, 1, 40) and copies.dtype == np.float16 and sum(calls) == 12
     assert augmented_copies(ClipSet(data.x, labels, split), AugmentConfig(), rng) is None
     assert augmented_copies(data, AugmentConfig(probability=0.0), rng) is None
+
+
+def test_the_comparison_draws_a_clip_sets_copies_once_for_all_its_seeds(monkeypatch) -> None:
+    """Featurising the copies costs as much as a cheap training: one draw a clip set, handed to every seed's training."""
+    from keepoff_dagster.audio import comparison
+    from keepoff_dagster.audio import training as audio_training
+    from keepoff_dagster.audio.config import TrainConfig
+
+    rng = np.random.default_rng(0)
+    samples = rng.standard_normal((36, 800)).astype(np.float32)
+    split = np.array(["train"] * 24 + ["validation"] * 6 + ["test"] * 6)
+
+    def recompute(clips: np.ndarray) -> np.ndarray:
+        return np.abs(clips[:, :128]).reshape(len(clips), 8, 16).astype(np.float32)
+
+    data = ClipSet(recompute(samples), np.arange(36) % 3, split, samples, recompute)
+    drawn, handed = [], []
+    real_copies, real_train = comparison.augmented_copies, comparison.train
+    monkeypatch.setattr(comparison, "augmented_copies", lambda *a: drawn.append(1) or real_copies(*a))
+    monkeypatch.setattr(audio_training, "augmented_copies", lambda *a: pytest.fail("a training drew copies of its own"))
+    monkeypatch.setattr(comparison, "train", lambda *a: handed.append(a[-1]) or real_train(*a))
+    config = TrainConfig(epochs=1, batch_size=12)
+    rows = comparison.feature_comparison({"stft": data, "mel": data}, [0, 1], config)
+    assert len(rows) == 4 and len(drawn) == 2
+    assert handed[0] is handed[1] and handed[2] is handed[3] and handed[0] is not handed[2]
+
+
+@pytest.mark.parametrize(("train_clips", "epochs", "patience"), [(1440, 5, 5), (720, 10, 10), (2880, 3, 3), (5760, 1, 1)])
+def test_the_clip_lengths_train_for_the_same_steps(train_clips: int, epochs: int, patience: int) -> None:
+    """A length cut into half the 0.5 s clips trains twice the epochs (and waits twice as long), and so on."""
+    from keepoff_dagster.audio.comparison import equal_steps
+    from keepoff_dagster.audio.config import TrainConfig
+
+    budget = equal_steps(TrainConfig(epochs=5, patience=5), train_clips, reference_clips=1440)
+    assert (budget.epochs, budget.patience) == (epochs, patience)
+    assert budget.epochs * train_clips == pytest.approx(5 * 1440, rel=0.25)  # clips seen: steps at one batch size

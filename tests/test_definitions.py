@@ -229,3 +229,33 @@ def test_the_demos_memory_line_counts_what_its_process_has_touched() -> None:
     assert touched.sum() == 64 * 2**20
     (mib,) = re.fullmatch(r"peak resident memory of this pass: (\d+) MiB in the demo's process", line).groups()
     assert 64 <= int(mib) < 64 * 1024
+
+
+def test_the_assets_beside_the_demos_path_start_once_in_a_process_of_their_own_on_one_thread(monkeypatch) -> None:
+    """The comparison reads phase 1 and nothing reads it: started as that phase ends, once, one thread, then waited for."""
+    from keepoff_dagster import demo
+    from keepoff_dagster.staleness import phases
+
+    started = []
+
+    class FakeProcess:
+        def __init__(self, command: list[str], env: dict[str, str]) -> None:
+            started.append((command, env))
+
+        def poll(self) -> int | None:
+            return None
+
+        def wait(self) -> int:
+            return 0
+
+    monkeypatch.setattr(demo.subprocess, "Popen", FakeProcess)
+    lines: list[str] = []
+    side = demo.BesideThePath(defs, lines.append)
+    every = phases(defs)
+    holding = [p.number for p in every if any(k.to_user_string() in demo.BESIDE_THE_PATH for a in p.members for k in a.keys)]
+    for phase in every:
+        side.after_phase(phase)
+        assert len(started) == (phase.number >= holding[0])
+    ((command, env),) = started
+    assert command[-2:] == ["keepoff_dagster.demo", demo.BESIDE_FLAG] and env["OMP_NUM_THREADS"] == "1"
+    assert side.wait() and lines[-1].startswith("demo: beside the path: done in")

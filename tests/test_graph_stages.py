@@ -29,6 +29,7 @@ from keepoff_dagster.demo import StepClock, materialise_graph
 from keepoff_dagster.formats.masks import read_mask
 from keepoff_dagster.formats.ros_map import read_ros_map
 from keepoff_dagster.records import latest_materialisation
+from keepoff_dagster.report import Where, read_report, summary_lines
 from keepoff_dagster.resources import Compute, DataLake
 from keepoff_dagster.resources.mlflow import download_champion
 from keepoff_dagster.resources.tables import table_frame
@@ -106,6 +107,10 @@ def test_the_audio_graph_materialises_with_passing_checks(audio_run) -> None:
     assert set(comparison["feature"]) == {"stft", "mel", "gammatone"} and set(comparison["clip_s"]) == {0.5, 1.0}
     table = result.asset_materializations_for_node("audio_feature_comparison")[0].metadata["feature_table"].value
     assert "0.994" in table  # the paper's figure beside ours
+    metadata = result.asset_materializations_for_node("audio_feature_comparison")[0].metadata
+    ranking = table_frame(metadata["feature_ranking"])
+    assert sorted(ranking["feature"]) == ["gammatone", "mel", "stft"] and ranking["accuracy_mean"].is_monotonic_decreasing
+    assert ranking.set_index("feature")["paper"].to_dict() == {"stft": 0.985, "mel": 0.988, "gammatone": 0.994}
 
 
 def test_the_classifier_is_a_state_dict_with_its_mlflow_run(audio_run) -> None:
@@ -304,7 +309,9 @@ def test_route_maps_wait_on_a_registered_model(graph_run) -> None:
 
 def test_a_second_pass_recomputes_nothing_and_a_code_change_only_what_depends_on_it(graph_run) -> None:
     _, _, instance, defs = graph_run
-    assert materialise_graph(defs, instance, RUN_CONFIG, say=lambda _: None) == []
+    seen: list = []
+    assert materialise_graph(defs, instance, RUN_CONFIG, say=lambda _: None, after_phase=seen.append) == []
+    assert [p.number for p in seen] == [p.number for p in phases(defs)]  # each phase handed on once it is up to date
     training = {a.key.to_user_string(): a for a in defs.assets}
     run = materialize(
         [*defs.assets, *defs.asset_checks],
@@ -671,3 +678,14 @@ def test_scheduled_retraining_from_new_sequence_folders_to_the_champion_rule(gra
     figures = {k: scored.metadata[k].value for k in ("scored_route_iou_short", "champion_route_iou_short", "champion_margin")}
     beats = figures["scored_route_iou_short"] >= figures["champion_route_iou_short"] + figures["champion_margin"]
     assert decision == ("champion" if beats else "challenger"), figures
+
+
+def test_the_demos_summary_ranks_the_features_beside_the_papers_figures_and_gives_the_clip_lengths(graph_run) -> None:
+    lake, _, instance, _ = graph_run
+    where = Where(str(lake), "home", "3000", 1, "http://localhost:5000", "demo.log")
+    lines = summary_lines(read_report(instance), where)
+    (features,) = [line for line in lines if line.startswith("audio features:")]
+    assert "mean +- sd over 1 seed (the paper's): " in features
+    assert all(f"{name} " in features for name in ("stft", "mel", "gammatone")) and "(0.994)" in features
+    (lengths,) = [line for line in lines if line.startswith("  clip lengths:")]
+    assert " 0.5 s 0." in lengths and " 1 s 0." in lengths and "+- 0.0000" in lengths  # one seed: no spread

@@ -204,7 +204,7 @@ mel_spectrograms = _feature_asset("mel", "mel_spectrograms", "mel spectrograms")
 gammatonegrams = _feature_asset("gammatone", "gammatonegrams", "gammatonegrams")
 
 
-@versioned_asset(group_name="audio", code_version="2", kinds={"parquet"})
+@versioned_asset(group_name="audio", code_version="3", kinds={"parquet"})
 def audio_feature_comparison(
     context: AssetExecutionContext,
     config: ComparisonSettings,
@@ -229,14 +229,17 @@ def audio_feature_comparison(
         config.clip_lengths,
         config.seeds,
         train_config,
-        config.block_s,
+        reference_clips=int(np.sum(datasets["gammatone"].split == "train")),
+        block_s=config.block_s,
+        split_seed=compute.seed,  # terrain_audio_clips' split: every length holds out the same seconds
         skip=(0.5,),
         report=context.log.info,
         device=device,
     )
     table = pd.concat([features, lengths], ignore_index=True)
     clip_lengths = comparison.summary_table(table[table["feature"] == "gammatone"], "clip_s")
-    mean_accuracy = features.groupby("feature")["accuracy"].mean()
+    ranked = comparison.summary_table(features, "feature").sort_values("accuracy_mean", ascending=False)
+    ranked["paper"] = ranked["feature"].map(comparison.PAPER)
     matrices = {f"{f}, {len(config.seeds)} seeds summed": m for f, m in comparison.summed_confusions(features).items()}
     with tempfile.TemporaryDirectory() as tmp:
         confusions = png_markdown(
@@ -247,8 +250,9 @@ def audio_feature_comparison(
         metadata={
             "feature_table": MetadataValue.md(comparison.markdown_comparison(features)),
             "confusion_matrices": MetadataValue.md(confusions),
+            "feature_ranking": table_metadata(ranked[["feature", "accuracy_mean", "accuracy_std", "seeds", "paper"]], digits=4),
             "clip_length_table": table_metadata(clip_lengths[["clip_s", "accuracy_mean", "accuracy_std", "seeds"]], digits=4),
-            **{f"accuracy_{k}": float(v) for k, v in mean_accuracy.items()},
+            **{f"accuracy_{row.feature}": float(row.accuracy_mean) for row in ranked.itertuples()},
         },
     )
 

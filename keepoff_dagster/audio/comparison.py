@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,7 @@ from keepoff_dagster.audio.dataset import (
 )
 from keepoff_dagster.audio.labelling import LabellingConfig, clip_levels, fix_phase_s, label_clips, quiet_clips
 from keepoff_dagster.audio.model import TerrainCNN
-from keepoff_dagster.audio.training import TrainConfig, confusion, predict_proba, scores, train
+from keepoff_dagster.audio.training import TrainConfig, augmented_copies, confusion, predict_proba, scores, train
 from keepoff_dagster.formats import TERRAINS, Sequence
 
 log = logging.getLogger(__name__)
@@ -37,27 +38,31 @@ def evaluate_on(
     seed: int,
     on_epoch: Callable[[int, dict[str, float]], None] | None = None,
     device: torch.device | str = "cpu",
+    copies: np.ndarray | None = None,
 ) -> tuple[TerrainCNN, dict, np.ndarray, list]:
-    """Train one model on a clip set (on `device`); return it, its test scores, its test confusion matrix and its
-    history."""
-    model, history = train(data, config, seed, on_epoch, device)
+    """Train one model on a clip set (on `device`, with the augmented `copies` where given); return it, its test scores,
+    its test confusion matrix and its history."""
+    model, history = train(data, config, seed, on_epoch, device, copies)
     x, y = data.part("test")
     predicted = predict_proba(model, x, device=device).argmax(1)
     return model, {**scores(y, predicted), "test_clips": len(y), "epochs": len(history)}, confusion(y, predicted), history
 
 
-def run(
-    sessions: list[tuple[str, Path]],
-    feature: feat.Feature,
-    clip_s: float,
-    seed: int,
-    config: TrainConfig,
-    block_s: float = 10.0,
-    device: torch.device | str = "cpu",
-) -> tuple[TerrainCNN, dict, np.ndarray, list]:
-    """Cut the (terrain, WAV) sessions into clips of `clip_s`, featurise, and evaluate one model."""
-    clips = session_clips(sessions, clip_s, block_s=block_s, seed=seed)
-    return evaluate_on(clip_set(clips, feature, feat.FeatureConfig()), config, seed, device=device)
+COPIES_SEED = 0  # the comparison's augmented copies are drawn with this seed, whichever seeds train on them
+
+
+def shared_copies(data: ClipSet, config: TrainConfig) -> np.ndarray | None:
+    """The augmented copies of a clip set's training clips, drawn once for every seed trained on it: featurising them
+    costs as much as a cheap training, and the seeds then differ in the CNN's start and the batches, not the copies."""
+    return augmented_copies(data, config.augment, np.random.default_rng(COPIES_SEED))
+
+
+def equal_steps(config: TrainConfig, train_clips: int, reference_clips: int) -> TrainConfig:
+    """`config` with its epochs and patience scaled so that `train_clips` training clips take the steps that
+    `reference_clips` take in `config` (a 1 s cut has half the 0.5 s clips: twice the epochs), so that the clip
+    lengths are compared at one budget of steps, not of epochs."""
+    scale = reference_clips / max(train_clips, 1)
+    return replace(config, epochs=max(1, int(config.epochs * scale + 0.5)), patience=max(1, int(config.patience * scale + 0.5)))
 
 
 def feature_comparison(
@@ -70,8 +75,9 @@ def feature_comparison(
     """Test accuracy (and per-class precision, recall) of each feature's clip set, one row a seed."""
     rows = []
     for feature, data in datasets.items():
+        copies = shared_copies(data, config)
         for seed in seeds:
-            _, result, matrix, _ = evaluate_on(data, config, seed, device=device)
+            _, result, matrix, _ = evaluate_on(data, config, seed, device=device, copies=copies)
             report(f"{feature} seed {seed}: test accuracy {result['accuracy']:.4f} after {result['epochs']} epochs")
             rows.append(
                 {
@@ -91,19 +97,26 @@ def clip_length_study(
     lengths: list[float],
     seeds: list[int],
     config: TrainConfig,
+    reference_clips: int,
     block_s: float = 10.0,
+    split_seed: int = 0,
     skip: tuple[float, ...] = (),
     report: Callable[[str], None] = log.info,
     device: torch.device | str = "cpu",
 ) -> pd.DataFrame:
-    """Gammatonegram test accuracy for other clip lengths (`skip` those already measured)."""
+    """Gammatonegram test accuracy for other clip lengths (`skip` those already measured): the sessions cut once a
+    length with the same held-out blocks (`split_seed`), each trained for the steps that `reference_clips` training
+    clips take in `config` (`equal_steps`)."""
     rows = []
     for clip_s in lengths:
         if clip_s in skip:
             continue
+        data = clip_set(session_clips(sessions, clip_s, block_s=block_s, seed=split_seed), "gammatone", feat.FeatureConfig())
+        budget = equal_steps(config, int(np.sum(data.split == "train")), reference_clips)
+        copies = shared_copies(data, budget)
         for seed in seeds:
-            _, result, _, _ = run(sessions, "gammatone", clip_s, seed, config, block_s, device)
-            report(f"gammatone {clip_s} s seed {seed}: test accuracy {result['accuracy']:.4f}")
+            _, result, _, _ = evaluate_on(data, budget, seed, device=device, copies=copies)
+            report(f"gammatone {clip_s} s seed {seed}: test accuracy {result['accuracy']:.4f} after {result['epochs']} epochs")
             rows.append({"study": "clip_length", "feature": "gammatone", "clip_s": clip_s, "seed": seed, **result})
     return pd.DataFrame(rows)
 

@@ -66,9 +66,11 @@ def train(
     seed: int,
     on_epoch: Callable[[int, dict[str, float]], None] | None = None,
     device: torch.device | str = "cpu",
+    copies: np.ndarray | None = None,
 ) -> tuple[TerrainCNN, list[dict[str, float]]]:
     """Train with a seed, class-balanced batches and early stopping on `device`; returns the best model (on the CPU)
-    and the history."""
+    and the history. `copies`: the training clips' augmented copies (`augmented_copies`) where several trainings
+    share them (the comparison's seeds), else drawn here from the seed."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     model = TerrainCNN(config.cnn).to(device)
@@ -80,7 +82,8 @@ def train(
         raise ValueError(
             f"{len(x_train)} training and {len(x_val)} validation clips: the sessions are too short for the split blocks"
         )
-    copies = augmented_copies(data, config.augment, rng)
+    if copies is None:
+        copies = augmented_copies(data, config.augment, rng)
     best, best_loss, waited, history = None, np.inf, 0, []
     for epoch in range(config.epochs):
         model.train()
