@@ -251,9 +251,10 @@ def materialise_graph(
         loggers={"console": colored_console_logger, "steps": step_logger(on_step)},
     )
     for number, phase in enumerate(plan):
+        whole = every_phase[number]  # its job and name, whatever `leave` took out of it
         if not phase.members:
             if after_phase:
-                after_phase(every_phase[number])
+                after_phase(whole)
             continue
         sequences = lineage.sequences(instance)  # known once the catalogue has run (each run makes the lineage forget)
         keys = sequences if phase.partitioned else [None]
@@ -271,31 +272,31 @@ def materialise_graph(
             held = f"; {_names(blocked)} blocked by a failed check upstream" if blocked else ""
             if not stale:
                 fresh = "up to date" if len(blocked) < len(phase.members) else "nothing to run"
-                say(f"demo {clock.line()}: {phase.name}{label}: {fresh}{held}")
+                say(f"demo {clock.line()}: {whole.name}{label}: {fresh}{held}")
                 continue
             nodes = {a.node_def.name for a in stale}
             ops = {k: v for k, v in (run_config or {}).get("ops", {}).items() if k in nodes}  # its own ops only
             began = time.perf_counter()
-            where.update(phase=phase.name, label=label, partition=key)
-            say(f"demo {clock.line()}: {phase.name}{label}: materialising {_names(stale)} ...")  # a long run shows what it is
+            where.update(phase=whole.name, label=label, partition=key)
+            say(f"demo {clock.line()}: {whole.name}{label}: materialising {_names(stale)} ...")  # a long run shows what it is
             with dagster_logs_to(log):
-                run = runner.resolve_job_def(phase.job_name).execute_in_process(
+                run = runner.resolve_job_def(whole.job_name).execute_in_process(
                     run_config={"ops": ops, "loggers": {"console": {}, "steps": {}}},
                     instance=instance,
                     partition_key=key,
                     asset_selection=selected,
-                    tags={PHASE_TAG: phase.name},
+                    tags={PHASE_TAG: whole.name},
                     raise_on_error=False,
                 )
             runs.append((key, run))
             lineage.forget()  # the run wrote records: the next plan asks for them again
             failed = [e.check_name for e in run.get_asset_check_evaluations() if e.blocking and not e.passed]
             outcome = "materialised" if run.success else ("stopped by failed checks " + ", ".join(failed) if failed else "FAILED")
-            say(f"demo {clock.line()}: {phase.name}{label}: {outcome} in {_minutes(time.perf_counter() - began)}{held}")
+            say(f"demo {clock.line()}: {whole.name}{label}: {outcome} in {_minutes(time.perf_counter() - began)}{held}")
             if not run.success and not failed:
                 return runs
         if after_phase:
-            after_phase(every_phase[number])
+            after_phase(whole)
     clock.replan([])
     say(f"demo {clock.line()}: done")
     return runs

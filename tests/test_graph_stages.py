@@ -25,7 +25,7 @@ from keepoff_dagster.assets import automation
 from keepoff_dagster.assets import evaluation as evaluation_assets
 from keepoff_dagster.assets.evaluation import GATE_CHECK, MODEL_NAME, RESEARCH_CHECK
 from keepoff_dagster.definitions import build_definitions
-from keepoff_dagster.demo import StepClock, materialise_graph
+from keepoff_dagster.demo import BESIDE_THE_PATH, StepClock, materialise_graph
 from keepoff_dagster.formats.masks import read_mask
 from keepoff_dagster.formats.ros_map import read_ros_map
 from keepoff_dagster.records import latest_materialisation
@@ -382,6 +382,18 @@ def test_after_a_partial_change_one_pass_leaves_nothing_stale(graph_run) -> None
     assert materialise_graph(defs, instance, RUN_CONFIG, say=lambda _: None)
     assert stale_assets(defs, instance, RUN_CONFIG) == []
     assert materialise_graph(defs, instance, RUN_CONFIG, say=lambda _: None) == []
+
+
+def test_a_pass_of_the_assets_beside_the_path_runs_them_alone_in_their_phases_job(graph_run) -> None:
+    """What `make demo`'s process beside the path does: every other asset left; recomputed here (skip_up_to_date off)
+    since nothing reads it, so no other asset goes stale."""
+    _, _, instance, defs = graph_run
+    leave = tuple(k.to_user_string() for k in Lineage(defs).order if k.to_user_string() not in BESIDE_THE_PATH)
+    runs = materialise_graph(defs, instance, RUN_CONFIG, say=lambda _: None, skip_up_to_date=False, leave=leave)
+    ((partition, run),) = runs
+    assert partition is None and run.success and run.dagster_run.job_name == phases(defs)[0].job_name
+    assert {e.asset_key.to_user_string() for e in run.get_asset_materialization_events()} == set(BESIDE_THE_PATH)
+    assert stale_assets(defs, instance, RUN_CONFIG) == []
 
 
 def test_a_config_change_recomputes_that_asset_and_its_descendants_only(graph_run) -> None:
