@@ -40,8 +40,9 @@ from keepoff_dagster.staleness import Lineage, Phase, RunPlan, phases, to_run, u
 # The demo's one change to the assets' defaults: the feature comparison's cheap common budget, 5 epochs of the 0.5 s
 # clips (the other lengths the same steps) for its three seeds, where the defaults train up to 20 (docs/audio.md).
 DEMO_RUN_CONFIG = {"ops": {"audio_feature_comparison": {"config": {"epochs": 5}}}}
-# Assets that nothing reads, run beside the path: in a process of their own on one thread, started as soon as their
-# phase has run, while the path goes on (the comparison's fifteen trainings would hold every later phase back).
+# Assets that nothing reads, run beside the path: in a process of their own on one thread at the lowest priority,
+# started as soon as their phase has run, while the path goes on (the comparison's fifteen trainings would hold every
+# later phase back).
 BESIDE_THE_PATH = ("audio_feature_comparison",)
 BESIDE_FLAG = "--beside"  # `python -m keepoff_dagster.demo --beside`: the process that runs them
 SEED_ENV = "KEEPOFF_DEMO_SEED"  # `make demo SEED=1 LAKE=/tmp/other`: the same graph on a park the tuning never saw
@@ -326,8 +327,12 @@ class BesideThePath:
     def after_phase(self, phase: Phase) -> None:
         """Start the process once the phase that holds them has run on the path (their parents are then made)."""
         if self.process is None and self.keys and any(k in a.keys for a in phase.members for k in self.keys):
-            env = {**os.environ, "OMP_NUM_THREADS": "1"}  # a core of its own: the path's steps keep theirs
-            self.process = subprocess.Popen([sys.executable, "-m", "keepoff_dagster.demo", BESIDE_FLAG], env=env)
+            # one thread at the lowest priority: the path's steps keep every core they use (their thread counts, and so
+            # their figures, as without it) and it takes what they leave; beside a 2-thread step at equal priority, the
+            # step's OpenMP threads waited on each other and the full-supervision reference took 7 minutes, not 1.7
+            env = {**os.environ, "OMP_NUM_THREADS": "1"}
+            command = ["nice", "-n", "19", sys.executable, "-m", "keepoff_dagster.demo", BESIDE_FLAG]
+            self.process = subprocess.Popen(command, env=env)
             self.started = time.perf_counter()
             self.say(f"demo: {', '.join(sorted(k.to_user_string() for k in self.keys))} started beside the path")
 

@@ -232,7 +232,8 @@ def test_the_demos_memory_line_counts_what_its_process_has_touched() -> None:
 
 
 def test_the_assets_beside_the_demos_path_start_once_in_a_process_of_their_own_on_one_thread(monkeypatch) -> None:
-    """The comparison reads phase 1 and nothing reads it: started as that phase ends, once, one thread, then waited for."""
+    """The comparison reads phase 1 and nothing reads it: started as that phase ends, once, one thread at the lowest
+    priority (the path's steps keep their cores), then waited for."""
     from keepoff_dagster import demo
     from keepoff_dagster.staleness import phases
 
@@ -257,5 +258,6 @@ def test_the_assets_beside_the_demos_path_start_once_in_a_process_of_their_own_o
         side.after_phase(phase)
         assert len(started) == (phase.number >= holding[0])
     ((command, env),) = started
-    assert command[-2:] == ["keepoff_dagster.demo", demo.BESIDE_FLAG] and env["OMP_NUM_THREADS"] == "1"
+    assert command[:3] == ["nice", "-n", "19"] and command[-2:] == ["keepoff_dagster.demo", demo.BESIDE_FLAG]
+    assert env["OMP_NUM_THREADS"] == "1"
     assert side.wait() and lines[-1].startswith("demo: beside the path: done in")
