@@ -55,8 +55,8 @@ def devices_seen(monkeypatch) -> list:
     """Every device handed to the domain's torch entry points while the test runs (spied, then called through)."""
     seen: list = []
     entries = [
-        (comparison, "feature_comparison"),
-        (comparison, "clip_length_study"),
+        (comparison, "compare"),
+        (comparison, "run_trainings"),
         (comparison, "evaluate_on"),
         (comparison, "traversal_test"),
         (pseudo, "pseudo_label_scans"),
@@ -146,7 +146,9 @@ def test_the_feature_comparison_trains_on_the_configured_device(clips: pd.DataFr
         folders[name] = UPath(tmp_path / name)  # as the dataset IO manager hands folders on
         write_shards(getattr(audio_assets, name)(build_asset_context(), terrain_audio_clips=clips).value, folders[name])
     # where each training runs, not what it learns: one epoch, no augmentation (NumPy on the host before any device)
-    config = ComparisonSettings(epochs=1, seeds=[0], clip_lengths=[0.5, 1.0], block_s=1.0, batch_size=16, augment_probability=0.0)
+    config = ComparisonSettings(
+        epochs=1, seeds=[0], clip_lengths=[0.5, 1.0], block_s=1.0, batch_size=16, augment_probability=0.0, workers=1
+    )
     output = audio_assets.audio_feature_comparison(
         build_asset_context(),
         config=config,
@@ -156,7 +158,7 @@ def test_the_feature_comparison_trains_on_the_configured_device(clips: pd.DataFr
         **folders,
     )
     assert set(output.value["study"]) == {"feature", "clip_length"}
-    assert {name for name, _ in devices_seen} >= {"feature_comparison", "clip_length_study", "evaluate_on"}
+    assert {name for name, _ in devices_seen} >= {"compare", "run_trainings", "evaluate_on"}
     assert all(device == FAKE_DEVICE for _, device in devices_seen), devices_seen
 
 

@@ -171,29 +171,48 @@ def test_augmented_copies_are_featurised_once_per_training_clip_and_only_with_wa
     assert augmented_copies(data, AugmentConfig(probability=0.0), rng) is None
 
 
-def test_the_comparison_draws_a_clip_sets_copies_once_for_all_its_seeds(monkeypatch) -> None:
+def _small_clip_set(seed: int) -> ClipSet:
+    """36 clips of noise in three classes, features 8 x 16 (the CNN's three poolings: `_small_features`), waveforms
+    kept."""
+    samples = np.random.default_rng(seed).standard_normal((36, 800)).astype(np.float32)
+    split = np.array(["train"] * 24 + ["validation"] * 6 + ["test"] * 6)
+    return ClipSet(_small_features(samples), np.arange(36) % 3, split, samples)
+
+
+def _small_features(clips: np.ndarray, *_) -> np.ndarray:
+    return np.abs(clips[:, :128]).reshape(-1, 8, 16)
+
+
+def test_the_comparison_draws_a_clip_sets_copies_once_for_all_its_seeds(monkeypatch, tmp_path) -> None:
     """Featurising the copies costs as much as a cheap training: one draw a clip set, handed to every seed's training."""
     from keepoff_dagster.audio import comparison
     from keepoff_dagster.audio import training as audio_training
     from keepoff_dagster.audio.config import TrainConfig
 
-    rng = np.random.default_rng(0)
-    samples = rng.standard_normal((36, 800)).astype(np.float32)
-    split = np.array(["train"] * 24 + ["validation"] * 6 + ["test"] * 6)
-
-    def recompute(clips: np.ndarray) -> np.ndarray:
-        return np.abs(clips[:, :128]).reshape(len(clips), 8, 16).astype(np.float32)
-
-    data = ClipSet(recompute(samples), np.arange(36) % 3, split, samples, recompute)
-    drawn, handed = [], []
-    real_copies, real_train = comparison.augmented_copies, comparison.train
+    drawn = []
+    real_copies = comparison.augmented_copies
     monkeypatch.setattr(comparison, "augmented_copies", lambda *a: drawn.append(1) or real_copies(*a))
     monkeypatch.setattr(audio_training, "augmented_copies", lambda *a: pytest.fail("a training drew copies of its own"))
-    monkeypatch.setattr(comparison, "train", lambda *a: handed.append(a[-1]) or real_train(*a))
+    monkeypatch.setattr(comparison.feat, "compute", lambda feature, clips, config: _small_features(clips))
+    datasets = {"stft": _small_clip_set(0), "gammatone": _small_clip_set(1)}
     config = TrainConfig(epochs=1, batch_size=12)
-    rows = comparison.feature_comparison({"stft": data, "mel": data}, [0, 1], config)
-    assert len(rows) == 4 and len(drawn) == 2
-    assert handed[0] is handed[1] and handed[2] is handed[3] and handed[0] is not handed[2]
+    rows = comparison.compare(datasets, [], config, [0, 1], [0.5], tmp_path)
+    assert len(rows) == 4 and len(drawn) == 2 and set(rows["feature"]) == {"stft", "gammatone"}
+
+
+def test_the_comparisons_figures_do_not_depend_on_how_many_trainings_run_at_once(tmp_path) -> None:
+    """Each training on one thread, in process or in a pool of two: the same scores to the last bit."""
+    from keepoff_dagster.audio import comparison
+    from keepoff_dagster.audio.augment import AugmentConfig
+    from keepoff_dagster.audio.config import TrainConfig
+
+    config = TrainConfig(epochs=2, batch_size=12, augment=AugmentConfig(probability=0.0))
+    folders = [comparison.save_clip_set(_small_clip_set(k), "gammatone", tmp_path / str(k)) for k in range(2)]
+    trainings = [comparison.Training(folder, config, seed) for folder in folders for seed in (0, 1)]
+    alone = comparison.run_trainings(trainings, workers=1)
+    pooled = comparison.run_trainings(trainings, workers=2)
+    assert [r for r, _ in alone] == [r for r, _ in pooled]
+    assert all((a == b).all() for (_, a), (_, b) in zip(alone, pooled, strict=True))
 
 
 @pytest.mark.parametrize(("train_clips", "epochs", "patience"), [(1440, 5, 5), (720, 10, 10), (2880, 3, 3), (5760, 1, 1)])

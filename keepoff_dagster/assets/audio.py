@@ -35,9 +35,10 @@ from keepoff_dagster.formats.catalogue import catalogued_sessions
 from keepoff_dagster.formats.errors import recorded_warnings
 from keepoff_dagster.formats.shards import decode_arrays, encode_arrays, read_shards
 from keepoff_dagster.resources import Compute, MlflowTracking
-from keepoff_dagster.resources.compute import SETTINGS_READ
+from keepoff_dagster.resources.compute import HOW_NOT_WHAT, SETTINGS_READ
 from keepoff_dagster.resources.tables import parquet_metadata, table_metadata, warnings_metadata
 from keepoff_dagster.viz import confusion_png, feature_examples_png, png_markdown, reliability_png
+from keepoff_dagster.workers import machine_cores
 
 # The assets that train or run the CNN import torch (via audio.comparison, .model, .training)
 # in their bodies, so loading the code location does not.
@@ -81,6 +82,12 @@ class ComparisonSettings(TrainingSettings):
     seeds: list[int] = Field(default_factory=lambda: [0, 1, 2])
     clip_lengths: list[float] = Field(default_factory=lambda: [0.25, 0.5, 1.0])
     block_s: float = 10.0
+    workers: int = Field(
+        default_factory=machine_cores,
+        gt=0,
+        description="trainings at once, in processes of a thread each on the CPU (the figures are the same whatever the count)",
+        json_schema_extra=HOW_NOT_WHAT,
+    )
 
 
 class ClassifierSettings(TrainingSettings):
@@ -223,20 +230,21 @@ def audio_feature_comparison(
     train_config = domain_of(config)
     folders = _by_feature(spectrograms, mel_spectrograms, gammatonegrams)
     datasets = {feature: _load_features(folders[feature], feature, terrain_audio_clips) for feature in feat.FEATURES}
-    features = comparison.feature_comparison(datasets, config.seeds, train_config, report=context.log.info, device=device)
-    lengths = comparison.clip_length_study(
-        catalogued_sessions(recording_catalogue),
-        config.clip_lengths,
-        config.seeds,
-        train_config,
-        reference_clips=int(np.sum(datasets["gammatone"].split == "train")),
-        block_s=config.block_s,
-        split_seed=compute.seed,  # terrain_audio_clips' split: every length holds out the same seconds
-        skip=(0.5,),
-        report=context.log.info,
-        device=device,
-    )
-    table = pd.concat([features, lengths], ignore_index=True)
+    with tempfile.TemporaryDirectory() as scratch:  # the clip sets, mapped by the workers that train on them
+        table = comparison.compare(
+            datasets,
+            catalogued_sessions(recording_catalogue),
+            train_config,
+            config.seeds,
+            config.clip_lengths,
+            Path(scratch),
+            block_s=config.block_s,
+            split_seed=compute.seed,  # terrain_audio_clips' split: every length holds out the same seconds
+            workers=config.workers,
+            device=device,
+            report=context.log.info,
+        )
+    features = table[table["study"] == "feature"]
     clip_lengths = comparison.summary_table(table[table["feature"] == "gammatone"], "clip_s")
     ranked = comparison.summary_table(features, "feature").sort_values("accuracy_mean", ascending=False)
     ranked["paper"] = ranked["feature"].map(comparison.PAPER)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, replace
+from functools import lru_cache, partial
 from pathlib import Path
 
 import numpy as np
@@ -13,11 +14,13 @@ import pandas as pd
 import torch
 
 from keepoff_dagster.audio import features as feat
+from keepoff_dagster.audio.augment import AugmentConfig
 from keepoff_dagster.audio.clips import ClipSet
 from keepoff_dagster.audio.dataset import (
     PREDICTION_COLUMNS,
     classify_samples,
     clip_set,
+    featurise,
     session_clips,
     traversal_accuracy,
 )
@@ -25,6 +28,7 @@ from keepoff_dagster.audio.labelling import LabellingConfig, clip_levels, fix_ph
 from keepoff_dagster.audio.model import TerrainCNN
 from keepoff_dagster.audio.training import TrainConfig, augmented_copies, confusion, predict_proba, scores, train
 from keepoff_dagster.formats import TERRAINS, Sequence
+from keepoff_dagster.workers import run_jobs
 
 log = logging.getLogger(__name__)
 
@@ -51,12 +55,6 @@ def evaluate_on(
 COPIES_SEED = 0  # the comparison's augmented copies are drawn with this seed, whichever seeds train on them
 
 
-def shared_copies(data: ClipSet, config: TrainConfig) -> np.ndarray | None:
-    """The augmented copies of a clip set's training clips, drawn once for every seed trained on it: featurising them
-    costs as much as a cheap training, and the seeds then differ in the CNN's start and the batches, not the copies."""
-    return augmented_copies(data, config.augment, np.random.default_rng(COPIES_SEED))
-
-
 def equal_steps(config: TrainConfig, train_clips: int, reference_clips: int) -> TrainConfig:
     """`config` with its epochs and patience scaled so that `train_clips` training clips take the steps that
     `reference_clips` take in `config` (a 1 s cut has half the 0.5 s clips: twice the epochs), so that the clip
@@ -65,59 +63,93 @@ def equal_steps(config: TrainConfig, train_clips: int, reference_clips: int) -> 
     return replace(config, epochs=max(1, int(config.epochs * scale + 0.5)), patience=max(1, int(config.patience * scale + 0.5)))
 
 
-def feature_comparison(
+@dataclass(frozen=True)
+class Training:
+    """One training of the comparison: the clip set saved in `folder` (`save_clip_set`), its budget and its seed."""
+
+    folder: Path
+    config: TrainConfig
+    seed: int
+
+
+def save_clip_set(data: ClipSet, feature: feat.Feature, folder: Path) -> Path:
+    """A clip set's arrays and feature in `folder` (new), for the workers that train on it to map, not to be sent."""
+    folder.mkdir(parents=True)
+    for name in ("x", "y", "split", "samples"):
+        np.save(folder / f"{name}.npy", getattr(data, name))
+    (folder / "feature").write_text(feature)
+    return folder
+
+
+@lru_cache(maxsize=2)
+def _clip_set_and_copies(folder: Path, augment: AugmentConfig) -> tuple[ClipSet, np.ndarray | None]:
+    """A saved clip set with the augmented copies of its training clips, drawn once (`COPIES_SEED`) for every seed
+    trained on it and kept for the next training in this process: featurising them costs as much as a cheap training,
+    and the seeds then differ in the CNN's start and the batches, not the copies."""
+    x, y, split, samples = (np.load(folder / f"{name}.npy", mmap_mode="r") for name in ("x", "y", "split", "samples"))
+    recompute = partial(featurise, feature=(folder / "feature").read_text(), config=feat.FeatureConfig())
+    data = ClipSet(x, np.asarray(y), np.asarray(split), samples, recompute)
+    return data, augmented_copies(data, augment, np.random.default_rng(COPIES_SEED))
+
+
+def train_one(training: Training, device: torch.device | str) -> tuple[dict, np.ndarray]:
+    """One training's test scores and confusion matrix (in a worker or in process)."""
+    data, copies = _clip_set_and_copies(training.folder, training.config.augment)
+    _, result, matrix, _ = evaluate_on(data, training.config, training.seed, device=device, copies=copies)
+    return result, matrix
+
+
+def _one_torch_thread() -> None:
+    torch.set_num_threads(1)
+
+
+def run_trainings(trainings: list[Training], workers: int, device: torch.device | str = "cpu") -> list[tuple[dict, np.ndarray]]:
+    """Every training's scores, each on one thread, so that how many run at once (`workers` processes on the CPU, one
+    on a GPU) changes no figure: in process where that is one, else in a pool that dies with this process."""
+    jobs = [(train_one, (training, device)) for training in trainings]
+    if workers > 1 and torch.device(device).type == "cpu":
+        return run_jobs(jobs, workers, preload=[__name__], setup=_one_torch_thread)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return [fn(*args) for fn, args in jobs]
+    finally:
+        torch.set_num_threads(threads)
+        _clip_set_and_copies.cache_clear()  # this process goes on: the clip sets' maps and copies let go
+
+
+def compare(
     datasets: dict[str, ClipSet],
-    seeds: list[int],
-    config: TrainConfig,
-    report: Callable[[str], None] = log.info,
-    device: torch.device | str = "cpu",
-) -> pd.DataFrame:
-    """Test accuracy (and per-class precision, recall) of each feature's clip set, one row a seed."""
-    rows = []
-    for feature, data in datasets.items():
-        copies = shared_copies(data, config)
-        for seed in seeds:
-            _, result, matrix, _ = evaluate_on(data, config, seed, device=device, copies=copies)
-            report(f"{feature} seed {seed}: test accuracy {result['accuracy']:.4f} after {result['epochs']} epochs")
-            rows.append(
-                {
-                    "study": "feature",
-                    "feature": feature,
-                    "clip_s": 0.5,
-                    "seed": seed,
-                    **result,
-                    "confusion": json.dumps(matrix.tolist()),
-                }
-            )
-    return pd.DataFrame(rows)
-
-
-def clip_length_study(
     sessions: list[tuple[str, Path]],
-    lengths: list[float],
-    seeds: list[int],
     config: TrainConfig,
-    reference_clips: int,
+    seeds: list[int],
+    lengths: list[float],
+    scratch: Path,
     block_s: float = 10.0,
     split_seed: int = 0,
-    skip: tuple[float, ...] = (),
-    report: Callable[[str], None] = log.info,
+    workers: int = 1,
     device: torch.device | str = "cpu",
+    report: Callable[[str], None] = log.info,
 ) -> pd.DataFrame:
-    """Gammatonegram test accuracy for other clip lengths (`skip` those already measured): the sessions cut once a
-    length with the same held-out blocks (`split_seed`), each trained for the steps that `reference_clips` training
-    clips take in `config` (`equal_steps`)."""
+    """The paper's comparison, a row a training: each feature's 0.5 s clip set (`datasets`) trained with `config` for
+    every seed, then the gammatonegram at the other `lengths` (the sessions cut again with the same held-out blocks,
+    `split_seed`) for the steps the 0.5 s clips take (`equal_steps`). The clip sets are saved under `scratch` for the
+    `workers` that train on them (`run_trainings`)."""
+    reference = int(np.sum(datasets["gammatone"].split == "train"))
+    sets = [("feature", f, 0.5, save_clip_set(data, f, scratch / f), config) for f, data in datasets.items()]
+    for clip_s in (length for length in lengths if length != 0.5):
+        cut = session_clips(sessions, clip_s, block_s=block_s, seed=split_seed)
+        data = clip_set(cut, "gammatone", feat.FeatureConfig())
+        budget = equal_steps(config, int(np.sum(data.split == "train")), reference)
+        sets.append(("clip_length", "gammatone", clip_s, save_clip_set(data, "gammatone", scratch / f"{clip_s:g}s"), budget))
+    plan = [(study, f, clip_s, Training(folder, budget, seed)) for study, f, clip_s, folder, budget in sets for seed in seeds]
+    results = run_trainings([training for *_, training in plan], workers, device)
     rows = []
-    for clip_s in lengths:
-        if clip_s in skip:
-            continue
-        data = clip_set(session_clips(sessions, clip_s, block_s=block_s, seed=split_seed), "gammatone", feat.FeatureConfig())
-        budget = equal_steps(config, int(np.sum(data.split == "train")), reference_clips)
-        copies = shared_copies(data, budget)
-        for seed in seeds:
-            _, result, _, _ = evaluate_on(data, budget, seed, device=device, copies=copies)
-            report(f"gammatone {clip_s} s seed {seed}: test accuracy {result['accuracy']:.4f} after {result['epochs']} epochs")
-            rows.append({"study": "clip_length", "feature": "gammatone", "clip_s": clip_s, "seed": seed, **result})
+    for (study, feature, clip_s, training), (result, matrix) in zip(plan, results, strict=True):
+        epochs = result["epochs"]
+        report(f"{feature} {clip_s:g} s seed {training.seed}: test accuracy {result['accuracy']:.4f} after {epochs} epochs")
+        row = {"study": study, "feature": feature, "clip_s": clip_s, "seed": training.seed, **result}
+        rows.append({**row, "confusion": json.dumps(matrix.tolist())} if study == "feature" else row)
     return pd.DataFrame(rows)
 
 

@@ -13,11 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import threading
-import time
 from dataclasses import dataclass
-from multiprocessing import get_context
 from pathlib import Path
 
 import cv2
@@ -50,6 +46,7 @@ from keepoff_dagster.sim.route import Trajectory, drive, plan_route
 from keepoff_dagster.sim.truth import scan_mask, wheel_terrain
 from keepoff_dagster.sim.world import World, generate_world
 from keepoff_dagster.trajectory.geodesy import LocalFrame
+from keepoff_dagster.workers import machine_cores, run_jobs
 
 log = logging.getLogger(__name__)
 TILE_SPACING_M = 800.0
@@ -312,11 +309,6 @@ def simulate(
     return results
 
 
-def machine_cores() -> int:
-    """The cores this process may run on (its affinity, as a container or `taskset` limits it)."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-
-
 def worker_processes(config: SimulationConfig, asked: int) -> tuple[int, str | None]:
     """The worker processes a simulation of `config` starts for `asked`: at most the cores and the jobs (a session or a
     sequence each), since more only wait and each costs a Python; and, when it is fewer than asked, why."""
@@ -327,42 +319,16 @@ def worker_processes(config: SimulationConfig, asked: int) -> tuple[int, str | N
 
 
 def _run_jobs(config: SimulationConfig, out: Path, seed: int, workers: int) -> list[dict[str, object]]:
-    """Every session and sequence, in process or in a pool of workers (`worker_processes`) that die with this process.
-
-    The workers are forked from a forkserver that imported this module (all a worker runs) once: each spawned worker
-    imported it again, 3 s of CPU apiece. Forked from a server that runs nothing else, not from this process, which may
-    hold threads (a Dagster step's)."""
+    """Every session and sequence, in process or in a pool of workers (`worker_processes`, `workers.run_jobs`) forked
+    from a forkserver that imported this module (all a worker runs) once: each spawned worker imported it again, 3 s of
+    CPU apiece."""
     jobs = [(write_session, (config, t, k, seed, out)) for t in TERRAINS for k in range(config.audio.sessions_per_terrain)]
     jobs += [(write_sequence, (config, plan, seed, out)) for plan in sequence_plans(config)]
     workers, _ = worker_processes(config, workers)
-    if workers <= 1:
-        return [fn(*args) for fn, args in jobs]
-    context = get_context("forkserver")
-    context.set_forkserver_preload([__name__])  # read when this process first starts its forkserver
-    pool = context.Pool(workers, initializer=_start_worker)
-    try:
-        order = sorted(range(len(jobs)), key=lambda k: jobs[k][0] is write_session)  # the long sequences first
-        pending = {k: pool.apply_async(jobs[k][0], jobs[k][1]) for k in order}
-        results = [pending[k].get() for k in range(len(jobs))]
-    except BaseException:
-        pool.terminate()  # an error or a signal: no worker outlives the run
-        pool.join()
-        raise
-    pool.close()  # done: the idle workers leave by themselves (terminating them can deadlock on the task queue's lock)
-    pool.join()
-    return results
+    order = sorted(range(len(jobs)), key=lambda k: jobs[k][0] is write_session)  # the long sequences first
+    return run_jobs(jobs, workers, preload=[__name__], setup=_one_opencv_thread if workers > 1 else None, first=order)
 
 
-def _start_worker() -> None:
-    """Pool initializer: OpenCV on one thread (the pool has a worker a core: its own threads would only contend), and
-    exit when the forkserver that forked this worker is gone: it ends with the simulating process, even one killed with
-    SIGKILL, which cannot stop its workers itself."""
+def _one_opencv_thread() -> None:
+    """A worker's OpenCV on one thread: the pool has a worker a core, and its own threads would only contend."""
     cv2.setNumThreads(1)
-    forkserver = os.getppid()
-
-    def watch() -> None:
-        while os.getppid() == forkserver:
-            time.sleep(0.2)
-        os._exit(1)
-
-    threading.Thread(target=watch, daemon=True, name="die-with-parent").start()
