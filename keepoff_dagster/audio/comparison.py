@@ -75,8 +75,9 @@ class Training:
 def save_clip_set(data: ClipSet, feature: feat.Feature, folder: Path) -> Path:
     """A clip set's arrays and feature in `folder` (new), for the workers that train on it to map, not to be sent."""
     folder.mkdir(parents=True)
-    for name in ("x", "y", "split", "samples"):
-        np.save(folder / f"{name}.npy", getattr(data, name))
+    arrays = {"x": data.x, "y": data.y, "split": np.asarray(data.split, dtype=str), "samples": data.samples}
+    for name, array in arrays.items():  # the split as fixed-width text, not objects: every array maps
+        np.save(folder / f"{name}.npy", array, allow_pickle=False)
     (folder / "feature").write_text(feature)
     return folder
 
