@@ -206,16 +206,22 @@ def test_the_demo_phases_are_named_jobs_and_code_versions_carry_the_configuratio
 
 def test_how_not_what_is_marked_on_the_settings_that_change_only_the_speed() -> None:
     """The staleness rule reads the mark on the field (`resources.compute.HOW_NOT_WHAT`), not a list of names."""
+    from keepoff_dagster.assets.audio import ComparisonSettings
     from keepoff_dagster.assets.raw import SimulationSettings
     from keepoff_dagster.resources.compute import how_not_what
     from keepoff_dagster.staleness import resolved_config
 
-    marked = {f"Compute.{k}" for k, f in Compute.model_fields.items() if how_not_what(f)}
-    marked |= {f"SimulationSettings.{k}" for k, f in SimulationSettings.model_fields.items() if how_not_what(f)}
-    assert marked == {"Compute.device", "Compute.threads", "SimulationSettings.workers"}
-    simulated = defs.get_assets_def("simulated_recordings")
-    assert resolved_config(simulated, {"workers": 1}) == resolved_config(simulated, {"workers": 2})
-    assert resolved_config(simulated, {"seed": 1}) != resolved_config(simulated, {"seed": 0})
+    marked = {
+        f"{kind.__name__}.{k}"
+        for kind in (Compute, SimulationSettings, ComparisonSettings)
+        for k, f in kind.model_fields.items()
+        if how_not_what(f)
+    }
+    assert marked == {"Compute.device", "Compute.threads", "SimulationSettings.workers", "ComparisonSettings.workers"}
+    for name, what, how in (("simulated_recordings", "seed", "workers"), ("audio_feature_comparison", "epochs", "workers")):
+        asset = defs.get_assets_def(name)
+        assert resolved_config(asset, {how: 1}) == resolved_config(asset, {how: 2})
+        assert resolved_config(asset, {what: 1}) != resolved_config(asset, {what: 2})
 
 
 def test_the_demos_memory_line_counts_what_its_process_has_touched() -> None:
