@@ -201,16 +201,25 @@ def test_the_comparison_draws_a_clip_sets_copies_once_for_all_its_seeds(monkeypa
 
 
 def test_the_comparisons_figures_do_not_depend_on_how_many_trainings_run_at_once(tmp_path) -> None:
-    """Each training on one thread, in process or in a pool of two: the same scores to the last bit."""
+    """Each training on one thread, its copies drawn once in process or in a pool of two: the same scores to the bit."""
     from keepoff_dagster.audio import comparison
-    from keepoff_dagster.audio.augment import AugmentConfig
     from keepoff_dagster.audio.config import TrainConfig
+    from keepoff_dagster.audio.dataset import featurise
+    from keepoff_dagster.audio.features import FeatureConfig
 
-    config = TrainConfig(epochs=2, batch_size=12, augment=AugmentConfig(probability=0.0))
-    folders = [comparison.save_clip_set(_small_clip_set(k), "gammatone", tmp_path / str(k)) for k in range(2)]
-    trainings = [comparison.Training(folder, config, seed) for folder in folders for seed in (0, 1)]
-    alone = comparison.run_trainings(trainings, workers=1)
-    pooled = comparison.run_trainings(trainings, workers=2)
+    def gammatone_set(seed: int) -> ClipSet:  # clips long enough for the CNN's poolings, so the workers featurise copies
+        samples = np.random.default_rng(seed).standard_normal((36, 2400)).astype(np.float32)
+        split = np.array(["train"] * 24 + ["validation"] * 6 + ["test"] * 6)
+        return ClipSet(featurise(samples, "gammatone", FeatureConfig()), np.arange(36) % 3, split, samples)
+
+    config = TrainConfig(epochs=2, batch_size=12)
+    results = []
+    for workers in (1, 2):
+        folders = [comparison.save_clip_set(gammatone_set(k), "gammatone", tmp_path / f"{workers}-{k}") for k in range(2)]
+        trainings = [comparison.Training(folder, config, seed) for folder in folders for seed in (0, 1)]
+        results.append(comparison.run_trainings(trainings, workers=workers))
+        assert all((folder / "copies.npy").exists() for folder in folders)
+    alone, pooled = results
     assert [r for r, _ in alone] == [r for r, _ in pooled]
     assert all((a == b).all() for (_, a), (_, b) in zip(alone, pooled, strict=True))
 

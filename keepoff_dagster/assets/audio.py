@@ -211,7 +211,7 @@ mel_spectrograms = _feature_asset("mel", "mel_spectrograms", "mel spectrograms")
 gammatonegrams = _feature_asset("gammatone", "gammatonegrams", "gammatonegrams")
 
 
-@versioned_asset(group_name="audio", code_version="3", kinds={"parquet"})
+@versioned_asset(group_name="audio", code_version="4", kinds={"parquet"})
 def audio_feature_comparison(
     context: AssetExecutionContext,
     config: ComparisonSettings,

@@ -6,7 +6,7 @@ import json
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from functools import lru_cache, partial
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -43,16 +43,18 @@ def evaluate_on(
     on_epoch: Callable[[int, dict[str, float]], None] | None = None,
     device: torch.device | str = "cpu",
     copies: np.ndarray | None = None,
+    memory_format: torch.memory_format = torch.contiguous_format,
 ) -> tuple[TerrainCNN, dict, np.ndarray, list]:
-    """Train one model on a clip set (on `device`, with the augmented `copies` where given); return it, its test scores,
-    its test confusion matrix and its history."""
-    model, history = train(data, config, seed, on_epoch, device, copies)
+    """Train one model on a clip set (on `device`, with the augmented `copies` where given, laid out in
+    `memory_format`); return it, its test scores, its test confusion matrix and its history."""
+    model, history = train(data, config, seed, on_epoch, device, copies, memory_format)
     x, y = data.part("test")
-    predicted = predict_proba(model, x, device=device).argmax(1)
+    predicted = predict_proba(model, x, device=device, memory_format=memory_format).argmax(1)
     return model, {**scores(y, predicted), "test_clips": len(y), "epochs": len(history)}, confusion(y, predicted), history
 
 
 COPIES_SEED = 0  # the comparison's augmented copies are drawn with this seed, whichever seeds train on them
+LAYOUT = torch.channels_last  # the comparison's CNNs: the same CNN as the product's, 1.5 to 2 times faster on a CPU
 
 
 def equal_steps(config: TrainConfig, train_clips: int, reference_clips: int) -> TrainConfig:
@@ -82,21 +84,29 @@ def save_clip_set(data: ClipSet, feature: feat.Feature, folder: Path) -> Path:
     return folder
 
 
-@lru_cache(maxsize=2)
-def _clip_set_and_copies(folder: Path, augment: AugmentConfig) -> tuple[ClipSet, np.ndarray | None]:
-    """A saved clip set with the augmented copies of its training clips, drawn once (`COPIES_SEED`) for every seed
-    trained on it and kept for the next training in this process: featurising them costs as much as a cheap training,
-    and the seeds then differ in the CNN's start and the batches, not the copies."""
+def draw_copies(folder: Path, augment: AugmentConfig) -> None:
+    """The augmented copies of a saved clip set's training clips, drawn once (`COPIES_SEED`) for every seed trained on
+    it and saved beside it (featurising them costs as much as a cheap training): the seeds then differ in the CNN's
+    start and the batches, not the copies."""
+    data = _saved_clip_set(folder)
+    copies = augmented_copies(data, augment, np.random.default_rng(COPIES_SEED))
+    if copies is not None:
+        np.save(folder / "copies.npy", copies, allow_pickle=False)
+
+
+def _saved_clip_set(folder: Path) -> ClipSet:
+    """A clip set saved by `save_clip_set`, its arrays mapped, not read."""
     x, y, split, samples = (np.load(folder / f"{name}.npy", mmap_mode="r") for name in ("x", "y", "split", "samples"))
     recompute = partial(featurise, feature=(folder / "feature").read_text(), config=feat.FeatureConfig())
-    data = ClipSet(x, np.asarray(y), np.asarray(split), samples, recompute)
-    return data, augmented_copies(data, augment, np.random.default_rng(COPIES_SEED))
+    return ClipSet(x, np.asarray(y), np.asarray(split), samples, recompute)
 
 
 def train_one(training: Training, device: torch.device | str) -> tuple[dict, np.ndarray]:
-    """One training's test scores and confusion matrix (in a worker or in process)."""
-    data, copies = _clip_set_and_copies(training.folder, training.config.augment)
-    _, result, matrix, _ = evaluate_on(data, training.config, training.seed, device=device, copies=copies)
+    """One training's test scores and confusion matrix (in a worker or in process), on the copies `draw_copies` saved."""
+    copies = training.folder / "copies.npy"
+    copies = np.load(copies, mmap_mode="r") if copies.exists() else None
+    data = _saved_clip_set(training.folder)
+    _, result, matrix, _ = evaluate_on(data, training.config, training.seed, device=device, copies=copies, memory_format=LAYOUT)
     return result, matrix
 
 
@@ -106,17 +116,27 @@ def _one_torch_thread() -> None:
 
 def run_trainings(trainings: list[Training], workers: int, device: torch.device | str = "cpu") -> list[tuple[dict, np.ndarray]]:
     """Every training's scores, each on one thread, so that how many run at once (`workers` processes on the CPU, one
-    on a GPU) changes no figure: in process where that is one, else in a pool that dies with this process."""
-    jobs = [(train_one, (training, device)) for training in trainings]
-    if workers > 1 and torch.device(device).type == "cpu":
-        return run_jobs(jobs, workers, preload=[__name__], setup=_one_torch_thread)
+    on a GPU) changes no figure: in process where that is one, else in a pool that dies with this process. Each clip
+    set's copies are drawn first, once; the dearest trainings (most clip frames, most epochs) start first."""
+    pool = workers if torch.device(device).type == "cpu" else 1
+    folders = {(training.folder, training.config.augment): None for training in trainings}
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
     try:
-        return [fn(*args) for fn, args in jobs]
+        run_jobs([(draw_copies, key) for key in folders], pool, preload=[__name__], setup=_one_torch_thread)
+        jobs = [(train_one, (training, device)) for training in trainings]
+        return run_jobs(jobs, pool, preload=[__name__], setup=_one_torch_thread, first=_dearest_first(trainings))
     finally:
-        torch.set_num_threads(threads)
-        _clip_set_and_copies.cache_clear()  # this process goes on: the clip sets' maps and copies let go
+        torch.set_num_threads(threads)  # in process, the one-thread setup is this process's: undone
+
+
+def _dearest_first(trainings: list[Training]) -> list[int]:
+    """The trainings' order by their cost, dearest first (clip frames times epochs), so that a pool ends together."""
+
+    def cost(training: Training) -> float:
+        x = np.load(training.folder / "x.npy", mmap_mode="r")
+        return float(np.prod(x.shape) * training.config.epochs)
+
+    return sorted(range(len(trainings)), key=lambda k: -cost(trainings[k]))
 
 
 def compare(

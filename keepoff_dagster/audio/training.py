@@ -49,15 +49,27 @@ def augmented_copies(data: ClipSet, config: AugmentConfig, rng: np.random.Genera
     return out
 
 
-def predict_proba(model: TerrainCNN, x: np.ndarray, batch_size: int = 256, device: torch.device | str = "cpu") -> np.ndarray:
-    """Class probabilities [n, terrains] of features [n, bands, frames], computed on `device` (the model moved there)."""
+def predict_proba(
+    model: TerrainCNN,
+    x: np.ndarray,
+    batch_size: int = 256,
+    device: torch.device | str = "cpu",
+    memory_format: torch.memory_format = torch.contiguous_format,
+) -> np.ndarray:
+    """Class probabilities [n, terrains] of features [n, bands, frames], computed on `device` (the model moved there)
+    with the clips laid out in `memory_format` (the model's, where `train` laid it out)."""
     model.eval().to(device)
     with torch.inference_mode():
         out = [
-            torch.softmax(model(torch.from_numpy(x[i : i + batch_size])[:, None].to(device)), dim=1).cpu().numpy()
+            torch.softmax(model(_batch(x[i : i + batch_size], device, memory_format)), dim=1).cpu().numpy()
             for i in range(0, len(x), batch_size)
         ]
     return np.concatenate(out) if out else np.zeros((0, len(TERRAINS)), np.float32)
+
+
+def _batch(x: np.ndarray, device: torch.device | str, memory_format: torch.memory_format) -> torch.Tensor:
+    """Clips [n, bands, frames] as the CNN's input [n, 1, bands, frames] on `device`, laid out in `memory_format`."""
+    return torch.from_numpy(x)[:, None].to(device).contiguous(memory_format=memory_format)
 
 
 def train(
@@ -67,13 +79,15 @@ def train(
     on_epoch: Callable[[int, dict[str, float]], None] | None = None,
     device: torch.device | str = "cpu",
     copies: np.ndarray | None = None,
+    memory_format: torch.memory_format = torch.contiguous_format,
 ) -> tuple[TerrainCNN, list[dict[str, float]]]:
     """Train with a seed, class-balanced batches and early stopping on `device`; returns the best model (on the CPU)
     and the history. `copies`: the training clips' augmented copies (`augmented_copies`) where several trainings
-    share them (the comparison's seeds), else drawn here from the seed."""
+    share them (the comparison's seeds), else drawn here from the seed. `memory_format`: the layout of the CNN and
+    its batches (channels-last trains the same CNN faster on a CPU, to other rounding)."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    model = TerrainCNN(config.cnn).to(device)
+    model = TerrainCNN(config.cnn).to(device, memory_format=memory_format)
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     loss_fn = nn.CrossEntropyLoss()
     x_train, y_train = data.part("train")
@@ -93,14 +107,14 @@ def train(
             if copies is not None:
                 changed = np.flatnonzero(rng.random(len(batch)) < config.augment.probability)
                 x[changed] = copies[rng.integers(0, len(copies), len(changed)), batch[changed]]
-            xb = torch.from_numpy(x)[:, None].to(device)
+            xb = _batch(x, device, memory_format)
             yb = torch.from_numpy(y_train[batch]).long().to(device)
             optimiser.zero_grad()
             loss = loss_fn(model(xb), yb)
             loss.backward()
             optimiser.step()
             losses.append(loss.item())
-        probabilities = predict_proba(model, x_val, device=device)
+        probabilities = predict_proba(model, x_val, device=device, memory_format=memory_format)
         val_loss = float(
             nn.functional.nll_loss(torch.log(torch.from_numpy(probabilities) + 1e-9), torch.from_numpy(y_val).long())
         )
