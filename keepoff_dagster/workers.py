@@ -3,10 +3,12 @@ how many run at once (the simulator's files, the audio comparison's one-thread t
 
 from __future__ import annotations
 
+import contextlib
 import os
+import tempfile
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from multiprocessing import get_context
 from typing import Any
 
@@ -37,7 +39,8 @@ def run_jobs(
         return [fn(*args) for fn, args in jobs]
     context = get_context("forkserver")
     context.set_forkserver_preload(preload)  # read when this process first starts its forkserver
-    pool = context.Pool(workers, initializer=_start_worker, initargs=(setup,))
+    with _socket_folder_that_fits():
+        pool = context.Pool(workers, initializer=_start_worker, initargs=(setup,))
     try:
         pending = {k: pool.apply_async(jobs[k][0], jobs[k][1]) for k in (first if first is not None else range(len(jobs)))}
         results = [pending[k].get() for k in range(len(jobs))]
@@ -48,6 +51,25 @@ def run_jobs(
     pool.close()  # done: the idle workers leave by themselves (terminating them can deadlock on the task queue's lock)
     pool.join()
     return results
+
+
+SOCKET_PATH_BYTES = 107  # the longest path of a Unix socket (sun_path, less its terminating NUL)
+SOCKET_NAME_BYTES = 32  # what multiprocessing adds to the temporary folder: /pymp-XXXXXXXX/listener-XXXXXXXX
+
+
+@contextlib.contextmanager
+def _socket_folder_that_fits() -> Iterator[None]:
+    """The temporary folder set to /tmp while a pool starts where TMPDIR is too deep for the forkserver's socket (a
+    test's or a CI runner's folder): multiprocessing puts the socket there and cannot start it past 107 bytes."""
+    if len(tempfile.gettempdir()) + SOCKET_NAME_BYTES <= SOCKET_PATH_BYTES or not os.path.isdir("/tmp"):
+        yield
+        return
+    before = tempfile.tempdir
+    tempfile.tempdir = "/tmp"
+    try:
+        yield
+    finally:
+        tempfile.tempdir = before
 
 
 def _start_worker(setup: Callable[[], None] | None) -> None:
