@@ -40,9 +40,9 @@ from keepoff_dagster.staleness import Lineage, Phase, RunPlan, phases, to_run, u
 # The demo's one change to the assets' defaults: the feature comparison's cheap common budget, 5 epochs of the 0.5 s
 # clips (the other lengths the same steps) for its three seeds, where the defaults train up to 20 (docs/audio.md).
 DEMO_RUN_CONFIG = {"ops": {"audio_feature_comparison": {"config": {"epochs": 5}}}}
-# Assets that nothing reads, run beside the path: in a process of their own on one thread at the lowest priority,
-# started as soon as their phase has run, while the path goes on (the comparison's fifteen trainings would hold every
-# later phase back).
+# Assets that nothing reads, run beside the path: in a process of their own at the lowest priority (its work in
+# one-thread processes), started as soon as their phase has run, while the path goes on (the comparison's fifteen
+# trainings would hold every later phase back).
 BESIDE_THE_PATH = ("audio_feature_comparison",)
 BESIDE_FLAG = "--beside"  # `python -m keepoff_dagster.demo --beside`: the process that runs them
 SEED_ENV = "KEEPOFF_DEMO_SEED"  # `make demo SEED=1 LAKE=/tmp/other`: the same graph on a park the tuning never saw
@@ -315,8 +315,8 @@ def peak_memory_line() -> str:
 
 
 class BesideThePath:
-    """The assets of `BESIDE_THE_PATH`, run by a process of their own (`BESIDE_FLAG`, one thread) that the pass starts
-    once their phase has run, and waits for at its end."""
+    """The assets of `BESIDE_THE_PATH`, run by a process of their own (`BESIDE_FLAG`, one-thread work) that the pass
+    starts once their phase has run, and waits for at its end."""
 
     def __init__(self, defs: Definitions, say: Callable[[str], None]) -> None:
         keys = {AssetKey.from_user_string(name) for name in BESIDE_THE_PATH}
@@ -327,7 +327,7 @@ class BesideThePath:
     def after_phase(self, phase: Phase) -> None:
         """Start the process once the phase that holds them has run on the path (their parents are then made)."""
         if self.process is None and self.keys and any(k in a.keys for a in phase.members for k in self.keys):
-            # one thread at the lowest priority: the path's steps keep every core they use (their thread counts, and so
+            # one-thread work at the lowest priority: the path's steps keep every core they use (their thread counts, and so
             # their figures, as without it) and it takes what they leave; beside a 2-thread step at equal priority, the
             # step's OpenMP threads waited on each other and the full-supervision reference took 7 minutes, not 1.7
             env = {**os.environ, "OMP_NUM_THREADS": "1"}
