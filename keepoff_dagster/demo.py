@@ -316,25 +316,43 @@ def peak_memory_line() -> str:
 
 class BesideThePath:
     """The assets of `BESIDE_THE_PATH`, run by a process of their own (`BESIDE_FLAG`, one-thread work) that the pass
-    starts once their phase has run, and waits for at its end."""
+    starts once their phase has run, unless they are up to date in `instance` for `run_config`, and waits for at its
+    end."""
 
-    def __init__(self, defs: Definitions, say: Callable[[str], None]) -> None:
+    def __init__(
+        self,
+        defs: Definitions,
+        say: Callable[[str], None],
+        instance: DagsterInstance | None = None,
+        run_config: dict | None = None,
+    ) -> None:
         keys = {AssetKey.from_user_string(name) for name in BESIDE_THE_PATH}
         self.say, self.keys = say, keys & set(Lineage(defs).definition)
+        self.defs, self.instance, self.run_config = defs, instance, run_config
         self.process: subprocess.Popen | None = None
         self.started = 0.0
+        self.seen = False
 
     def after_phase(self, phase: Phase) -> None:
         """Start the process once the phase that holds them has run on the path (their parents are then made)."""
-        if self.process is None and self.keys and any(k in a.keys for a in phase.members for k in self.keys):
-            # one-thread work at the lowest priority: the path's steps keep every core they use (their thread counts, and so
-            # their figures, as without it) and it takes what they leave; beside a 2-thread step at equal priority, the
-            # step's OpenMP threads waited on each other and the full-supervision reference took 7 minutes, not 1.7
-            env = {**os.environ, "OMP_NUM_THREADS": "1"}
-            command = ["nice", "-n", "19", sys.executable, "-m", "keepoff_dagster.demo", BESIDE_FLAG]
-            self.process = subprocess.Popen(command, env=env)
-            self.started = time.perf_counter()
-            self.say(f"demo: {', '.join(sorted(k.to_user_string() for k in self.keys))} started beside the path")
+        members = [a for a in phase.members if a.keys & self.keys]
+        if self.seen or not members:
+            return
+        self.seen = True
+        if self.instance is not None:
+            plan = to_run(self.defs, self.instance, members, None, Lineage(self.defs, self.run_config))
+            if not plan.to_run:  # a pass with nothing changed starts no process
+                state = "blocked by a failed check upstream" if plan.blocked else "up to date"
+                self.say(f"demo: beside the path: {_names(members)} {state}")
+                return
+        # one-thread work at the lowest priority: the path's steps keep every core they use (their thread counts, and so
+        # their figures, as without it) and it takes what they leave; beside a 2-thread step at equal priority, the
+        # step's OpenMP threads waited on each other and the full-supervision reference took 7 minutes, not 1.7
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        command = ["nice", "-n", "19", sys.executable, "-m", "keepoff_dagster.demo", BESIDE_FLAG]
+        self.process = subprocess.Popen(command, env=env)
+        self.started = time.perf_counter()
+        self.say(f"demo: {', '.join(sorted(k.to_user_string() for k in self.keys))} started beside the path")
 
     def wait(self) -> bool:
         """Wait for the process (if started); whether it succeeded."""
@@ -378,7 +396,7 @@ def main() -> int:
     def say(line: str) -> None:
         print(line, file=terminal)
 
-    side = BesideThePath(defs, say)
+    side = BesideThePath(defs, say, instance, run_config)
     runs = materialise_graph(defs, instance, run_config, say, log=log, leave=BESIDE_THE_PATH, after_phase=side.after_phase)
     side_ok = side.wait()
     lake.publish(LOGS)  # a remote lake: the pass's log sent there

@@ -396,6 +396,24 @@ def test_a_pass_of_the_assets_beside_the_path_runs_them_alone_in_their_phases_jo
     assert stale_assets(defs, instance, RUN_CONFIG) == []
 
 
+def test_a_pass_with_the_assets_beside_the_path_up_to_date_starts_no_process_for_them(graph_run, monkeypatch) -> None:
+    """A `make demo` with nothing changed: the comparison is up to date, so no process is started beside the path; with
+    its run config changed it is stale, and started."""
+    from keepoff_dagster import demo
+
+    _, _, instance, defs = graph_run
+    started = []
+    monkeypatch.setattr(demo.subprocess, "Popen", lambda command, env: started.append(command))
+    holding = next(p for p in phases(defs) if any(k.to_user_string() in BESIDE_THE_PATH for a in p.members for k in a.keys))
+    lines: list[str] = []
+    demo.BesideThePath(defs, lines.append, instance, RUN_CONFIG).after_phase(holding)
+    assert started == [] and lines == [f"demo: beside the path: {', '.join(BESIDE_THE_PATH)} up to date"]
+    comparison = RUN_CONFIG["ops"]["audio_feature_comparison"]["config"]
+    changed = {"ops": {**RUN_CONFIG["ops"], "audio_feature_comparison": {"config": {**comparison, "epochs": 2}}}}
+    demo.BesideThePath(defs, lines.append, instance, changed).after_phase(holding)
+    assert len(started) == 1
+
+
 def test_a_config_change_recomputes_that_asset_and_its_descendants_only(graph_run) -> None:
     """One value of one asset's run config changed; then the deployment's compute seed (in every code version)."""
     lake, _, instance, defs = graph_run
