@@ -30,12 +30,11 @@ def run_jobs(
     """Each job's result (`fn(*args)`) in the jobs' order: in process with one worker, else in a pool of `workers`.
 
     The workers are forked from a forkserver that imported `preload` (all a job runs) once, not from this process,
-    which may hold threads (a Dagster step's); each runs `setup` first and exits when that forkserver is gone, which
-    ends with this process, even one killed with SIGKILL. `first`: the order to start the jobs in (the longest first).
+    which may hold threads (a Dagster step's); each runs `setup` first (a worker's own settings: in process, this
+    process's are the caller's) and exits when that forkserver is gone, which ends with this process, even one killed
+    with SIGKILL. `first`: the order to start the jobs in (the longest first).
     """
     if workers <= 1:
-        if setup:
-            setup()
         return [fn(*args) for fn, args in jobs]
     context = get_context("forkserver")
     context.set_forkserver_preload(preload)  # read when this process first starts its forkserver

@@ -103,8 +103,8 @@ def _saved_clip_set(folder: Path) -> ClipSet:
 
 def train_one(training: Training, device: torch.device | str) -> tuple[dict, np.ndarray]:
     """One training's test scores and confusion matrix (in a worker or in process), on the copies `draw_copies` saved."""
-    copies = training.folder / "copies.npy"
-    copies = np.load(copies, mmap_mode="r") if copies.exists() else None
+    saved = training.folder / "copies.npy"
+    copies = np.load(saved, mmap_mode="r") if saved.exists() else None
     data = _saved_clip_set(training.folder)
     _, result, matrix, _ = evaluate_on(data, training.config, training.seed, device=device, copies=copies, memory_format=LAYOUT)
     return result, matrix
@@ -119,14 +119,15 @@ def run_trainings(trainings: list[Training], workers: int, device: torch.device 
     on a GPU) changes no figure: in process where that is one, else in a pool that dies with this process. Each clip
     set's copies are drawn first, once; the dearest trainings (most clip frames, most epochs) start first."""
     pool = workers if torch.device(device).type == "cpu" else 1
-    folders = {(training.folder, training.config.augment): None for training in trainings}
+    clip_sets = dict.fromkeys((training.folder, training.config.augment) for training in trainings)
     threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # in process as in every worker (`_one_torch_thread`)
     try:
-        run_jobs([(draw_copies, key) for key in folders], pool, preload=[__name__], setup=_one_torch_thread)
+        run_jobs([(draw_copies, key) for key in clip_sets], pool, preload=[__name__], setup=_one_torch_thread)
         jobs = [(train_one, (training, device)) for training in trainings]
         return run_jobs(jobs, pool, preload=[__name__], setup=_one_torch_thread, first=_dearest_first(trainings))
     finally:
-        torch.set_num_threads(threads)  # in process, the one-thread setup is this process's: undone
+        torch.set_num_threads(threads)
 
 
 def _dearest_first(trainings: list[Training]) -> list[int]:

@@ -326,7 +326,7 @@ def _run_jobs(config: SimulationConfig, out: Path, seed: int, workers: int) -> l
     jobs += [(write_sequence, (config, plan, seed, out)) for plan in sequence_plans(config)]
     workers, _ = worker_processes(config, workers)
     order = sorted(range(len(jobs)), key=lambda k: jobs[k][0] is write_session)  # the long sequences first
-    return run_jobs(jobs, workers, preload=[__name__], setup=_one_opencv_thread if workers > 1 else None, first=order)
+    return run_jobs(jobs, workers, preload=[__name__], setup=_one_opencv_thread, first=order)
 
 
 def _one_opencv_thread() -> None:
